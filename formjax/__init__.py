@@ -1,0 +1,34 @@
+"""formjax: differentiable, batched simulation of leader-follower formation control
+with disturbance observers for Lipschitz nonlinear multi-agent systems
+(Wang, Zuo, Gong et al., Sci China Inf Sci 2017, 60(7):070202).
+
+The library never changes JAX's global configuration; enable float64 yourself with
+``jax.config.update("jax_enable_x64", True)`` (the CLI, tests and benchmarks do).
+"""
+
+from ._errors import (
+    AssumptionError,
+    ControllabilityError,
+    ExosystemAssumptionError,
+    FormationFeasibilityError,
+    InfeasibleLMIError,
+    LipschitzWarning,
+    NonlinearityError,
+    ObservabilityError,
+    ShapeError,
+    SpanningTreeError,
+)
+from .dynamics import FormationSystem, Params, State, error_system_matrix, vector_field
+from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
+from .graph import Graph, Lemma1, lemma1, random_spanning_digraph
+from .model import (
+    AgentModel,
+    FeasibilityReport,
+    Formation,
+    check_formation_feasibility,
+    estimate_lipschitz,
+    input_decomposition,
+)
+from .sampling import InitialConditions, exosystem_modes, sample_run
+
+__version__ = "0.1.0"

@@ -1,0 +1,61 @@
+"""Exception and warning types of formjax.
+
+Every domain error is a subclass of :class:`ValueError` and names the assumption or
+equation of Wang et al. (2017) that failed, so callers can catch a whole family
+(``except AssumptionError``) or one precise failure.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "AssumptionError",
+    "ControllabilityError",
+    "ExosystemAssumptionError",
+    "FormationFeasibilityError",
+    "InfeasibleLMIError",
+    "LipschitzWarning",
+    "NonlinearityError",
+    "ObservabilityError",
+    "ShapeError",
+    "SpanningTreeError",
+]
+
+
+class ShapeError(ValueError):
+    """An array argument has the wrong shape."""
+
+
+class AssumptionError(ValueError):
+    """A standing assumption of the paper does not hold for the given data."""
+
+
+class ControllabilityError(AssumptionError):
+    """(A, B) is not controllable (Section 2, after Eq. (1))."""
+
+
+class ObservabilityError(AssumptionError):
+    """(S, BF) is not observable (Section 2, after Eq. (2))."""
+
+
+class ExosystemAssumptionError(AssumptionError):
+    """Assumption 1: the eigenvalues of S are not distinct or not on the imaginary axis."""
+
+
+class SpanningTreeError(AssumptionError):
+    """Assumption 4: the graph has no directed spanning tree rooted at the leader."""
+
+
+class NonlinearityError(AssumptionError):
+    """The nonlinearity violates phi(0) = 0 or is not JAX-traceable with the right shape."""
+
+
+class FormationFeasibilityError(AssumptionError):
+    """Remark 3, condition (26): Btil (A d_i - d_i') does not vanish."""
+
+
+class InfeasibleLMIError(ValueError):
+    """The LMIs (12)-(13) of Theorem 1 (or another certificate LMI) have no solution."""
+
+
+class LipschitzWarning(UserWarning):
+    """The sampled Lipschitz constant of phi exceeds the declared gamma."""

@@ -1,0 +1,294 @@
+"""Agents, disturbance exosystem and formation (Eqs. (1), (2), Remark 3).
+
+Each agent obeys ``x' = A x + B u + phi(x) + B F w`` (1) with ``w' = S w`` (2). The
+nonlinearity is written ``phi(x) = gamma * nonlinearity(x)`` where ``nonlinearity`` is
+a JAX-traceable map R^n -> R^n with Lipschitz constant at most 1 and ``gamma`` the
+declared Lipschitz constant of phi; keeping gamma apart makes it a parameter that can
+be swept or differentiated without rebuilding the model.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from ._checks import as_matrix, positive_scalar
+from ._errors import (
+    ControllabilityError,
+    ExosystemAssumptionError,
+    FormationFeasibilityError,
+    LipschitzWarning,
+    NonlinearityError,
+    ObservabilityError,
+    ShapeError,
+)
+
+__all__ = [
+    "AgentModel",
+    "Formation",
+    "FeasibilityReport",
+    "check_formation_feasibility",
+    "estimate_lipschitz",
+    "input_decomposition",
+]
+
+
+def _rank(mat: np.ndarray) -> int:
+    s = np.linalg.svd(mat, compute_uv=False)
+    return int(np.sum(s > max(mat.shape) * np.finfo(float).eps * max(s.max(initial=0), 1.0)))
+
+
+def estimate_lipschitz(fn: Callable, n: int, *, samples: int = 512, scale: float = 20.0, seed=0):
+    """Sampled lower estimate of the Lipschitz constant of ``fn`` on ``[-scale, scale]^n``.
+
+    The estimate is the largest spectral norm of the Jacobian at random points (and of
+    difference quotients between nearby points), so it never exceeds the true constant.
+    """
+    rng = np.random.default_rng(seed)
+    pts = jnp.asarray(rng.uniform(-scale, scale, size=(samples, n)))
+    jac = jax.vmap(jax.jacfwd(fn))(pts)
+    jac_norm = float(jnp.max(jnp.linalg.norm(jac, ord=2, axis=(1, 2))))
+    step = jnp.asarray(rng.normal(size=(samples, n)) * 1e-3)
+    diff = jax.vmap(fn)(pts + step) - jax.vmap(fn)(pts)
+    quot = float(jnp.max(jnp.linalg.norm(diff, axis=1) / jnp.linalg.norm(step, axis=1)))
+    return max(jac_norm, quot)
+
+
+class AgentModel(eqx.Module):
+    """The agent dynamics (1) and the disturbance exosystem (2), validated once.
+
+    Args:
+        A: ``(n, n)`` state matrix.
+        B: ``(n, m)`` input matrix.
+        F: ``(m, s)`` disturbance output matrix (the disturbance enters as ``B F w``).
+        S: ``(s, s)`` exosystem matrix (Assumption 1: distinct eigenvalues on the
+            imaginary axis).
+        nonlinearity: traceable map ``(n,) -> (n,)`` with ``nonlinearity(0) = 0`` and
+            Lipschitz constant <= 1; the agent's phi is ``gamma * nonlinearity``.
+        gamma: declared Lipschitz constant of phi (>= 0).
+        check_lipschitz: sample the Jacobian of phi and warn (LipschitzWarning) when
+            the estimate exceeds gamma.
+
+    Raises:
+        ShapeError: on inconsistent shapes, naming the argument.
+        ControllabilityError: if (A, B) is not controllable.
+        ObservabilityError: if (S, BF) is not observable.
+        ExosystemAssumptionError: if Assumption 1 fails.
+        NonlinearityError: if ``nonlinearity(0) != 0`` or it returns the wrong shape.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> m = AgentModel(A=[[-1, 1], [0, 0]], B=[[0], [1]], F=[[1, 1]],
+        ...                S=[[0, -0.1], [0.1, 0]], nonlinearity=jnp.sin, gamma=0.03)
+        >>> m.n, m.m, m.s
+        (2, 1, 2)
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    F: np.ndarray
+    S: np.ndarray
+    gamma: float
+    nonlinearity: Callable = eqx.field(static=True)
+
+    def __init__(self, A, B, F, S, nonlinearity, gamma, *, check_lipschitz: bool = True):
+        A = as_matrix("A", A, (None, None))
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ShapeError(f"`A` must be square (n, n), got {A.shape}")
+        B = as_matrix("B", B, (n, None))
+        m = B.shape[1]
+        S = as_matrix("S", S, (None, None))
+        s = S.shape[0]
+        if S.shape != (s, s):
+            raise ShapeError(f"`S` must be square (s, s), got {S.shape}")
+        F = as_matrix("F", F, (m, s))
+        self.A, self.B, self.F, self.S = A, B, F, S
+        self.gamma = positive_scalar("gamma", gamma, allow_zero=True)
+        if not callable(nonlinearity):
+            raise TypeError(f"`nonlinearity` must be callable, got {type(nonlinearity)}")
+        self.nonlinearity = nonlinearity
+
+        ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])
+        if _rank(ctrb) < n:
+            raise ControllabilityError(
+                f"(A, B) must be controllable (Section 2): the controllability matrix has "
+                f"rank {_rank(ctrb)} < n = {n}"
+            )
+        BF = B @ F
+        obsv = np.vstack([BF @ np.linalg.matrix_power(S, k) for k in range(s)])
+        if _rank(obsv) < s:
+            raise ObservabilityError(
+                f"(S, BF) must be observable (Section 2): the observability matrix has rank "
+                f"{_rank(obsv)} < s = {s}, so the observer (6) cannot see every disturbance mode"
+            )
+        eig = np.linalg.eigvals(S)
+        scale = max(1.0, float(np.max(np.abs(eig))))
+        off_axis = np.abs(eig.real) > 1e-9 * scale
+        if np.any(off_axis):
+            raise ExosystemAssumptionError(
+                f"Assumption 1 fails: the eigenvalues of S must lie on the imaginary axis, got "
+                f"{np.round(eig, 6).tolist()} (real parts {np.round(eig.real[off_axis], 6).tolist()})"
+            )
+        gaps = np.abs(eig[:, None] - eig[None, :]) + np.eye(s) * scale
+        if s > 1 and gaps.min() < 1e-9 * scale:
+            raise ExosystemAssumptionError(
+                f"Assumption 1 fails: the eigenvalues of S must be distinct, got "
+                f"{np.round(eig, 6).tolist()}"
+            )
+        try:
+            out0 = jnp.asarray(nonlinearity(jnp.zeros(n)))
+        except Exception as err:  # noqa: BLE001 - reported with context
+            raise NonlinearityError(f"`nonlinearity` failed on zeros({n}): {err}") from err
+        if out0.shape != (n,):
+            raise NonlinearityError(
+                f"`nonlinearity` must map shape ({n},) to ({n},), got {out0.shape}"
+            )
+        if float(jnp.max(jnp.abs(out0))) > 1e-12:
+            raise NonlinearityError(
+                f"phi(0) = 0 is required (Section 2), got nonlinearity(0) = {np.asarray(out0)}"
+            )
+        if check_lipschitz and self.gamma > 0:
+            est = estimate_lipschitz(nonlinearity, n)
+            if est > 1.0 + 1e-6:
+                warnings.warn(
+                    f"sampled Lipschitz constant of phi = gamma * nonlinearity is "
+                    f"{self.gamma * est:.4g}, above the declared gamma = {self.gamma:.4g}: the "
+                    "certificates of Theorem 1 assume the declared value",
+                    LipschitzWarning,
+                    stacklevel=2,
+                )
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.B.shape[1]
+
+    @property
+    def s(self) -> int:
+        """Exosystem dimension."""
+        return self.S.shape[0]
+
+    def phi(self, x, gamma=None):
+        """phi(x) = gamma * nonlinearity(x) for one state ``(n,)``."""
+        g = self.gamma if gamma is None else gamma
+        return g * self.nonlinearity(x)
+
+
+def input_decomposition(B) -> tuple[np.ndarray, np.ndarray]:
+    """``(Bbar, Btil)`` of Remark 3: ``[Bbar; Btil]`` nonsingular, ``Bbar B = I``, ``Btil B = 0``.
+
+    Bbar is the Moore-Penrose left inverse and the rows of Btil an orthonormal basis of
+    the left null space of B.
+    """
+    B = np.asarray(B, dtype=np.float64)
+    bbar = np.linalg.pinv(B)
+    btil = scipy.linalg.null_space(B.T).T
+    return bbar, btil
+
+
+class Formation(eqx.Module):
+    """A time-varying formation ``d(t) = fn(t, params)`` of shape ``(N, n)`` (Assumption 2).
+
+    Args:
+        fn: traceable ``(t, params) -> (N, n)``; its time derivative is taken by autodiff.
+        params: pytree of formation parameters (phases, radii, ...) that travels in the
+            simulation's ``params`` so it can be swept or differentiated.
+        n_followers, n: expected output shape, checked at construction.
+
+    Raises:
+        ShapeError: if ``fn(0, params)`` does not have shape ``(n_followers, n)``.
+    """
+
+    fn: Callable = eqx.field(static=True)
+    params: Any
+    n_followers: int = eqx.field(static=True)
+    n: int = eqx.field(static=True)
+
+    def __init__(self, fn, params, n_followers: int, n: int):
+        self.fn, self.params, self.n_followers, self.n = fn, params, int(n_followers), int(n)
+        out = jnp.asarray(fn(jnp.asarray(0.0), params))
+        if out.shape != (self.n_followers, self.n):
+            raise ShapeError(
+                f"`formation` must return shape (n_followers, n) = ({self.n_followers}, "
+                f"{self.n}) at t = 0.0, got {out.shape}"
+            )
+
+    def __call__(self, t, params=None):
+        """d(t), shape (N, n)."""
+        return self.fn(t, self.params if params is None else params)
+
+    def value_and_rate(self, t, params=None):
+        """(d(t), d'(t)) with d' by forward-mode autodiff in t."""
+        p = self.params if params is None else params
+        t = jnp.asarray(t, dtype=jnp.result_type(float))
+        return jax.jvp(lambda tt: self.fn(tt, p), (t,), (jnp.ones_like(t),))
+
+
+class FeasibilityReport(eqx.Module):
+    """Result of the Remark 3 check: worst residual of ``Btil (A d_i - d_i')`` on a grid."""
+
+    max_residual: float
+    worst_time: float
+    worst_follower: int
+    tolerance: float
+
+
+def check_formation_feasibility(
+    model: AgentModel,
+    formation: Formation,
+    t_grid=None,
+    *,
+    rtol: float = 1e-9,
+    raise_on_failure: bool = True,
+) -> FeasibilityReport:
+    """Check condition (26) of Remark 3 on a time grid.
+
+    The residual ``Btil (A d_i(t) - d_i'(t))`` must vanish; it is evaluated at every
+    grid time for every follower.
+
+    Args:
+        model: the agent model.
+        formation: the formation d(t).
+        t_grid: times to check (default ``linspace(0, 60, 6001)``).
+        rtol: tolerance relative to ``max(1, max |A d|, max |d'|)``.
+        raise_on_failure: raise instead of returning a failing report.
+
+    Raises:
+        FormationFeasibilityError: with the worst residual, its time and its follower.
+    """
+    ts = jnp.linspace(0.0, 60.0, 6001) if t_grid is None else jnp.asarray(t_grid, float)
+    _, btil = input_decomposition(model.B)
+    d, dd = jax.vmap(formation.value_and_rate)(ts)  # (T, N, n)
+    Ad = jnp.einsum("ij,tkj->tki", jnp.asarray(model.A), d)
+    res = jnp.einsum("ij,tkj->tki", jnp.asarray(btil), Ad - dd)
+    res_norm = np.asarray(jnp.linalg.norm(res, axis=-1)) if btil.size else np.zeros(d.shape[:2])
+    scale = max(1.0, float(jnp.max(jnp.abs(Ad))), float(jnp.max(jnp.abs(dd))))
+    tol = rtol * scale
+    t_idx, i_idx = np.unravel_index(int(np.argmax(res_norm)), res_norm.shape)
+    report = FeasibilityReport(
+        max_residual=float(res_norm.max()),
+        worst_time=float(ts[t_idx]),
+        worst_follower=int(i_idx) + 1,
+        tolerance=tol,
+    )
+    if raise_on_failure and report.max_residual > tol:
+        raise FormationFeasibilityError(
+            "Remark 3, condition (26) fails: Btil (A d_i - d_i') must vanish, but its norm "
+            f"reaches {report.max_residual:.3g} (tolerance {tol:.2g}) for follower "
+            f"{report.worst_follower} at t = {report.worst_time:.4g} s. The formation cannot be "
+            "tracked by inputs through B; change d(t) or A."
+        )
+    return report

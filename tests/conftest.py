@@ -1,0 +1,31 @@
+"""Test configuration: float64 and strict rank promotion for the whole suite."""
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture
+def key():
+    """A fixed PRNG key."""
+    return jax.random.PRNGKey(20170702)
+
+
+@pytest.fixture(scope="session")
+def paper():
+    """The paper's example with default options (A row 2 = [0, 0], gamma = 0.03)."""
+    import formjax
+
+    return formjax.paper_example()
+
+
+def tol(dtype, f64=1e-10, f32=1e-4):
+    """Tolerance keyed to dtype."""
+    return f64 if np.dtype(dtype) == np.float64 else f32

@@ -1,0 +1,6 @@
+"""Plotting (matplotlib, imported lazily inside each function).
+
+Every function takes an optional ``ax=`` (or ``fig=``), returns the figure and never
+calls ``plt.show()``; computing stays in the other modules. Topic modules:
+``paper`` (Figs. 2-6 of the paper), ``synthesis``, ``montecarlo``, ``tuning``.
+"""

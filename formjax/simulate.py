@@ -1,0 +1,302 @@
+"""Simulation of one closed-loop run with diffrax (Eqs. (1), (2), (5), (6)).
+
+:func:`simulate` integrates :func:`formjax.dynamics.vector_field` from an initial
+:class:`~formjax.dynamics.State` and returns a :class:`Trajectory`: the saved states and
+the outputs derived from them (formation errors e_i, observer errors w_hat_i - w_i,
+control inputs u_i, ||e(t)||) with a status flag. Failures (step budget exhausted,
+non-finite states, a solver breakdown) are reported in ``Trajectory.status`` and never
+raised, so a run can sit inside ``jax.jit`` or ``jax.vmap``.
+
+Default solver and why. The error system of the paper's example has eigenvalues from
+about -58.5 to -0.086 (NOTES.md): stiff-ish, so explicit methods are partly step-size
+limited by stability. Measured on the example over 60 s (x64, CPU, against scipy DOP853
+at rtol = atol = 1e-12; max error relative to the largest state entry)::
+
+    solver      rtol=atol   steps   wall     rel. error
+    Tsit5       1e-6        3232    0.06 s   3.5e-7
+    Tsit5       1e-8        7547    0.25 s   1.1e-9
+    Dopri8      1e-8        3028    0.25 s   1.8e-8
+    Dopri8      1e-10       5152    0.39 s   2.2e-10
+    Kvaerno5    1e-8        3177    0.62 s   1.6e-7
+
+The stiffness is mild enough that the implicit Kvaerno5 does not pay for its linear
+solves, so the default is Tsit5 with a PID (here: integral) controller at
+rtol = atol = 1e-8, about 1e-9 relative accuracy at a quarter of a second per minute of
+simulated time. Every choice can be overridden.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import FormationSystem, Params, State, vector_field
+
+__all__ = [
+    "DEFAULT_ATOL",
+    "DEFAULT_MAX_STEPS",
+    "DEFAULT_RTOL",
+    "STATUS_MAX_STEPS",
+    "STATUS_MESSAGES",
+    "STATUS_NONFINITE",
+    "STATUS_OK",
+    "STATUS_SOLVER_FAILED",
+    "Trajectory",
+    "default_solver",
+    "simulate",
+]
+
+DEFAULT_RTOL = 1e-8
+DEFAULT_ATOL = 1e-8
+DEFAULT_MAX_STEPS = 100_000
+
+STATUS_OK = 0
+STATUS_MAX_STEPS = 1
+STATUS_NONFINITE = 2
+STATUS_SOLVER_FAILED = 3
+STATUS_MESSAGES = {
+    STATUS_OK: "ok",
+    STATUS_MAX_STEPS: "the solver used up max_steps before t1; increase `max_steps` or "
+    "loosen rtol/atol (or the closed loop diverges)",
+    STATUS_NONFINITE: "the state became non-finite (inf or nan): the closed loop diverges "
+    "for these gains or the initial state is not finite",
+    STATUS_SOLVER_FAILED: "the solver failed (step size underflow or another diffrax error)",
+}
+
+
+def default_solver() -> diffrax.AbstractSolver:
+    """The default solver, ``diffrax.Tsit5()`` (see the module docstring for why)."""
+    return diffrax.Tsit5()
+
+
+class Trajectory(eqx.Module):
+    """One simulated run: saved states, derived outputs and the solver's verdict.
+
+    Every field is an array (a pytree leaf), so a Trajectory can be returned from
+    ``jax.jit`` and stacked by ``jax.vmap``; T is the number of saved times.
+
+    Attributes:
+        ts: ``(T,)`` saved times (s).
+        ys: the :class:`State` with a leading time axis (leader ``(T, n)``, x ``(T, N, n)``,
+            w and eta ``(T, N, s)``).
+        formation_error: ``(T, N, n)``, e_i = x_i - d_i - x_0.
+        observer_error: ``(T, N, s)``, w_til_i = w_hat_i - w_i (the paper's sign).
+        control_input: ``(T, N, m)``, u_i of protocol (5).
+        error_norm: ``(T,)``, ||e(t)|| over all followers stacked.
+        status: int, one of ``STATUS_OK`` (0), ``STATUS_MAX_STEPS`` (1),
+            ``STATUS_NONFINITE`` (2), ``STATUS_SOLVER_FAILED`` (3); see ``message``.
+        num_steps: accepted plus rejected steps taken by the solver.
+        num_rejected_steps: rejected steps.
+    """
+
+    ts: Any
+    ys: State
+    formation_error: Any
+    observer_error: Any
+    control_input: Any
+    error_norm: Any
+    status: Any
+    num_steps: Any
+    num_rejected_steps: Any
+
+    @property
+    def ok(self):
+        """True where the run reached t1 with a finite state (a bool array under vmap)."""
+        return self.status == STATUS_OK
+
+    @property
+    def message(self) -> str:
+        """Human-readable status (host side; one run only)."""
+        return STATUS_MESSAGES[int(self.status)]
+
+    @property
+    def observer_error_norm(self):
+        """``(T,)``, ||w_hat - w|| over all followers stacked."""
+        flat = self.observer_error.reshape(*self.observer_error.shape[:-2], -1)
+        return jnp.linalg.norm(flat, axis=-1)
+
+    @property
+    def final_error_norm(self):
+        """||e(t1)||."""
+        return self.error_norm[..., -1]
+
+    def tail_max(self, window, quantity: str = "error_norm"):
+        """Maximum of ``quantity`` over the last ``window`` seconds, ``[t1 - window, t1]``.
+
+        This is how an ultimate bound of ||e|| is read off a run: pick a window that
+        starts after the slow observer modes have decayed (tau ~ 11.5 s in the paper's
+        example, so a horizon of 60 s or more with a 20 s window).
+
+        Args:
+            window: length of the tail window in seconds (> 0).
+            quantity: ``"error_norm"`` (default) or ``"observer_error_norm"``.
+
+        Returns:
+            The maximum (``inf`` for failed runs, whose unsaved entries are ``inf``).
+        """
+        if quantity not in ("error_norm", "observer_error_norm"):
+            raise ValueError(
+                f"`quantity` must be 'error_norm' or 'observer_error_norm', got {quantity!r}"
+            )
+        vals = getattr(self, quantity)
+        mask = self.ts >= self.ts[..., -1:] - window
+        return jnp.max(jnp.where(mask, vals, -jnp.inf), axis=-1)
+
+
+def _status_code(result, ys: State):
+    finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(ys)])
+    )
+    R = diffrax.RESULTS
+    code = jnp.where(
+        result == R.successful,
+        jnp.where(finite, STATUS_OK, STATUS_NONFINITE),
+        jnp.where(
+            result == R.max_steps_reached,
+            STATUS_MAX_STEPS,
+            jnp.where(result == R.nonfinite, STATUS_NONFINITE, STATUS_SOLVER_FAILED),
+        ),
+    )
+    return code.astype(jnp.int32)
+
+
+def _outputs(system: FormationSystem, params: Params, ts, ys: State):
+    e = jax.vmap(system.formation_error, in_axes=(0, 0, None))(ts, ys, params)
+    w_til = jax.vmap(system.observer_error, in_axes=(0, 0, None))(ts, ys, params)
+    u = jax.vmap(system.control_input, in_axes=(0, 0, None))(ts, ys, params)
+    e_norm = jnp.linalg.norm(e.reshape(e.shape[0], -1), axis=-1)
+    return e, w_til, u, e_norm
+
+
+@eqx.filter_jit
+def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max_steps):
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vector_field),
+        solver,
+        t0,
+        t1,
+        dt0,
+        y0,
+        args=(system, params),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        adjoint=adjoint,
+        max_steps=max_steps,
+        throw=False,
+    )
+    ys = sol.ys
+    e, w_til, u, e_norm = _outputs(system, params, sol.ts, ys)
+    return Trajectory(
+        ts=sol.ts,
+        ys=ys,
+        formation_error=e,
+        observer_error=w_til,
+        control_input=u,
+        error_norm=e_norm,
+        status=_status_code(sol.result, ys),
+        num_steps=sol.stats["num_steps"],
+        num_rejected_steps=sol.stats["num_rejected_steps"],
+    )
+
+
+def simulate(
+    system: FormationSystem,
+    params: Params,
+    y0: State,
+    t1,
+    *,
+    t0=0.0,
+    saveat=None,
+    n_save: int = 1001,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    dt0=None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+) -> Trajectory:
+    """Integrate the closed loop (1), (2), (5), (6) from ``y0`` over ``[t0, t1]``.
+
+    ``system`` and ``params`` travel as arguments (pytrees), so ``jax.jit`` of a
+    function calling this one compiles once and reruns for new values of c, K, the
+    observer gain, gamma or the formation parameters. ``t0``, ``t1`` and the save
+    times are converted to arrays, so new horizons do not recompile either (a new
+    ``n_save`` or solver does). Nothing is raised from inside the solve: inspect
+    ``Trajectory.ok`` / ``status``.
+
+    Args:
+        system: the network (static problem data).
+        params: c, K, observer gain, gamma, S_true, formation parameters.
+        y0: initial :class:`State` (e.g. from :func:`formjax.sample_run`).
+        t1: final time (s).
+        t0: initial time (s), default 0.
+        saveat: ``None`` for ``n_save`` equally spaced times in ``[t0, t1]``, or an
+            increasing array of times within ``[t0, t1]``.
+        n_save: number of saved times when ``saveat`` is None (>= 2).
+        solver: a diffrax solver; default :func:`default_solver` (Tsit5).
+        stepsize_controller: default ``PIDController(rtol=rtol, atol=atol)``; when
+            given, ``rtol``/``atol`` are not used. With ``diffrax.ConstantStepSize()``
+            pass ``dt0``.
+        rtol, atol: tolerances of the default controller (1e-8 each: about 1e-9
+            relative accuracy on the paper's example).
+        dt0: initial step; None lets the controller choose.
+        max_steps: step budget; reaching it gives ``status == STATUS_MAX_STEPS``.
+        adjoint: diffrax adjoint for gradients (default RecursiveCheckpointAdjoint).
+
+    Returns:
+        A :class:`Trajectory`.
+
+    Raises:
+        ShapeError: if ``y0`` does not match the system's dimensions.
+        ValueError: on a bad ``n_save``, ``max_steps`` or ``saveat`` (checked outside
+            jit where the values are concrete).
+
+    Example:
+        >>> import jax
+        >>> jax.config.update("jax_enable_x64", True)
+        >>> import formjax
+        >>> ex = formjax.paper_example()
+        >>> y0 = formjax.sample_run(jax.random.PRNGKey(0), 0, ex.system, ex.initial)
+        >>> traj = simulate(ex.system, ex.params, y0, 20.0, n_save=201)
+        >>> bool(traj.ok), traj.formation_error.shape
+        (True, (201, 4, 2))
+    """
+    system.check_state(y0)
+    if int(max_steps) < 1:
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps}")
+    dtype = jnp.result_type(float)
+    y0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), y0)
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), params)
+    t0 = jnp.asarray(t0, dtype=dtype)
+    t1 = jnp.asarray(t1, dtype=dtype)
+    concrete = not isinstance(t0, jax.core.Tracer) and not isinstance(t1, jax.core.Tracer)
+    if concrete and not float(t1) > float(t0):
+        raise ValueError(f"`t1` must be greater than t0 = {float(t0)}, got {float(t1)}")
+    if saveat is None:
+        if int(n_save) < 2:
+            raise ValueError(f"`n_save` must be >= 2, got {n_save}")
+        ts = jnp.linspace(t0, t1, int(n_save))
+    else:
+        ts = jnp.asarray(saveat, dtype=dtype)
+        if ts.ndim != 1 or ts.shape[0] < 1:
+            raise ValueError(f"`saveat` must be a 1-D array of times, got shape {ts.shape}")
+        if concrete and not isinstance(ts, jax.core.Tracer):
+            tsn = np.asarray(ts)
+            if np.any(np.diff(tsn) < 0) or tsn[0] < float(t0) or tsn[-1] > float(t1):
+                raise ValueError(
+                    f"`saveat` must be increasing and within [t0, t1] = [{float(t0)}, "
+                    f"{float(t1)}], got values from {tsn.min()} to {tsn.max()}"
+                )
+    solver = default_solver() if solver is None else solver
+    if stepsize_controller is None:
+        stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    return _solve(
+        system, params, y0, t0, t1, ts, solver, stepsize_controller, dt0, adjoint, int(max_steps)
+    )

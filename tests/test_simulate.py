@@ -1,0 +1,298 @@
+"""simulate(): accuracy against references formjax did not produce, jit behaviour, failures.
+
+References: ``scipy.linalg.expm`` of the linear error system (gamma = 0) assembled here
+agent by agent from the paper's (14) and (16), and scipy's DOP853 on a NumPy right-hand
+side written here from (1), (2), (5), (6) with neighbour sums over the adjacency.
+"""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from scipy.integrate import solve_ivp
+
+import formjax
+from formjax.examples import PAPER_ADJACENCY, PAPER_K, PAPER_OBSERVER_GAIN
+from formjax.simulate import (
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    Trajectory,
+    simulate,
+)
+
+A0 = np.array([[-1.0, 1.0], [0.0, 0.0]])
+B0 = np.array([[0.0], [1.0]])
+F0 = np.array([[1.0, 1.0]])
+S0 = np.array([[0.0, -0.1], [0.1, 0.0]])
+
+
+def _linear_error_matrix(adj, A, B, F, S, c, K, Lo):
+    """(14)/(16) with gamma = 0, block by block: [e_1..e_N, w_til_1..w_til_N]."""
+    N = adj.shape[0] - 1
+    n, s = A.shape[0], S.shape[0]
+    lap = np.zeros((N, N))
+    for i in range(N):
+        for j in range(N + 1):
+            if j != i + 1 and adj[i + 1, j] > 0:
+                lap[i, i] += adj[i + 1, j]
+                if j > 0:
+                    lap[i, j - 1] -= adj[i + 1, j]
+    M = np.zeros((N * (n + s), N * (n + s)))
+    off = N * n
+    for i in range(N):
+        ri = slice(i * n, (i + 1) * n)
+        wi = slice(off + i * s, off + (i + 1) * s)
+        M[ri, ri] += A
+        M[ri, wi] -= B @ F
+        M[wi, wi] += S
+        for j in range(N):
+            rj = slice(j * n, (j + 1) * n)
+            wj = slice(off + j * s, off + (j + 1) * s)
+            M[ri, rj] += c * lap[i, j] * (B @ K)
+            M[wi, wj] -= lap[i, j] * (Lo @ B @ F)
+    return M
+
+
+def _numpy_rhs(adj, A, B, F, S, c, K, Lo, g, radius=1.0, omega=1.0):
+    """Right-hand side of (1), (2), (5), (6) for the paper's ring formation, in NumPy."""
+    N = adj.shape[0] - 1
+    n, s = A.shape[0], S.shape[0]
+    phases = np.arange(N) * np.pi / 2
+    bbar = np.linalg.pinv(B)
+
+    def d_and_rate(t):
+        ang = omega * t + phases
+        d = radius * np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
+        dd = radius * omega * np.stack([np.cos(ang) + np.sin(ang), 2 * np.cos(ang)], axis=1)
+        return d, dd
+
+    def rhs(t, y):
+        x0 = y[:n]
+        x = y[n : n + N * n].reshape(N, n)
+        w = y[n + N * n : n + N * (n + s)].reshape(N, s)
+        eta = y[n + N * (n + s) :].reshape(N, s)
+        d, dd = d_and_rate(t)
+        xs = np.vstack([x0, x])  # agent 0 = leader
+        ds = np.vstack([np.zeros(n), d])
+        z = np.zeros((N, n))
+        for i in range(1, N + 1):
+            for j in range(N + 1):
+                z[i - 1] += adj[i, j] * ((xs[i] - ds[i]) - (xs[j] - ds[j]))
+        dx = np.zeros((N, n))
+        deta = np.zeros((N, s))
+        for i in range(N):
+            zsum = np.zeros(n)
+            for j in range(N):
+                lij = (adj[i + 1].sum() if i == j else -adj[i + 1, j + 1])
+                zsum += lij * z[j]
+            w_hat = eta[i] + Lo @ z[i]
+            v = bbar @ (dd[i] - A @ d[i])
+            u = c * K @ z[i] + v - F @ w_hat
+            dx[i] = A @ x[i] + B @ u + g * np.sin(x[i]) + B @ F @ w[i]
+            deta[i] = S @ eta[i] + (S @ Lo - Lo @ A) @ z[i] - c * Lo @ B @ K @ zsum
+        dw = w @ S.T
+        dx0 = A @ x0 + g * np.sin(x0)
+        return np.concatenate([dx0, dx.ravel(), dw.ravel(), deta.ravel()])
+
+    return rhs
+
+
+def _flat(y):
+    return np.concatenate([np.asarray(y.leader), *(np.asarray(a).ravel() for a in y[1:])])
+
+
+def _flat_traj(ys):
+    T = ys.x.shape[0]
+    return np.concatenate([np.asarray(a).reshape(T, -1) for a in ys], axis=1)
+
+
+@pytest.fixture(scope="module")
+def y0():
+    ex = formjax.paper_example()
+    return formjax.sample_run(jax.random.PRNGKey(7), 0, ex.system, ex.initial)
+
+
+def test_linear_case_matches_expm(paper, y0):
+    """gamma = 0: (e, w_til) = expm(M t) (e0, w_til0), relative error <= 1e-6 over 20 s."""
+    system = paper.system
+    params = system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN, gamma=0.0)
+    ts = np.linspace(0.0, 20.0, 41)
+    traj = simulate(system, params, y0, 20.0, saveat=ts)
+    assert bool(traj.ok)
+    M = _linear_error_matrix(PAPER_ADJACENCY, A0, B0, F0, S0, 6.0, PAPER_K, PAPER_OBSERVER_GAIN)
+    N = 4
+    # initial e and w_til from the definitions, with the paper's d_i(0)
+    ang = np.arange(N) * np.pi / 2
+    d0 = np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
+    e0 = np.asarray(y0.x) - d0 - np.asarray(y0.leader)[None, :]
+    lap = np.diag(PAPER_ADJACENCY[1:].sum(axis=1)) - PAPER_ADJACENCY[1:, 1:]
+    z0 = lap @ e0
+    wt0 = np.asarray(y0.eta) + z0 @ PAPER_OBSERVER_GAIN.T - np.asarray(y0.w)
+    ref = np.array([scipy.linalg.expm(M * t) @ np.concatenate([e0.ravel(), wt0.ravel()]) for t in ts])
+    got = np.concatenate(
+        [
+            np.asarray(traj.formation_error).reshape(len(ts), -1),
+            np.asarray(traj.observer_error).reshape(len(ts), -1),
+        ],
+        axis=1,
+    )
+    err = np.linalg.norm(got - ref, axis=1)
+    scale = np.linalg.norm(ref, axis=1)
+    assert np.max(err / scale) <= 1e-6
+    # the e block alone, too (it is much smaller than w_til early on)
+    e_err = np.linalg.norm(got[:, : N * 2] - ref[:, : N * 2], axis=1)
+    assert np.max(e_err) <= 1e-6 * np.max(np.linalg.norm(ref[:, : N * 2], axis=1))
+
+
+def test_nonlinear_case_matches_scipy_dop853(paper, y0):
+    """gamma = 0.03: the full state agrees with DOP853 (rtol 1e-10) to 1e-6."""
+    system = paper.system
+    params = paper.params
+    T = 10.0
+    ts = np.linspace(0.0, T, 21)
+    rhs = _numpy_rhs(PAPER_ADJACENCY, A0, B0, F0, S0, 6.0, PAPER_K, PAPER_OBSERVER_GAIN, 0.03)
+    ref = solve_ivp(rhs, (0.0, T), _flat(y0), method="DOP853", rtol=1e-10, atol=1e-10, t_eval=ts)
+    assert ref.success
+    traj = simulate(system, params, y0, T, saveat=ts)
+    assert bool(traj.ok)
+    got = _flat_traj(traj.ys)
+    scale = np.maximum(1.0, np.max(np.abs(ref.y.T), axis=0))
+    assert np.max(np.abs(got - ref.y.T) / scale) <= 1e-6
+
+
+def test_linear_formation_error_decays(paper, y0):
+    """Remark 2: with gamma = 0 the formation error decays below 1e-6 of its initial size."""
+    params = paper.system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN, gamma=0.0)
+    traj = simulate(paper.system, params, y0, 150.0, n_save=301)
+    assert bool(traj.ok)
+    e0 = float(traj.error_norm[0])
+    assert e0 > 1.0
+    assert float(traj.tail_max(10.0)) < 1e-6 * e0
+
+
+def test_trajectory_outputs_and_tail(paper, y0):
+    traj = simulate(paper.system, paper.params, y0, 5.0, n_save=51)
+    assert isinstance(traj, Trajectory)
+    assert traj.ts.shape == (51,)
+    assert traj.ys.x.shape == (51, 4, 2)
+    assert traj.formation_error.shape == (51, 4, 2)
+    assert traj.observer_error.shape == (51, 4, 2)
+    assert traj.control_input.shape == (51, 4, 1)
+    assert int(traj.status) == STATUS_OK and traj.message == "ok"
+    assert int(traj.num_steps) > 0
+    e = np.asarray(traj.formation_error).reshape(51, -1)
+    np.testing.assert_allclose(np.asarray(traj.error_norm), np.linalg.norm(e, axis=1))
+    # tail max over the last 1 s equals a direct max over ts >= 4
+    mask = np.asarray(traj.ts) >= 4.0 - 1e-12
+    assert float(traj.tail_max(1.0)) == pytest.approx(np.linalg.norm(e, axis=1)[mask].max())
+    w_til = np.asarray(traj.observer_error).reshape(51, -1)
+    assert float(traj.tail_max(1.0, "observer_error_norm")) == pytest.approx(
+        np.linalg.norm(w_til, axis=1)[mask].max()
+    )
+    with pytest.raises(ValueError, match="quantity"):
+        traj.tail_max(1.0, "u")
+    # control input from its definition (5): u = c K z + v - F w_hat
+    k = 10
+    t = float(traj.ts[k])
+    x = np.asarray(traj.ys.x[k])
+    ang = t + np.arange(4) * np.pi / 2
+    d = np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
+    dd = np.stack([np.cos(ang) + np.sin(ang), 2 * np.cos(ang)], axis=1)
+    lap = np.diag(PAPER_ADJACENCY[1:].sum(axis=1)) - PAPER_ADJACENCY[1:, 1:]
+    z = lap @ (x - d - np.asarray(traj.ys.leader[k])[None, :])
+    w_hat = np.asarray(traj.ys.eta[k]) + z @ PAPER_OBSERVER_GAIN.T
+    v = (dd - d @ A0.T) @ np.linalg.pinv(B0).T
+    u = 6.0 * z @ PAPER_K.T + v - w_hat @ F0.T
+    np.testing.assert_allclose(np.asarray(traj.control_input[k]), u, rtol=1e-10, atol=1e-10)
+
+
+def test_argument_errors(paper, y0):
+    with pytest.raises(formjax.ShapeError, match=r"state.x must have shape \(4, 2\)"):
+        simulate(paper.system, paper.params, y0._replace(x=jnp.zeros((3, 2))), 1.0)
+    with pytest.raises(ValueError, match="n_save"):
+        simulate(paper.system, paper.params, y0, 1.0, n_save=1)
+    with pytest.raises(ValueError, match="max_steps"):
+        simulate(paper.system, paper.params, y0, 1.0, max_steps=0)
+    with pytest.raises(ValueError, match="saveat"):
+        simulate(paper.system, paper.params, y0, 1.0, saveat=[0.0, 2.0])
+    with pytest.raises(ValueError, match="t1"):
+        simulate(paper.system, paper.params, y0, -1.0)
+
+
+def test_one_run_does_not_recompile(paper, y0):
+    """jit of one run compiles once for new c, K, observer gain (and gamma) values."""
+    run = jax.jit(lambda system, params, y: simulate(system, params, y, 2.0, n_save=11))
+    a = run(paper.system, paper.params, y0)
+    p2 = paper.params._replace(
+        c=np.float64(7.5),
+        K=np.array([[0.05, -0.7]]),
+        observer_gain=np.array([[0.0, 20.0], [0.0, 1.5]]),
+        gamma=np.float64(0.05),
+    )
+    b = run(paper.system, p2, y0)
+    assert run._cache_size() == 1
+    assert not np.allclose(np.asarray(a.ys.x), np.asarray(b.ys.x))
+    # the eager entry point too: the (static) nonlinearity is only called while tracing
+    calls = []
+
+    def counting_sin(x):
+        calls.append(1)
+        return jnp.sin(x)
+
+    model = formjax.AgentModel(A0, B0, F0, S0, counting_sin, 0.03, check_lipschitz=False)
+    system = formjax.FormationSystem(model, formjax.paper_graph(), formjax.paper_formation())
+    params = system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN)
+    simulate(system, params, y0, 2.0, n_save=11)
+    traced = len(calls)
+    simulate(system, params._replace(c=np.float64(8.0), K=2 * PAPER_K), y0, 3.0, n_save=11)
+    simulate(system, params._replace(observer_gain=0.5 * PAPER_OBSERVER_GAIN), y0, 2.0, n_save=11)
+    assert len(calls) == traced
+
+
+def test_max_steps_reported_not_raised(paper, y0):
+    traj = simulate(paper.system, paper.params, y0, 20.0, max_steps=50)
+    assert int(traj.status) == STATUS_MAX_STEPS
+    assert not bool(traj.ok)
+    assert "max_steps" in traj.message
+    assert not np.isfinite(float(traj.tail_max(1.0)))
+
+
+def test_divergence_reported_not_raised(paper, y0):
+    """An unstable gain (positive feedback) blows up: flagged, never raised, also under vmap."""
+    unstable = paper.params._replace(K=np.array([[0.0, 60.0]]))
+    traj = simulate(paper.system, unstable, y0, 20.0, max_steps=3000)
+    assert not bool(traj.ok)
+    nan_state = y0._replace(x=y0.x.at[0, 0].set(jnp.nan))
+    traj = simulate(paper.system, paper.params, nan_state, 1.0, max_steps=1000)
+    assert not bool(traj.ok)
+    assert int(traj.status) in (STATUS_NONFINITE, STATUS_MAX_STEPS)
+
+    def one(K):
+        return simulate(paper.system, paper.params._replace(K=K), y0, 3.0, n_save=11, max_steps=2000)
+
+    Ks = jnp.stack([jnp.asarray(PAPER_K), jnp.array([[0.0, 60.0]])])
+    batch = jax.jit(jax.vmap(one))(Ks)
+    np.testing.assert_array_equal(np.asarray(batch.ok), [True, False])
+
+
+def test_solver_choice_is_honoured(paper, y0):
+    """Another solver and a constant step reproduce the default run."""
+    ts = np.linspace(0.0, 2.0, 5)
+    ref = simulate(paper.system, paper.params, y0, 2.0, saveat=ts)
+    alt = simulate(
+        paper.system,
+        paper.params,
+        y0,
+        2.0,
+        saveat=ts,
+        solver=diffrax.Dopri8(),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        dt0=1e-3,
+    )
+    assert bool(alt.ok)
+    assert int(alt.num_steps) == 2000
+    scale = np.max(np.abs(_flat_traj(ref.ys)))
+    assert np.max(np.abs(_flat_traj(alt.ys) - _flat_traj(ref.ys))) < 1e-8 * scale

@@ -63,8 +63,9 @@ STATUS_MESSAGES = {
     STATUS_OK: "ok",
     STATUS_MAX_STEPS: "the solver used up max_steps before t1; increase `max_steps` or "
     "loosen rtol/atol (or the closed loop diverges)",
-    STATUS_NONFINITE: "the state became non-finite (inf or nan): the closed loop diverges "
-    "for these gains or the initial state is not finite",
+    STATUS_NONFINITE: "the state became non-finite or exceeded `divergence_threshold` in "
+    "absolute value (the closed loop diverges for these gains), or the initial state is not "
+    "finite",
     STATUS_SOLVER_FAILED: "the solver failed (step size underflow or another diffrax error)",
 }
 
@@ -148,20 +149,33 @@ class Trajectory(eqx.Module):
         return jnp.max(jnp.where(mask, vals, -jnp.inf), axis=-1)
 
 
-def _status_code(result, ys: State):
-    finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(ys)])
+def _all_finite(tree):
+    return jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)])
     )
+
+
+def _max_abs(tree):
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
+
+
+def _status_code(result, y0: State, ys: State):
     R = diffrax.RESULTS
     code = jnp.where(
         result == R.successful,
-        jnp.where(finite, STATUS_OK, STATUS_NONFINITE),
+        jnp.where(_all_finite(ys), STATUS_OK, STATUS_NONFINITE),
         jnp.where(
             result == R.max_steps_reached,
             STATUS_MAX_STEPS,
-            jnp.where(result == R.nonfinite, STATUS_NONFINITE, STATUS_SOLVER_FAILED),
+            jnp.where(
+                (result == R.nonfinite) | (result == R.event_occurred),
+                STATUS_NONFINITE,
+                STATUS_SOLVER_FAILED,
+            ),
         ),
     )
+    # a non-finite y0 makes every step fail; report the cause, not the step budget
+    code = jnp.where(_all_finite(y0), code, STATUS_NONFINITE)
     return code.astype(jnp.int32)
 
 
@@ -174,7 +188,10 @@ def _outputs(system: FormationSystem, params: Params, ts, ys: State):
 
 
 @eqx.filter_jit
-def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max_steps):
+def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max_steps, bound):
+    def diverged(t, y, args, **kwargs):
+        return jnp.logical_not(_all_finite(y) & (_max_abs(y) < bound))
+
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,
@@ -187,6 +204,7 @@ def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max
         stepsize_controller=controller,
         adjoint=adjoint,
         max_steps=max_steps,
+        event=diffrax.Event(diverged),
         throw=False,
     )
     ys = sol.ys
@@ -198,7 +216,7 @@ def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max
         observer_error=w_til,
         control_input=u,
         error_norm=e_norm,
-        status=_status_code(sol.result, ys),
+        status=_status_code(sol.result, y0, ys),
         num_steps=sol.stats["num_steps"],
         num_rejected_steps=sol.stats["num_rejected_steps"],
     )
@@ -220,6 +238,7 @@ def simulate(
     dt0=None,
     max_steps: int = DEFAULT_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    divergence_threshold: float = 1e12,
 ) -> Trajectory:
     """Integrate the closed loop (1), (2), (5), (6) from ``y0`` over ``[t0, t1]``.
 
@@ -248,6 +267,9 @@ def simulate(
         dt0: initial step; None lets the controller choose.
         max_steps: step budget; reaching it gives ``status == STATUS_MAX_STEPS``.
         adjoint: diffrax adjoint for gradients (default RecursiveCheckpointAdjoint).
+        divergence_threshold: a run whose state exceeds this in absolute value (or
+            turns non-finite) is stopped by a terminating event and reported as
+            ``STATUS_NONFINITE``; the saved times after that point hold ``inf``.
 
     Returns:
         A :class:`Trajectory`.
@@ -297,6 +319,18 @@ def simulate(
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    bound = jnp.asarray(divergence_threshold, dtype=dtype)
     return _solve(
-        system, params, y0, t0, t1, ts, solver, stepsize_controller, dt0, adjoint, int(max_steps)
+        system,
+        params,
+        y0,
+        t0,
+        t1,
+        ts,
+        solver,
+        stepsize_controller,
+        dt0,
+        adjoint,
+        int(max_steps),
+        bound,
     )

@@ -86,7 +86,7 @@ def _numpy_rhs(adj, A, B, F, S, c, K, Lo, g, radius=1.0, omega=1.0):
         for i in range(N):
             zsum = np.zeros(n)
             for j in range(N):
-                lij = (adj[i + 1].sum() if i == j else -adj[i + 1, j + 1])
+                lij = adj[i + 1].sum() if i == j else -adj[i + 1, j + 1]
                 zsum += lij * z[j]
             w_hat = eta[i] + Lo @ z[i]
             v = bbar @ (dd[i] - A @ d[i])
@@ -131,7 +131,9 @@ def test_linear_case_matches_expm(paper, y0):
     lap = np.diag(PAPER_ADJACENCY[1:].sum(axis=1)) - PAPER_ADJACENCY[1:, 1:]
     z0 = lap @ e0
     wt0 = np.asarray(y0.eta) + z0 @ PAPER_OBSERVER_GAIN.T - np.asarray(y0.w)
-    ref = np.array([scipy.linalg.expm(M * t) @ np.concatenate([e0.ravel(), wt0.ravel()]) for t in ts])
+    ref = np.array(
+        [scipy.linalg.expm(M * t) @ np.concatenate([e0.ravel(), wt0.ravel()]) for t in ts]
+    )
     got = np.concatenate(
         [
             np.asarray(traj.formation_error).reshape(len(ts), -1),
@@ -152,7 +154,7 @@ def test_nonlinear_case_matches_scipy_dop853(paper, y0):
     system = paper.system
     params = paper.params
     T = 10.0
-    ts = np.linspace(0.0, T, 21)
+    ts = np.linspace(0.0, T, 41)  # 41 save times everywhere: one compilation serves all
     rhs = _numpy_rhs(PAPER_ADJACENCY, A0, B0, F0, S0, 6.0, PAPER_K, PAPER_OBSERVER_GAIN, 0.03)
     ref = solve_ivp(rhs, (0.0, T), _flat(y0), method="DOP853", rtol=1e-10, atol=1e-10, t_eval=ts)
     assert ref.success
@@ -166,7 +168,7 @@ def test_nonlinear_case_matches_scipy_dop853(paper, y0):
 def test_linear_formation_error_decays(paper, y0):
     """Remark 2: with gamma = 0 the formation error decays below 1e-6 of its initial size."""
     params = paper.system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN, gamma=0.0)
-    traj = simulate(paper.system, params, y0, 150.0, n_save=301)
+    traj = simulate(paper.system, params, y0, 150.0, n_save=41)
     assert bool(traj.ok)
     e0 = float(traj.error_norm[0])
     assert e0 > 1.0
@@ -174,21 +176,21 @@ def test_linear_formation_error_decays(paper, y0):
 
 
 def test_trajectory_outputs_and_tail(paper, y0):
-    traj = simulate(paper.system, paper.params, y0, 5.0, n_save=51)
+    traj = simulate(paper.system, paper.params, y0, 4.0, n_save=41)
     assert isinstance(traj, Trajectory)
-    assert traj.ts.shape == (51,)
-    assert traj.ys.x.shape == (51, 4, 2)
-    assert traj.formation_error.shape == (51, 4, 2)
-    assert traj.observer_error.shape == (51, 4, 2)
-    assert traj.control_input.shape == (51, 4, 1)
+    assert traj.ts.shape == (41,)
+    assert traj.ys.x.shape == (41, 4, 2)
+    assert traj.formation_error.shape == (41, 4, 2)
+    assert traj.observer_error.shape == (41, 4, 2)
+    assert traj.control_input.shape == (41, 4, 1)
     assert int(traj.status) == STATUS_OK and traj.message == "ok"
     assert int(traj.num_steps) > 0
-    e = np.asarray(traj.formation_error).reshape(51, -1)
+    e = np.asarray(traj.formation_error).reshape(41, -1)
     np.testing.assert_allclose(np.asarray(traj.error_norm), np.linalg.norm(e, axis=1))
-    # tail max over the last 1 s equals a direct max over ts >= 4
-    mask = np.asarray(traj.ts) >= 4.0 - 1e-12
+    # tail max over the last 1 s equals a direct max over ts >= 3
+    mask = np.asarray(traj.ts) >= 3.0 - 1e-12
     assert float(traj.tail_max(1.0)) == pytest.approx(np.linalg.norm(e, axis=1)[mask].max())
-    w_til = np.asarray(traj.observer_error).reshape(51, -1)
+    w_til = np.asarray(traj.observer_error).reshape(41, -1)
     assert float(traj.tail_max(1.0, "observer_error_norm")) == pytest.approx(
         np.linalg.norm(w_til, axis=1)[mask].max()
     )
@@ -222,20 +224,12 @@ def test_argument_errors(paper, y0):
         simulate(paper.system, paper.params, y0, -1.0)
 
 
-def test_one_run_does_not_recompile(paper, y0):
-    """jit of one run compiles once for new c, K, observer gain (and gamma) values."""
-    run = jax.jit(lambda system, params, y: simulate(system, params, y, 2.0, n_save=11))
-    a = run(paper.system, paper.params, y0)
-    p2 = paper.params._replace(
-        c=np.float64(7.5),
-        K=np.array([[0.05, -0.7]]),
-        observer_gain=np.array([[0.0, 20.0], [0.0, 1.5]]),
-        gamma=np.float64(0.05),
-    )
-    b = run(paper.system, p2, y0)
-    assert run._cache_size() == 1
-    assert not np.allclose(np.asarray(a.ys.x), np.asarray(b.ys.x))
-    # the eager entry point too: the (static) nonlinearity is only called while tracing
+def test_one_run_does_not_recompile(y0):
+    """jit of one run, and the eager entry point, compile once for new c, K, observer gain.
+
+    The (static) nonlinearity is only called while JAX traces, so counting its calls
+    counts traces.
+    """
     calls = []
 
     def counting_sin(x):
@@ -245,15 +239,30 @@ def test_one_run_does_not_recompile(paper, y0):
     model = formjax.AgentModel(A0, B0, F0, S0, counting_sin, 0.03, check_lipschitz=False)
     system = formjax.FormationSystem(model, formjax.paper_graph(), formjax.paper_formation())
     params = system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN)
+    p2 = params._replace(
+        c=np.float64(7.5),
+        K=np.array([[0.05, -0.7]]),
+        observer_gain=np.array([[0.0, 20.0], [0.0, 1.5]]),
+        gamma=np.float64(0.05),
+    )
+    run = jax.jit(lambda system, params, y: simulate(system, params, y, 2.0, n_save=11))
+    a = run(system, params, y0)
+    traced = len(calls)
+    assert traced > 0
+    b = run(system, p2, y0)
+    assert run._cache_size() == 1
+    assert len(calls) == traced
+    assert not np.allclose(np.asarray(a.ys.x), np.asarray(b.ys.x))
+
     simulate(system, params, y0, 2.0, n_save=11)
     traced = len(calls)
-    simulate(system, params._replace(c=np.float64(8.0), K=2 * PAPER_K), y0, 3.0, n_save=11)
+    simulate(system, p2, y0, 3.0, n_save=11)
     simulate(system, params._replace(observer_gain=0.5 * PAPER_OBSERVER_GAIN), y0, 2.0, n_save=11)
     assert len(calls) == traced
 
 
 def test_max_steps_reported_not_raised(paper, y0):
-    traj = simulate(paper.system, paper.params, y0, 20.0, max_steps=50)
+    traj = simulate(paper.system, paper.params, y0, 20.0, n_save=41, max_steps=2000)
     assert int(traj.status) == STATUS_MAX_STEPS
     assert not bool(traj.ok)
     assert "max_steps" in traj.message
@@ -261,38 +270,40 @@ def test_max_steps_reported_not_raised(paper, y0):
 
 
 def test_divergence_reported_not_raised(paper, y0):
-    """An unstable gain (positive feedback) blows up: flagged, never raised, also under vmap."""
-    unstable = paper.params._replace(K=np.array([[0.0, 60.0]]))
-    traj = simulate(paper.system, unstable, y0, 20.0, max_steps=3000)
-    assert not bool(traj.ok)
-    nan_state = y0._replace(x=y0.x.at[0, 0].set(jnp.nan))
-    traj = simulate(paper.system, paper.params, nan_state, 1.0, max_steps=1000)
-    assert not bool(traj.ok)
-    assert int(traj.status) in (STATUS_NONFINITE, STATUS_MAX_STEPS)
+    """An unstable gain and a nan initial state are flagged, never raised (under vmap)."""
 
-    def one(K):
-        return simulate(paper.system, paper.params._replace(K=K), y0, 3.0, n_save=11, max_steps=2000)
+    def one(K, y):
+        return simulate(
+            paper.system, paper.params._replace(K=K), y, 10.0, n_save=41, max_steps=2000
+        )
 
-    Ks = jnp.stack([jnp.asarray(PAPER_K), jnp.array([[0.0, 60.0]])])
-    batch = jax.jit(jax.vmap(one))(Ks)
-    np.testing.assert_array_equal(np.asarray(batch.ok), [True, False])
+    Ks = jnp.stack([jnp.asarray(PAPER_K), jnp.array([[0.0, 60.0]]), jnp.asarray(PAPER_K)])
+    ys = jax.tree_util.tree_map(lambda a: jnp.stack([a, a, a]), y0)
+    ys = ys._replace(x=ys.x.at[2, 0, 0].set(jnp.nan))
+    batch = jax.jit(jax.vmap(one))(Ks, ys)
+    np.testing.assert_array_equal(np.asarray(batch.ok), [True, False, False])
+    np.testing.assert_array_equal(
+        np.asarray(batch.status), [STATUS_OK, STATUS_NONFINITE, STATUS_NONFINITE]
+    )
+    assert np.isfinite(float(batch.tail_max(2.0)[0]))
+    assert not np.any(np.isfinite(np.asarray(batch.tail_max(2.0)[1:])))
 
 
 def test_solver_choice_is_honoured(paper, y0):
-    """Another solver and a constant step reproduce the default run."""
-    ts = np.linspace(0.0, 2.0, 5)
-    ref = simulate(paper.system, paper.params, y0, 2.0, saveat=ts)
+    """Another solver with a constant step reproduces the default run."""
+    ts = np.linspace(0.0, 1.0, 41)
+    ref = simulate(paper.system, paper.params, y0, 1.0, saveat=ts)
     alt = simulate(
         paper.system,
         paper.params,
         y0,
-        2.0,
+        1.0,
         saveat=ts,
-        solver=diffrax.Dopri8(),
+        solver=diffrax.Dopri5(),
         stepsize_controller=diffrax.ConstantStepSize(),
         dt0=1e-3,
     )
     assert bool(alt.ok)
-    assert int(alt.num_steps) == 2000
+    assert int(alt.num_steps) == 1000
     scale = np.max(np.abs(_flat_traj(ref.ys)))
     assert np.max(np.abs(_flat_traj(alt.ys) - _flat_traj(ref.ys))) < 1e-8 * scale

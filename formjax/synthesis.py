@@ -57,6 +57,7 @@ __all__ = [
     "Theorem1Design",
     "Theorem1Scalars",
     "UltimateBound",
+    "best_design",
     "check_certificate",
     "feasibility_map",
     "formation_sup_norm",
@@ -270,10 +271,9 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
         lam = float(np.linalg.eigvalsh(N.T @ pl.A @ pl.A.T @ N)[0])
         a = (2.0 * sc.gamma**2 * sc.r1 + sc.kappa1) / sc.q_min
         val = 2.0 * sc.kappa * a / lam if lam > 0 else np.inf
-        explicit = (
-            f"2 gamma^2 (q_max/q_min)(p1 ||L1||^2 + 1) + kappa kappa1/q_min = "
-            f"{2 * sc.gamma**2 * sc.rho * (sc.p1 * sc.norm_L1**2 + 1) + sc.kappa * sc.kappa1 / sc.q_min:.4g}"
-        )
+        lhs = 2 * sc.gamma**2 * sc.rho * (sc.p1 * sc.norm_L1**2 + 1)
+        lhs += sc.kappa * sc.kappa1 / sc.q_min
+        explicit = f"2 gamma^2 (q_max/q_min)(p1 ||L1||^2 + 1) + kappa kappa1/q_min = {lhs:.4g}"
         out.append(
             NecessaryCondition(
                 lmi="(12)",
@@ -285,7 +285,9 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
                 ),
                 value=float(val),
                 holds=bool(val < 1.0),
-                advice="decrease p1 or gamma, or use a Q with smaller q_max/q_min, or a smaller kappa1",
+                advice=(
+                    "decrease p1 or gamma, or use a Q with smaller q_max/q_min, or a smaller kappa1"
+                ),
             )
         )
     mu = _exo_gain(pl.S, pl.B @ pl.F)
@@ -302,8 +304,9 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
             value=float(val13),
             holds=bool(val13 < 1.0),
             advice=(
-                "increase p1 (r2 - r3 grows with p1 only if kappa < 1/(c q_max/q_min lambda_max(X))), "
-                "decrease c towards c_min, choose kappa near 1/sqrt(2 p1 lambda_max(X)/2)"
+                "increase p1 (r2 - r3 grows with p1 only while "
+                "kappa < 2 / (c (q_max/q_min) lambda_max(X))), choose kappa near "
+                "1 / (c (q_max/q_min) lambda_max(X)), or lower c towards c_min"
             ),
         )
     )
@@ -547,7 +550,7 @@ def ultimate_bound(P, M, sc: Theorem1Scalars, eps0: float) -> UltimateBound:
 
 
 def formation_sup_norm(
-    formation, *, t_max: float = None, samples: int = 4001, params=None
+    formation, *, t_max: float | None = None, samples: int = 4001, params=None
 ) -> float:
     """``eps0 = sup_t ||d(t)||`` (stacked over followers) on a time grid (Assumption 2).
 
@@ -622,7 +625,9 @@ class _Programs:
         out = []
         for prob, var in ((self.p12, self.W), (self.p13, self.M)):
             try:
-                prob.solve(solver=cp.CLARABEL, **solver_opts)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    prob.solve(solver=cp.CLARABEL, **solver_opts)
                 status = prob.status
             except cp.error.SolverError as exc:
                 status = f"solver_error: {exc}"
@@ -1115,3 +1120,83 @@ def largest_certifiable_gamma(
     return GammaLimit(
         float(g_best), float(k_best), float(p1_best), kg, vals, float(c), float(kappa1), lem.choice
     )
+
+
+def best_design(
+    system,
+    *,
+    c: float = 6.0,
+    gamma: float | None = None,
+    q: str | Lemma1 = "paper",
+    eps0: float | None = None,
+    max_evals: int = 300,
+) -> Theorem1Design:
+    """A certified Theorem 1 design with the smallest certified bound found.
+
+    Starts inside the feasible set (kappa from :func:`largest_certifiable_gamma`,
+    p1 between the smallest p1 that (13) allows and the largest that (12) allows at
+    this gamma, kappa1 a small fraction of the remaining slack of (12)) and then
+    minimises ``bound.e_bound`` over ``(log kappa, log p1, log kappa1)`` with
+    Nelder-Mead, re-solving (12)-(13) at each point (infeasible points score +inf).
+
+    Raises:
+        InfeasibleLMIError: if gamma exceeds the largest certifiable gamma.
+    """
+    from scipy.optimize import minimize
+
+    lem = _lemma(system, q)
+    gamma = float(system.model.gamma) if gamma is None else positive_scalar("gamma", gamma)
+    lim = largest_certifiable_gamma(system, c=c, kappa1=1e-9, q=lem)
+    if not gamma < lim.gamma_max:
+        sc = theorem1_scalars(
+            system, lem, c=c, kappa=lim.kappa, p1=max(lim.p1, 1e-9), gamma=gamma, kappa1=1e-9
+        )
+        raise InfeasibleLMIError(
+            f"gamma = {gamma:g} is not certifiable by Theorem 1 at c = {c:g} with Q "
+            f"'{lem.choice}': the largest certifiable gamma is {lim.gamma_max:.5g} "
+            f"(at kappa = {lim.kappa:.4g}, p1 = {lim.p1:.4g}).\n"
+            + _explain(["(12)", "(13)"], necessary_conditions(system, sc, lem), sc)
+        )
+    eps0 = formation_sup_norm(system.formation) if eps0 is None else eps0
+    pl = _plant(system)
+    progs = _margin_programs(pl)
+    kappa = lim.kappa
+    sc0 = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=1.0, gamma=gamma, kappa1=1e-9)
+    p1_lo = progs.p1_min(sc0)
+    a_max = sc0.q_min / progs.beta_min(kappa)
+    nl2 = sc0.norm_L1**2
+    p1_hi = (a_max * kappa / (2 * gamma**2 * sc0.q_max) - 1.0) / nl2
+    p1 = np.sqrt(p1_lo * p1_hi) if p1_hi > p1_lo else p1_lo * 1.001
+    r1 = sc0.q_max * (p1 * nl2 + 1) / kappa
+    kappa1 = 0.25 * max(a_max - 2 * gamma**2 * r1 / sc0.q_min, 1e-12) * sc0.q_min
+
+    def score(z):
+        k, p, k1 = np.exp(z)
+        try:
+            d = synthesize(system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0)
+        except InfeasibleLMIError:
+            return np.inf
+        return np.log(d.bound.e_bound)
+
+    z0 = np.log([kappa, p1, kappa1])
+    best = z0 if np.isfinite(score(z0)) else None
+    if best is None:  # pragma: no cover - start point at the solver's edge
+        for f in (0.1, 0.01):
+            z0 = np.log([kappa, p1, kappa1 * f])
+            if np.isfinite(score(z0)):
+                best = z0
+                break
+    if best is None:
+        raise InfeasibleLMIError(
+            f"could not find a feasible start at gamma = {gamma:g} (largest certifiable "
+            f"gamma {lim.gamma_max:.5g}); choose gamma further below it"
+        )
+    res = minimize(
+        score,
+        best,
+        method="Nelder-Mead",
+        options={"maxfev": int(max_evals), "xatol": 1e-3, "fatol": 1e-4},
+    )
+    zb = res.x if np.isfinite(res.fun) and res.fun <= score(best) else best
+    k, p, k1 = np.exp(zb)
+    return synthesize(system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0)

@@ -1,0 +1,353 @@
+"""Certificates beyond the paper: a sharper proof for given gains, and an optimised Q.
+
+* :func:`gains_certificate`: for *fixed* (c, K, L) (e.g. the published ones) an LMI on
+  the stacked error system (14), (16) with an S-procedure multiplier per follower for
+  the Lipschitz term, giving a certified decay rate and ultimate bound of ||e||.
+* :func:`optimized_q`: the positive diagonal Q of Lemma 1 that maximises p0 / q_max,
+  i.e. minimises the coupling-gain bound c_min = 2 q_max / p0 of Eq. (5).
+
+Both run in NumPy float64 with cvxpy + Clarabel and re-check the solver's answer in
+NumPy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from ._checks import as_matrix, positive_scalar
+from ._errors import AssumptionError, InfeasibleLMIError
+from .graph import Graph, Lemma1, lemma1
+
+__all__ = ["GainsCertificate", "gains_certificate", "optimized_q", "sprocedure_matrix"]
+
+_SOLVED = ("optimal", "optimal_inaccurate")
+
+
+def optimized_q(L1, *, tol: float = 1e-9) -> Lemma1:
+    """Lemma 1 with the diagonal Q > 0 that maximises ``p0 / q_max``.
+
+    ``p0 / q_max`` with ``p0 = lambda_min(Q L1 + L1^T Q)`` is homogeneous of degree 0
+    in q, hence quasi-concave; fixing the scale by ``q_i <= 1`` turns the bisection
+    over ``t = p0 / q_max`` into the single SDP
+
+        maximise p0  s.t.  Q L1 + L1^T Q >= p0 I,  0 <= q_i <= 1,
+
+    whose value is the largest ratio (the optimum has q_max = 1 unless it is not
+    attained; we rescale by max q afterwards). The returned Q is packaged with
+    :func:`formjax.lemma1` (``choice="custom"``), which recomputes p0, q_min, q_max and
+    c_min in NumPy and checks positive definiteness, and relabelled ``"optimized"``.
+
+    Args:
+        L1: the ``(N, N)`` follower Laplacian block (or a Graph).
+        tol: entries of q below ``tol`` are lifted to ``tol`` (Q must be positive).
+
+    Raises:
+        AssumptionError: if no diagonal Q > 0 gives a positive p0 (L1 is then not a
+            nonsingular M-matrix).
+    """
+    import cvxpy as cp
+
+    if isinstance(L1, Graph):
+        L1 = L1.L1
+    L1 = as_matrix("L1", L1, (None, None))
+    n = L1.shape[0]
+    q = cp.Variable(n)
+    p0 = cp.Variable()
+    Q = cp.diag(q)
+    sym = Q @ L1 + L1.T @ Q
+    prob = cp.Problem(cp.Maximize(p0), [(sym + sym.T) / 2 >> p0 * np.eye(n), q >= 0, q <= 1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        prob.solve(solver=cp.CLARABEL)
+    if prob.status not in _SOLVED or p0.value is None or p0.value <= 0:
+        raise AssumptionError(
+            "Lemma 1: no positive diagonal Q makes Q L1 + L1^T Q positive definite "
+            f"(solver status {prob.status}); L1 is not a nonsingular M-matrix"
+        )
+    qv = np.maximum(np.asarray(q.value, dtype=np.float64), tol)
+    qv = qv / qv.max()
+    res = lemma1(L1, "custom", q=qv)
+    return dataclasses.replace(res, choice="optimized")
+
+
+# --------------------------------------------------------------------------------------
+# the sharper certificate for given gains
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class GainsCertificate:
+    """A certificate for fixed gains (c, K, L) on the stacked error system (14), (16).
+
+    Attributes:
+        ok: True if a certificate was found and re-checked in NumPy.
+        decay_rate: the largest certified alpha with ``V' <= -alpha V + sigma ||d||^2``
+            (so ||z|| decays at least like ``exp(-alpha t / 2)`` up to the bound).
+        alpha: the alpha used for the bound.
+        e_bound: certified ``limsup ||e(t)|| <= sqrt(sigma eps0^2 / alpha)``.
+        sigma: the forcing gain of ``||d||^2``.
+        tau: per-follower S-procedure multipliers.
+        P: the Lyapunov matrix of ``V = z^T P z``, z = (e, w_til), normalised so
+            ``||e||^2 <= V``.
+        lmi_max_eig: largest eigenvalue of the S-procedure matrix recomputed in NumPy
+            (must be <= 0 up to ``tolerance``).
+        normalisation_min_eig: smallest eigenvalue of ``[[P, E^T], [E, I]]`` (>= 0).
+        eps0: ``sup ||d(t)||`` used.
+        gamma: Lipschitz constant used.
+        linear_abscissa: largest real part of the error-system matrix.
+        tolerance: accepted numerical violation of the LMIs.
+        multiplier: ``"per-agent"`` or ``"stacked"``.
+    """
+
+    ok: bool
+    decay_rate: float
+    alpha: float
+    e_bound: float
+    sigma: float
+    tau: np.ndarray
+    P: np.ndarray
+    lmi_max_eig: float
+    normalisation_min_eig: float
+    eps0: float
+    gamma: float
+    linear_abscissa: float
+    tolerance: float
+    multiplier: str
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["tau"] = self.tau.tolist()
+        d.pop("P")
+        return d
+
+
+def _blocks(system, c, K, observer_gain, gamma):
+    from .dynamics import error_system_matrix
+
+    params = system.make_params(c, K, observer_gain, gamma=gamma)
+    Acl = error_system_matrix(system, params)
+    N, n, _, s = system.dims
+    G = np.vstack([np.eye(N * n), np.kron(np.asarray(system.L1), np.asarray(params.observer_gain))])
+    E = np.hstack([np.eye(N * n), np.zeros((N * n, N * s))])
+    return Acl, G, E, N, n
+
+
+def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per-agent"):
+    """The S-procedure matrix in ``(z, eps, d)``; it must be <= 0 (NumPy).
+
+    ``V' + alpha V - sigma ||d||^2 + sum_i tau_i (gamma^2 ||e_i + d_i||^2 - ||eps_i||^2)``
+    as a quadratic form, with ``V = z^T P z``, ``z' = Acl z + G eps`` and
+    ``e = E z``. With ``multiplier="stacked"`` tau has one entry and the constraint is
+    Lemma 5's ``||eps||^2 <= 2 gamma^2 (||e||^2 + ||d||^2)`` instead.
+    """
+    tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
+    ne = E.shape[0]
+    if multiplier == "per-agent":
+        T = np.kron(np.diag(tau), np.eye(n))
+        g2T, g2Td = gamma**2 * T, gamma**2 * T
+    else:
+        T = tau[0] * np.eye(ne)
+        g2T, g2Td = 2 * gamma**2 * T, 2 * gamma**2 * T
+    Z = np.zeros((G.shape[1], ne))
+    m11 = Acl.T @ P + P @ Acl + alpha * P + E.T @ g2T @ E
+    return np.block(
+        [
+            [m11, P @ G, E.T @ g2T],
+            [G.T @ P, -T, Z],
+            [g2T @ E, Z.T, g2Td - sigma * np.eye(ne)],
+        ]
+    )
+
+
+class _GainsProgram:
+    def __init__(self, Acl, G, E, n, gamma, multiplier):
+        import cvxpy as cp
+
+        nz, ne = Acl.shape[0], E.shape[0]
+        N = ne // n
+        self.P = cp.Variable((nz, nz), symmetric=True)
+        self.tau = cp.Variable(N if multiplier == "per-agent" else 1, nonneg=True)
+        self.sigma = cp.Variable(nonneg=True)
+        self.alpha = cp.Parameter(nonneg=True)
+        if multiplier == "per-agent":
+            T = cp.diag(np.kron(np.eye(N), np.ones((n, 1))) @ self.tau)
+            g2 = gamma**2
+        else:
+            T = self.tau[0] * np.eye(ne)
+            g2 = 2 * gamma**2
+        Z = np.zeros((G.shape[1], ne))
+        m11 = Acl.T @ self.P + self.P @ Acl + self.alpha * self.P + g2 * (E.T @ T @ E)
+        big = cp.bmat(
+            [
+                [m11, self.P @ G, g2 * (E.T @ T)],
+                [G.T @ self.P, -T, Z],
+                [g2 * (T @ E), Z.T, g2 * T - self.sigma * np.eye(ne)],
+            ]
+        )
+        big = (big + big.T) / 2
+        norm = cp.bmat([[self.P, E.T], [E, np.eye(ne)]])
+        norm = (norm + norm.T) / 2
+        self.prob = cp.Problem(cp.Minimize(self.sigma), [big << 0, norm >> 0])
+
+    def solve(self, alpha):
+        import cvxpy as cp
+
+        self.alpha.value = alpha
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            try:
+                self.prob.solve(solver=cp.CLARABEL)
+            except cp.error.SolverError:
+                return None
+        if self.prob.status not in _SOLVED or self.sigma.value is None:
+            return None
+        return (
+            np.array(self.P.value),
+            np.atleast_1d(np.array(self.tau.value)),
+            float(self.sigma.value),
+        )
+
+
+def gains_certificate(
+    system,
+    c,
+    K,
+    observer_gain,
+    *,
+    gamma: float | None = None,
+    eps0: float | None = None,
+    multiplier: str = "per-agent",
+    n_alpha: int = 12,
+    tolerance: float = 1e-7,
+) -> GainsCertificate:
+    """Certified decay rate and ultimate bound for fixed gains (beyond the paper).
+
+    With ``z = (e, w_til)`` the error system (14), (16) is ``z' = Acl z + G eps``,
+    ``G = [I; L1 (x) L]`` (:func:`formjax.error_system_matrix`), and
+    ``eps_i = phi(x_i) - phi(x_0)`` obeys ``||eps_i|| <= gamma ||x_i - x_0|| =
+    gamma ||e_i + d_i||`` (Lemma 5 before its last step). Seek ``P``, ``tau_i >= 0``,
+    ``sigma >= 0`` with, for all ``(z, eps, d)``,
+
+        2 z^T P (Acl z + G eps) + alpha z^T P z - sigma ||d||^2
+            + sum_i tau_i (gamma^2 ||e_i + d_i||^2 - ||eps_i||^2) <= 0,
+
+    an LMI in (P, tau, sigma) for fixed alpha (:func:`sprocedure_matrix`). Along
+    solutions the bracket is >= 0, so ``V' <= -alpha V + sigma ||d||^2`` and
+    ``limsup V <= sigma eps0^2 / alpha``. The normalisation
+    ``[[P, E^T], [E, I]] >= 0`` means ``E P^{-1} E^T <= I``, i.e. ``||e||^2 <= V``, so
+    ``limsup ||e|| <= sqrt(sigma / alpha) eps0``. For each alpha we minimise sigma;
+    the decay rate is the largest feasible alpha (bisection) and the bound is
+    minimised over a log grid of alpha below it. The chosen solution is re-checked in
+    NumPy (eigenvalues of both matrices).
+
+    Args:
+        system: the FormationSystem; c, K, observer_gain: the gains to certify.
+        gamma: Lipschitz constant (default the model's).
+        eps0: ``sup ||d(t)||``; default from the formation.
+        multiplier: ``"per-agent"`` (sharper) or ``"stacked"`` (Lemma 5's bound).
+        n_alpha: number of alphas tried for the bound.
+        tolerance: accepted violation of the recomputed LMI, relative to ``||P||``.
+
+    Returns:
+        A :class:`GainsCertificate`; ``ok=False`` (with infinite bound) when none exists.
+    """
+    from .synthesis import formation_sup_norm
+
+    if multiplier not in ("per-agent", "stacked"):
+        raise ValueError(f"`multiplier` must be 'per-agent' or 'stacked', got {multiplier!r}")
+    gamma = (
+        float(system.model.gamma)
+        if gamma is None
+        else positive_scalar("gamma", gamma, allow_zero=True)
+    )
+    eps0 = (
+        formation_sup_norm(system.formation)
+        if eps0 is None
+        else positive_scalar("eps0", eps0, allow_zero=True)
+    )
+    Acl, G, E, N, n = _blocks(system, c, K, observer_gain, gamma)
+    abscissa = float(np.max(np.linalg.eigvals(Acl).real))
+    empty = GainsCertificate(
+        ok=False,
+        decay_rate=0.0,
+        alpha=0.0,
+        e_bound=np.inf,
+        sigma=np.inf,
+        tau=np.full(N if multiplier == "per-agent" else 1, np.nan),
+        P=np.full(Acl.shape, np.nan),
+        lmi_max_eig=np.inf,
+        normalisation_min_eig=-np.inf,
+        eps0=eps0,
+        gamma=gamma,
+        linear_abscissa=abscissa,
+        tolerance=tolerance,
+        multiplier=multiplier,
+    )
+    if abscissa >= 0:
+        return empty
+    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier)
+    hi = -2.0 * abscissa  # V decays at most at twice the slowest linear rate
+    lo = 0.0
+    if prog.solve(hi * 1e-6) is None:
+        return empty
+    lo = hi * 1e-6
+    for _ in range(30):
+        mid = np.sqrt(lo * hi) if lo > 0 else hi / 2
+        if prog.solve(mid) is not None:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo < 1.001:
+            break
+    rate = lo
+    best = None
+    for a in rate * np.geomspace(0.02, 0.999, n_alpha):
+        sol = prog.solve(a)
+        if sol is None:
+            continue
+        bound2 = sol[2] / a
+        if best is None or bound2 < best[0]:
+            best = (bound2, a, sol)
+    if best is None:
+        return dataclasses.replace(empty, decay_rate=rate)
+    _, a, (P, tau, sigma) = best
+    P = (P + P.T) / 2
+    mat = sprocedure_matrix(Acl, G, E, P, tau, sigma, a, gamma, n, multiplier)
+    lmi_eig = float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
+    ne = E.shape[0]
+    nrm = np.block([[P, E.T], [E, np.eye(ne)]])
+    nrm_eig = float(np.linalg.eigvalsh(nrm)[0])
+    scale = max(1.0, float(np.linalg.norm(P, 2)))
+    ok = (
+        lmi_eig <= tolerance * scale and nrm_eig >= -tolerance * scale and np.all(tau >= -tolerance)
+    )
+    # account for the accepted numerical slack: inflating sigma by the violation keeps
+    # the bound valid (the d-block absorbs it) only for the d part; report as is.
+    return GainsCertificate(
+        ok=bool(ok),
+        decay_rate=float(rate),
+        alpha=float(a),
+        e_bound=float(np.sqrt(sigma / a) * eps0),
+        sigma=float(sigma),
+        tau=tau,
+        P=P,
+        lmi_max_eig=lmi_eig,
+        normalisation_min_eig=nrm_eig,
+        eps0=float(eps0),
+        gamma=float(gamma),
+        linear_abscissa=abscissa,
+        tolerance=tolerance,
+        multiplier=multiplier,
+    )
+
+
+def _require(cert: GainsCertificate) -> GainsCertificate:
+    if not cert.ok:
+        raise InfeasibleLMIError(
+            f"no S-procedure certificate for these gains at gamma = {cert.gamma:g} "
+            f"(linear abscissa {cert.linear_abscissa:.4g}); lower gamma or change the gains"
+        )
+    return cert

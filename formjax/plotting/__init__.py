@@ -4,3 +4,5 @@ Every function takes an optional ``ax=`` (or ``fig=``), returns the figure and n
 calls ``plt.show()``; computing stays in the other modules. Topic modules:
 ``paper`` (Figs. 2-6 of the paper), ``synthesis``, ``montecarlo``, ``tuning``.
 """
+
+from .synthesis import plot_feasibility_map, plot_gamma_profile

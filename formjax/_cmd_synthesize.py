@@ -1,0 +1,262 @@
+"""``formjax synthesize``: Theorem 1 for the paper's example, with its proof."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
+DESCRIPTION = (
+    "Solve the LMIs (12)-(13) of Theorem 1 for the paper's Section 5 example and report the "
+    "gains with an independent certificate and the certified ultimate bound. Without "
+    "--kappa/--p1 it reports Lemma 1 for the three Q choices, the largest gamma Theorem 1 "
+    "can certify, the best certified design at --gamma when one exists (else why none "
+    "does), and the sharper S-procedure certificate of the published gains. With --scan it "
+    "maps the LMI margins over a (kappa, p1) grid and draws them. Exit status 1 when "
+    "explicit --kappa/--p1 give no certified design."
+)
+
+
+def add_arguments(parser) -> None:
+    """Options of ``formjax synthesize``."""
+    parser.add_argument(
+        "--a-row2",
+        choices=("zero", "one"),
+        default="zero",
+        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
+    )
+    parser.add_argument("--gamma", type=float, default=0.03, help="Lipschitz constant of phi")
+    parser.add_argument(
+        "--q-choice",
+        choices=("paper", "lemma", "optimized"),
+        default="paper",
+        help="Lemma 1's Q: diag(1/q) (paper), diag(q) (lemma) or max p0/q_max",
+    )
+    parser.add_argument("--c", type=float, default=6.0, help="coupling gain c")
+    parser.add_argument("--kappa", type=float, default=None, help="kappa of Theorem 1")
+    parser.add_argument("--p1", type=float, default=None, help="observer scale p1 of (11)")
+    parser.add_argument(
+        "--kappa1",
+        type=float,
+        default=None,
+        help="margin kappa1 (default 1e-4 with --kappa/--p1; optimised otherwise)",
+    )
+    parser.add_argument(
+        "--scan",
+        action="store_true",
+        help="map the margins of (12), (13) on a log (kappa, p1) grid",
+    )
+    parser.add_argument("--grid", type=int, default=25, help="points per axis of --scan")
+    parser.add_argument("--png", default="synthesis_scan.png", help="figure written by --scan")
+    parser.add_argument(
+        "--no-published",
+        action="store_true",
+        help="skip the S-procedure certificate of the published gains",
+    )
+    parser.add_argument("--json", metavar="PATH", default=None, help="write the results as JSON")
+
+
+def _fmt(a) -> str:
+    return np.array2string(np.asarray(a), precision=5, suppress_small=False, separator=", ")
+
+
+def _design_report(des, out) -> dict:
+    sc, cert, b = des.scalars, des.certificate, des.bound
+    out(
+        f"  scalars: c = {sc.c:g}, kappa = {sc.kappa:.5g}, p1 = {sc.p1:.5g}, "
+        f"kappa1 = {sc.kappa1:.5g}, gamma = {sc.gamma:g}"
+    )
+    out(f"  r1 = {sc.r1:.5g}, r2 = {sc.r2:.5g}, r3 = {sc.r3:.5g}  (||L1||_2 = {sc.norm_L1:.5g})")
+    out(
+        f"  solver status: (12) {des.status[0]}, (13) {des.status[1]}; "
+        f"solve time {des.solve_time * 1e3:.1f} ms"
+    )
+    out(f"  K = {_fmt(des.K)}")
+    out(f"  L = {_fmt(des.observer_gain)}")
+    out(
+        "  independent certificate (NumPy): "
+        f"lambda_max (12) = {cert.lmi12_max_eig:.3e}, (13) = {cert.lmi13_max_eig:.3e}, "
+        f"P1 + kappa1/q_min I: {cert.P1_margin:.3e}, M1 + kappa1/q_min I: {cert.M1_margin:.3e}"
+    )
+    out(
+        f"    max Re eig(A + c lam B K) = {cert.closed_loop_max_real:.4g}, "
+        f"max Re eig(S - lam L B F) = {cert.observer_max_real:.4g}; "
+        f"verdict: {'CERTIFIED' if cert.ok else 'REJECTED'}"
+    )
+    out(
+        f"  certified ultimate bound: limsup ||e|| <= {b.e_bound:.5g} "
+        f"(NOTES.md formula {b.notes_e_bound:.5g}), eps0 = {b.eps0:.5g}, "
+        f"V decay rate {b.decay_rate:.3g} /s"
+    )
+    return des.to_dict()
+
+
+def run(args) -> int:
+    """Run the subcommand; returns the exit status."""
+    from . import paper_example
+    from ._errors import InfeasibleLMIError
+    from .certificates import gains_certificate, optimized_q
+    from .graph import lemma1
+    from .synthesis import (
+        best_design,
+        feasibility_map,
+        largest_certifiable_gamma,
+        necessary_conditions,
+        synthesize,
+        theorem1_scalars,
+    )
+
+    ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+    system = ex.system
+    lems = {
+        "paper": lemma1(system.L1, "paper"),
+        "lemma": lemma1(system.L1, "lemma"),
+        "optimized": optimized_q(system.L1),
+    }
+    lem = lems[args.q_choice]
+    result: dict = {
+        "options": {k: v for k, v in vars(args).items() if not k.startswith("_")},
+        "lemma1": {
+            k: {"q": v.q.tolist(), "p0": v.p0, "q_min": v.q_min, "q_max": v.q_max, "c_min": v.c_min}
+            for k, v in lems.items()
+        },
+    }
+    lines: list[str] = []
+
+    def out(s=""):
+        lines.append(s)
+        print(s)
+
+    out(
+        f"Theorem 1 synthesis for the paper's example (A row 2 = {args.a_row2}, "
+        f"gamma = {args.gamma:g}, c = {args.c:g}, Q = {args.q_choice})"
+    )
+    out("lambda_max(L1) is read as the spectral norm ||L1||_2 (directed graph).")
+    out("Lemma 1:")
+    for k, v in lems.items():
+        out(
+            f"  {k:9s} q = {_fmt(v.q)}  p0 = {v.p0:.4f}  q_max/q_min = {v.q_max / v.q_min:.4f}"
+            f"  c_min = 2 q_max/p0 = {v.c_min:.4f}"
+        )
+    status = 0
+
+    if args.kappa is not None or args.p1 is not None:
+        if args.kappa is None or args.p1 is None:
+            print("error: give both --kappa and --p1 (or neither)")
+            return 2
+        kappa1 = 1e-4 if args.kappa1 is None else args.kappa1
+        out(f"\nDesign at kappa = {args.kappa:g}, p1 = {args.p1:g}, kappa1 = {kappa1:g}:")
+        t0 = time.perf_counter()
+        try:
+            des = synthesize(
+                system,
+                c=args.c,
+                kappa=args.kappa,
+                p1=args.p1,
+                gamma=args.gamma,
+                kappa1=kappa1,
+                q=lem,
+            )
+            out(f"  (total wall time {time.perf_counter() - t0:.3f} s)")
+            result["design"] = _design_report(des, out)
+        except InfeasibleLMIError as exc:
+            out("  INFEASIBLE: " + str(exc).replace("\n", "\n  "))
+            result["design"] = {"infeasible": str(exc)}
+            status = 1
+    else:
+        lim = largest_certifiable_gamma(system, c=args.c, q=lem, kappa1=1e-9)
+        result["gamma_limit"] = {
+            "gamma_max": lim.gamma_max,
+            "kappa": lim.kappa,
+            "p1": lim.p1,
+            "c": lim.c,
+            "q_choice": lim.q_choice,
+        }
+        out(
+            f"\nLargest gamma Theorem 1 certifies at c = {args.c:g}, Q = {args.q_choice}: "
+            f"{lim.gamma_max:.5g} (supremum, approached at kappa = {lim.kappa:.4g}, "
+            f"p1 = {lim.p1:.4g}; kappa1 -> 0)"
+        )
+        for k, v in lems.items():
+            if k == args.q_choice:
+                continue
+            c_k = max(args.c, v.c_min)
+            g_k = largest_certifiable_gamma(system, c=c_k, q=v, kappa1=1e-9).gamma_max
+            out(f"  with Q = {k}: {g_k:.5g} at c = {c_k:g}")
+            result["gamma_limit"][f"gamma_max_{k}"] = g_k
+        if args.gamma < lim.gamma_max:
+            out(f"\nBest certified design at gamma = {args.gamma:g} (minimising the bound):")
+            des = best_design(system, c=args.c, gamma=args.gamma, q=lem)
+            result["design"] = _design_report(des, out)
+        else:
+            sc = theorem1_scalars(
+                system, lem, c=args.c, kappa=lim.kappa, p1=lim.p1, gamma=args.gamma, kappa1=1e-4
+            )
+            out(
+                f"\n(12)-(13) are NOT jointly feasible at gamma = {args.gamma:g}, c = {args.c:g} "
+                f"for any (kappa, p1). Necessary conditions near the most favourable "
+                f"point, kappa = {lim.kappa:.4g}, p1 = 1.01 x {lim.p1:.4g}:"
+            )
+            for cnd in necessary_conditions(system, sc, lem):
+                out(f"  [{'holds' if cnd.holds else 'FAILS'}] {cnd.text}")
+            result["design"] = {"infeasible": True}
+    if args.scan:
+        n = int(args.grid)
+        fm = feasibility_map(
+            system,
+            c=args.c,
+            gamma=args.gamma,
+            q=lem,
+            kappa=np.logspace(-4, 1, n),
+            p1=np.logspace(-2, 4, n),
+        )
+        out(
+            f"\nScan of {n} x {n} (kappa in [1e-4, 10], p1 in [1e-2, 1e4]): (12) feasible at "
+            f"{int(np.sum(fm.margin12 > 0))} points, (13) at {int(np.sum(fm.margin13 > 0))}, "
+            f"both at {int(np.sum(fm.feasible))}: "
+            f"{'jointly feasible' if fm.any_feasible else 'NO (kappa, p1) satisfies both'}"
+        )
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig = fm.plot()
+        fig.savefig(args.png, dpi=120)
+        plt.close(fig)
+        out(f"  heat map written to {args.png}")
+        result["scan"] = fm.to_dict()
+    if not args.no_published:
+        p = ex.params
+        cert = gains_certificate(system, p.c, p.K, p.observer_gain, gamma=args.gamma)
+        out(
+            f"\nSharper certificate (S-procedure, per-agent Lipschitz multipliers) for the "
+            f"published gains c = {float(p.c):g}, K = {_fmt(p.K)}, L = {_fmt(p.observer_gain)}:"
+        )
+        if cert.ok:
+            out(
+                f"  CERTIFIED at gamma = {args.gamma:g}: V decay rate {cert.decay_rate:.4g} /s "
+                f"(linear abscissa {cert.linear_abscissa:.4g}), limsup ||e|| <= "
+                f"{cert.e_bound:.5g} (eps0 = {cert.eps0:.5g}); recomputed LMI max eig "
+                f"{cert.lmi_max_eig:.2e}"
+            )
+        else:
+            out(f"  no certificate found at gamma = {args.gamma:g}")
+        result["published_certificate"] = cert.to_dict()
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2, default=_json_default)
+        print(f"\nJSON written to {args.json}")
+    return status
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return str(o)

@@ -1,0 +1,83 @@
+"""Plots of Theorem 1's feasibility (matplotlib imported lazily)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["plot_feasibility_map", "plot_gamma_profile"]
+
+
+def _signed_log(m: np.ndarray) -> np.ndarray:
+    """sign(m) log10(1 + |m| / 1e-6): a readable scale for margins over many decades."""
+    return np.sign(m) * np.log10(1.0 + np.abs(m) / 1e-6)
+
+
+def plot_feasibility_map(fmap, *, fig=None, axes=None):
+    """Heat maps of the margins of (12) and (13) over the (kappa, p1) grid.
+
+    Colour is the signed margin on a signed-log scale (positive: the LMI is feasible);
+    the black contour outlines where both hold (jointly feasible) and a third panel
+    shows the joint verdict.
+
+    Args:
+        fmap: a :class:`formjax.FeasibilityMap`.
+        fig: optional figure to draw into; axes: optional sequence of three axes.
+
+    Returns:
+        The matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+
+    if axes is None:
+        if fig is None:
+            fig = plt.figure(figsize=(13, 4.2))
+        axes = fig.subplots(1, 3)
+    else:
+        fig = axes[0].figure
+    K, P = np.meshgrid(fmap.kappa, fmap.p1)
+    for ax, m, name in zip(axes[:2], (fmap.margin12, fmap.margin13), ("(12)", "(13)"), strict=True):
+        z = _signed_log(np.nan_to_num(m, nan=-1.0))
+        lim = max(float(np.max(np.abs(z))), 1e-12)
+        pcm = ax.pcolormesh(K, P, z, cmap="RdBu", vmin=-lim, vmax=lim, shading="nearest")
+        if np.any(m > 0) and np.any(~(m > 0)):
+            ax.contour(K, P, (m > 0).astype(float), levels=[0.5], colors="k", linewidths=1)
+        fig.colorbar(pcm, ax=ax, label="sign(t) log10(1 + |t|/1e-6)")
+        ax.set_title(f"margin t of LMI {name} (blue: feasible)")
+    feas = fmap.feasible.astype(float)
+    axes[2].pcolormesh(K, P, feas, cmap="Greens", vmin=0, vmax=1, shading="nearest")
+    verdict = "jointly feasible somewhere" if fmap.any_feasible else "no (kappa, p1) works"
+    axes[2].set_title(f"(12) and (13): {verdict}")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("kappa")
+        ax.set_ylabel("p1")
+    fig.suptitle(
+        f"Theorem 1 feasibility: c = {fmap.c:g}, gamma = {fmap.gamma:g}, "
+        f"kappa1 = {fmap.kappa1:g}, Q = {fmap.q_choice}"
+    )
+    fig.tight_layout()
+    return fig
+
+
+def plot_gamma_profile(limit, *, ax=None):
+    """gamma*(kappa), the largest certifiable gamma for each kappa (a GammaLimit).
+
+    Returns:
+        The matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+    else:
+        fig = ax.figure
+    g = np.where(limit.gamma_of_kappa > 0, limit.gamma_of_kappa, np.nan)
+    ax.loglog(limit.kappa_grid, g, "-o", ms=3)
+    ax.axhline(limit.gamma_max, color="k", ls=":", lw=1)
+    ax.plot([limit.kappa], [limit.gamma_max], "r*", ms=10)
+    ax.set_xlabel("kappa")
+    ax.set_ylabel("largest certifiable gamma")
+    ax.set_title(f"c = {limit.c:g}, Q = {limit.q_choice}: gamma_max = {limit.gamma_max:.4g}")
+    fig.tight_layout()
+    return fig

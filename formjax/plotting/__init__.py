@@ -5,4 +5,10 @@ calls ``plt.show()``; computing stays in the other modules. Topic modules:
 ``paper`` (Figs. 2-6 of the paper), ``synthesis``, ``montecarlo``, ``tuning``.
 """
 
+from .paper import (
+    plot_formation_errors,
+    plot_observer_errors,
+    plot_snapshots,
+    plot_trajectories,
+)
 from .synthesis import plot_feasibility_map, plot_gamma_profile

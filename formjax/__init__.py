@@ -32,3 +32,23 @@ from .model import (
 from .sampling import InitialConditions, exosystem_modes, sample_run
 
 __version__ = "0.1.0"
+
+# Theorem 1 synthesis and certificates (issue 3)
+from .certificates import GainsCertificate, gains_certificate, optimized_q
+from .synthesis import (
+    Certificate,
+    FeasibilityMap,
+    GammaLimit,
+    Theorem1Design,
+    Theorem1Scalars,
+    UltimateBound,
+    best_design,
+    check_certificate,
+    feasibility_map,
+    formation_sup_norm,
+    largest_certifiable_gamma,
+    necessary_conditions,
+    synthesize,
+    theorem1_scalars,
+    ultimate_bound,
+)

@@ -192,7 +192,13 @@ def run(args) -> int:
             result["design"] = _design_report(des, out)
         else:
             sc = theorem1_scalars(
-                system, lem, c=args.c, kappa=lim.kappa, p1=lim.p1, gamma=args.gamma, kappa1=1e-4
+                system,
+                lem,
+                c=args.c,
+                kappa=lim.kappa,
+                p1=1.01 * lim.p1,
+                gamma=args.gamma,
+                kappa1=1e-4,
             )
             out(
                 f"\n(12)-(13) are NOT jointly feasible at gamma = {args.gamma:g}, c = {args.c:g} "

@@ -1,8 +1,9 @@
 """simulate(): accuracy against references formjax did not produce, jit behaviour, failures.
 
-References: ``scipy.linalg.expm`` of the linear error system (gamma = 0) assembled here
-agent by agent from the paper's (14) and (16), and scipy's DOP853 on a NumPy right-hand
-side written here from (1), (2), (5), (6) with neighbour sums over the adjacency.
+References (tests/_paper_reference.py, no formjax code): ``scipy.linalg.expm`` of the
+linear error system (gamma = 0) assembled agent by agent from the paper's (14) and (16),
+and scipy's DOP853 on a NumPy right-hand side of (1), (2), (5), (6) with explicit
+neighbour sums over the adjacency.
 """
 
 import diffrax
@@ -11,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from _paper_reference import A0, B0, F0, K0, L0, PAPER_ADJ, S0, linear_error_matrix, numpy_rhs
 from scipy.integrate import solve_ivp
 
 import formjax
-from formjax.examples import PAPER_ADJACENCY, PAPER_K, PAPER_OBSERVER_GAIN
 from formjax.simulate import (
     STATUS_MAX_STEPS,
     STATUS_NONFINITE,
@@ -22,82 +23,6 @@ from formjax.simulate import (
     Trajectory,
     simulate,
 )
-
-A0 = np.array([[-1.0, 1.0], [0.0, 0.0]])
-B0 = np.array([[0.0], [1.0]])
-F0 = np.array([[1.0, 1.0]])
-S0 = np.array([[0.0, -0.1], [0.1, 0.0]])
-
-
-def _linear_error_matrix(adj, A, B, F, S, c, K, Lo):
-    """(14)/(16) with gamma = 0, block by block: [e_1..e_N, w_til_1..w_til_N]."""
-    N = adj.shape[0] - 1
-    n, s = A.shape[0], S.shape[0]
-    lap = np.zeros((N, N))
-    for i in range(N):
-        for j in range(N + 1):
-            if j != i + 1 and adj[i + 1, j] > 0:
-                lap[i, i] += adj[i + 1, j]
-                if j > 0:
-                    lap[i, j - 1] -= adj[i + 1, j]
-    M = np.zeros((N * (n + s), N * (n + s)))
-    off = N * n
-    for i in range(N):
-        ri = slice(i * n, (i + 1) * n)
-        wi = slice(off + i * s, off + (i + 1) * s)
-        M[ri, ri] += A
-        M[ri, wi] -= B @ F
-        M[wi, wi] += S
-        for j in range(N):
-            rj = slice(j * n, (j + 1) * n)
-            wj = slice(off + j * s, off + (j + 1) * s)
-            M[ri, rj] += c * lap[i, j] * (B @ K)
-            M[wi, wj] -= lap[i, j] * (Lo @ B @ F)
-    return M
-
-
-def _numpy_rhs(adj, A, B, F, S, c, K, Lo, g, radius=1.0, omega=1.0):
-    """Right-hand side of (1), (2), (5), (6) for the paper's ring formation, in NumPy."""
-    N = adj.shape[0] - 1
-    n, s = A.shape[0], S.shape[0]
-    phases = np.arange(N) * np.pi / 2
-    bbar = np.linalg.pinv(B)
-
-    def d_and_rate(t):
-        ang = omega * t + phases
-        d = radius * np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
-        dd = radius * omega * np.stack([np.cos(ang) + np.sin(ang), 2 * np.cos(ang)], axis=1)
-        return d, dd
-
-    def rhs(t, y):
-        x0 = y[:n]
-        x = y[n : n + N * n].reshape(N, n)
-        w = y[n + N * n : n + N * (n + s)].reshape(N, s)
-        eta = y[n + N * (n + s) :].reshape(N, s)
-        d, dd = d_and_rate(t)
-        xs = np.vstack([x0, x])  # agent 0 = leader
-        ds = np.vstack([np.zeros(n), d])
-        z = np.zeros((N, n))
-        for i in range(1, N + 1):
-            for j in range(N + 1):
-                z[i - 1] += adj[i, j] * ((xs[i] - ds[i]) - (xs[j] - ds[j]))
-        dx = np.zeros((N, n))
-        deta = np.zeros((N, s))
-        for i in range(N):
-            zsum = np.zeros(n)
-            for j in range(N):
-                lij = adj[i + 1].sum() if i == j else -adj[i + 1, j + 1]
-                zsum += lij * z[j]
-            w_hat = eta[i] + Lo @ z[i]
-            v = bbar @ (dd[i] - A @ d[i])
-            u = c * K @ z[i] + v - F @ w_hat
-            dx[i] = A @ x[i] + B @ u + g * np.sin(x[i]) + B @ F @ w[i]
-            deta[i] = S @ eta[i] + (S @ Lo - Lo @ A) @ z[i] - c * Lo @ B @ K @ zsum
-        dw = w @ S.T
-        dx0 = A @ x0 + g * np.sin(x0)
-        return np.concatenate([dx0, dx.ravel(), dw.ravel(), deta.ravel()])
-
-    return rhs
 
 
 def _flat(y):
@@ -118,19 +43,19 @@ def y0():
 def test_linear_case_matches_expm(paper, y0):
     """gamma = 0: (e, w_til) = expm(M t) (e0, w_til0), relative error <= 1e-6 over 20 s."""
     system = paper.system
-    params = system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN, gamma=0.0)
+    params = system.make_params(6.0, K0, L0, gamma=0.0)
     ts = np.linspace(0.0, 20.0, 41)
     traj = simulate(system, params, y0, 20.0, saveat=ts)
     assert bool(traj.ok)
-    M = _linear_error_matrix(PAPER_ADJACENCY, A0, B0, F0, S0, 6.0, PAPER_K, PAPER_OBSERVER_GAIN)
+    M = linear_error_matrix(PAPER_ADJ, A0, B0, F0, S0, 6.0, K0, L0)
     N = 4
     # initial e and w_til from the definitions, with the paper's d_i(0)
     ang = np.arange(N) * np.pi / 2
     d0 = np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
     e0 = np.asarray(y0.x) - d0 - np.asarray(y0.leader)[None, :]
-    lap = np.diag(PAPER_ADJACENCY[1:].sum(axis=1)) - PAPER_ADJACENCY[1:, 1:]
+    lap = np.diag(PAPER_ADJ[1:].sum(axis=1)) - PAPER_ADJ[1:, 1:]
     z0 = lap @ e0
-    wt0 = np.asarray(y0.eta) + z0 @ PAPER_OBSERVER_GAIN.T - np.asarray(y0.w)
+    wt0 = np.asarray(y0.eta) + z0 @ L0.T - np.asarray(y0.w)
     ref = np.array(
         [scipy.linalg.expm(M * t) @ np.concatenate([e0.ravel(), wt0.ravel()]) for t in ts]
     )
@@ -155,7 +80,7 @@ def test_nonlinear_case_matches_scipy_dop853(paper, y0):
     params = paper.params
     T = 10.0
     ts = np.linspace(0.0, T, 41)  # 41 save times everywhere: one compilation serves all
-    rhs = _numpy_rhs(PAPER_ADJACENCY, A0, B0, F0, S0, 6.0, PAPER_K, PAPER_OBSERVER_GAIN, 0.03)
+    rhs = numpy_rhs(PAPER_ADJ, A0, B0, F0, S0, 6.0, K0, L0, 0.03)
     ref = solve_ivp(rhs, (0.0, T), _flat(y0), method="DOP853", rtol=1e-10, atol=1e-10, t_eval=ts)
     assert ref.success
     traj = simulate(system, params, y0, T, saveat=ts)
@@ -167,7 +92,7 @@ def test_nonlinear_case_matches_scipy_dop853(paper, y0):
 
 def test_linear_formation_error_decays(paper, y0):
     """Remark 2: with gamma = 0 the formation error decays below 1e-6 of its initial size."""
-    params = paper.system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN, gamma=0.0)
+    params = paper.system.make_params(6.0, K0, L0, gamma=0.0)
     traj = simulate(paper.system, params, y0, 150.0, n_save=41)
     assert bool(traj.ok)
     e0 = float(traj.error_norm[0])
@@ -203,11 +128,11 @@ def test_trajectory_outputs_and_tail(paper, y0):
     ang = t + np.arange(4) * np.pi / 2
     d = np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
     dd = np.stack([np.cos(ang) + np.sin(ang), 2 * np.cos(ang)], axis=1)
-    lap = np.diag(PAPER_ADJACENCY[1:].sum(axis=1)) - PAPER_ADJACENCY[1:, 1:]
+    lap = np.diag(PAPER_ADJ[1:].sum(axis=1)) - PAPER_ADJ[1:, 1:]
     z = lap @ (x - d - np.asarray(traj.ys.leader[k])[None, :])
-    w_hat = np.asarray(traj.ys.eta[k]) + z @ PAPER_OBSERVER_GAIN.T
+    w_hat = np.asarray(traj.ys.eta[k]) + z @ L0.T
     v = (dd - d @ A0.T) @ np.linalg.pinv(B0).T
-    u = 6.0 * z @ PAPER_K.T + v - w_hat @ F0.T
+    u = 6.0 * z @ K0.T + v - w_hat @ F0.T
     np.testing.assert_allclose(np.asarray(traj.control_input[k]), u, rtol=1e-10, atol=1e-10)
 
 
@@ -238,7 +163,7 @@ def test_one_run_does_not_recompile(y0):
 
     model = formjax.AgentModel(A0, B0, F0, S0, counting_sin, 0.03, check_lipschitz=False)
     system = formjax.FormationSystem(model, formjax.paper_graph(), formjax.paper_formation())
-    params = system.make_params(6.0, PAPER_K, PAPER_OBSERVER_GAIN)
+    params = system.make_params(6.0, K0, L0)
     p2 = params._replace(
         c=np.float64(7.5),
         K=np.array([[0.05, -0.7]]),
@@ -257,7 +182,7 @@ def test_one_run_does_not_recompile(y0):
     simulate(system, params, y0, 2.0, n_save=11)
     traced = len(calls)
     simulate(system, p2, y0, 3.0, n_save=11)
-    simulate(system, params._replace(observer_gain=0.5 * PAPER_OBSERVER_GAIN), y0, 2.0, n_save=11)
+    simulate(system, params._replace(observer_gain=0.5 * L0), y0, 2.0, n_save=11)
     assert len(calls) == traced
 
 
@@ -277,7 +202,7 @@ def test_divergence_reported_not_raised(paper, y0):
             paper.system, paper.params._replace(K=K), y, 10.0, n_save=41, max_steps=2000
         )
 
-    Ks = jnp.stack([jnp.asarray(PAPER_K), jnp.array([[0.0, 60.0]]), jnp.asarray(PAPER_K)])
+    Ks = jnp.stack([jnp.asarray(K0), jnp.array([[0.0, 60.0]]), jnp.asarray(K0)])
     ys = jax.tree_util.tree_map(lambda a: jnp.stack([a, a, a]), y0)
     ys = ys._replace(x=ys.x.at[2, 0, 0].set(jnp.nan))
     batch = jax.jit(jax.vmap(one))(Ks, ys)

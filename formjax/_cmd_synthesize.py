@@ -55,6 +55,16 @@ def add_arguments(parser) -> None:
         action="store_true",
         help="skip the S-procedure certificate of the published gains",
     )
+    parser.add_argument(
+        "--simulate",
+        type=int,
+        default=0,
+        metavar="N",
+        help="simulate N random initial conditions of each certified design and compare "
+        "||e(t)|| with its certified bound",
+    )
+    parser.add_argument("--horizon", type=float, default=60.0, help="simulated time (s)")
+    parser.add_argument("--window", type=float, default=20.0, help="tail window (s)")
     parser.add_argument("--json", metavar="PATH", default=None, help="write the results as JSON")
 
 
@@ -161,6 +171,8 @@ def run(args) -> int:
             )
             out(f"  (total wall time {time.perf_counter() - t0:.3f} s)")
             result["design"] = _design_report(des, out)
+            if args.simulate:
+                result["design"]["simulation"] = _simulate(ex, des, args, out)
         except InfeasibleLMIError as exc:
             out("  INFEASIBLE: " + str(exc).replace("\n", "\n  "))
             result["design"] = {"infeasible": str(exc)}
@@ -190,6 +202,8 @@ def run(args) -> int:
             out(f"\nBest certified design at gamma = {args.gamma:g} (minimising the bound):")
             des = best_design(system, c=args.c, gamma=args.gamma, q=lem)
             result["design"] = _design_report(des, out)
+            if args.simulate:
+                result["design"]["simulation"] = _simulate(ex, des, args, out)
         else:
             sc = theorem1_scalars(
                 system,
@@ -251,11 +265,59 @@ def run(args) -> int:
         else:
             out(f"  no certificate found at gamma = {args.gamma:g}")
         result["published_certificate"] = cert.to_dict()
+        if args.simulate:
+            result["published_certificate"]["simulation"] = _simulate(
+                ex, None, args, out, bound=cert.e_bound
+            )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2, default=_json_default)
         print(f"\nJSON written to {args.json}")
     return status
+
+
+def _simulate(ex, des, args, out, bound=None) -> dict:
+    """Monte Carlo check: N runs from ``sample_run``, vmapped diffrax (formjax.simulate)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .sampling import sample_run
+    from .simulate import simulate
+
+    system = ex.system
+    params = ex.params if des is None else des.params(system)
+    bound = des.bound.e_bound if bound is None else bound
+    key = jax.random.PRNGKey(0)
+    y0 = jax.vmap(lambda i: sample_run(key, i, system, ex.initial))(jnp.arange(args.simulate))
+    t0 = time.perf_counter()
+    run = jax.jit(jax.vmap(lambda y: simulate(system, params, y, args.horizon, n_save=1201)))
+    tr = run(y0)
+    en = np.asarray(tr.error_norm)
+    ok = np.asarray(tr.ok)
+    tail = np.asarray(tr.tail_max(args.window))
+    wall = time.perf_counter() - t0
+    res = {
+        "runs": int(args.simulate),
+        "failed_runs": int(np.sum(~ok)),
+        "horizon": args.horizon,
+        "window": args.window,
+        "tail_max_e": float(np.max(tail[ok])) if ok.any() else None,
+        "max_e_whole_run": float(np.max(en[ok])) if ok.any() else None,
+        "bound": float(bound),
+        "inside_bound_whole_run": bool(ok.all() and np.all(en <= bound)),
+        "inside_bound_tail": bool(ok.all() and np.all(tail <= bound)),
+        "wall_s": wall,
+    }
+    who = "published gains" if des is None else "design"
+    out(
+        f"  simulation of the {who}, {args.simulate} runs x {args.horizon:g} s "
+        f"({wall:.1f} s wall): failed runs {res['failed_runs']}; max ||e|| over "
+        f"[{args.horizon - args.window:g}, {args.horizon:g}] s = {res['tail_max_e']:.5g}, "
+        f"over the whole run {res['max_e_whole_run']:.5g}; certified bound {bound:.5g}: "
+        f"tail inside: {res['inside_bound_tail']}, whole run inside: "
+        f"{res['inside_bound_whole_run']}"
+    )
+    return res
 
 
 def _json_default(o):

@@ -43,8 +43,19 @@ def plot_feasibility_map(fmap, *, fig=None, axes=None):
             ax.contour(K, P, (m > 0).astype(float), levels=[0.5], colors="k", linewidths=1)
         fig.colorbar(pcm, ax=ax, label="sign(t) log10(1 + |t|/1e-6)")
         ax.set_title(f"margin t of LMI {name} (blue: feasible)")
-    feas = fmap.feasible.astype(float)
-    axes[2].pcolormesh(K, P, feas, cmap="Greens", vmin=0, vmax=1, shading="nearest")
+    from matplotlib.colors import ListedColormap
+
+    region = (fmap.margin12 > 0).astype(float) + 2.0 * (fmap.margin13 > 0)
+    cmap = ListedColormap(["#eeeeee", "#9ecae1", "#fdae6b", "#31a354"])
+    axes[2].pcolormesh(K, P, region, cmap=cmap, vmin=-0.5, vmax=3.5, shading="nearest")
+    from matplotlib.patches import Patch
+
+    labels = ["neither", "(12) only", "(13) only", "both"]
+    axes[2].legend(
+        handles=[Patch(color=cmap(i), label=lab) for i, lab in enumerate(labels)],
+        loc="lower right",
+        fontsize=8,
+    )
     verdict = "jointly feasible somewhere" if fmap.any_feasible else "no (kappa, p1) works"
     axes[2].set_title(f"(12) and (13): {verdict}")
     for ax in axes:

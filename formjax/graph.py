@@ -164,8 +164,8 @@ def lemma1(L1, choice: QChoice | str = "paper", q=None) -> Lemma1:
     Example:
         >>> from formjax.examples import paper_graph
         >>> res = lemma1(paper_graph().L1, "paper")
-        >>> round(res.p0, 4), round(res.c_min, 4)
-        (0.2573, 5.5523)
+        >>> round(res.p0, 4), round(res.c_min, 4)  # the paper prints 5.5523 (rounded inputs)
+        (0.2573, 5.553)
     """
     if isinstance(L1, Graph):
         L1 = L1.L1
@@ -226,13 +226,14 @@ def random_spanning_digraph(
 
     A random spanning tree rooted at the leader is drawn first (each follower hears
     one earlier node in a random order), then each remaining ordered follower pair
-    gets an edge with probability ``extra_edge_prob``, and ``leader_links - 1``
-    further followers hear the leader directly.
+    gets an edge with probability ``extra_edge_prob``, and further followers hear the
+    leader directly until ``leader_links`` of them do.
 
     Args:
         n_followers: N >= 1.
         extra_edge_prob: probability of each additional follower-follower edge.
-        leader_links: number of followers that hear the leader directly (>= 1).
+        leader_links: number of followers that hear the leader directly (clipped to
+            [1, N]).
         seed: NumPy seed or Generator.
 
     Returns:
@@ -256,5 +257,8 @@ def random_spanning_digraph(
     np.fill_diagonal(extra, False)
     adj[extra] = 1.0
     k = min(max(leader_links, 1), n_followers)
-    adj[rng.choice(np.arange(1, n), size=k - 1 if adj[1:, 0].sum() else k, replace=False), 0] = 1.0
+    unlinked = np.nonzero(adj[1:, 0] == 0)[0] + 1
+    more = k - int(np.count_nonzero(adj[1:, 0]))
+    if more > 0:
+        adj[rng.choice(unlinked, size=more, replace=False), 0] = 1.0
     return Graph(adj)

@@ -1,0 +1,1 @@
+"""Baselines: each module integrates the same runs of :mod:`benchmarks.problem`."""

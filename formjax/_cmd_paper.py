@@ -224,7 +224,9 @@ def run(args) -> int:
     slow = float(np.max(eig_err.real))
     summary = {
         "paper": CITATION,
-        "options": {k: v for k, v in vars(args).items() if not k.startswith("_")},
+        "options": {
+            k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"
+        },
         "lemma1": _lemma_dict(lem),
         "lemma1_other_choice": _lemma_dict(lem_other),
         "c": float(args.c),

@@ -111,7 +111,8 @@ class AgentModel(eqx.Module):
             raise ShapeError(f"`S` must be square (s, s), got {S.shape}")
         F = as_matrix("F", F, (m, s))
         self.A, self.B, self.F, self.S = A, B, F, S
-        self.gamma = positive_scalar("gamma", gamma, allow_zero=True)
+        # a NumPy scalar, not a Python float: eqx.filter_jit treats Python floats as static
+        self.gamma = np.float64(positive_scalar("gamma", gamma, allow_zero=True))
         if not callable(nonlinearity):
             raise TypeError(f"`nonlinearity` must be callable, got {type(nonlinearity)}")
         self.nonlinearity = nonlinearity

@@ -183,6 +183,12 @@ def test_one_run_does_not_recompile(y0):
     traced = len(calls)
     simulate(system, p2, y0, 3.0, n_save=11)
     simulate(system, params._replace(observer_gain=0.5 * L0), y0, 2.0, n_save=11)
+    # a system rebuilt with other values (model gamma, A's second row) reuses the compilation
+    A1 = np.array([[-1.0, 1.0], [1.0, 0.0]])
+    model1 = formjax.AgentModel(A1, B0, F0, S0, counting_sin, 0.05, check_lipschitz=False)
+    system1 = formjax.FormationSystem(model1, formjax.paper_graph(), formjax.paper_formation())
+    traced = len(calls)  # construction evaluated phi(0) once
+    simulate(system1, system1.make_params(6.0, K0, L0), y0, 2.0, n_save=11)
     assert len(calls) == traced
 
 

@@ -1,0 +1,97 @@
+"""``formjax paper``: files, summary.json contents and --help."""
+
+import json
+
+import numpy as np
+import pytest
+
+from formjax.cli import build_parser, main
+
+FIGURES = {
+    "fig2_trajectories.png",
+    "fig3_snapshots.png",
+    "fig4_formation_error_state1.png",
+    "fig5_formation_error_state2.png",
+    "fig6_disturbance_estimation_error.png",
+}
+
+
+def _paper_parser():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    return sub.choices["paper"]
+
+
+def test_paper_writes_figures_and_summary(tmp_path, capsys):
+    out = tmp_path / "p"
+    argv = ["paper", "--out", str(out), "--horizon", "6", "--tail", "2", "--plot-until", "4"]
+    argv += ["--zoom", "2", "--save-dt", "0.05", "--dpi", "40", "--seed", "3"]
+    assert main(argv) == 0
+    assert FIGURES <= {p.name for p in out.iterdir()}
+    s = json.loads((out / "summary.json").read_text())
+    for key in (
+        "lemma1",
+        "lemma1_other_choice",
+        "eig_L1",
+        "error_system_eigenvalues",
+        "simulation",
+        "options",
+        "gains",
+        "figures",
+    ):
+        assert key in s
+    assert s["lemma1"]["choice"] == "paper" and s["lemma1_other_choice"]["choice"] == "lemma"
+    np.testing.assert_allclose(s["lemma1"]["Q_diag"], [0.3846, 0.3571, 0.5556, 0.7143], atol=1e-4)
+    assert s["lemma1"]["p0"] == pytest.approx(0.2573, abs=1e-4)
+    assert s["lemma1"]["c_bound"] == pytest.approx(5.553, abs=1e-3)
+    assert s["lemma1_other_choice"]["c_bound"] == pytest.approx(3.011, abs=1e-3)
+    ev = s["error_system_eigenvalues"]
+    assert len(ev["real"]) == 16 and ev["hurwitz"]
+    assert ev["min_real"] == pytest.approx(-58.5, abs=0.05)
+    assert ev["max_real"] == pytest.approx(-0.086, abs=1e-3)
+    assert len(s["eig_L1"]["real"]) == 4
+    sim = s["simulation"]
+    assert sim["ok"] and sim["status"] == "ok"
+    assert sim["solver"]["name"] == "Tsit5"
+    assert sim["tail_window_s"] == [4.0, 6.0]
+    assert 0 < sim["e_norm_final"] <= sim["e_norm_tail_max"] < sim["e_norm_initial"]
+    assert s["options"]["seed"] == 3 and s["options"]["a_row2"] == "zero"
+    assert set(s["figures"]) == FIGURES
+    printed = capsys.readouterr().out
+    assert "p0 = 0.2573" in printed and "summary.json" in printed
+
+
+def test_paper_options_reach_the_summary(tmp_path):
+    out = tmp_path / "q"
+    # same horizon and save grid as above: the compiled solve is reused
+    argv = ["paper", "--out", str(out), "--horizon", "6", "--tail", "1", "--plot-until", "2"]
+    argv += ["--save-dt", "0.05", "--no-figures", "--q-choice", "lemma", "--a-row2", "one"]
+    argv += ["--gamma", "0.05"]
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert not any(p.suffix == ".png" for p in out.iterdir())
+    assert s["lemma1"]["choice"] == "lemma" and s["lemma1"]["Q_construction"] == "diag(q)"
+    assert s["A"] == [[-1.0, 1.0], [1.0, 0.0]]
+    assert s["options"]["gamma"] == 0.05
+    assert s["figures"] == []
+
+
+def test_paper_rejects_bad_windows(tmp_path):
+    with pytest.raises(SystemExit, match="--tail"):
+        main(["paper", "--out", str(tmp_path), "--horizon", "5", "--tail", "10"])
+    with pytest.raises(SystemExit, match="--plot-until"):
+        main(
+            ["paper", "--out", str(tmp_path), "--horizon", "5", "--tail", "2", "--plot-until", "9"]
+        )
+
+
+def test_paper_help_explains_every_option():
+    p = _paper_parser()
+    text = p.format_help()
+    options = [a for a in p._actions if a.option_strings and a.dest != "help"]
+    assert len(options) >= 15
+    for a in options:
+        assert a.help and len(a.help) > 15, a.dest
+        assert a.option_strings[0] in text
+    for word in ("--a-row2", "--gamma", "--q-choice", "--seed", "--horizon", "--tail", "--dpi"):
+        assert word in text

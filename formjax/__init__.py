@@ -52,3 +52,14 @@ from .synthesis import (
     theorem1_scalars,
     ultimate_bound,
 )
+
+# single-run simulation (issue 2)
+from .simulate import (
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_SOLVER_FAILED,
+    Trajectory,
+    default_solver,
+    simulate,
+)

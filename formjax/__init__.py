@@ -44,6 +44,7 @@ from .synthesis import (
     UltimateBound,
     best_design,
     check_certificate,
+    differentiable_synthesis,
     feasibility_map,
     formation_sup_norm,
     largest_certifiable_gamma,

@@ -59,6 +59,7 @@ __all__ = [
     "UltimateBound",
     "best_design",
     "check_certificate",
+    "differentiable_synthesis",
     "feasibility_map",
     "formation_sup_norm",
     "largest_certifiable_gamma",
@@ -572,6 +573,68 @@ def formation_sup_norm(
 # --------------------------------------------------------------------------------------
 
 
+def _sym_basis(n: int) -> list[np.ndarray]:
+    """Basis E_k of symmetric n x n matrices matching ``np.triu_indices(n)``."""
+    out = []
+    for i, j in zip(*np.triu_indices(n), strict=True):
+        E = np.zeros((n, n))
+        E[i, j] = E[j, i] = 1.0
+        out.append(E)
+    return out
+
+
+def _polish(terms, lin, x0, steps: int = 8):
+    """Newton's method for ``f(x) = -sum log det(G0 + sum_k x_k Gk) + lin . x``.
+
+    ``terms`` is a list of ``(G0, [G1, ..., Gp])`` affine matrix maps. Gradient
+    ``-tr(G^-1 Gk)``, Hessian ``tr(G^-1 Gk G^-1 Gl)``; a backtracking line search keeps
+    every G positive definite. Used to drive the interior-point solution to the exact
+    minimiser (Clarabel stops at ~1e-4 relative accuracy in the argument of these flat
+    log-det objectives), so results are reproducible and smooth in the scalars.
+    """
+
+    def value(x):
+        tot = float(lin @ x)
+        for G0, Gs in terms:
+            G = G0 + np.tensordot(x, Gs, axes=1)
+            sign, ld = np.linalg.slogdet(G)
+            if sign <= 0 or not np.all(np.linalg.eigvalsh((G + G.T) / 2) > 0):
+                return np.inf
+            tot -= ld
+        return tot
+
+    x = np.asarray(x0, dtype=np.float64).copy()
+    fx = value(x)
+    if not np.isfinite(fx):
+        return x
+    for _ in range(steps):
+        g = lin.astype(np.float64).copy()
+        H = np.zeros((x.size, x.size))
+        for G0, Gs in terms:
+            G = G0 + np.tensordot(x, Gs, axes=1)
+            Gi = np.linalg.inv(G)
+            GiGs = np.einsum("ij,kjl->kil", Gi, Gs)
+            g -= np.einsum("kii->k", GiGs)
+            H += np.einsum("kij,lji->kl", GiGs, GiGs)
+        try:
+            step = np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        t = 1.0
+        while t > 1e-6:
+            cand = x - t * step
+            fc = value(cand)
+            if fc <= fx:
+                break
+            t /= 2
+        else:
+            break
+        x, fx = cand, fc
+        if float(g @ step) < 1e-24:
+            break
+    return x
+
+
 class _Programs:
     """cvxpy programs with the scalars as Parameters (compiled once per plant, DPP).
 
@@ -614,7 +677,33 @@ class _Programs:
             [self.M >> margin * np.eye(s)],
         )
 
-    def solve(self, sc: Theorem1Scalars, **solver_opts):
+        self.pl = pl
+
+    def _terms(self, sc: Theorem1Scalars):
+        """The affine maps of both objectives in the triu coordinates of W and M."""
+        pl, m = self.pl, self.margin
+        n, s = pl.A.shape[0], pl.S.shape[0]
+        I2, In, Is = np.eye(2 * n), np.eye(n), np.eye(s)
+        EW, EM = _sym_basis(n), _sym_basis(s)
+        # -(12) - margin I, affine in W
+        G0 = (
+            np.block(
+                [
+                    [2.0 * pl.B @ pl.B.T - 2.0 * sc.kappa * In, np.zeros((n, n))],
+                    [np.zeros((n, n)), sc.beta * In],
+                ]
+            )
+            - m * I2
+        )
+        Gs = np.array([-np.block([[pl.A @ E + E @ pl.A.T, E], [E, np.zeros((n, n))]]) for E in EW])
+        t12 = [(G0, Gs), (np.zeros((n, n)), np.array(EW))]
+        H0 = sc.r2 * pl.X - (sc.r3 + sc.kappa1 / sc.q_min) * Is - m * Is
+        Hs = np.array([-(E @ pl.S + pl.S.T @ E) for E in EM])
+        t13 = [(H0, Hs), (np.zeros((s, s)), np.array(EM))]
+        lin13 = np.array([np.trace(E) for E in EM]) / sc.r2
+        return (t12, np.zeros(len(EW))), (t13, lin13)
+
+    def solve(self, sc: Theorem1Scalars, polish: bool = True, **solver_opts):
         import cvxpy as cp
 
         self.two_kappa.value = 2.0 * sc.kappa
@@ -632,6 +721,16 @@ class _Programs:
             except cp.error.SolverError as exc:
                 status = f"solver_error: {exc}"
             out.append((status, None if var.value is None else np.array(var.value)))
+        if polish:
+            for k, (terms, lin) in enumerate(self._terms(sc)):
+                status, X = out[k]
+                if status in _SOLVED and X is not None:
+                    nn = X.shape[0]
+                    iu = np.triu_indices(nn)
+                    x = _polish(terms, lin, X[iu])
+                    Y = np.zeros((nn, nn))
+                    Y[iu] = x
+                    out[k] = (status, Y + Y.T - np.diag(np.diag(Y)))
         return out
 
 
@@ -1200,3 +1299,140 @@ def best_design(
     zb = res.x if np.isfinite(res.fun) and res.fun <= score(best) else best
     k, p, k1 = np.exp(zb)
     return synthesize(system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0)
+
+
+# --------------------------------------------------------------------------------------
+# differentiable synthesis (for tuning): implicit differentiation of the optimality
+# conditions of the strictly convex programs
+# --------------------------------------------------------------------------------------
+
+
+def _vec2sym(v, n):
+    import jax.numpy as jnp
+
+    iu = np.triu_indices(n)
+    S = jnp.zeros((n, n), dtype=v.dtype).at[iu].set(v)
+    return S + S.T - jnp.diag(jnp.diag(S))
+
+
+def differentiable_synthesis(system, *, q: str | Lemma1 = "paper", eps0=None, margin=1e-6):
+    """Theorem 1 as a differentiable JAX function of (c, kappa, p1, gamma, kappa1).
+
+    Returns ``f(theta) -> dict(K, observer_gain, e_bound, W, M)`` with
+    ``theta = jnp.array([c, kappa, p1, gamma, kappa1])``. The forward pass solves the two
+    programs of :func:`synthesize` with Clarabel (through ``jax.pure_callback``),
+    polished to the exact minimiser by Newton's method on the host. Derivatives come from the
+    implicit function theorem applied to the optimality condition of each program:
+    both objectives are smooth and strictly convex on the interior of the LMI sets and
+    their minimisers are interior points (log-det barriers), so the minimiser
+    ``w*(theta)`` satisfies ``grad_w f(w*, theta) = 0`` and
+
+        dw*/dtheta = -[hess_ww f]^{-1} d(grad_w f)/dtheta,
+
+    implemented as a ``jax.custom_jvp`` (forward mode; reverse mode works by JAX's
+    transposition of the linear tangent map). Infeasible theta give NaN outputs.
+    (The constraints ``W >= margin I``, ``M >= margin I`` are inactive at the
+    minimiser, which the derivation assumes; the outputs K, L and the bound are then
+    smooth functions of theta wherever the extreme eigenvalues in the bound are simple.)
+
+    Example:
+        >>> import jax, jax.numpy as jnp
+        >>> from formjax import paper_example
+        >>> f = differentiable_synthesis(paper_example(gamma=0.005).system)
+        >>> th = jnp.array([6.0, 0.03, 400.0, 0.005, 1e-4])
+        >>> dK = jax.jacfwd(lambda t: f(t)["K"])(th)  # (1, 2, 5)
+    """
+    import jax
+    import jax.numpy as jnp
+
+    pl = _plant(system)
+    lem = _lemma(system, q)
+    eps0 = formation_sup_norm(system.formation) if eps0 is None else float(eps0)
+    n, s = pl.A.shape[0], pl.S.shape[0]
+    A, B, F, S, X = (jnp.asarray(a) for a in (pl.A, pl.B, pl.F, pl.S, pl.X))
+    BF = B @ F
+    nL2 = float(np.linalg.norm(pl.L1, 2)) ** 2
+    lam_X = float(np.linalg.eigvalsh(pl.X)[-1])
+    qmin, qmax = float(lem.q_min), float(lem.q_max)
+    nw, nm = n * (n + 1) // 2, s * (s + 1) // 2
+
+    def scalars(th):
+        c, kappa, p1, gamma, kappa1 = th[0], th[1], th[2], th[3], th[4]
+        r1 = qmax * (p1 * nL2 + 1.0) / kappa
+        r2 = 2.0 * p1 / c - qmax / (kappa * qmin)
+        r3 = qmax * p1 * kappa * lam_X / qmin
+        beta = qmin / (2.0 * gamma**2 * r1 + kappa1)
+        return r1, r2, r3, beta
+
+    def logdet(Xm):
+        sign, ld = jnp.linalg.slogdet(Xm)
+        return jnp.where(sign > 0, ld, -jnp.inf)
+
+    def f12(w, th):
+        _, _, _, beta = scalars(th)
+        W = _vec2sym(w, n)
+        top = A @ W + W @ A.T - 2.0 * B @ B.T + 2.0 * th[1] * jnp.eye(n)
+        blk = jnp.block([[top, W], [W, -beta * jnp.eye(n)]])
+        return -logdet(-blk - margin * jnp.eye(2 * n)) - logdet(W)
+
+    def f13(m, th):
+        _, r2, r3, _ = scalars(th)
+        M = _vec2sym(m, s)
+        lhs = M @ S + S.T @ M - r2 * X + (r3 + th[4] / qmin) * jnp.eye(s)
+        return -logdet(-lhs - margin * jnp.eye(s)) - logdet(M) + jnp.trace(M) / r2
+
+    def host(th):
+        th = np.asarray(th, dtype=np.float64)
+        iu_n, iu_s = np.triu_indices(n), np.triu_indices(s)
+        try:
+            sc = theorem1_scalars(
+                system, lem, c=th[0], kappa=th[1], p1=th[2], gamma=th[3], kappa1=th[4]
+            )
+            (st12, W), (st13, M) = _programs(pl, margin).solve(sc)
+        except (ValueError, InfeasibleLMIError):
+            st12 = st13 = "error"
+            W = M = None
+        w = W[iu_n] if st12 in _SOLVED and W is not None else np.full(nw, np.nan)
+        m = M[iu_s] if st13 in _SOLVED and M is not None else np.full(nm, np.nan)
+        return w.astype(np.float64), m.astype(np.float64)
+
+    @jax.custom_jvp
+    def solve(th):
+        shapes = (
+            jax.ShapeDtypeStruct((nw,), jnp.float64),
+            jax.ShapeDtypeStruct((nm,), jnp.float64),
+        )
+        w, m = jax.pure_callback(host, shapes, th, vmap_method="sequential")
+        return w, m
+
+    @solve.defjvp
+    def _solve_jvp(primals, tangents):
+        (th,), (dth,) = primals, tangents
+        w, m = solve(th)
+        out = []
+        for fun, x in ((f12, w), (f13, m)):
+            H = jax.hessian(fun)(x, th)
+            cross = jax.jvp(lambda t, x=x, fun=fun: jax.grad(fun)(x, t), (th,), (dth,))[1]
+            out.append(-jnp.linalg.solve(H, cross))
+        return (w, m), tuple(out)
+
+    def f(theta):
+        th = jnp.asarray(theta, dtype=jnp.float64)
+        w, m = solve(th)
+        W, M = _vec2sym(w, n), _vec2sym(m, s)
+        P = jnp.linalg.inv(W)
+        r1, _, _, _ = scalars(th)
+        K = -B.T @ P
+        Lo = th[2] * jnp.linalg.solve(M, BF.T)
+        eP, eM = jnp.linalg.eigvalsh(P), jnp.linalg.eigvalsh(M)
+        lam_hi = qmax * jnp.maximum(eP[-1], eM[-1])
+        V_inf = 2.0 * th[3] ** 2 * r1 * eps0**2 * lam_hi / th[4]
+        return {
+            "K": K,
+            "observer_gain": Lo,
+            "e_bound": jnp.sqrt(V_inf / (qmin * eP[0])),
+            "W": W,
+            "M": M,
+        }
+
+    return f

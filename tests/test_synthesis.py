@@ -308,3 +308,27 @@ def test_cli_report_and_json(tmp_path, capsys):
     assert main([*args, "--png", str(png), "--kappa", "0.03", "--p1", "400"]) == 0
     out = capsys.readouterr().out
     assert "CERTIFIED" in out and png.exists()
+
+
+def test_differentiable_synthesis_matches_finite_differences(ex005, design):
+    from formjax.synthesis import differentiable_synthesis
+
+    f = differentiable_synthesis(ex005.system)
+    th = jnp.array([6.0, 0.03, 400.0, 0.005, 1e-4])
+
+    def flat(t):
+        o = f(t)
+        return jnp.concatenate([o["K"].ravel(), o["observer_gain"][:, 1], o["e_bound"][None]])
+
+    def flat_np(**kw):
+        d = synthesize(ex005.system, **{**DESIGN, "gamma": 0.005, **kw})
+        return np.concatenate([d.K.ravel(), d.observer_gain[:, 1], [d.bound.e_bound]])
+
+    np.testing.assert_allclose(np.asarray(flat(th)), flat_np(), rtol=1e-9)
+    J = np.asarray(jax.jit(jax.jacfwd(flat))(th))
+    for k, name in enumerate(("c", "kappa", "p1")):
+        h = 1e-5 * float(th[k])
+        fd = (flat_np(**{name: float(th[k]) + h}) - flat_np(**{name: float(th[k]) - h})) / (2 * h)
+        np.testing.assert_allclose(J[:, k], fd, rtol=1e-4, atol=1e-4 * np.abs(fd).max())
+    g = jax.jit(jax.grad(lambda t: f(t)["e_bound"]))(th)  # reverse mode through the custom_jvp
+    np.testing.assert_allclose(np.asarray(g), J[-1], rtol=1e-10)

@@ -54,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="paper",
         help="Lemma 1's Q: 'paper' is Q = diag(1/q) (reproduces the printed Q, p0 = 0.2573, "
         "c >= 5.55), 'lemma' is the lemma's own Q = diag(q) with q = (L1^T)^-1 1; "
-        "summary.json reports both, labelled",
+        "Q enters only the reported c bound, not the simulation; summary.json reports "
+        "both choices, labelled",
     )
     parser.add_argument(
         "--c",

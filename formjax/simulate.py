@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import warn_if_no_x64
 from .dynamics import FormationSystem, Params, State, vector_field
 
 __all__ = [
@@ -294,7 +295,16 @@ def simulate(
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps}")
     dtype = jnp.result_type(float)
     y0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), y0)
-    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), params)
+    warn_if_no_x64("formjax.simulate")
+    # arrays, not Python scalars, so eqx.filter_jit traces them instead of specialising;
+    # formation parameters keep their own dtypes (they may hold integers)
+    gains = params._replace(formation=None)
+    gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), gains)
+    formation = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a) if isinstance(a, (bool, int, float, complex)) else a,
+        params.formation,
+    )
+    params = gains._replace(formation=formation)
     t0 = jnp.asarray(t0, dtype=dtype)
     t1 = jnp.asarray(t1, dtype=dtype)
     concrete = not isinstance(t0, jax.core.Tracer) and not isinstance(t1, jax.core.Tracer)

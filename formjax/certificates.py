@@ -18,7 +18,7 @@ import warnings
 import numpy as np
 
 from ._checks import as_matrix, positive_scalar
-from ._errors import AssumptionError, InfeasibleLMIError
+from ._errors import AssumptionError
 from .graph import Graph, Lemma1, lemma1
 
 __all__ = ["GainsCertificate", "gains_certificate", "optimized_q", "sprocedure_matrix"]
@@ -93,12 +93,12 @@ class GainsCertificate:
         P: the Lyapunov matrix of ``V = z^T P z``, z = (e, w_til), normalised so
             ``||e||^2 <= V``.
         lmi_max_eig: largest eigenvalue of the S-procedure matrix recomputed in NumPy
-            (must be <= 0 up to ``tolerance``).
+            (must be < 0).
         normalisation_min_eig: smallest eigenvalue of ``[[P, E^T], [E, I]]`` (>= 0).
         eps0: ``sup ||d(t)||`` used.
         gamma: Lipschitz constant used.
         linear_abscissa: largest real part of the error-system matrix.
-        tolerance: accepted numerical violation of the LMIs.
+        lmi_margin: strictness margin imposed on the S-procedure LMI in the solver.
         multiplier: ``"per-agent"`` or ``"stacked"``.
     """
 
@@ -114,7 +114,7 @@ class GainsCertificate:
     eps0: float
     gamma: float
     linear_abscissa: float
-    tolerance: float
+    lmi_margin: float
     multiplier: str
 
     def to_dict(self) -> dict:
@@ -163,7 +163,7 @@ def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per
 
 
 class _GainsProgram:
-    def __init__(self, Acl, G, E, n, gamma, multiplier):
+    def __init__(self, Acl, G, E, n, gamma, multiplier, lmi_margin):
         import cvxpy as cp
 
         nz, ne = Acl.shape[0], E.shape[0]
@@ -190,7 +190,9 @@ class _GainsProgram:
         big = (big + big.T) / 2
         norm = cp.bmat([[self.P, E.T], [E, np.eye(ne)]])
         norm = (norm + norm.T) / 2
-        self.prob = cp.Problem(cp.Minimize(self.sigma), [big << 0, norm >> 0])
+        self.prob = cp.Problem(
+            cp.Minimize(self.sigma), [big << -lmi_margin * np.eye(big.shape[0]), norm >> 0]
+        )
 
     def solve(self, alpha):
         import cvxpy as cp
@@ -221,7 +223,7 @@ def gains_certificate(
     eps0: float | None = None,
     multiplier: str = "per-agent",
     n_alpha: int = 12,
-    tolerance: float = 1e-7,
+    lmi_margin: float = 1e-7,
 ) -> GainsCertificate:
     """Certified decay rate and ultimate bound for fixed gains (beyond the paper).
 
@@ -240,8 +242,10 @@ def gains_certificate(
     ``[[P, E^T], [E, I]] >= 0`` means ``E P^{-1} E^T <= I``, i.e. ``||e||^2 <= V``, so
     ``limsup ||e|| <= sqrt(sigma / alpha) eps0``. For each alpha we minimise sigma;
     the decay rate is the largest feasible alpha (bisection) and the bound is
-    minimised over a log grid of alpha below it. The chosen solution is re-checked in
-    NumPy (eigenvalues of both matrices).
+    minimised over a log grid of alpha below it. Every reported number comes from a
+    solution re-checked in NumPy: the S-procedure matrix must be negative definite and
+    P positive definite; the bound uses the recomputed ``lambda_max(E P^-1 E^T)``
+    rather than trusting the normalisation.
 
     Args:
         system: the FormationSystem; c, K, observer_gain: the gains to certify.
@@ -249,7 +253,8 @@ def gains_certificate(
         eps0: ``sup ||d(t)||``; default from the formation.
         multiplier: ``"per-agent"`` (sharper) or ``"stacked"`` (Lemma 5's bound).
         n_alpha: number of alphas tried for the bound.
-        tolerance: accepted violation of the recomputed LMI, relative to ``||P||``.
+        lmi_margin: the solver must make the S-procedure matrix <= -lmi_margin I, so
+            that its NumPy recomputation is strictly negative despite round-off.
 
     Returns:
         A :class:`GainsCertificate`; ``ok=False`` (with infinite bound) when none exists.
@@ -283,12 +288,12 @@ def gains_certificate(
         eps0=eps0,
         gamma=gamma,
         linear_abscissa=abscissa,
-        tolerance=tolerance,
+        lmi_margin=lmi_margin,
         multiplier=multiplier,
     )
     if abscissa >= 0:
         return empty
-    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier)
+    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin)
     hi = -2.0 * abscissa  # V decays at most at twice the slowest linear rate
     lo = 0.0
     if prog.solve(hi * 1e-6) is None:
@@ -302,35 +307,54 @@ def gains_certificate(
             hi = mid
         if hi / lo < 1.001:
             break
-    rate = lo
-    best = None
-    for a in rate * np.geomspace(0.02, 0.999, n_alpha):
-        sol = prog.solve(a)
-        if sol is None:
-            continue
-        bound2 = sol[2] / a
-        if best is None or bound2 < best[0]:
-            best = (bound2, a, sol)
-    if best is None:
-        return dataclasses.replace(empty, decay_rate=rate)
-    _, a, (P, tau, sigma) = best
-    P = (P + P.T) / 2
-    mat = sprocedure_matrix(Acl, G, E, P, tau, sigma, a, gamma, n, multiplier)
-    lmi_eig = float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
     ne = E.shape[0]
-    nrm = np.block([[P, E.T], [E, np.eye(ne)]])
-    nrm_eig = float(np.linalg.eigvalsh(nrm)[0])
-    scale = max(1.0, float(np.linalg.norm(P, 2)))
-    ok = (
-        lmi_eig <= tolerance * scale and nrm_eig >= -tolerance * scale and np.all(tau >= -tolerance)
-    )
-    # account for the accepted numerical slack: inflating sigma by the violation keeps
-    # the bound valid (the d-block absorbs it) only for the d part; report as is.
+
+    def verify(a, sol):
+        """NumPy re-check of one solution: (ok, lmi max eig, e factor, tau, P)."""
+        P, tau, sigma = sol
+        P = (P + P.T) / 2
+        tau = np.maximum(tau, 0.0)  # multipliers must be >= 0; clip solver round-off
+        mat = sprocedure_matrix(Acl, G, E, P, tau, sigma, a, gamma, n, multiplier)
+        lmi_eig = float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
+        p_min = float(np.linalg.eigvalsh(P)[0])
+        ok = lmi_eig < 0 and p_min > 0 and sigma >= 0
+        # ||e||^2 <= lambda_max(E P^-1 E^T) V exactly (the normalisation makes it <= 1
+        # up to round-off; the recomputed value keeps the bound rigorous)
+        ef = float(np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1]) if p_min > 0 else np.inf
+        return ok, lmi_eig, ef, tau, P
+
+    # the certified rate: the largest bisected alpha whose solution passes the re-check
+    rate = 0.0
+    a = lo
+    for _ in range(20):
+        sol = prog.solve(a)
+        if sol is not None and verify(a, sol)[0]:
+            rate = a
+            break
+        a *= 0.97
+    candidates = []
+    for a in lo * np.geomspace(0.02, 0.999, n_alpha):
+        sol = prog.solve(a)
+        if sol is not None:
+            candidates.append((sol[2] / a, a, sol))
+    candidates.sort(key=lambda c: c[0])
+    chosen = None
+    for _, a, sol in candidates:
+        ok, lmi_eig, ef, tau, P = verify(a, sol)
+        if ok:
+            chosen = (a, sol[2], lmi_eig, ef, tau, P)
+            break
+    if chosen is None:
+        return dataclasses.replace(empty, decay_rate=rate)
+    a, sigma, lmi_eig, e_factor, tau, P = chosen
+    rate = max(rate, a)  # a verified certificate at alpha = a certifies that rate too
+    nrm_eig = float(np.linalg.eigvalsh(np.block([[P, E.T], [E, np.eye(ne)]]))[0])
+    ok = True
     return GainsCertificate(
         ok=bool(ok),
         decay_rate=float(rate),
         alpha=float(a),
-        e_bound=float(np.sqrt(sigma / a) * eps0),
+        e_bound=float(np.sqrt(sigma * e_factor / a) * eps0) if ok else np.inf,
         sigma=float(sigma),
         tau=tau,
         P=P,
@@ -339,15 +363,6 @@ def gains_certificate(
         eps0=float(eps0),
         gamma=float(gamma),
         linear_abscissa=abscissa,
-        tolerance=tolerance,
+        lmi_margin=lmi_margin,
         multiplier=multiplier,
     )
-
-
-def _require(cert: GainsCertificate) -> GainsCertificate:
-    if not cert.ok:
-        raise InfeasibleLMIError(
-            f"no S-procedure certificate for these gains at gamma = {cert.gamma:g} "
-            f"(linear abscissa {cert.linear_abscissa:.4g}); lower gamma or change the gains"
-        )
-    return cert

@@ -256,7 +256,7 @@ def test_certified_design_bounds_simulation():
 def test_gains_certificate_published_gains(paper):
     p = paper.params
     cert = gains_certificate(paper.system, p.c, p.K, p.observer_gain, n_alpha=6)
-    assert cert.ok and cert.lmi_max_eig <= 1e-7 * max(1, np.linalg.norm(cert.P, 2))
+    assert cert.ok and cert.lmi_max_eig < 0
     assert 0 < cert.decay_rate <= -2 * cert.linear_abscissa * (1 + 1e-9)
     # the bound is sharper with per-agent multipliers than with Lemma 5's stacked bound
     stacked = gains_certificate(

@@ -267,7 +267,9 @@ def simulate(
             relative accuracy on the paper's example).
         dt0: initial step; None lets the controller choose.
         max_steps: step budget; reaching it gives ``status == STATUS_MAX_STEPS``.
-        adjoint: diffrax adjoint for gradients (default RecursiveCheckpointAdjoint).
+        adjoint: diffrax adjoint for gradients. The default
+            ``RecursiveCheckpointAdjoint`` serves reverse mode (``jax.grad``); pass
+            ``diffrax.ForwardMode()`` for forward mode (``jax.jacfwd``, ``jax.jvp``).
         divergence_threshold: a run whose state exceeds this in absolute value (or
             turns non-finite) is stopped by a terminating event and reported as
             ``STATUS_NONFINITE``; the saved times after that point hold ``inf``.

@@ -238,3 +238,18 @@ def test_solver_choice_is_honoured(paper, y0):
     assert int(alt.num_steps) == 1000
     scale = np.max(np.abs(_flat_traj(ref.ys)))
     assert np.max(np.abs(_flat_traj(alt.ys) - _flat_traj(ref.ys))) < 1e-8 * scale
+
+
+def test_forward_mode_gradient_matches_finite_differences(paper, y0):
+    """d/dc of sum ||e(t_k)||^2 by jacfwd (ForwardMode adjoint) equals central differences."""
+
+    def loss(c, adjoint=None):
+        p = paper.params._replace(c=c)
+        traj = simulate(paper.system, p, y0, 2.0, n_save=41, adjoint=adjoint)
+        return jnp.sum(traj.error_norm**2)
+
+    c = jnp.asarray(6.0)
+    grad = float(jax.jacfwd(lambda c: loss(c, diffrax.ForwardMode()))(c))
+    h = 1e-4
+    fd = float((loss(c + h) - loss(c - h)) / (2 * h))  # reuses the default compilation
+    assert grad == pytest.approx(fd, rel=1e-6)

@@ -95,3 +95,42 @@ def test_paper_help_explains_every_option():
         assert a.option_strings[0] in text
     for word in ("--a-row2", "--gamma", "--q-choice", "--seed", "--horizon", "--tail", "--dpi"):
         assert word in text
+
+
+def test_paper_plots_take_axes_and_close(paper):
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from formjax import sample_run, simulate
+    from formjax.plotting import (
+        plot_formation_errors,
+        plot_observer_errors,
+        plot_snapshots,
+        plot_trajectories,
+    )
+
+    y0 = sample_run(jax.random.PRNGKey(1), 0, paper.system, paper.initial)
+    traj = simulate(paper.system, paper.params, y0, 4.0, n_save=41)
+    fig, axes = plt.subplots(2, 3)
+    try:
+        assert plot_trajectories(traj, t_max=4.0, ax=axes[0, 0]) is fig
+        assert plot_formation_errors(traj, 1, t_max=4.0, zoom=None, ax=axes[0, 1]) is fig
+        assert plot_observer_errors(traj, t_max=4.0, zoom_from=None, ax=axes[1, :2]) is fig
+        assert plot_snapshots(traj, (0.0, 2.0), ax=[axes[0, 2], axes[1, 2]]) is fig
+        assert axes[0, 0].get_xlabel() and axes[0, 1].get_xlabel() == "t (s)"
+        labels = [t.get_text() for t in axes[0, 1].get_legend().get_texts()]
+        assert labels == [f"follower {i}" for i in range(1, 5)]
+        with pytest.raises(ValueError, match="`ax` must be 2 matplotlib Axes"):
+            plot_formation_errors(traj, 0, ax=axes[0, 0])
+        with pytest.raises(ValueError, match="outside the saved times"):
+            plot_snapshots(traj, (0.0, 9.0))
+        with pytest.raises(ValueError, match="`component` must be in"):
+            plot_formation_errors(traj, 2)
+    finally:
+        plt.close("all")
+    for f in (plot_trajectories(traj), plot_snapshots(traj, (0.0, 4.0))):
+        assert len(f.axes) >= 1
+        plt.close(f)

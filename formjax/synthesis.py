@@ -1262,12 +1262,9 @@ def best_design(
     kappa = lim.kappa
     sc0 = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=1.0, gamma=gamma, kappa1=1e-9)
     p1_lo = progs.p1_min(sc0)
-    a_max = sc0.q_min / progs.beta_min(kappa)
+    cap12 = sc0.q_min / progs.beta_min(kappa)  # (12) holds iff 2 gamma^2 r1 + kappa1 < cap12
     nl2 = sc0.norm_L1**2
-    p1_hi = (a_max * kappa / (2 * gamma**2 * sc0.q_max) - 1.0) / nl2
-    p1 = np.sqrt(p1_lo * p1_hi) if p1_hi > p1_lo else p1_lo * 1.001
-    r1 = sc0.q_max * (p1 * nl2 + 1) / kappa
-    kappa1 = 0.25 * max(a_max - 2 * gamma**2 * r1 / sc0.q_min, 1e-12) * sc0.q_min
+    p1_hi = (cap12 * kappa / (2 * gamma**2 * sc0.q_max) - 1.0) / nl2
 
     def score(z):
         k, p, k1 = np.exp(z)
@@ -1277,13 +1274,24 @@ def best_design(
             return np.inf
         return np.log(d.bound.e_bound)
 
-    z0 = np.log([kappa, p1, kappa1])
-    best = z0 if np.isfinite(score(z0)) else None
-    if best is None:  # pragma: no cover - start point at the solver's edge
-        for f in (0.1, 0.01):
-            z0 = np.log([kappa, p1, kappa1 * f])
-            if np.isfinite(score(z0)):
-                best = z0
+    # starts: p1 at several points of its feasible interval; kappa1 half of what both
+    # LMIs leave (the slack of (12) in a, and the margin of (13) at kappa1 = 0)
+    best, best_val = None, np.inf
+    span = [0.5] if not p1_hi > p1_lo else [0.1, 0.3, 0.5, 0.7]
+    for frac in span:
+        p1 = p1_lo * (p1_hi / p1_lo) ** frac if p1_hi > p1_lo else p1_lo * 1.001
+        sc = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=p1, gamma=gamma, kappa1=1e-12)
+        slack12 = cap12 - 2 * gamma**2 * sc.r1
+        t13 = progs.margins(sc)[1]
+        k1 = 0.5 * min(slack12, sc.q_min * t13) if np.isfinite(t13) else 0.0
+        for shrink in (1.0, 0.1, 0.01):
+            if k1 * shrink <= 0:
+                break
+            z0 = np.log([kappa, p1, k1 * shrink])
+            val = score(z0)
+            if np.isfinite(val):
+                if val < best_val:
+                    best, best_val = z0, val
                 break
     if best is None:
         raise InfeasibleLMIError(

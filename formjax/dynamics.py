@@ -89,7 +89,9 @@ class FormationSystem(eqx.Module):
     formation: Formation
     adjacency: np.ndarray
 
-    def __init__(self, model: AgentModel, graph: Graph, formation: Formation, *, feasibility_grid=None):
+    def __init__(
+        self, model: AgentModel, graph: Graph, formation: Formation, *, feasibility_grid=None
+    ):
         if formation.n != model.n:
             raise ShapeError(
                 f"`formation` has state dimension {formation.n}, the model has n = {model.n}"
@@ -101,7 +103,9 @@ class FormationSystem(eqx.Module):
             )
         check_formation_feasibility(model, formation, feasibility_grid)
         self.model = model
-        self.A, self.B, self.F, self.S = (np.asarray(a) for a in (model.A, model.B, model.F, model.S))
+        self.A, self.B, self.F, self.S = (
+            np.asarray(a) for a in (model.A, model.B, model.F, model.S)
+        )
         self.L1 = np.asarray(graph.L1)
         self.L2 = np.asarray(graph.L2)
         self.Bbar = input_decomposition(model.B)[0]
@@ -125,7 +129,9 @@ class FormationSystem(eqx.Module):
 
     # --- parameters and states ---------------------------------------------------
 
-    def make_params(self, c, K, observer_gain, *, gamma=None, S_true=None, formation=None) -> Params:
+    def make_params(
+        self, c, K, observer_gain, *, gamma=None, S_true=None, formation=None
+    ) -> Params:
         """Validated :class:`Params` (shapes checked, NumPy float64 arrays).
 
         Raises:
@@ -136,7 +142,11 @@ class FormationSystem(eqx.Module):
             c=np.float64(positive_scalar("c", c, allow_zero=True)),
             K=as_matrix("K", np.atleast_2d(np.asarray(K, float)), (m, n)),
             observer_gain=as_matrix("observer_gain", observer_gain, (s, n)),
-            gamma=np.float64(self.model.gamma if gamma is None else positive_scalar("gamma", gamma, allow_zero=True)),
+            gamma=np.float64(
+                self.model.gamma
+                if gamma is None
+                else positive_scalar("gamma", gamma, allow_zero=True)
+            ),
             S_true=as_matrix("S_true", self.S if S_true is None else S_true, (s, s)),
             formation=self.formation.params if formation is None else formation,
         )
@@ -151,7 +161,9 @@ class FormationSystem(eqx.Module):
             ("eta", y.eta, (N, s)),
         ):
             if tuple(jnp.shape(val)) != shape:
-                raise ShapeError(f"state.{name} must have shape {shape}, got {tuple(jnp.shape(val))}")
+                raise ShapeError(
+                    f"state.{name} must have shape {shape}, got {tuple(jnp.shape(val))}"
+                )
         return y
 
     # --- the vector field ----------------------------------------------------------
@@ -219,7 +231,12 @@ class FormationSystem(eqx.Module):
         The paper's Fig. 6 shows w_hat(0) = L z(0), which is eta(0) = 0; that is the
         default of the samplers. This helper serves other choices.
         """
-        y = State(leader=leader, x=x, w=jnp.zeros((x.shape[0], self.model.s)), eta=jnp.zeros((x.shape[0], self.model.s)))
+        y = State(
+            leader=leader,
+            x=x,
+            w=jnp.zeros((x.shape[0], self.model.s)),
+            eta=jnp.zeros((x.shape[0], self.model.s)),
+        )
         z = self.relative_state(t0, y, params)
         target = jnp.zeros_like(y.eta) if w_hat0 is None else w_hat0
         return target - z @ params.observer_gain.T

@@ -32,8 +32,8 @@ from ._errors import (
 
 __all__ = [
     "AgentModel",
-    "Formation",
     "FeasibilityReport",
+    "Formation",
     "check_formation_feasibility",
     "estimate_lipschitz",
     "input_decomposition",
@@ -134,9 +134,10 @@ class AgentModel(eqx.Module):
         scale = max(1.0, float(np.max(np.abs(eig))))
         off_axis = np.abs(eig.real) > 1e-9 * scale
         if np.any(off_axis):
+            off = np.round(eig.real[off_axis], 6).tolist()
             raise ExosystemAssumptionError(
                 f"Assumption 1 fails: the eigenvalues of S must lie on the imaginary axis, got "
-                f"{np.round(eig, 6).tolist()} (real parts {np.round(eig.real[off_axis], 6).tolist()})"
+                f"{np.round(eig, 6).tolist()} (real parts {off})"
             )
         gaps = np.abs(eig[:, None] - eig[None, :]) + np.eye(s) * scale
         if s > 1 and gaps.min() < 1e-9 * scale:
@@ -146,7 +147,7 @@ class AgentModel(eqx.Module):
             )
         try:
             out0 = jnp.asarray(nonlinearity(jnp.zeros(n)))
-        except Exception as err:  # noqa: BLE001 - reported with context
+        except Exception as err:
             raise NonlinearityError(f"`nonlinearity` failed on zeros({n}): {err}") from err
         if out0.shape != (n,):
             raise NonlinearityError(

@@ -90,7 +90,9 @@ class InitialConditions(eqx.Module):
         leader = jax.random.uniform(k_l, (n,), minval=-self.leader_box, maxval=self.leader_box)
         n_modes = len(om)
         is_osc = jnp.asarray(om > 0)
-        amp = jax.random.uniform(k_a, (N, n_modes), minval=self.amplitude[0], maxval=self.amplitude[1])
+        amp = jax.random.uniform(
+            k_a, (N, n_modes), minval=self.amplitude[0], maxval=self.amplitude[1]
+        )
         lev = jax.random.uniform(k_a, (N, n_modes), minval=self.level[0], maxval=self.level[1])
         ph = jax.random.uniform(k_p, (N, n_modes), minval=self.phase[0], maxval=self.phase[1])
         a = jnp.where(is_osc, amp, lev)
@@ -102,7 +104,9 @@ class InitialConditions(eqx.Module):
         return State(leader=leader, x=x, w=w, eta=eta)
 
 
-def sample_run(key, run_index, system: FormationSystem, dist: InitialConditions | None = None) -> State:
+def sample_run(
+    key, run_index, system: FormationSystem, dist: InitialConditions | None = None
+) -> State:
     """Initial state of run ``run_index``: ``dist.sample(fold_in(key, run_index), system)``."""
     dist = InitialConditions() if dist is None else dist
     return dist.sample(jax.random.fold_in(key, run_index), system)

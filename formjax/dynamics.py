@@ -192,7 +192,7 @@ class FormationSystem(eqx.Module):
             z     = L1 (x - d) + L2 x0^T                          (5)
             w_hat = eta + z L^T                                   (6)
             u     = c z K^T + v - w_hat F^T                       (5)
-            x'    = x A^T + u B^T + gamma phi(x) + w F^T B^T       (1)
+            x'    = x A^T + u B^T + gamma nl(x) + w F^T B^T        (1), phi = gamma nl
             w'    = w S_true^T                                    (2)
             eta'  = eta S^T + z (S L - L A)^T - c (L1 z) (L B K)^T (6)
             x0'   = A x0 + gamma phi(x0)                          (leader, u0 = 0, w0 = 0)

@@ -140,7 +140,7 @@ class Lemma1:
         return np.diag(self.q)
 
 
-def lemma1(L1, choice: QChoice | str = "paper", q=None) -> Lemma1:
+def lemma1(L1, choice: QChoice | str = "lemma", q=None) -> Lemma1:
     """Lemma 1 for the nonsingular M-matrix ``L1``, with the coupling-gain bound.
 
     Computes ``q = (L1^T)^{-1} 1`` and takes ``Q = diag(q)`` (``choice="lemma"``, the
@@ -150,8 +150,9 @@ def lemma1(L1, choice: QChoice | str = "paper", q=None) -> Lemma1:
 
     Args:
         L1: ``(N, N)`` follower block of the Laplacian (or a :class:`Graph`).
-        choice: ``"paper"`` (default, matches Section 5) or ``"lemma"``; ``"custom"``
-            with ``q`` given.
+        choice: ``"lemma"`` (default; always valid for a nonsingular M-matrix) or
+            ``"paper"`` (matches Section 5's printed numbers, but not guaranteed to
+            satisfy the lemma on other graphs); ``"custom"`` with ``q`` given.
         q: explicit positive diagonal of Q (only with ``choice="custom"``).
 
     Returns:
@@ -206,6 +207,12 @@ def lemma1(L1, choice: QChoice | str = "paper", q=None) -> Lemma1:
     if p0 <= 0:
         raise AssumptionError(
             f"Lemma 1 fails for choice={choice!r}: lambda_min(Q L1 + L1^T Q) = {p0:.4g} <= 0"
+            + (
+                "; the reciprocal Q of the paper's Section 5 is not guaranteed to work on "
+                "other graphs, use choice='lemma' (Q = diag((L1^T)^-1 1))"
+                if choice == "paper"
+                else ""
+            )
         )
     qmax, qmin = float(qv.max()), float(qv.min())
     return Lemma1(

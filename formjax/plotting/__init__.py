@@ -12,3 +12,4 @@ from .paper import (
     plot_trajectories,
 )
 from .synthesis import plot_feasibility_map, plot_gamma_profile
+from .tuning import plot_bound_comparison, plot_tuning_history

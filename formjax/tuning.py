@@ -1,0 +1,951 @@
+"""Gradient-based tuning of the design scalars (c, kappa, p1) of Theorem 1 with optax.
+
+The chain that is differentiated, end to end::
+
+    (c, kappa, p1[, kappa1])
+        -> Theorem 1 at a *design* gamma: LMIs (12)-(13) solved by Clarabel, K = -B^T W^{-1}
+           (10) and L = p1 M^{-1} (B F)^T (11), differentiated by the implicit function
+           theorem on the programs' optimality conditions
+           (:func:`formjax.synthesis.differentiable_synthesis`)
+        -> certified loss: Theorem 1's ultimate bound of ||e|| (``UltimateBound.e_bound``);
+        -> empirical loss: the closed loop (1), (2), (5), (6) with (c, K, L) simulated at
+           the *plant's* gamma over a fixed set of runs (common random numbers) by the
+           batched engine (:class:`formjax.engine.BatchEngine`), a smooth surrogate of
+           each run's tail-window maximum of ||e||, and a smooth statistic over runs.
+
+c enters twice: in the dynamics (protocol (5), observer (6)) and in r2 of (13).
+kappa and p1 act through the synthesis only (on K via r1 and (12), on L via (13)).
+
+**Design gamma vs plant gamma.** For the paper's example (gamma = 0.03) the LMIs
+(12)-(13) have no solution for any (kappa, p1) (see :func:`formjax.largest_certifiable_gamma`:
+about 0.0104 at c = 6 with the paper's Q), so the gains cannot come from Theorem 1 at the
+plant's gamma. The empirical mode therefore synthesises (K, L) at a separate, certifiable
+``design_gamma`` (default 0.005) and simulates the plant at its own gamma; the synthesis
+then is a smooth, low-dimensional parameterisation of the gains, and the certificate it
+carries covers the plant only when ``plant_gamma <= design_gamma`` (a design certified
+for a Lipschitz constant certifies every smaller one). In the certified mode the two are
+the same and must be certifiable.
+
+**Soft tail maximum.** The ultimate bound of a run is ``max ||e(t_j)||`` over the
+``n + 1`` grid points of the tail window (:mod:`formjax.metrics`). Its smooth surrogate
+is the log-mean-exp at temperature T (computed inside the engine),
+
+    soft_T = T log( (1 / (n + 1)) sum_j exp(||e(t_j)|| / T) ),
+
+which satisfies ``mean_j ||e(t_j)|| <= soft_T <= max_j ||e(t_j)||`` and
+``max - T log(n + 1) <= soft_T``, and tends to the hard maximum as T -> 0; its gradient is
+the softmax-weighted average of the gradients of ``||e(t_j)||`` instead of the gradient
+at the single arg-max (which jumps between grid points as the design moves). The default
+``T = 1e-3`` (in units of ||e||) is about 3 % of the example's bound (~0.03); for the
+example the surrogate lies 3-4 % below the hard maximum and the two give gradients of the
+same sign and similar size (``formjax tune`` prints and stores the comparison).
+
+**Statistic over runs.** ``"mean"`` or ``"cvar"`` (the mean of the worst
+``ceil((1 - alpha) R)`` runs, conditional value at risk at level alpha); optionally plus
+``energy_weight * mean(control energy)``. A failed run (non-finite, or beyond the
+engine's divergence bound) makes the loss NaN, never averaged away; the tuner then
+rejects the step.
+
+**Constraints and coordinates.** The optimiser works in unconstrained coordinates
+``z = (log(c - c_min), log kappa, log p1[, log kappa1])`` with ``c_min = 2 q_max / p0``
+of Lemma 1, so ``c > c_min``, kappa > 0, p1 > 0 always hold. Each candidate step is
+checked before it is accepted: Theorem 1 re-solved in NumPy with its independent
+certificate (:func:`formjax.synthesize`; ``InfeasibleLMIError`` or a failed check means
+reject), then a finite loss and gradient. A rejected step is halved (backtracking) up to
+``max_backtracks`` times; it is never silently accepted. In the certified mode every
+accepted iterate therefore carries a certificate that holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import positive_scalar
+from ._errors import InfeasibleLMIError
+from .dynamics import FormationSystem, Params
+from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
+from .graph import Lemma1
+from .sampling import InitialConditions, sample_run
+from .synthesis import (
+    Theorem1Design,
+    _lemma,
+    differentiable_synthesis,
+    formation_sup_norm,
+    synthesize,
+)
+
+__all__ = [
+    "DESIGN_NAMES",
+    "CertifiedObjective",
+    "DesignPoint",
+    "EmpiricalObjective",
+    "HeldOutResult",
+    "TuningResult",
+    "evaluate_designs",
+    "finite_difference_gradient",
+    "tune",
+]
+
+#: the design scalars, in the order of the physical vector ``x``
+DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
+_MODES = ("forward", "reverse")
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignPoint:
+    """The scalars of Theorem 1 that the tuner moves.
+
+    Attributes:
+        c: coupling gain of (5) (must exceed ``c_min = 2 q_max / p0``, Lemma 1).
+        kappa: Young's-inequality weight of Theorem 1 (> 0).
+        p1: observer scale of (11) (> 0).
+        kappa1: margin of ``V'`` in (12)-(13) (> 0).
+    """
+
+    c: float
+    kappa: float
+    p1: float
+    kappa1: float
+
+    def __post_init__(self):
+        for name in DESIGN_NAMES:
+            positive_scalar(name, getattr(self, name))
+
+    def as_array(self) -> np.ndarray:
+        """``x = [c, kappa, p1, kappa1]`` (float64)."""
+        return np.array([getattr(self, k) for k in DESIGN_NAMES], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, x) -> DesignPoint:
+        x = np.asarray(x, dtype=np.float64)
+        return cls(*(float(v) for v in x))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_tuned(tuned: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(tuned, str):
+        tuned = tuple(t.strip() for t in tuned.split(",") if t.strip())
+    tuned = tuple(tuned)
+    bad = [t for t in tuned if t not in DESIGN_NAMES]
+    if bad or not tuned or len(set(tuned)) != len(tuned):
+        raise ValueError(
+            f"`tuned` must be a non-empty list of distinct names from {DESIGN_NAMES}, got {tuned!r}"
+        )
+    return tuned
+
+
+# --------------------------------------------------------------------------------------
+# objectives
+# --------------------------------------------------------------------------------------
+
+
+class _Chain:
+    """Shared part of both objectives: Theorem 1 as a JAX function of ``x``."""
+
+    def __init__(self, system, *, design_gamma, q, eps0):
+        if not isinstance(system, FormationSystem):
+            raise TypeError(f"`system` must be a FormationSystem, got {type(system).__name__}")
+        self.system = system
+        self.lemma: Lemma1 = _lemma(system, q)
+        self.design_gamma = positive_scalar("design_gamma", design_gamma)
+        self.eps0 = formation_sup_norm(system.formation) if eps0 is None else float(eps0)
+        self._synth = differentiable_synthesis(system, q=self.lemma, eps0=self.eps0)
+
+    @property
+    def c_min(self) -> float:
+        """``2 q_max / p0`` of Lemma 1 (the proof of Theorem 1 needs c >= it)."""
+        return float(self.lemma.c_min)
+
+    def gains(self, x):
+        """``(K, observer_gain, e_bound)`` of Theorem 1 at ``x = [c, kappa, p1, kappa1]``."""
+        x = jnp.asarray(x)
+        th = jnp.stack([x[0], x[1], x[2], jnp.asarray(self.design_gamma, x.dtype), x[3]])
+        out = self._synth(th)
+        return out["K"], out["observer_gain"], out["e_bound"]
+
+    def design(self, point: DesignPoint) -> Theorem1Design:
+        """Theorem 1 solved in NumPy with its independent certificate (raises if none)."""
+        if not point.c >= self.c_min:
+            raise InfeasibleLMIError(
+                f"c = {point.c:g} is below Lemma 1's bound c_min = 2 q_max/p0 = {self.c_min:.5g}"
+            )
+        return synthesize(
+            self.system,
+            c=point.c,
+            kappa=point.kappa,
+            p1=point.p1,
+            gamma=self.design_gamma,
+            kappa1=point.kappa1,
+            q=self.lemma,
+            eps0=self.eps0,
+        )
+
+
+class CertifiedObjective(_Chain):
+    """Theorem 1's certified ultimate bound ``limsup ||e|| <= e_bound`` as a loss.
+
+    ``loss(x) = e_bound(c, kappa, p1, kappa1)`` at ``gamma`` (the plant's and the design's),
+    where the LMIs (12)-(13) are feasible; NaN where they are not.
+
+    Args:
+        system: the FormationSystem.
+        gamma: the Lipschitz constant (must be certifiable, see
+            :func:`formjax.largest_certifiable_gamma`); default the model's.
+        q: Lemma 1's Q (``"paper"``, ``"lemma"``, ``"optimized"`` or a Lemma1).
+        eps0: ``sup ||d(t)||``; default from the formation.
+    """
+
+    mode = "certified"
+
+    def __init__(self, system, *, gamma=None, q="paper", eps0=None):
+        gamma = float(system.model.gamma) if gamma is None else gamma
+        super().__init__(system, design_gamma=gamma, q=q, eps0=eps0)
+        self.plant_gamma = self.design_gamma
+        self._fns: dict[str, Callable] = {}
+
+    def loss_and_aux(self, x):
+        _, _, e_bound = self.gains(x)
+        return e_bound, {"loss": e_bound, "design_bound": e_bound}
+
+    def value_and_grad(self, x, mode: str = "forward"):
+        """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode)."""
+        return _value_and_grad(self, x, mode)
+
+
+class EmpiricalObjective(_Chain):
+    """A smooth statistic of the simulated ultimate bound over fixed runs.
+
+    For R runs with initial states drawn once from ``fold_in(PRNGKey(seed), i)`` (common
+    random numbers: the same runs at every design), the loss is
+
+        stat_r soft_T(||e_r||, tail window)  +  energy_weight * mean_r E_r,
+
+    stat = mean or CVaR_alpha, ``E_r`` the control energy of run r (metrics of
+    :mod:`formjax.metrics`), with (c, K, L) from Theorem 1 at ``design_gamma`` and the
+    plant simulated at ``plant_gamma``.
+
+    Args:
+        system: the FormationSystem (the plant's gamma is its model's unless given).
+        design_gamma: the gamma at which (12)-(13) are solved (certifiable).
+        plant_gamma: the simulated gamma (default the model's).
+        runs: number of training runs R.
+        seed: seed of the training runs.
+        initial: the initial-condition distribution (default the paper's).
+        options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt; ``dt=None``
+            lets each design choose within the RK4 stability limit; ``linear="dense"``
+            compiles much faster than the default sparse form and suits tuning, where
+            bitwise batch invariance is not needed). ``soft_temperature`` and
+            ``record_error_norm`` are set by this class.
+        temperature: T of the soft tail maximum (units of ||e||; default 1e-3).
+        statistic: ``"mean"`` or ``"cvar"``; alpha: CVaR level in (0, 1).
+        energy_weight: weight of the mean control energy (>= 0; default 0).
+        q, eps0: as in :class:`CertifiedObjective`.
+    """
+
+    mode = "empirical"
+
+    def __init__(
+        self,
+        system,
+        *,
+        design_gamma: float = 0.005,
+        plant_gamma: float | None = None,
+        runs: int = 32,
+        seed: int = 0,
+        initial: InitialConditions | None = None,
+        options: EngineOptions | None = None,
+        temperature: float = 1e-3,
+        statistic: str = "mean",
+        alpha: float = 0.9,
+        energy_weight: float = 0.0,
+        q="paper",
+        eps0=None,
+    ):
+        super().__init__(system, design_gamma=design_gamma, q=q, eps0=eps0)
+        if not (isinstance(runs, int | np.integer) and runs >= 1):
+            raise ValueError(f"`runs` must be an integer >= 1, got {runs!r}")
+        if statistic not in ("mean", "cvar"):
+            raise ValueError(f"`statistic` must be 'mean' or 'cvar', got {statistic!r}")
+        if not 0.0 < float(alpha) < 1.0:
+            raise ValueError(f"`alpha` must lie in (0, 1), got {alpha!r}")
+        self.energy_weight = positive_scalar("energy_weight", energy_weight, allow_zero=True)
+        self.temperature = positive_scalar("temperature", temperature)
+        self.plant_gamma = (
+            float(system.model.gamma)
+            if plant_gamma is None
+            else positive_scalar("plant_gamma", plant_gamma, allow_zero=True)
+        )
+        self.runs, self.seed = int(runs), int(seed)
+        self.statistic, self.alpha = statistic, float(alpha)
+        self.initial = InitialConditions() if initial is None else initial
+        base = EngineOptions() if options is None else options
+        self.base_options = dataclasses.replace(base, soft_temperature=None, record_error_norm=True)
+        self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
+        self.dt: float | None = base.dt
+        self._engines: dict[bool, BatchEngine] = {}
+        self._fns: dict[str, Callable] = {}
+        self.recompilations = 0
+
+    # -- the engine and its step size ---------------------------------------------------
+
+    def ensure_dt(self, params: Params) -> bool:
+        """Make the fixed step stable for ``params`` (concrete); True if it had to change.
+
+        The step is static (part of the compiled program). It is chosen for the first
+        design seen and re-chosen (which recompiles) only when a later design's RK4
+        stability limit falls below it (a stiffer closed loop, e.g. a larger c or K).
+        """
+        h_max = rk4_stability_limit(self.system, params)
+        o = self.base_options
+        if self.dt is not None and self.dt <= o.safety * h_max:
+            return False
+        resolved = dataclasses.replace(o, dt=None).resolve(self.system, params)
+        self.dt = resolved.dt
+        self._engines.clear()
+        self._fns.clear()
+        self.recompilations += 1
+        return True
+
+    def engine(self, checkpoint: bool = False) -> BatchEngine:
+        if self.dt is None:
+            raise RuntimeError("call ensure_dt(params) before using the engine")
+        if checkpoint not in self._engines:
+            opts = dataclasses.replace(self.base_options, dt=self.dt, checkpoint=checkpoint)
+            self._engines[checkpoint] = BatchEngine(self.system, opts)
+        return self._engines[checkpoint]
+
+    def params(self, x, K, L) -> Params:
+        """Simulation :class:`Params` (c = x[0], the synthesised K, L, the plant's gamma)."""
+        x = jnp.asarray(x)
+        return Params(
+            c=x[0],
+            K=K,
+            observer_gain=L,
+            gamma=jnp.asarray(self.plant_gamma, x.dtype),
+            S_true=jnp.asarray(self.system.S),
+            formation=self.system.formation.params,
+        )
+
+    def _soft_tail_max(self, error_norm):
+        """Log-mean-exp of ||e(t_j)|| over the tail window's grid points, per run.
+
+        Computed here from the recorded ``||e(t_j)||`` with ``logsumexp`` (whose
+        gradient is a softmax, finite everywhere) rather than from the engine's running
+        ``soft_bound``, whose reverse-mode gradient is NaN: before the tail it evaluates
+        ``exp(||e|| / T)`` = inf inside a ``where`` whose other branch is taken, and the
+        zero cotangent times inf gives NaN.
+        """
+        o = self.base_options
+        tail = error_norm[o.tail_start :]
+        T = self.temperature
+        n = tail.shape[0]
+        return T * (jax.nn.logsumexp(tail / T, axis=0) - math.log(n))
+
+    def _statistic(self, v):
+        if self.statistic == "mean":
+            return jnp.mean(v)
+        k = max(1, math.ceil((1.0 - self.alpha) * v.shape[0]))
+        return jnp.mean(jnp.sort(v)[-k:])
+
+    def loss_and_aux(self, x, checkpoint: bool = False):
+        K, L, e_bound = self.gains(x)
+        raw = self.engine(checkpoint).run(self.params(x, K, L), self.Y0)
+        ok = jnp.all(raw.finite)
+        soft = self._statistic(self._soft_tail_max(raw.error_norm))
+        loss = soft + self.energy_weight * jnp.mean(raw.control_energy)
+        loss = jnp.where(ok, loss, jnp.nan)
+        aux = {
+            "loss": loss,
+            "soft_bound": soft,
+            "hard_bound": self._statistic(raw.ultimate_bound),
+            "hard_bound_mean": jnp.mean(raw.ultimate_bound),
+            "hard_bound_max": jnp.max(raw.ultimate_bound),
+            "control_energy": jnp.mean(raw.control_energy),
+            "failed": jnp.sum(~raw.finite),
+            "design_bound": e_bound,
+        }
+        return loss, aux
+
+    def value_and_grad(self, x, mode: str = "forward"):
+        """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode).
+
+        Forward mode pushes one tangent per design scalar through the simulation
+        (``jax.jacfwd``); reverse mode (``jax.grad``) checkpoints each envelope block of
+        the time loop so its memory stays bounded.
+        """
+        return _value_and_grad(self, x, mode)
+
+
+def _value_and_grad(obj, x, mode):
+    if mode not in _MODES:
+        raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
+    x = jnp.asarray(x, dtype=jnp.float64)
+    if x.shape != (4,):
+        raise ValueError(f"`x` must be [c, kappa, p1, kappa1] of shape (4,), got {x.shape}")
+    if isinstance(obj, EmpiricalObjective) and obj.dt is None:
+        K, L, _ = obj.gains(x)
+        obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
+    fn = obj._fns.get(mode)
+    if fn is None:
+        if mode == "forward":
+
+            def fwd(x):
+                jac, aux = jax.jacfwd(lambda y: obj.loss_and_aux(y), has_aux=True)(x)
+                return aux["loss"], jac, aux
+
+            fn = jax.jit(fwd)
+        else:
+            kw = {"checkpoint": True} if isinstance(obj, EmpiricalObjective) else {}
+
+            def rev(x):
+                (loss, aux), g = jax.value_and_grad(
+                    lambda y: obj.loss_and_aux(y, **kw), has_aux=True
+                )(x)
+                return loss, g, aux
+
+            fn = jax.jit(rev)
+        obj._fns[mode] = fn
+    return fn(x)
+
+
+def initial_block(system, initial: InitialConditions, seed: int, runs: int):
+    """Initial states of runs ``0..runs-1`` from ``fold_in(PRNGKey(seed), i)``, shape (D, R)."""
+    key = jax.random.PRNGKey(int(seed))
+    idx = jnp.arange(int(runs))
+    return jax.vmap(lambda i: flatten_state(system, sample_run(key, i, system, initial)))(idx).T
+
+
+def finite_difference_gradient(fun, x, *, rel_step: float = 1e-5, indices=(0, 1, 2)):
+    """Central differences of a scalar ``fun`` at x, step ``rel_step * |x_i|`` per entry.
+
+    ``fun`` is called at each perturbed point (for the objectives above this re-solves the
+    LMIs (12)-(13) there). Returns the gradient entries for ``indices``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    out = []
+    for i in indices:
+        h = rel_step * max(abs(x[i]), 1e-12)
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        out.append((float(fun(xp)) - float(fun(xm))) / (2.0 * h))
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------------------
+# coordinates
+# --------------------------------------------------------------------------------------
+
+
+def _to_z(point: DesignPoint, c_min: float, tuned) -> np.ndarray:
+    vals = []
+    for name in tuned:
+        v = getattr(point, name)
+        if name == "c":
+            if not v > c_min:
+                raise ValueError(
+                    f"`c` = {v:g} must exceed Lemma 1's bound c_min = 2 q_max/p0 = {c_min:.5g}"
+                )
+            v = v - c_min
+        vals.append(math.log(v))
+    return np.array(vals, dtype=np.float64)
+
+
+def _from_z(z, base: DesignPoint, c_min: float, tuned) -> DesignPoint:
+    d = base.to_dict()
+    for name, zi in zip(tuned, np.asarray(z, dtype=np.float64), strict=True):
+        d[name] = float(np.exp(zi)) + (c_min if name == "c" else 0.0)
+    return DesignPoint(**d)
+
+
+def _grad_z(grad_x, point: DesignPoint, c_min: float, tuned) -> np.ndarray:
+    """Chain rule to z: dx/dz = x (or x - c_min for c)."""
+    g = np.asarray(grad_x, dtype=np.float64)
+    out = []
+    for name in tuned:
+        i = DESIGN_NAMES.index(name)
+        v = getattr(point, name) - (c_min if name == "c" else 0.0)
+        out.append(g[i] * v)
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------------------
+# the tuning loop
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TuningResult:
+    """What :func:`tune` returns.
+
+    Attributes:
+        mode: ``"empirical"`` or ``"certified"``.
+        history: one dict per step (step 0 is the initial design): loss, the design
+            scalars, the certified bound (Theorem 1 at the design gamma, and whether it
+            covers the plant), the empirical bound, certificate check, backtracks.
+        initial, final, best: the initial, last accepted and lowest-loss design points.
+        best_design: Theorem 1 solved at ``best`` with its certificate (NumPy).
+        settings: the options used.
+        stopped: why the loop ended (``"steps"`` or the reason of an early stop).
+        wall_time: seconds.
+    """
+
+    mode: str
+    history: list[dict]
+    initial: DesignPoint
+    final: DesignPoint
+    best: DesignPoint
+    best_design: Theorem1Design
+    settings: dict
+    stopped: str
+    wall_time: float
+
+    def columns(self) -> dict[str, list]:
+        """The history as columns (for Parquet / pandas)."""
+        keys = list(self.history[0])
+        for h in self.history[1:]:
+            keys += [k for k in h if k not in keys]
+        return {k: [h.get(k) for h in self.history] for k in keys}
+
+    @property
+    def losses(self) -> np.ndarray:
+        return np.array([h["loss"] for h in self.history], dtype=np.float64)
+
+    def to_dict(self) -> dict:
+        return {
+            "mode": self.mode,
+            "history": self.history,
+            "initial": self.initial.to_dict(),
+            "final": self.final.to_dict(),
+            "best": self.best.to_dict(),
+            "best_design": self.best_design.to_dict(),
+            "settings": self.settings,
+            "stopped": self.stopped,
+            "wall_time_s": self.wall_time,
+        }
+
+    def plot(self, **kw):
+        """Loss and parameter paths, see :func:`formjax.plotting.plot_tuning_history`."""
+        from .plotting.tuning import plot_tuning_history
+
+        return plot_tuning_history(self, **kw)
+
+
+def _aux_floats(aux) -> dict:
+    return {k: float(np.asarray(v)) for k, v in aux.items()}
+
+
+def tune(
+    objective: CertifiedObjective | EmpiricalObjective,
+    x0: DesignPoint,
+    *,
+    steps: int = 20,
+    tuned: Sequence[str] | str = ("c", "kappa", "p1"),
+    optimizer=None,
+    learning_rate: float = 0.1,
+    grad_mode: str = "forward",
+    max_backtracks: int = 8,
+    max_stalls: int = 3,
+    eval_runs: int = 0,
+    eval_seed: int = 12345,
+    callback: Callable[[dict], None] | None = None,
+) -> TuningResult:
+    """Minimise an objective over the design scalars with optax, keeping every iterate valid.
+
+    Each step: gradient at the current design (forward or reverse mode), mapped to the
+    unconstrained coordinates ``z`` (module docstring), one optax update, then the
+    candidate is checked: Theorem 1 re-solved in NumPy with its independent certificate,
+    the RK4 step still stable (else the engine is recompiled with a smaller step), and a
+    finite loss and gradient. A failing candidate is pulled back halfway towards the
+    current design, up to ``max_backtracks`` times; if all fail the loop stops (it never
+    accepts an unchecked design). The optimizer state advances only on acceptance; a
+    pulled-back step also shrinks a trust factor applied to later steps (it recovers by
+    1.5x per step up to 1), so an optimum on the boundary of the LMI-feasible set is
+    approached without repeated rejections.
+
+    Args:
+        objective: a :class:`CertifiedObjective` or :class:`EmpiricalObjective`.
+        x0: the initial design (must be feasible and certified at the design gamma).
+        steps: number of optimiser steps (>= 0).
+        tuned: which of ``c, kappa, p1, kappa1`` move (the others stay at x0's values).
+        optimizer: an optax ``GradientTransformation`` (default ``optax.adam(learning_rate)``).
+        learning_rate: Adam's step size in z (log-coordinates: ~10 % per step at 0.1).
+        grad_mode: ``"forward"`` (jacfwd) or ``"reverse"`` (grad with checkpointing).
+        max_backtracks: halvings of a rejected candidate within one step.
+        max_stalls: the loop stops after this many steps whose candidates were all
+            rejected (such a step keeps the design, is recorded with
+            ``accepted=False``, resets the optimiser state and divides the trust factor
+            that scales later steps by 16).
+        eval_runs: if > 0, each accepted design's hard ultimate bound is also measured on
+            this many runs (seed ``eval_seed``) at the plant's gamma (history
+            ``empirical_bound``; the empirical objective reports its training runs' bound
+            anyway).
+        callback: called with each step's history record.
+
+    Returns:
+        A :class:`TuningResult`.
+
+    Raises:
+        InfeasibleLMIError: if x0 is not certified at the design gamma.
+        ValueError: on bad arguments (naming them).
+    """
+    import optax
+
+    if not isinstance(objective, CertifiedObjective | EmpiricalObjective):
+        raise TypeError(
+            "`objective` must be a CertifiedObjective or an EmpiricalObjective, "
+            f"got {type(objective).__name__}"
+        )
+    if not isinstance(x0, DesignPoint):
+        raise TypeError(f"`x0` must be a DesignPoint, got {type(x0).__name__}")
+    if not (isinstance(steps, int | np.integer) and steps >= 0):
+        raise ValueError(f"`steps` must be an integer >= 0, got {steps!r}")
+    if not (isinstance(max_backtracks, int | np.integer) and max_backtracks >= 0):
+        raise ValueError(f"`max_backtracks` must be an integer >= 0, got {max_backtracks!r}")
+    if grad_mode not in _MODES:
+        raise ValueError(f"`grad_mode` must be 'forward' or 'reverse', got {grad_mode!r}")
+    tuned = _check_tuned(tuned)
+    learning_rate = positive_scalar("learning_rate", learning_rate)
+    opt = optax.adam(learning_rate) if optimizer is None else optimizer
+    c_min = objective.c_min
+    z = _to_z(x0, c_min, tuned)
+    t_start = time.perf_counter()
+
+    try:
+        objective.design(x0)
+    except InfeasibleLMIError as exc:
+        raise InfeasibleLMIError(
+            f"the initial design {x0} is not certified by Theorem 1 at the design gamma "
+            f"{objective.design_gamma:g}:\n{exc}"
+        ) from None
+
+    evaluator = None
+    if eval_runs:
+        evaluator = _Evaluator(objective, int(eval_runs), int(eval_seed))
+
+    def attempt(point: DesignPoint):
+        """Check a candidate; return (record pieces) or a rejection reason."""
+        try:
+            des = objective.design(point)
+        except InfeasibleLMIError as exc:
+            return None, "LMI: " + str(exc).splitlines()[0][:160]
+        if not des.certificate.ok:  # synthesize raises first; kept as a second guard
+            return None, f"certificate failed: {des.certificate.failures()}"
+        recompiled = False
+        if isinstance(objective, EmpiricalObjective):
+            recompiled = objective.ensure_dt(
+                objective.params(point.as_array(), des.K, des.observer_gain)
+            )
+        loss, grad, aux = objective.value_and_grad(point.as_array(), grad_mode)
+        loss, grad = float(loss), np.asarray(grad, dtype=np.float64)
+        if not (np.isfinite(loss) and np.all(np.isfinite(grad))):
+            return None, f"non-finite loss or gradient (loss = {loss}, failed runs = " + (
+                f"{int(aux['failed'])})" if "failed" in aux else "n/a)"
+            )
+        return (des, loss, grad, _aux_floats(aux), recompiled), None
+
+    def record(step, point, des, loss, grad, aux, backtracks, recompiled, accepted=True):
+        covers = objective.plant_gamma <= objective.design_gamma * (1 + 1e-12)
+        rec = {
+            "step": int(step),
+            "loss": loss,
+            **point.to_dict(),
+            **{f"grad_{k}": float(g) for k, g in zip(DESIGN_NAMES, grad, strict=True)},
+            "design_gamma": objective.design_gamma,
+            "plant_gamma": objective.plant_gamma,
+            "design_certified_bound": float(des.bound.e_bound),
+            "certified_bound": float(des.bound.e_bound) if covers else None,
+            "certificate_ok": bool(des.certificate.ok),
+            "lmi12_max_eig": float(des.certificate.lmi12_max_eig),
+            "lmi13_max_eig": float(des.certificate.lmi13_max_eig),
+            "K": np.asarray(des.K).ravel().tolist(),
+            "observer_gain": np.asarray(des.observer_gain).ravel().tolist(),
+            "backtracks": int(backtracks),
+            "recompiled": bool(recompiled),
+            "accepted": bool(accepted),
+        }
+        for k, v in aux.items():
+            if k != "loss":
+                rec[k] = v
+        rec["empirical_bound"] = aux.get("hard_bound_mean")
+        if evaluator is not None:
+            rec["empirical_bound"] = evaluator(point, des)
+        rec["time_s"] = time.perf_counter() - t_start
+        return rec
+
+    first, why = attempt(x0)
+    if first is None:
+        raise InfeasibleLMIError(f"the initial design {x0} cannot be evaluated: {why}")
+    des, loss, grad, aux, recompiled = first
+    history = [record(0, x0, des, loss, grad, aux, 0, recompiled)]
+    if callback is not None:
+        callback(history[-1])
+    opt_state = opt.init(jnp.asarray(z))
+    point, best, best_loss, best_des = x0, x0, loss, des
+    stopped, trust, stalls = "steps", 1.0, 0
+    for step in range(1, int(steps) + 1):
+        gz = jnp.asarray(_grad_z(grad, point, c_min, tuned))
+        updates, new_state = opt.update(gz, opt_state, jnp.asarray(z))
+        updates = np.asarray(updates, dtype=np.float64)
+        scale, reasons = trust, []
+        for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
+            cand_z = z + scale * updates
+            cand = _from_z(cand_z, point, c_min, tuned)
+            res, why = attempt(cand)
+            if res is not None:
+                break
+            reasons.append(why)
+            scale *= 0.5
+        else:
+            # every pulled-back candidate failed: the design stays where it is (recorded
+            # as a rejected step), the optimiser restarts with a 16x smaller trust factor
+            stalls += 1
+            rec = dict(history[-1], step=step, accepted=False, backtracks=int(max_backtracks))
+            rec["rejections"] = reasons
+            rec["time_s"] = time.perf_counter() - t_start
+            history.append(rec)
+            if callback is not None:
+                callback(rec)
+            if stalls >= max_stalls:
+                stopped = (
+                    f"step {step}: {stalls} steps without an acceptable design after "
+                    f"{max_backtracks} backtracks each (last reason: {reasons[-1]})"
+                )
+                break
+            trust /= 16.0
+            opt_state = opt.init(jnp.asarray(z))
+            continue
+        des, loss, grad, aux, recompiled = res
+        z, opt_state, point = cand_z, new_state, cand
+        # a pulled-back step shrinks the trust factor, which then recovers by 1.5x a step
+        trust = min(1.0, 1.5 * scale)
+        rec = record(step, point, des, loss, grad, aux, n_back, recompiled)
+        rec["step_scale"] = scale
+        if reasons:
+            rec["rejections"] = reasons
+        history.append(rec)
+        if callback is not None:
+            callback(rec)
+        if loss < best_loss:
+            best, best_loss, best_des = point, loss, des
+    settings = {
+        "mode": objective.mode,
+        "tuned": list(tuned),
+        "steps": int(steps),
+        "learning_rate": learning_rate,
+        "optimizer": "adam" if optimizer is None else repr(optimizer),
+        "grad_mode": grad_mode,
+        "max_backtracks": int(max_backtracks),
+        "max_stalls": int(max_stalls),
+        "design_gamma": objective.design_gamma,
+        "plant_gamma": objective.plant_gamma,
+        "c_min": c_min,
+        "q_choice": objective.lemma.choice,
+        "eps0": objective.eps0,
+        "coordinates": "z = (log(c - c_min), log kappa, log p1, log kappa1)",
+    }
+    if isinstance(objective, EmpiricalObjective):
+        settings.update(
+            runs=objective.runs,
+            seed=objective.seed,
+            temperature=objective.temperature,
+            statistic=objective.statistic,
+            alpha=objective.alpha,
+            energy_weight=objective.energy_weight,
+            dt=objective.dt,
+            horizon=objective.base_options.horizon,
+            tail=objective.base_options.tail,
+            recompilations=objective.recompilations,
+        )
+    return TuningResult(
+        mode=objective.mode,
+        history=history,
+        initial=x0,
+        final=point,
+        best=best,
+        best_design=best_des,
+        settings=settings,
+        stopped=stopped,
+        wall_time=time.perf_counter() - t_start,
+    )
+
+
+class _Evaluator:
+    """Hard ultimate bound (mean over runs) of a design at the plant's gamma."""
+
+    def __init__(self, objective, runs, seed):
+        self.objective = objective
+        self.system = objective.system
+        self.initial = getattr(objective, "initial", InitialConditions())
+        self.options = getattr(objective, "base_options", EngineOptions())
+        self.Y0 = initial_block(self.system, self.initial, seed, runs)
+        self.dt = None
+        self._fn = None
+
+    def __call__(self, point, des) -> float:
+        p = self.system.make_params(
+            point.c, des.K, des.observer_gain, gamma=self.objective.plant_gamma
+        )
+        h = rk4_stability_limit(self.system, p)
+        o = dataclasses.replace(self.options, soft_temperature=None, checkpoint=False)
+        if self.dt is None or self.dt > o.safety * h:
+            self.dt = dataclasses.replace(o, dt=None).resolve(self.system, p).dt
+            eng = BatchEngine(self.system, dataclasses.replace(o, dt=self.dt))
+            self._fn = jax.jit(eng.run)
+        raw = self._fn(p, self.Y0)
+        ub = np.asarray(raw.ultimate_bound)
+        ok = np.asarray(raw.finite)
+        return float(np.mean(ub[ok])) if ok.all() else float("nan")
+
+
+# --------------------------------------------------------------------------------------
+# held-out evaluation
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class HeldOutResult:
+    """Hard ultimate bounds of several designs on the same fresh runs.
+
+    Attributes:
+        names: the designs' names, in order.
+        ultimate_bound: name -> per-run tail-window maxima of ||e|| (failed runs NaN).
+        failed: name -> number of failed runs (excluded from the statistics).
+        stats: name -> dict of mean, std, min, p5, p50, p95, max, n, failed.
+        runs, seed, dt, horizon, tail, plant_gamma: the evaluation's settings.
+    """
+
+    names: list[str]
+    ultimate_bound: dict[str, np.ndarray]
+    failed: dict[str, int]
+    stats: dict[str, dict]
+    runs: int
+    seed: int
+    dt: float
+    horizon: float
+    tail: float
+    plant_gamma: float
+
+    def improvement(self, before: str, after: str, stat: str = "mean") -> float:
+        """Relative decrease ``1 - after / before`` of a statistic (positive: lower after)."""
+        return 1.0 - self.stats[after][stat] / self.stats[before][stat]
+
+    def to_dict(self) -> dict:
+        return {
+            "names": self.names,
+            "stats": self.stats,
+            "failed": self.failed,
+            "runs": self.runs,
+            "seed": self.seed,
+            "dt": self.dt,
+            "horizon": self.horizon,
+            "tail": self.tail,
+            "plant_gamma": self.plant_gamma,
+        }
+
+    def plot(self, **kw):
+        """ECDFs of the bound, see :func:`formjax.plotting.plot_bound_comparison`."""
+        from .plotting.tuning import plot_bound_comparison
+
+        return plot_bound_comparison(self, **kw)
+
+
+def evaluate_designs(
+    system: FormationSystem,
+    designs: dict[str, Params],
+    *,
+    runs: int = 256,
+    seed: int = 1,
+    initial: InitialConditions | None = None,
+    options: EngineOptions | None = None,
+    chunk: int = 1024,
+) -> HeldOutResult:
+    """The hard ultimate bound of each design on the same fresh Monte Carlo sample.
+
+    All designs share one compiled engine whose step is the smallest that every design
+    needs (RK4 stability), and the same runs ``fold_in(PRNGKey(seed), i)``; use a seed
+    the tuning did not see.
+
+    Args:
+        system: the FormationSystem.
+        designs: name -> simulation Params (e.g. ``Theorem1Design.params(system, gamma=...)``
+            or the paper's published ``paper_example().params``); their gamma is the
+            plant's and must be the same for all.
+        runs: number of runs (>= 1); seed: their seed.
+        initial: the initial-condition distribution; options: engine options.
+        chunk: runs per engine call.
+    """
+    if not designs:
+        raise ValueError("`designs` must name at least one design")
+    if not (isinstance(runs, int | np.integer) and runs >= 1):
+        raise ValueError(f"`runs` must be an integer >= 1, got {runs!r}")
+    gammas = {float(np.asarray(p.gamma)) for p in designs.values()}
+    if len(gammas) != 1:
+        raise ValueError(f"all designs must be simulated at the same gamma, got {sorted(gammas)}")
+    initial = InitialConditions() if initial is None else initial
+    o = EngineOptions() if options is None else options
+    o = dataclasses.replace(o, soft_temperature=None, checkpoint=False)
+    if o.dt is None:
+        dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())
+    else:
+        dt = o.dt
+    eng = BatchEngine(system, dataclasses.replace(o, dt=dt))
+    run = jax.jit(eng.run)
+    key = jax.random.PRNGKey(int(seed))
+    block = jax.jit(
+        lambda idx: (
+            jax.vmap(lambda i: flatten_state(system, sample_run(key, i, system, initial)))(idx).T
+        )
+    )
+    ub = {k: [] for k in designs}
+    fails = {k: [] for k in designs}
+    for start in range(0, int(runs), int(chunk)):
+        idx = jnp.arange(start, min(start + int(chunk), int(runs)))
+        Y0 = block(idx)
+        for name, p in designs.items():
+            raw = run(p, Y0)
+            u = np.asarray(raw.ultimate_bound, dtype=np.float64)
+            ok = np.asarray(raw.finite) & np.isfinite(u)
+            ub[name].append(np.where(ok, u, np.nan))
+            fails[name].append(~ok)
+    out_ub, out_failed, stats = {}, {}, {}
+    for name in designs:
+        u = np.concatenate(ub[name])
+        nf = int(np.sum(np.concatenate(fails[name])))
+        good = u[np.isfinite(u)]
+        out_ub[name], out_failed[name] = u, nf
+        if good.size:
+            stats[name] = {
+                "n": int(good.size),
+                "failed": nf,
+                "mean": float(good.mean()),
+                "std": float(good.std()),
+                "min": float(good.min()),
+                "p5": float(np.percentile(good, 5)),
+                "p50": float(np.percentile(good, 50)),
+                "p95": float(np.percentile(good, 95)),
+                "max": float(good.max()),
+            }
+        else:
+            stats[name] = {"n": 0, "failed": nf}
+    return HeldOutResult(
+        names=list(designs),
+        ultimate_bound=out_ub,
+        failed=out_failed,
+        stats=stats,
+        runs=int(runs),
+        seed=int(seed),
+        dt=float(dt),
+        horizon=float(o.horizon),
+        tail=float(o.tail),
+        plant_gamma=gammas.pop(),
+    )

@@ -1,0 +1,180 @@
+"""Per-run metrics of a closed-loop simulation, defined on a fixed observation grid.
+
+Every metric is a function of the trajectory sampled on the **observation grid**
+``t_j = j * obs_dt, j = 0..n_obs`` (``T = n_obs * obs_dt``; default ``obs_dt = 0.05`` s),
+never of the integrator's step: the engine's step ``dt`` must divide ``obs_dt``, and any other
+implementation (scipy, NumPy, C, ...) that samples its solution on the same grid computes
+the same quantities. With ``e(t) = x(t) - d(t) - 1 x_0(t)`` the stacked formation error
+((14) of the paper), ``w_til = w_hat - w`` the observer error ((16)) and ``u`` the input of
+protocol (5):
+
+ultimate_bound
+    ``max ||e(t_j)||_2`` over the grid points of the tail window ``T - tau <= t_j <= T``
+    (``j >= j0 = n_obs - tau / obs_dt``). This is the quantity the paper calls the uniform
+    ultimate bound of e, measured on a finite horizon.
+ultimate_bound_<i>
+    the same for follower i alone: ``max ||e_i(t_j)||`` over the tail window.
+previous_window_max
+    ``max ||e(t_j)||`` over the window of the same length before the tail,
+    ``max(0, j0 - (n_obs - j0)) <= j < j0``.
+settled
+    ``previous_window_max <= (1 + settle_rtol) * ultimate_bound`` (the tail maximum is no
+    longer shrinking), and the run did not fail.
+settling_time
+    the end of the last envelope block (length ``envelope_dt``) in which ``||e(t_j)||``
+    exceeds ``tube * ultimate_bound``; 0 if none. The envelope of block b is the max of
+    ``||e(t_j)||`` over ``b K < j <= (b + 1) K`` (block 0 also includes j = 0),
+    ``K = envelope_dt / obs_dt``.
+peak_error
+    ``max ||e(t_j)||`` over the whole grid.
+peak_observer_error, final_observer_error
+    ``max ||w_til(t_j)||`` over the grid and ``||w_til(T)||``.
+final_error
+    ``||e(T)||``.
+control_energy
+    trapezoidal rule of ``||u(t_j)||^2`` on the grid, ``sum_j obs_dt (|u_j|^2 + |u_{j+1}|^2) / 2``.
+failed
+    the final state or a running maximum is not finite, or ``||e||`` or ``||w_til||`` exceeded
+    ``divergence_bound`` on the grid. Failed runs are counted and excluded from every
+    statistic (:func:`formjax.montecarlo.summarize`).
+
+:func:`metrics_from_samples` computes the same definitions from sampled trajectories in
+NumPy; it is the reference other integrators are compared with.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "METRIC_COLUMNS",
+    "finalize",
+    "metrics_from_samples",
+    "observation_grid",
+    "tail_mask",
+]
+
+#: scalar per-run metrics stored in the Parquet files, in order
+METRIC_COLUMNS = (
+    "ultimate_bound",
+    "previous_window_max",
+    "settling_time",
+    "peak_error",
+    "final_error",
+    "peak_observer_error",
+    "final_observer_error",
+    "control_energy",
+)
+
+
+def observation_grid(horizon: float, obs_dt: float = 0.05) -> np.ndarray:
+    """The grid ``t_j = j obs_dt``, j = 0..horizon / obs_dt (horizon must be a multiple)."""
+    n = horizon / obs_dt
+    if abs(n - round(n)) > 1e-9 * max(1.0, n):
+        raise ValueError(f"`horizon` = {horizon} must be a multiple of `obs_dt` = {obs_dt}")
+    return np.arange(round(n) + 1) * obs_dt
+
+
+def tail_mask(horizon: float, tail: float, obs_dt: float = 0.05) -> np.ndarray:
+    """Boolean mask of the grid points in the tail window [horizon - tail, horizon]."""
+    n_obs = round(horizon / obs_dt)
+    j0 = n_obs - round(tail / obs_dt)
+    return np.arange(n_obs + 1) >= j0
+
+
+def finalize(raw, options) -> dict[str, np.ndarray]:
+    """Per-run NumPy metrics (columns) from the engine's :class:`~formjax.engine.RawMetrics`.
+
+    Adds ``failed``, ``settled`` and ``settling_time`` (from the envelope) to the running
+    values; the per-follower bounds become columns ``ultimate_bound_1..N``.
+    """
+    ub = np.asarray(raw.ultimate_bound)
+    failed = ~np.asarray(raw.finite) | ~np.isfinite(ub)
+    prev = np.asarray(raw.previous_window_max)
+    settled = ~failed & (prev <= (1.0 + options.settle_rtol) * ub)
+    env = np.asarray(raw.envelope)  # (n_blocks, B)
+    with np.errstate(invalid="ignore"):
+        above = env > options.tube * ub[None, :]
+    n_blocks = env.shape[0]
+    last = np.where(above.any(axis=0), n_blocks - 1 - np.argmax(above[::-1], axis=0), -1)
+    settling = (last + 1) * options.envelope_dt
+    settling = np.where(failed, np.nan, settling)
+    out = {
+        "failed": failed,
+        "settled": settled,
+        "ultimate_bound": ub,
+        "previous_window_max": prev,
+        "settling_time": settling,
+        "peak_error": np.asarray(raw.peak_error),
+        "final_error": np.asarray(raw.final_error),
+        "peak_observer_error": np.asarray(raw.peak_observer_error),
+        "final_observer_error": np.asarray(raw.final_observer_error),
+        "control_energy": np.asarray(raw.control_energy),
+    }
+    for i, row in enumerate(np.asarray(raw.ultimate_bound_follower)):
+        out[f"ultimate_bound_{i + 1}"] = row
+    if raw.soft_bound is not None:
+        out["soft_bound"] = np.asarray(raw.soft_bound)
+    return out
+
+
+def metrics_from_samples(
+    t,
+    e,
+    w_til,
+    u,
+    *,
+    horizon: float,
+    tail: float,
+    obs_dt: float = 0.05,
+    envelope_dt: float = 0.5,
+    settle_rtol: float = 0.05,
+    tube: float = 1.1,
+    divergence_bound: float = 1e6,
+) -> dict[str, float]:
+    """The metrics of one run from its samples on the observation grid (NumPy reference).
+
+    Args:
+        t: the grid ``observation_grid(horizon, obs_dt)`` (checked).
+        e: ``(n_obs + 1, N, n)`` formation errors at the grid points.
+        w_til: ``(n_obs + 1, N, s)`` observer errors.
+        u: ``(n_obs + 1, N, m)`` control inputs.
+
+    Returns:
+        A dict with the same keys and definitions as :func:`finalize` (scalars).
+    """
+    grid = observation_grid(horizon, obs_dt)
+    t = np.asarray(t, float)
+    if t.shape != grid.shape or np.max(np.abs(t - grid)) > 1e-9:
+        raise ValueError("`t` must be the observation grid observation_grid(horizon, obs_dt)")
+    e, w_til, u = (np.asarray(a, float) for a in (e, w_til, u))
+    n_obs = grid.size - 1
+    ne = np.linalg.norm(e.reshape(n_obs + 1, -1), axis=1)
+    nf = np.linalg.norm(e, axis=2)
+    nw = np.linalg.norm(w_til.reshape(n_obs + 1, -1), axis=1)
+    uu = np.sum(u.reshape(n_obs + 1, -1) ** 2, axis=1)
+    j0 = n_obs - round(tail / obs_dt)
+    jp = max(0, j0 - (n_obs - j0))
+    ub = ne[j0:].max()
+    prev = ne[jp:j0].max() if j0 > jp else -np.inf
+    finite = np.all(np.isfinite(ne)) and np.all(np.isfinite(nw))
+    failed = not finite or ne.max() > divergence_bound or nw.max() > divergence_bound
+    K = round(envelope_dt / obs_dt)
+    env = ne[1:].reshape(-1, K).max(axis=1)
+    env[0] = max(env[0], ne[0])
+    above = np.flatnonzero(env > tube * ub)
+    out = {
+        "failed": bool(failed),
+        "settled": bool(not failed and prev <= (1 + settle_rtol) * ub),
+        "ultimate_bound": float(ub),
+        "previous_window_max": float(prev),
+        "settling_time": float((above[-1] + 1) * envelope_dt if above.size else 0.0),
+        "peak_error": float(ne.max()),
+        "final_error": float(ne[-1]),
+        "peak_observer_error": float(nw.max()),
+        "final_observer_error": float(nw[-1]),
+        "control_energy": float(np.sum(0.5 * obs_dt * (uu[1:] + uu[:-1]))),
+    }
+    for i in range(nf.shape[1]):
+        out[f"ultimate_bound_{i + 1}"] = float(nf[j0:, i].max())
+    return out

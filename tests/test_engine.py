@@ -1,0 +1,263 @@
+"""The batched RK4 engine: exactness across batch layouts, accuracy, gradients, guards."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+
+import formjax
+from formjax.engine import (
+    BatchEngine,
+    EngineOptions,
+    fast_sin,
+    flatten_state,
+    linear_form,
+    rk4_stability_limit,
+    state_size,
+    unflatten_state,
+)
+from formjax.metrics import finalize, metrics_from_samples, observation_grid
+
+SHORT = dict(horizon=2.0, tail=1.0, envelope_dt=0.5)
+
+
+def _initial_block(system, dist, key, n):
+    ys = [flatten_state(system, formjax.sample_run(key, i, system, dist)) for i in range(n)]
+    return jnp.stack(ys, axis=1)
+
+
+@pytest.fixture(scope="module")
+def short_engine(paper):
+    opts = EngineOptions(**SHORT).resolve(paper.system, paper.params)
+    return BatchEngine(paper.system, opts, paper.params)
+
+
+# --- fast sine -------------------------------------------------------------------------
+
+
+def test_fast_sin_matches_numpy_over_wide_range():
+    rng = np.random.default_rng(0)
+    x = np.concatenate(
+        [rng.uniform(-4, 4, 20000), rng.uniform(-1e4, 1e4, 20000), np.arange(-50, 51) * np.pi / 4]
+    )
+    got = np.asarray(jax.jit(fast_sin)(jnp.asarray(x)))
+    assert np.max(np.abs(got - np.sin(x))) < 1e-14
+    dgot = np.asarray(jax.vmap(jax.grad(fast_sin))(jnp.asarray(x[:2000])))
+    assert np.max(np.abs(dgot - np.cos(x[:2000]))) < 1e-14
+
+
+# --- the linear form is the system's vector field ----------------------------------------
+
+
+def test_linear_form_reproduces_vector_field(paper, key):
+    system, params = paper.system, paper.params
+    lf = linear_form(system, params)
+    D = state_size(system)
+    assert lf.M.shape == (D, D) == (26, 26)
+    from formjax.engine import _offsets
+
+    for i, t in enumerate([0.0, 1.3, 17.0]):
+        y = jax.random.normal(jax.random.fold_in(key, i), (D,)) * 10
+        g, ge, gw, gu = _offsets(system, params, jnp.asarray(t))
+        st = unflatten_state(system, y)
+        f = flatten_state(system, system.vector_field(t, st, params))
+        n_nl = 10  # leader and 4 followers, n = 2
+        phi = jnp.concatenate([params.gamma * jnp.sin(y[:n_nl]), jnp.zeros(D - n_nl)])
+        np.testing.assert_allclose(lf.M @ y + g + phi, f, rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(
+            lf.Me @ y + ge, jnp.ravel(system.formation_error(t, st, params)), atol=1e-12
+        )
+        np.testing.assert_allclose(
+            lf.Mw @ y + gw, jnp.ravel(system.observer_error(t, st, params)), atol=1e-10
+        )
+        np.testing.assert_allclose(
+            lf.Mu @ y + gu, jnp.ravel(system.control_input(t, st, params)), atol=1e-10
+        )
+
+
+# --- batch == vmap(single) == loop(single), bitwise -----------------------------------------
+
+
+def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_engine):
+    """Bitwise: the sparse kernel does the same element-wise operations for every run."""
+    eng = short_engine
+    Y0 = _initial_block(paper.system, paper.initial, key, 5)
+    batch = jax.jit(eng.run)(paper.params, Y0)
+    vm = jax.jit(jax.vmap(eng.run_single, in_axes=(None, 1), out_axes=-1))(paper.params, Y0)
+    single = jax.jit(eng.run_single)
+    loop = [single(paper.params, Y0[:, i]) for i in range(Y0.shape[1])]
+    for name in batch._fields:
+        if getattr(batch, name) is None:
+            continue
+        b = np.asarray(getattr(batch, name))
+        np.testing.assert_array_equal(b, np.asarray(getattr(vm, name)), err_msg=name)
+        looped = np.stack([np.asarray(getattr(r, name)) for r in loop], axis=-1)
+        np.testing.assert_array_equal(b, looped, err_msg=name)
+    # a different block size gives the same runs bitwise too
+    part = jax.jit(eng.run)(paper.params, Y0[:, 2:])
+    for name in ("ultimate_bound", "final_observer_error", "envelope"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(batch, name))[..., 2:], getattr(part, name), err_msg=name
+        )
+
+
+def test_dense_linear_part_agrees_with_sparse(paper, key, short_engine):
+    opts = dataclasses.replace(short_engine.options, linear="dense")
+    dense = BatchEngine(paper.system, opts, paper.params)
+    Y0 = _initial_block(paper.system, paper.initial, key, 3)
+    a = jax.jit(short_engine.run)(paper.params, Y0)
+    b = jax.jit(dense.run)(paper.params, Y0)
+    np.testing.assert_allclose(a.ultimate_bound, b.ultimate_bound, rtol=1e-12)
+
+
+# --- accuracy against an independent high-accuracy reference ----------------------------
+
+
+def _reference_rhs(ex):
+    """The closed loop (1), (2), (5), (6) of the paper written directly in NumPy."""
+    s = ex.system
+    A, B, F, S, L1, L2 = (np.asarray(a) for a in (s.A, s.B, s.F, s.S, s.L1, s.L2))
+    c, K, Lo, gam = (np.asarray(a) for a in ex.params[:4])
+    th = np.arange(4) * np.pi / 2
+    Bbar = np.linalg.pinv(B)
+
+    def d_and_rate(t):
+        a = t + th
+        d = np.stack([np.sin(a) - np.cos(a), 2 * np.sin(a)], axis=1)
+        dd = np.stack([np.cos(a) + np.sin(a), 2 * np.cos(a)], axis=1)
+        return d, dd
+
+    def outputs(t, y):
+        x0, x, w, eta = y[:2], y[2:10].reshape(4, 2), y[10:18].reshape(4, 2), y[18:].reshape(4, 2)
+        d, dd = d_and_rate(t)
+        z = L1 @ (x - d) + L2[:, None] * x0[None, :]
+        w_hat = eta + z @ Lo.T
+        u = c * z @ K.T + (dd - d @ A.T) @ Bbar.T - w_hat @ F.T
+        return x0, x, w, eta, z, u, x - d - x0[None, :], w_hat - w
+
+    def rhs(t, y):
+        x0, x, w, eta, z, u, _, _ = outputs(t, y)
+        dx = x @ A.T + u @ B.T + gam * np.sin(x) + w @ (B @ F).T
+        dw = w @ S.T
+        deta = eta @ S.T + z @ (S @ Lo - Lo @ A).T - c * (L1 @ z) @ (Lo @ B @ K).T
+        dx0 = A @ x0 + gam * np.sin(x0)
+        return np.concatenate([dx0, dx.ravel(), dw.ravel(), deta.ravel()])
+
+    return rhs, outputs
+
+
+def test_ultimate_bound_matches_dop853_reference(paper, key):
+    opts = EngineOptions().resolve(paper.system, paper.params)
+    assert opts.dt == pytest.approx(0.025) and opts.horizon == 60.0 and opts.tail == 20.0
+    eng = BatchEngine(paper.system, opts, paper.params)
+    Y0 = _initial_block(paper.system, paper.initial, key, 2)
+    got = finalize(jax.jit(eng.run)(paper.params, Y0), opts)
+    rhs, outputs = _reference_rhs(paper)
+    t = observation_grid(60.0, 0.05)
+    for i in range(Y0.shape[1]):
+        sol = scipy.integrate.solve_ivp(
+            rhs, (0, 60), np.asarray(Y0[:, i]), method="DOP853", rtol=1e-11, atol=1e-11, t_eval=t
+        )
+        assert sol.success
+        outs = [outputs(tk, yk) for tk, yk in zip(sol.t, sol.y.T, strict=True)]
+        ref = metrics_from_samples(
+            t,
+            np.stack([o[6] for o in outs]),
+            np.stack([o[7] for o in outs]),
+            np.stack([o[5] for o in outs]),
+            horizon=60.0,
+            tail=20.0,
+        )
+        for name in ("ultimate_bound", "ultimate_bound_3", "previous_window_max", "final_error"):
+            assert got[name][i] == pytest.approx(ref[name], rel=1e-4), name
+        # the transient (fast modes, |dt lambda| = 2.3) is less accurate than the tail
+        for name in ("peak_error", "peak_observer_error", "control_energy"):
+            assert got[name][i] == pytest.approx(ref[name], rel=1e-2), name
+        assert got["settling_time"][i] == pytest.approx(ref["settling_time"], abs=0.51)
+        assert got["settled"][i] == ref["settled"] and not got["failed"][i]
+
+
+# --- gradients -------------------------------------------------------------------------------
+
+
+def test_gradients_forward_reverse_and_finite_differences(paper, key):
+    opts = EngineOptions(horizon=1.0, tail=0.5, soft_temperature=0.05, checkpoint=True)
+    opts = opts.resolve(paper.system, paper.params)
+    eng = BatchEngine(paper.system, opts, paper.params)
+    Y0 = _initial_block(paper.system, paper.initial, key, 2)
+
+    def loss(c, gamma):
+        p = paper.params._replace(c=c, gamma=gamma)
+        return jnp.mean(eng.run(p, Y0).soft_bound)
+
+    c0, g0 = jnp.asarray(6.0), jnp.asarray(0.03)
+    rev = jax.jit(jax.grad(loss, argnums=(0, 1)))(c0, g0)
+    fwd = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(c0, g0)
+    np.testing.assert_allclose(rev, fwd, rtol=1e-9)
+    hc, hg = 1e-5, 1e-6
+    fd_c = (loss(c0 + hc, g0) - loss(c0 - hc, g0)) / (2 * hc)
+    fd_g = (loss(c0, g0 + hg) - loss(c0, g0 - hg)) / (2 * hg)
+    np.testing.assert_allclose(rev, (fd_c, fd_g), rtol=1e-5)
+    assert np.all(np.isfinite(rev))
+
+
+def test_new_params_do_not_recompile(paper, key, short_engine):
+    f = jax.jit(short_engine.run)
+    Y0 = _initial_block(paper.system, paper.initial, key, 2)
+    f(paper.params, Y0)
+    n = f._cache_size()
+    f(paper.params._replace(c=np.float64(7.0), gamma=np.float64(0.05)), Y0)
+    assert f._cache_size() == n
+
+
+# --- failure flag and guards -------------------------------------------------------------------
+
+
+def test_diverging_run_is_flagged_failed(key):
+    ex = formjax.paper_example(a_row2="one")  # A = [[-1, 1], [1, 0]] has eigenvalue 0.618
+    params = ex.params._replace(c=np.float64(0.0))
+    opts = EngineOptions(horizon=40.0, tail=10.0).resolve(ex.system, params)
+    eng = BatchEngine(ex.system, opts, params)
+    out = finalize(jax.jit(eng.run)(params, _initial_block(ex.system, ex.initial, key, 2)), opts)
+    assert out["failed"].all() and not out["settled"].any()
+    assert np.isnan(out["settling_time"]).all()
+
+
+def test_stability_guard_and_automatic_dt(paper):
+    h_max = rk4_stability_limit(paper.system, paper.params)
+    # fastest mode of the example: about -58.5 (real), RK4's real limit 2.785
+    assert 0.04 < h_max < 2.8 / 58.0
+    with pytest.raises(ValueError, match=r"exceeds 0\.95 x the RK4 stability limit"):
+        EngineOptions(dt=0.05).resolve(paper.system, paper.params)
+    # the fastest mode (-58.5) is an observer mode S - lambda L B F: scale the observer gain
+    fast = paper.params._replace(observer_gain=2.0 * paper.params.observer_gain)
+    h_fast = rk4_stability_limit(paper.system, fast)
+    assert h_fast < 0.7 * h_max
+    auto = EngineOptions().resolve(paper.system, fast)
+    k = round(0.05 / auto.dt)
+    assert auto.dt <= 0.6 * h_fast < 0.05 / (k - 1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(tail=80.0), "`tail` = 80.0 s must not exceed `horizon`"),
+        (dict(dt=0.0), "`dt` must be a finite number > 0"),
+        (dict(dt=-0.01), "`dt` must be a finite number > 0"),
+        (dict(dt=0.03), r"`obs_dt` = 0\.05 must be a positive integer multiple of dt"),
+        (dict(horizon=60.01), "`horizon` = 60.01 must be a positive integer multiple"),
+        (dict(linear="lu"), "`linear` must be 'sparse' or 'dense'"),
+        (dict(horizon=-1.0), "`horizon` must be a finite number > 0"),
+    ],
+)
+def test_bad_options_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EngineOptions(**kwargs)
+
+
+def test_bad_initial_block_shape(short_engine, paper):
+    with pytest.raises(ValueError, match=r"`Y0` must have shape \(D, B\) = \(26, B\)"):
+        short_engine.run(paper.params, jnp.zeros((25, 3)))

@@ -202,7 +202,7 @@ def run(args) -> int:
         runs=args.heldout,
         seed=args.heldout_seed,
         initial=ex.initial,
-        options=EngineOptions(horizon=args.horizon, tail=args.tail),
+        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
     )
     covers = gamma <= obj.design_gamma * (1 + 1e-12)
     certified = {

@@ -212,11 +212,12 @@ class CertifiedObjective(_Chain):
         self.plant_gamma = self.design_gamma
         self._fns: dict[str, Callable] = {}
 
-    def loss_and_aux(self, x):
+    def loss_and_aux(self, x, Y0=None):
+        """``(loss, aux)`` at the physical point x (``Y0`` is ignored)."""
         _, _, e_bound = self.gains(x)
         return e_bound, {"loss": e_bound, "design_bound": e_bound}
 
-    def value_and_grad(self, x, mode: str = "forward"):
+    def value_and_grad(self, x, mode: str = "forward", Y0=None):
         """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode)."""
         return _value_and_grad(self, x, mode)
 
@@ -356,9 +357,11 @@ class EmpiricalObjective(_Chain):
         k = max(1, math.ceil((1.0 - self.alpha) * v.shape[0]))
         return jnp.mean(jnp.sort(v)[-k:])
 
-    def loss_and_aux(self, x, checkpoint: bool = False):
+    def loss_and_aux(self, x, Y0=None, checkpoint: bool = False):
+        """``(loss, aux)`` at the physical point x on the runs ``Y0`` (default: training runs)."""
         K, L, e_bound = self.gains(x)
-        raw = self.engine(checkpoint).run(self.params(x, K, L), self.Y0)
+        Y0 = self.Y0 if Y0 is None else Y0
+        raw = self.engine(checkpoint).run(self.params(x, K, L), Y0)
         ok = jnp.all(raw.finite)
         soft = self._statistic(self._soft_tail_max(raw.error_norm))
         loss = soft + self.energy_weight * jnp.mean(raw.control_energy)
@@ -375,46 +378,54 @@ class EmpiricalObjective(_Chain):
         }
         return loss, aux
 
-    def value_and_grad(self, x, mode: str = "forward"):
+    def value_and_grad(self, x, mode: str = "forward", Y0=None):
         """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode).
 
-        Forward mode pushes one tangent per design scalar through the simulation
+        ``Y0`` (shape (D, R)) replaces the training runs without recompiling when R is
+        unchanged. Forward mode pushes one tangent per design scalar through the simulation
         (``jax.jacfwd``); reverse mode (``jax.grad``) checkpoints each envelope block of
         the time loop so its memory stays bounded.
         """
-        return _value_and_grad(self, x, mode)
+        return _value_and_grad(self, x, mode, Y0)
 
 
-def _value_and_grad(obj, x, mode):
+def _value_and_grad(obj, x, mode, Y0=None):
     if mode not in _MODES:
         raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
     x = jnp.asarray(x, dtype=jnp.float64)
     if x.shape != (4,):
         raise ValueError(f"`x` must be [c, kappa, p1, kappa1] of shape (4,), got {x.shape}")
-    if isinstance(obj, EmpiricalObjective) and obj.dt is None:
-        K, L, _ = obj.gains(x)
-        obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
+    empirical = isinstance(obj, EmpiricalObjective)
+    if empirical:
+        Y0 = obj.Y0 if Y0 is None else jnp.asarray(Y0)
+        if Y0.shape[0] != obj.Y0.shape[0] or Y0.ndim != 2:
+            raise ValueError(f"`Y0` must have shape ({obj.Y0.shape[0]}, R), got {Y0.shape}")
+        if obj.dt is None:
+            K, L, _ = obj.gains(x)
+            obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
+    else:
+        Y0 = jnp.zeros((0,))
     fn = obj._fns.get(mode)
     if fn is None:
         if mode == "forward":
 
-            def fwd(x):
-                jac, aux = jax.jacfwd(lambda y: obj.loss_and_aux(y), has_aux=True)(x)
+            def fwd(x, Y0):
+                jac, aux = jax.jacfwd(lambda y: obj.loss_and_aux(y, Y0), has_aux=True)(x)
                 return aux["loss"], jac, aux
 
             fn = jax.jit(fwd)
         else:
-            kw = {"checkpoint": True} if isinstance(obj, EmpiricalObjective) else {}
+            kw = {"checkpoint": True} if empirical else {}
 
-            def rev(x):
+            def rev(x, Y0):
                 (loss, aux), g = jax.value_and_grad(
-                    lambda y: obj.loss_and_aux(y, **kw), has_aux=True
+                    lambda y: obj.loss_and_aux(y, Y0, **kw), has_aux=True
                 )(x)
                 return loss, g, aux
 
             fn = jax.jit(rev)
         obj._fns[mode] = fn
-    return fn(x)
+    return fn(x, Y0)
 
 
 def initial_block(system, initial: InitialConditions, seed: int, runs: int):

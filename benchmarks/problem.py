@@ -62,7 +62,7 @@ class Problem:
     omega: float
     horizon: float = 60.0
     tail: float = 20.0
-    obs_dt: float = 0.04
+    obs_dt: float = 0.05
     system: object = dataclasses.field(default=None, repr=False, compare=False)
     params: object = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -180,7 +180,7 @@ def make_problem(
     graph_seed: int = 0,
     horizon: float = 60.0,
     tail: float = 20.0,
-    obs_dt: float = 0.04,
+    obs_dt: float = 0.05,
 ) -> Problem:
     """The paper's example (``n_followers=None``) or the same agents on a random digraph.
 

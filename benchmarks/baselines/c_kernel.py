@@ -74,6 +74,7 @@ class CKernel:
         self.lib.fj_fma_peak.restype = ctypes.c_double
         self.lib.fj_fma_peak.argtypes = [ctypes.c_long]
         self.lib.fj_params_size.restype = ctypes.c_size_t
+        self.lib.fj_set_threads.argtypes = [ctypes.c_int]
         self.lib.fj_dim.restype = ctypes.c_int
         if self.lib.fj_dim() != p.dim:
             raise RuntimeError("C kernel dimension mismatch")
@@ -107,9 +108,11 @@ class CKernel:
             np.ascontiguousarray(v.reshape(len(ts), -1)),
         )
 
-    def bounds(self, y0s, h, tables=None):
+    def bounds(self, y0s, h, tables=None, threads=None):
         """Ultimate bounds of ``y0s (R, dim)`` with RK4 at step h (h must divide obs_dt)."""
         p = self.p
+        if threads is not None:
+            self.lib.fj_set_threads(int(threads))
         n_steps = round(p.horizon / h)
         every = round(p.obs_dt / h)
         start = round((p.horizon - p.tail) / h)
@@ -131,10 +134,12 @@ class CKernel:
         )
         return out
 
-    def fma_peak(self, iters=50_000_000):
+    def fma_peak(self, iters=50_000_000, threads=None):
         """Measured peak flop/s of independent vector FMA chains on all OpenMP threads."""
         import time
 
+        if threads is not None:
+            self.lib.fj_set_threads(int(threads))
         t = time.perf_counter()
         flops = self.lib.fj_fma_peak(iters)
         return flops / (time.perf_counter() - t)

@@ -43,49 +43,74 @@ def batch_rhs(p):
     return f
 
 
-def _err_norm(p, t, Y):
-    d, _ = p.formation(t)
-    e = Y[:, p.n : p.n + p.N * p.n].reshape(len(Y), p.N, p.n) - d - Y[:, None, : p.n]
-    return np.sqrt(np.einsum("rij,rij->r", e, e))
+def _err(p, t, Y, F=None):
+    """Formation error e (R, N n) at t, and its rate from F = f(t, Y) when given."""
+    d, dd = p.formation(t)
+    n, N = p.n, p.N
+    e = Y[:, n : n + N * n] - d.ravel() - np.tile(Y[:, :n], N)
+    if F is None:
+        return e
+    return e, F[:, n : n + N * n] - dd.ravel() - np.tile(F[:, :n], N)
 
 
-def fixed_step_bounds(p, y0s, h, step, f):
+def fixed_step_bounds(p, y0s, h, step, f, t_start=0.0, shift=None):
     """Drive a one-step method ``step(t, Y, h, fY) -> (Y_new, f(Y_new))`` and observe.
 
-    Steps of size h from 0 to the horizon; the grid points of the tail that fall inside
-    a step (when h > obs_dt) are filled by cubic Hermite interpolation of the states
-    from (Y, f) at both ends, which is 4th-order accurate like the integrator.
-    Returns the ultimate bound of each run.
+    Steps of size h from 0 to the horizon (h a divisor or a multiple of obs_dt). When
+    h > obs_dt, the grid points inside a step are filled by cubic Hermite interpolation
+    of the formation error e = x - d - x0 itself (from e and e' at both ends; d and d' are
+    exact), 4th-order accurate like the integrators and much more accurate than
+    interpolating x, whose size is that of the formation rather than of e.
+    ``y0s`` are the states at ``t_start`` (default 0). ``shift(t, Y, F) -> (y, f)`` maps
+    the integrated variables to the closed loop's state (for a change of variables such as
+    subtracting a particular solution). Returns the ultimate bound of each run.
     """
     T, dt_obs = p.horizon, p.obs_dt
-    n_steps = round(T / h)
-    if abs(n_steps * h - T) > 1e-9:
+    n_steps = round((T - t_start) / h)
+    if abs(n_steps * h - (T - t_start)) > 1e-9:
         raise ValueError(f"step {h} does not divide the horizon {T}")
     ratio = h / dt_obs
     q = round(ratio) if ratio >= 1 else round(1 / ratio)
+    if abs(q * (dt_obs if ratio >= 1 else h) - (h if ratio >= 1 else dt_obs)) > 1e-9:
+        raise ValueError(f"step {h} must be a multiple or a divisor of obs_dt = {dt_obs}")
     t_obs0 = T - p.tail
     Y = np.array(y0s, dtype=np.float64)
-    fY = f(0.0, Y)
+    fY = f(t_start, Y)
     best = np.full(len(Y), -np.inf)
+
+    def err(t, Y, F=None):
+        if shift is not None:
+            want_rate = F is not None
+            Y, F = shift(t, Y, np.zeros_like(Y) if F is None else F)
+            if not want_rate:
+                F = None
+        return _err(p, t, Y, F)
+
+    def upd(e):
+        np.maximum(best, np.sqrt(np.einsum("ri,ri->r", e, e)), out=best)
+
+    if t_obs0 <= t_start + 1e-9:
+        upd(err(t_start, Y))
     for k in range(n_steps):
-        t = k * h
+        t = t_start + k * h
         Yn, fn = step(t, Y, h, fY)
-        tn = (k + 1) * h
+        tn = t_start + (k + 1) * h
         if tn >= t_obs0 - 1e-9:
-            if ratio >= 1:
-                for j in range(1, q + 1) if t >= t_obs0 - 1e-9 else [q]:
+            if ratio > 1 + 1e-9:
+                e0, de0 = err(t, Y, fY)
+                e1, de1 = err(tn, Yn, fn)
+                for j in range(1, q):
+                    if t + j * dt_obs < t_obs0 - 1e-9:
+                        continue
                     th = j / q
-                    if j == q:
-                        Yi = Yn
-                    else:
-                        h00 = 2 * th**3 - 3 * th**2 + 1
-                        h10 = th**3 - 2 * th**2 + th
-                        h01 = -2 * th**3 + 3 * th**2
-                        h11 = th**3 - th**2
-                        Yi = h00 * Y + h10 * h * fY + h01 * Yn + h11 * h * fn
-                    best = np.maximum(best, _err_norm(p, t + j * h / q, Yi))
-            elif (k + 1) % q == 0:
-                best = np.maximum(best, _err_norm(p, tn, Yn))
+                    h00 = 2 * th**3 - 3 * th**2 + 1
+                    h10 = th**3 - 2 * th**2 + th
+                    h01 = -2 * th**3 + 3 * th**2
+                    h11 = th**3 - th**2
+                    upd(h00 * e0 + h10 * h * de0 + h01 * e1 + h11 * h * de1)
+                upd(e1)
+            elif round((tn - t_obs0) / h) % q == 0:
+                upd(err(tn, Yn))
         Y, fY = Yn, fn
     return best
 

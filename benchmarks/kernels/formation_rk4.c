@@ -17,6 +17,7 @@
  * Build: gcc -O3 -march=native -fopenmp -fPIC -shared -DNF=4 -DNX=2 -DNM=1 -DNS=2 -DBL=16
  */
 #include <math.h>
+#include <omp.h>
 #include <stddef.h>
 
 #ifndef NF
@@ -160,6 +161,7 @@ static inline void observe(const double *restrict dt, double y[DIM][BL], double 
 }
 
 int fj_dim(void) { return DIM; }
+void fj_set_threads(int n) { omp_set_num_threads(n); }
 int fj_block(void) { return BL; }
 size_t fj_params_size(void) { return sizeof(fj_params); }
 

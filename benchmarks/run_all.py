@@ -1,0 +1,633 @@
+"""formjax against what a user would pick instead, at equal accuracy, in one process (issue 7).
+
+Usage (from the repository root)::
+
+    python benchmarks/run_all.py [--quick] [--long] [--out benchmarks/results]
+
+or ``formjax bench [--quick] [--long] [--out DIR]``. The paper's example (4 followers,
+published gains, gamma = 0.03), 60 s horizon, ultimate bound = max ||e(t_j)|| on the grid
+t_j = j * 0.05 s in the tail window [40, 60] s (formjax.metrics' definition). Every entry
+integrates the same runs (``formjax.sample_run(PRNGKey(0), i, system)``) and first proves
+its accuracy on runs 0..49: its ultimate bounds within 1e-4 relative of scipy DOP853 at
+rtol = atol = 1e-11. An entry that fails the gate is still timed but marked, and never
+used for a ratio.
+
+Writes ``results.json``, ``table.md`` and the plots ``scaling_*.png`` to ``--out``.
+Other processes on the machine add noise; the load average is recorded before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from benchmarks.memory import PeakMemory  # noqa: E402
+from benchmarks.problem import make_problem  # noqa: E402
+
+ACCURACY = 1e-4
+CHECK_RUNS = 50
+RK4_DT = 0.025  # largest obs_dt / k meeting ACCURACY for RK4 (obs_dt = 0.05: k = 1 is unstable)
+
+
+def log(*a):
+    print(*a, flush=True)
+
+
+def machine_info():
+    info = {"python": platform.python_version(), "platform": platform.platform()}
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        keep = (
+            "Model name",
+            "CPU(s)",
+            "Thread(s) per core",
+            "Core(s) per socket",
+            "L1d cache",
+            "L2 cache",
+            "L3 cache",
+            "Flags",
+        )
+        for line in out.splitlines():
+            k, _, v = line.partition(":")
+            if k.strip() in keep:
+                v = v.strip()
+                if k.strip() == "Flags":
+                    v = " ".join(f for f in v.split() if f.startswith(("avx", "fma")))
+                info[k.strip()] = v
+    except OSError:
+        pass
+    import diffrax
+    import jax
+    import numba
+    import scipy
+
+    info.update(
+        jax=jax.__version__,
+        numpy=np.__version__,
+        scipy=scipy.__version__,
+        numba=numba.__version__,
+        diffrax=diffrax.__version__,
+    )
+    try:
+        info["gcc"] = subprocess.run(
+            ["gcc", "--version"], capture_output=True, text=True
+        ).stdout.splitlines()[0]
+    except (OSError, IndexError):
+        info["gcc"] = None
+    try:
+        info["formjax_commit"] = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+        ).stdout.strip()
+    except OSError:
+        pass
+    return info
+
+
+class Bench:
+    """Collects entries; each has an accuracy check and a timing."""
+
+    def __init__(self, p, ref, check, runs):
+        self.p, self.ref, self.check, self.runs = p, ref, check, runs
+        self.entries = []
+        self._batches = {}
+
+    def batch(self, n):
+        if n not in self._batches:
+            self._batches[n] = self.p.initial_states(n)
+        return self._batches[n]
+
+    def add(
+        self,
+        name,
+        family,
+        fn,
+        *,
+        timed_runs=None,
+        rhs_evals=None,
+        setup=None,
+        check_fn=None,
+        notes="",
+        threads=None,
+    ):
+        """Run one entry.
+
+        fn(y0s) -> bounds; setup() -> compile seconds (optional, run first);
+        check_fn(y0s) -> bounds used for the accuracy gate (default fn);
+        rhs_evals: right-hand-side evaluations per run (int or callable after the run).
+        """
+        rec = dict(name=name, family=family, notes=notes, threads=threads)
+        log(f"--- {name}")
+        try:
+            compile_s = None
+            if setup is not None:
+                compile_s = setup()
+            t = time.perf_counter()
+            got = (check_fn or fn)(self.check)
+            first = time.perf_counter() - t
+            err = float(np.max(np.abs(got / self.ref - 1.0)))
+            rec.update(accuracy=err, accurate=bool(err <= ACCURACY))
+            n = timed_runs or self.runs
+            y0s = self.batch(n) if n != len(self.check) else self.check
+            if n == len(self.check) and check_fn is None:
+                wall = first  # the check runs are the timed subset (scipy)
+                peak = None
+            else:
+                with PeakMemory() as mem:
+                    t = time.perf_counter()
+                    fn(y0s)
+                    wall = time.perf_counter() - t
+                peak = mem.peak_mb
+            ev = rhs_evals() if callable(rhs_evals) else rhs_evals
+            rec.update(
+                timed_runs=n,
+                wall_s=wall,
+                per_run_ms=1e3 * wall / n,
+                runs_per_s=n / wall,
+                extrapolated_s=wall / n * self.runs,
+                compile_s=compile_s,
+                peak_mb=peak,
+                rhs_evals_per_run=ev,
+                ns_per_run_rhs=None if not ev else 1e9 * wall / n / ev,
+            )
+            if compile_s is None and check_fn is None and setup is None:
+                # first call includes compilation for jit-based entries without setup()
+                rec["first_call_s"] = first
+            log(
+                f"    accuracy {err:.2e} ({'ok' if rec['accurate'] else 'FAILS'}), "
+                f"{n} runs in {wall:.3f} s, {rec['runs_per_s']:.1f} runs/s, "
+                f"{rec['ns_per_run_rhs'] or float('nan'):.1f} ns/run/RHS, compile {compile_s}"
+            )
+        except Exception as exc:
+            rec.update(error=f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
+            log("    ERROR", rec["error"])
+            traceback.print_exc(limit=1)
+        self.entries.append(rec)
+        return rec
+
+
+# ------------------------------------------------------------------------------------------
+# entries
+# ------------------------------------------------------------------------------------------
+
+
+def formjax_entries(b: Bench, args):
+    from benchmarks.formjax_entry import FormjaxEntry, run_child
+
+    p = b.p
+    e = FormjaxEntry(p, dt=None)
+    dt = e.dt
+    rec = b.add(
+        f"formjax RK4 default (dt={dt:g}), f64, 1 device",
+        "formjax",
+        e.bounds,
+        setup=e.compile,
+        rhs_evals=e.rhs_evals_per_run(),
+        threads=1,
+        notes="EngineOptions() defaults, chunk 2048",
+    )
+    f64_bounds = e.bounds(b.check) if "error" not in rec else None
+    if abs(dt - RK4_DT) > 1e-12:
+        e2 = FormjaxEntry(p, dt=RK4_DT)
+        b.add(
+            f"formjax RK4 dt={RK4_DT:g}, f64, 1 device",
+            "formjax",
+            e2.bounds,
+            setup=e2.compile,
+            rhs_evals=e2.rhs_evals_per_run(),
+            threads=1,
+        )
+    # 2 devices: a child process with two XLA host devices
+    log("--- formjax 2 devices (child process)")
+    rec = dict(
+        name=f"formjax RK4 default (dt={dt:g}), f64, 2 devices",
+        family="formjax",
+        threads=2,
+        notes="child process, XLA_FLAGS=--xla_force_host_platform_device_count=2",
+    )
+    try:
+        r = run_child(2, b.runs, dt=None)
+        err = float(np.max(np.abs(np.array(r["check"]) / b.ref - 1)))
+        rec.update(
+            accuracy=err,
+            accurate=err <= ACCURACY,
+            timed_runs=b.runs,
+            wall_s=r["wall"],
+            per_run_ms=1e3 * r["wall"] / b.runs,
+            runs_per_s=b.runs / r["wall"],
+            extrapolated_s=r["wall"],
+            compile_s=r["compile"],
+            peak_mb=r["peak_mb"],
+            rhs_evals_per_run=r["rhs_evals"],
+            ns_per_run_rhs=1e9 * r["wall"] / b.runs / r["rhs_evals"],
+        )
+        if f64_bounds is not None:
+            rec["same_as_1_device"] = bool(np.array_equal(np.array(r["check"]), f64_bounds))
+        log(
+            f"    accuracy {err:.2e}, {b.runs} runs in {r['wall']:.3f} s, "
+            f"compile {r['compile']:.2f}, identical to 1 device: {rec.get('same_as_1_device')}"
+        )
+    except Exception as exc:
+        rec["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
+        log("    ERROR", rec["error"])
+    b.entries.append(rec)
+    # float32, checked against float64
+    name32 = f"formjax RK4 default (dt={dt:g}), f32, 1 device"
+    try:
+        e32 = FormjaxEntry(p, dt=None, dtype="float32")
+        rec = b.add(
+            name32,
+            "formjax-f32",
+            e32.bounds,
+            setup=e32.compile,
+            rhs_evals=e32.rhs_evals_per_run(),
+            threads=1,
+            notes="float32 state and params",
+        )
+        if f64_bounds is not None and "error" not in rec:
+            rec["vs_f64"] = float(np.max(np.abs(e32.bounds(b.check) / f64_bounds - 1)))
+            rec["notes"] += f"; max rel. diff. to f64 {rec['vs_f64']:.1e}"
+    except Exception as exc:
+        b.entries.append(
+            dict(
+                name=name32,
+                family="formjax-f32",
+                error=f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}",
+            )
+        )
+        log("    f32 ERROR", b.entries[-1]["error"])
+
+
+def scipy_entries(b: Bench, args):
+    from benchmarks.baselines.scipy_loop import scipy_bounds
+
+    for method, rtol, atol in (("RK45", 1e-5, 1e-8), ("LSODA", 1e-7, 1e-10)):
+        nfev = {}
+
+        def fn(y0s, method=method, rtol=rtol, atol=atol, nfev=nfev):
+            out, nf, _ = scipy_bounds(b.p, y0s, method, rtol, atol)
+            nfev["mean"] = float(nf.mean())
+            return out
+
+        b.add(
+            f"scipy solve_ivp {method} rtol={rtol:g} atol={atol:g} (loop)",
+            "scipy",
+            fn,
+            timed_runs=CHECK_RUNS,
+            rhs_evals=lambda nfev=nfev: nfev["mean"],
+            threads=1,
+            notes=f"timed on the {CHECK_RUNS} check runs, total extrapolated",
+        )
+
+
+def numpy_entry(b: Bench, args):
+    from benchmarks.baselines.numpy_rk4 import rk4_bounds
+
+    n = min(b.runs, 2000)
+    b.add(
+        f"NumPy batch RK4 dt={RK4_DT:g}",
+        "numpy",
+        lambda y: rk4_bounds(b.p, y, RK4_DT),
+        timed_runs=n,
+        rhs_evals=4 * round(b.p.horizon / RK4_DT) + 1,
+        threads=None,
+        notes=f"timed on {n} runs (whole batch at once), extrapolated",
+    )
+
+
+def numba_entries(b: Bench, args):
+    from benchmarks.baselines.numba_rk4 import NumbaBlocksRK4, NumbaRK4
+
+    ev = 4 * round(b.p.horizon / RK4_DT)
+    for cls, label, n in (
+        (NumbaRK4, "per-run loop, libm sin", min(b.runs, 2000)),
+        (NumbaBlocksRK4, "blocks of 8 runs, polynomial sin", b.runs),
+    ):
+        k = cls(b.p)
+
+        def setup(k=k):
+            t = time.perf_counter()
+            k.bounds(b.check[:2], RK4_DT)
+            return time.perf_counter() - t
+
+        for th in (1, 2):
+            b.add(
+                f"numba RK4 dt={RK4_DT:g} ({label}), {th} thread{'s' * (th > 1)}",
+                "numba",
+                lambda y, k=k, th=th: k.bounds(y, RK4_DT, threads=th),
+                setup=setup if th == 1 else None,
+                timed_runs=n,
+                rhs_evals=ev,
+                threads=th,
+                notes="prange over " + ("runs" if cls is NumbaRK4 else "blocks"),
+            )
+
+
+def c_entries(b: Bench, args):
+    from benchmarks.baselines import c_kernel
+
+    why = c_kernel.available()
+    if why:
+        log(f"--- C kernel skipped: {why}")
+        b.entries.append(dict(name="C kernel", family="c", skipped=why))
+        return None
+    holder = {}
+
+    def setup():
+        t = time.perf_counter()
+        # a fresh build folder, so the compile time is measured, not cached
+        holder["k"] = c_kernel.CKernel(b.p, block=8, build_dir=tempfile.mkdtemp(prefix="fjc_"))
+        return time.perf_counter() - t
+
+    ev = 4 * round(b.p.horizon / RK4_DT)
+    for th in (1, 2):
+        b.add(
+            f"C kernel RK4 dt={RK4_DT:g} (SoA, AVX-512, OpenMP), {th} thread{'s' * (th > 1)}",
+            "c",
+            lambda y, th=th: holder["k"].bounds(y, RK4_DT, threads=th),
+            setup=setup if th == 1 else None,
+            rhs_evals=ev,
+            threads=th,
+            notes="gcc " + " ".join(c_kernel.FLAGS[:4]),
+        )
+    return holder.get("k")
+
+
+def diffrax_entries(b: Bench, args):
+    from benchmarks.baselines.diffrax_plain import DiffraxPlain
+
+    n = min(b.runs, 1000)
+    # largest constant step obs_dt / k that meets the gate (checked on 5 runs first)
+    dt_const = RK4_DT
+    for cand in (b.p.obs_dt, b.p.obs_dt / 2):
+        d = DiffraxPlain(b.p, controller="constant", dt=cand, chunk=5)
+        got = d.bounds(b.check[:5])
+        if np.all(np.isfinite(got)) and np.max(np.abs(got / b.ref[:5] - 1)) < ACCURACY / 2:
+            dt_const = cand
+            break
+    for kw, label in (
+        (dict(controller="constant", dt=dt_const), f"Tsit5 constant dt={dt_const:g}"),
+        (dict(controller="pid", rtol=1e-5, atol=1e-8), "Tsit5 PID rtol=1e-5 atol=1e-8"),
+    ):
+        d = DiffraxPlain(b.p, chunk=min(n, 1000), **kw)
+
+        def setup(d=d):
+            t = time.perf_counter()
+            d.bounds(b.check[:1])  # compiles for chunk 1, used by the check
+            d.bounds(b.batch(n)[: d.chunk])
+            return time.perf_counter() - t
+
+        b.add(
+            f"diffrax vmap(diffeqsolve) {label}",
+            "diffrax",
+            d.bounds,
+            setup=setup,
+            timed_runs=n,
+            rhs_evals=lambda d=d: 6 * d.last_steps,
+            threads=None,
+            notes=f"timed on {n} runs, extrapolated; compile column includes one run",
+        )
+
+
+def expint_entries(b: Bench, args):
+    from benchmarks.baselines.expint import ExpIntegrator
+
+    for h, exact in ((0.2, True), (0.25, True), (0.05, False)):
+        e = ExpIntegrator(b.p, h, exact_forcing=exact)
+        what = "harmonic forcing exact" if exact else "forcing in N"
+        b.add(
+            f"ETDRK4 h={h:g}, {what} (NumPy + BLAS, batched)",
+            "expint",
+            e.bounds,
+            rhs_evals=e.rhs_evals_per_run(),
+            threads=None,
+            timed_runs=min(b.runs, 2000),
+            notes=f"{e.steps_per_run()} steps; linear part exact via phi-functions of M h; "
+            "Hermite output of e on the grid",
+        )
+
+
+# ------------------------------------------------------------------------------------------
+# table
+# ------------------------------------------------------------------------------------------
+
+
+def ratios(entries):
+    ok = [e for e in entries if e.get("family") == "formjax" and e.get("accurate")]
+    best = max(ok, key=lambda e: e["runs_per_s"]) if ok else None
+    for e in entries:
+        if best is not None and e.get("runs_per_s"):
+            e["formjax_speedup"] = best["runs_per_s"] / e["runs_per_s"]
+    return best
+
+
+def fmt(v, spec):
+    return "" if v is None else format(v, spec)
+
+
+def table_md(entries, runs):
+    head = (
+        "| entry | accuracy (max rel. err, 50 runs) | timed runs | wall (s) | runs/s | "
+        f"total for {runs} runs (s) | ns/run/RHS | compile (s) | peak RSS (MB) | "
+        "formjax speed-up |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = []
+    for e in entries:
+        if "skipped" in e:
+            rows.append(f"| {e['name']} | skipped: {e['skipped']} | | | | | | | | |")
+            continue
+        if "error" in e:
+            rows.append(f"| {e['name']} | error: {e['error'][:120]} | | | | | | | | |")
+            continue
+        acc = f"{e['accuracy']:.1e}" + ("" if e["accurate"] else " **FAILS**")
+        rows.append(
+            f"| {e['name']} | {acc} | {e['timed_runs']} | {e['wall_s']:.3f} | "
+            f"{e['runs_per_s']:.1f} | {e['extrapolated_s']:.1f} | "
+            f"{fmt(e.get('ns_per_run_rhs'), '.1f')} | {fmt(e.get('compile_s'), '.2f')} | "
+            f"{fmt(e.get('peak_mb'), '.0f')} | {fmt(e.get('formjax_speedup'), '.3g')} |"
+        )
+    return head + "\n".join(rows) + "\n"
+
+
+# ------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    ap.add_argument("--long", action="store_true", help="add 1,000,000 runs and larger graphs")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument("--runs", type=int, default=None, help="runs of the main table (10,000)")
+    ap.add_argument(
+        "--only",
+        nargs="*",
+        default=None,
+        help="sections: formjax scipy numpy numba c diffrax expint scaling gradient limit",
+    )
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    sections = set(
+        args.only
+        or [
+            "formjax",
+            "scipy",
+            "numpy",
+            "numba",
+            "c",
+            "diffrax",
+            "expint",
+            "scaling",
+            "gradient",
+            "limit",
+        ]
+    )
+    runs = args.runs or (1000 if args.quick else 10_000)
+    info = machine_info()
+    info["loadavg_start"] = os.getloadavg()
+    info["command"] = "python benchmarks/run_all.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
+    log(json.dumps(info, indent=1))
+
+    p = make_problem()
+    check = p.initial_states(CHECK_RUNS)
+    from benchmarks.baselines.reference import reference_bounds
+
+    t = time.perf_counter()
+    ref = reference_bounds(p, check)
+    t_ref = time.perf_counter() - t
+    log(
+        f"reference DOP853 rtol=atol=1e-11 on {CHECK_RUNS} runs: {t_ref:.1f} s; bounds "
+        f"{ref.min():.6f}..{ref.max():.6f}"
+    )
+    b = Bench(p, ref, check, runs)
+    ckernel = None
+    if "formjax" in sections:
+        formjax_entries(b, args)
+    if "c" in sections:
+        ckernel = c_entries(b, args)
+    if "numba" in sections:
+        numba_entries(b, args)
+    if "numpy" in sections:
+        numpy_entry(b, args)
+    if "diffrax" in sections:
+        diffrax_entries(b, args)
+    if "expint" in sections:
+        try:
+            expint_entries(b, args)
+        except ImportError as exc:
+            log("expint unavailable:", exc)
+    if "scipy" in sections:
+        scipy_entries(b, args)
+    best = ratios(b.entries)
+    results = dict(
+        machine=info,
+        runs=runs,
+        accuracy_target=ACCURACY,
+        check_runs=CHECK_RUNS,
+        reference=dict(
+            method="DOP853",
+            rtol=1e-11,
+            atol=1e-11,
+            seconds=t_ref,
+            bounds_min=float(ref.min()),
+            bounds_max=float(ref.max()),
+        ),
+        entries=b.entries,
+        formjax_best=best and best["name"],
+    )
+    extra = {}
+    if "limit" in sections:
+        from benchmarks.limit import limit_report
+
+        extra["limit"] = limit_report(b, ckernel)
+    if "gradient" in sections:
+        from benchmarks.gradient import gradient_report
+
+        extra["gradient"] = gradient_report(p, quick=args.quick)
+    if "scaling" in sections:
+        from benchmarks.scaling import scaling_report
+
+        extra["scaling"] = scaling_report(p, out, quick=args.quick, long=args.long)
+    results.update(extra)
+    results["goals"] = goals(b.entries, extra)
+    info["loadavg_end"] = os.getloadavg()
+    results["total_seconds"] = time.perf_counter() - t_start
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    md = table_md(b.entries, runs)
+    (out / "table.md").write_text(md)
+    log("\n" + md)
+    log(json.dumps(results["goals"], indent=1))
+    log(f"total {results['total_seconds']:.0f} s; results in {out}")
+    return 0
+
+
+def goals(entries, extra):
+    """The issue's goals, each with the achieved figure and met / not met."""
+
+    def best(pred):
+        c = [e for e in entries if e.get("accurate") and pred(e)]
+        return max(c, key=lambda e: e["runs_per_s"]) if c else None
+
+    fj = best(lambda e: e["family"] == "formjax")
+    out = {}
+    if fj is None:
+        return {"error": "no accurate formjax entry"}
+    for key, pred, target in (
+        ("vs scipy loop (>= 1000x)", lambda e: e["family"] == "scipy", 1000),
+        ("vs NumPy batch (>= 10x)", lambda e: e["family"] == "numpy", 10),
+        ("vs numba 2 threads (>= 2x)", lambda e: e["family"] == "numba" and e["threads"] == 2, 2),
+        (
+            "vs C kernel 2 threads (>= 1/1.5x)",
+            lambda e: e["family"] == "c" and e["threads"] == 2,
+            1 / 1.5,
+        ),
+    ):
+        other = best(pred)
+        if other:
+            r = fj["runs_per_s"] / other["runs_per_s"]
+            out[key] = dict(ratio=r, met=r >= target, against=other["name"])
+    out["compile (< 3 s)"] = dict(
+        seconds=fj.get("compile_s"), met=fj.get("compile_s") is not None and fj["compile_s"] < 3
+    )
+    sc = extra.get("scaling", {})
+    if "single_run_ms" in sc:
+        out["single run (< 2 ms)"] = dict(ms=sc["single_run_ms"], met=sc["single_run_ms"] < 2)
+    if sc.get("million_runs_s") is not None:
+        out["1,000,000 runs (< 240 s)"] = dict(
+            seconds=sc["million_runs_s"], met=sc["million_runs_s"] < 240
+        )
+    else:
+        est = 1e6 / fj["runs_per_s"]
+        out["1,000,000 runs (< 240 s)"] = dict(
+            extrapolated_seconds=est,
+            met=est < 240,
+            note="extrapolated from the main table; run --long",
+        )
+    out["formjax entry used"] = fj["name"]
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

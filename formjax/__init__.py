@@ -64,3 +64,14 @@ from .simulate import (
     default_solver,
     simulate,
 )
+
+# gradient-based tuning of (c, kappa, p1) (issue 5)
+from .tuning import (
+    CertifiedObjective,
+    DesignPoint,
+    EmpiricalObjective,
+    HeldOutResult,
+    TuningResult,
+    evaluate_designs,
+    tune,
+)

@@ -5,6 +5,12 @@ calls ``plt.show()``; computing stays in the other modules. Topic modules:
 ``paper`` (Figs. 2-6 of the paper), ``synthesis``, ``montecarlo``, ``tuning``.
 """
 
+from .montecarlo import (
+    plot_bound_distribution,
+    plot_bound_vs_amplitude,
+    plot_error_band,
+    plot_sweep,
+)
 from .paper import (
     plot_formation_errors,
     plot_observer_errors,

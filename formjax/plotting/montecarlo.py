@@ -1,0 +1,121 @@
+"""Plots of Monte Carlo studies (matplotlib imported lazily; every function returns the figure)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "plot_bound_distribution",
+    "plot_bound_vs_amplitude",
+    "plot_error_band",
+    "plot_sweep",
+]
+
+
+def _axes(ax, ncols=1, figsize=(6, 4)):
+    import matplotlib.pyplot as plt
+
+    if ax is not None:
+        return ax.figure, ax
+    fig, ax = plt.subplots(1, ncols, figsize=figsize, constrained_layout=True)
+    return fig, ax
+
+
+def _good(metrics, name):
+    ok = ~np.asarray(metrics["failed"], bool)
+    return np.asarray(metrics[name], float)[ok]
+
+
+def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
+    """Histogram and ECDF of the ultimate bound over the successful runs.
+
+    Args:
+        metrics: per-run columns (``failed`` and ``ultimate_bound`` at least).
+        certified_bound: drawn as a vertical line when given (e.g. Theorem 1's bound).
+        ax: a pair of axes ``(hist, ecdf)``; new ones when None.
+    """
+    fig, axes = _axes(ax, ncols=2, figsize=(10, 4))
+    h, e = axes
+    ub = _good(metrics, "ultimate_bound")
+    h.hist(ub, bins=bins, color="C0", alpha=0.8)
+    h.set_xlabel("ultimate bound  max ||e(t)||, t in tail window")
+    h.set_ylabel("runs")
+    xs = np.sort(ub)
+    e.step(xs, np.arange(1, xs.size + 1) / max(xs.size, 1), where="post")
+    e.set_xlabel("ultimate bound")
+    e.set_ylabel("ECDF")
+    n_fail = int(np.sum(metrics["failed"]))
+    h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
+    if certified_bound is not None:
+        for a in (h, e):
+            a.axvline(
+                certified_bound, color="C3", ls="--", label=f"certified {certified_bound:.3g}"
+            )
+        e.legend(loc="lower right")
+    return fig
+
+
+def plot_error_band(t, error_norm, *, ax=None):
+    """Median and 5-95 % band of ||e(t)|| over a subsample of runs (log scale).
+
+    Args:
+        t: ``(T,)`` observation times.
+        error_norm: ``(T, runs)`` values of ||e(t)||.
+    """
+    fig, ax = _axes(ax)
+    en = np.asarray(error_norm, float)
+    lo, med, hi = np.nanpercentile(en, [5, 50, 95], axis=1)
+    ax.fill_between(t, lo, hi, alpha=0.3, label="5-95 %")
+    ax.plot(t, med, label="median")
+    ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("||e(t)||")
+    ax.set_title(f"formation error over {en.shape[1]} runs")
+    ax.legend()
+    return fig
+
+
+def plot_bound_vs_amplitude(metrics, *, ax=None):
+    """Ultimate bound against the largest disturbance amplitude max_i ||w_i(0)|| of each run."""
+    fig, ax = _axes(ax)
+    ok = ~np.asarray(metrics["failed"], bool)
+    ax.scatter(
+        np.asarray(metrics["disturbance_amplitude"])[ok],
+        np.asarray(metrics["ultimate_bound"])[ok],
+        s=3,
+        alpha=0.4,
+    )
+    ax.set_xlabel("disturbance amplitude  max_i ||w_i(0)||")
+    ax.set_ylabel("ultimate bound")
+    return fig
+
+
+def plot_sweep(result, *, ax=None, certified=None):
+    """Ultimate bound against the swept parameter(s) of a :class:`~formjax.montecarlo.SweepResult`.
+
+    One parameter: median with the 5-95 % band and the maximum. Two parameters: a
+    heat map of the median (log colour scale).
+    """
+    fig, ax = _axes(ax)
+    st = result.stats
+    if len(result.names) == 1:
+        x = result.values[0]
+        ax.fill_between(x, st["p5"], st["p95"], alpha=0.3, label="5-95 %")
+        ax.plot(x, st["p50"], marker="o", label="median")
+        ax.plot(x, st["max"], ls=":", label="max")
+        if certified is not None:
+            ax.plot(x, certified, color="C3", ls="--", label="certified")
+        ax.set_xlabel(result.names[0])
+        ax.set_ylabel("ultimate bound")
+        ax.set_yscale("log")
+        ax.legend()
+    else:
+        from matplotlib.colors import LogNorm
+
+        x, y = result.values
+        med = np.where(st["p50"] > 0, st["p50"], np.nan)
+        im = ax.pcolormesh(y, x, med, shading="auto", norm=LogNorm())
+        fig.colorbar(im, ax=ax, label="median ultimate bound")
+        ax.set_xlabel(result.names[1])
+        ax.set_ylabel(result.names[0])
+    return fig

@@ -1,0 +1,292 @@
+"""Monte Carlo studies: chunk/device/process independence, resume after kill -9, statistics."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formjax
+from formjax.engine import BatchEngine, EngineOptions, flatten_state
+from formjax.metrics import finalize
+from formjax.montecarlo import load_study, run_study, summarize, sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHORT = EngineOptions(horizon=2.0, tail=1.0)
+RUNS = 40
+
+
+@pytest.fixture(scope="module")
+def reference(paper):
+    """40 runs in chunks of 16 (the last one partly padding)."""
+    return run_study(paper.system, paper.params, runs=RUNS, seed=3, options=SHORT, chunk=16)
+
+
+def _subprocess(code, *args, env_extra=None, **kw):
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", **(env_extra or {}))
+    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *args], env=env, **kw)
+
+
+PRELUDE = """
+import sys, time, json
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import formjax
+from formjax.engine import EngineOptions
+from formjax.montecarlo import run_study
+ex = formjax.paper_example()
+SHORT = EngineOptions(horizon=2.0, tail=1.0)
+"""
+
+
+def _same_runs(a, b, names=("ultimate_bound", "peak_error", "control_energy", "settling_time")):
+    for name in ("run", "failed", "settled", *names):
+        np.testing.assert_array_equal(np.asarray(a[name]), np.asarray(b[name]), err_msg=name)
+
+
+def test_chunked_equals_unchunked_and_direct_engine(paper, reference):
+    one = run_study(paper.system, paper.params, runs=RUNS, seed=3, options=SHORT, chunk=48)
+    _same_runs(reference.metrics, one.metrics)
+    # and a hand-built block through the engine (runs 0..39 via fold_in(key, i))
+    opts = SHORT.resolve(paper.system, paper.params)
+    key = jax.random.PRNGKey(3)
+    Y0 = jnp.stack(
+        [
+            flatten_state(paper.system, formjax.sample_run(key, i, paper.system))
+            for i in range(RUNS)
+        ],
+        axis=1,
+    )
+    direct = finalize(jax.jit(BatchEngine(paper.system, opts).run)(paper.params, Y0), opts)
+    np.testing.assert_array_equal(direct["ultimate_bound"], reference.metrics["ultimate_bound"])
+    assert reference.metrics["run"].tolist() == list(range(RUNS))
+
+
+def test_two_devices_equal_one_device(reference, tmp_path):
+    code = (
+        "import jax\njax.config.update('jax_num_cpu_devices', 2)\n"
+        + PRELUDE
+        + """
+assert len(jax.local_devices()) == 2
+r = run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=16, devices=2)
+np.savez(sys.argv[1], **r.metrics)
+"""
+    )
+    out = tmp_path / "two.npz"
+    p = _subprocess(code, str(out))
+    assert p.wait(timeout=300) == 0
+    two = dict(np.load(out))
+    _same_runs(reference.metrics, two)
+
+
+def test_resume_after_kill_equals_uninterrupted(paper, reference, tmp_path):
+    out = tmp_path / "study"
+    code = (
+        PRELUDE
+        + """
+slow = lambda done, total, s: time.sleep(0.4)   # slow chunks, so we can kill in the middle
+run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=8, out=sys.argv[1],
+          progress=slow)
+"""
+    )
+    p = _subprocess(code, str(out))
+    chunks = out / "chunks"
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        if chunks.exists() and len([f for f in os.listdir(chunks) if f.endswith(".parquet")]) >= 2:
+            break
+        assert p.poll() is None, "the study finished or crashed before it could be killed"
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    done_before = sorted(f for f in os.listdir(chunks) if f.endswith(".parquet"))
+    assert 2 <= len(done_before) < 5
+    mtimes = {f: os.path.getmtime(chunks / f) for f in done_before}
+    with pytest.raises(FileExistsError, match="already holds a study; pass resume=True"):
+        run_study(paper.system, paper.params, runs=40, seed=3, options=SHORT, chunk=8, out=out)
+    res = run_study(
+        paper.system, paper.params, runs=40, seed=3, options=SHORT, chunk=8, out=out, resume=True
+    )
+    assert {f: os.path.getmtime(chunks / f) for f in done_before} == mtimes  # not recomputed
+    _same_runs(reference.metrics, res.metrics)
+    manifest, cols = load_study(out)
+    assert manifest["runs"] == 40 and manifest["seed"] == 3 and "jax" in manifest["versions"]
+    _same_runs(reference.metrics, cols)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["count"] == 40
+    with pytest.raises(ValueError, match="different scenario, options"):
+        run_study(
+            paper.system,
+            paper.params,
+            runs=40,
+            seed=4,
+            options=SHORT,
+            chunk=8,
+            out=out,
+            resume=True,
+        )
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_with_jax_distributed_equal_one_process(reference, tmp_path):
+    code = (
+        "import sys, jax\n"
+        "jax.distributed.initialize(f'127.0.0.1:{sys.argv[2]}', num_processes=2, "
+        "process_id=int(sys.argv[3]), local_device_ids=[0])\n"
+        + PRELUDE
+        + """
+assert jax.process_count() == 2
+r = run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=16, out=sys.argv[1])
+if jax.process_index() == 0:
+    np.savez(sys.argv[1] + "/merged.npz", **r.metrics)
+jax.distributed.shutdown()
+"""
+    )
+    port = str(_free_port())
+    out = tmp_path / "dist"
+    procs = [_subprocess(code, str(out), port, str(i)) for i in range(2)]
+    assert [p.wait(timeout=300) for p in procs] == [0, 0]
+    merged = dict(np.load(out / "merged.npz"))
+    _same_runs(reference.metrics, merged)
+
+
+def test_failed_runs_are_counted_and_excluded(paper, key):
+    opts = SHORT.resolve(paper.system, paper.params)
+    eng = BatchEngine(paper.system, opts)
+    Y0 = jnp.stack(
+        [flatten_state(paper.system, formjax.sample_run(key, i, paper.system)) for i in range(6)],
+        axis=1,
+    )
+    Y0 = Y0.at[5, 2].set(jnp.nan)  # run 2: a NaN injected in a follower's state
+    cols = finalize(jax.jit(eng.run)(paper.params, Y0), opts)
+    assert cols["failed"].tolist() == [False, False, True, False, False, False]
+    s = summarize(cols)
+    assert s["count"] == 6 and s["failures"] == 1
+    good = cols["ultimate_bound"][~cols["failed"]]
+    assert s["metrics"]["ultimate_bound"]["mean"] == pytest.approx(good.mean(), rel=1e-14)
+    assert s["metrics"]["ultimate_bound"]["max"] == good.max()
+    cb = float(np.median(good))
+    s = summarize(cols, certified_bound=cb)
+    assert s["fraction_above_certified"] == pytest.approx(np.mean(good > cb))
+    assert s["certified_over_observed"] == pytest.approx(cb / good.max())
+
+
+def test_diverging_scenario_all_failed(key):
+    ex = formjax.paper_example(a_row2="one")  # unstable A; with c = 0 nothing stabilises it
+    params = ex.params._replace(c=np.float64(0.0))
+    res = run_study(
+        ex.system, params, runs=8, options=EngineOptions(horizon=40.0, tail=10.0), chunk=8
+    )
+    assert res.summary["failures"] == 8 and res.summary["metrics"]["ultimate_bound"] is None
+
+
+def test_summary_and_traces(paper, reference):
+    s = reference.summary
+    ub = reference.metrics["ultimate_bound"]
+    st = s["metrics"]["ultimate_bound"]
+    assert (
+        st["p50"] == pytest.approx(np.median(ub))
+        and st["min"] <= st["p1"] <= st["p99"] <= st["max"]
+    )
+    assert s["count"] == RUNS and s["failures"] == 0 and s["timing"]["chunk"] == 16
+    res = run_study(
+        paper.system, paper.params, runs=16, seed=3, options=SHORT, chunk=16, n_traces=5
+    )
+    t, en = res.traces
+    assert en.shape == (t.size, 5) and t[-1] == pytest.approx(2.0)
+    tail = en[t >= 1.0 - 1e-9]
+    np.testing.assert_allclose(
+        tail.max(axis=0), reference.metrics["ultimate_bound"][:5], rtol=1e-13
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(runs=0), "`runs` must be a positive integer, got 0"),
+        (dict(runs=-5), "`runs` must be a positive integer, got -5"),
+        (dict(runs=2.5), "`runs` must be a positive integer"),
+        (dict(runs=8, chunk=0), "`chunk` must be a positive integer"),
+        (dict(runs=8, devices=64), "`devices` = 64 but 1 local device"),
+        (dict(runs=8, seed="a"), "`seed` must be an integer"),
+    ],
+)
+def test_bad_arguments(paper, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        run_study(paper.system, paper.params, options=SHORT, **kwargs)
+
+
+def test_tail_longer_than_horizon_and_unknown_option(paper):
+    with pytest.raises(ValueError, match=r"`tail` = 30\.0 s must not exceed `horizon` = 20\.0 s"):
+        EngineOptions(horizon=20.0, tail=30.0)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'horizn'"):
+        EngineOptions(horizn=20.0)
+    with pytest.raises(ValueError, match="unknown sweep parameter 'kappa'"):
+        sweep(paper.system, paper.params, {"kappa": [1.0]}, runs=8, options=SHORT)
+
+
+def test_sweep_gamma_by_c_and_plots(paper, reference, tmp_path):
+    import matplotlib.pyplot as plt
+
+    from formjax.plotting import (
+        plot_bound_distribution,
+        plot_bound_vs_amplitude,
+        plot_error_band,
+        plot_sweep,
+    )
+
+    res = sweep(
+        paper.system, paper.params, {"gamma": [0.0, 0.03], "c": [6.0, 8.0]}, runs=16, options=SHORT
+    )
+    assert res.stats["p50"].shape == (2, 2) and np.all(res.stats["failures"] == 0)
+    # the (gamma = 0.03, c = 6) point is the reference scenario's first 16 runs
+    ub16 = reference.metrics["ultimate_bound"][:16]
+    # reference used seed 3, the sweep seed 0: compare with a seed-0 study instead
+    base = run_study(paper.system, paper.params, runs=16, seed=0, options=SHORT, chunk=16)
+    assert res.stats["max"][1, 0] == base.metrics["ultimate_bound"].max()
+    assert ub16.size == 16
+    one = sweep(
+        paper.system, paper.params, {"S_true_scale": [0.5, 1.0, 2.0]}, runs=8, options=SHORT
+    )
+    figs = [
+        plot_sweep(res),
+        plot_sweep(one),
+        plot_bound_distribution(reference.metrics, certified_bound=0.5),
+        plot_bound_vs_amplitude(reference.metrics),
+        plot_error_band(np.linspace(0, 1, 5), np.ones((5, 3))),
+    ]
+    for f in figs:
+        f.savefig(tmp_path / "f.png")
+        plt.close(f)
+
+
+def test_cli_montecarlo(tmp_path, capsys):
+    from formjax.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(
+        ["montecarlo", "--runs", "16", "--horizon", "2", "--tail", "1", "--chunk", "16",
+         "--out", str(out), "--traces", "4", "--certified-bound", "1.0"]
+    )  # fmt: skip
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "16 runs, 0 failed" in cap.out and "ultimate_bound" in cap.out
+    assert "runs/s" in cap.err and "ETA" in cap.err
+    for name in ("manifest.json", "summary.json", "bound_distribution.png", "error_band.png"):
+        assert (out / name).exists(), name
+    rc = main(["montecarlo", "--runs", "0", "--out", str(tmp_path / "bad")])
+    assert rc == 2 and "`runs` must be a positive integer" in capsys.readouterr().err

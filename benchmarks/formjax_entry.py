@@ -19,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FormjaxEntry", "run_child"]
+__all__ = ["FormjaxEntry", "balanced_chunk", "run_child"]
+
+
+def balanced_chunk(runs, devices=1, max_chunk=2048, pad=8):
+    """Runs per device per call: at most ``max_chunk``, as even as possible over the calls
+    (so 10,000 runs on 2 devices compute 3 x 2 x 1672 runs rather than 3 x 4096)."""
+    n_calls = -(-runs // (max_chunk * devices))
+    per = -(-runs // (n_calls * devices))
+    return -(-per // pad) * pad
 
 
 class FormjaxEntry:
@@ -111,8 +119,39 @@ class FormjaxEntry:
         return 4 * round(self.p.horizon / self.dt)
 
 
+class StudyEntry:
+    """``formjax.montecarlo.run_study``: the user-facing path (sampling in the program, all
+    metrics, statistics), in memory (no Parquet)."""
+
+    def __init__(self, p, devices=1, chunk=2048):
+        self.p, self.devices, self.chunk = p, devices, chunk
+
+    def bounds_for(self, runs, seed=0):
+        from formjax.montecarlo import run_study
+
+        res = run_study(
+            self.p.system,
+            self.p.params,
+            runs=runs,
+            seed=seed,
+            chunk=self.chunk,
+            devices=self.devices,
+        )
+        self.dt = res.options.dt
+        return np.asarray(res.metrics["ultimate_bound"], dtype=np.float64)
+
+
 def run_child(
-    devices, runs, *, dt=None, dtype="float64", chunk=2048, check_runs=50, seed=0, timeout=900
+    devices,
+    runs,
+    *,
+    dt=None,
+    dtype="float64",
+    chunk=2048,
+    check_runs=50,
+    seed=0,
+    timeout=900,
+    mode="engine",
 ):
     """Run :func:`main` in a child process with ``devices`` host devices; returns its dict."""
     env = dict(os.environ)
@@ -132,6 +171,7 @@ def run_child(
                 dtype=dtype,
                 chunk=chunk,
                 check_runs=check_runs,
+                mode=mode,
                 seed=seed,
             )
         ),
@@ -149,8 +189,38 @@ def main(argv=None):
     from benchmarks.problem import make_problem
 
     p = make_problem()
+    if cfg.get("mode") == "study":
+        import jax
+
+        st = StudyEntry(p, devices=cfg["devices"], chunk=cfg["chunk"])
+        t = time.perf_counter()
+        check = st.bounds_for(cfg["check_runs"], cfg["seed"])
+        comp = time.perf_counter() - t  # compile + 50 runs
+        with PeakMemory() as mem:
+            t = time.perf_counter()
+            b = st.bounds_for(cfg["runs"], cfg["seed"])
+            wall = time.perf_counter() - t
+        print(
+            json.dumps(
+                dict(
+                    compile=comp,
+                    wall=wall,
+                    check=check.tolist(),
+                    bounds_head=b[:50].tolist(),
+                    peak_mb=mem.peak_mb,
+                    dt=st.dt,
+                    rhs_evals=4 * round(p.horizon / st.dt),
+                    devices=len(jax.devices()),
+                )
+            )
+        )
+        return
     ent = FormjaxEntry(
-        p, dt=cfg["dt"], dtype=cfg["dtype"], chunk=cfg["chunk"], devices=cfg["devices"]
+        p,
+        dt=cfg["dt"],
+        dtype=cfg["dtype"],
+        devices=cfg["devices"],
+        chunk=balanced_chunk(cfg["runs"], cfg["devices"], cfg["chunk"]),
     )
     comp = ent.compile()
     check = ent.bounds(p.initial_states(cfg["check_runs"], cfg["seed"]))

@@ -185,10 +185,10 @@ class Bench:
 
 
 def formjax_entries(b: Bench, args):
-    from benchmarks.formjax_entry import FormjaxEntry, run_child
+    from benchmarks.formjax_entry import FormjaxEntry, balanced_chunk, run_child
 
     p = b.p
-    e = FormjaxEntry(p, dt=None)
+    e = FormjaxEntry(p, dt=None, chunk=balanced_chunk(b.runs))
     dt = e.dt
     rec = b.add(
         f"formjax RK4 default (dt={dt:g}), f64, 1 device",
@@ -210,44 +210,51 @@ def formjax_entries(b: Bench, args):
             rhs_evals=e2.rhs_evals_per_run(),
             threads=1,
         )
-    # 2 devices: a child process with two XLA host devices
-    log("--- formjax 2 devices (child process)")
-    rec = dict(
-        name=f"formjax RK4 default (dt={dt:g}), f64, 2 devices",
-        family="formjax",
-        threads=2,
-        notes="child process, XLA_FLAGS=--xla_force_host_platform_device_count=2",
-    )
-    try:
-        r = run_child(2, b.runs, dt=None)
-        err = float(np.max(np.abs(np.array(r["check"]) / b.ref - 1)))
-        rec.update(
-            accuracy=err,
-            accurate=err <= ACCURACY,
-            timed_runs=b.runs,
-            wall_s=r["wall"],
-            per_run_ms=1e3 * r["wall"] / b.runs,
-            runs_per_s=b.runs / r["wall"],
-            extrapolated_s=r["wall"],
-            compile_s=r["compile"],
-            peak_mb=r["peak_mb"],
-            rhs_evals_per_run=r["rhs_evals"],
-            ns_per_run_rhs=1e9 * r["wall"] / b.runs / r["rhs_evals"],
+    # 2 devices: a child process with two XLA host devices; the engine alone, then the
+    # user-facing run_study (in-program sampling, every metric) on 1 and 2 devices
+    for mode, devices in (("engine", 2), ("study", 2)):
+        what = "engine" if mode == "engine" else "run_study"
+        name = f"formjax {what} default (dt={dt:g}), f64, {devices} device{'s' * (devices > 1)}"
+        log(f"--- {name} (child process)")
+        rec = dict(
+            name=name,
+            family="formjax",
+            threads=devices,
+            notes="child process, XLA_FLAGS=--xla_force_host_platform_device_count="
+            f"{devices}"
+            + ("; compile column: first call incl. 50 runs" if mode == "study" else ""),
         )
-        if f64_bounds is not None:
-            rec["same_as_1_device"] = bool(np.array_equal(np.array(r["check"]), f64_bounds))
-        log(
-            f"    accuracy {err:.2e}, {b.runs} runs in {r['wall']:.3f} s, "
-            f"compile {r['compile']:.2f}, identical to 1 device: {rec.get('same_as_1_device')}"
-        )
-    except Exception as exc:
-        rec["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
-        log("    ERROR", rec["error"])
-    b.entries.append(rec)
+        try:
+            r = run_child(devices, b.runs, dt=None, mode=mode)
+            err = float(np.max(np.abs(np.array(r["check"]) / b.ref - 1)))
+            rec.update(
+                accuracy=err,
+                accurate=err <= ACCURACY,
+                timed_runs=b.runs,
+                wall_s=r["wall"],
+                per_run_ms=1e3 * r["wall"] / b.runs,
+                runs_per_s=b.runs / r["wall"],
+                extrapolated_s=r["wall"],
+                compile_s=r["compile"],
+                peak_mb=r["peak_mb"],
+                rhs_evals_per_run=r["rhs_evals"],
+                ns_per_run_rhs=1e9 * r["wall"] / b.runs / r["rhs_evals"],
+            )
+            if f64_bounds is not None:
+                rec["same_as_1_device"] = bool(np.array_equal(np.array(r["check"]), f64_bounds))
+            log(
+                f"    accuracy {err:.2e}, {b.runs} runs in {r['wall']:.3f} s, "
+                f"compile {r['compile']:.2f}, bitwise equal to the 1-device engine: "
+                f"{rec.get('same_as_1_device')}"
+            )
+        except Exception as exc:
+            rec["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
+            log("    ERROR", rec["error"])
+        b.entries.append(rec)
     # float32, checked against float64
     name32 = f"formjax RK4 default (dt={dt:g}), f32, 1 device"
     try:
-        e32 = FormjaxEntry(p, dt=None, dtype="float32")
+        e32 = FormjaxEntry(p, dt=None, dtype="float32", chunk=balanced_chunk(b.runs))
         rec = b.add(
             name32,
             "formjax-f32",
@@ -273,6 +280,11 @@ def formjax_entries(b: Bench, args):
 
 def scipy_entries(b: Bench, args):
     from benchmarks.baselines.scipy_loop import scipy_bounds
+
+    # --quick: the gate and the timing on the first 10 check runs only (said in the notes)
+    sub = 10 if args.quick else CHECK_RUNS
+    full_check, full_ref = b.check, b.ref
+    b.check, b.ref = full_check[:sub], full_ref[:sub]
 
     for method, rtol, atol in (("RK45", 1e-5, 1e-8), ("LSODA", 1e-7, 1e-10)):
         nfev = {}
@@ -577,10 +589,111 @@ def main(argv=None) -> int:
     (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
     md = table_md(b.entries, runs)
     (out / "table.md").write_text(md)
+    (out / "report.md").write_text(report_md(results, md))
     log("\n" + md)
     log(json.dumps(results["goals"], indent=1))
     log(f"total {results['total_seconds']:.0f} s; results in {out}")
     return 0
+
+
+def report_md(res, table):
+    """The Markdown report of one run: machine, table, goals, limit, gradient, scaling."""
+    m = res["machine"]
+    L = [f"Command: `{m['command']}` ({res['total_seconds']:.0f} s in all).", ""]
+    L.append(
+        f"Machine: {m.get('Model name')}, {m.get('CPU(s)')} CPUs "
+        f"({m.get('Core(s) per socket')} cores, {m.get('Thread(s) per core')} thread/core), "
+        f"L2 {m.get('L2 cache')}; {m.get('Flags')}. Load average at start "
+        f"{m['loadavg_start'][0]:.2f}, at end {m['loadavg_end'][0]:.2f} (2 CPUs: other "
+        "processes were competing when this is above ~1)."
+    )
+    L.append(
+        f"Versions: JAX {m['jax']}, NumPy {m['numpy']}, SciPy {m['scipy']}, numba "
+        f"{m['numba']}, diffrax {m['diffrax']}, {m.get('gcc')}, Python {m['python']}, "
+        f"formjax commit {m.get('formjax_commit')}."
+    )
+    r = res["reference"]
+    L += [
+        "",
+        f"Reference: DOP853 rtol = atol = 1e-11 on runs 0..{res['check_runs'] - 1} "
+        f"({r['seconds']:.1f} s); ultimate bounds {r['bounds_min']:.6f} .. {r['bounds_max']:.6f}. "
+        f"Gate: max relative error <= {res['accuracy_target']:g}.",
+        "",
+        table,
+        "",
+    ]
+    L.append(
+        f"Goals (float64, best accurate formjax entry: {res['goals'].get('formjax entry used')}):"
+    )
+    L.append("")
+    for k, v in res["goals"].items():
+        if isinstance(v, dict):
+            vals = ", ".join(
+                f"{a} = {b:.4g}" if isinstance(b, float) else f"{a} = {b}" for a, b in v.items()
+            )
+            L.append(f"- {k}: {vals}")
+    if "limit" in res:
+        lim = res["limit"]
+        o = lim["ops"]
+        L += [
+            "",
+            "The limit (per run): state size "
+            f"{o['state_size']}, {o['nnz_M']} structural non-zeros in M; one RHS evaluation "
+            f"= {o['rhs_flops']} flops + {o['rhs_sin_calls']} sin calls "
+            f"({o['rhs_flops_with_sin']} flops counting sin at {o['sin_flops_assumed']}); one "
+            f"RK4 step = {o['rk4_step_flops']} flops + {o['rk4_step_sin_calls']} sin "
+            f"({o['rk4_step_flops_with_sin']} flops with sin); {lim['flops_per_run']:.3g} flops "
+            "per 60 s run.",
+        ]
+        if "peak_gflops_measured" in lim:
+            pk = lim["peak_gflops_measured"]
+            L.append(
+                f"Measured peak: {pk['1']:.1f} GFLOP/s on 1 thread, {pk['2']:.1f} on 2 "
+                f"({lim['peak_method']})."
+            )
+        for row in lim["achieved"]:
+            fr = row.get("fraction_of_peak")
+            L.append(
+                f"- {row['name']}: {row['gflops']:.2f} GFLOP/s"
+                + ("" if fr is None else f" = {100 * fr:.1f} % of peak")
+            )
+    if "gradient" in res:
+        g = res["gradient"]
+        L += [
+            "",
+            f"Gradient of the mean soft ultimate bound over {g['runs']} runs w.r.t. "
+            f"(c, gamma), dt = {g['dt']:g}: forward pass {g['forward']['seconds']:.3f} s; "
+            f"reverse mode {g['reverse']['seconds']:.3f} s "
+            f"(x{g['reverse']['ratio_to_forward']:.2f}); "
+            f"forward mode {g['forward_mode']['seconds']:.3f} s "
+            f"(x{g['forward_mode']['ratio_to_forward']:.2f}); modes agree to "
+            f"{g['modes_agree_rel']:.1e}. Compile: forward {g['forward']['compile_s']:.1f} s, "
+            f"reverse {g['reverse']['compile_s']:.1f} s, forward mode "
+            f"{g['forward_mode']['compile_s']:.1f} s.",
+        ]
+    if "scaling" in res:
+        sc = res["scaling"]
+        L += ["", f"Single run (formjax engine, jitted, 1 run): {sc['single_run_ms']:.2f} ms.", ""]
+        for key, var in (("runs", "runs"), ("followers", "N"), ("horizon", "T")):
+            d = sc.get(key)
+            if not d:
+                continue
+            series = [
+                k for k, v in d.items() if isinstance(v, dict) and k not in ("dt", "runs") and v
+            ]
+            L.append(
+                f"runs/s vs {var}: "
+                + "; ".join(
+                    f"{s_}: " + ", ".join(f"{x}: {d[s_][x]:.3g}" for x in sorted(d[s_], key=float))
+                    for s_ in series
+                )
+            )
+            L.append("")
+        L.append(
+            "![runs](scaling_runs.png) ![followers](scaling_followers.png) "
+            "![horizon](scaling_horizon.png)"
+        )
+    return "\n".join(L) + "\n"
 
 
 def goals(entries, extra):

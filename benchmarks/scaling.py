@@ -41,9 +41,10 @@ def _runs_child(sizes, single=True):
     code = (
         "import json,sys,time;from benchmarks.problem import make_problem;"
         "from benchmarks.formjax_entry import FormjaxEntry;p=make_problem();"
-        "e=FormjaxEntry(p,devices=2);e.compile();"
-        f"sizes={list(sizes)};y=p.initial_states(max(sizes));e.bounds(y[:e.chunk]);out={{}}\n"
+        f"sizes={list(sizes)};y=p.initial_states(max(sizes));out={{}}\n"
         "for n in sizes:\n"
+        " e=FormjaxEntry(p,devices=2,chunk=min(2048,-(-n//16)*8));e.compile();"
+        "e.bounds(y[:e.chunk])\n"
         " t=time.perf_counter();e.bounds(y[:n]);out[n]=time.perf_counter()-t\n"
         "print(json.dumps(out))"
     )
@@ -114,12 +115,14 @@ def scaling_report(p, out_dir, quick=False, long=False):
             rr["c_2thr"][n] = n / _time(lambda a: ck.bounds(a, dt, threads=2), y[:n])
     nb = NumbaBlocksRK4(p)
     nb.bounds(y[:8], dt, threads=2)
-    for n in [s for s in sizes if s <= 100_000]:
+    for n in [s for s in sizes if s <= 10_000]:
         rr["numba_2thr"][n] = n / _time(lambda a: nb.bounds(a, dt, threads=2), y[:n])
     rep["runs"] = rr
     print("scaling runs:", json.dumps(rr), flush=True)
     # --- followers -----------------------------------------------------------------------
-    Ns = [4, 8, 16, 32, 64] if quick else [4, 8, 16, 32, 64, 128, 256]
+    Ns = [4, 8, 16, 32] if quick else [4, 8, 16, 32, 64, 128]
+    if long:
+        Ns = [4, 8, 16, 32, 64, 128, 256]
     fj_Ns = [4, 8] if not long else [4, 8, 16]
     rf = {"N": Ns, "dt": {}, "formjax_1dev": {}, "c_2thr": {}, "numba_2thr": {}, "runs": {}}
     for N in Ns:
@@ -129,9 +132,10 @@ def scaling_report(p, out_dir, quick=False, long=False):
             .resolve(q.system, q.params)
             .dt
         )
-        R = max(32, int(8192 * 4 / N / (0.025 / dtN)) // 8 * 8)
+        # fewer runs for bigger graphs (cost per run ~ N^2 / dt with these dense-ish digraphs)
+        R = max(8, int(8192 * 4 / N**1.5 / (0.025 / dtN)) // 8 * 8)
         if quick:
-            R = max(16, R // 8)
+            R = max(8, R // 8 // 8 * 8)
         yq = q.initial_states(R)
         rf["dt"][N], rf["runs"][N] = dtN, R
         if has_c:

@@ -217,9 +217,13 @@ class CertifiedObjective(_Chain):
         _, _, e_bound = self.gains(x)
         return e_bound, {"loss": e_bound, "design_bound": e_bound}
 
-    def value_and_grad(self, x, mode: str = "forward", Y0=None):
-        """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode)."""
-        return _value_and_grad(self, x, mode)
+    def value_and_grad(self, x, mode: str = "forward", Y0=None, indices=None):
+        """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode).
+
+        ``indices`` (forward mode) restricts the tangents to those entries of x; the
+        other gradient entries are NaN. ``Y0`` is ignored.
+        """
+        return _value_and_grad(self, x, mode, None, indices)
 
 
 class EmpiricalObjective(_Chain):
@@ -378,18 +382,20 @@ class EmpiricalObjective(_Chain):
         }
         return loss, aux
 
-    def value_and_grad(self, x, mode: str = "forward", Y0=None):
+    def value_and_grad(self, x, mode: str = "forward", Y0=None, indices=None):
         """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode).
 
         ``Y0`` (shape (D, R)) replaces the training runs without recompiling when R is
-        unchanged. Forward mode pushes one tangent per design scalar through the simulation
-        (``jax.jacfwd``); reverse mode (``jax.grad``) checkpoints each envelope block of
-        the time loop so its memory stays bounded.
+        unchanged. ``indices`` (forward mode) restricts the tangents to those entries of
+        x (e.g. the tuned scalars; the cost grows with their number); the other
+        gradient entries are NaN. Forward mode pushes one tangent per design scalar
+        through the simulation (``jax.jacfwd``); reverse mode (``jax.grad``)
+        checkpoints each envelope block of the time loop so its memory stays bounded.
         """
-        return _value_and_grad(self, x, mode, Y0)
+        return _value_and_grad(self, x, mode, Y0, indices)
 
 
-def _value_and_grad(obj, x, mode, Y0=None):
+def _value_and_grad(obj, x, mode, Y0=None, indices=None):
     if mode not in _MODES:
         raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
     x = jnp.asarray(x, dtype=jnp.float64)
@@ -405,13 +411,21 @@ def _value_and_grad(obj, x, mode, Y0=None):
             obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
     else:
         Y0 = jnp.zeros((0,))
-    fn = obj._fns.get(mode)
+    idx = tuple(range(4)) if indices is None or mode == "reverse" else tuple(indices)
+    if not idx or any(i not in range(4) for i in idx):
+        raise ValueError(f"`indices` must be entries of 0..3, got {indices!r}")
+    fn = obj._fns.get((mode, idx))
     if fn is None:
         if mode == "forward":
+            sel = jnp.asarray(idx)
 
             def fwd(x, Y0):
-                jac, aux = jax.jacfwd(lambda y: obj.loss_and_aux(y, Y0), has_aux=True)(x)
-                return aux["loss"], jac, aux
+                def sub(v):
+                    return obj.loss_and_aux(x.at[sel].set(v), Y0)
+
+                jac, aux = jax.jacfwd(sub, has_aux=True)(x[sel])
+                grad = jnp.full((4,), jnp.nan, x.dtype).at[sel].set(jac)
+                return aux["loss"], grad, aux
 
             fn = jax.jit(fwd)
         else:
@@ -424,7 +438,7 @@ def _value_and_grad(obj, x, mode, Y0=None):
                 return loss, g, aux
 
             fn = jax.jit(rev)
-        obj._fns[mode] = fn
+        obj._fns[(mode, idx)] = fn
     return fn(x, Y0)
 
 
@@ -625,6 +639,7 @@ def tune(
     if grad_mode not in _MODES:
         raise ValueError(f"`grad_mode` must be 'forward' or 'reverse', got {grad_mode!r}")
     tuned = _check_tuned(tuned)
+    tuned_idx = tuple(sorted(DESIGN_NAMES.index(t) for t in tuned))
     learning_rate = positive_scalar("learning_rate", learning_rate)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
     c_min = objective.c_min
@@ -656,9 +671,9 @@ def tune(
             recompiled = objective.ensure_dt(
                 objective.params(point.as_array(), des.K, des.observer_gain)
             )
-        loss, grad, aux = objective.value_and_grad(point.as_array(), grad_mode)
+        loss, grad, aux = objective.value_and_grad(point.as_array(), grad_mode, indices=tuned_idx)
         loss, grad = float(loss), np.asarray(grad, dtype=np.float64)
-        if not (np.isfinite(loss) and np.all(np.isfinite(grad))):
+        if not (np.isfinite(loss) and np.all(np.isfinite(grad[list(tuned_idx)]))):
             return None, f"non-finite loss or gradient (loss = {loss}, failed runs = " + (
                 f"{int(aux['failed'])})" if "failed" in aux else "n/a)"
             )
@@ -670,7 +685,10 @@ def tune(
             "step": int(step),
             "loss": loss,
             **point.to_dict(),
-            **{f"grad_{k}": float(g) for k, g in zip(DESIGN_NAMES, grad, strict=True)},
+            **{
+                f"grad_{k}": float(g) if np.isfinite(g) else None
+                for k, g in zip(DESIGN_NAMES, grad, strict=True)
+            },
             "design_gamma": objective.design_gamma,
             "plant_gamma": objective.plant_gamma,
             "design_certified_bound": float(des.bound.e_bound),

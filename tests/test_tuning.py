@@ -72,6 +72,10 @@ def test_empirical_forward_and_reverse_agree(emp, i):
     lr, gr, _ = emp.value_and_grad(POINTS[i], "reverse")
     assert float(lf) == pytest.approx(float(lr), rel=1e-13)
     np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-8, atol=0)
+    # forward mode restricted to the tuned scalars (what tune() uses)
+    _, gs, _ = emp.value_and_grad(POINTS[i], "forward", indices=(0, 1, 2))
+    np.testing.assert_allclose(np.asarray(gs)[:3], np.asarray(gf)[:3], rtol=1e-12)
+    assert np.isnan(np.asarray(gs)[3])
 
 
 @pytest.mark.parametrize("i", range(3))

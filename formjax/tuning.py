@@ -26,6 +26,18 @@ carries covers the plant only when ``plant_gamma <= design_gamma`` (a design cer
 for a Lipschitz constant certifies every smaller one). In the certified mode the two are
 the same and must be certifiable.
 
+**What tuning can achieve on the example (measured, see ``formjax tune``).** At
+gamma = 0.03 the simulated ultimate bound of every Theorem 1 design tried lies at about
+0.0303 and moves by well under 1 % over c in [6, 24], gains K or L scaled by 3, and the
+feasible (kappa, p1) region. A floor of about gamma is expected: phi(x_i) - phi(x_0)
+enters the first state component, which B cannot reach directly, so the protocol can
+only counter it through x2, and ||e|| stays of the order of
+gamma ||sin(d_i1(t))|| whatever the gains. The empirical loss is therefore nearly flat
+and tuning gains fractions of a percent there. The published gains (0.0353) lie 16 %
+above that floor. The certified bound of Theorem 1 is far more sensitive (it drops by
+20-30 % in a few steps), and its minimum over (c, kappa, p1) lies on the boundary of
+the set where (13) is feasible, where the backtracking below holds the iterates.
+
 **Soft tail maximum.** The ultimate bound of a run is ``max ||e(t_j)||`` over the
 ``n + 1`` grid points of the tail window (:mod:`formjax.metrics`). Its smooth surrogate
 is the log-mean-exp at temperature T (computed inside the engine),

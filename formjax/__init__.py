@@ -75,3 +75,8 @@ from .tuning import (
     evaluate_designs,
     tune,
 )
+
+# batched Monte Carlo engine and studies (issue 4)
+from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
+from .metrics import metrics_from_samples, observation_grid
+from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep

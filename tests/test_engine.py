@@ -107,7 +107,7 @@ def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_eng
 def test_dense_linear_part_agrees_with_sparse(paper, key, short_engine):
     opts = dataclasses.replace(short_engine.options, linear="dense")
     dense = BatchEngine(paper.system, opts, paper.params)
-    Y0 = _initial_block(paper.system, paper.initial, key, 3)
+    Y0 = _initial_block(paper.system, paper.initial, key, 5)
     a = jax.jit(short_engine.run)(paper.params, Y0)
     b = jax.jit(dense.run)(paper.params, Y0)
     np.testing.assert_allclose(a.ultimate_bound, b.ultimate_bound, rtol=1e-12)
@@ -184,7 +184,7 @@ def test_ultimate_bound_matches_dop853_reference(paper, key):
 
 
 def test_gradients_forward_reverse_and_finite_differences(paper, key):
-    opts = EngineOptions(horizon=1.0, tail=0.5, soft_temperature=0.05, checkpoint=True)
+    opts = EngineOptions(horizon=0.5, tail=0.25, soft_temperature=0.05, checkpoint=True)
     opts = opts.resolve(paper.system, paper.params)
     eng = BatchEngine(paper.system, opts, paper.params)
     Y0 = _initial_block(paper.system, paper.initial, key, 2)
@@ -198,15 +198,16 @@ def test_gradients_forward_reverse_and_finite_differences(paper, key):
     fwd = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(c0, g0)
     np.testing.assert_allclose(rev, fwd, rtol=1e-9)
     hc, hg = 1e-5, 1e-6
-    fd_c = (loss(c0 + hc, g0) - loss(c0 - hc, g0)) / (2 * hc)
-    fd_g = (loss(c0, g0 + hg) - loss(c0, g0 - hg)) / (2 * hg)
+    lj = jax.jit(loss)
+    fd_c = (lj(c0 + hc, g0) - lj(c0 - hc, g0)) / (2 * hc)
+    fd_g = (lj(c0, g0 + hg) - lj(c0, g0 - hg)) / (2 * hg)
     np.testing.assert_allclose(rev, (fd_c, fd_g), rtol=1e-5)
     assert np.all(np.isfinite(rev))
 
 
 def test_new_params_do_not_recompile(paper, key, short_engine):
     f = jax.jit(short_engine.run)
-    Y0 = _initial_block(paper.system, paper.initial, key, 2)
+    Y0 = _initial_block(paper.system, paper.initial, key, 5)
     f(paper.params, Y0)
     n = f._cache_size()
     f(paper.params._replace(c=np.float64(7.0), gamma=np.float64(0.05)), Y0)

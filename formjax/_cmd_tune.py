@@ -48,6 +48,12 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--tune", default="c,kappa,p1", help="comma-separated scalars to tune (c,kappa,p1,kappa1)"
     )
+    parser.add_argument(
+        "--min-lmi-margin",
+        type=float,
+        default=0.0,
+        help="reject iterates whose LMI (12) or (13) slack is below this (0: certificate only)",
+    )
     parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (log coords)")
     parser.add_argument("--grad", choices=("forward", "reverse"), default="forward")
     parser.add_argument("--runs", type=int, default=16, help="training runs (empirical)")
@@ -174,6 +180,7 @@ def run(args) -> int:
         tuned=args.tune,
         learning_rate=args.lr,
         grad_mode=args.grad,
+        min_lmi_margin=args.min_lmi_margin,
         eval_runs=args.eval_runs if args.mode == "certified" else 0,
         callback=progress,
     )

@@ -592,6 +592,7 @@ def tune(
     grad_mode: str = "forward",
     max_backtracks: int = 8,
     max_stalls: int = 3,
+    min_lmi_margin: float = 0.0,
     eval_runs: int = 0,
     eval_seed: int = 12345,
     callback: Callable[[dict], None] | None = None,
@@ -622,6 +623,11 @@ def tune(
             rejected (such a step keeps the design, is recorded with
             ``accepted=False``, resets the optimiser state and divides the trust factor
             that scales later steps by 16).
+        min_lmi_margin: reject a candidate unless the largest eigenvalues of (12) and
+            (13), recomputed in NumPy, are below ``-min_lmi_margin`` (default 0: the
+            certificate alone). The certified optimum lies on the boundary of (13), so
+            without a margin the tuned design is certified with a thin slack (about the
+            solver's ``margin`` of 1e-6); a positive value keeps the iterates inside.
         eval_runs: if > 0, each accepted design's hard ultimate bound is also measured on
             this many runs (seed ``eval_seed``) at the plant's gamma (history
             ``empirical_bound``; the empirical objective reports its training runs' bound
@@ -653,6 +659,7 @@ def tune(
     tuned = _check_tuned(tuned)
     tuned_idx = tuple(sorted(DESIGN_NAMES.index(t) for t in tuned))
     learning_rate = positive_scalar("learning_rate", learning_rate)
+    min_lmi_margin = positive_scalar("min_lmi_margin", min_lmi_margin, allow_zero=True)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
     c_min = objective.c_min
     z = _to_z(x0, c_min, tuned)
@@ -678,6 +685,9 @@ def tune(
             return None, "LMI: " + str(exc).splitlines()[0][:160]
         if not des.certificate.ok:  # synthesize raises first; kept as a second guard
             return None, f"certificate failed: {des.certificate.failures()}"
+        worst = max(des.certificate.lmi12_max_eig, des.certificate.lmi13_max_eig)
+        if not worst < -min_lmi_margin:
+            return None, f"LMI slack {-worst:.3g} below min_lmi_margin = {min_lmi_margin:g}"
         recompiled = False
         if isinstance(objective, EmpiricalObjective):
             recompiled = objective.ensure_dt(
@@ -787,6 +797,7 @@ def tune(
         "grad_mode": grad_mode,
         "max_backtracks": int(max_backtracks),
         "max_stalls": int(max_stalls),
+        "min_lmi_margin": min_lmi_margin,
         "design_gamma": objective.design_gamma,
         "plant_gamma": objective.plant_gamma,
         "c_min": c_min,

@@ -142,6 +142,14 @@ def test_certified_tuning_decreases_bound_and_every_iterate_is_certified(cert):
         assert h["certified_bound"] == pytest.approx(des.bound.e_bound, rel=1e-6)
 
 
+def test_min_lmi_margin_keeps_iterates_inside(cert):
+    x0 = DesignPoint(6.0, 0.03, 400.0, 1e-2)
+    res = tune(cert, x0, steps=6, learning_rate=0.5, min_lmi_margin=1e-2)
+    assert res.losses[-1] < res.losses[0]
+    for h in res.history:
+        assert max(h["lmi12_max_eig"], h["lmi13_max_eig"]) < -1e-2
+
+
 def test_empirical_tuning_decreases_loss(emp):
     res = tune(emp, DesignPoint(*POINTS[0]), steps=3, learning_rate=0.1)
     assert res.stopped == "steps"

@@ -45,7 +45,7 @@ def gradient_report(p, quick=False):
 
     runs = 64 if quick else 256
     opts = EngineOptions(
-        horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, soft_temperature=0.002, checkpoint=True
+        horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, soft_temperature=0.05, checkpoint=True
     ).resolve(p.system, p.params)
     eng = BatchEngine(p.system, opts, p.params)
     Y0 = jnp.asarray(p.initial_states(runs).T)
@@ -59,7 +59,7 @@ def gradient_report(p, quick=False):
     rev = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
     fmode = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))
     out = dict(
-        runs=runs, dt=opts.dt, horizon=p.horizon, soft_temperature=0.002, params=["c", "gamma"]
+        runs=runs, dt=opts.dt, horizon=p.horizon, soft_temperature=0.05, params=["c", "gamma"]
     )
     cf, tf, val = _timed(fwd, c0, g0)
     out["forward"] = dict(seconds=tf, compile_s=cf, loss=float(val))

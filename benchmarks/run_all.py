@@ -415,21 +415,32 @@ def diffrax_entries(b: Bench, args):
 
 
 def expint_entries(b: Bench, args):
-    from benchmarks.baselines.expint import ExpIntegrator
+    from benchmarks.baselines.expint import ExpIntegrator, set_blas_threads
 
-    for h, exact in ((0.2, True), (0.25, True), (0.05, False)):
-        e = ExpIntegrator(b.p, h, exact_forcing=exact)
-        what = "harmonic forcing exact" if exact else "forcing in N"
-        b.add(
-            f"ETDRK4 h={h:g}, {what} (NumPy + BLAS, batched)",
-            "expint",
-            e.bounds,
-            rhs_evals=e.rhs_evals_per_run(),
-            threads=None,
-            timed_runs=min(b.runs, 2000),
-            notes=f"{e.steps_per_run()} steps; linear part exact via phi-functions of M h; "
-            "Hermite output of e on the grid",
-        )
+    prev = set_blas_threads(1)
+    try:
+        for h, exact, threads in (
+            (0.25, True, 1),
+            (0.25, True, 2),
+            (0.2, True, 1),
+            (0.05, False, 1),
+        ):
+            e = ExpIntegrator(b.p, h, exact_forcing=exact)
+            what = "harmonic forcing exact" if exact else "forcing in N"
+            set_blas_threads(threads)
+            b.add(
+                f"ETDRK4 h={h:g}, {what} (NumPy, {threads} BLAS thread{'s' * (threads > 1)})",
+                "expint",
+                e.bounds,
+                rhs_evals=e.rhs_evals_per_run(),
+                threads=threads,
+                timed_runs=min(b.runs, 2000),
+                notes=f"{e.steps_per_run()} steps; linear part exact via phi-functions of M h; "
+                "Hermite output of e on the grid",
+            )
+    finally:
+        if prev is not None:
+            set_blas_threads(prev)
 
 
 # ------------------------------------------------------------------------------------------

@@ -164,3 +164,27 @@ class ExpIntegrator:
         c = a @ s.E2_T + (2 * Nb - Nu) @ s.Q_T
         Nc = self.N(t + h, c)
         return U @ s.E_T + Nu @ s.F1_T + (Na + Nb) @ (2 * s.F2_T) + Nc @ s.F3_T
+
+
+def set_blas_threads(n: int) -> int | None:
+    """Best effort: set NumPy's OpenBLAS thread count (returns the previous count, or None).
+
+    Tiny GEMMs ((R, 26) @ (26, 26)) gain little from a second BLAS thread and suffer badly
+    from its spin-waiting when the machine is loaded, so the entry can run single-threaded.
+    """
+    import ctypes
+    import glob
+    import os
+
+    libs = glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so")
+    )
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+            prev = lib.scipy_openblas_get_num_threads64_()
+            lib.scipy_openblas_set_num_threads64_(int(n))
+            return prev
+        except (OSError, AttributeError):
+            continue
+    return None

@@ -49,7 +49,7 @@ HORIZON = 30.0 if SMALL else 80.0  # simulated seconds; the slow observer modes 
 TAIL = 10.0 if SMALL else 20.0  # window at the end over which max ||e|| is read
 SAVE_DT = 0.05 if SMALL else 0.01  # spacing of the saved time grid
 GRID = (6, 7) if SMALL else (26, 31)  # (kappa, p1) points of the feasibility map
-N_ALPHA = 4 if SMALL else 12  # decay rates tried by the gains certificate
+N_ALPHA = 2 if SMALL else 12  # decay rates tried by the gains certificate
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print("small sizes" if SMALL else "default sizes", f"(horizon {HORIZON:g} s)")
@@ -290,7 +290,7 @@ fig = fj.plotting.plot_gamma_profile(limits["paper: Q = diag(1/q)"])
 
 # %%
 ex005 = fj.paper_example(gamma=0.005)
-design = fj.best_design(ex005.system, gamma=0.005, max_evals=30 if SMALL else 300)
+design = fj.best_design(ex005.system, gamma=0.005, max_evals=10 if SMALL else 300)
 sc = design.scalars
 print(
     f"best Theorem 1 design at gamma = 0.005: kappa = {sc.kappa:.4g}, p1 = {sc.p1:.4g}, "

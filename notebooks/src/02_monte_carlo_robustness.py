@@ -40,17 +40,15 @@ import numpy as np
 
 import formjax as fj
 import formjax.plotting  # the figures (imports matplotlib; `import formjax` alone does not)
-from formjax import montecarlo
-from formjax.engine import EngineOptions
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 RUNS = 64 if SMALL else 4096  # runs of the main study
 SWEEP_RUNS = 16 if SMALL else 256  # runs per point of the sweeps (the same runs at each)
-GRAPH_RUNS = 16 if SMALL else 512  # runs on the larger random graph
+GRAPH_RUNS = 16 if SMALL else 256  # runs on the larger random graph
 HORIZON, TAIL = (10.0, 5.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
-CHUNK = 64 if SMALL else 256  # runs per compiled chunk (one program serves every study)
-N_ALPHA = 3 if SMALL else 6  # decay rates tried by each gains certificate
-GAMMAS = [0.0, 0.03, 0.08] if SMALL else [0.0, 0.01, 0.02, 0.03, 0.05, 0.08]
+CHUNK = 16 if SMALL else 256  # runs per chunk: = SWEEP_RUNS, so one program serves all
+N_ALPHA = 2 if SMALL else 6  # decay rates tried by each gains certificate
+GAMMAS = [0.01, 0.05] if SMALL else [0.005, 0.01, 0.02, 0.03, 0.05, 0.08]
 FREQ = [0.5, 1.0, 2.0] if SMALL else [0.0, 0.25, 0.5, 0.75, 0.9, 1.0, 1.1, 1.5, 2.0, 3.0]
 N_BIG = 6 if SMALL else 12  # followers of the random graph
 T_START = time.perf_counter()
@@ -82,15 +80,15 @@ print(
 #
 # Each run draws the followers' initial positions uniformly in [-20, 20]^2 and a
 # disturbance per follower with amplitude 0.5-1.5 and a random phase; the leader starts
-# at the origin. `montecarlo.run_study` integrates them in chunks and returns per-run
+# at the origin. `fj.run_study` integrates them in chunks and returns per-run
 # metrics and summary statistics. Failed runs (diverging or non-finite) are counted and
 # excluded, never averaged in; *unsettled* runs, whose error was still shrinking when
 # the tail window began, are kept and counted.
 
 # %%
-options = EngineOptions(horizon=HORIZON, tail=TAIL)
+options = fj.EngineOptions(horizon=HORIZON, tail=TAIL)
 t0 = time.perf_counter()
-study = montecarlo.run_study(
+study = fj.run_study(
     system, params, runs=RUNS, seed=0, options=options, chunk=CHUNK, certified_bound=cert.e_bound
 )
 s = study.summary
@@ -117,11 +115,12 @@ plt.show()
 # %% [markdown]
 # Two things stand out. No run comes near the certified bound: the proof holds with a
 # margin of about five. And the distribution is extremely narrow: the bounds of all
-# runs agree to within two per cent, although the initial errors range over an order
-# of magnitude. After the transient, what is left does not remember where a run
-# started. The second panel below shows the same for the disturbance: the bound does
-# not grow with the disturbance's amplitude, because the observer estimates and
-# cancels it (its error dynamics (16) do not involve w at all).
+# runs agree to within two per cent, although the initial errors range from about 10
+# to 50 (first panel below). After the transient, what is left hardly remembers where a
+# run started. The second panel shows the same for the disturbance: the bound barely
+# grows with the disturbance's amplitude, because the observer estimates and cancels
+# it (its error dynamics (16) do not involve w at all; the faint trend that remains is
+# the tail of the slow observer transient, whose size scales with the amplitude).
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
@@ -148,18 +147,18 @@ plt.show()
 #
 # ## 3. Sensitivity to gamma
 #
-# `montecarlo.sweep` repeats the study over a grid of one scenario parameter with the
+# `fj.sweep` repeats the study over a grid of one scenario parameter with the
 # same runs at every point, so differences between points are the parameter's effect
 # alone. For each gamma we also ask for the certificate of the published gains.
 
 # %%
 t0 = time.perf_counter()
-sw_gamma = montecarlo.sweep(
+sw_gamma = fj.sweep(
     system, params, {"gamma": GAMMAS}, runs=SWEEP_RUNS, options=options, chunk=CHUNK
 )
 certified = []
 for g in GAMMAS:
-    cg = fj.gains_certificate(system, 6.0, K, L, gamma=max(g, 1e-9), n_alpha=N_ALPHA)
+    cg = fj.gains_certificate(system, 6.0, K, L, gamma=g, n_alpha=N_ALPHA)
     certified.append(cg.e_bound if cg.ok else np.nan)
 certified = np.array(certified)
 print(
@@ -177,11 +176,13 @@ fig.axes[0].set_title("Ultimate bound against gamma (published gains)")
 plt.show()
 
 # %% [markdown]
-# The observed bound grows in proportion to gamma, about 1.2 per unit of 0.01, as
-# the forcing argument predicts; at gamma = 0 only the tail of the slow observer
-# transient remains. The certified bound grows linearly too, at about five times the
-# observed value, and it keeps a certificate up to the largest gamma tried: the
-# published gains are robust far beyond what Theorem 1 can show (gamma ~ 0.01).
+# The observed bound grows in proportion to gamma, close to 1.18 gamma, as the forcing
+# argument predicts. (At the smallest gamma the tail window still sees a little of the
+# slow observer transient, time constant 11.6 s: a 60 s run measures a finite-horizon
+# maximum, while the certificate bounds the limit.) The certified bound grows linearly
+# too, at about five times the observed value, and a certificate exists up to the
+# largest gamma tried: the published gains are provably robust far beyond what
+# Theorem 1 can show (gamma ~ 0.01).
 #
 # ## 4. A disturbance frequency the observer does not know
 #
@@ -193,7 +194,7 @@ plt.show()
 
 # %%
 t0 = time.perf_counter()
-sw_freq = montecarlo.sweep(
+sw_freq = fj.sweep(
     system, params, {"S_true_scale": FREQ}, runs=SWEEP_RUNS, options=options, chunk=CHUNK
 )
 print(
@@ -223,7 +224,8 @@ plt.show()
 # grows, and so does the spread: now the bound depends on each run's disturbance
 # amplitude, since an unmodelled disturbance is only partly cancelled. The loss is
 # graceful: doubling or halving the frequency raises the median bound by a fifth or
-# less, and no run fails; even constant disturbances (k = 0) are largely rejected. The
+# less, no run fails over the whole range tried, and even constant disturbances
+# (k = 0) are largely rejected. The
 # high-gain observer tracks slow signals it does not model, but the certificate, which
 # assumes S_true = S, no longer applies, and the bound is not guaranteed.
 #
@@ -275,13 +277,13 @@ print(
 )
 
 t0 = time.perf_counter()
-study_big = montecarlo.run_study(
+study_big = fj.run_study(
     big,
     big_params,
     runs=GRAPH_RUNS,
     seed=0,
     chunk=CHUNK,
-    options=EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense"),
+    options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense"),
 )
 sb = study_big.summary
 print(
@@ -346,7 +348,8 @@ plt.show()
 #   the formation, which the protocol does not cancel, not by the disturbances, which
 #   the observer does cancel.
 # * A disturbance frequency the observer does not model degrades the bound gracefully
-#   (no failures over a factor of ten in frequency) but leaves the theory's guarantees.
+#   (no failures from constant disturbances to three times the modelled frequency), but
+#   outside the theory: no certificate covers S_true != S.
 # * On a random 12-follower digraph the paper's Q fails Lemma 1 and the lemma's own Q
 #   gives the coupling gain; the same K and L then keep every run bounded.
 

@@ -41,15 +41,13 @@ import numpy as np
 
 import formjax as fj
 import formjax.plotting  # the figures (imports matplotlib; `import formjax` alone does not)
-from formjax import montecarlo, tuning
-from formjax.engine import EngineOptions
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 RUNS = 4 if SMALL else 16  # training runs (common random numbers)
 HORIZON, TAIL = (4.0, 2.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
 STEPS = 2 if SMALL else 10  # optimiser steps
 HELDOUT = 16 if SMALL else 256  # fresh runs for the comparison
-N_ALPHA = 4 if SMALL else 12  # decay rates tried by the gains certificate
+N_ALPHA = 2 if SMALL else 12  # decay rates tried by the gains certificate
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print(
@@ -82,11 +80,11 @@ print(
 # %%
 ex = fj.paper_example()  # the plant: gamma = 0.03, the paper's Q
 system = ex.system
-options = EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense")
-objective = tuning.EmpiricalObjective(
+options = fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense")
+objective = fj.EmpiricalObjective(
     system, design_gamma=0.005, runs=RUNS, seed=0, options=options, energy_weight=1e-8
 )
-x0 = tuning.DesignPoint(c=6.0, kappa=0.03, p1=400.0, kappa1=1e-2)
+x0 = fj.DesignPoint(c=6.0, kappa=0.03, p1=400.0, kappa1=1e-2)
 design0 = objective.design(x0)  # Theorem 1 in NumPy, with its independent certificate
 print(f"start: {x0}")
 print(
@@ -97,17 +95,20 @@ print(f"  Lemma 1 (paper's Q): c must exceed c_min = {objective.c_min:.4f}")
 
 # %% [markdown]
 # One call returns the loss, its gradient with respect to x = (c, kappa, p1, kappa1)
-# and diagnostics. The first call compiles the forward-mode derivative of the
-# simulation; later calls at new designs reuse it.
+# and diagnostics. Forward mode pushes one tangent per scalar through the simulation, so
+# we ask only for the two we tune (`indices=(0, 1)`: c and kappa; the other entries come
+# back as NaN). The first call compiles the forward-mode derivative of the simulation;
+# later calls at new designs, and the tuner below, reuse it.
 
 # %%
 x = x0.as_array()
 t0 = time.perf_counter()
-loss, grad, aux = objective.value_and_grad(x, "forward")
+TUNED = (0, 1)  # indices of c and kappa in x
+loss, grad, aux = objective.value_and_grad(x, "forward", indices=TUNED)
 jax.block_until_ready(grad)
 t_first = time.perf_counter() - t0
 t0 = time.perf_counter()
-jax.block_until_ready(objective.value_and_grad(x, "forward")[1])
+jax.block_until_ready(objective.value_and_grad(x, "forward", indices=TUNED)[1])
 t_again = time.perf_counter() - t0
 print(f"first call {t_first:.1f} s (compiles), second call {t_again:.2f} s")
 print(
@@ -115,7 +116,7 @@ print(
     f"(hard {float(aux['hard_bound']):.6g}) + 1e-8 x energy {float(aux['control_energy']):.4g}"
 )
 print(f"failed runs: {int(aux['failed'])}")
-print("gradient d loss / d (c, kappa, p1, kappa1) =", np.asarray(grad))
+print("gradient d loss / d (c, kappa) =", np.asarray(grad)[:2])
 
 # %% [markdown]
 # ## 2. Gradient check
@@ -125,36 +126,42 @@ print("gradient d loss / d (c, kappa, p1, kappa1) =", np.asarray(grad))
 # so the comparison isolates the derivative: implicit differentiation of the SDPs and
 # forward mode through the integrator on one side, plain re-evaluation on the other.
 # With float64 and this step the difference quotient is good to about 1e-7 relative
-# (truncation error O(h^2), round-off of order 1e-16 |L| / h); for p1, whose
-# derivative is tiny compared with the loss, round-off leaves fewer digits.
+# (truncation error O(h^2), round-off of order 1e-16 |L| / h). (The test suite checks
+# the p1 derivative too, at several designs.)
 
 
 # %%
 def loss_at(y):
-    return float(objective.value_and_grad(y, "forward")[0])
+    return float(objective.value_and_grad(y, "forward", indices=TUNED)[0])
 
 
-fd = tuning.finite_difference_gradient(loss_at, x, rel_step=1e-4, indices=(0, 1, 2))
+fd = []
+for i in TUNED:
+    h = 1e-4 * abs(x[i])
+    up, down = x.copy(), x.copy()
+    up[i] += h
+    down[i] -= h
+    fd.append((loss_at(up) - loss_at(down)) / (2 * h))
 print(f"{'':6s} {'autodiff':>14s} {'central diff.':>14s} {'rel. error':>11s}")
-for name, g, f in zip(("c", "kappa", "p1"), np.asarray(grad)[:3], fd, strict=True):
+for name, g, f in zip(("c", "kappa"), np.asarray(grad)[:2], fd, strict=True):
     print(f"{name:6s} {g:14.7e} {f:14.7e} {abs(g - f) / abs(f):11.2e}")
 
 # %% [markdown]
-# The derivatives agree. The last column above is not the whole story: the sizes of the
-# scalars differ by four orders of magnitude, so the sensitivities compare better in
-# relative terms, x_i dL/dx_i (the change of the loss for a 100 % change of x_i):
+# The derivatives agree. Since c and kappa differ in size by two orders of magnitude,
+# their sensitivities compare better in relative terms, x_i dL/dx_i (the change of the
+# loss for a 100 % change of x_i):
 
 # %%
-for name, xi, g in zip(("c", "kappa", "p1"), x[:3], np.asarray(grad)[:3], strict=True):
+for name, xi, g in zip(("c", "kappa"), x[:2], np.asarray(grad)[:2], strict=True):
     print(f"{name:6s} x dL/dx = {xi * g:+.3e}")
 
 # %% [markdown]
-# c and kappa move the loss most; p1, with the observer scale already large, matters
-# less, which is one reason to tune c and kappa here.
+# Raising c raises the loss (a stiffer coupling costs control energy), raising kappa
+# lowers it: the tuner will move them in those directions.
 #
 # ## 3. Tuning c and kappa
 #
-# `tuning.tune` runs Adam on unconstrained coordinates z = (log(c - c_min), log kappa),
+# `fj.tune` runs Adam on unconstrained coordinates z = (log(c - c_min), log kappa),
 # so c stays above Lemma 1's bound and kappa positive. Every candidate step is checked
 # before it is accepted: Theorem 1 is re-solved in NumPy with its independent
 # certificate, and the loss and gradient must be finite. A candidate that fails is
@@ -163,7 +170,7 @@ for name, xi, g in zip(("c", "kappa", "p1"), x[:3], np.asarray(grad)[:3], strict
 
 # %%
 t0 = time.perf_counter()
-result = tuning.tune(objective, x0, steps=STEPS, tuned=("c", "kappa"), learning_rate=0.1)
+result = fj.tune(objective, x0, steps=STEPS, tuned=("c", "kappa"), learning_rate=0.1)
 print(f"{STEPS} steps in {time.perf_counter() - t0:.1f} s; stopped: {result.stopped}")
 print(
     f"{'step':>4s} {'loss':>12s} {'hard bound':>11s} {'energy':>10s} {'c':>8s} "
@@ -201,13 +208,13 @@ designs = {
     "tuned (Theorem 1)": result.best_design.params(system, gamma=0.03),
     "published (paper)": ex.params,
 }
-base = EngineOptions(horizon=HORIZON, tail=TAIL)
+base = fj.EngineOptions(horizon=HORIZON, tail=TAIL)
 dt = min(base.resolve(system, p).dt for p in designs.values())
 held = {}
 t0 = time.perf_counter()
 for name, p in designs.items():
-    held[name] = montecarlo.run_study(
-        system, p, runs=HELDOUT, seed=1, options=EngineOptions(horizon=HORIZON, tail=TAIL, dt=dt)
+    held[name] = fj.run_study(
+        system, p, runs=HELDOUT, seed=1, options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=dt)
     )
 print(f"{HELDOUT} held-out runs per design in {time.perf_counter() - t0:.1f} s (dt = {dt:g} s)")
 print(

@@ -18,7 +18,7 @@
 # The runs go through formjax's batched fixed-step engine (RK4, many runs side by side
 # in one compiled program); run i always starts from `fold_in(PRNGKey(seed), i)`, so
 # any run can be reproduced alone and the results do not depend on how the runs are
-# chunked. Default sizes take about a minute and a half of CPU time;
+# chunked. Default sizes take about a minute on a two-core CPU;
 # `FORMJAX_NOTEBOOK_SMALL=1` shrinks every size.
 
 # %% [markdown]

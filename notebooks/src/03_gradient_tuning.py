@@ -19,9 +19,9 @@
 # check it against central finite differences; after tuning we compare the designs on
 # fresh runs that the tuner never saw.
 #
-# At the default sizes most of the run time (about a minute and a half of CPU time on
-# two cores) goes into compiling the differentiated simulation once;
-# `FORMJAX_NOTEBOOK_SMALL=1` shrinks every size.
+# At the default sizes the notebook runs in about a minute on a two-core CPU, much of
+# it compiling the differentiated simulation once; `FORMJAX_NOTEBOOK_SMALL=1` shrinks
+# every size.
 
 # %% [markdown]
 # **Float64**, turned on in the first code cell (formjax never does it for you): the
@@ -190,9 +190,10 @@ fig = fj.plotting.plot_tuning_history(result)
 # %% [markdown]
 # The tuner lowers c towards Lemma 1's bound and raises kappa: a larger kappa makes (12)
 # ask for less, the synthesised K becomes gentler, and the control energy falls
-# markedly, while the simulated ultimate bound grows by a fraction of a per cent. Near
-# the end the steps shrink and some are pulled back: the optimum sits near the edge of
-# the region where (12)-(13) are feasible.
+# markedly, while the simulated ultimate bound grows by a fraction of a per cent. By
+# step 10 the loss has levelled off; run longer, the tuner starts to pull candidate
+# steps back, because the optimum sits near the edge of the region where (12)-(13) are
+# feasible.
 #
 # ## 4. Held-out comparison
 #

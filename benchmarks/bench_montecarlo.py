@@ -136,7 +136,8 @@ def main(argv=None) -> int:
     ref = _reference_bounds(ex, Y0, observation_grid(opts.horizon, opts.obs_dt), opts.obs_dt)
     rel = np.abs(first.metrics["ultimate_bound"][:n_acc] - ref) / ref
     print(
-        f"accuracy vs DOP853 (rtol 1e-11), {n_acc} runs: max relative error {rel.max():.2e} (dt = {opts.dt})"
+        f"accuracy vs DOP853 (rtol 1e-11), {n_acc} runs: "
+        f"max relative error {rel.max():.2e} (dt = {opts.dt})"
     )
 
     # 2. small study (compiled above; this call reuses the compiled program)
@@ -194,7 +195,8 @@ def main(argv=None) -> int:
         rss_s = f"{rss:12.0f}" if rss is not None else f"{'-':>12}"
         print(f"{name:>18} {comp:10.2f} {w:10.2f} {rps:10.0f} {rss_s}")
     print(
-        f"\n(devices {args.devices}, chunk {args.chunk}, dt {opts.dt}, float64; wall is after compilation)"
+        f"\n(devices {args.devices}, chunk {args.chunk}, dt {opts.dt}, float64; "
+        "wall is after compilation)"
     )
     print(
         "ultimate bound over the small study: "

@@ -35,6 +35,22 @@ __version__ = "0.1.0"
 
 # Theorem 1 synthesis and certificates (issue 3)
 from .certificates import GainsCertificate, gains_certificate, optimized_q
+
+# batched Monte Carlo engine and studies (issue 4)
+from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
+from .metrics import metrics_from_samples, observation_grid
+from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep
+
+# single-run simulation (issue 2)
+from .simulate import (
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_SOLVER_FAILED,
+    Trajectory,
+    default_solver,
+    simulate,
+)
 from .synthesis import (
     Certificate,
     FeasibilityMap,
@@ -54,17 +70,6 @@ from .synthesis import (
     ultimate_bound,
 )
 
-# single-run simulation (issue 2)
-from .simulate import (
-    STATUS_MAX_STEPS,
-    STATUS_NONFINITE,
-    STATUS_OK,
-    STATUS_SOLVER_FAILED,
-    Trajectory,
-    default_solver,
-    simulate,
-)
-
 # gradient-based tuning of (c, kappa, p1) (issue 5)
 from .tuning import (
     CertifiedObjective,
@@ -75,8 +80,3 @@ from .tuning import (
     evaluate_designs,
     tune,
 )
-
-# batched Monte Carlo engine and studies (issue 4)
-from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
-from .metrics import metrics_from_samples, observation_grid
-from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep

@@ -28,7 +28,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dt", type=float, default=None, help="RK4 step (default: automatic)")
     p.add_argument("--gamma", type=float, default=0.03, help="Lipschitz constant of phi")
     p.add_argument("--a-row2", choices=("zero", "one"), default="zero", help="A's second row")
-    p.add_argument("--certified-bound", type=float, default=None, help="bound to mark")
+    p.add_argument(
+        "--certified-bound",
+        type=float,
+        default=None,
+        help="a certified ultimate bound of ||e|| to compare the runs with (see --certify)",
+    )
+    p.add_argument(
+        "--certify",
+        action="store_true",
+        help="compute the certified bound of the published gains at --gamma with the "
+        "S-procedure certificate (formjax.gains_certificate, a few seconds) and compare",
+    )
     p.add_argument("--traces", type=int, default=200, help="runs whose ||e(t)|| is plotted")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -46,7 +57,7 @@ class ProgressBar:
         frac = done / total if total else 1.0
         rate = done / seconds if seconds > 0 else float("nan")
         eta = (total - done) / rate if rate and rate == rate and rate > 0 else float("nan")
-        fill = int(round(self.width * frac))
+        fill = round(self.width * frac)
         bar = "#" * fill + "-" * (self.width - fill)
         self.stream.write(f"\r[{bar}] {done}/{total} runs  {rate:,.0f} runs/s  ETA {eta:,.1f} s   ")
         if done >= total:
@@ -84,6 +95,23 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = EngineOptions(horizon=args.horizon, tail=args.tail, dt=args.dt)
         ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+        if args.certify and args.certified_bound is None:
+            from .certificates import gains_certificate
+
+            p = ex.params
+            cert = gains_certificate(ex.system, p.c, p.K, p.observer_gain, gamma=args.gamma)
+            if not cert.ok:
+                print(
+                    "note: the published gains are not certified at this gamma; "
+                    "no certified bound to compare",
+                    file=sys.stderr,
+                )
+            else:
+                args.certified_bound = float(cert.e_bound)
+                print(
+                    f"certified (S-procedure, published gains, gamma = {args.gamma}): "
+                    f"limsup ||e|| <= {cert.e_bound:.4g}, decay rate {cert.decay_rate:.4g} 1/s"
+                )
         res = run_study(
             ex.system,
             ex.params,

@@ -592,6 +592,10 @@ class BatchEngine:
         g_half = jax.vmap(lambda t: _offsets(self.system, params, t)[0])(t_half)
         t_obs = jnp.arange(o.n_obs + 1).astype(dtype) * o.obs_dt
         _, ge_all, gw_all, gu_all = jax.vmap(lambda t: _offsets(self.system, params, t))(t_obs)
+        # the system's matrices are float64: keep every offset in the state's dtype
+        g_full, g_half, ge_all, gw_all, gu_all = (
+            jnp.asarray(a, dtype) for a in (g_full, g_half, ge_all, gw_all, gu_all)
+        )
 
         def observe(j, y):
             return self._observe(lf, ge_all[j], gw_all[j], gu_all[j], y)
@@ -648,9 +652,10 @@ class BatchEngine:
                 m_new = jnp.where(in_tail, jnp.maximum(c["soft_m"], ne), c["soft_m"])
                 m_fin = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
                 m_old = jnp.where(jnp.isfinite(c["soft_m"]), c["soft_m"], m_fin)
-                acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + jnp.where(
-                    in_tail, jnp.exp((ne - m_fin) / T_s), 0.0
-                )
+                # mask the exponent, not its value: exp of an unmasked argument before
+                # the tail overflows, and 0 * inf in the where's gradient is NaN
+                arg = jnp.where(in_tail, (ne - m_fin) / T_s, -jnp.inf)
+                acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + jnp.exp(arg)
                 out["soft_m"], out["soft_a"] = m_new, acc
             return out, ne
 

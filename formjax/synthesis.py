@@ -700,7 +700,7 @@ class _Programs:
         H0 = sc.r2 * pl.X - (sc.r3 + sc.kappa1 / sc.q_min) * Is - m * Is
         Hs = np.array([-(E @ pl.S + pl.S.T @ E) for E in EM])
         t13 = [(H0, Hs), (np.zeros((s, s)), np.array(EM))]
-        lin13 = np.array([np.trace(E) for E in EM]) / sc.r2
+        lin13 = np.array([np.trace(E) for E in EM]) / max(abs(sc.r2), 1e-12)  # as theta
         return (t12, np.zeros(len(EW))), (t13, lin13)
 
     def solve(self, sc: Theorem1Scalars, polish: bool = True, **solver_opts):

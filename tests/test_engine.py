@@ -184,7 +184,7 @@ def test_ultimate_bound_matches_dop853_reference(paper, key):
 
 
 def test_gradients_forward_reverse_and_finite_differences(paper, key):
-    opts = EngineOptions(horizon=0.5, tail=0.25, soft_temperature=0.05, checkpoint=True)
+    opts = EngineOptions(horizon=0.5, tail=0.25, soft_temperature=0.002, checkpoint=True)
     opts = opts.resolve(paper.system, paper.params)
     eng = BatchEngine(paper.system, opts, paper.params)
     Y0 = _initial_block(paper.system, paper.initial, key, 2)
@@ -262,3 +262,20 @@ def test_bad_options_raise(kwargs, match):
 def test_bad_initial_block_shape(short_engine, paper):
     with pytest.raises(ValueError, match=r"`Y0` must have shape \(D, B\) = \(26, B\)"):
         short_engine.run(paper.params, jnp.zeros((25, 3)))
+
+
+def test_float32_mode_runs_in_float32_and_agrees_with_float64(paper, key, short_engine):
+    def cast(dtype):
+        return jax.tree_util.tree_map(
+            lambda a: (
+                jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a
+            ),
+            paper.params,
+        )
+
+    Y0 = _initial_block(paper.system, paper.initial, key, 8)
+    run = jax.jit(short_engine.run)
+    o64 = run(cast(jnp.float64), Y0)
+    o32 = run(cast(jnp.float32), Y0.astype(jnp.float32))
+    assert o32.ultimate_bound.dtype == jnp.float32
+    np.testing.assert_allclose(o32.ultimate_bound, o64.ultimate_bound, rtol=1e-3)

@@ -14,10 +14,16 @@ from __future__ import annotations
 
 import argparse
 import os
+import pathlib
 import resource
+import sys
 import time
 
 import jax
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a source checkout without installing
+    sys.path.insert(0, str(ROOT))
 
 jax.config.update("jax_enable_x64", True)
 

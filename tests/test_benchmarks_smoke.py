@@ -97,7 +97,7 @@ def test_exponential_integrator_close_to_dop853(short):
 
 
 def test_bench_command_reports_missing_checkout(tmp_path, monkeypatch):
-    from formjax import _cmd_bench
+    from formjax.cli import bench as _cmd_bench
 
     assert _cmd_bench.find_script() == ROOT / "benchmarks" / "run_all.py"
     with pytest.raises(FileNotFoundError, match=r"has no benchmarks/run_all\.py"):

@@ -1,6 +1,6 @@
 """The ``formjax`` command line.
 
-Each subcommand lives in its own module ``formjax._cmd_<name>`` that defines
+Each subcommand lives in its own module ``formjax.cli.<name>`` that defines
 ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. The CLI turns
 on float64 (``jax_enable_x64``) before any JAX work, as every shipped workflow does.
 """
@@ -14,11 +14,11 @@ import sys
 
 # name -> module; a subcommand whose module is not part of this build is not offered.
 COMMANDS = {
-    "paper": "formjax._cmd_paper",
-    "synthesize": "formjax._cmd_synthesize",
-    "montecarlo": "formjax._cmd_montecarlo",
-    "tune": "formjax._cmd_tune",
-    "bench": "formjax._cmd_bench",
+    "paper": "formjax.cli.paper",
+    "synthesize": "formjax.cli.synthesize",
+    "montecarlo": "formjax.cli.montecarlo",
+    "tune": "formjax.cli.tune",
+    "bench": "formjax.cli.bench",
 }
 
 
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
             "All computations run in float64."
         ),
     )
-    from . import __version__
+    from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"formjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -105,11 +105,11 @@ def _design_report(des, out) -> dict:
 
 def run(args) -> int:
     """Run the subcommand; returns the exit status."""
-    from . import paper_example
-    from ._errors import InfeasibleLMIError
-    from .certificates import gains_certificate, optimized_q
-    from .graph import lemma1
-    from .synthesis import (
+    from .. import paper_example
+    from .._errors import InfeasibleLMIError
+    from ..certificates import gains_certificate, optimized_q
+    from ..graph import lemma1
+    from ..synthesis import (
         best_design,
         feasibility_map,
         largest_certifiable_gamma,
@@ -281,8 +281,8 @@ def _simulate(ex, des, args, out, bound=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from .sampling import sample_run
-    from .simulate import simulate
+    from ..sampling import sample_run
+    from ..simulate import simulate
 
     system = ex.system
     params = ex.params if des is None else des.params(system)

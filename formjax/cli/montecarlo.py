@@ -88,15 +88,15 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
-    from .engine import EngineOptions
-    from .examples import paper_example
-    from .montecarlo import run_study
+    from ..engine import EngineOptions
+    from ..examples import paper_example
+    from ..montecarlo import run_study
 
     try:
         options = EngineOptions(horizon=args.horizon, tail=args.tail, dt=args.dt)
         ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
         if args.certify and args.certified_bound is None:
-            from .certificates import gains_certificate
+            from ..certificates import gains_certificate
 
             p = ex.params
             cert = gains_certificate(ex.system, p.c, p.K, p.observer_gain, gamma=args.gamma)
@@ -157,7 +157,7 @@ def _plots(res, args) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plotting.montecarlo import (
+    from ..plotting.montecarlo import (
         plot_bound_distribution,
         plot_bound_vs_amplitude,
         plot_error_band,

@@ -179,11 +179,11 @@ def run(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from .dynamics import error_system_matrix
-    from .examples import PAPER_K, PAPER_OBSERVER_GAIN, paper_example
-    from .graph import lemma1
-    from .sampling import sample_run
-    from .simulate import simulate
+    from ..dynamics import error_system_matrix
+    from ..examples import PAPER_K, PAPER_OBSERVER_GAIN, paper_example
+    from ..graph import lemma1
+    from ..sampling import sample_run
+    from ..simulate import simulate
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -293,7 +293,7 @@ def _figures(traj, out: pathlib.Path, args) -> list[str]:
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from .plotting.paper import (
+    from ..plotting.paper import (
         plot_formation_errors,
         plot_observer_errors,
         plot_snapshots,

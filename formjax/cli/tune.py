@@ -106,7 +106,7 @@ def _surrogate(objective, x) -> dict:
     """Soft vs hard tail maximum at x: values, the soft gradient and FD of the hard one."""
     import jax
 
-    from .tuning import finite_difference_gradient
+    from ..tuning import finite_difference_gradient
 
     _, grad, aux = objective.value_and_grad(x, "forward")
     hard = jax.jit(lambda y: objective.loss_and_aux(y)[1]["hard_bound"])
@@ -122,9 +122,9 @@ def _surrogate(objective, x) -> dict:
 
 
 def run(args) -> int:
-    from .engine import EngineOptions
-    from .examples import paper_example
-    from .tuning import (
+    from ..engine import EngineOptions
+    from ..examples import paper_example
+    from ..tuning import (
         CertifiedObjective,
         DesignPoint,
         EmpiricalObjective,
@@ -271,7 +271,7 @@ def run(args) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .plotting.tuning import plot_bound_comparison, plot_tuning_history
+        from ..plotting.tuning import plot_bound_comparison, plot_tuning_history
 
         fig = plot_tuning_history(res)
         fig.savefig(out / "tuning_history.png", dpi=120)

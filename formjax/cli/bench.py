@@ -66,7 +66,7 @@ def find_script(repo=None) -> Path:
         candidates.append(Path(os.environ["FORMJAX_REPO"]))
     cwd = Path.cwd().resolve()
     candidates.extend([cwd, *cwd.parents])
-    candidates.append(Path(__file__).resolve().parent.parent)
+    candidates.append(Path(__file__).resolve().parents[2])
     for c in candidates:
         if (c / SCRIPT).is_file():
             return (c / SCRIPT).resolve()

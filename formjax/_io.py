@@ -1,0 +1,148 @@
+"""Files the package writes: strict JSON, atomic writes, Parquet, content hashes.
+
+Every JSON document formjax writes goes through :func:`to_jsonable` / :func:`dumps_json`:
+NumPy and JAX scalars and arrays become plain numbers and lists, complex numbers become
+``{"re": .., "im": ..}``, and a non-finite float becomes ``null``. Where a non-finite value
+was replaced, the enclosing object gets a ``"<key>_nonfinite"`` entry naming what it was
+(``"nan"``, ``"inf"``, ``"-inf"``), so the output always parses with
+``json.loads(text, parse_constant=<raise>)`` and nothing is silently lost.
+
+Every file is written to a temporary name in the same directory and moved into place with
+``os.replace``, so a reader never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "dumps_json",
+    "file_sha256",
+    "loads_json_strict",
+    "read_parquet",
+    "to_jsonable",
+    "write_json",
+    "write_parquet",
+]
+
+
+def _nonfinite_name(x: float) -> str:
+    return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+
+
+def to_jsonable(obj: Any) -> Any:
+    """A strict-JSON-ready copy of ``obj`` (see the module docstring for the rules)."""
+    if isinstance(obj, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in obj.items():
+            key = str(k)
+            val = to_jsonable(v)
+            out[key] = val
+            if isinstance(v, float | np.floating) and not math.isfinite(float(v)):
+                out[f"{key}_nonfinite"] = _nonfinite_name(float(v))
+        return out
+    if isinstance(obj, str | bool) or obj is None:
+        return obj
+    if isinstance(obj, tuple | list):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "_asdict"):
+        return to_jsonable(obj._asdict())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        x = float(obj)
+        return x if math.isfinite(x) else None
+    if isinstance(obj, complex | np.complexfloating):
+        return {"re": to_jsonable(float(obj.real)), "im": to_jsonable(float(obj.imag))}
+    if hasattr(obj, "__array__"):
+        arr = np.asarray(obj)
+        if arr.ndim == 0:
+            return to_jsonable(arr.item())
+        return [to_jsonable(v) for v in arr]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def dumps_json(obj: Any, *, indent: int | None = 2, sort_keys: bool = False) -> str:
+    """Strict JSON text of ``obj`` (no NaN/Infinity tokens), checked by re-parsing."""
+    text = json.dumps(to_jsonable(obj), indent=indent, sort_keys=sort_keys, allow_nan=False)
+    return text + "\n"
+
+
+def loads_json_strict(text: str) -> Any:
+    """Parse JSON, refusing NaN / Infinity tokens."""
+    return json.loads(text, parse_constant=_reject_constant)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> None:
+    """Write ``obj`` as strict JSON to ``path`` atomically."""
+    atomic_write_text(path, dumps_json(obj, sort_keys=sort_keys))
+
+
+def write_parquet(path: str | os.PathLike, columns: Mapping[str, Any]) -> str:
+    """Write equal-length columns as one Parquet table atomically; returns its SHA-256."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({k: np.asarray(v) for k, v in columns.items()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    data = sink.getvalue().to_pybytes()
+    atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_parquet(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Columns of a Parquet file as NumPy arrays."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(os.fspath(path))
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

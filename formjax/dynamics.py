@@ -24,6 +24,7 @@ from .graph import Graph
 from .model import AgentModel, Formation, check_formation_feasibility, input_decomposition
 
 __all__ = [
+    "EdgeWeights",
     "FormationSystem",
     "Params",
     "State",
@@ -52,6 +53,10 @@ class Params(NamedTuple):
         S_true: ``(s, s)`` exosystem that actually generates w (the observer uses the
             model's S); equal to it unless a mismatch is being studied.
         formation: pytree of formation parameters passed to ``d(t, params)``.
+        graph: ``None`` (the system's nominal graph, ``system.L1``/``system.L2``) or the
+            graph as traced data: a dense ``(N + 1, N + 1)`` adjacency (leader first, row i
+            lists whom i hears) or an :class:`EdgeWeights` edge list; see
+            :meth:`FormationSystem.laplacian_apply`.
     """
 
     c: Any
@@ -60,6 +65,19 @@ class Params(NamedTuple):
     gamma: Any
     S_true: Any
     formation: Any
+    graph: Any = None
+
+
+class EdgeWeights(NamedTuple):
+    """A sparse graph as data: edge k carries information ``senders[k] -> receivers[k]``.
+
+    Node 0 is the leader, 1..N the followers (``receivers`` are never 0). ``weights`` are
+    traced (differentiable); the indices are integer arrays of the same length.
+    """
+
+    receivers: Any
+    senders: Any
+    weights: Any
 
 
 class FormationSystem(eqx.Module):
@@ -174,10 +192,31 @@ class FormationSystem(eqx.Module):
         flat = x.reshape(-1, x.shape[-1])
         return gamma * jax.vmap(f)(flat).reshape(x.shape)
 
+    def laplacian_apply(self, params: Params, v, v0=None):
+        """``L1 v + L2 v0^T`` for ``v (N, k)``, ``v0 (k,)`` (omitted: 0) with the params' graph.
+
+        ``params.graph`` None uses the nominal ``L1``/``L2`` matrices; a dense adjacency
+        ``a`` gives ``z_i = sum_j a_ij (v_i - v_j)`` over nodes j = 0..N with ``v_0 = v0``
+        (a contraction); an :class:`EdgeWeights` list gives the same by ``segment_sum``
+        over the edges. Either way the traced program does not grow with N.
+        """
+        g = params.graph
+        if g is None:
+            out = self.L1 @ v
+            return out if v0 is None else out + self.L2[:, None] * v0[None, :]
+        v0 = jnp.zeros_like(v[0]) if v0 is None else v0
+        V = jnp.concatenate([v0[None, :], v], axis=0)
+        if isinstance(g, EdgeWeights):
+            r = jnp.asarray(g.receivers)
+            diff = jnp.asarray(g.weights)[:, None] * (V[r] - V[jnp.asarray(g.senders)])
+            return jax.ops.segment_sum(diff, r - 1, num_segments=v.shape[0])
+        a = jnp.asarray(g)[1:]
+        return jnp.sum(a, axis=1)[:, None] * v - a @ V
+
     def relative_state(self, t, y: State, params: Params):
         """z_i of Eq. (5): ``sum_j a_ij [(x_i - d_i) - (x_j - d_j)]`` with d_0 = 0, (N, n)."""
         d = self.formation(t, params.formation)
-        return self.L1 @ (y.x - d) + self.L2[:, None] * y.leader[None, :]
+        return self.laplacian_apply(params, y.x - d, y.leader)
 
     def command_input(self, t, params: Params):
         """v_i = -Bbar A d_i + Bbar d_i' of Remark 3, shape (N, m)."""
@@ -197,14 +236,15 @@ class FormationSystem(eqx.Module):
             eta'  = eta S^T + z (S L - L A)^T - c (L1 z) (L B K)^T (6)
             x0'   = A x0 + gamma phi(x0)                          (leader, u0 = 0, w0 = 0)
         """
-        A, B, F, S, L1 = self.A, self.B, self.F, self.S, self.L1
+        A, B, F, S = self.A, self.B, self.F, self.S
         Lo, K, c = params.observer_gain, params.K, params.c
         z = self.relative_state(t, y, params)
         w_hat = y.eta + z @ Lo.T
         u = c * (z @ K.T) + self.command_input(t, params) - w_hat @ F.T
         dx = y.x @ A.T + u @ B.T + self.phi(y.x, params.gamma) + y.w @ (B @ F).T
         dw = y.w @ params.S_true.T
-        deta = y.eta @ S.T + z @ (S @ Lo - Lo @ A).T - c * (L1 @ z) @ (Lo @ B @ K).T
+        L1z = self.laplacian_apply(params, z)
+        deta = y.eta @ S.T + z @ (S @ Lo - Lo @ A).T - c * L1z @ (Lo @ B @ K).T
         dleader = A @ y.leader + self.phi(y.leader, params.gamma)
         return State(leader=dleader, x=dx, w=dw, eta=deta)
 

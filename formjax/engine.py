@@ -1,44 +1,51 @@
-"""Batched fixed-step integrator of the closed loop (1), (2), (5), (6) with running metrics.
+"""Batched integrator of the closed loop (1), (2), (5), (6) with running metrics.
 
 The closed loop of :meth:`formjax.FormationSystem.vector_field` is semilinear. Stacking one
 run's state as ``y = (x0, x_1..x_N, w_1..w_N, eta_1..eta_N)`` (agent-major, ``D = n + N n +
-2 N s`` entries; 26 for the paper's example) it reads
+2 N s`` entries) it reads
 
     y' = M(params) y + g(t, params) + Phi(y),   Phi(y) = gamma * nonlinearity on x0 and x_i,
 
-where ``M`` is the linear part of (1), (2), (5), (6) with v_i of Remark 3, ``g(t)`` the
-formation and command-input terms (the same for every run) and ``Phi`` the Lipschitz term.
-``M`` and ``g`` are obtained from the system's own vector field (the Jacobian and the value
-at ``y = 0`` with ``gamma = 0``), inside the traced program, so they stay differentiable in
-c, K, the observer gain and S_true.
+where ``M`` is the linear part (the Jacobian of the system's own vector field at y = 0 with
+gamma = 0, taken inside the traced program, so it stays differentiable in c, K, the observer
+gain, S_true and the graph's weights), ``g(t)`` the formation and command-input terms, the
+same for every run, and ``Phi`` the Lipschitz term.
 
-The batch is laid out **batch-last**: a state block ``(D, B)`` for B runs. Each step is
-classical RK4 with a fixed step ``dt``; the products ``M y`` are written as explicit sums
-over the structural non-zeros of M (found once from the system's matrices), in a fixed
-order, so every run goes through exactly the same floating-point operations whatever B
-is: a batch gives bitwise the results of a loop over single runs, of ``jax.vmap`` of the
-single-run function, of any chunking and of any sharding over devices.
+Two kernels, both with a traced program whose size does not depend on N (the structure is
+in array shapes and contractions, never in Python loops over agents or non-zeros):
 
-Metrics (see :mod:`formjax.metrics` for the definitions) are kept as running values on the
-observation grid; trajectories are never stored except ``||e||`` when requested.
+``"exp"`` (exponential integrator)
+    ETDRK4 of Cox and Matthews on the deviation ``U = y - y_p`` from a particular solution
+    ``y_p' = M y_p + g(t)`` that is the same for every run: ``U' = M U + Phi(U + y_p(t))``.
+    The linear part is integrated exactly with ``exp(M h)`` and ``phi_k(M h)`` (one matrix
+    exponential of a 4D x 4D block matrix per study); ``y_p`` is tabulated once per study by
+    the exact propagator plus 3-point Gauss-Legendre quadrature of the forcing (order 6 on
+    sub-steps of at most 0.05 s), so any smooth forcing is treated, harmonic or not, at the
+    same per-run cost. The step is limited by the accuracy on the Lipschitz term only, not
+    by the stiff linear modes. The batch is laid out runs-first, ``(B, D)``, and every
+    product is ``Y @ W`` with the batch as the GEMM's rows: XLA:CPU's GEMM computes each
+    row with the same operations whatever the number of rows (measured; the column layout
+    ``W @ Y`` is not), so a run's result is bitwise independent of the batch. Outputs on
+    the observation grid between step ends come from cubic Hermite interpolation of the
+    (affine) outputs, exact at the step ends.
+``"rk4"`` (explicit, structured)
+    Classical RK4 on the agents' arrays ``(B, N, n)`` etc., the system's vector field
+    vmapped over the runs; the Laplacian is a dense contraction or an edge list with
+    ``segment_sum`` (``laplacian="auto"`` picks sparse above 64 followers). It serves large
+    networks (where dense matrix functions do not fit) and studies where every run has its
+    own graph (``Params.graph`` batched).
 
-Why fixed steps: the loop is stability-bound (error-system eigenvalues from about -58.5 to
--0.086 in the example), so adaptive steppers sit near the explicit stability limit anyway.
-Choice of dt, measured on the example against DOP853 (rtol 1e-12) on the same grid, relative
-error of the ultimate bound for RK4 at a fraction f of the stability limit h_max = 0.0450 s:
-
-    dt = 0.04   (f = 0.89): 2.3e-4   (fails the 1e-4 target: R(z) is poor near the edge)
-    dt = 1/30   (f = 0.74): 7.1e-5
-    dt = 0.025  (f = 0.56): 6.9e-6   <- default (obs_dt = 0.05, two steps per grid point)
-    dt = 0.02   (f = 0.44): 4.8e-7
-
-so the automatic rule takes the largest ``obs_dt / k`` below ``step_fraction = 0.6`` of
-h_max, a 14x margin on the 1e-4 target for the example.
+The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch of the
+study's own first runs, the largest step whose estimated relative error of the ultimate
+bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`) are kept as
+running values on the observation grid; trajectories are never stored except ``||e||``
+when requested.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fractions
 import math
 import warnings
 from typing import Any, NamedTuple
@@ -47,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import FormationSystem, Params, State
+from .dynamics import EdgeWeights, FormationSystem, Params, State
 
 __all__ = [
     "SIMD_PAD",
@@ -55,6 +62,9 @@ __all__ = [
     "EngineOptions",
     "LinearForm",
     "RawMetrics",
+    "StepChoice",
+    "StepSizeError",
+    "choose_step",
     "fast_sin",
     "flatten_state",
     "linear_form",
@@ -66,8 +76,18 @@ __all__ = [
 #: runs per block are padded to a multiple of this (see BatchEngine.run)
 SIMD_PAD = 8
 
+#: the "auto" integrator uses the exponential kernel up to this stacked state size D
+EXP_MAX_STATE = 512
+
+#: "auto" Laplacian: an edge list above this many followers
+SPARSE_MIN_FOLLOWERS = 64
+
 # RK4's stability interval on the negative real axis: |R(z)| <= 1 for z in [-2.7853, 0].
 RK4_REAL_LIMIT = 2.785293563405282
+
+
+class StepSizeError(ValueError):
+    """No step meets the accuracy target within the allowed work (or an explicit dt misses it)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -200,24 +220,6 @@ def _offsets(system: FormationSystem, params: Params, t):
     return tuple(f(t, z) for f in _affine_maps(system, params))
 
 
-def _generic_params(system: FormationSystem, params: Params) -> Params:
-    """Params with random entries: their linear form has every structural non-zero."""
-    rng = np.random.default_rng(12345)
-    _N, n, m, s = system.dims
-    return Params(
-        c=np.float64(1.0 + rng.random()),
-        K=rng.normal(size=(m, n)),
-        observer_gain=rng.normal(size=(s, n)),
-        gamma=np.float64(0.0),
-        S_true=rng.normal(size=(s, s)),
-        formation=params.formation,
-    )
-
-
-def _pattern(mat: np.ndarray) -> tuple[tuple[int, ...], ...]:
-    return tuple(tuple(int(j) for j in np.flatnonzero(row)) for row in mat)
-
-
 def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
     """Largest dt for which RK4 is stable on every decaying mode of M (NumPy, concrete params).
 
@@ -247,8 +249,13 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
 
 
 # --------------------------------------------------------------------------------------
-# options
+# options and the step choice
 # --------------------------------------------------------------------------------------
+
+
+def _ratio(value, unit):
+    """``value / unit`` as a Fraction with a small denominator (both floats in seconds)."""
+    return fractions.Fraction(value / unit).limit_denominator(4096)
 
 
 def _multiple(name, value, unit, unit_name):
@@ -260,6 +267,38 @@ def _multiple(name, value, unit, unit_name):
     return round(k)
 
 
+class StepChoice(NamedTuple):
+    """How the step was chosen, for a study's summary.
+
+    Attributes:
+        integrator: ``"exp"`` or ``"rk4"``.
+        dt: the step (s).
+        rule: ``"accuracy"`` (step doubling on a pilot batch), ``"explicit"`` (the user's
+            dt, checked on the pilot) or ``"stability"`` (RK4's stability rule, no check).
+        rtol: the target relative error of the ultimate bound.
+        estimated_error: ``max_r |ub_r(dt) - ub_r(dt / 2)| / ub_r(dt / 2)`` over the pilot
+            runs (an estimate of the error at dt, pessimistic by the order's factor: the
+            error at dt / 2 is about 16 times smaller), NaN if not estimated.
+        pilot_runs: runs of the pilot batch (the study's first runs).
+        tried: ``((dt, estimated_error), ...)`` in the order tried.
+        note: why a candidate was rejected or why no estimate exists.
+    """
+
+    integrator: str
+    dt: float
+    rule: str
+    rtol: float
+    estimated_error: float
+    pilot_runs: int
+    tried: tuple = ()
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        d = self._asdict()
+        d["tried"] = [list(t) for t in self.tried]
+        return d
+
+
 @dataclasses.dataclass(frozen=True)
 class EngineOptions:
     """Static settings of the batched engine (hashable; changing them recompiles).
@@ -268,13 +307,30 @@ class EngineOptions:
         horizon: final time T (s); default 60 s (the observer's slow modes need it).
         tail: length tau of the tail window [T - tau, T] (s); default 20 s.
         obs_dt: spacing of the observation grid on which every metric is defined (s);
-            horizon and tail must be multiples of it. Default 0.05 s.
-        dt: integrator step; must divide ``obs_dt``. ``None`` picks the largest
-            ``obs_dt / k`` at most ``step_fraction`` times the RK4 stability limit of the
-            params (0.025 s for the paper's example; see the module docstring).
-        step_fraction: fraction of the stability limit allowed for an automatic dt (0.6,
-            chosen by the accuracy measurement above).
-        safety: an explicit dt above ``safety`` times the stability limit raises (0.95).
+            horizon and tail must be multiples of it. Default 0.05 s. The ultimate bound is
+            a maximum over the grid points, so a coarse grid measures a smaller number than
+            the continuous-time supremum; "right" means equal, to ``rtol``, to the same
+            grid maximum of the exact solution (what the step choice controls).
+        dt: integrator step: ``obs_dt / k``, or (exponential integrator only) ``k obs_dt``
+            dividing ``envelope_dt``. ``None`` chooses it by accuracy (:func:`choose_step`).
+        integrator: ``"auto"`` (``"exp"`` when the stacked state has at most
+            :data:`EXP_MAX_STATE` entries and all runs share the graph, else ``"rk4"``),
+            ``"exp"`` (ETDRK4 on the semilinear loop) or ``"rk4"`` (explicit, structured).
+        rtol: target relative error of the ultimate bound for the step choice (1e-5).
+        step: ``"accuracy"`` (default) or ``"stability"`` (RK4 only: the largest
+            ``obs_dt / k`` below ``step_fraction`` times the RK4 stability limit, no pilot).
+        pilot_runs: runs of the pilot batch of the step choice (16).
+        max_steps: the most steps per run the step choice may pick; beyond it the study
+            is refused (:class:`StepSizeError`).
+        warmup: exponential integrator: length (s) of a start-up phase with a smaller step
+            (rounded down to envelope blocks, ending before the tail): the initial
+            transient (x far from the formation, sin(x) far from polynomial over a long
+            step) would otherwise leave an error that the slow observer modes carry into
+            the tail. 0 disables it.
+        warmup_factor: the start-up step is ``obs_dt / k``, the largest at most
+            ``dt / warmup_factor``.
+        step_fraction, safety: the stability rule's fraction, and the fraction of the RK4
+            stability limit above which an explicit RK4 dt raises (0.6, 0.95).
         envelope_dt: block length of the stored envelope (max of ||e|| per block),
             which gives the settling time; a multiple of ``obs_dt`` dividing the horizon.
         settle_rtol: a run is *settled* when the maximum of ||e|| over the window before
@@ -285,18 +341,30 @@ class EngineOptions:
             is *failed*.
         soft_temperature: if set, also compute a smooth surrogate of the ultimate bound
             (temperature-weighted log-mean-exp of ||e|| over the tail) for gradients.
-        fast_sin: use :func:`fast_sin` when the nonlinearity is ``jnp.sin``.
-        linear: ``"sparse"`` (explicit sums over the structural non-zeros of M, bitwise
-            independent of the batch size) or ``"dense"`` (``M @ Y`` matmuls).
+        fast_sin: use :func:`fast_sin` for ``jnp.sin``; ``None`` (default) does on the CPU
+            backend only (XLA:CPU's float64 sin is slow; GPUs have a fast one).
+        laplacian: ``"auto"``, ``"dense"`` or ``"sparse"`` (edge list + ``segment_sum``)
+            for the RK4 kernel's Laplacian; auto is sparse above
+            :data:`SPARSE_MIN_FOLLOWERS` followers.
+        linear: kept for compatibility (``"sparse"`` or ``"dense"``); no effect.
         checkpoint: wrap each envelope block in ``jax.checkpoint`` (reverse mode memory).
         record_error_norm: also return ||e(t_j)|| on the whole observation grid (keep the
             batch small).
+        accuracy: the :class:`StepChoice` that resolved dt (set by :meth:`resolve`; not part
+            of the options' identity).
     """
 
     horizon: float = 60.0
     tail: float = 20.0
     obs_dt: float = 0.05
     dt: float | None = None
+    integrator: str = "auto"
+    rtol: float = 1e-5
+    step: str = "accuracy"
+    pilot_runs: int = 16
+    max_steps: int = 400_000
+    warmup: float = 5.0
+    warmup_factor: int = 5
     step_fraction: float = 0.6
     safety: float = 0.95
     envelope_dt: float = 0.5
@@ -304,10 +372,12 @@ class EngineOptions:
     tube: float = 1.1
     divergence_bound: float = 1e6
     soft_temperature: float | None = None
-    fast_sin: bool = True
+    fast_sin: bool | None = None
+    laplacian: str = "auto"
     linear: str = "sparse"
     checkpoint: bool = False
     record_error_norm: bool = False
+    accuracy: StepChoice | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         for name in (
@@ -318,19 +388,39 @@ class EngineOptions:
             "divergence_bound",
             "safety",
             "step_fraction",
+            "rtol",
         ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"`{name}` must be a finite number > 0, got {v!r}")
-        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+        if self.dt is not None and not (
+            isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0
+        ):
             raise ValueError(f"`dt` must be a finite number > 0, got {self.dt!r}")
         if self.tail > self.horizon:
             raise ValueError(
                 f"`tail` = {self.tail} s must not exceed `horizon` = {self.horizon} s "
                 "(the tail window is [horizon - tail, horizon])"
             )
-        if self.linear not in ("sparse", "dense"):
-            raise ValueError(f"`linear` must be 'sparse' or 'dense', got {self.linear!r}")
+        for name, allowed in (
+            ("integrator", ("auto", "exp", "rk4")),
+            ("step", ("accuracy", "stability")),
+            ("laplacian", ("auto", "dense", "sparse")),
+            ("linear", ("sparse", "dense")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"`{name}` must be one of {', '.join(map(repr, allowed))}, "
+                    f"got {getattr(self, name)!r}"
+                )
+        if self.step == "stability" and self.integrator == "exp":
+            raise ValueError("`step` = 'stability' is RK4's rule; use integrator='rk4' or 'auto'")
+        if not (isinstance(self.warmup, int | float) and 0 <= self.warmup < math.inf):
+            raise ValueError(f"`warmup` must be a finite number >= 0, got {self.warmup!r}")
+        for name in ("pilot_runs", "max_steps", "warmup_factor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
         if self.soft_temperature is not None and not self.soft_temperature > 0:
             raise ValueError(f"`soft_temperature` must be > 0, got {self.soft_temperature!r}")
         if self.settle_rtol < 0 or self.tube < 1:
@@ -345,7 +435,9 @@ class EngineOptions:
                 f"`envelope_dt` = {self.envelope_dt} must divide `horizon` = {self.horizon}"
             )
         if self.dt is not None:
-            _multiple("obs_dt", self.obs_dt, self.dt, "dt")
+            self._step_layout(self.dt, self.integrator)
+
+    # --- grid ---------------------------------------------------------------------------
 
     @property
     def n_obs(self) -> int:
@@ -362,19 +454,106 @@ class EngineOptions:
         """Observation points per envelope block."""
         return round(self.envelope_dt / self.obs_dt)
 
+    def _step_layout(self, dt, integrator):
+        """``(steps per macro interval, grid points per macro interval)`` for step dt."""
+        r = _ratio(dt, self.obs_dt)
+        if abs(float(r) - dt / self.obs_dt) > 1e-9 * max(1.0, dt / self.obs_dt):
+            raise ValueError(
+                f"`dt` = {dt} must be obs_dt / k or k obs_dt for an integer k (obs_dt = "
+                f"{self.obs_dt})"
+            )
+        if r.numerator == 1:
+            return r.denominator, 1
+        if r.denominator != 1:
+            raise ValueError(
+                f"`obs_dt` = {self.obs_dt} must be a positive integer multiple of dt = {dt} "
+                "(or dt an integer multiple of obs_dt)"
+            )
+        if integrator == "rk4":
+            raise ValueError(f"RK4 needs `dt` <= `obs_dt` = {self.obs_dt}, got {dt}")
+        if self.obs_per_block % r.numerator:
+            raise ValueError(
+                f"`dt` = {dt} must divide `envelope_dt` = {self.envelope_dt} when it exceeds obs_dt"
+            )
+        return 1, r.numerator
+
     def steps_per_obs(self) -> int:
-        """RK4 steps per observation interval (dt must be resolved)."""
+        """Integrator steps per observation interval (1 when dt >= obs_dt)."""
         if self.dt is None:
             raise ValueError("dt is not resolved; use EngineOptions.resolve(system, params)")
-        return round(self.obs_dt / self.dt)
+        return self._step_layout(self.dt, self.integrator)[0]
 
-    def resolve(self, system: FormationSystem, params: Params, *, check: bool = True):
-        """Options with dt chosen (dt=None) or checked against the RK4 stability limit.
+    def n_steps(self) -> int:
+        """Steps per run over the horizon (dt resolved)."""
+        return round(self.horizon / self.dt)
+
+    # --- resolution ----------------------------------------------------------------------
+
+    def integrator_for(self, system: FormationSystem, per_run_graph: bool = False) -> str:
+        """The integrator ``"auto"`` resolves to for this system."""
+        if self.integrator != "auto":
+            if self.integrator == "exp" and per_run_graph:
+                raise ValueError(
+                    "integrator='exp' needs one graph for all runs (its matrix functions are "
+                    "per study); per-run graphs use integrator='rk4' or 'auto'"
+                )
+            return self.integrator
+        if self.step == "stability" or per_run_graph or state_size(system) > EXP_MAX_STATE:
+            return "rk4"
+        return "exp"
+
+    def resolve(
+        self,
+        system: FormationSystem,
+        params: Params,
+        *,
+        check: bool = True,
+        initial=None,
+        seed: int = 0,
+    ) -> EngineOptions:
+        """Options with the integrator and dt resolved (and an explicit dt checked).
+
+        Args:
+            system, params: the scenario (concrete params).
+            check: check an explicit dt on the pilot batch (warns when its estimated error
+                exceeds ``rtol``); RK4 above ``safety`` times its stability limit raises.
+            initial: the study's :class:`~formjax.InitialConditions` (pilot runs are its
+                first runs); default the paper's distribution.
+            seed: the study's seed.
 
         Raises:
-            ValueError: if an explicit dt exceeds ``safety`` times the stability limit
-                (pass ``check=False`` to run anyway).
+            StepSizeError: when no step meets ``rtol`` within ``max_steps`` steps per run.
+            ValueError: an explicit RK4 dt above ``safety`` times the stability limit.
         """
+        per_run = getattr(initial, "graphs", None) is not None
+        integ = self.integrator_for(system, per_run)
+        o = dataclasses.replace(self, integrator=integ)
+        if integ == "rk4" and self.step == "stability":
+            return o._resolve_stability(system, params, check)
+        if self.dt is None:
+            return choose_step(system, params, o, initial=initial, seed=seed)
+        if integ == "rk4" and check and state_size(system) <= 2048:
+            h_max = rk4_stability_limit(system, params)
+            if self.dt > self.safety * h_max:
+                raise ValueError(
+                    f"`dt` = {self.dt} exceeds {self.safety} x the RK4 stability limit "
+                    f"{h_max:.4g} s of these params (fastest decaying mode of M); use a "
+                    "smaller dt (obs_dt / k), the exponential integrator, or dt=None"
+                )
+        if not check:
+            choice = StepChoice(
+                integ,
+                float(self.dt),
+                "explicit",
+                self.rtol,
+                math.nan,
+                0,
+                note="not checked (check=False)",
+            )
+            return dataclasses.replace(o, accuracy=choice)
+        return check_step(system, params, o, initial=initial, seed=seed)
+
+    def _resolve_stability(self, system, params, check):
         h_max = rk4_stability_limit(system, params)
         if self.dt is None:
             k = (
@@ -382,18 +561,216 @@ class EngineOptions:
                 if math.isfinite(h_max)
                 else 1
             )
-            return dataclasses.replace(self, dt=self.obs_dt / k)
-        if check and self.dt > self.safety * h_max:
-            raise ValueError(
-                f"`dt` = {self.dt} exceeds {self.safety} x the RK4 stability limit "
-                f"{h_max:.4g} s of these params (fastest decaying mode of M); use a smaller "
-                "dt (obs_dt / k) or dt=None to choose it automatically"
-            )
-        if self.dt > h_max:
-            warnings.warn(
-                f"dt = {self.dt} is above the RK4 stability limit {h_max:.4g}", stacklevel=2
-            )
-        return self
+            dt = self.obs_dt / k
+        else:
+            dt = self.dt
+            if check and dt > self.safety * h_max:
+                raise ValueError(
+                    f"`dt` = {dt} exceeds {self.safety} x the RK4 stability limit "
+                    f"{h_max:.4g} s of these params (fastest decaying mode of M); use a "
+                    "smaller dt (obs_dt / k) or dt=None to choose it automatically"
+                )
+        choice = StepChoice(
+            "rk4",
+            float(dt),
+            "stability",
+            self.rtol,
+            math.nan,
+            0,
+            note=f"RK4 stability limit {h_max:.4g} s; accuracy not estimated",
+        )
+        return dataclasses.replace(self, dt=dt, integrator="rk4", accuracy=choice)
+
+
+def _candidates(o: EngineOptions, system, params) -> list[float]:
+    """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
+    that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
+    ``obs_dt / 2^i`` (RK4: from its stability limit down)."""
+    K = o.obs_per_block
+    out = []
+    if o.integrator == "exp":
+        out += [m * o.obs_dt for m in range(K, 1, -1) if K % m == 0 and m * o.obs_dt <= 0.5]
+        k0 = 1
+    else:
+        h_max = rk4_stability_limit(system, params) if state_size(system) <= 2048 else None
+        if h_max is None:
+            h_max = _spectral_step_bound(system, params)
+        k0 = max(1, math.ceil(o.obs_dt / (0.95 * h_max))) if math.isfinite(h_max) else 1
+    k = k0
+    while len(out) < 40:
+        h = o.obs_dt / k
+        if h * o.max_steps < o.horizon:
+            break
+        out.append(h)
+        k *= 2
+    return out
+
+
+def _spectral_step_bound(system, params) -> float:
+    """RK4 stability bound from a power-iteration estimate of M's spectral radius."""
+    D = state_size(system)
+    p0 = params._replace(gamma=jnp.zeros_like(jnp.asarray(params.gamma)))
+
+    def mv(v):
+        def vf(u):
+            return flatten_state(system, system.vector_field(0.0, unflatten_state(system, u), p0))
+
+        return jax.jvp(vf, (jnp.zeros(D),), (v,))[1]
+
+    v = jax.random.normal(jax.random.PRNGKey(1), (D,))
+    mvj = jax.jit(mv)
+    rho = 0.0
+    for _ in range(30):
+        w = mvj(v / jnp.linalg.norm(v))
+        rho = float(jnp.linalg.norm(w))
+        v = w
+    return RK4_REAL_LIMIT / (1.25 * rho) if rho > 0 else math.inf
+
+
+def _pilot(system, params, o: EngineOptions, initial, seed):
+    """The pilot batch: initial states (D, P) and per-run graphs (P, N+1, N+1) or None."""
+    from .sampling import InitialConditions, graph_key
+
+    initial = InitialConditions() if initial is None else initial
+    key = jax.random.PRNGKey(int(seed))
+    idx = jnp.arange(o.pilot_runs)
+    Y0 = jax.vmap(
+        lambda i: flatten_state(system, initial.sample(jax.random.fold_in(key, i), system))
+    )(idx).T
+    graphs = None
+    if getattr(initial, "graphs", None) is not None:
+        graphs, ok = jax.vmap(lambda i: initial.graphs.sample(graph_key(key, i)))(idx)
+        Y0 = Y0[:, np.asarray(ok)]
+        graphs = graphs[np.asarray(ok)]
+    return Y0, graphs
+
+
+def _pilot_bounds(system, params, o, dt, Y0, graphs):
+    eng = BatchEngine(
+        system,
+        dataclasses.replace(
+            o,
+            dt=dt,
+            accuracy=None,
+            soft_temperature=None,
+            record_error_norm=False,
+            checkpoint=False,
+        ),
+    )
+    raw = jax.jit(eng.run)(params, Y0, graphs)
+    ub = np.asarray(raw.ultimate_bound, np.float64)
+    ok = np.asarray(raw.finite) & np.isfinite(ub)
+    return ub, ok
+
+
+def _rel_error(ub, ok, ub2, ok2, ratio):
+    """Estimated relative error of the ultimate bound at step h from the bounds at h and at
+    h2 = ratio h (ratio < 1): ``|ub - ub2| / (1 - ratio^4)`` (fourth-order schemes),
+    relative to ub2, the maximum over the runs. inf when the refined runs are fine but the
+    coarse ones failed; NaN when every run fails at both."""
+    both = ok & ok2
+    if np.any(ok2 & ~ok):
+        return math.inf
+    if not both.any():
+        return math.nan
+    rel = np.abs(ub[both] - ub2[both]) / np.maximum(np.abs(ub2[both]), 1e-300)
+    return float(np.max(rel) / (1.0 - ratio**4))
+
+
+def choose_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
+    """The largest step whose estimated error of the ultimate bound is at most ``rtol``.
+
+    Step doubling on a pilot batch (the study's first ``pilot_runs`` runs, their own graphs
+    included): for each candidate h (largest first; for RK4 from its stability limit
+    down), the ultimate bounds at h and h / 2 give the estimate
+    ``max_r |ub_r(h) - ub_r(h/2)| / ub_r(h/2)``, which accounts for everything that limits
+    accuracy (the stiff linear modes, gamma's Lipschitz term, the forcing, the initial
+    transient). The first candidate that meets ``rtol`` is taken. If every pilot run fails
+    at three successive steps the closed loop itself diverges: the first step is taken
+    (failed runs are flagged anyway) with a note.
+
+    Returns:
+        ``options`` with ``dt``, ``integrator`` and ``accuracy`` (:class:`StepChoice`) set.
+
+    Raises:
+        StepSizeError: no candidate down to ``horizon / max_steps`` meets ``rtol``.
+    """
+    o = options
+    integ = o.integrator_for(system, getattr(initial, "graphs", None) is not None)
+    o = dataclasses.replace(o, integrator=integ)
+    Y0, graphs = _pilot(system, params, o, initial, seed)
+    cands = _candidates(o, system, params)
+    tried = []
+    cache = {}
+
+    def bounds(h):
+        if h not in cache:
+            cache[h] = _pilot_bounds(system, params, o, h, Y0, graphs)
+        return cache[h]
+
+    n_nan, i = 0, 0
+    while i < len(cands) - 1:
+        h, h2 = cands[i], cands[i + 1]
+        err = _rel_error(*bounds(h), *bounds(h2), h2 / h)
+        tried.append((h, err))
+        if math.isnan(err):
+            n_nan += 1
+            if n_nan >= 2:
+                choice = StepChoice(
+                    integ,
+                    cands[0],
+                    "accuracy",
+                    o.rtol,
+                    math.nan,
+                    Y0.shape[1],
+                    tuple(tried),
+                    "every pilot run fails at every step tried: the closed loop "
+                    "diverges; accuracy not estimated",
+                )
+                return dataclasses.replace(o, dt=cands[0], accuracy=choice)
+            i += 1
+            continue
+        if err <= o.rtol:
+            choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
+            return dataclasses.replace(o, dt=h, accuracy=choice)
+        # jump to the largest candidate the fourth-order error model expects to pass
+        # (with a factor 2 of margin); each new candidate is one more compiled pilot
+        target = h * (o.rtol / (2 * err)) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
+        i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
+    gam = float(np.asarray(params.gamma))
+    raise StepSizeError(
+        f"no step down to {cands[-1]:.3g} s ({o.max_steps} steps per run, `max_steps`) meets "
+        f"`rtol` = {o.rtol:g} on the ultimate bound with the {integ} integrator; estimated "
+        f"errors {[(float(f'{h:.4g}'), float(f'{e:.2g}')) for h, e in tried]}. The loop is "
+        f"too stiff for this budget (gamma = {gam:g} scales the Lipschitz term, which every "
+        "integrator treats explicitly); raise `max_steps`, loosen `rtol`, or shorten the "
+        "horizon"
+    )
+
+
+def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
+    """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
+    o = options
+    Y0, graphs = _pilot(system, params, o, initial, seed)
+    h = float(o.dt)
+    k_obs = o._step_layout(h, o.integrator)[1]
+    h2 = h / 2 if k_obs % 2 == 0 or k_obs == 1 else o.obs_dt
+    err = _rel_error(
+        *_pilot_bounds(system, params, o, h, Y0, graphs),
+        *_pilot_bounds(system, params, o, h2, Y0, graphs),
+        h2 / h,
+    )
+    note = ""
+    if not err <= o.rtol:
+        note = (
+            f"explicit dt = {h} misses rtol = {o.rtol:g}: estimated relative error of the "
+            f"ultimate bound {err:.2g} (pilot of {Y0.shape[1]} runs); use dt=None to choose "
+            "the step by accuracy"
+        )
+        warnings.warn(note, stacklevel=3)
+    choice = StepChoice(o.integrator, h, "explicit", o.rtol, err, Y0.shape[1], ((h, err),), note)
+    return dataclasses.replace(o, accuracy=choice)
 
 
 class RawMetrics(NamedTuple):
@@ -424,273 +801,566 @@ def _safe_sqrt(ss):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)
 
 
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+_EXPM_DEGREE = 14
+_EXPM_MAX_SQUARINGS = 20
+
+
+def expm(A):
+    """``exp(A)`` by scaling and squaring with a degree-14 Taylor polynomial (traceable).
+
+    The scaling ``s = ceil(log2(||A||_1 / 0.5))`` is data-dependent but the loops have fixed
+    lengths (squarings beyond s are masked), so the function is differentiable in forward
+    and reverse mode and compiles to a small program (``jax.scipy.linalg.expm`` takes
+    seconds to compile). ``||A / 2^s|| <= 0.5`` bounds the truncation error by 3e-17;
+    ``||A||_1`` up to ``0.5 * 2^20`` is covered.
+    """
+    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2))
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS)
+    X = A / jnp.exp2(s)
+    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
+
+    def horner(k, P):
+        c = 1.0 / (_EXPM_DEGREE - k)
+        return eye + c * _mm(X, P)
+
+    P = jax.lax.fori_loop(0, _EXPM_DEGREE, horner, eye)
+
+    def square(i, P):
+        return jnp.where(i < s, _mm(P, P), P)
+
+    return jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, P)
+
+
+def _phi_functions(Mh, k=3):
+    """``[exp(Mh), phi_1(Mh), .., phi_k(Mh)]`` from one exponential of a block matrix."""
+    D = Mh.shape[0]
+    n = (k + 1) * D
+    big = jnp.zeros((n, n), Mh.dtype).at[:D, :D].set(Mh)
+    eye = jnp.eye(D, dtype=Mh.dtype)
+    for j in range(k):
+        big = big.at[j * D : (j + 1) * D, (j + 1) * D : (j + 2) * D].set(eye)
+    E = expm(big)
+    return [E[:D, j * D : (j + 1) * D] for j in range(k + 1)]
+
+
+def _double_phis(p):
+    """``phi_k(2z)`` from ``phi_0..3(z)``: ``2^-k [phi_0 phi_k + sum_j phi_j / (k - j)!]``."""
+    p0, p1, p2, p3 = p
+    q0 = _mm(p0, p0)
+    q1 = (_mm(p0, p1) + p1) / 2
+    q2 = (_mm(p0, p2) + p1 + p2) / 4
+    q3 = (_mm(p0, p3) + p1 / 2 + p2 + p3) / 8
+    return [q0, q1, q2, q3]
+
+
+# the forcing over a fine step is interpolated by the cubic through 4 Gauss-Legendre nodes
+# x_i of [0, 1]; ``_LAGRANGE[i, k]`` are the monomial coefficients of the i-th Lagrange
+# basis polynomial, so that int_0^delta exp(M (delta - s)) l_i(s / delta) ds
+# = delta sum_k _LAGRANGE[i, k] k! phi_{k+1}(M delta)
+_GL_X = tuple((np.polynomial.legendre.leggauss(4)[0] + 1) / 2)
+_LAGRANGE = np.linalg.inv(np.vander(np.asarray(_GL_X), 4, increasing=True)).T
+
+
+class ExpStep(NamedTuple):
+    """ETDRK4 matrices of one step size (batch-first products ``Y @ W``)."""
+
+    W_a: Any  # (D + r, D): [E2^T; Q_R^T], the stage map
+    W_new: Any  # (D + 3r, D): [E^T; F1_R^T; 2 F2_R^T; F3_R^T]
+    W_dense: Any  # (D + 3r, k q): outputs at the k grid points inside a step (k > 1)
+
+
+class ExpTables(NamedTuple):
+    """What the exponential kernel needs, computed once per study from the params."""
+
+    steps: tuple  # one ExpStep per phase (warm-up, main)
+    C_T: Any  # (D, q): the outputs' linear map, transposed
+    yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
+    out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
+    gamma: Any
+
+
+class _Phase(NamedTuple):
+    dt: float
+    n_blocks: int
+    k_in: int  # steps per macro interval
+    k_obs: int  # grid points per macro interval
+    j0: int  # grid index at the phase's start
+    t0: float  # time at the phase's start
+
+
 class BatchEngine:
-    """RK4 over a batch-last block of runs with running metrics.
+    """Integrator of a block of runs with running metrics (see the module docstring).
 
     Args:
         system: the static problem data (closed over: a constant of the compiled program).
         options: :class:`EngineOptions` with ``dt`` resolved (see ``EngineOptions.resolve``).
+        params: unused; kept for compatibility.
 
-    The two entry points are pure functions of ``params`` (a traced pytree: changing c, K,
-    observer gain, gamma or S_true does not recompile) and the initial states:
-    :meth:`run` for a ``(D, B)`` block and :meth:`run_single` for one ``(D,)`` run.
-    Both are differentiable in forward and reverse mode.
+    :meth:`run` integrates a ``(D, B)`` block, :meth:`run_single` one ``(D,)`` run; both are
+    pure functions of ``params`` (a traced pytree: new c, K, observer gain, gamma, S_true or
+    graph weights do not recompile), differentiable in forward and reverse mode.
     """
 
-    def __init__(
-        self, system: FormationSystem, options: EngineOptions, params: Params | None = None
-    ):
+    def __init__(self, system: FormationSystem, options: EngineOptions, params=None):
         if options.dt is None:
             raise ValueError("`options.dt` is None; call options.resolve(system, params) first")
         self.system = system
-        self.options = options
+        integ = options.integrator
+        if integ == "auto":
+            integ = options.integrator_for(system)
+        self.integrator = integ
+        self.options = dataclasses.replace(options, integrator=integ)
+        self.phases = self._make_phases()
+        self.fine_dt = self._fine_dt()
         N, n, m, s = system.dims
         self.dims = (N, n, m, s)
         self.D = state_size(system)
-        gp = _generic_params(system, params if params is not None else _default_params(system))
-        with jax.ensure_compile_time_eval():
-            lf = jax.device_get(linear_form(system, gp))
-        self._pattern = {k: _pattern(np.asarray(v)) for k, v in lf._asdict().items()}
+        self.r = n * (N + 1)  # rows of Phi: the leader and the followers' x
+        self.q = N * (n + s + m)  # outputs: e, w_til, u
         fn = system.model.nonlinearity
-        self._elementwise = _ELEMENTWISE_FAST.get(id(fn)) if options.fast_sin else None
-        if self._elementwise is None and id(fn) in _ELEMENTWISE_FAST:
-            self._elementwise = jnp.sin
+        use_fast = options.fast_sin
+        if use_fast is None:
+            use_fast = jax.default_backend() == "cpu"
+        self._elementwise = None
+        if id(fn) in _ELEMENTWISE_FAST:
+            self._elementwise = fast_sin if use_fast else jnp.sin
         self._nonlinearity = fn
-        self._unroll = 1
+        lap = options.laplacian
+        if lap == "auto":
+            lap = "sparse" if N > SPARSE_MIN_FOLLOWERS else "dense"
+        self.laplacian = lap
 
-    # --- pieces -----------------------------------------------------------------------
-
-    def _matvec(self, name, mat, rows):
-        """Rows of ``mat @ Y`` for Y given as a list of rows (each (B,))."""
-        if self.options.linear == "dense":
-            out = jnp.dot(mat, jnp.stack(rows), precision=jax.lax.Precision.HIGHEST)
-            return [out[i] for i in range(out.shape[0])]
-        res = []
-        zero = jnp.zeros_like(rows[0])
-        for i, cols in enumerate(self._pattern[name]):
-            if not cols:
-                res.append(zero)
+    def _make_phases(self):
+        """Warm-up (exp: a smaller step over the initial transient) and main phase."""
+        o = self.options
+        K = o.obs_per_block
+        n_blocks = o.n_obs // K
+        nb_w, h_w = 0, None
+        if self.integrator == "exp" and o.warmup > 0:
+            nb_w = min(round(o.warmup / o.envelope_dt), o.tail_start // K)
+            k = math.ceil(o.warmup_factor * o.obs_dt / o.dt - 1e-9)
+            h_w = o.obs_dt / k
+            if h_w >= o.dt:
+                nb_w = 0
+        phases, j0, t0 = [], 0, 0.0
+        for h, nb in ((h_w, nb_w), (o.dt, n_blocks - nb_w)):
+            if nb == 0:
                 continue
-            acc = mat[i, cols[0]] * rows[cols[0]]
-            for j in cols[1:]:
-                acc = acc + mat[i, j] * rows[j]
-            res.append(acc)
-        return res
+            k_in, k_obs = o._step_layout(h, self.integrator)
+            phases.append(_Phase(h, nb, k_in, k_obs, j0, t0))
+            j0 += nb * K
+            t0 += nb * o.envelope_dt
+        return tuple(phases)
 
-    def _phi(self, rows, gamma):
-        """gamma * nonlinearity on the leader's and followers' rows (the first n + N n)."""
-        N, n, _, _ = self.dims
-        k = n * (N + 1)
+    def _fine_dt(self):
+        o = self.options
+        den = 1
+        for ph in self.phases:
+            d = _ratio(ph.dt / 2, o.obs_dt).denominator
+            den = den * d // math.gcd(den, d)
+        delta = o.obs_dt / den
+        return delta / max(1, math.ceil(delta / 0.05 - 1e-9))
+
+    # --- shared pieces ------------------------------------------------------------------
+
+    def _phi_rows(self, X, gamma):
+        """gamma * nonlinearity on ``X (B, r)`` (agent-major rows of x0 and the x_i)."""
         if self._elementwise is not None:
-            return [gamma * self._elementwise(r) for r in rows[:k]]
-        X = jnp.stack(rows[:k]).reshape(N + 1, n, -1)
-        out = jax.vmap(jax.vmap(self._nonlinearity, in_axes=1, out_axes=1))(X).reshape(k, -1)
-        return [gamma * out[i] for i in range(k)]
+            return gamma * self._elementwise(X)
+        B = X.shape[0]
+        n = self.dims[1]
+        out = jax.vmap(self._nonlinearity)(X.reshape(-1, n)).reshape(B, -1)
+        return gamma * out
 
-    def _field(self, lf, g, gamma, rows):
-        lin = self._matvec("M", lf.M, rows)
-        phi = self._phi(rows, gamma)
-        out = [lin[i] + g[i] for i in range(self.D)]
-        for i, p in enumerate(phi):
-            out[i] = out[i] + p
+    def _norms(self, e, wt, u):
+        """(||e||, ||e_i|| (B, k, N), ||w_til||, ||u||^2) from ``(B, k, .)`` outputs."""
+        N, n, _, _ = self.dims
+        ef2 = jnp.sum(jnp.square(e.reshape(*e.shape[:2], N, n)), axis=-1)
+        ne = _safe_sqrt(jnp.sum(ef2, axis=-1))
+        return (
+            ne,
+            _safe_sqrt(ef2),
+            _safe_sqrt(jnp.sum(jnp.square(wt), axis=-1)),
+            jnp.sum(jnp.square(u), axis=-1),
+        )
+
+    # --- exponential kernel ----------------------------------------------------------------
+
+    def prepare(self, params: Params, dtype=None) -> ExpTables | None:
+        """The per-study tables of the exponential kernel (None for RK4): matrix functions
+        of M h and the particular solution. Traceable and differentiable in ``params``."""
+        if self.integrator != "exp":
+            return None
+        o, sysm = self.options, self.system
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        D, r = self.D, self.r
+        lf = linear_form(sysm, params)
+        M = jnp.asarray(lf.M, dtype)
+        C = jnp.concatenate([lf.Me, lf.Mw, lf.Mu], axis=0).astype(dtype)
+        # every matrix function in one vmapped exponential: phi_0..4 at each tau
+        delta = self.fine_dt
+        taus = [delta]
+        for ph in self.phases:
+            taus.append(ph.dt / 2)
+            taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)] if ph.k_obs > 1 else []
+        phis = jax.vmap(lambda tau: jnp.stack(_phi_functions(M * tau, k=4)))(
+            jnp.asarray(taus, dtype)
+        )
+        steps, i = [], 1
+        for ph in self.phases:
+            n_dense = ph.k_obs if ph.k_obs > 1 else 0
+            steps.append(self._exp_matrices(C, ph, phis[i], phis[i + 1 : i + 1 + n_dense]))
+            i += 1 + n_dense
+        # the particular solution y_p(0) = 0 on a fine grid dividing every h/2 and obs_dt:
+        # exact propagator, the forcing integrated against it with its cubic interpolant
+        n_fine = round(o.horizon / delta)
+        Ed = phis[0, 0]
+        P = [
+            delta * sum(_LAGRANGE[i, k] * math.factorial(k) * phis[0, k + 1] for k in range(4))
+            for i in range(4)
+        ]
+        base = jnp.arange(n_fine, dtype=dtype) * delta
+        t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
+        t_all = jnp.concatenate([*(base + x * delta for x in _GL_X), t_obs])
+        g_all, ge, gw, gu = jax.vmap(lambda t: _offsets(sysm, params, t))(t_all)
+        gs = g_all[: 4 * n_fine].astype(dtype).reshape(4, n_fine, D)
+        G = sum(_mm(gs[i], P[i].T) for i in range(4))
+
+        def prop(y, gk):
+            y = _mm(y, Ed.T) + gk
+            return y, y
+
+        _, yp = jax.lax.scan(prop, jnp.zeros((D,), dtype), G)
+        yp = jnp.concatenate([jnp.zeros((1, D), dtype), yp], axis=0)  # (n_fine + 1, D)
+        m_obs = round(o.obs_dt / delta)
+        sl = slice(4 * n_fine, None)
+        off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
+        out_offset = _mm(yp[::m_obs], C.T) + off
+        return ExpTables(steps, C.T, yp[:, :r], out_offset, jnp.asarray(params.gamma, dtype))
+
+    def _exp_matrices(self, C, phase, p_half, p_dense) -> ExpStep:
+        """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
+        r = self.r
+        h, k_obs = phase.dt, phase.k_obs
+        E2, q1 = p_half[0], p_half[1]
+        E, p1, p2, p3 = _double_phis(list(p_half[:4]))
+        Q = (h / 2) * q1
+        F1, F2, F3 = h * (p1 - 3 * p2 + 4 * p3), h * (p2 - 2 * p3), h * (-p2 + 4 * p3)
+        W_a = jnp.concatenate([E2.T, Q[:, :r].T], axis=0)
+        W_new = jnp.concatenate([E.T, F1[:, :r].T, 2 * F2[:, :r].T, F3[:, :r].T], axis=0)
+        if k_obs == 1:
+            return ExpStep(W_a, W_new, None)
+        # dense output: the quadratic through the stage values of N integrated exactly over
+        # [t, t + theta h] (theta = 1 is the step itself), one map per grid point
+        Ws = []
+        for i in range(k_obs):
+            theta = (i + 1) / k_obs
+            f0, f1, f2, f3 = (p_dense[i, k] for k in range(4))
+            th = theta * h
+            b1 = th * (f1 - 3 * theta * f2 + 4 * theta**2 * f3)
+            b2 = th * (2 * theta * f2 - 4 * theta**2 * f3)
+            b3 = th * (-theta * f2 + 4 * theta**2 * f3)
+            W = jnp.concatenate([f0.T, b1[:, :r].T, b2[:, :r].T, b3[:, :r].T], axis=0)
+            Ws.append(_mm(W, C.T))
+        return ExpStep(W_a, W_new, jnp.concatenate(Ws, axis=1))
+
+    def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
+        """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
+
+        Returns ``(U1, N(U1), S)`` with S the stage matrix of the dense output.
+        """
+        r = self.r
+        ym, ye = tb.yp_rows[i_mid], tb.yp_rows[i_end]
+        gam = tb.gamma
+
+        def N_(Z, yp):
+            return self._phi_rows(Z[:, :r] + yp[None, :], gam)
+
+        a = _mm(jnp.concatenate([U, Nu], axis=1), st.W_a)
+        Na = N_(a, ym)
+        b = _mm(jnp.concatenate([U, Na], axis=1), st.W_a)
+        Nb = N_(b, ym)
+        c = _mm(jnp.concatenate([a, 2 * Nb - Nu], axis=1), st.W_a)
+        Nc = N_(c, ye)
+        S = jnp.concatenate([U, Nu, Na + Nb, Nc], axis=1)
+        U1 = _mm(S, st.W_new)
+        return U1, N_(U1, ye), S
+
+    # --- RK4 kernel ---------------------------------------------------------------------------
+
+    def _rk4_params(self, params):
+        if params.graph is None and self.laplacian == "sparse":
+            adj = np.asarray(self.system.adjacency)
+            rec, snd = np.nonzero(adj)
+            params = params._replace(
+                graph=EdgeWeights(
+                    receivers=rec.astype(np.int32),
+                    senders=snd.astype(np.int32),
+                    weights=jnp.asarray(adj[rec, snd]),
+                )
+            )
+        return params
+
+    def _rk4_fns(self, params, graphs):
+        sysm = self.system
+        if graphs is None:
+
+            def one(fun):
+                return jax.vmap(lambda t, y: fun(t, y, params), in_axes=(None, 0))
+
+        else:
+
+            def one(fun):
+                return jax.vmap(
+                    lambda t, y, g: fun(t, y, params._replace(graph=g)), in_axes=(None, 0, 0)
+                )
+
+        f = one(sysm.vector_field)
+        fe, fw, fu = (one(sysm.formation_error), one(sysm.observer_error), one(sysm.control_input))
+
+        def field(t, Y):
+            return f(t, Y) if graphs is None else f(t, Y, graphs)
+
+        def outputs(t, Y):
+            args = (t, Y) if graphs is None else (t, Y, graphs)
+            B = Y.x.shape[0]
+            return (
+                fe(*args).reshape(B, 1, -1),
+                fw(*args).reshape(B, 1, -1),
+                fu(*args).reshape(B, 1, -1),
+            )
+
+        return field, outputs
+
+    def _rk4_step(self, field, h, t, Y):
+
+        def axpy(a, X, Z):
+            return jax.tree_util.tree_map(lambda x, z: x + a * z, X, Z)
+
+        k1 = field(t, Y)
+        k2 = field(t + 0.5 * h, axpy(0.5 * h, Y, k1))
+        k3 = field(t + 0.5 * h, axpy(0.5 * h, Y, k2))
+        k4 = field(t + h, axpy(h, Y, k3))
+        return jax.tree_util.tree_map(
+            lambda y, a, b, c, d: y + (h / 6.0) * (((a + 2 * b) + 2 * c) + d), Y, k1, k2, k3, k4
+        )
+
+    # --- metrics -------------------------------------------------------------------------------
+
+    def _init_metrics(self, ne0, nf0, nw0, uu0):
+        o = self.options
+        j0, n_tail = o.tail_start, o.n_obs - o.tail_start
+        jp = max(0, j0 - n_tail)
+        dtype = ne0.dtype
+        neg = jnp.full_like(ne0, -jnp.inf)
+        in_tail0, in_prev0 = j0 == 0, jp <= 0 < j0
+        return dict(
+            ub=jnp.where(in_tail0, ne0, neg),
+            ubf=jnp.where(in_tail0, nf0, jnp.full_like(nf0, -jnp.inf)),
+            prev=jnp.where(in_prev0, ne0, neg),
+            peak=ne0,
+            peak_w=nw0,
+            energy=jnp.zeros_like(ne0),
+            uu=uu0,
+            ne=ne0,
+            nw=nw0,
+            soft_m=jnp.where(in_tail0, ne0, neg),
+            soft_a=jnp.where(in_tail0, 1.0, 0.0).astype(dtype) * jnp.ones_like(ne0),
+        )
+
+    def _accumulate(self, c, js, ne, nf, nw, uu):
+        """Running metrics after the grid points ``js (k,)`` with values ``(B, k, ...)``."""
+        o = self.options
+        j0, n_tail = o.tail_start, o.n_obs - o.tail_start
+        jp = max(0, j0 - n_tail)
+        in_tail = (js >= j0)[None, :]
+        in_prev = ((js >= jp) & (js < j0))[None, :]
+        neg = -jnp.inf
+        out = dict(c)
+        out["ub"] = jnp.maximum(c["ub"], jnp.max(jnp.where(in_tail, ne, neg), axis=1))
+        out["ubf"] = jnp.maximum(c["ubf"], jnp.max(jnp.where(in_tail[:, :, None], nf, neg), axis=1))
+        out["prev"] = jnp.maximum(c["prev"], jnp.max(jnp.where(in_prev, ne, neg), axis=1))
+        out["peak"] = jnp.maximum(c["peak"], jnp.max(ne, axis=1))
+        out["peak_w"] = jnp.maximum(c["peak_w"], jnp.max(nw, axis=1))
+        uu_prev = jnp.concatenate([c["uu"][:, None], uu[:, :-1]], axis=1)
+        out["energy"] = c["energy"] + jnp.sum((0.5 * o.obs_dt) * (uu_prev + uu), axis=1)
+        out["uu"], out["ne"], out["nw"] = uu[:, -1], ne[:, -1], nw[:, -1]
+        T_s = o.soft_temperature
+        if T_s is not None:
+            m_new = jnp.maximum(c["soft_m"], jnp.max(jnp.where(in_tail, ne, neg), axis=1))
+            m_fin = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
+            m_old = jnp.where(jnp.isfinite(c["soft_m"]), c["soft_m"], m_fin)
+            # mask the exponent, not its value: exp of an unmasked argument before the
+            # tail overflows, and 0 * inf in the where's gradient is NaN
+            arg = jnp.where(in_tail, (ne - m_fin[:, None]) / T_s, -jnp.inf)
+            acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + jnp.sum(jnp.exp(arg), axis=1)
+            out["soft_m"], out["soft_a"] = m_new, acc
         return out
 
-    def _step(self, lf, gamma, g_stages, h, y):
-        """One classical RK4 step of the whole block; ``y`` is a tuple of D rows (B,).
+    # --- entry points ----------------------------------------------------------------------
 
-        ``g_stages`` (4, D) holds g at t, t + h/2, t + h/2, t + h. The four stages run as
-        one loop (one compiled kernel) carrying the next stage's argument
-        ``z = y + a k`` and the weighted sum ``acc = ((k1 + 2 k2) + 2 k3) + k4``, so each
-        stage is a single fused pass over the batch; the step returns
-        ``y + (h / 6) acc``. Rows are separate arrays so every fused loop runs over the
-        batch axis (SIMD across runs).
-        """
-        dtype = y[0].dtype
-        a_next = jnp.asarray([0.5 * h, 0.5 * h, h, 0.0], dtype)
-        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype)
+    def run(self, params: Params, Y0, graphs=None, *, tables: ExpTables | None = None):
+        """Integrate a block of runs ``Y0 (D, B)`` and return its :class:`RawMetrics`.
 
-        def stage(carry, xs):
-            z, acc = carry
-            g, a, wgt = xs
-            k = self._field(lf, g, gamma, list(z))
-            acc = tuple(ai + wgt * ki for ai, ki in zip(acc, k, strict=True))
-            z = tuple(yi + a * ki for yi, ki in zip(y, k, strict=True))
-            return (z, acc), None
+        Args:
+            params: the scenario (traced).
+            Y0: initial states, one column per run.
+            graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)`` (RK4 kernel).
+            tables: the exponential kernel's :meth:`prepare` output, to reuse across calls
+                (computed here when omitted).
 
-        zeros = tuple(jnp.zeros_like(r) for r in y)
-        (_, acc), _ = jax.lax.scan(
-            stage, (y, zeros), (g_stages, a_next, weight), unroll=self._unroll
-        )
-        return tuple(yi + (h / 6.0) * ai for yi, ai in zip(y, acc, strict=True))
-
-    def _observe(self, lf, ge, gw, gu, y):
-        """(||e||, per-follower ||e_i|| (N, B), ||w_til||, ||u||^2) from rows ``y``."""
-        N, n, _m, _s = self.dims
-        y = list(y)
-        e = [a + b for a, b in zip(self._matvec("Me", lf.Me, y), ge, strict=True)]
-        wt = [a + b for a, b in zip(self._matvec("Mw", lf.Mw, y), gw, strict=True)]
-        u = [a + b for a, b in zip(self._matvec("Mu", lf.Mu, y), gu, strict=True)]
-        ef = []
-        for i in range(N):
-            acc = e[i * n] * e[i * n]
-            for r in e[i * n + 1 : (i + 1) * n]:
-                acc = acc + r * r
-            ef.append(acc)
-        ee = ef[0]
-        for a in ef[1:]:
-            ee = ee + a
-        ww = wt[0] * wt[0]
-        for a in wt[1:]:
-            ww = ww + a * a
-        uu = u[0] * u[0]
-        for a in u[1:]:
-            uu = uu + a * a
-        return _safe_sqrt(ee), jnp.stack([_safe_sqrt(a) for a in ef]), _safe_sqrt(ww), uu
-
-    # --- entry points ------------------------------------------------------------------
-
-    def run(self, params: Params, Y0) -> RawMetrics:
-        """Integrate a block of runs ``Y0`` of shape ``(D, B)`` and return its metrics.
-
-        The block is padded with zero states to a multiple of :data:`SIMD_PAD` runs: XLA:CPU
-        vectorises the loop over the batch 8 wide, and a run that falls in the scalar
-        remainder loop may be rounded differently (a multiply-add contracted or not), so
-        padding is what makes a run's result bitwise independent of the block size.
+        The block is padded with zero states to a multiple of :data:`SIMD_PAD` runs: a run
+        in XLA:CPU's scalar remainder loop may be rounded differently (a multiply-add
+        contracted or not), so padding keeps a run's result bitwise independent of the
+        block size.
         """
         Y0 = jnp.asarray(Y0)
         if Y0.ndim != 2 or Y0.shape[0] != self.D:
             raise ValueError(f"`Y0` must have shape (D, B) = ({self.D}, B), got {Y0.shape}")
         B = Y0.shape[1]
+        if graphs is not None:
+            if self.integrator != "rk4":
+                raise ValueError("per-run `graphs` need the RK4 kernel (integrator='rk4')")
+            N = self.dims[0]
+            graphs = jnp.asarray(graphs)
+            if graphs.shape != (B, N + 1, N + 1):
+                raise ValueError(
+                    f"`graphs` must have shape (B, N + 1, N + 1) = ({B}, {N + 1}, {N + 1}), "
+                    f"got {graphs.shape}"
+                )
         Bp = -(-B // SIMD_PAD) * SIMD_PAD
+        X0 = Y0.T
         if Bp != B:
-            Y0 = jnp.concatenate([Y0, jnp.zeros((self.D, Bp - B), Y0.dtype)], axis=1)
-        out = self._run_padded(params, Y0)
+            X0 = jnp.concatenate([X0, jnp.zeros((Bp - B, self.D), X0.dtype)], axis=0)
+            if graphs is not None:
+                pad = jnp.broadcast_to(graphs[:1], (Bp - B, *graphs.shape[1:]))
+                graphs = jnp.concatenate([graphs, pad], axis=0)
+        out = self._run_padded(params, X0, graphs, tables)
         return jax.tree_util.tree_map(lambda a: a[..., :B], out)
 
-    def _run_padded(self, params: Params, Y0) -> RawMetrics:
+    def _run_padded(self, params, X0, graphs, tables):
         o = self.options
-        N = self.dims[0]
-        dtype = Y0.dtype
-        lf = linear_form(self.system, params)
-        lf = LinearForm(*(jnp.asarray(a, dtype) for a in lf))
-        params = params._replace(gamma=jnp.asarray(params.gamma, dtype))
-        k_steps = o.steps_per_obs()
-        h = o.dt
-        j0, n_tail = o.tail_start, o.n_obs - o.tail_start
-        jp = max(0, j0 - n_tail)
+        dtype = X0.dtype
         K = o.obs_per_block
-        n_blocks = o.n_obs // K
-        T_s = o.soft_temperature
-        B = Y0.shape[1]
+        params = params._replace(gamma=jnp.asarray(params.gamma, dtype))
 
-        # offsets shared by every run: g at the step points and half points, and the
-        # output offsets on the observation grid (computed once, outside the loop)
-        n_steps = o.n_obs * k_steps
-        t_full = jnp.arange(n_steps + 1).astype(dtype) * h
-        t_half = t_full[:-1] + 0.5 * h
-        g_full = jax.vmap(lambda t: _offsets(self.system, params, t)[0])(t_full)
-        g_half = jax.vmap(lambda t: _offsets(self.system, params, t)[0])(t_half)
-        t_obs = jnp.arange(o.n_obs + 1).astype(dtype) * o.obs_dt
-        _, ge_all, gw_all, gu_all = jax.vmap(lambda t: _offsets(self.system, params, t))(t_obs)
-        # the system's matrices are float64: keep every offset in the state's dtype
-        g_full, g_half, ge_all, gw_all, gu_all = (
-            jnp.asarray(a, dtype) for a in (g_full, g_half, ge_all, gw_all, gu_all)
-        )
+        if self.integrator == "exp":
+            tb = self.prepare(params, dtype) if tables is None else tables
+            q = self.q
+            N, n, _m, s = self.dims
+            i_e, i_w = N * n, N * n + N * s
 
-        def observe(j, y):
-            return self._observe(lf, ge_all[j], gw_all[j], gu_all[j], y)
+            def norms_at(Zs, j_first):
+                # Zs (B, k, q) deviation outputs at grid points j_first .. j_first + k - 1
+                offs = jax.lax.dynamic_slice_in_dim(tb.out_offset, j_first, Zs.shape[1], 0)
+                full = Zs + offs[None]
+                return self._norms(full[..., :i_e], full[..., i_e:i_w], full[..., i_w:])
 
-        y0 = tuple(Y0[i] for i in range(self.D))
-        ne0, nf0, nw0, uu0 = observe(0, y0)
-        neg = jnp.full((B,), -jnp.inf, dtype)
-        in_tail0 = j0 == 0
-        in_prev0 = jp <= 0 < j0
-        carry0 = dict(
-            Y=y0,
-            ub=jnp.where(in_tail0, ne0, neg),
-            ubf=jnp.where(in_tail0, nf0, jnp.full((N, B), -jnp.inf, dtype)),
-            prev=jnp.where(in_prev0, ne0, neg),
-            peak=ne0,
-            peak_w=nw0,
-            energy=jnp.zeros((B,), dtype),
-            uu=uu0,
-            ne=ne0,
-            nw=nw0,
-            soft_m=jnp.where(in_tail0, ne0, neg),
-            soft_a=jnp.where(in_tail0, 1.0, 0.0).astype(dtype) * jnp.ones((B,), dtype),
-        )
+            U0 = X0
+            Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
+            first = norms_at(_mm(U0, tb.C_T)[:, None, :], 0)
+            state0 = (U0, Nu0)
 
-        def obs_step(c, j):
-            # j: index of the grid point reached at the end of this interval (1..n_obs)
-            Y = c["Y"]
-            base = (j - 1) * k_steps
+            def macro(pi, ph, state, mi):
+                st = tb.steps[pi]
+                m_half = round(ph.dt / 2 / self.fine_dt)
+                f_start = round(ph.t0 / self.fine_dt)
 
-            def one_step(q, Y):
-                i = base + q
-                gs = jnp.stack([g_full[i], g_half[i], g_half[i], g_full[i + 1]])
-                return self._step(lf, params.gamma, gs, h, Y)
+                def step(k, U, Nu):
+                    f0 = f_start + 2 * m_half * k
+                    return self._exp_step(tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half)
 
-            Y = jax.lax.fori_loop(0, k_steps, one_step, Y) if k_steps > 1 else one_step(0, Y)
-            ne, nf, nw, uu = observe(j, Y)
-            in_tail = j >= j0
-            in_prev = (j >= jp) & (j < j0)
-            out = dict(
-                Y=Y,
-                ub=jnp.where(in_tail, jnp.maximum(c["ub"], ne), c["ub"]),
-                ubf=jnp.where(in_tail, jnp.maximum(c["ubf"], nf), c["ubf"]),
-                prev=jnp.where(in_prev, jnp.maximum(c["prev"], ne), c["prev"]),
-                peak=jnp.maximum(c["peak"], ne),
-                peak_w=jnp.maximum(c["peak_w"], nw),
-                energy=c["energy"] + (0.5 * o.obs_dt) * (c["uu"] + uu),
-                uu=uu,
-                ne=ne,
-                nw=nw,
-                soft_m=c["soft_m"],
-                soft_a=c["soft_a"],
-            )
-            if T_s is not None:
-                m_new = jnp.where(in_tail, jnp.maximum(c["soft_m"], ne), c["soft_m"])
-                m_fin = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
-                m_old = jnp.where(jnp.isfinite(c["soft_m"]), c["soft_m"], m_fin)
-                # mask the exponent, not its value: exp of an unmasked argument before
-                # the tail overflows, and 0 * inf in the where's gradient is NaN
-                arg = jnp.where(in_tail, (ne - m_fin) / T_s, -jnp.inf)
-                acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + jnp.exp(arg)
-                out["soft_m"], out["soft_a"] = m_new, acc
-            return out, ne
+                U, Nu = state
+                if ph.k_in == 1:
+                    U1, N1, S = step(mi, U, Nu)
+                    if ph.k_obs > 1:
+                        Zs = _mm(S, st.W_dense).reshape(U.shape[0], ph.k_obs, q)
+                        return (U1, N1), norms_at(Zs, ph.j0 + mi * ph.k_obs + 1)
+                else:
 
-        def block(c, b):
-            js = b * K + 1 + jnp.arange(K)
-            c, ys = jax.lax.scan(obs_step, c, js)
-            return c, (jnp.max(ys, axis=0), ys if o.record_error_norm else None)
+                    def body(i, c):
+                        return step(mi * ph.k_in + i, *c)[:2]
 
-        if o.checkpoint:
-            block = jax.checkpoint(block)
+                    U1, N1 = jax.lax.fori_loop(0, ph.k_in, body, (U, Nu))
+                Zs = _mm(U1, tb.C_T)[:, None, :]
+                return (U1, N1), norms_at(Zs, ph.j0 + mi + 1)
 
-        c, (env, ys) = jax.lax.scan(block, carry0, jnp.arange(n_blocks))
-        env = env.at[0].max(ne0)
-        Yf = c["Y"]
+            def final_state(state):
+                return state[0]
+
+        else:
+            params = self._rk4_params(params)
+            field, outputs = self._rk4_fns(params, graphs)
+            Y = jax.vmap(lambda v: unflatten_state(self.system, v))(X0)
+            first = self._norms(*outputs(jnp.zeros((), dtype), Y))
+            state0 = Y
+
+            def macro(pi, ph, Y, mi):
+                def body(i, Y):
+                    t = ph.t0 + (mi * ph.k_in + i).astype(dtype) * ph.dt
+                    return self._rk4_step(field, ph.dt, t, Y)
+
+                Y = jax.lax.fori_loop(0, ph.k_in, body, Y) if ph.k_in > 1 else body(0, Y)
+                t = ph.t0 + ((mi + 1) * ph.k_in).astype(dtype) * ph.dt
+                return Y, self._norms(*outputs(t, Y))
+
+            def final_state(Y):
+                return jax.vmap(lambda y: flatten_state(self.system, y))(Y)
+
+        ne0, nf0, nw0, uu0 = (a[:, 0] for a in first)
+        carry = (state0, self._init_metrics(ne0, nf0, nw0, uu0))
+        envs, yss = [], []
+        for pi, ph in enumerate(self.phases):
+            mpb = K // ph.k_obs
+
+            def macro_acc(carry, mi, pi=pi, ph=ph):
+                state, mets = carry
+                state, (ne, nf, nw, uu) = macro(pi, ph, state, mi)
+                js = ph.j0 + mi * ph.k_obs + 1 + jnp.arange(ph.k_obs)
+                mets = self._accumulate(mets, js, ne, nf, nw, uu)
+                return (state, mets), ne
+
+            def block(carry, b, mpb=mpb, macro_acc=macro_acc):
+                mis = b * mpb + jnp.arange(mpb)
+                carry, nes = jax.lax.scan(macro_acc, carry, mis)
+                nes = jnp.moveaxis(nes, 0, 1).reshape(nes.shape[1], -1)  # (B, K)
+                return carry, (jnp.max(nes, axis=1), nes if o.record_error_norm else None)
+
+            if o.checkpoint:
+                block = jax.checkpoint(block)
+            carry, (env, ys) = jax.lax.scan(block, carry, jnp.arange(ph.n_blocks))
+            envs.append(env)
+            yss.append(ys)
+        state, c = carry
+        env = jnp.concatenate(envs, axis=0)
+        ys = jnp.concatenate(yss, axis=0) if o.record_error_norm else None
+        env = env.at[0].max(ne0)  # (n_blocks, B)
+        Xf = final_state(state)
         finite = (
-            jnp.all(jnp.isfinite(jnp.stack(Yf)), axis=0)
-            & jnp.isfinite(c["peak"])
-            & jnp.isfinite(c["peak_w"])
+            jnp.all(jnp.isfinite(Xf), axis=1) & jnp.isfinite(c["peak"]) & jnp.isfinite(c["peak_w"])
         )
         finite = finite & (c["peak"] <= o.divergence_bound) & (c["peak_w"] <= o.divergence_bound)
-        ne_f, nw_f = c["ne"], c["nw"]
         soft = None
-        if T_s is not None:
-            soft = c["soft_m"] + T_s * jnp.log(c["soft_a"] / (n_tail + 1))
+        if o.soft_temperature is not None:
+            n_tail = o.n_obs - o.tail_start
+            soft = c["soft_m"] + o.soft_temperature * jnp.log(c["soft_a"] / (n_tail + 1))
         err_norm = None
         if o.record_error_norm:
-            err_norm = jnp.concatenate([ne0[None, :], ys.reshape(n_blocks * K, B)], axis=0)
+            Bp = ne0.shape[0]
+            seq = jnp.moveaxis(ys, 0, 1).reshape(Bp, -1)  # (B, n_obs)
+            err_norm = jnp.concatenate([ne0[:, None], seq], axis=1).T
         return RawMetrics(
             ultimate_bound=c["ub"],
-            ultimate_bound_follower=c["ubf"],
+            ultimate_bound_follower=c["ubf"].T,
             previous_window_max=c["prev"],
             peak_error=c["peak"],
             peak_observer_error=c["peak_w"],
-            final_observer_error=nw_f,
-            final_error=ne_f,
+            final_observer_error=c["nw"],
+            final_error=c["ne"],
             control_energy=c["energy"],
             finite=finite,
             envelope=env,
@@ -698,22 +1368,11 @@ class BatchEngine:
             error_norm=err_norm,
         )
 
-    def run_single(self, params: Params, y0) -> RawMetrics:
+    def run_single(self, params: Params, y0, graph=None, *, tables=None) -> RawMetrics:
         """One run (``y0`` of shape (D,)): :meth:`run` on a block of one, batch axis dropped."""
         y0 = jnp.asarray(y0)
         if y0.shape != (self.D,):
             raise ValueError(f"`y0` must have shape (D,) = ({self.D},), got {y0.shape}")
-        out = self.run(params, y0[:, None])
+        g = None if graph is None else jnp.asarray(graph)[None]
+        out = self.run(params, y0[:, None], g, tables=tables)
         return jax.tree_util.tree_map(lambda a: a[..., 0], out)
-
-
-def _default_params(system: FormationSystem) -> Params:
-    _N, n, m, s = system.dims
-    return Params(
-        c=np.float64(1.0),
-        K=np.zeros((m, n)),
-        observer_gain=np.zeros((s, n)),
-        gamma=np.float64(0.0),
-        S_true=np.asarray(system.S),
-        formation=system.formation.params,
-    )

@@ -37,7 +37,7 @@ import numpy as np
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
 from .metrics import finalize
-from .sampling import InitialConditions
+from .sampling import InitialConditions, graph_key
 
 __all__ = [
     "PERCENTILES",
@@ -107,6 +107,39 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
 # --------------------------------------------------------------------------------------
 
 
+def _chunk_size(runs: int, unit: int, largest: int = DEFAULT_CHUNK) -> int:
+    """Runs per chunk: as few chunks of at most ``largest`` runs as cover ``runs``, balanced,
+    rounded up to ``unit`` (8 runs x devices): 500 runs on one device give one chunk of 504."""
+    n_chunks = -(-runs // largest)
+    per = -(-runs // n_chunks)
+    return -(-per // unit) * unit
+
+
+_WARNED_DEVICES = False
+
+
+def _warn_single_cpu_device(devices) -> None:
+    """Warn once when a multi-core CPU runs on one XLA device (JAX's default).
+
+    JAX fixes the number of CPU devices when it initialises its backend, which has
+    happened by the time a study runs (the params are arrays), so the library cannot
+    change it; the user's script can, first thing.
+    """
+    global _WARNED_DEVICES
+    cores = os.cpu_count() or 1
+    if _WARNED_DEVICES or len(devices) > 1 or devices[0].platform != "cpu" or cores < 2:
+        return
+    _WARNED_DEVICES = True
+    import warnings
+
+    warnings.warn(
+        f"run_study uses 1 XLA CPU device but this machine has {cores} cores; to use them "
+        f"all, put `jax.config.update('jax_num_cpu_devices', {cores})` at the top of the "
+        "script, before any JAX computation (the CLI's --devices does this)",
+        stacklevel=3,
+    )
+
+
 def _check_positive_int(name, v):
     if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
         raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
@@ -120,12 +153,16 @@ def chunk_runner(
     chunk: int,
     devices: Sequence[Any] | None = None,
 ) -> Callable:
-    """A jitted ``f(params, key, start) -> RawMetrics`` for runs ``start .. start + chunk - 1``.
+    """A jitted ``f(params, key, start) -> (RawMetrics, extra)`` for runs ``start ..
+    start + chunk - 1``.
 
-    Sampling happens inside the program (``fold_in(key, i)`` per run). With several
-    devices the chunk is split evenly over them with ``jax.shard_map``; every device runs
-    the same element-wise kernel, so the per-run results are those of one device.
-    The returned function also yields ``disturbance_amplitude`` (max_i ||w_i(0)||).
+    Sampling happens inside the program (``fold_in(key, i)`` per run; with
+    ``initial.graphs`` every run also draws its own digraph from ``graph_key(key, i)`` and
+    Assumption 4 is checked for it). With several devices the chunk is split evenly over
+    them with ``jax.shard_map``; every device runs the same kernel, whose per-run results do
+    not depend on the block size, so they are those of one device. ``extra`` holds the
+    sampled columns: ``disturbance_amplitude`` (max_i ||w_i(0)||) and, with per-run graphs,
+    ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
     """
     engine = BatchEngine(system, options)
     devices = list(devices) if devices is not None else [jax.local_devices()[0]]
@@ -134,18 +171,25 @@ def chunk_runner(
         raise ValueError(
             f"`chunk` = {chunk} must be a multiple of {nd * SIMD_PAD} (8 runs x {nd} devices)"
         )
-    N, n, _, s = system.dims
-    w_lo = n + N * n
+    graphs = getattr(initial, "graphs", None)
 
     def local(params, key, idx):
-        y0 = jax.vmap(
-            lambda i: flatten_state(system, initial.sample(jax.random.fold_in(key, i), system))
-        )(idx)
-        Y0 = y0.T
-        raw = engine.run(params, Y0)
-        w = Y0[w_lo : w_lo + N * s].reshape(N, s, -1)
-        amp = jnp.max(jnp.sqrt(jnp.sum(w * w, axis=1)), axis=0)
-        return raw, amp
+        states = jax.vmap(lambda i: initial.sample(jax.random.fold_in(key, i), system))(idx)
+        Y0 = jax.vmap(lambda y: flatten_state(system, y))(states).T
+        # per run, element-wise over its own (N, s) block: the same operations whatever
+        # the chunk (a reduction over a batch-minor layout was not)
+        w = states.w
+        amp = jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1), axis=-1))
+        extra = {"disturbance_amplitude": amp}
+        adj = None
+        if graphs is not None:
+            adj, ok = jax.vmap(lambda i: graphs.sample(graph_key(key, i)))(idx)
+            extra["graph_ok"] = ok
+            extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
+        raw = engine.run(params, Y0, adj)
+        if graphs is not None:
+            raw = raw._replace(finite=raw.finite & extra["graph_ok"])
+        return raw, extra
 
     def f_local(params, key, start):
         idx = start + jnp.arange(chunk, dtype=jnp.int32)
@@ -163,9 +207,12 @@ def chunk_runner(
         return P(*([None] * (ndim - 1) + ["runs"]))
 
     ndims = _raw_ndims(options)
+    extra_spec = {"disturbance_amplitude": P("runs")}
+    if graphs is not None:
+        extra_spec.update(graph_ok=P("runs"), graph_edges=P("runs"))
     out_specs = (
         type(ndims)(*(None if d is None else batch_last(d) for d in ndims)),
-        P("runs"),
+        extra_spec,
     )
     smap = jax.shard_map(
         local, mesh=mesh, in_specs=(P(), P(), P("runs")), out_specs=out_specs, check_vma=False
@@ -339,10 +386,11 @@ class StudyResult:
     out: str | None = None
 
 
-def _columns(raw, amp, options, start, n_valid) -> dict[str, np.ndarray]:
+def _columns(raw, extra, options, start, n_valid) -> dict[str, np.ndarray]:
     cols = finalize(jax.device_get(raw), options)
     cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
-    cols["disturbance_amplitude"] = np.asarray(amp)[:n_valid]
+    for name, v in extra.items():  # sampled columns (disturbance_amplitude, graph_ok, ...)
+        cols[name] = np.asarray(v)[:n_valid]
     return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}
 
 
@@ -354,7 +402,7 @@ def run_study(
     seed: int = 0,
     initial: InitialConditions | None = None,
     options: EngineOptions | None = None,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
     devices: int | Sequence[Any] | None = None,
     out: str | os.PathLike | None = None,
     resume: bool = False,
@@ -370,11 +418,12 @@ def run_study(
         seed: PRNG seed; run i uses ``fold_in(PRNGKey(seed), i)``.
         initial: the initial-condition distribution (default: the paper's setting).
         options: engine options (default: 60 s horizon, 20 s tail, automatic dt).
-        chunk: runs per compiled chunk (default 2048, about 1k per device on two devices;
-            larger working sets fall out of the L2 cache). Rounded up to a multiple of
-            8 x devices.
+        chunk: runs per compiled chunk; default: sized from the runs and devices (at most
+            2048 runs, chunks balanced so none is mostly padding). Rounded up to a multiple
+            of 8 x devices.
         devices: number of local devices to shard each chunk over, or a list of devices
-            (default: one).
+            (default: all local devices; on a multi-core CPU with one XLA device a warning,
+            once, gives the line that enables the others).
         out: directory for manifest, Parquet chunks and summary (None: keep in memory).
         resume: continue a study in ``out`` (same scenario, options, seed, runs, chunk).
         certified_bound: compare the observed bounds with it in the summary.
@@ -386,13 +435,17 @@ def run_study(
         FileExistsError: if ``out`` holds a study and ``resume`` is False.
     """
     runs = _check_positive_int("runs", runs)
-    chunk = _check_positive_int("chunk", chunk)
+    if chunk is not None:
+        chunk = _check_positive_int("chunk", chunk)
     if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
         raise ValueError(f"`seed` must be an integer, got {seed!r}")
     initial = InitialConditions() if initial is None else initial
-    options = (EngineOptions() if options is None else options).resolve(system, params)
+    options = (EngineOptions() if options is None else options).resolve(
+        system, params, initial=initial, seed=int(seed)
+    )
     if devices is None:
-        dev_list = [jax.local_devices()[0]]
+        dev_list = list(jax.local_devices())
+        _warn_single_cpu_device(dev_list)
     elif isinstance(devices, int | np.integer):
         local = jax.local_devices()
         if not 1 <= devices <= len(local):
@@ -405,7 +458,7 @@ def run_study(
     else:
         dev_list = list(devices)
     unit = SIMD_PAD * len(dev_list)
-    chunk = -(-chunk // unit) * unit
+    chunk = _chunk_size(runs, unit) if chunk is None else -(-chunk // unit) * unit
     n_chunks = -(-runs // chunk)
     pid, nproc = jax.process_index(), jax.process_count()
 
@@ -460,8 +513,8 @@ def run_study(
         if path is not None and os.path.exists(path):
             done_runs += n_valid  # finished before an interruption: not recomputed
             continue
-        raw, amp = run_chunk(params, key, jnp.int32(k * chunk))
-        cols = _columns(raw, amp, options, k * chunk, n_valid)
+        raw, extra = run_chunk(params, key, jnp.int32(k * chunk))
+        cols = _columns(raw, extra, options, k * chunk, n_valid)
         if path is not None:
             _write_parquet_atomic(path, cols)
         else:
@@ -492,6 +545,10 @@ def run_study(
         "chunk": chunk,
     }
     summary["dt"] = options.dt
+    if options.accuracy is not None:
+        summary["accuracy"] = options.accuracy.to_dict()
+    if "graph_ok" in metrics:
+        summary["graphs_excluded"] = int(np.sum(~np.asarray(metrics["graph_ok"], bool)))
 
     traces = None
     if n_traces:
@@ -617,8 +674,8 @@ def sweep(
         ubs, fails = [], []
         for k in range(-(-runs // chunk)):
             n_valid = min(chunk, runs - k * chunk)
-            raw, amp = run_chunk(p, key, jnp.int32(k * chunk))
-            cols = _columns(raw, amp, opts, k * chunk, n_valid)
+            raw, extra = run_chunk(p, key, jnp.int32(k * chunk))
+            cols = _columns(raw, extra, opts, k * chunk, n_valid)
             ubs.append(cols["ultimate_bound"])
             fails.append(cols["failed"])
         ub, fail = np.concatenate(ubs), np.concatenate(fails)

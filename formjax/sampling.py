@@ -15,7 +15,14 @@ import numpy as np
 
 from .dynamics import FormationSystem, State
 
-__all__ = ["InitialConditions", "exosystem_modes", "sample_run"]
+__all__ = [
+    "InitialConditions",
+    "RandomDigraph",
+    "exosystem_modes",
+    "graph_key",
+    "has_spanning_tree",
+    "sample_run",
+]
 
 
 def exosystem_modes(S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -56,6 +63,9 @@ class InitialConditions(eqx.Module):
         level: ``(lo, hi)`` range of the level of each zero mode of S.
         observer_box: eta_i(0) uniform in ``[-b, b]^s``; 0 gives the paper's
             ``w_hat(0) = L z(0)`` (Fig. 6).
+        graphs: a :class:`RandomDigraph`: every run gets its own graph, drawn from
+            :func:`graph_key` ``(key, i)`` (a stream apart from the initial state's, so
+            adding graphs leaves the initial states unchanged); None keeps the system's.
     """
 
     follower_box: float = 20.0
@@ -64,6 +74,7 @@ class InitialConditions(eqx.Module):
     phase: tuple[float, float] = (0.0, 2 * np.pi)
     level: tuple[float, float] = (-1.0, 1.0)
     observer_box: float = 0.0
+    graphs: RandomDigraph | None = None
 
     def __check_init__(self):
         for name in ("follower_box", "leader_box", "observer_box"):
@@ -110,3 +121,91 @@ def sample_run(
     """Initial state of run ``run_index``: ``dist.sample(fold_in(key, run_index), system)``."""
     dist = InitialConditions() if dist is None else dist
     return dist.sample(jax.random.fold_in(key, run_index), system)
+
+
+#: stream of the per-run graphs, apart from the initial states' ``fold_in(key, i)``
+GRAPH_STREAM = 0x6A7A
+
+
+def graph_key(key, run_index):
+    """The key of run ``run_index``'s graph: ``fold_in(fold_in(key, GRAPH_STREAM), i)``."""
+    return jax.random.fold_in(jax.random.fold_in(key, GRAPH_STREAM), run_index)
+
+
+def has_spanning_tree(adjacency):
+    """Assumption 4 as a traced check: every follower is reachable from the leader (node 0).
+
+    ``adjacency (N + 1, N + 1)``, row i lists whom i hears (information flows j -> i when
+    ``adjacency[i, j] > 0``). Reachability by repeated squaring of the boolean closure
+    ``(I + A) > 0``: ``ceil(log2(N + 1))`` products, no Python loop over nodes.
+    """
+    a = jnp.asarray(adjacency) > 0
+    n = a.shape[-1]
+    reach = (a | jnp.eye(n, dtype=bool)).astype(jnp.float32)
+    for _ in range(max(1, int(np.ceil(np.log2(n))))):
+        reach = (reach @ reach > 0).astype(jnp.float32)
+    return jnp.all(reach[..., :, 0] > 0)
+
+
+class RandomDigraph(eqx.Module):
+    """Random leader-follower digraphs on N followers, one per run (the graph as data).
+
+    Follower i hears each other node j (the leader included) independently with
+    probability ``mean_in_degree / N`` (weights 1). Assumption 4 (a spanning tree rooted
+    at the leader) is checked for every draw with :func:`has_spanning_tree`:
+    ``on_failure="resample"`` draws again (up to ``max_tries``; a run still without a tree
+    is flagged), ``"exclude"`` keeps the draw and flags the run. Flagged runs are counted
+    in a study's summary and excluded from its statistics.
+
+    Attributes:
+        n_followers: N.
+        mean_in_degree: expected number of nodes each follower hears (> 0, <= N).
+        on_failure: ``"resample"`` or ``"exclude"``.
+        max_tries: draws per run in resample mode.
+    """
+
+    n_followers: int = eqx.field(static=True)
+    mean_in_degree: float = eqx.field(static=True, default=3.0)
+    on_failure: str = eqx.field(static=True, default="resample")
+    max_tries: int = eqx.field(static=True, default=64)
+
+    def __check_init__(self):
+        if not (isinstance(self.n_followers, int | np.integer) and self.n_followers >= 1):
+            raise ValueError(f"`n_followers` must be an integer >= 1, got {self.n_followers!r}")
+        if not 0 < self.mean_in_degree <= self.n_followers:
+            raise ValueError(
+                f"`mean_in_degree` must lie in (0, n_followers = {self.n_followers}], got "
+                f"{self.mean_in_degree!r}"
+            )
+        if self.on_failure not in ("resample", "exclude"):
+            raise ValueError(
+                f"`on_failure` must be 'resample' or 'exclude', got {self.on_failure!r}"
+            )
+        if not (isinstance(self.max_tries, int) and self.max_tries >= 1):
+            raise ValueError(f"`max_tries` must be an integer >= 1, got {self.max_tries!r}")
+
+    def _draw(self, key):
+        n = self.n_followers + 1
+        p = self.mean_in_degree / self.n_followers
+        a = (jax.random.uniform(key, (n, n)) < p).astype(jnp.result_type(float))
+        a = a * (1.0 - jnp.eye(n, dtype=a.dtype))
+        return a.at[0].set(0.0)
+
+    def sample(self, key):
+        """``(adjacency (N + 1, N + 1), ok)``: a draw and whether Assumption 4 holds."""
+        if self.on_failure == "exclude":
+            a = self._draw(key)
+            return a, has_spanning_tree(a)
+
+        def cond(c):
+            i, _, ok = c
+            return (~ok) & (i < self.max_tries)
+
+        def body(c):
+            i, _, _ = c
+            a = self._draw(jax.random.fold_in(key, i))
+            return i + 1, a, has_spanning_tree(a)
+
+        a0 = self._draw(jax.random.fold_in(key, 0))
+        _, a, ok = jax.lax.while_loop(cond, body, (jnp.int32(1), a0, has_spanning_tree(a0)))
+        return a, ok

@@ -1,17 +1,20 @@
-"""The batched RK4 engine: exactness across batch layouts, accuracy, gradients, guards."""
+"""The batched engine (ETDRK4 and RK4 kernels): exactness across batch layouts, accuracy,
+gradients, guards."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
+import scipy.linalg
 
 import formjax
 from formjax.engine import (
     BatchEngine,
     EngineOptions,
+    StepSizeError,
+    expm,
     fast_sin,
     flatten_state,
     linear_form,
@@ -31,8 +34,19 @@ def _initial_block(system, dist, key, n):
 
 @pytest.fixture(scope="module")
 def short_engine(paper):
-    opts = EngineOptions(**SHORT).resolve(paper.system, paper.params)
-    return BatchEngine(paper.system, opts, paper.params)
+    """The exponential kernel at dt = 0.25 s (a 1 s start-up phase at 0.05 s, then 0.25 s)."""
+    opts = EngineOptions(**SHORT, dt=0.25).resolve(paper.system, paper.params, check=False)
+    assert opts.integrator == "exp"
+    return BatchEngine(paper.system, opts)
+
+
+def test_expm_matches_scipy():
+    rng = np.random.default_rng(3)
+    for scale in (1e-3, 1.0, 40.0):
+        A = rng.normal(size=(12, 12)) * scale - scale * np.eye(12)
+        ref = scipy.linalg.expm(A)
+        got = np.asarray(jax.jit(expm)(jnp.asarray(A)))
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14 * max(1.0, np.abs(ref).max()))
 
 
 # --- fast sine -------------------------------------------------------------------------
@@ -104,13 +118,25 @@ def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_eng
         )
 
 
-def test_dense_linear_part_agrees_with_sparse(paper, key, short_engine):
-    opts = dataclasses.replace(short_engine.options, linear="dense")
-    dense = BatchEngine(paper.system, opts, paper.params)
+def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, key, short_engine):
+    """RK4 (dense Laplacian and edge list) agrees with ETDRK4; RK4 is bitwise across blocks."""
     Y0 = _initial_block(paper.system, paper.initial, key, 5)
-    a = jax.jit(short_engine.run)(paper.params, Y0)
-    b = jax.jit(dense.run)(paper.params, Y0)
-    np.testing.assert_allclose(a.ultimate_bound, b.ultimate_bound, rtol=1e-12)
+    ref = jax.jit(short_engine.run)(paper.params, Y0)
+    outs = {}
+    for lap in ("dense", "sparse"):
+        o = EngineOptions(**SHORT, dt=0.025, integrator="rk4", laplacian=lap)
+        eng = BatchEngine(paper.system, o)
+        assert eng.laplacian == lap
+        run = jax.jit(eng.run)
+        outs[lap] = run(paper.params, Y0)
+        part = run(paper.params, Y0[:, 1:4])
+        np.testing.assert_array_equal(outs[lap].ultimate_bound[1:4], part.ultimate_bound)
+        np.testing.assert_array_equal(outs[lap].envelope[:, 1:4], part.envelope)
+    np.testing.assert_allclose(
+        outs["dense"].ultimate_bound, outs["sparse"].ultimate_bound, rtol=1e-12
+    )
+    np.testing.assert_allclose(outs["dense"].ultimate_bound, ref.ultimate_bound, rtol=1e-5)
+    np.testing.assert_allclose(outs["dense"].control_energy, ref.control_energy, rtol=1e-3)
 
 
 # --- accuracy against an independent high-accuracy reference ----------------------------
@@ -121,6 +147,7 @@ def _reference_rhs(ex):
     s = ex.system
     A, B, F, S, L1, L2 = (np.asarray(a) for a in (s.A, s.B, s.F, s.S, s.L1, s.L2))
     c, K, Lo, gam = (np.asarray(a) for a in ex.params[:4])
+    gam = float(gam)
     th = np.arange(4) * np.pi / 2
     Bbar = np.linalg.pinv(B)
 
@@ -149,44 +176,112 @@ def _reference_rhs(ex):
     return rhs, outputs
 
 
+def _reference_metrics(ex, y0, horizon, tail, obs_dt=0.05):
+    """Metrics of one run from DOP853 at rtol = atol = 1e-12 on the observation grid."""
+    rhs, outputs = _reference_rhs(ex)
+    t = observation_grid(horizon, obs_dt)
+    sol = scipy.integrate.solve_ivp(
+        rhs, (0, horizon), np.asarray(y0), method="DOP853", rtol=1e-12, atol=1e-12, t_eval=t
+    )
+    assert sol.success
+    outs = [outputs(tk, yk) for tk, yk in zip(sol.t, sol.y.T, strict=True)]
+    return metrics_from_samples(
+        t,
+        np.stack([o[6] for o in outs]),
+        np.stack([o[7] for o in outs]),
+        np.stack([o[5] for o in outs]),
+        horizon=horizon,
+        tail=tail,
+        obs_dt=obs_dt,
+        envelope_dt=max(0.5, obs_dt),
+    )
+
+
 def test_ultimate_bound_matches_dop853_reference(paper, key):
-    opts = EngineOptions().resolve(paper.system, paper.params)
-    assert opts.dt == pytest.approx(0.025) and opts.horizon == 60.0 and opts.tail == 20.0
-    eng = BatchEngine(paper.system, opts, paper.params)
+    """ETDRK4 at dt = 0.25 s (ten times RK4's step) passes the 1e-4 gate on every metric."""
+    opts = EngineOptions(dt=0.25).resolve(paper.system, paper.params, check=False)
+    assert opts.integrator == "exp" and opts.horizon == 60.0 and opts.tail == 20.0
+    eng = BatchEngine(paper.system, opts)
     Y0 = _initial_block(paper.system, paper.initial, key, 2)
     got = finalize(jax.jit(eng.run)(paper.params, Y0), opts)
-    rhs, outputs = _reference_rhs(paper)
-    t = observation_grid(60.0, 0.05)
     for i in range(Y0.shape[1]):
-        sol = scipy.integrate.solve_ivp(
-            rhs, (0, 60), np.asarray(Y0[:, i]), method="DOP853", rtol=1e-11, atol=1e-11, t_eval=t
-        )
-        assert sol.success
-        outs = [outputs(tk, yk) for tk, yk in zip(sol.t, sol.y.T, strict=True)]
-        ref = metrics_from_samples(
-            t,
-            np.stack([o[6] for o in outs]),
-            np.stack([o[7] for o in outs]),
-            np.stack([o[5] for o in outs]),
-            horizon=60.0,
-            tail=20.0,
-        )
+        ref = _reference_metrics(paper, Y0[:, i], 60.0, 20.0)
         for name in ("ultimate_bound", "ultimate_bound_3", "previous_window_max", "final_error"):
             assert got[name][i] == pytest.approx(ref[name], rel=1e-4), name
-        # the transient (fast modes, |dt lambda| = 2.3) is less accurate than the tail
+        # the linear part is exact, so the transient's metrics are accurate too
         for name in ("peak_error", "peak_observer_error", "control_energy"):
-            assert got[name][i] == pytest.approx(ref[name], rel=1e-2), name
+            assert got[name][i] == pytest.approx(ref[name], rel=1e-4), name
         assert got["settling_time"][i] == pytest.approx(ref["settling_time"], abs=0.51)
         assert got["settled"][i] == ref["settled"] and not got["failed"][i]
+
+
+def _pilot_states(ex, n, seed=0):
+    key = jax.random.PRNGKey(seed)
+    return _initial_block(ex.system, formjax.InitialConditions(), key, n)
+
+
+@pytest.mark.parametrize("stiffer", [False, True])
+def test_automatic_step_meets_its_tolerance(paper, stiffer):
+    """The step chosen by accuracy gives the ultimate bound to rtol against DOP853, on the
+    example and on a stiffer, more nonlinear variant (observer gain x 2, gamma x 10)."""
+    import types
+
+    params = paper.params
+    if stiffer:
+        params = params._replace(observer_gain=2.0 * params.observer_gain, gamma=np.float64(0.3))
+    ex = types.SimpleNamespace(system=paper.system, params=params)
+    rtol = 1e-5
+    opts = EngineOptions(horizon=30.0, tail=10.0, rtol=rtol, pilot_runs=8).resolve(
+        paper.system, params
+    )
+    acc = opts.accuracy
+    assert acc.rule == "accuracy" and acc.dt == opts.dt and acc.estimated_error <= rtol
+    Y0 = _pilot_states(ex, 2)
+    got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
+    for i in range(2):
+        ref = _reference_metrics(ex, Y0[:, i], 30.0, 10.0)["ultimate_bound"]
+        assert abs(float(got[i]) / ref - 1) <= rtol, (i, opts.dt)
+
+
+def test_coarse_observation_grid_is_right(paper):
+    """obs_dt = 0.5 s: the bound on that grid (a max over fewer points) to rtol."""
+    opts = EngineOptions(horizon=30.0, tail=10.0, obs_dt=0.5, pilot_runs=8).resolve(
+        paper.system, paper.params
+    )
+    Y0 = _pilot_states(paper, 2)
+    got = jax.jit(BatchEngine(paper.system, opts).run)(paper.params, Y0).ultimate_bound
+    for i in range(2):
+        ref = _reference_metrics(paper, Y0[:, i], 30.0, 10.0, obs_dt=0.5)["ultimate_bound"]
+        assert abs(float(got[i]) / ref - 1) <= opts.rtol
+
+
+def test_large_gamma_is_right_or_refused(paper):
+    """gamma = 1000 (horizon 10 s, tail 5 s): refused with the reason, or right to rtol."""
+    import types
+
+    params = paper.params._replace(gamma=np.float64(1000.0))
+    base = EngineOptions(horizon=10.0, tail=5.0, pilot_runs=8, max_steps=20_000)
+    try:
+        opts = base.resolve(paper.system, params)
+    except StepSizeError as err:
+        assert "gamma = 1000" in str(err) and "max_steps" in str(err)
+        return
+    ex = types.SimpleNamespace(system=paper.system, params=params)
+    Y0 = _pilot_states(ex, 2)
+    got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
+    for i in range(2):
+        ref = _reference_metrics(ex, Y0[:, i], 10.0, 5.0)["ultimate_bound"]
+        assert abs(float(got[i]) / ref - 1) <= opts.rtol
 
 
 # --- gradients -------------------------------------------------------------------------------
 
 
 def test_gradients_forward_reverse_and_finite_differences(paper, key):
-    opts = EngineOptions(horizon=0.5, tail=0.25, soft_temperature=0.002, checkpoint=True)
-    opts = opts.resolve(paper.system, paper.params)
-    eng = BatchEngine(paper.system, opts, paper.params)
+    opts = EngineOptions(horizon=0.5, tail=0.25, soft_temperature=0.002, checkpoint=True, dt=0.05)
+    opts = opts.resolve(paper.system, paper.params, check=False)
+    assert opts.integrator == "exp"  # matrix functions differentiated inside the program
+    eng = BatchEngine(paper.system, opts)
     Y0 = _initial_block(paper.system, paper.initial, key, 2)
 
     def loss(c, gamma):
@@ -220,8 +315,8 @@ def test_new_params_do_not_recompile(paper, key, short_engine):
 def test_diverging_run_is_flagged_failed(key):
     ex = formjax.paper_example(a_row2="one")  # A = [[-1, 1], [1, 0]] has eigenvalue 0.618
     params = ex.params._replace(c=np.float64(0.0))
-    opts = EngineOptions(horizon=40.0, tail=10.0).resolve(ex.system, params)
-    eng = BatchEngine(ex.system, opts, params)
+    opts = EngineOptions(horizon=40.0, tail=10.0, dt=0.25).resolve(ex.system, params, check=False)
+    eng = BatchEngine(ex.system, opts)
     out = finalize(jax.jit(eng.run)(params, _initial_block(ex.system, ex.initial, key, 2)), opts)
     assert out["failed"].all() and not out["settled"].any()
     assert np.isnan(out["settling_time"]).all()
@@ -232,12 +327,13 @@ def test_stability_guard_and_automatic_dt(paper):
     # fastest mode of the example: about -58.5 (real), RK4's real limit 2.785
     assert 0.04 < h_max < 2.8 / 58.0
     with pytest.raises(ValueError, match=r"exceeds 0\.95 x the RK4 stability limit"):
-        EngineOptions(dt=0.05).resolve(paper.system, paper.params)
+        EngineOptions(dt=0.05, integrator="rk4").resolve(paper.system, paper.params)
     # the fastest mode (-58.5) is an observer mode S - lambda L B F: scale the observer gain
     fast = paper.params._replace(observer_gain=2.0 * paper.params.observer_gain)
     h_fast = rk4_stability_limit(paper.system, fast)
     assert h_fast < 0.7 * h_max
-    auto = EngineOptions().resolve(paper.system, fast)
+    auto = EngineOptions(integrator="rk4", step="stability").resolve(paper.system, fast)
+    assert auto.accuracy.rule == "stability"
     k = round(0.05 / auto.dt)
     assert auto.dt <= 0.6 * h_fast < 0.05 / (k - 1)
 
@@ -248,9 +344,14 @@ def test_stability_guard_and_automatic_dt(paper):
         (dict(tail=80.0), "`tail` = 80.0 s must not exceed `horizon`"),
         (dict(dt=0.0), "`dt` must be a finite number > 0"),
         (dict(dt=-0.01), "`dt` must be a finite number > 0"),
-        (dict(dt=0.03), r"`obs_dt` = 0\.05 must be a positive integer multiple of dt"),
+        (dict(dt=0.03), r"`dt` = 0\.03 must be obs_dt / k or k obs_dt"),
+        (dict(dt=0.1, integrator="rk4"), r"RK4 needs `dt` <= `obs_dt`"),
+        (dict(dt=0.2), r"`dt` = 0\.2 must divide `envelope_dt`"),
+        (dict(integrator="euler"), "`integrator` must be one of 'auto', 'exp', 'rk4'"),
+        (dict(integrator="exp", step="stability"), "`step` = 'stability' is RK4's rule"),
+        (dict(rtol=0.0), "`rtol` must be a finite number > 0"),
         (dict(horizon=60.01), "`horizon` = 60.01 must be a positive integer multiple"),
-        (dict(linear="lu"), "`linear` must be 'sparse' or 'dense'"),
+        (dict(linear="lu"), "`linear` must be one of 'sparse', 'dense'"),
         (dict(horizon=-1.0), "`horizon` must be a finite number > 0"),
     ],
 )

@@ -53,9 +53,9 @@ class FormjaxEntry:
         opts = EngineOptions(
             horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, dt=dt, **engine_options
         )
-        self.options = opts.resolve(p.system, p.params)
+        self.options = opts.resolve(p.system, p.params, check=dt is None)
         self.dt = self.options.dt
-        self.engine = BatchEngine(p.system, self.options, p.params)
+        self.engine = BatchEngine(p.system, self.options)
         self.dtype = jnp.dtype(dtype)
         self.devices = devices
         self.chunk = chunk * devices

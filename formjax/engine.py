@@ -677,6 +677,40 @@ def _rel_error(ub, ok, ub2, ok2, ratio):
     return float(np.max(rel) / (1.0 - ratio**4))
 
 
+_STEP_CACHE: dict = {}
+
+
+def _digest(tree) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.asarray(leaf)
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _cached(fn):
+    """Memoise a step choice per (system, options, params, initial, seed) in the process:
+    sweeps, resumed studies and repeated studies of one scenario pay for one pilot."""
+
+    def wrapper(system, params, options, *, initial=None, seed=0):
+        key = (id(system), options, _digest(params), repr(initial), int(seed))
+        hit = _STEP_CACHE.get(key)
+        if hit is not None and hit[0] is system:
+            return hit[1]
+        out = fn(system, params, options, initial=initial, seed=seed)
+        if len(_STEP_CACHE) > 64:
+            _STEP_CACHE.clear()
+        _STEP_CACHE[key] = (system, out)
+        return out
+
+    wrapper.__doc__, wrapper.__name__ = fn.__doc__, fn.__name__
+    return wrapper
+
+
+@_cached
 def choose_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """The largest step whose estimated error of the ultimate bound is at most ``rtol``.
 
@@ -734,8 +768,8 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
             choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
             return dataclasses.replace(o, dt=h, accuracy=choice)
         # jump to the largest candidate the fourth-order error model expects to pass
-        # (with a factor 2 of margin); each new candidate is one more compiled pilot
-        target = h * (o.rtol / (2 * err)) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        # (with a factor 1.5 of margin); each new candidate is one more compiled pilot
+        target = h * (o.rtol / (1.5 * err)) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))
@@ -749,6 +783,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
     )
 
 
+@_cached
 def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
     o = options

@@ -304,7 +304,7 @@ class EmpiricalObjective(_Chain):
         self.runs, self.seed = int(runs), int(seed)
         self.statistic, self.alpha = statistic, float(alpha)
         self.initial = InitialConditions() if initial is None else initial
-        base = EngineOptions() if options is None else options
+        base = _stability_rule(EngineOptions() if options is None else options)
         self.base_options = dataclasses.replace(base, soft_temperature=None, record_error_norm=True)
         self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
         self.dt: float | None = base.dt
@@ -452,6 +452,14 @@ def _value_and_grad(obj, x, mode, Y0=None, indices=None):
             fn = jax.jit(rev)
         obj._fns[(mode, idx)] = fn
     return fn(x, Y0)
+
+
+def _stability_rule(o: EngineOptions) -> EngineOptions:
+    """Tuning re-chooses the step at every design, so it keeps RK4's stability rule (no
+    pilot) unless the options name another integrator."""
+    if o.integrator == "auto":
+        return dataclasses.replace(o, integrator="rk4", step="stability")
+    return o
 
 
 def initial_block(system, initial: InitialConditions, seed: int, runs: int):
@@ -944,7 +952,7 @@ def evaluate_designs(
     if len(gammas) != 1:
         raise ValueError(f"all designs must be simulated at the same gamma, got {sorted(gammas)}")
     initial = InitialConditions() if initial is None else initial
-    o = EngineOptions() if options is None else options
+    o = _stability_rule(EngineOptions() if options is None else options)
     o = dataclasses.replace(o, soft_temperature=None, checkpoint=False)
     if o.dt is None:
         dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())

@@ -1,0 +1,119 @@
+"""The graph as traced data: per-run random digraphs, Assumption 4 per draw, large networks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formjax
+from formjax.dynamics import EdgeWeights, FormationSystem
+from formjax.engine import EngineOptions, flatten_state
+from formjax.examples import paper_formation, paper_model
+from formjax.graph import random_spanning_digraph
+from formjax.metrics import metrics_from_samples, observation_grid
+from formjax.montecarlo import _RUNNER_CACHE, run_study
+from formjax.sampling import InitialConditions, RandomDigraph, graph_key, has_spanning_tree
+
+
+def _system(n_followers, seed=0, extra=None):
+    graph = random_spanning_digraph(
+        n_followers, extra_edge_prob=extra if extra is not None else 2.0 / n_followers, seed=seed
+    )
+    return FormationSystem(paper_model(), graph, paper_formation(n_followers))
+
+
+def _params(system):
+    ex = formjax.paper_example()
+    return system.make_params(ex.params.c, ex.params.K, ex.params.observer_gain)
+
+
+def test_traced_spanning_tree_check_matches_graph_class():
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        a = (rng.random((7, 7)) < 0.25).astype(float)
+        np.fill_diagonal(a, 0.0)
+        a[0] = 0.0
+        try:
+            formjax.Graph(a)
+            expected = True
+        except formjax.SpanningTreeError:
+            expected = False
+        assert bool(jax.jit(has_spanning_tree)(a)) == expected
+
+
+def test_graph_as_data_gives_the_nominal_vector_field(key):
+    """Dense adjacency, edge list and the nominal L1/L2 give the same closed loop."""
+    system = _system(9, seed=2)
+    p = _params(system)
+    y = formjax.sample_run(key, 0, system)
+    ref = flatten_state(system, system.vector_field(0.3, y, p))
+    adj = np.asarray(system.adjacency)
+    rec, snd = np.nonzero(adj)
+    for g in (jnp.asarray(adj), EdgeWeights(rec, snd, jnp.asarray(adj[rec, snd]))):
+        got = flatten_state(system, system.vector_field(0.3, y, p._replace(graph=g)))
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-11)
+
+
+def test_every_run_its_own_digraph_matches_diffrax():
+    """2,000 runs, each with its own random digraph on N = 16 followers: one compiled chunk
+    program for every chunk, and runs match a diffrax solve of the same graph and state."""
+    system = _system(16)
+    params = _params(system)
+    initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
+    opts = EngineOptions(horizon=4.0, tail=2.0, dt=0.025)
+    n_cache = len(_RUNNER_CACHE)
+    res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
+    assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
+    assert len(_RUNNER_CACHE) == n_cache + 1  # four chunks, one compiled program
+    m = res.metrics
+    assert len(np.unique(m["graph_edges"])) > 10  # the runs really have different graphs
+    assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())
+    key = jax.random.PRNGKey(5)
+    t = observation_grid(4.0, 0.05)
+    for i in (0, 777, 1999):
+        adj, ok = initial.graphs.sample(graph_key(key, i))
+        assert bool(ok) == bool(m["graph_ok"][i])
+        y0 = formjax.sample_run(key, i, system, initial)
+        tr = formjax.simulate(
+            system,
+            params._replace(graph=adj),
+            y0,
+            4.0,
+            saveat=jnp.asarray(t),
+            rtol=1e-10,
+            atol=1e-10,
+        )
+        assert bool(tr.ok)
+        ref = metrics_from_samples(
+            t, tr.formation_error, tr.observer_error, tr.control_input, horizon=4.0, tail=2.0
+        )
+        assert m["ultimate_bound"][i] == pytest.approx(ref["ultimate_bound"], rel=1e-4)
+        assert m["peak_error"][i] == pytest.approx(ref["peak_error"], rel=1e-4)
+
+
+def test_exclude_mode_counts_graphs_without_spanning_tree():
+    system = _system(6)
+    initial = InitialConditions(graphs=RandomDigraph(6, mean_in_degree=1.0, on_failure="exclude"))
+    res = run_study(
+        system,
+        _params(system),
+        runs=64,
+        initial=initial,
+        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.025),
+    )
+    n_bad = int((~res.metrics["graph_ok"]).sum())
+    assert 0 < n_bad < 64 and res.summary["graphs_excluded"] == n_bad
+    assert res.metrics["failed"][~res.metrics["graph_ok"]].all()
+
+
+def test_256_followers_end_to_end():
+    """N = 256 on a sparse digraph (mean in-degree about 3): the RK4 kernel with an edge list."""
+    system = _system(256, seed=1)
+    res = run_study(
+        system,
+        _params(system),
+        runs=16,
+        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.01),
+    )
+    assert res.options.integrator == "rk4"
+    assert np.isfinite(res.metrics["ultimate_bound"]).all() and not res.metrics["failed"].any()

@@ -116,7 +116,9 @@ class FormjaxEntry:
         return np.concatenate([np.asarray(o)[:k] for o, k in outs]).astype(np.float64)
 
     def rhs_evals_per_run(self):
-        return 4 * round(self.p.horizon / self.dt)
+        """Evaluations of the vector field (RK4) or of the nonlinearity (ETDRK4) per run."""
+        eng = self.engine
+        return sum(4 * round(ph.n_blocks * self.options.envelope_dt / ph.dt) for ph in eng.phases)
 
 
 class StudyEntry:
@@ -138,6 +140,7 @@ class StudyEntry:
             devices=self.devices,
         )
         self.dt = res.options.dt
+        self.accuracy = res.summary.get("accuracy")
         return np.asarray(res.metrics["ultimate_bound"], dtype=np.float64)
 
 
@@ -152,6 +155,7 @@ def run_child(
     seed=0,
     timeout=900,
     mode="engine",
+    engine_options=None,
 ):
     """Run :func:`main` in a child process with ``devices`` host devices; returns its dict."""
     env = dict(os.environ)
@@ -173,6 +177,7 @@ def run_child(
                 check_runs=check_runs,
                 mode=mode,
                 seed=seed,
+                engine_options=engine_options or {},
             )
         ),
     ]
@@ -210,6 +215,7 @@ def main(argv=None):
                     peak_mb=mem.peak_mb,
                     dt=st.dt,
                     rhs_evals=4 * round(p.horizon / st.dt),
+                    accuracy=st.accuracy,
                     devices=len(jax.devices()),
                 )
             )
@@ -221,6 +227,7 @@ def main(argv=None):
         dtype=cfg["dtype"],
         devices=cfg["devices"],
         chunk=balanced_chunk(cfg["runs"], cfg["devices"], cfg["chunk"]),
+        **cfg.get("engine_options", {}),
     )
     comp = ent.compile()
     check = ent.bounds(p.initial_states(cfg["check_runs"], cfg["seed"]))

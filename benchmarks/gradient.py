@@ -45,9 +45,16 @@ def gradient_report(p, quick=False):
 
     runs = 64 if quick else 256
     opts = EngineOptions(
-        horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, soft_temperature=0.05, checkpoint=True
-    ).resolve(p.system, p.params)
-    eng = BatchEngine(p.system, opts, p.params)
+        horizon=p.horizon,
+        tail=p.tail,
+        obs_dt=p.obs_dt,
+        soft_temperature=0.05,
+        checkpoint=True,
+        dt=0.25,
+        integrator="exp",
+        warmup=0.0,
+    ).resolve(p.system, p.params, check=False)
+    eng = BatchEngine(p.system, opts)
     Y0 = jnp.asarray(p.initial_states(runs).T)
 
     def loss(c, gamma):

@@ -22,12 +22,13 @@ SIN_FLOPS = 45
 
 def count_ops(p):
     """Operation counts per run for one RHS evaluation, one RK4 step and one observation."""
-    from formjax.engine import BatchEngine, EngineOptions
+    import jax
 
-    eng = BatchEngine(p.system, EngineOptions(dt=0.025, obs_dt=p.obs_dt), p.params)
-    pat = eng._pattern
-    nnz_M = sum(len(r) for r in pat["M"])
-    nnz_e = sum(len(r) for r in pat["Me"])
+    from formjax.engine import linear_form
+
+    lf = jax.device_get(linear_form(p.system, p.params))
+    nnz_M = int(np.count_nonzero(np.asarray(lf.M)))
+    nnz_e = int(np.count_nonzero(np.asarray(lf.Me)))
     D = p.dim
     n_sin = p.n * (p.N + 1)
     rhs_flops = 2 * nnz_M + D + 2 * n_sin  # matvec, + g, gamma * sin (mul) + add

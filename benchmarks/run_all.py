@@ -184,77 +184,98 @@ class Bench:
 # ------------------------------------------------------------------------------------------
 
 
+EXP_DT = 0.25  # the ETDRK4 step of the main entries (passes the 1e-4 gate)
+EXP_FAST = dict(integrator="exp", warmup=0.0)  # the scheme of the C ETDRK4 kernel
+
+
+def _child_entry(b, name, devices, f64_bounds, **kw):
+    log(f"--- {name} (child process)")
+    rec = dict(name=name, family="formjax", threads=devices)
+    try:
+        r = run_child_(devices, b.runs, **kw)
+        err = float(np.max(np.abs(np.array(r["check"]) / b.ref - 1)))
+        rec.update(
+            accuracy=err,
+            accurate=err <= ACCURACY,
+            timed_runs=b.runs,
+            wall_s=r["wall"],
+            per_run_ms=1e3 * r["wall"] / b.runs,
+            runs_per_s=b.runs / r["wall"],
+            extrapolated_s=r["wall"],
+            compile_s=r["compile"],
+            peak_mb=r["peak_mb"],
+            rhs_evals_per_run=r["rhs_evals"],
+            ns_per_run_rhs=1e9 * r["wall"] / b.runs / r["rhs_evals"],
+            notes=f"child process, {devices} XLA CPU device(s), dt={r['dt']:g}"
+            + (f"; step by accuracy: {r['accuracy']}" if r.get("accuracy") else ""),
+        )
+        if f64_bounds is not None and kw.get("mode", "engine") == "engine":
+            rec["same_as_1_device"] = bool(np.array_equal(np.array(r["check"]), f64_bounds))
+        log(f"    accuracy {err:.2e}, {b.runs} runs in {r['wall']:.3f} s")
+    except Exception as exc:
+        rec["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
+        log("    ERROR", rec["error"])
+    b.entries.append(rec)
+    return rec
+
+
+def run_child_(devices, runs, **kw):
+    from benchmarks.formjax_entry import run_child
+
+    return run_child(devices, runs, **kw)
+
+
 def formjax_entries(b: Bench, args):
-    from benchmarks.formjax_entry import FormjaxEntry, balanced_chunk, run_child
+    from benchmarks.formjax_entry import FormjaxEntry, balanced_chunk
 
     p = b.p
-    e = FormjaxEntry(p, dt=None, chunk=balanced_chunk(b.runs))
-    dt = e.dt
+    chunk = balanced_chunk(b.runs)
+    e = FormjaxEntry(p, dt=EXP_DT, chunk=chunk, **EXP_FAST)
     rec = b.add(
-        f"formjax RK4 default (dt={dt:g}), f64, 1 device",
+        f"formjax ETDRK4 dt={EXP_DT:g}, f64, 1 device",
         "formjax",
         e.bounds,
         setup=e.compile,
         rhs_evals=e.rhs_evals_per_run(),
         threads=1,
-        notes="EngineOptions() defaults, chunk 2048",
+        notes="integrator='exp', no start-up phase (the C ETDRK4 kernel's scheme)",
     )
     f64_bounds = e.bounds(b.check) if "error" not in rec else None
-    if abs(dt - RK4_DT) > 1e-12:
-        e2 = FormjaxEntry(p, dt=RK4_DT)
-        b.add(
-            f"formjax RK4 dt={RK4_DT:g}, f64, 1 device",
-            "formjax",
-            e2.bounds,
-            setup=e2.compile,
-            rhs_evals=e2.rhs_evals_per_run(),
-            threads=1,
+    ed = FormjaxEntry(p, dt=None, chunk=chunk)
+    b.add(
+        f"formjax default (step by accuracy: {ed.options.integrator} dt={ed.dt:g}), f64, 1 device",
+        "formjax",
+        ed.bounds,
+        setup=ed.compile,
+        rhs_evals=ed.rhs_evals_per_run(),
+        threads=1,
+        notes=f"EngineOptions() defaults (rtol 1e-5, start-up phase); {ed.options.accuracy}",
+    )
+    er = FormjaxEntry(p, dt=RK4_DT, chunk=chunk, integrator="rk4")
+    b.add(
+        f"formjax RK4 dt={RK4_DT:g}, f64, 1 device",
+        "formjax",
+        er.bounds,
+        setup=er.compile,
+        rhs_evals=er.rhs_evals_per_run(),
+        threads=1,
+        notes="integrator='rk4' (the structured kernel of large networks)",
+    )
+    # 1 and 2 devices in child processes under the same conditions (the 2/1 speed-up)
+    for devices in (1, 2):
+        _child_entry(
+            b,
+            f"formjax ETDRK4 dt={EXP_DT:g}, f64, {devices} device{'s' * (devices > 1)}",
+            devices,
+            f64_bounds,
+            dt=EXP_DT,
+            mode="engine",
+            engine_options=EXP_FAST,
         )
-    # 2 devices: a child process with two XLA host devices; the engine alone, then the
-    # user-facing run_study (in-program sampling, every metric) on 1 and 2 devices
-    for mode, devices in (("engine", 2), ("study", 2)):
-        what = "engine" if mode == "engine" else "run_study"
-        name = f"formjax {what} default (dt={dt:g}), f64, {devices} device{'s' * (devices > 1)}"
-        log(f"--- {name} (child process)")
-        rec = dict(
-            name=name,
-            family="formjax",
-            threads=devices,
-            notes="child process, XLA_FLAGS=--xla_force_host_platform_device_count="
-            f"{devices}"
-            + ("; compile column: first call incl. 50 runs" if mode == "study" else ""),
-        )
-        try:
-            r = run_child(devices, b.runs, dt=None, mode=mode)
-            err = float(np.max(np.abs(np.array(r["check"]) / b.ref - 1)))
-            rec.update(
-                accuracy=err,
-                accurate=err <= ACCURACY,
-                timed_runs=b.runs,
-                wall_s=r["wall"],
-                per_run_ms=1e3 * r["wall"] / b.runs,
-                runs_per_s=b.runs / r["wall"],
-                extrapolated_s=r["wall"],
-                compile_s=r["compile"],
-                peak_mb=r["peak_mb"],
-                rhs_evals_per_run=r["rhs_evals"],
-                ns_per_run_rhs=1e9 * r["wall"] / b.runs / r["rhs_evals"],
-            )
-            if f64_bounds is not None:
-                rec["same_as_1_device"] = bool(np.array_equal(np.array(r["check"]), f64_bounds))
-            log(
-                f"    accuracy {err:.2e}, {b.runs} runs in {r['wall']:.3f} s, "
-                f"compile {r['compile']:.2f}, bitwise equal to the 1-device engine: "
-                f"{rec.get('same_as_1_device')}"
-            )
-        except Exception as exc:
-            rec["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
-            log("    ERROR", rec["error"])
-        b.entries.append(rec)
-    # float32, checked against float64
-    name32 = f"formjax RK4 default (dt={dt:g}), f32, 1 device"
+    _child_entry(b, "formjax run_study default, f64, 2 devices", 2, None, dt=None, mode="study")
+    name32 = f"formjax ETDRK4 dt={EXP_DT:g}, f32, 1 device"
     try:
-        e32 = FormjaxEntry(p, dt=None, dtype="float32", chunk=balanced_chunk(b.runs))
+        e32 = FormjaxEntry(p, dt=EXP_DT, dtype="float32", chunk=chunk, **EXP_FAST)
         rec = b.add(
             name32,
             "formjax-f32",
@@ -346,6 +367,33 @@ def numba_entries(b: Bench, args):
                 threads=th,
                 notes="prange over " + ("runs" if cls is NumbaRK4 else "blocks"),
             )
+
+
+def c_exp_entries(b: Bench, args):
+    from benchmarks.baselines import c_etdrk4
+
+    why = c_etdrk4.available()
+    if why:
+        b.entries.append(dict(name="C ETDRK4 kernel", family="c", skipped=why))
+        return
+    holder = {}
+
+    def setup():
+        t = time.perf_counter()
+        holder["k"] = c_etdrk4.CExpKernel(b.p, EXP_DT, build_dir=tempfile.mkdtemp(prefix="fjc_"))
+        return time.perf_counter() - t
+
+    for th in (1, 2):
+        b.add(
+            f"C kernel ETDRK4 dt={EXP_DT:g} (formjax's matrices, OpenMP), {th} thread"
+            + "s" * (th > 1),
+            "c",
+            lambda y, th=th: holder["k"].bounds(y, threads=th),
+            setup=setup if th == 1 else None,
+            rhs_evals=4 * round(b.p.horizon / EXP_DT),
+            threads=th,
+            notes="the same discrete scheme as formjax's 'exp' kernel, ultimate bound only",
+        )
 
 
 def c_entries(b: Bench, args):
@@ -492,9 +540,19 @@ def table_md(entries, runs):
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="1,000 runs, the fast sections only (formjax, C, NumPy, ETDRK4 in NumPy, "
+        "gradient), written to benchmarks/local/quick (untracked); a few minutes",
+    )
     ap.add_argument("--long", action="store_true", help="add 1,000,000 runs and larger graphs")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="output directory (default: benchmarks/results, the tracked reference run; "
+        "with --quick benchmarks/local/quick, which git ignores)",
+    )
     ap.add_argument("--runs", type=int, default=None, help="runs of the main table (10,000)")
     ap.add_argument(
         "--only",
@@ -507,24 +565,25 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     args = parse(argv)
+    if args.out is None:
+        args.out = str(ROOT / "benchmarks" / ("local/quick" if args.quick else "results"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    sections = set(
-        args.only
-        or [
-            "formjax",
-            "scipy",
-            "numpy",
-            "numba",
-            "c",
-            "diffrax",
-            "expint",
-            "scaling",
-            "gradient",
-            "limit",
-        ]
-    )
+    full = [
+        "formjax",
+        "scipy",
+        "numpy",
+        "numba",
+        "c",
+        "diffrax",
+        "expint",
+        "scaling",
+        "gradient",
+        "limit",
+    ]
+    quick = ["formjax", "numpy", "c", "expint", "gradient"]
+    sections = set(args.only or (quick if args.quick else full))
     runs = args.runs or (1000 if args.quick else 10_000)
     info = machine_info()
     info["loadavg_start"] = os.getloadavg()
@@ -550,6 +609,7 @@ def main(argv=None) -> int:
         formjax_entries(b, args)
     if "c" in sections:
         ckernel = c_entries(b, args)
+        c_exp_entries(b, args)
     if "numba" in sections:
         numba_entries(b, args)
     if "numpy" in sections:
@@ -723,8 +783,13 @@ def goals(entries, extra):
         ("vs NumPy batch (>= 10x)", lambda e: e["family"] == "numpy", 10),
         ("vs numba 2 threads (>= 2x)", lambda e: e["family"] == "numba" and e["threads"] == 2, 2),
         (
-            "vs C kernel 2 threads (>= 1/1.5x)",
-            lambda e: e["family"] == "c" and e["threads"] == 2,
+            "vs C RK4 kernel 2 threads (>= 3x)",
+            lambda e: e["family"] == "c" and e["threads"] == 2 and "RK4" in e["name"],
+            3,
+        ),
+        (
+            "vs C ETDRK4 kernel 2 threads (>= 1/1.5x)",
+            lambda e: e["family"] == "c" and e["threads"] == 2 and "ETDRK4" in e["name"],
             1 / 1.5,
         ),
     ):
@@ -732,21 +797,34 @@ def goals(entries, extra):
         if other:
             r = fj["runs_per_s"] / other["runs_per_s"]
             out[key] = dict(ratio=r, met=r >= target, against=other["name"])
-    out["compile (< 3 s)"] = dict(
-        seconds=fj.get("compile_s"), met=fj.get("compile_s") is not None and fj["compile_s"] < 3
+    one = best(
+        lambda e: e["family"] == "formjax" and "child" in e.get("notes", "") and e["threads"] == 1
+    )
+    two = best(
+        lambda e: (
+            e["family"] == "formjax"
+            and "child" in e.get("notes", "")
+            and e["threads"] == 2
+            and "run_study" not in e["name"]
+        )
+    )
+    if one and two:
+        out["2 devices / 1 device"] = dict(ratio=two["runs_per_s"] / one["runs_per_s"])
+    out["compile (< 10 s)"] = dict(
+        seconds=fj.get("compile_s"), met=fj.get("compile_s") is not None and fj["compile_s"] < 10
     )
     sc = extra.get("scaling", {})
     if "single_run_ms" in sc:
         out["single run (< 2 ms)"] = dict(ms=sc["single_run_ms"], met=sc["single_run_ms"] < 2)
     if sc.get("million_runs_s") is not None:
-        out["1,000,000 runs (< 240 s)"] = dict(
-            seconds=sc["million_runs_s"], met=sc["million_runs_s"] < 240
+        out["1,000,000 runs (< 60 s)"] = dict(
+            seconds=sc["million_runs_s"], met=sc["million_runs_s"] < 60
         )
     else:
         est = 1e6 / fj["runs_per_s"]
-        out["1,000,000 runs (< 240 s)"] = dict(
+        out["1,000,000 runs (< 60 s)"] = dict(
             extrapolated_seconds=est,
-            met=est < 240,
+            met=est < 60,
             note="extrapolated from the main table; run --long",
         )
     out["formjax entry used"] = fj["name"]

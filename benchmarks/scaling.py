@@ -62,22 +62,25 @@ def _runs_child(sizes, single=True):
 
 
 def _single_run_ms(p):
+    """One jitted run of the example (60 s): ETDRK4 at dt = 0.25 s with its per-study tables
+    computed once (:meth:`BatchEngine.prepare`) and passed in, best of 5."""
     import jax
     import jax.numpy as jnp
 
     from formjax.engine import BatchEngine, EngineOptions
 
-    opts = EngineOptions(horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt).resolve(
-        p.system, p.params
+    opts = EngineOptions(
+        horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, dt=0.25, integrator="exp", warmup=0.0
     )
-    eng = BatchEngine(p.system, opts, p.params)
-    f = jax.jit(lambda prm, y: eng.run_single(prm, y).ultimate_bound)
+    eng = BatchEngine(p.system, opts)
+    tables = jax.jit(eng.prepare)(p.params)
+    f = jax.jit(lambda prm, y, tb: eng.run_single(prm, y, tables=tb).ultimate_bound)
     y0 = jnp.asarray(p.initial_states(1)[0])
-    f(p.params, y0).block_until_ready()
+    f(p.params, y0, tables).block_until_ready()
     best = np.inf
     for _ in range(5):
         t = time.perf_counter()
-        f(p.params, y0).block_until_ready()
+        f(p.params, y0, tables).block_until_ready()
         best = min(best, time.perf_counter() - t)
     return 1e3 * best
 
@@ -92,7 +95,9 @@ def scaling_report(p, out_dir, quick=False, long=False):
     rep = {}
     has_c = c_kernel.available() is None
     dt = (
-        EngineOptions(horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt)
+        EngineOptions(
+            horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, integrator="rk4", step="stability"
+        )
         .resolve(p.system, p.params)
         .dt
     )
@@ -128,7 +133,13 @@ def scaling_report(p, out_dir, quick=False, long=False):
     for N in Ns:
         q = make_problem(N)
         dtN = (
-            EngineOptions(horizon=q.horizon, tail=q.tail, obs_dt=q.obs_dt)
+            EngineOptions(
+                horizon=q.horizon,
+                tail=q.tail,
+                obs_dt=q.obs_dt,
+                integrator="rk4",
+                step="stability",
+            )
             .resolve(q.system, q.params)
             .dt
         )

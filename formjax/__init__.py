@@ -18,7 +18,14 @@ from ._errors import (
     ShapeError,
     SpanningTreeError,
 )
-from .dynamics import FormationSystem, Params, State, error_system_matrix, vector_field
+from .dynamics import (
+    EdgeWeights,
+    FormationSystem,
+    Params,
+    State,
+    error_system_matrix,
+    vector_field,
+)
 from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
 from .graph import Graph, Lemma1, lemma1, random_spanning_digraph
 from .model import (
@@ -29,7 +36,13 @@ from .model import (
     estimate_lipschitz,
     input_decomposition,
 )
-from .sampling import InitialConditions, exosystem_modes, sample_run
+from .sampling import (
+    InitialConditions,
+    RandomDigraph,
+    exosystem_modes,
+    has_spanning_tree,
+    sample_run,
+)
 
 __version__ = "0.1.0"
 
@@ -37,7 +50,15 @@ __version__ = "0.1.0"
 from .certificates import GainsCertificate, gains_certificate, optimized_q
 
 # batched Monte Carlo engine and studies (issue 4)
-from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
+from .engine import (
+    BatchEngine,
+    EngineOptions,
+    RawMetrics,
+    StepChoice,
+    StepSizeError,
+    fast_sin,
+    rk4_stability_limit,
+)
 from .metrics import metrics_from_samples, observation_grid
 from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep
 

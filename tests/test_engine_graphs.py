@@ -60,7 +60,7 @@ def test_every_run_its_own_digraph_matches_diffrax():
     system = _system(16)
     params = _params(system)
     initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
-    opts = EngineOptions(horizon=4.0, tail=2.0, dt=0.025)
+    opts = EngineOptions(horizon=4.0, tail=2.0, dt=0.01)
     n_cache = len(_RUNNER_CACHE)
     res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512

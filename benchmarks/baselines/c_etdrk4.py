@@ -116,5 +116,3 @@ class CExpKernel:
             dp(out),
         )
         return out
-
-

@@ -20,8 +20,10 @@ DESCRIPTION = (
     "accuracy (ultimate bound within 1e-4 of DOP853 on 50 runs), then wall time, runs/s, "
     "ns per run per RHS evaluation, compile time, peak memory and ratios to formjax are "
     "tabulated, with scaling plots, the gradient cost and the fraction of peak. Writes "
-    "results.json, table.md and PNGs to --out. The full table takes about 15 minutes on 2 "
-    "cores; --quick takes a few."
+    "results.json, table.md and PNGs to --out. The full table takes about 10 minutes on 2 "
+    "quiet cores and writes benchmarks/results (the tracked reference); --quick runs 1,000 "
+    "runs of the fast sections in a few minutes and writes benchmarks/local/quick (ignored "
+    "by git)."
 )
 
 SCRIPT = Path("benchmarks") / "run_all.py"
@@ -29,7 +31,11 @@ SCRIPT = Path("benchmarks") / "run_all.py"
 
 def add_arguments(parser) -> None:
     """Options of ``formjax bench``."""
-    parser.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="1,000 runs, fast sections only, into benchmarks/local/quick (a few minutes)",
+    )
     parser.add_argument(
         "--long",
         action="store_true",
@@ -39,7 +45,8 @@ def add_arguments(parser) -> None:
         "--out",
         default=None,
         metavar="DIR",
-        help="output directory (default: benchmarks/results of the checkout)",
+        help="output directory (default: benchmarks/results of the checkout; with --quick "
+        "benchmarks/local/quick, untracked)",
     )
     parser.add_argument(
         "--repo",

@@ -211,7 +211,9 @@ class FormationSystem(eqx.Module):
             diff = jnp.asarray(g.weights)[:, None] * (V[r] - V[jnp.asarray(g.senders)])
             return jax.ops.segment_sum(diff, r - 1, num_segments=v.shape[0])
         a = jnp.asarray(g)[1:]
-        return jnp.sum(a, axis=1)[:, None] * v - a @ V
+        # a broadcast product and a sum, not `a @ V`: batched over runs, a matmul becomes
+        # one tiny GEMM call per run on XLA:CPU
+        return jnp.sum(a, axis=1)[:, None] * v - jnp.sum(a[:, :, None] * V[None, :, :], axis=1)
 
     def relative_state(self, t, y: State, params: Params):
         """z_i of Eq. (5): ``sum_j a_ij [(x_i - d_i) - (x_j - d_j)]`` with d_0 = 0, (N, n)."""

@@ -329,6 +329,9 @@ class EngineOptions:
             the tail. 0 disables it.
         warmup_factor: the start-up step is ``obs_dt / k``, the largest at most
             ``dt / warmup_factor``.
+        check_dt: check an explicit dt on the pilot batch (:func:`check_step`) when the
+            options are resolved (True); False trusts it (RK4's stability guard still
+            applies).
         step_fraction, safety: the stability rule's fraction, and the fraction of the RK4
             stability limit above which an explicit RK4 dt raises (0.6, 0.95).
         envelope_dt: block length of the stored envelope (max of ||e|| per block),
@@ -365,6 +368,7 @@ class EngineOptions:
     max_steps: int = 400_000
     warmup: float = 5.0
     warmup_factor: int = 5
+    check_dt: bool = True
     step_fraction: float = 0.6
     safety: float = 0.95
     envelope_dt: float = 0.5
@@ -527,12 +531,14 @@ class EngineOptions:
         """
         per_run = getattr(initial, "graphs", None) is not None
         integ = self.integrator_for(system, per_run)
+        rk4_guard = check
+        check = check and self.check_dt
         o = dataclasses.replace(self, integrator=integ)
         if integ == "rk4" and self.step == "stability":
             return o._resolve_stability(system, params, check)
         if self.dt is None:
             return choose_step(system, params, o, initial=initial, seed=seed)
-        if integ == "rk4" and check and state_size(system) <= 2048:
+        if integ == "rk4" and rk4_guard and state_size(system) <= 2048:
             h_max = rk4_stability_limit(system, params)
             if self.dt > self.safety * h_max:
                 raise ValueError(
@@ -918,6 +924,18 @@ class ExpTables(NamedTuple):
     gamma: Any
 
 
+def _with_nonlinearity(system: FormationSystem, fn) -> FormationSystem:
+    """A shallow copy of ``system`` whose model uses ``fn`` (the in-loop fast sine): the
+    vector field stays the system's own, only the element-wise sine is replaced."""
+    import copy
+
+    model = copy.copy(system.model)
+    object.__setattr__(model, "nonlinearity", fn)
+    out = copy.copy(system)
+    object.__setattr__(out, "model", model)
+    return out
+
+
 class _Phase(NamedTuple):
     dt: float
     n_blocks: int
@@ -1142,6 +1160,8 @@ class BatchEngine:
 
     def _rk4_fns(self, params, graphs):
         sysm = self.system
+        if self._elementwise is fast_sin:
+            sysm = _with_nonlinearity(sysm, fast_sin)
         if graphs is None:
 
             def one(fun):

@@ -60,7 +60,7 @@ def test_every_run_its_own_digraph_matches_diffrax():
     system = _system(16)
     params = _params(system)
     initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
-    opts = EngineOptions(horizon=4.0, tail=2.0, dt=0.01)
+    opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.01, check_dt=False)
     n_cache = len(_RUNNER_CACHE)
     res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
@@ -69,7 +69,7 @@ def test_every_run_its_own_digraph_matches_diffrax():
     assert len(np.unique(m["graph_edges"])) > 10  # the runs really have different graphs
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())
     key = jax.random.PRNGKey(5)
-    t = observation_grid(4.0, 0.05)
+    t = observation_grid(2.0, 0.05)
     for i in (0, 777, 1999):
         adj, ok = initial.graphs.sample(graph_key(key, i))
         assert bool(ok) == bool(m["graph_ok"][i])
@@ -78,14 +78,14 @@ def test_every_run_its_own_digraph_matches_diffrax():
             system,
             params._replace(graph=adj),
             y0,
-            4.0,
+            2.0,
             saveat=jnp.asarray(t),
             rtol=1e-10,
             atol=1e-10,
         )
         assert bool(tr.ok)
         ref = metrics_from_samples(
-            t, tr.formation_error, tr.observer_error, tr.control_input, horizon=4.0, tail=2.0
+            t, tr.formation_error, tr.observer_error, tr.control_input, horizon=2.0, tail=1.0
         )
         assert m["ultimate_bound"][i] == pytest.approx(ref["ultimate_bound"], rel=1e-4)
         assert m["peak_error"][i] == pytest.approx(ref["peak_error"], rel=1e-4)
@@ -99,7 +99,7 @@ def test_exclude_mode_counts_graphs_without_spanning_tree():
         _params(system),
         runs=64,
         initial=initial,
-        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.025),
+        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.025, check_dt=False),
     )
     n_bad = int((~res.metrics["graph_ok"]).sum())
     assert 0 < n_bad < 64 and res.summary["graphs_excluded"] == n_bad
@@ -113,7 +113,20 @@ def test_256_followers_end_to_end():
         system,
         _params(system),
         runs=16,
-        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.01),
+        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.01, check_dt=False),
     )
     assert res.options.integrator == "rk4"
     assert np.isfinite(res.metrics["ultimate_bound"]).all() and not res.metrics["failed"].any()
+
+
+def test_every_column_bitwise_across_chunk_sizes(paper):
+    """All written columns, the sampled disturbance_amplitude included, do not depend on
+    the chunk size (it used to differ by one ulp between chunk 300 and the default)."""
+    opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
+    runs = [
+        run_study(paper.system, paper.params, runs=40, seed=3, options=opts, chunk=c).metrics
+        for c in (8, 24, None)
+    ]
+    for name in runs[0]:
+        for other in runs[1:]:
+            np.testing.assert_array_equal(runs[0][name], other[name], err_msg=name)

@@ -902,7 +902,7 @@ def _double_phis(p):
 # x_i of [0, 1]; ``_LAGRANGE[i, k]`` are the monomial coefficients of the i-th Lagrange
 # basis polynomial, so that int_0^delta exp(M (delta - s)) l_i(s / delta) ds
 # = delta sum_k _LAGRANGE[i, k] k! phi_{k+1}(M delta)
-_GL_X = tuple((np.polynomial.legendre.leggauss(4)[0] + 1) / 2)
+_GL_X = tuple(float(x) for x in (np.polynomial.legendre.leggauss(4)[0] + 1) / 2)
 _LAGRANGE = np.linalg.inv(np.vander(np.asarray(_GL_X), 4, increasing=True)).T
 
 
@@ -1073,7 +1073,8 @@ class BatchEngine:
         n_fine = round(o.horizon / delta)
         Ed = phis[0, 0]
         P = [
-            delta * sum(_LAGRANGE[i, k] * math.factorial(k) * phis[0, k + 1] for k in range(4))
+            delta
+            * sum(float(_LAGRANGE[i, k] * math.factorial(k)) * phis[0, k + 1] for k in range(4))
             for i in range(4)
         ]
         base = jnp.arange(n_fine, dtype=dtype) * delta

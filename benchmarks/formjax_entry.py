@@ -125,7 +125,7 @@ class StudyEntry:
     """``formjax.montecarlo.run_study``: the user-facing path (sampling in the program, all
     metrics, statistics), in memory (no Parquet)."""
 
-    def __init__(self, p, devices=1, chunk=2048):
+    def __init__(self, p, devices=1, chunk=None):
         self.p, self.devices, self.chunk = p, devices, chunk
 
     def bounds_for(self, runs, seed=0):
@@ -197,7 +197,7 @@ def main(argv=None):
     if cfg.get("mode") == "study":
         import jax
 
-        st = StudyEntry(p, devices=cfg["devices"], chunk=cfg["chunk"])
+        st = StudyEntry(p, devices=cfg["devices"])  # run_study sizes its chunks
         t = time.perf_counter()
         check = st.bounds_for(cfg["check_runs"], cfg["seed"])
         comp = time.perf_counter() - t  # compile + 50 runs

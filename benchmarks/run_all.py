@@ -784,7 +784,7 @@ def goals(entries, extra):
         ("vs numba 2 threads (>= 2x)", lambda e: e["family"] == "numba" and e["threads"] == 2, 2),
         (
             "vs C RK4 kernel 2 threads (>= 3x)",
-            lambda e: e["family"] == "c" and e["threads"] == 2 and "RK4" in e["name"],
+            lambda e: e["family"] == "c" and e["threads"] == 2 and " RK4 " in e["name"],
             3,
         ),
         (

@@ -28,12 +28,14 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     ``W @ Y`` is not), so a run's result is bitwise independent of the batch. Outputs on
     the observation grid between step ends come from cubic Hermite interpolation of the
     (affine) outputs, exact at the step ends.
-``"rk4"`` (explicit, structured)
-    Classical RK4 on the agents' arrays ``(B, N, n)`` etc., the system's vector field
-    vmapped over the runs; the Laplacian is a dense contraction or an edge list with
-    ``segment_sum`` (``laplacian="auto"`` picks sparse above 64 followers). It serves large
-    networks (where dense matrix functions do not fit) and studies where every run has its
-    own graph (``Params.graph`` batched).
+``"rk4"`` (explicit)
+    Classical RK4. Up to ``EXP_MAX_STATE`` states and one graph for all runs: on the dense
+    linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the exponential
+    kernel). Otherwise (large networks, where dense matrices do not fit, and studies where
+    every run has its own graph, ``Params.graph`` batched) the structured kernel: the
+    system's vector field vmapped over the runs on the agents' arrays, the Laplacian a
+    dense contraction or an edge list with ``segment_sum`` (``laplacian="auto"`` picks
+    sparse above 64 followers).
 
 The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch of the
 study's own first runs, the largest step whose estimated relative error of the ultimate
@@ -1347,6 +1349,55 @@ class BatchEngine:
 
             def final_state(state):
                 return state[0]
+
+        elif graphs is None and self.D <= EXP_MAX_STATE:
+            # RK4 on the dense linear form: one batch-first GEMM per stage (bitwise
+            # independent of the batch, like the exponential kernel)
+            sysm = self.system
+            lf = linear_form(sysm, params)
+            M_T = jnp.asarray(lf.M, dtype).T
+            C_T = jnp.concatenate([lf.Me, lf.Mw, lf.Mu], axis=0).astype(dtype).T
+            N, n, _m, s = self.dims
+            i_e, i_w = N * n, N * n + N * s
+            r, D = self.r, self.D
+            (ph0,) = self.phases
+            n_half = 2 * round(o.horizon / ph0.dt) + 1
+            t_half = jnp.arange(n_half, dtype=dtype) * (ph0.dt / 2)
+            t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
+            g_half = jax.vmap(lambda t: _offsets(sysm, params, t)[0])(t_half).astype(dtype)
+            _, ge, gw, gu = jax.vmap(lambda t: _offsets(sysm, params, t))(t_obs)
+            off = jnp.concatenate([ge, gw, gu], axis=1).astype(dtype)
+            gam = params.gamma
+
+            def field(Y, g):
+                phi = self._phi_rows(Y[:, :r], gam)
+                pad = jnp.zeros((Y.shape[0], D - r), dtype)
+                return _mm(Y, M_T) + g[None, :] + jnp.concatenate([phi, pad], axis=1)
+
+            def norms_y(Y, j):
+                full = _mm(Y, C_T)[:, None, :] + off[j][None, None, :]
+                return self._norms(full[..., :i_e], full[..., i_e:i_w], full[..., i_w:])
+
+            first = norms_y(X0, 0)
+            state0 = X0
+
+            def macro(pi, ph, Y, mi):
+                h = ph.dt
+
+                def body(i, Y):
+                    k = mi * ph.k_in + i
+                    g0, g1, g2 = g_half[2 * k], g_half[2 * k + 1], g_half[2 * k + 2]
+                    k1 = field(Y, g0)
+                    k2 = field(Y + (0.5 * h) * k1, g1)
+                    k3 = field(Y + (0.5 * h) * k2, g1)
+                    k4 = field(Y + h * k3, g2)
+                    return Y + (h / 6.0) * (((k1 + 2 * k2) + 2 * k3) + k4)
+
+                Y = jax.lax.fori_loop(0, ph.k_in, body, Y) if ph.k_in > 1 else body(0, Y)
+                return Y, norms_y(Y, mi + 1)
+
+            def final_state(Y):
+                return Y
 
         else:
             params = self._rk4_params(params)

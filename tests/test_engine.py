@@ -118,25 +118,39 @@ def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_eng
 
 
 def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, key, short_engine):
-    """RK4 (dense Laplacian and edge list) agrees with ETDRK4; RK4 is bitwise across blocks."""
+    """RK4 on the dense linear form, on the vmapped field with per-run graphs (the
+    structured kernel) and with the graph as an edge list agree; each is bitwise across
+    block sizes; RK4 agrees with ETDRK4."""
+    from formjax.dynamics import EdgeWeights
+
     Y0 = _initial_block(paper.system, paper.initial, key, 5)
     ref = jax.jit(short_engine.run)(paper.params, Y0)
-    outs = {}
-    for lap in ("dense", "sparse"):
-        o = EngineOptions(**SHORT, dt=0.025, integrator="rk4", laplacian=lap)
-        eng = BatchEngine(paper.system, o)
-        assert eng.laplacian == lap
-        run = jax.jit(eng.run)
-        outs[lap] = run(paper.params, Y0)
-        part = run(paper.params, Y0[:, 1:4])
-        np.testing.assert_array_equal(outs[lap].ultimate_bound[1:4], part.ultimate_bound)
-        np.testing.assert_array_equal(outs[lap].envelope[:, 1:4], part.envelope)
-    np.testing.assert_allclose(
-        outs["dense"].ultimate_bound, outs["sparse"].ultimate_bound, rtol=1e-12
-    )
-    np.testing.assert_allclose(outs["dense"].ultimate_bound, ref.ultimate_bound, rtol=1e-5)
+    eng = BatchEngine(paper.system, EngineOptions(**SHORT, dt=0.025, integrator="rk4"))
+    run = jax.jit(eng.run)
+    adj = np.asarray(paper.system.adjacency)
+    rec, snd = np.nonzero(adj)
+    edges = paper.params._replace(graph=EdgeWeights(rec, snd, jnp.asarray(adj[rec, snd])))
+    per_run = jnp.broadcast_to(jnp.asarray(adj), (5, *adj.shape))
+    outs = {
+        "linear form": (run(paper.params, Y0), lambda i: run(paper.params, Y0[:, i])),
+        "edge list": (run(edges, Y0), None),
+        "per-run graphs": (
+            run(paper.params, Y0, per_run),
+            lambda i: run(paper.params, Y0[:, i], per_run[i]),
+        ),
+    }
+    for name, (out, part) in outs.items():
+        np.testing.assert_allclose(
+            out.ultimate_bound, outs["linear form"][0].ultimate_bound, rtol=1e-12, err_msg=name
+        )
+        if part is not None:
+            sub = part(slice(1, 4))
+            np.testing.assert_array_equal(out.ultimate_bound[1:4], sub.ultimate_bound)
+            np.testing.assert_array_equal(out.envelope[:, 1:4], sub.envelope)
+    lin = outs["linear form"][0]
+    np.testing.assert_allclose(lin.ultimate_bound, ref.ultimate_bound, rtol=1e-5)
     # RK4 at |dt lambda| = 1.5 is the less accurate one in the transient
-    np.testing.assert_allclose(outs["dense"].control_energy, ref.control_energy, rtol=1e-2)
+    np.testing.assert_allclose(lin.control_energy, ref.control_energy, rtol=1e-2)
 
 
 # --- accuracy against an independent high-accuracy reference ----------------------------

@@ -1,57 +1,80 @@
-"""Monte Carlo studies of the ultimate bound: sampling, chunks, devices, storage, statistics.
+"""Monte Carlo studies of the ultimate bound: one chunked loop, stores, devices, clusters.
 
 A study integrates ``runs`` closed loops of one scenario (system + params) with the batched
-engine (:mod:`formjax.engine`). Run i starts from ``InitialConditions.sample(fold_in(key, i))``
-(:func:`formjax.sample_run`), so a run's result depends only on (seed, i), never on the chunk
-size, on the number of devices or on the number of processes. Runs are processed in chunks of
-``chunk`` runs (memory bounded by the chunk whatever the number of runs); a chunk is split
-over the local XLA devices with ``jax.shard_map`` (on the CPU, ``jax_num_cpu_devices`` splits
-the host so both cores work), and over processes of a ``jax.distributed`` job (process p
-owns the chunks ``k`` with ``k % process_count == p``).
+engine (:mod:`formjax.engine`). Run i starts from ``InitialConditions.sample(run_key(key,
+i))``, which is ``fold_in(key, i)`` for every id below 2^32 (:func:`run_key`), so a run's
+result depends only on (seed, i), never on the chunk size, the number of devices, the
+cluster or the order in which chunks finish. Run ids are 64-bit: the compiled chunk takes
+its first id as a ``(hi, lo)`` pair of uint32.
 
-Storage (``out=``): ``manifest.json`` (scenario, options, seeds, versions) written first, one
-Parquet file per chunk under ``chunks/`` written atomically (temp file + ``os.replace``),
-``summary.json`` at the end. ``resume=True`` skips the chunks already on disk and gives a
-result identical to an uninterrupted study.
+Every consumer goes through one loop over chunks (:func:`_execute`): :func:`run_study`,
+:func:`sweep`, :func:`study_columns` (held-out evaluation in :mod:`formjax.tuning`, the
+synthesize command's simulation check) and the cluster path (:mod:`formjax.cluster`,
+each chunk a Dask task). A chunk is split over local XLA devices with ``jax.shard_map``.
+
+Storage (``out=``) is :mod:`formjax.store`: a locked directory with ``manifest.json``
+(fingerprint over everything but the run count), Parquet chunks with content hashes in an
+index, verification on resume (bad chunks are recomputed and reported), run ids checked
+unique and complete before ``summary.json`` is written. Before anything is allocated the
+study estimates its memory, disk and time (:func:`estimate_resources`) and refuses what
+cannot fit unless ``allow_large=True``.
 
 Statistics (:func:`summarize`) exclude failed runs (counted separately) and report
-unsettled runs (included, counted).
+unsettled runs (included, counted). The JSON conventions are those of :mod:`formjax._io`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import math
 import os
 import platform
+import shutil
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _io
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
 from .metrics import finalize
 from .sampling import InitialConditions
+from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
 
 __all__ = [
     "PERCENTILES",
+    "IntegrityWarning",
+    "ResourceError",
+    "ResourceEstimate",
     "StudyResult",
     "SweepResult",
     "chunk_runner",
+    "estimate_resources",
     "load_study",
+    "run_key",
     "run_study",
+    "study_columns",
     "summarize",
     "sweep",
 ]
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 DEFAULT_CHUNK = 2048
+FORMAT = "formjax-montecarlo-2"
+
+
+class ResourceError(ValueError):
+    """A study that cannot fit the machine's memory or disk (see :func:`estimate_resources`)."""
+
+
+class IntegrityWarning(UserWarning):
+    """A stored chunk failed verification and is recomputed."""
 
 
 # --------------------------------------------------------------------------------------
@@ -71,7 +94,8 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         ``{"count", "failures", "unsettled", "metrics": {name: {mean, std, min, p1, ...,
         p99, max}}}`` plus, with a certified bound, ``fraction_above_certified`` (runs whose
         ultimate bound exceeds it) and ``certified_over_observed`` (certified bound divided
-        by the largest observed ultimate bound) and ``certified_over_median``.
+        by the largest observed ultimate bound) and ``certified_over_median``. A statistic
+        that does not exist (every run failed) is None with a ``note`` saying why.
     """
     failed = np.asarray(metrics["failed"], bool)
     ok = ~failed
@@ -81,9 +105,12 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         "unsettled": int((ok & ~np.asarray(metrics["settled"], bool)).sum()),
         "metrics": {},
     }
+    if not ok.any():
+        out["note"] = "every run failed: no statistic over successful runs exists"
     names = [k for k in metrics if k not in ("run", "failed", "settled")]
     for name in names:
         v = np.asarray(metrics[name], float)[ok]
+        v = v[np.isfinite(v)]  # e.g. a settling time that never came
         if v.size == 0:
             out["metrics"][name] = None
             continue
@@ -91,15 +118,52 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         stats = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min())}
         stats.update({f"p{p}": float(x) for p, x in zip(PERCENTILES, pct, strict=True)})
         stats["max"] = float(v.max())
+        stats["n"] = int(v.size)
         out["metrics"][name] = stats
     if certified_bound is not None:
         cb = float(certified_bound)
         ub = np.asarray(metrics["ultimate_bound"], float)[ok]
         out["certified_bound"] = cb
-        out["fraction_above_certified"] = float(np.mean(ub > cb)) if ub.size else math.nan
-        out["certified_over_observed"] = cb / float(ub.max()) if ub.size else math.nan
-        out["certified_over_median"] = cb / float(np.median(ub)) if ub.size else math.nan
+        if ub.size and math.isfinite(cb):
+            out["fraction_above_certified"] = float(np.mean(ub > cb))
+            out["certified_over_observed"] = cb / float(ub.max())
+            out["certified_over_median"] = cb / float(np.median(ub))
+        else:
+            why = "no successful run" if not ub.size else "the certified bound is not finite"
+            for k in ("fraction_above_certified", "certified_over_observed"):
+                out[k] = None
+            out["certified_over_median"] = None
+            out["certified_note"] = why
     return out
+
+
+# --------------------------------------------------------------------------------------
+# run ids and keys (64-bit)
+# --------------------------------------------------------------------------------------
+
+
+def _start(first: int) -> np.ndarray:
+    """Run id ``first`` as the ``(hi, lo)`` uint32 pair the chunk program takes."""
+    first = int(first)
+    return np.array([first >> 32, first & 0xFFFFFFFF], dtype=np.uint32)
+
+
+def _run_ids(start, chunk: int):
+    """``(chunk, 2)`` uint32 pairs ``(hi, lo)`` of the run ids ``start .. start + chunk - 1``."""
+    start = jnp.asarray(start, jnp.uint32)
+    lo = start[1] + jnp.arange(chunk, dtype=jnp.uint32)  # wraps modulo 2^32 ...
+    hi = start[0] + (lo < start[1]).astype(jnp.uint32)  # ... and carries
+    return jnp.stack([hi, lo], axis=1)
+
+
+def run_key(key, run_id):
+    """PRNG key of one run from its ``(hi, lo)`` uint32 id pair.
+
+    ``fold_in(key, lo)`` when ``hi == 0`` (every id below 2^32: the keys every earlier
+    study used), ``fold_in(fold_in(key, lo), hi)`` above.
+    """
+    k_lo = jax.random.fold_in(key, run_id[1])
+    return jnp.where(run_id[0] == 0, k_lo, jax.random.fold_in(k_lo, run_id[0]))
 
 
 # --------------------------------------------------------------------------------------
@@ -107,10 +171,20 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
 # --------------------------------------------------------------------------------------
 
 
-def _check_positive_int(name, v):
+def _check_positive_int(name, v, maximum: int | None = None):
     if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
         raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
+    if maximum is not None and v > maximum:
+        raise ValueError(f"`{name}` = {v} is out of range: it must be in 1 .. {maximum}")
     return int(v)
+
+
+def _check_seed(seed) -> int:
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
+        raise ValueError(f"`seed` must be an integer, got {seed!r}")
+    if not -(2**63) <= int(seed) <= 2**63 - 1:
+        raise ValueError(f"`seed` = {seed} is out of range: it must be in -2^63 .. 2^63 - 1")
+    return int(seed)
 
 
 def chunk_runner(
@@ -121,6 +195,8 @@ def chunk_runner(
     devices: Sequence[Any] | None = None,
 ) -> Callable:
     """A jitted ``f(params, key, start) -> RawMetrics`` for runs ``start .. start + chunk - 1``.
+
+    ``start`` is the first run id as a ``(hi, lo)`` uint32 pair (:func:`_start`).
 
     Sampling happens inside the program (``fold_in(key, i)`` per run). With several
     devices the chunk is split evenly over them with ``jax.shard_map``; every device runs
@@ -138,9 +214,7 @@ def chunk_runner(
     w_lo = n + N * n
 
     def local(params, key, idx):
-        y0 = jax.vmap(
-            lambda i: flatten_state(system, initial.sample(jax.random.fold_in(key, i), system))
-        )(idx)
+        y0 = jax.vmap(lambda i: flatten_state(system, initial.sample(run_key(key, i), system)))(idx)
         Y0 = y0.T
         raw = engine.run(params, Y0)
         w = Y0[w_lo : w_lo + N * s].reshape(N, s, -1)
@@ -148,7 +222,7 @@ def chunk_runner(
         return raw, amp
 
     def f_local(params, key, start):
-        idx = start + jnp.arange(chunk, dtype=jnp.int32)
+        idx = _run_ids(start, chunk)
         return local(params, key, idx)
 
     if nd == 1:
@@ -172,7 +246,7 @@ def chunk_runner(
     )
 
     def f(params, key, start):
-        idx = start + jnp.arange(chunk, dtype=jnp.int32)
+        idx = _run_ids(start, chunk)
         return smap(params, key, idx)
 
     return jax.jit(f)
@@ -198,7 +272,7 @@ def _compiled_runner(system, options, initial, chunk, devices, params):
         return hit[1], 0.0
     t0 = time.perf_counter()
     fn = chunk_runner(system, options, initial, chunk, devices)
-    compiled = fn.lower(params, jax.random.PRNGKey(0), jnp.int32(0)).compile()
+    compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
     dt = time.perf_counter() - t0
     if len(_RUNNER_CACHE) > 8:
         _RUNNER_CACHE.clear()
@@ -226,37 +300,261 @@ def _raw_ndims(options: EngineOptions):
 
 
 # --------------------------------------------------------------------------------------
-# storage
+# resource guards
+# --------------------------------------------------------------------------------------
+
+# A rough cost model for the time estimate only (never for a refusal): seconds per state
+# element and RK4 step on one device, a conservative figure for a current CPU core.
+_SECONDS_PER_ELEMENT_STEP = 1.5e-8
+
+
+@dataclasses.dataclass(frozen=True)
+class ResourceEstimate:
+    """What a study will need, estimated before anything is allocated.
+
+    Attributes:
+        chunk_bytes: working memory of one compiled chunk (states, RK4 stages, outputs).
+        table_bytes: memory to hold, concatenate and summarise the per-run table.
+        disk_bytes: size of the Parquet chunks (``out`` only; 0 otherwise).
+        memory_limit: memory available now; disk_limit: free space under ``out`` or None.
+        seconds_per_chunk, seconds_total: rough times from a cost model (not refused on).
+    """
+
+    chunk_bytes: int
+    table_bytes: int
+    disk_bytes: int
+    memory_limit: int
+    disk_limit: int | None
+    seconds_per_chunk: float
+    seconds_total: float
+
+    def problems(self) -> list[str]:
+        """One line per estimate that exceeds its limit."""
+        out = []
+        gib = 2.0**30
+        need = self.chunk_bytes + self.table_bytes
+        if need > self.memory_limit:
+            out.append(
+                f"needs about {need / gib:,.1f} GiB of memory (chunk working set "
+                f"{self.chunk_bytes / gib:,.2f} GiB + per-run table {self.table_bytes / gib:,.2f}"
+                f" GiB) but {self.memory_limit / gib:,.1f} GiB are available"
+            )
+        if self.disk_limit is not None and self.disk_bytes > self.disk_limit:
+            out.append(
+                f"needs about {self.disk_bytes / gib:,.1f} GiB of disk under `out` but "
+                f"{self.disk_limit / gib:,.1f} GiB are free"
+            )
+        return out
+
+
+def _memory_available() -> int:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+
+
+def estimate_resources(
+    system: FormationSystem,
+    options: EngineOptions,
+    *,
+    runs: int,
+    chunk: int,
+    devices: int = 1,
+    out: str | os.PathLike | None = None,
+) -> ResourceEstimate:
+    """Memory, disk and time a study needs (``options`` resolved: dt set), from sizes only.
+
+    The chunk's working set counts the stacked state ``D = n + N n + 2 N s`` per run about
+    24 times (RK4 stages, the linear form's temporaries, the running metrics) plus the
+    envelope blocks and the optional ``||e||`` record; the table counts one 8-byte value
+    per column and run, three times (read, concatenated, sorted for the percentiles).
+    """
+    N, n, _, s = system.dims
+    D = n + N * n + 2 * N * s
+    n_blocks = max(1, round(options.horizon / options.envelope_dt))
+    per_run = 24 * D + n_blocks + 2 * N + 32
+    if options.record_error_norm:
+        per_run += options.n_obs + 1
+    chunk_bytes = 8 * per_run * int(chunk)
+    n_cols = 12 + N + (options.soft_temperature is not None)
+    table_bytes = 3 * 8 * n_cols * int(runs)
+    disk_bytes, disk_limit = 0, None
+    if out is not None:
+        disk_bytes = 8 * n_cols * int(runs)
+        probe = os.path.abspath(os.fspath(out))
+        while not os.path.exists(probe):
+            probe = os.path.dirname(probe)
+        disk_limit = shutil.disk_usage(probe).free
+    steps = options.horizon / options.dt
+    per_chunk = steps * D * int(chunk) * _SECONDS_PER_ELEMENT_STEP / max(1, int(devices))
+    n_chunks = -(-int(runs) // int(chunk))
+    return ResourceEstimate(
+        chunk_bytes=chunk_bytes,
+        table_bytes=table_bytes,
+        disk_bytes=disk_bytes,
+        memory_limit=_memory_available(),
+        disk_limit=disk_limit,
+        seconds_per_chunk=per_chunk,
+        seconds_total=per_chunk * n_chunks,
+    )
+
+
+def _guard(est: ResourceEstimate, allow_large: bool) -> None:
+    problems = est.problems()
+    if problems and not allow_large:
+        raise ResourceError(
+            "the study does not fit this machine: "
+            + "; ".join(problems)
+            + f" (estimated {est.seconds_total / 3600:,.3g} h of compute); lower `runs` or "
+            "`chunk`, or pass allow_large=True (--allow-large) to try anyway"
+        )
+
+
+# --------------------------------------------------------------------------------------
+# the one chunked loop
 # --------------------------------------------------------------------------------------
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray | jax.Array):
-        return np.asarray(x).tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float | int | str | bool) or x is None:
-        return x
-    return repr(x)
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Spec:
+    """Everything one chunk needs: shipped as is to a cluster worker."""
+
+    system: FormationSystem
+    params: Params
+    options: EngineOptions
+    initial: InitialConditions
+    chunk: int
+    seed: int
+
+    def compute(self, first: int, n: int, devices: Sequence[Any]) -> tuple[dict, float]:
+        """Columns of runs ``first .. first + n - 1`` and the compile seconds it took."""
+        params = jax.tree_util.tree_map(jnp.asarray, self.params)
+        run_chunk, compile_s = _compiled_runner(
+            self.system, self.options, self.initial, self.chunk, devices, params
+        )
+        key = jax.random.PRNGKey(self.seed)
+        raw, amp = run_chunk(params, key, _start(first))
+        return _columns(raw, amp, self.options, first, n), compile_s
+
+
+def _columns(raw, amp, options, start, n_valid) -> dict[str, np.ndarray]:
+    cols = finalize(jax.device_get(raw), options)
+    cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
+    cols["disturbance_amplitude"] = np.asarray(amp)[:n_valid]
+    return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}
+
+
+def _execute(
+    spec: _Spec,
+    tasks: Sequence[tuple[int, int]],
+    sink: Callable[[dict], None],
+    *,
+    devices: Sequence[Any],
+    cluster=None,
+    progress: Callable[[int, int, float], None] | None = None,
+    done: int = 0,
+    total: int | None = None,
+) -> dict:
+    """Compute ``tasks`` (``(first, n)`` pieces) and hand each chunk's columns to ``sink``.
+
+    In this process (``cluster=None``) the chunks run in order on ``devices``; on a Dask
+    cluster each chunk is a task (:func:`formjax.cluster.map_chunks`), and the columns come
+    back here in completion order. Returns timing: wall and compile seconds, runs computed.
+    """
+    total = sum(n for _, n in tasks) + done if total is None else total
+    t0 = time.perf_counter()
+    compile_s = 0.0
+    computed = 0
+    if cluster is None:
+        results: Iterable = (spec.compute(first, n, devices) for first, n in tasks)
+    else:
+        from .cluster import map_chunks
+
+        results = map_chunks(cluster, spec, tasks)
+    for cols, c_s in results:
+        compile_s = max(compile_s, c_s) if cluster is not None else compile_s + c_s
+        sink(cols)
+        computed += cols["run"].size
+        if progress is not None:
+            progress(done + computed, total, time.perf_counter() - t0)
+    return {"wall_s": time.perf_counter() - t0, "compile_s": compile_s, "computed": computed}
+
+
+def _device_list(devices) -> list:
+    if devices is None:
+        return [jax.local_devices()[0]]
+    if isinstance(devices, int | np.integer) and not isinstance(devices, bool):
+        local = jax.local_devices()
+        if not 1 <= devices <= len(local):
+            raise ValueError(
+                f"`devices` = {devices} but {len(local)} local device(s) exist; on the CPU set "
+                "jax.config.update('jax_num_cpu_devices', N) before JAX starts "
+                "(the CLI's --devices does)"
+            )
+        return local[: int(devices)]
+    return list(devices)
+
+
+def _round_chunk(chunk: int, n_devices: int) -> int:
+    unit = SIMD_PAD * n_devices
+    return -(-chunk // unit) * unit
+
+
+def study_columns(
+    system: FormationSystem,
+    params: Params,
+    *,
+    runs: int,
+    seed: int = 0,
+    initial: InitialConditions | None = None,
+    options: EngineOptions | None = None,
+    chunk: int = DEFAULT_CHUNK,
+    devices: int | Sequence[Any] | None = None,
+    allow_large: bool = False,
+) -> dict[str, np.ndarray]:
+    """Per-run columns of ``runs`` runs, in memory (no store, no summary).
+
+    The same loop, keys and columns as :func:`run_study`; ``options`` are resolved here
+    (an explicit dt is used as given, without the stability check).
+    """
+    runs = _check_positive_int("runs", runs, MAX_RUN_ID)
+    chunk = _check_positive_int("chunk", chunk)
+    seed = _check_seed(seed)
+    initial = InitialConditions() if initial is None else initial
+    options = EngineOptions() if options is None else options
+    options = options.resolve(system, params, check=options.dt is None)
+    dev_list = _device_list(devices)
+    chunk = _round_chunk(min(chunk, runs), len(dev_list))
+    _guard(estimate_resources(system, options, runs=runs, chunk=chunk), allow_large)
+    spec = _Spec(system, params, options, initial, chunk, seed)
+    parts: list[dict] = []
+    _execute(spec, missing_ranges(runs, [], chunk), parts.append, devices=dev_list)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# --------------------------------------------------------------------------------------
+# manifest
+# --------------------------------------------------------------------------------------
 
 
 def _scenario(system: FormationSystem, params: Params) -> dict:
     return {
-        "A": _jsonable(system.A),
-        "B": _jsonable(system.B),
-        "F": _jsonable(system.F),
-        "S": _jsonable(system.S),
-        "L1": _jsonable(system.L1),
-        "L2": _jsonable(system.L2),
+        "A": system.A,
+        "B": system.B,
+        "F": system.F,
+        "S": system.S,
+        "L1": system.L1,
+        "L2": system.L2,
         "nonlinearity": getattr(
             system.model.nonlinearity, "__name__", repr(system.model.nonlinearity)
         ),
         "formation": getattr(system.formation.fn, "__name__", "formation"),
-        "params": _jsonable(params._asdict()),
+        "params": params._asdict(),
     }
 
 
@@ -274,44 +572,30 @@ def _versions() -> dict:
     }
 
 
-def _write_parquet_atomic(path: str, columns: dict[str, np.ndarray]) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pa.table({k: np.asarray(v) for k, v in columns.items()})
-    tmp = f"{path}.tmp.{os.getpid()}"
-    pq.write_table(table, tmp)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _write_json_atomic(path: str, obj) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2, sort_keys=True)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _chunk_path(out: str, k: int) -> str:
-    return os.path.join(out, "chunks", f"chunk_{k:06d}.parquet")
-
-
-def load_study(out: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """Read a stored study: ``(manifest, columns)`` with the runs in order."""
-    import pyarrow.parquet as pq
-
-    with open(os.path.join(out, "manifest.json")) as fh:
-        manifest = json.load(fh)
-    n_chunks = manifest["n_chunks"]
-    tables = [pq.read_table(_chunk_path(out, k)) for k in range(n_chunks)]
-    cols = {
-        name: np.concatenate([t[name].to_numpy() for t in tables])
-        for name in tables[0].column_names
+def _manifest(system, params, options, initial, seed, runs) -> dict:
+    """The manifest; its fingerprint covers everything that determines a run but `runs`."""
+    body = {
+        "format": FORMAT,
+        "seed": int(seed),
+        "options": dataclasses.asdict(options),
+        "initial": dataclasses.asdict(initial),
+        "scenario": _scenario(system, params),
+        "dtype": str(jnp.asarray(params.c).dtype),
     }
-    return manifest, cols
+    body = _io.to_jsonable(body)
+    fingerprint = hashlib.sha256(_io.dumps_json(body, sort_keys=True).encode()).hexdigest()
+    return {**body, "fingerprint": fingerprint, "runs": int(runs), "versions": _versions()}
+
+
+def _read_manifest(path: str) -> dict | None:
+    if not os.path.exists(path):
+        return None
+    with open(path, encoding="utf-8") as fh:
+        text = fh.read()
+    try:
+        return _io.loads_json_strict(text)
+    except ValueError as err:
+        raise ValueError(f"{path!r} is not a readable manifest ({err}); move it away") from None
 
 
 # --------------------------------------------------------------------------------------
@@ -326,7 +610,7 @@ class StudyResult:
     Attributes:
         metrics: per-run columns (``run``, ``failed``, ``settled``, metrics, per-follower
             bounds ``ultimate_bound_i``, ``disturbance_amplitude``), in run order.
-        summary: :func:`summarize` of the metrics (plus timings).
+        summary: :func:`summarize` of the metrics (plus timings and the integrity report).
         options: the resolved engine options (dt included).
         traces: ``(t, ||e(t)||)`` for the first ``n_traces`` runs, or None.
         out: the output directory, or None.
@@ -338,12 +622,37 @@ class StudyResult:
     traces: tuple[np.ndarray, np.ndarray] | None = None
     out: str | None = None
 
+    @property
+    def runs(self) -> int:
+        """Number of runs."""
+        return int(self.metrics["run"].size)
 
-def _columns(raw, amp, options, start, n_valid) -> dict[str, np.ndarray]:
-    cols = finalize(jax.device_get(raw), options)
-    cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
-    cols["disturbance_amplitude"] = np.asarray(amp)[:n_valid]
-    return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}
+    @property
+    def failures(self) -> int:
+        """Number of failed (diverged or non-finite) runs, excluded from the statistics."""
+        return int(np.sum(self.metrics["failed"]))
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Mask of the successful runs."""
+        return ~np.asarray(self.metrics["failed"], bool)
+
+    @property
+    def ultimate_bound(self) -> np.ndarray:
+        """Tail-window maximum of ||e|| of every successful run."""
+        return np.asarray(self.metrics["ultimate_bound"])[self.ok]
+
+    def quantile(self, q: float, metric: str = "ultimate_bound") -> float:
+        """A quantile of a metric over the successful runs (NaN when none succeeded)."""
+        v = np.asarray(self.metrics[metric], float)[self.ok]
+        return float(np.quantile(v, q)) if v.size else math.nan
+
+    def plot(self, *, certified_bound: float | None = None, ax=None):
+        """Histogram and ECDF of the ultimate bound (:func:`plot_bound_distribution`)."""
+        from .plotting.montecarlo import plot_bound_distribution
+
+        cb = self.summary.get("certified_bound") if certified_bound is None else certified_bound
+        return plot_bound_distribution(self.metrics, certified_bound=cb, ax=ax)
 
 
 def run_study(
@@ -361,13 +670,15 @@ def run_study(
     certified_bound: float | None = None,
     n_traces: int = 0,
     progress: Callable[[int, int, float], None] | None = None,
+    cluster=None,
+    allow_large: bool = False,
 ) -> StudyResult:
     """Monte Carlo study of one scenario: ``runs`` closed loops, metrics and statistics.
 
     Args:
         system, params: the scenario (params are traced: no recompilation between studies).
-        runs: number of runs (> 0).
-        seed: PRNG seed; run i uses ``fold_in(PRNGKey(seed), i)``.
+        runs: number of runs (1 .. 2^63 - 1).
+        seed: PRNG seed (-2^63 .. 2^63 - 1); run i uses ``run_key(PRNGKey(seed), i)``.
         initial: the initial-condition distribution (default: the paper's setting).
         options: engine options (default: 60 s horizon, 20 s tail, automatic dt).
         chunk: runs per compiled chunk (default 2048, about 1k per device on two devices;
@@ -376,156 +687,205 @@ def run_study(
         devices: number of local devices to shard each chunk over, or a list of devices
             (default: one).
         out: directory for manifest, Parquet chunks and summary (None: keep in memory).
-        resume: continue a study in ``out`` (same scenario, options, seed, runs, chunk).
+        resume: continue a study in ``out``: same scenario, options and seed; ``runs`` may
+            be raised (only the new runs are computed) and ``chunk`` may differ. Every
+            kept chunk is verified; one that fails is recomputed (an
+            :class:`IntegrityWarning` says which and why).
         certified_bound: compare the observed bounds with it in the summary.
         n_traces: record ||e(t)|| on the observation grid for the first n runs (plots).
         progress: called as ``progress(done_runs, total_runs, seconds)`` after each chunk.
+        cluster: a ``dask.distributed.Client``, a scheduler address or ``"local:N"`` (N
+            local worker processes): each chunk becomes a task there (:mod:`formjax.cluster`);
+            the results are those of a one-process study, bit for bit.
+        allow_large: run even when :func:`estimate_resources` says it does not fit.
 
     Raises:
         ValueError: on bad arguments, or a manifest in ``out`` that does not match.
-        FileExistsError: if ``out`` holds a study and ``resume`` is False.
+        ResourceError: a study that does not fit the memory or disk (with the estimate).
+        FileExistsError: if ``out`` holds a study (or chunk data) and ``resume`` is False.
+        formjax.store.StudyLockedError: another process is writing ``out``.
     """
-    runs = _check_positive_int("runs", runs)
+    runs = _check_positive_int("runs", runs, MAX_RUN_ID)
     chunk = _check_positive_int("chunk", chunk)
-    if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
-        raise ValueError(f"`seed` must be an integer, got {seed!r}")
+    seed = _check_seed(seed)
+    n_traces = int(n_traces)
+    if n_traces < 0:
+        raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
     initial = InitialConditions() if initial is None else initial
     options = (EngineOptions() if options is None else options).resolve(system, params)
-    if devices is None:
-        dev_list = [jax.local_devices()[0]]
-    elif isinstance(devices, int | np.integer):
-        local = jax.local_devices()
-        if not 1 <= devices <= len(local):
-            raise ValueError(
-                f"`devices` = {devices} but {len(local)} local device(s) exist; on the CPU set "
-                "jax.config.update('jax_num_cpu_devices', N) before JAX starts "
-                "(the CLI's --devices does)"
-            )
-        dev_list = local[: int(devices)]
-    else:
-        dev_list = list(devices)
-    unit = SIMD_PAD * len(dev_list)
-    chunk = -(-chunk // unit) * unit
-    n_chunks = -(-runs // chunk)
-    pid, nproc = jax.process_index(), jax.process_count()
-
-    manifest = {
-        "format": "formjax-montecarlo-1",
-        "runs": runs,
-        "seed": int(seed),
-        "chunk": chunk,
-        "n_chunks": n_chunks,
-        "options": _jsonable(dataclasses.asdict(options)),
-        "initial": _jsonable(dataclasses.asdict(initial)),
-        "scenario": _scenario(system, params),
-    }
-    fingerprint = hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()
-    manifest["fingerprint"] = fingerprint
-    manifest["versions"] = _versions()
-    manifest["processes"] = nproc
-    manifest["devices"] = len(dev_list)
-
+    dev_list = _device_list(devices)
+    chunk = _round_chunk(chunk, len(dev_list))
     if out is not None:
         out = os.fspath(out)
-        os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
-        mpath = os.path.join(out, "manifest.json")
-        if os.path.exists(mpath):
-            with open(mpath) as fh:
-                old = json.load(fh)
-            if not resume and pid == 0:
-                raise FileExistsError(
-                    f"`out` = {out!r} already holds a study; pass resume=True (--resume) to "
-                    "continue it or choose another directory"
-                )
-            if old.get("fingerprint") != fingerprint:
-                raise ValueError(
-                    f"cannot resume: the study in {out!r} has a different scenario, options, "
-                    "seed, runs or chunk (manifest fingerprint differs)"
-                )
-        elif pid == 0:
-            _write_json_atomic(mpath, manifest)
+        if not out or (os.path.exists(out) and not os.path.isdir(out)):
+            raise ValueError(f"`out` = {out!r} must be a directory path")
+    est = estimate_resources(
+        system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
+    )
+    _guard(est, allow_large)
 
-    params = jax.tree_util.tree_map(jnp.asarray, params)
-    run_chunk, compile_s = _compiled_runner(system, options, initial, chunk, dev_list, params)
-    key = jax.random.PRNGKey(int(seed))
-    t_start = time.perf_counter()
-    results: dict[int, dict[str, np.ndarray]] = {}
-    done_runs = 0
-    mine = [k for k in range(n_chunks) if k % nproc == pid]
-    for k in range(n_chunks):
-        n_valid = min(chunk, runs - k * chunk)
-        if k not in mine:
-            continue
-        path = _chunk_path(out, k) if out is not None else None
-        if path is not None and os.path.exists(path):
-            done_runs += n_valid  # finished before an interruption: not recomputed
-            continue
-        raw, amp = run_chunk(params, key, jnp.int32(k * chunk))
-        cols = _columns(raw, amp, options, k * chunk, n_valid)
-        if path is not None:
-            _write_parquet_atomic(path, cols)
+    manifest = _manifest(system, params, options, initial, seed, runs)
+    spec = _Spec(system, params, options, initial, chunk, seed)
+    client, close_cluster = _open_cluster(cluster)
+    try:
+        if out is None:
+            parts: list[dict] = []
+            timing = _execute(
+                spec,
+                missing_ranges(runs, [], chunk),
+                parts.append,
+                devices=dev_list,
+                cluster=client,
+                progress=progress,
+            )
+            parts.sort(key=lambda c: int(c["run"][0]))
+            metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            check_run_ids(metrics["run"], runs)
+            integrity = {"kept_chunks": 0, "computed_chunks": len(parts), "recomputed": []}
+            summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
         else:
-            results[k] = cols
-        done_runs += n_valid
-        if progress is not None:
-            progress(done_runs, runs, time.perf_counter() - t_start)
-    wall = time.perf_counter() - t_start
-
-    if out is not None:
-        if nproc > 1 and pid != 0:
-            return StudyResult(metrics={}, summary={}, options=options, out=out)
-        _wait_for_chunks(out, n_chunks)
-        _, metrics = load_study(out)
-    else:
-        if nproc > 1:
-            raise ValueError("a multi-process study needs `out` (a shared directory)")
-        metrics = {
-            name: np.concatenate([results[k][name] for k in range(n_chunks)]) for name in results[0]
-        }
-
-    summary = summarize(metrics, certified_bound)
-    summary["timing"] = {
-        "wall_s": wall,
-        "compile_s": compile_s,
-        "runs_per_s": done_runs / wall if wall > 0 else math.nan,
-        "devices": len(dev_list),
-        "chunk": chunk,
-    }
-    summary["dt"] = options.dt
-
-    traces = None
-    if n_traces:
-        traces = _traces(system, params, options, initial, key, min(int(n_traces), runs))
-    if out is not None:
-        _write_json_atomic(os.path.join(out, "summary.json"), _jsonable(summary))
-        if traces is not None:
-            np.savez(os.path.join(out, "traces.npz"), t=traces[0], error_norm=traces[1])
+            os.makedirs(out, exist_ok=True)
+            with StudyLock(out):
+                integrity, metrics, timing = _stored_study(
+                    spec, out, manifest, resume, dev_list, client, progress
+                )
+                summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
+                summary["integrity"] = integrity
+                _io.write_json(os.path.join(out, "summary.json"), summary)
+                if traces is not None:
+                    np.savez(os.path.join(out, "traces.npz"), t=traces[0], error_norm=traces[1])
+    finally:
+        if close_cluster is not None:
+            close_cluster()
+    summary["timing"].update(devices=len(dev_list), chunk=chunk, cluster=_cluster_name(client))
+    summary.setdefault("integrity", integrity)
     return StudyResult(metrics=metrics, summary=summary, options=options, traces=traces, out=out)
 
 
-def _wait_for_chunks(out: str, n_chunks: int, timeout: float = 3600.0) -> None:
-    t0 = time.time()
-    while True:
-        missing = [k for k in range(n_chunks) if not os.path.exists(_chunk_path(out, k))]
-        if not missing:
-            return
-        if time.time() - t0 > timeout:
-            raise TimeoutError(f"chunks {missing[:5]} never appeared in {out!r}")
-        time.sleep(0.05)
+def _open_cluster(cluster):
+    if cluster is None:
+        return None, None
+    from .cluster import connect
+
+    return connect(cluster)
 
 
-def _traces(system, params, options, initial, key, n):
+def _cluster_name(client) -> str | None:
+    if client is None:
+        return None
+    return str(getattr(client, "scheduler", None) and client.scheduler.address)
+
+
+def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
+    """Resume or start the study in ``out`` (lock held): verify, plan, compute, load."""
+    store = StudyStore(out)
+    mpath = os.path.join(out, "manifest.json")
+    old = _read_manifest(mpath)
+    fp, runs = manifest["fingerprint"], manifest["runs"]
+    if old is not None:
+        if not resume:
+            raise FileExistsError(
+                f"`out` = {out!r} already holds a study; pass resume=True (--resume) to "
+                "continue it or choose another directory"
+            )
+        if old.get("fingerprint") != fp:
+            raise ValueError(
+                f"cannot resume: the study in {out!r} has a different scenario, options or "
+                "seed (manifest fingerprint differs)"
+            )
+        if int(old["runs"]) > runs:
+            raise ValueError(
+                f"`runs` = {runs} is below the {old['runs']} runs of the study in {out!r}: a "
+                "study can grow, not shrink (read a subset with load_study)"
+            )
+    elif store.records() or any(f.endswith(".parquet") for f in os.listdir(store.chunks)):
+        if not resume:
+            raise FileExistsError(
+                f"`out` = {out!r} holds chunk data but no manifest; pass resume=True to keep "
+                "the chunks that were computed for this very study (verified), or choose "
+                "another directory"
+            )
+    _io.write_json(mpath, manifest)
+    kept, problems = store.verify(fp, runs)
+    for line in problems:
+        warnings.warn(line, IntegrityWarning, stacklevel=3)
+    records = list(kept)
+    tasks = missing_ranges(runs, kept, spec.chunk)
+    kept_runs = sum(r.n for r in kept)
+    timing = _execute(
+        spec,
+        tasks,
+        lambda cols: records.append(store.write_chunk(cols, fp)),
+        devices=dev_list,
+        cluster=client,
+        progress=progress,
+        done=kept_runs,
+        total=runs,
+    )
+    metrics = store.load(records, runs)
+    integrity = {
+        "kept_chunks": len(kept),
+        "kept_runs": kept_runs,
+        "computed_chunks": len(tasks),
+        "problems": problems,
+    }
+    return integrity, metrics, timing
+
+
+def _finish(spec, metrics, certified_bound, n_traces, timing, est):
+    summary = summarize(metrics, certified_bound)
+    wall = timing["wall_s"]
+    compute = wall - timing["compile_s"]
+    summary["timing"] = {
+        "elapsed_s": wall,
+        "wall_s": compute,
+        "compile_s": timing["compile_s"],
+        "computed_runs": timing["computed"],
+        "runs_per_s": timing["computed"] / compute if compute > 0 else None,
+        "estimated_s": est.seconds_total,
+    }
+    summary["dt"] = spec.options.dt
+    traces = None
+    if n_traces:
+        n = min(n_traces, int(metrics["run"].size))
+        traces = _traces(spec.system, spec.params, spec.options, spec.initial, spec.seed, n)
+    return summary, traces
+
+
+def load_study(out: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read a stored study: ``(manifest, columns)`` with the runs in order.
+
+    Every chunk is verified against the index (hash, range, fingerprint) and the run ids
+    checked complete; a study that does not verify raises (resume it to repair it).
+    """
+    out = os.fspath(out)
+    manifest = _read_manifest(os.path.join(out, "manifest.json"))
+    if manifest is None:
+        raise FileNotFoundError(f"no manifest.json in {out!r}")
+    store = StudyStore(out)
+    kept, problems = store.verify(manifest["fingerprint"], int(manifest["runs"]))
+    if problems:
+        raise ValueError(
+            f"the study in {out!r} does not verify ({problems[0]}, ...); run it again with "
+            "resume=True to recompute the bad chunks"
+        )
+    return manifest, store.load(kept, int(manifest["runs"]))
+
+
+def _traces(system, params, options, initial, seed, n):
     """||e(t_j)|| on the observation grid for runs 0..n-1, shape (n_obs + 1, n)."""
     opts = dataclasses.replace(options, record_error_norm=True)
     engine = BatchEngine(system, opts)
+    key = jax.random.PRNGKey(seed)
 
     @jax.jit
     def f(params, key):
-        y0 = jax.vmap(
-            lambda i: flatten_state(system, initial.sample(jax.random.fold_in(key, i), system))
-        )(jnp.arange(n))
+        y0 = jax.vmap(lambda i: flatten_state(system, initial.sample(run_key(key, i), system)))(
+            _run_ids(_start(0), n)
+        )
         return engine.run(params, y0.T).error_norm
 
+    params = jax.tree_util.tree_map(jnp.asarray, params)
     en = np.asarray(f(params, key))
     return np.arange(en.shape[0]) * options.obs_dt, en
 
@@ -535,39 +895,104 @@ def _traces(system, params, options, initial, key, n):
 # --------------------------------------------------------------------------------------
 
 
-def _setter(system: FormationSystem, name: str) -> Callable[[Params, float], Params]:
-    if name in ("gamma", "c"):
-        return lambda p, v: p._replace(**{name: np.float64(v)})
-    if name == "S_true_scale":
-        S = np.asarray(system.S)
-        return lambda p, v: p._replace(S_true=float(v) * S)
-    if name == "observer_gain_scale":
-        return lambda p, v: p._replace(observer_gain=float(v) * np.asarray(p.observer_gain))
-    raise ValueError(
-        f"unknown sweep parameter {name!r}; choose from 'gamma', 'c', 'S_true_scale' (true "
-        "disturbance frequency relative to the observer's S), 'observer_gain_scale'"
-    )
-
-
 @dataclasses.dataclass
 class SweepResult:
-    """A grid study: ``stats[name]`` has the grid's shape (one or two parameters).
+    """A grid study: ``stats[name]`` has the grid's shape.
 
     Attributes:
-        names: the swept parameter names.
-        values: their value arrays.
-        stats: ``p5, p50, p95, max, mean`` of the ultimate bound and ``failures`` on the grid.
+        names: the grid's axis names.
+        values: their value arrays (one per axis).
+        stats: ``p5, p50, p95, max, mean`` of the ultimate bound (NaN where every run
+            failed) and ``failures`` on the grid.
+        runs: runs per grid point (the same runs at every point).
     """
 
     names: tuple[str, ...]
     values: tuple[np.ndarray, ...]
     stats: dict[str, np.ndarray]
+    runs: int = 0
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Shape of the grid."""
+        return tuple(len(v) for v in self.values)
+
+    @property
+    def median(self) -> np.ndarray:
+        """Median ultimate bound at each grid point."""
+        return self.stats["p50"]
+
+    @property
+    def failures(self) -> np.ndarray:
+        """Failed runs at each grid point."""
+        return self.stats["failures"]
+
+    def argmin(self, stat: str = "p50") -> dict[str, Any]:
+        """The grid point with the smallest statistic, as ``{name: value}``."""
+        ix = np.unravel_index(np.nanargmin(self.stats[stat]), self.shape)
+        return {k: v[i] for k, v, i in zip(self.names, self.values, ix, strict=True)}
+
+    def plot(self, **kw):
+        """The bound against the grid (:func:`formjax.plotting.plot_sweep`)."""
+        from .plotting.montecarlo import plot_sweep
+
+        return plot_sweep(self, **kw)
+
+
+def _grid_points(params, grid):
+    """``(names, values, points)``: ``points`` maps a grid index to its Params."""
+    if callable(params) and not hasattr(params, "_fields"):
+        if not isinstance(grid, dict) or not grid:
+            raise ValueError("with a callable, `grid` must be {name: values} (one or more)")
+        names = tuple(grid)
+        values = tuple(np.asarray(grid[k]) for k in names)
+
+        def point(ix):
+            return params(**{k: v[i] for k, v, i in zip(names, values, ix, strict=True)})
+
+        return names, values, point
+    if not hasattr(params, "_fields"):
+        raise TypeError(
+            f"`params` must be Params or a callable returning Params, got {type(params).__name__}"
+        )
+    if grid is None:
+        leaves = jax.tree_util.tree_leaves(params)
+        sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
+        if len(sizes) != 1 or None in sizes:
+            raise ValueError(
+                "a Params grid needs every leaf with the same leading grid axis, got leading "
+                f"sizes {sorted(map(str, sizes))}; or pass grid={{field: values}} or a callable"
+            )
+        size = sizes.pop()
+        return (
+            ("point",),
+            (np.arange(size),),
+            lambda ix: jax.tree_util.tree_map(lambda x: x[ix[0]], params),
+        )
+    if not isinstance(grid, dict) or not grid:
+        raise ValueError(f"`grid` must be {{name: values}} with one or more names, got {grid!r}")
+    for k in grid:
+        if k not in params._fields:
+            raise ValueError(
+                f"`grid` names {k!r}, which is not a field of Params {params._fields}; for "
+                "anything else pass a callable, e.g. sweep(system, lambda s: "
+                "params._replace(S_true=s * S), {'s': values}, ...)"
+            )
+    names = tuple(grid)
+    values = tuple(np.asarray(grid[k], float) for k in names)
+
+    def point(ix):
+        return params._replace(
+            **{k: np.float64(v[i]) for k, v, i in zip(names, values, ix, strict=True)}
+        )
+
+    return names, values, point
 
 
 def sweep(
     system: FormationSystem,
-    params: Params,
-    grid: dict[str, Sequence[float]],
+    params: Params | Callable[..., Params],
+    grid: dict[str, Sequence[Any]] | None = None,
     *,
     runs: int,
     seed: int = 0,
@@ -575,56 +1000,50 @@ def sweep(
     options: EngineOptions | None = None,
     chunk: int | None = None,
 ) -> SweepResult:
-    """The same study over a grid of one or two scenario parameters.
+    """The same study over a grid of scenarios.
 
     Every grid point reuses one compiled chunk program (the parameters are traced) and
     the same runs (same seed), so differences between points are the parameter's effect.
     dt is resolved once for the stiffest grid point.
 
     Args:
-        grid: ``{name: values}`` with one or two of 'gamma', 'c', 'S_true_scale',
-            'observer_gain_scale'.
+        params: one of
+            - a callable returning Params, with ``grid = {name: values}`` (the product of the
+              axes is swept; the callable gets the names as keywords);
+            - Params with ``grid = {field: values}`` for scalar fields of Params
+              (e.g. ``{"gamma": [...], "c": [...]}``);
+            - Params whose every leaf has a leading grid axis, with ``grid=None``.
+        runs, seed, initial, options, chunk: as in :func:`run_study`.
+
+    Example:
+        >>> S = ex.system.S  # doctest: +SKIP
+        >>> sweep(ex.system, lambda k: ex.params._replace(S_true=k * S),
+        ...       {"k": [0.5, 1, 2]}, runs=64)  # doctest: +SKIP
     """
-    if not 1 <= len(grid) <= 2:
-        raise ValueError(f"`grid` must name one or two parameters, got {list(grid)}")
-    runs = _check_positive_int("runs", runs)
-    names = tuple(grid)
-    values = tuple(np.asarray(grid[k], float) for k in names)
-    setters = [_setter(system, k) for k in names]
-    initial = InitialConditions() if initial is None else initial
+    runs = _check_positive_int("runs", runs, MAX_RUN_ID)
+    names, values, point = _grid_points(params, grid)
+    shape = tuple(len(v) for v in values)
+    indices = list(np.ndindex(*shape))
+    pts = {ix: jax.tree_util.tree_map(jnp.asarray, point(ix)) for ix in indices}
     base = EngineOptions() if options is None else options
-    points = list(np.ndindex(*(v.size for v in values)))
-
-    def point_params(ix):
-        p = params
-        for st, v, i in zip(setters, values, ix, strict=True):
-            p = st(p, v[i])
-        return jax.tree_util.tree_map(jnp.asarray, p)
-
     if base.dt is None:
-        dts = [base.resolve(system, point_params(ix)).dt for ix in points]
-        base = dataclasses.replace(base, dt=min(dts))
-    opts = base.resolve(system, params, check=False)
-    chunk = -(-min(runs, chunk or DEFAULT_CHUNK) // SIMD_PAD) * SIMD_PAD
-    params = jax.tree_util.tree_map(jnp.asarray, params)
-    run_chunk, _ = _compiled_runner(system, opts, initial, chunk, [jax.local_devices()[0]], params)
-    key = jax.random.PRNGKey(int(seed))
-    shape = tuple(v.size for v in values)
+        base = dataclasses.replace(base, dt=min(base.resolve(system, p).dt for p in pts.values()))
     stats = {k: np.full(shape, np.nan) for k in ("p5", "p50", "p95", "max", "mean")}
     stats["failures"] = np.zeros(shape, int)
-    for ix in points:
-        p = point_params(ix)
-        ubs, fails = [], []
-        for k in range(-(-runs // chunk)):
-            n_valid = min(chunk, runs - k * chunk)
-            raw, amp = run_chunk(p, key, jnp.int32(k * chunk))
-            cols = _columns(raw, amp, opts, k * chunk, n_valid)
-            ubs.append(cols["ultimate_bound"])
-            fails.append(cols["failed"])
-        ub, fail = np.concatenate(ubs), np.concatenate(fails)
+    for ix, p in pts.items():
+        cols = study_columns(
+            system,
+            p,
+            runs=runs,
+            seed=seed,
+            initial=initial,
+            options=base,
+            chunk=chunk or DEFAULT_CHUNK,
+        )
+        ub, fail = cols["ultimate_bound"], cols["failed"]
         stats["failures"][ix] = int(fail.sum())
         good = ub[~fail]
         if good.size:
             stats["p5"][ix], stats["p50"][ix], stats["p95"][ix] = np.percentile(good, [5, 50, 95])
             stats["max"][ix], stats["mean"][ix] = good.max(), good.mean()
-    return SweepResult(names=names, values=values, stats=stats)
+    return SweepResult(names=names, values=values, stats=stats, runs=runs)

@@ -1,9 +1,8 @@
-"""Monte Carlo studies: chunk/device/process independence, resume after kill -9, statistics."""
+"""Monte Carlo studies: chunk/device independence, resume after kill -9, sweeps, statistics."""
 
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -123,7 +122,7 @@ run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=8, out=sys
     _same_runs(reference.metrics, cols)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["count"] == 40
-    with pytest.raises(ValueError, match="different scenario, options"):
+    with pytest.raises(ValueError, match="different scenario, options or seed"):
         run_study(
             paper.system,
             paper.params,
@@ -134,34 +133,6 @@ run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=8, out=sys
             out=out,
             resume=True,
         )
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_processes_with_jax_distributed_equal_one_process(reference, tmp_path):
-    code = (
-        "import sys, jax\n"
-        "jax.distributed.initialize(f'127.0.0.1:{sys.argv[2]}', num_processes=2, "
-        "process_id=int(sys.argv[3]), local_device_ids=[0])\n"
-        + PRELUDE
-        + """
-assert jax.process_count() == 2
-r = run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=16, out=sys.argv[1])
-if jax.process_index() == 0:
-    np.savez(sys.argv[1] + "/merged.npz", **r.metrics)
-jax.distributed.shutdown()
-"""
-    )
-    port = str(_free_port())
-    out = tmp_path / "dist"
-    procs = [_subprocess(code, str(out), port, str(i)) for i in range(2)]
-    assert [p.wait(timeout=300) for p in procs] == [0, 0]
-    merged = dict(np.load(out / "merged.npz"))
-    _same_runs(reference.metrics, merged)
 
 
 def test_failed_runs_are_counted_and_excluded(paper, key):
@@ -235,7 +206,7 @@ def test_tail_longer_than_horizon_and_unknown_option(paper):
         EngineOptions(horizon=20.0, tail=30.0)
     with pytest.raises(TypeError, match="unexpected keyword argument 'horizn'"):
         EngineOptions(horizn=20.0)
-    with pytest.raises(ValueError, match="unknown sweep parameter 'kappa'"):
+    with pytest.raises(ValueError, match="`grid` names 'kappa', which is not a field of Params"):
         sweep(paper.system, paper.params, {"kappa": [1.0]}, runs=8, options=SHORT)
 
 
@@ -259,12 +230,30 @@ def test_sweep_gamma_by_c_and_plots(paper, reference, tmp_path):
     base = run_study(paper.system, paper.params, runs=16, seed=0, options=SHORT, chunk=16)
     assert res.stats["max"][1, 0] == base.metrics["ultimate_bound"].max()
     assert ub16.size == 16
+    S = np.asarray(paper.system.S)
     one = sweep(
-        paper.system, paper.params, {"S_true_scale": [0.5, 1.0, 2.0]}, runs=8, options=SHORT
+        paper.system,
+        lambda k: paper.params._replace(S_true=k * S),
+        {"k": [0.5, 1.0, 2.0]},
+        runs=8,
+        options=SHORT,
     )
+    # a Params pytree with a grid axis: the same three scenarios, the same numbers
+    stacked = jax.tree_util.tree_map(
+        lambda *xs: np.stack(xs), *[paper.params._replace(S_true=k * S) for k in (0.5, 1.0, 2.0)]
+    )
+    batched = sweep(paper.system, stacked, runs=8, options=SHORT)
+    assert batched.names == ("point",) and batched.shape == (3,)
+    for name in ("p50", "max", "failures"):
+        np.testing.assert_array_equal(batched.stats[name], one.stats[name])
+    # the point k = 1 is the base scenario: its statistics are a plain study's
+    base8 = run_study(paper.system, paper.params, runs=8, seed=0, options=SHORT, chunk=8)
+    assert one.stats["max"][1] == base8.ultimate_bound.max()
+    assert one.argmin("p50")["k"] in (0.5, 1.0, 2.0)
     figs = [
         plot_sweep(res),
-        plot_sweep(one),
+        one.plot(),
+        base.plot(),
         plot_bound_distribution(reference.metrics, certified_bound=0.5),
         plot_bound_vs_amplitude(reference.metrics),
         plot_error_band(np.linspace(0, 1, 5), np.ones((5, 3))),

@@ -40,6 +40,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="compute the certified bound of the published gains at --gamma with the "
         "S-procedure certificate (formjax.gains_certificate, a few seconds) and compare",
     )
+    p.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="run each chunk as a task on a Dask cluster: a scheduler address "
+        "(tcp://host:8786) or local:N for N local worker processes (default: this process; "
+        "needs pip install 'formjax[cluster]'); --devices is then per worker 1",
+    )
+    p.add_argument(
+        "--allow-large",
+        action="store_true",
+        help="run even when the memory / disk estimate says the study does not fit",
+    )
     p.add_argument("--traces", type=int, default=200, help="runs whose ||e(t)|| is plotted")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -91,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     from ..engine import EngineOptions
     from ..examples import paper_example
     from ..montecarlo import run_study
+    from ..store import StudyLockedError
 
     try:
         options = EngineOptions(horizon=args.horizon, tail=args.tail, dt=args.dt)
@@ -126,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
             certified_bound=args.certified_bound,
             n_traces=0 if args.no_plots else args.traces,
             progress=None if args.quiet else ProgressBar(),
+            cluster=args.cluster,
+            allow_large=args.allow_large,
         )
-    except (ValueError, FileExistsError) as err:
+    except (ValueError, FileExistsError, StudyLockedError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     s = res.summary

@@ -1,0 +1,121 @@
+"""Studies on a Dask distributed cluster: each chunk one task, retried when a worker dies.
+
+:func:`formjax.run_study` with ``cluster=`` sends every missing chunk of the study to a
+Dask scheduler as one task. Tasks are scheduled dynamically (a fast worker takes more),
+a task whose worker dies is rescheduled on another one by Dask, and the chunk's columns
+come back to the process that called ``run_study``, which writes them through the one
+integrity path (:class:`formjax.store.StudyStore`: atomic Parquet, hash in the index). So
+workers need no shared file system, the study directory has one writer, and the stored
+table is the one a single process would write, bit for bit: a run's result depends only on
+its id, and the chunk program is the same one.
+
+Workers compile the chunk program once (cached per worker process) and run with the
+client's float64 setting. At most ``4 x workers`` tasks are in flight, so the client's
+memory does not grow with the number of chunks.
+
+Dask distributed is an optional dependency (``pip install formjax[cluster]``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator, Sequence
+
+__all__ = ["connect", "map_chunks"]
+
+_WORKER_SPECS: dict[str, object] = {}
+
+
+def _require():
+    try:
+        import distributed
+    except ImportError as err:  # pragma: no cover - the test extra installs it
+        raise ImportError(
+            "`cluster=` needs Dask distributed: pip install 'formjax[cluster]'"
+        ) from err
+    return distributed
+
+
+def connect(cluster):
+    """``(client, close)`` for a Client, a scheduler address or ``"local:N"``.
+
+    ``close`` is None when the caller passed its own Client (it stays open).
+    """
+    distributed = _require()
+    if isinstance(cluster, distributed.Client):
+        return cluster, None
+    if not isinstance(cluster, str) or not cluster:
+        raise ValueError(
+            f"`cluster` must be a dask Client, a scheduler address (tcp://host:8786) or "
+            f"'local:N', got {cluster!r}"
+        )
+    if cluster.startswith("local:"):
+        try:
+            n = int(cluster[len("local:") :])
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"`cluster` = {cluster!r}: expected 'local:N' with N >= 1 workers")
+        lc = distributed.LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
+        )
+        client = distributed.Client(lc)
+
+        def close():
+            client.close()
+            lc.close()
+
+        return client, close
+    client = distributed.Client(cluster)
+    return client, client.close
+
+
+def _worker_chunk(blob: bytes, digest: str, x64: bool, first: int, n: int):
+    """Run on a worker: unpickle the study once per process, compute one chunk."""
+    spec = _WORKER_SPECS.get(digest)
+    if spec is None:
+        import cloudpickle
+        import jax
+
+        jax.config.update("jax_enable_x64", x64)  # the client's precision, set in the worker
+        spec = cloudpickle.loads(blob)
+        _WORKER_SPECS.clear()
+        _WORKER_SPECS[digest] = spec
+    import jax
+
+    return spec.compute(first, n, [jax.local_devices()[0]])
+
+
+def map_chunks(client, spec, tasks: Sequence[tuple[int, int]]) -> Iterator[tuple[dict, float]]:
+    """Compute ``(first, n)`` chunks of ``spec`` on ``client``'s workers, yield as completed.
+
+    Yields ``(columns, compile_seconds)`` pairs in completion order.
+    """
+    distributed = _require()
+    import cloudpickle
+    import jax
+
+    blob = cloudpickle.dumps(spec)
+    digest = hashlib.sha256(blob).hexdigest()
+    x64 = bool(jax.config.jax_enable_x64)
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    window = 4 * n_workers
+    pending = iter(tasks)
+
+    def submit(first, n):
+        return client.submit(
+            _worker_chunk, blob, digest, x64, first, n, key=f"formjax-{digest[:16]}-{first}-{n}"
+        )
+
+    ac = distributed.as_completed()
+    for first, n in pending:
+        ac.add(submit(first, n))
+        if ac.count() >= window:
+            break
+    for fut in ac:
+        result = fut.result()
+        fut.release()
+        nxt = next(pending, None)
+        if nxt is not None:
+            ac.add(submit(*nxt))
+        yield result

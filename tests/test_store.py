@@ -1,0 +1,243 @@
+"""Study directories that cannot lose or mix data: hashes, locks, growth, guards, 64-bit ids."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from formjax import _io
+from formjax.engine import BatchEngine, EngineOptions, flatten_state
+from formjax.metrics import finalize
+from formjax.montecarlo import (
+    IntegrityWarning,
+    ResourceError,
+    _run_ids,
+    _Spec,
+    _start,
+    load_study,
+    run_key,
+    run_study,
+)
+from formjax.store import StudyLock, StudyLockedError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHORT = EngineOptions(horizon=2.0, tail=1.0)
+COLS = ("run", "failed", "settled", "ultimate_bound", "peak_error", "control_energy")
+
+
+@pytest.fixture(scope="module")
+def reference(paper):
+    """40 runs of seed 3 in memory, chunks of 8: the uninterrupted study."""
+    return run_study(paper.system, paper.params, runs=40, seed=3, options=SHORT, chunk=8)
+
+
+def _study(paper, out, **kw):
+    kw = {"runs": 40, "seed": 3, "options": SHORT, "chunk": 8, "out": out, **kw}
+    return run_study(paper.system, paper.params, **kw)
+
+
+def _same(a, b):
+    for name in COLS:
+        np.testing.assert_array_equal(np.asarray(a[name]), np.asarray(b[name]), err_msg=name)
+
+
+def _chunk(out, first):
+    return out / "chunks" / f"chunk_{first:019d}.parquet"
+
+
+def test_corrupted_chunks_are_detected_and_recomputed(paper, reference, tmp_path):
+    out = tmp_path / "s"
+    _study(paper, out)
+    # three kinds of damage: bytes changed, truncated, one chunk copied over another
+    data = bytearray(_chunk(out, 8).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    _chunk(out, 8).write_bytes(bytes(data))
+    _chunk(out, 16).write_bytes(_chunk(out, 16).read_bytes()[:100])
+    _chunk(out, 32).write_bytes(_chunk(out, 24).read_bytes())
+    untouched = {f: os.path.getmtime(_chunk(out, f)) for f in (0, 24)}
+    with pytest.raises(ValueError, match="does not verify"):
+        load_study(out)
+    with pytest.warns(IntegrityWarning) as rec:
+        res = _study(paper, out, resume=True)
+    msgs = sorted(str(w.message) for w in rec)
+    assert len(msgs) == 3 and all("content hash differs" in m for m in msgs), msgs
+    assert res.summary["integrity"]["kept_chunks"] == 2
+    assert res.summary["integrity"]["computed_chunks"] == 3
+    assert {f: os.path.getmtime(_chunk(out, f)) for f in (0, 24)} == untouched
+    _same(reference.metrics, res.metrics)
+    _, cols = load_study(out)  # now verifies: every run id exactly once
+    _same(reference.metrics, cols)
+    assert np.array_equal(np.unique(cols["run"]), np.arange(40)) and cols["run"].size == 40
+
+
+def test_index_entry_and_manifest_loss(paper, reference, tmp_path):
+    out = tmp_path / "s"
+    _study(paper, out)
+    # a chunk whose index line is gone is never used; a torn last index line is skipped
+    lines = (out / "chunks" / "index.jsonl").read_text().splitlines()
+    kept = [ln for ln in lines if '"first": 16' not in ln]
+    (out / "chunks" / "index.jsonl").write_text("\n".join(kept) + '\n{"file": "chu')
+    with pytest.warns(IntegrityWarning, match="not in the chunk index"):
+        res = _study(paper, out, resume=True)
+    assert res.summary["integrity"]["computed_chunks"] == 1
+    _same(reference.metrics, res.metrics)
+    # no manifest: not adopted without resume, and never by a study of another seed
+    (out / "manifest.json").unlink()
+    with pytest.raises(FileExistsError, match="holds chunk data but no manifest"):
+        _study(paper, out, seed=4)
+    with pytest.warns(IntegrityWarning, match="fingerprint differs"):
+        res4 = _study(paper, out, seed=4, resume=True)
+    assert res4.summary["integrity"]["kept_chunks"] == 0
+    fresh4 = run_study(paper.system, paper.params, runs=40, seed=4, options=SHORT, chunk=8)
+    _same(fresh4.metrics, res4.metrics)
+    manifest, cols = load_study(out)
+    assert manifest["seed"] == 4
+    _same(fresh4.metrics, cols)
+
+
+HOLDER = """
+import sys, time
+from formjax.store import StudyLock
+lock = StudyLock(sys.argv[1]).acquire()
+print("locked", flush=True)
+time.sleep(600)
+"""
+
+
+def test_second_writer_refused_and_stale_lock_taken_over(paper, reference, tmp_path):
+    out = tmp_path / "s"
+    out.mkdir()
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    p = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(out)], env=env, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert p.stdout.readline().strip() == "locked"
+        with pytest.raises(StudyLockedError, match=rf"being written by pid {p.pid} on host"):
+            _study(paper, out)
+        assert not (out / "manifest.json").exists()  # refused before writing anything
+    finally:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    # the holder died: its lock file still names it, the lock is taken over
+    assert json.loads((out / "lock").read_text())["pid"] == p.pid
+    with pytest.warns(UserWarning, match=rf"stale lock .* pid {p.pid} .*no longer running"):
+        res = _study(paper, out)
+    _same(reference.metrics, res.metrics)
+    # the same process cannot write a directory it is already writing either
+    with StudyLock(str(out)), pytest.raises(StudyLockedError, match=f"pid {os.getpid()}"):
+        _study(paper, out, resume=True)
+
+
+def test_runs_raised_on_resume_computes_only_new_runs(paper, reference, tmp_path):
+    out = tmp_path / "grow"
+    small = _study(paper, out, runs=20)
+    assert small.summary["integrity"]["computed_chunks"] == 3
+    before = {f: os.path.getmtime(f) for f in (out / "chunks").glob("*.parquet")}
+    with pytest.raises(ValueError, match="can grow, not shrink"):
+        _study(paper, out, runs=16, resume=True)
+    grown = _study(paper, out, runs=40, resume=True)
+    assert grown.summary["timing"]["computed_runs"] == 20  # 20..23 fill the last chunk
+    assert grown.summary["integrity"]["kept_runs"] == 20
+    assert {f: os.path.getmtime(f) for f in before} == before
+    _same(reference.metrics, grown.metrics)  # equals a fresh study of 40 runs
+    manifest, cols = load_study(out)
+    assert manifest["runs"] == 40
+    _same(reference.metrics, cols)
+
+
+def test_run_ids_are_64_bit(paper):
+    key = jax.random.PRNGKey(3)
+    ids = [0, 5, 2**31 - 1, 2**31 + 5, 2**32 - 1]
+    for i in ids:  # below 2^32: exactly fold_in(key, i), the keys of every earlier study
+        np.testing.assert_array_equal(
+            run_key(key, _start(i)), jax.random.fold_in(key, np.uint32(i))
+        )
+    pairs = np.asarray(_run_ids(_start(2**32 - 2), 4))
+    assert pairs.tolist() == [[0, 2**32 - 2], [0, 2**32 - 1], [1, 0], [1, 1]]
+    assert not np.array_equal(run_key(key, _start(2**32 + 5)), run_key(key, _start(5)))
+    # a chunk across the 2^32 boundary equals runs built one by one from their keys
+    first = 2**32 - 4
+    opts = SHORT.resolve(paper.system, paper.params)
+    spec = _Spec(paper.system, paper.params, opts, reference_initial(), 8, 3)
+    cols, _ = spec.compute(first, 8, [jax.local_devices()[0]])
+    assert cols["run"].tolist() == list(range(first, first + 8))
+    keys = [
+        jax.random.fold_in(key, np.uint32(i % 2**32))
+        if i < 2**32
+        else jax.random.fold_in(jax.random.fold_in(key, np.uint32(i % 2**32)), np.uint32(1))
+        for i in range(first, first + 8)
+    ]
+    Y0 = jnp.stack(
+        [flatten_state(paper.system, reference_initial().sample(k, paper.system)) for k in keys],
+        axis=1,
+    )
+    direct = finalize(jax.jit(BatchEngine(paper.system, opts).run)(paper.params, Y0), opts)
+    np.testing.assert_array_equal(direct["ultimate_bound"], cols["ultimate_bound"])
+
+
+def reference_initial():
+    from formjax.sampling import InitialConditions
+
+    return InitialConditions()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--runs", "1000000000000"], ["--runs", "3000000000"], ["--chunk", "100000000"]],
+)
+def test_guards_refuse_oversize_quickly(tmp_path, capsys, argv):
+    from formjax.cli import main
+
+    out = tmp_path / "big"
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    rc = main(["montecarlo", *argv, "--out", str(out), "--no-plots", "--quiet"])
+    seconds = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "does not fit this machine" in err and "GiB are available" in err, err
+    assert "--allow-large" in err
+    assert seconds < 10 and peak < 50 * 2**20, (seconds, peak)
+    assert not out.exists()
+
+
+def test_unrepresentable_numbers_refused(paper):
+    with pytest.raises(ValueError, match=r"`seed` = 18446744073709551616 is out of range"):
+        run_study(paper.system, paper.params, runs=8, seed=2**64, options=SHORT)
+    with pytest.raises(ValueError, match=r"`runs` = 9223372036854775808 is out of range"):
+        run_study(paper.system, paper.params, runs=2**63, options=SHORT)
+    with pytest.raises(ResourceError, match="GiB"):
+        run_study(paper.system, paper.params, runs=2**62, options=SHORT)
+
+
+def test_summary_json_is_strict_when_everything_fails(tmp_path):
+    import formjax
+
+    ex = formjax.paper_example(a_row2="one")
+    params = ex.params._replace(c=np.float64(0.0))  # diverges: every run fails
+    out = tmp_path / "fail"
+    res = run_study(
+        ex.system,
+        params,
+        runs=8,
+        chunk=8,
+        options=EngineOptions(horizon=40.0, tail=10.0),
+        out=out,
+        certified_bound=float("nan"),
+    )
+    assert res.failures == 8
+    s = _io.loads_json_strict((out / "summary.json").read_text())
+    assert s["metrics"]["ultimate_bound"] is None and "every run failed" in s["note"]
+    assert s["certified_bound"] is None and s["certified_bound_nonfinite"] == "nan"
+    assert s["fraction_above_certified"] is None and s["certified_note"] == "no successful run"

@@ -123,7 +123,8 @@ def write_parquet(path: str | os.PathLike, columns: Mapping[str, Any]) -> str:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.table({k: np.asarray(v) for k, v in columns.items()})
+    # lists go to Arrow as they are (None allowed); anything else as a NumPy array
+    table = pa.table({k: v if isinstance(v, list) else np.asarray(v) for k, v in columns.items()})
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     data = sink.getvalue().to_pybytes()

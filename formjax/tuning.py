@@ -84,6 +84,7 @@ from ._errors import InfeasibleLMIError
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
+from .montecarlo import study_columns
 from .sampling import InitialConditions, sample_run
 from .synthesis import (
     Theorem1Design,
@@ -832,16 +833,19 @@ def tune(
 
 
 class _Evaluator:
-    """Hard ultimate bound (mean over runs) of a design at the plant's gamma."""
+    """Hard ultimate bound (mean over runs) of a design at the plant's gamma.
+
+    The runs go through the one Monte Carlo loop (:func:`formjax.montecarlo.study_columns`);
+    the step is re-resolved only when a design needs a smaller one (one recompilation).
+    """
 
     def __init__(self, objective, runs, seed):
         self.objective = objective
         self.system = objective.system
         self.initial = getattr(objective, "initial", InitialConditions())
         self.options = getattr(objective, "base_options", EngineOptions())
-        self.Y0 = initial_block(self.system, self.initial, seed, runs)
+        self.runs, self.seed = runs, seed
         self.dt = None
-        self._fn = None
 
     def __call__(self, point, des) -> float:
         p = self.system.make_params(
@@ -851,12 +855,16 @@ class _Evaluator:
         o = dataclasses.replace(self.options, soft_temperature=None, checkpoint=False)
         if self.dt is None or self.dt > o.safety * h:
             self.dt = dataclasses.replace(o, dt=None).resolve(self.system, p).dt
-            eng = BatchEngine(self.system, dataclasses.replace(o, dt=self.dt))
-            self._fn = jax.jit(eng.run)
-        raw = self._fn(p, self.Y0)
-        ub = np.asarray(raw.ultimate_bound)
-        ok = np.asarray(raw.finite)
-        return float(np.mean(ub[ok])) if ok.all() else float("nan")
+        cols = study_columns(
+            self.system,
+            p,
+            runs=self.runs,
+            seed=self.seed,
+            initial=self.initial,
+            options=dataclasses.replace(o, dt=self.dt),
+        )
+        ub, failed = cols["ultimate_bound"], cols["failed"]
+        return float(np.mean(ub)) if not failed.any() else float("nan")
 
 
 # --------------------------------------------------------------------------------------
@@ -950,29 +958,23 @@ def evaluate_designs(
         dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())
     else:
         dt = o.dt
-    eng = BatchEngine(system, dataclasses.replace(o, dt=dt))
-    run = jax.jit(eng.run)
-    key = jax.random.PRNGKey(int(seed))
-    block = jax.jit(
-        lambda idx: (
-            jax.vmap(lambda i: flatten_state(system, sample_run(key, i, system, initial)))(idx).T
+    ub, fails = {}, {}
+    for name, p in designs.items():
+        cols = study_columns(
+            system,
+            p,
+            runs=int(runs),
+            seed=int(seed),
+            initial=initial,
+            options=dataclasses.replace(o, dt=dt),
+            chunk=int(chunk),
         )
-    )
-    ub = {k: [] for k in designs}
-    fails = {k: [] for k in designs}
-    for start in range(0, int(runs), int(chunk)):
-        idx = jnp.arange(start, min(start + int(chunk), int(runs)))
-        Y0 = block(idx)
-        for name, p in designs.items():
-            raw = run(p, Y0)
-            u = np.asarray(raw.ultimate_bound, dtype=np.float64)
-            ok = np.asarray(raw.finite) & np.isfinite(u)
-            ub[name].append(np.where(ok, u, np.nan))
-            fails[name].append(~ok)
+        fails[name] = cols["failed"]
+        ub[name] = np.where(cols["failed"], np.nan, cols["ultimate_bound"])
     out_ub, out_failed, stats = {}, {}, {}
     for name in designs:
-        u = np.concatenate(ub[name])
-        nf = int(np.sum(np.concatenate(fails[name])))
+        u = ub[name]
+        nf = int(np.sum(fails[name]))
         good = u[np.isfinite(u)]
         out_ub[name], out_failed[name] = u, nf
         if good.size:

@@ -29,3 +29,19 @@ def paper():
 def tol(dtype, f64=1e-10, f32=1e-4):
     """Tolerance keyed to dtype."""
     return f64 if np.dtype(dtype) == np.float64 else f32
+
+
+@pytest.fixture(autouse=True)
+def _every_json_written_is_strict(request):
+    """After each test, every JSON file it wrote under tmp_path parses strictly (no NaN)."""
+    yield
+    tmp = request.node.funcargs.get("tmp_path")
+    if tmp is None:
+        return
+    from formjax._io import loads_json_strict
+
+    for path in tmp.rglob("*.json"):
+        try:
+            loads_json_strict(path.read_text())
+        except ValueError as err:
+            raise AssertionError(f"{path} is not strict JSON: {err}") from None

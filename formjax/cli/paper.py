@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
 import numpy as np
+
+from .._io import write_json
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
@@ -282,7 +283,7 @@ def run(args) -> int:
         "total_wall_s": None,
     }
     summary["total_wall_s"] = round(time.perf_counter() - t_start, 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     _print_summary(summary, out)
     return 0 if traj.ok else 1
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
+
+from .._io import write_json
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -270,39 +271,39 @@ def run(args) -> int:
                 ex, None, args, out, bound=cert.e_bound
             )
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2, default=_json_default)
+        write_json(args.json, result)
         print(f"\nJSON written to {args.json}")
     return status
 
 
 def _simulate(ex, des, args, out, bound=None) -> dict:
-    """Monte Carlo check: N runs from ``sample_run``, vmapped diffrax (formjax.simulate)."""
-    import jax
-    import jax.numpy as jnp
-
-    from ..sampling import sample_run
-    from ..simulate import simulate
+    """Monte Carlo check: N runs through the one Monte Carlo loop (formjax.study_columns)."""
+    from ..engine import EngineOptions
+    from ..montecarlo import study_columns
 
     system = ex.system
     params = ex.params if des is None else des.params(system)
     bound = des.bound.e_bound if bound is None else bound
-    key = jax.random.PRNGKey(0)
-    y0 = jax.vmap(lambda i: sample_run(key, i, system, ex.initial))(jnp.arange(args.simulate))
     t0 = time.perf_counter()
-    run = jax.jit(jax.vmap(lambda y: simulate(system, params, y, args.horizon, n_save=1201)))
-    tr = run(y0)
-    en = np.asarray(tr.error_norm)
-    ok = np.asarray(tr.ok)
-    tail = np.asarray(tr.tail_max(args.window))
+    cols = study_columns(
+        system,
+        params,
+        runs=int(args.simulate),
+        seed=0,
+        initial=ex.initial,
+        options=EngineOptions(horizon=args.horizon, tail=args.window),
+    )
+    ok = ~cols["failed"]
+    en = cols["peak_error"][ok]  # max of ||e|| over the whole run, per run
+    tail = cols["ultimate_bound"][ok]  # max over the last `window` seconds
     wall = time.perf_counter() - t0
     res = {
         "runs": int(args.simulate),
         "failed_runs": int(np.sum(~ok)),
         "horizon": args.horizon,
         "window": args.window,
-        "tail_max_e": float(np.max(tail[ok])) if ok.any() else None,
-        "max_e_whole_run": float(np.max(en[ok])) if ok.any() else None,
+        "tail_max_e": float(np.max(tail)) if ok.any() else None,
+        "max_e_whole_run": float(np.max(en)) if ok.any() else None,
         "bound": float(bound),
         "inside_bound_whole_run": bool(ok.all() and np.all(en <= bound)),
         "inside_bound_tail": bool(ok.all() and np.all(tail <= bound)),
@@ -318,13 +319,3 @@ def _simulate(ex, des, args, out, bound=None) -> dict:
         f"{res['inside_bound_whole_run']}"
     )
     return res
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    return str(o)

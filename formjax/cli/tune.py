@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import pathlib
 import time
 
 import numpy as np
+
+from .._io import dumps_json, write_json, write_parquet
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -73,33 +74,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
-def _write_parquet(path, columns) -> str | None:
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:  # pragma: no cover - pyarrow is a dependency
-        return "pyarrow missing"
-    cols = {}
-    for k, v in columns.items():
-        if k == "rejections":
-            v = [None if r is None else json.dumps(r) for r in v]
-        cols[k] = v
-    pq.write_table(pa.table(cols), path)
-    return None
+def _write_parquet(path, columns) -> None:
+    cols = dict(columns)
+    if "rejections" in cols:  # lists of reasons per step, one JSON string a row
+        cols["rejections"] = [
+            None if r is None else dumps_json(r, indent=None).strip() for r in cols["rejections"]
+        ]
+    write_parquet(path, cols)
 
 
 def _surrogate(objective, x) -> dict:
@@ -189,7 +170,7 @@ def run(args) -> int:
     surrogate = None
     if args.mode == "empirical":
         surrogate = _surrogate(obj, res.initial.as_array())
-        (out / "surrogate.json").write_text(json.dumps(_jsonable(surrogate), indent=2))
+        write_json(out / "surrogate.json", surrogate)
         print(
             f"soft tail max (T = {surrogate['temperature']:g}) {surrogate['soft']:.6g} vs hard "
             f"{surrogate['hard']:.6g} ({100 * surrogate['relative_gap']:.2f} % below); "
@@ -240,8 +221,8 @@ def run(args) -> int:
     all_cert = all(h["certificate_ok"] for h in accepted)
     print(f"every accepted iterate certified at the design gamma: {all_cert} ({len(accepted)})")
 
-    (out / "history.json").write_text(json.dumps(_jsonable(res.to_dict()), indent=2))
-    err = _write_parquet(out / "history.parquet", res.columns())
+    write_json(out / "history.json", res.to_dict())
+    _write_parquet(out / "history.parquet", res.columns())
     design = {
         "design": res.best_design.to_dict(),
         "design_point": res.best.to_dict(),
@@ -255,7 +236,7 @@ def run(args) -> int:
             "cover the simulated plant, whose gamma is larger"
         ),
     }
-    (out / "design.json").write_text(json.dumps(_jsonable(design), indent=2))
+    write_json(out / "design.json", design)
     summary = {
         "heldout": held.to_dict(),
         "improvement_mean": imp,
@@ -264,7 +245,7 @@ def run(args) -> int:
         "all_accepted_iterates_certified": all_cert,
         "wall_time_s": time.perf_counter() - t0,
     }
-    (out / "heldout.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    write_json(out / "heldout.json", summary)
     if not args.no_plots:
         import matplotlib
 
@@ -280,5 +261,5 @@ def run(args) -> int:
         fig.savefig(out / "bound_before_after.png", dpi=120)
         plt.close(fig)
     files = sorted(p.name for p in out.iterdir())
-    print(f"wrote {out}/: {', '.join(files)}" + (f" (parquet: {err})" if err else ""))
+    print(f"wrote {out}/: {', '.join(files)}")
     return 0

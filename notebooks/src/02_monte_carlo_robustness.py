@@ -195,7 +195,12 @@ plt.show()
 # %%
 t0 = time.perf_counter()
 sw_freq = fj.sweep(
-    system, params, {"S_true_scale": FREQ}, runs=SWEEP_RUNS, options=options, chunk=CHUNK
+    system,
+    lambda k: params._replace(S_true=k * np.asarray(system.S)),  # any params-valued callable
+    {"k": FREQ},
+    runs=SWEEP_RUNS,
+    options=options,
+    chunk=CHUNK,
 )
 print(
     f"sweep over {len(FREQ)} true frequencies x {SWEEP_RUNS} runs in "

@@ -258,6 +258,12 @@ def test_sweep_gamma_by_c_and_plots(paper, reference, tmp_path):
         plot_bound_vs_amplitude(reference.metrics),
         plot_error_band(np.linspace(0, 1, 5), np.ones((5, 3))),
     ]
+    # a certificate far above the data: the axis keeps the data readable (arrow, no line)
+    ub_max = reference.metrics["ultimate_bound"].max()
+    far = plot_bound_distribution(reference.metrics, certified_bound=100 * ub_max)
+    assert far.axes[0].get_xlim()[1] < 2 * ub_max
+    assert any("certified" in t.get_text() for t in far.axes[0].texts)
+    figs.append(far)
     for f in figs:
         f.savefig(tmp_path / "f.png")
         plt.close(f)

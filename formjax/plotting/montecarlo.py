@@ -31,7 +31,9 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
 
     Args:
         metrics: per-run columns (``failed`` and ``ultimate_bound`` at least).
-        certified_bound: drawn as a vertical line when given (e.g. Theorem 1's bound).
+        certified_bound: drawn as a vertical line when given (e.g. Theorem 1's bound); one
+            beyond 1.5 x the largest observed bound is marked by an arrow at the right
+            edge instead, so that the axis keeps the data readable.
         ax: a pair of axes ``(hist, ecdf)``; new ones when None.
     """
     fig, axes = _axes(ax, ncols=2, figsize=(10, 4))
@@ -46,12 +48,24 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
     e.set_ylabel("ECDF")
     n_fail = int(np.sum(metrics["failed"]))
     h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
-    if certified_bound is not None:
+    if certified_bound is not None and np.isfinite(certified_bound):
+        label = f"certified {certified_bound:.3g}"
+        far = ub.size and certified_bound > 1.5 * ub.max()
         for a in (h, e):
-            a.axvline(
-                certified_bound, color="C3", ls="--", label=f"certified {certified_bound:.3g}"
+            if not far:
+                a.axvline(certified_bound, color="C3", ls="--", label=label)
+                continue
+            # far to the right of the data: keep the data readable, point to the bound
+            a.annotate(
+                f"{label} \u2192",
+                xy=(1.0, 0.5),
+                xycoords="axes fraction",
+                ha="right",
+                va="center",
+                color="C3",
             )
-        e.legend(loc="lower right")
+        if not far:
+            e.legend(loc="lower right")
     return fig
 
 

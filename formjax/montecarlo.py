@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import math
 import os
 import platform
@@ -727,6 +728,7 @@ def run_study(
     manifest = _manifest(system, params, options, initial, seed, runs)
     spec = _Spec(system, params, options, initial, chunk, seed)
     client, close_cluster = _open_cluster(cluster)
+    where = {"devices": len(dev_list), "chunk": chunk, "cluster": _cluster_name(client)}
     try:
         if out is None:
             parts: list[dict] = []
@@ -741,8 +743,15 @@ def run_study(
             parts.sort(key=lambda c: int(c["run"][0]))
             metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
             check_run_ids(metrics["run"], runs)
-            integrity = {"kept_chunks": 0, "computed_chunks": len(parts), "recomputed": []}
+            integrity = {
+                "kept_chunks": 0,
+                "kept_runs": 0,
+                "computed_chunks": len(parts),
+                "problems": [],
+            }
             summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
+            summary["timing"].update(where)
+            summary["integrity"] = integrity
         else:
             os.makedirs(out, exist_ok=True)
             with StudyLock(out):
@@ -750,15 +759,16 @@ def run_study(
                     spec, out, manifest, resume, dev_list, client, progress
                 )
                 summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
+                summary["timing"].update(where)
                 summary["integrity"] = integrity
                 _io.write_json(os.path.join(out, "summary.json"), summary)
                 if traces is not None:
-                    np.savez(os.path.join(out, "traces.npz"), t=traces[0], error_norm=traces[1])
+                    buf = io.BytesIO()
+                    np.savez(buf, t=traces[0], error_norm=traces[1])
+                    _io.atomic_write_bytes(os.path.join(out, "traces.npz"), buf.getvalue())
     finally:
         if close_cluster is not None:
             close_cluster()
-    summary["timing"].update(devices=len(dev_list), chunk=chunk, cluster=_cluster_name(client))
-    summary.setdefault("integrity", integrity)
     return StudyResult(metrics=metrics, summary=summary, options=options, traces=traces, out=out)
 
 

@@ -12,7 +12,7 @@ from formjax.montecarlo import load_study, run_study
 
 distributed = pytest.importorskip("distributed")  # the test extra installs it
 
-SHORT = EngineOptions(horizon=2.0, tail=1.0, linear="dense")  # compiles fastest
+SHORT = EngineOptions(horizon=2.0, tail=1.0)
 
 
 def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):

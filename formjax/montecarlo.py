@@ -368,7 +368,7 @@ def estimate_resources(
     devices: int = 1,
     out: str | os.PathLike | None = None,
 ) -> ResourceEstimate:
-    """Memory, disk and time a study needs (``options`` resolved: dt set), from sizes only.
+    """Memory, disk and time a study needs, from sizes only (nothing compiled or allocated).
 
     The chunk's working set counts the stacked state ``D = n + N n + 2 N s`` per run about
     24 times (RK4 stages, the linear form's temporaries, the running metrics) plus the
@@ -391,7 +391,8 @@ def estimate_resources(
         while not os.path.exists(probe):
             probe = os.path.dirname(probe)
         disk_limit = shutil.disk_usage(probe).free
-    steps = options.horizon / options.dt
+    # with dt still automatic the step is at most obs_dt: the time is then a lower bound
+    steps = options.horizon / (options.obs_dt if options.dt is None else options.dt)
     per_chunk = steps * D * int(chunk) * _SECONDS_PER_ELEMENT_STEP / max(1, int(devices))
     n_chunks = -(-int(runs) // int(chunk))
     return ResourceEstimate(
@@ -528,10 +529,10 @@ def study_columns(
     seed = _check_seed(seed)
     initial = InitialConditions() if initial is None else initial
     options = EngineOptions() if options is None else options
-    options = options.resolve(system, params, check=options.dt is None)
     dev_list = _device_list(devices)
     chunk = _round_chunk(min(chunk, runs), len(dev_list))
     _guard(estimate_resources(system, options, runs=runs, chunk=chunk), allow_large)
+    options = options.resolve(system, params, check=options.dt is None)
     spec = _Spec(system, params, options, initial, chunk, seed)
     parts: list[dict] = []
     _execute(spec, missing_ranges(runs, [], chunk), parts.append, devices=dev_list)
@@ -713,17 +714,19 @@ def run_study(
     if n_traces < 0:
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
     initial = InitialConditions() if initial is None else initial
-    options = (EngineOptions() if options is None else options).resolve(system, params)
+    options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
     chunk = _round_chunk(chunk, len(dev_list))
     if out is not None:
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):
             raise ValueError(f"`out` = {out!r} must be a directory path")
+    # the guard first: it needs sizes only, not even the stability limit behind dt
     est = estimate_resources(
         system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
     )
     _guard(est, allow_large)
+    options = options.resolve(system, params)
 
     manifest = _manifest(system, params, options, initial, seed, runs)
     spec = _Spec(system, params, options, initial, chunk, seed)

@@ -4,9 +4,10 @@
 
 Runs the paper's example (60 s horizon, float64) twice, each in a fresh subprocess:
 
-1. in process, the chunk split over ``--workers`` host devices (``jax_num_cpu_devices``);
+1. in process, chunks of ``--chunk x --workers`` runs split over ``--workers`` host devices
+   (``jax_num_cpu_devices``), i.e. ``--chunk`` runs per device;
 2. on a local Dask cluster of ``--workers`` worker processes (one device, one thread
-   each), every chunk one task (``run_study(cluster=...)``).
+   each), every chunk of ``--chunk`` runs one task (``run_study(cluster=...)``).
 
 Compilation is excluded from both: the in-process study compiles before its loop, and the
 cluster workers are warmed up by a small study with the same scenario first (each worker
@@ -38,20 +39,20 @@ runs, chunk, workers = map(int, sys.argv[1:4])
 ex = formjax.paper_example()
 
 def digest(m):
-    h = hashlib.sha256()
-    for k in sorted(m):
-        h.update(k.encode()); h.update(np.ascontiguousarray(m[k]).tobytes())
-    return h.hexdigest()
+    return {k: hashlib.sha256(np.ascontiguousarray(m[k]).tobytes()).hexdigest() for k in m}
 """
 
 INPROCESS = (
     """
+import sys
 import jax
 jax.config.update("jax_num_cpu_devices", int(sys.argv[3]))
 """
     + COMMON
     + """
-r = run_study(ex.system, ex.params, runs=runs, chunk=chunk, devices=workers, initial=ex.initial)
+# the same work per device as one cluster task: `chunk` runs on each device
+r = run_study(ex.system, ex.params, runs=runs, chunk=chunk * workers, devices=workers,
+              initial=ex.initial)
 t = r.summary["timing"]
 print(json.dumps({"wall_s": t["wall_s"], "compile_s": t["compile_s"], "chunk": t["chunk"],
                   "digest": digest(r.metrics)}))
@@ -125,9 +126,12 @@ def main() -> None:
         f"{overhead * 1e3:.1f} ms; Dask round trip of an empty task "
         f"{clu['roundtrip_s'] * 1e3:.2f} ms"
     )
-    same = inp["digest"] == clu["digest"]
-    print(f"per-run tables bitwise equal: {same}")
-    if not same:
+    differ = sorted(k for k in inp["digest"] if inp["digest"][k] != clu["digest"].get(k))
+    print(
+        f"per-run tables bitwise equal: {not differ}"
+        + (f" (columns differ: {differ})" * bool(differ))
+    )
+    if differ:
         sys.exit(1)
 
 

@@ -39,7 +39,17 @@ from .certificates import GainsCertificate, gains_certificate, optimized_q
 # batched Monte Carlo engine and studies (issue 4)
 from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
 from .metrics import metrics_from_samples, observation_grid
-from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep
+from .montecarlo import (
+    ResourceError,
+    StudyResult,
+    SweepResult,
+    estimate_resources,
+    load_study,
+    run_study,
+    study_columns,
+    summarize,
+    sweep,
+)
 
 # single-run simulation (issue 2)
 from .simulate import (

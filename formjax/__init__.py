@@ -20,13 +20,14 @@ from ._errors import (
 )
 from .dynamics import FormationSystem, Params, State, error_system_matrix, vector_field
 from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
-from .graph import Graph, Lemma1, lemma1, random_spanning_digraph
+from .graph import Graph, Lemma1, lemma1, optimized_q, random_spanning_digraph
 from .model import (
     AgentModel,
     FeasibilityReport,
     Formation,
     check_formation_feasibility,
     estimate_lipschitz,
+    formation_sup_norm,
     input_decomposition,
 )
 from .sampling import InitialConditions, exosystem_modes, sample_run
@@ -34,7 +35,7 @@ from .sampling import InitialConditions, exosystem_modes, sample_run
 __version__ = "0.1.0"
 
 # Theorem 1 synthesis and certificates (issue 3)
-from .certificates import GainsCertificate, gains_certificate, optimized_q
+from .certificates import GainsCertificate, gains_certificate
 
 # batched Monte Carlo engine and studies (issue 4)
 from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
@@ -60,15 +61,14 @@ from .synthesis import (
     UltimateBound,
     best_design,
     check_certificate,
-    differentiable_synthesis,
     feasibility_map,
-    formation_sup_norm,
     largest_certifiable_gamma,
     necessary_conditions,
     synthesize,
     theorem1_scalars,
     ultimate_bound,
 )
+from .synthesis_autodiff import differentiable_synthesis
 
 # gradient-based tuning of (c, kappa, p1) (issue 5)
 from .tuning import (

@@ -59,3 +59,11 @@ class InfeasibleLMIError(ValueError):
 
 class LipschitzWarning(UserWarning):
     """The sampled Lipschitz constant of phi exceeds the declared gamma."""
+
+
+class SolverFailedError(InfeasibleLMIError):
+    """A convex solver failed (numerically) on an LMI, so no certificate was obtained."""
+
+
+class UnstableLoopWarning(UserWarning):
+    """The linear part of the error system (14)/(16) has an eigenvalue with Re >= 0."""

@@ -1,76 +1,28 @@
-"""Certificates beyond the paper: a sharper proof for given gains, and an optimised Q.
+"""Certificates beyond the paper: a sharper proof for given gains.
 
-* :func:`gains_certificate`: for *fixed* (c, K, L) (e.g. the published ones) an LMI on
-  the stacked error system (14), (16) with an S-procedure multiplier per follower for
-  the Lipschitz term, giving a certified decay rate and ultimate bound of ||e||.
-* :func:`optimized_q`: the positive diagonal Q of Lemma 1 that maximises p0 / q_max,
-  i.e. minimises the coupling-gain bound c_min = 2 q_max / p0 of Eq. (5).
-
-Both run in NumPy float64 with cvxpy + Clarabel and re-check the solver's answer in
-NumPy.
+:func:`gains_certificate`: for *fixed* (c, K, L) (e.g. the published ones) an LMI on the
+stacked error system (14), (16) with an S-procedure multiplier per follower for the
+Lipschitz term, giving a certified decay rate and ultimate bound of ||e||. It runs in
+NumPy float64 with cvxpy (Clarabel by default) and re-checks the solver's answer in
+NumPy. (Lemma 1's optimised Q, :func:`formjax.graph.optimized_q`, lives with the graph.)
 """
 
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import numpy as np
 
-from ._checks import as_matrix, positive_scalar
-from ._errors import AssumptionError
-from .graph import Graph, Lemma1, lemma1
+from . import _cvx
+from . import theorem1 as t1
+from ._checks import positive_scalar
+from .dynamics import error_system_matrix
+from .graph import optimized_q  # noqa: F401  (formjax.certificates.optimized_q, kept)
+from .model import formation_sup_norm
 
-__all__ = ["GainsCertificate", "gains_certificate", "optimized_q", "sprocedure_matrix"]
+__all__ = ["GainsCertificate", "gains_certificate", "sprocedure_matrix"]
 
-_SOLVED = ("optimal", "optimal_inaccurate")
-
-
-def optimized_q(L1, *, tol: float = 1e-9) -> Lemma1:
-    """Lemma 1 with the diagonal Q > 0 that maximises ``p0 / q_max``.
-
-    ``p0 / q_max`` with ``p0 = lambda_min(Q L1 + L1^T Q)`` is homogeneous of degree 0
-    in q, hence quasi-concave; fixing the scale by ``q_i <= 1`` turns the bisection
-    over ``t = p0 / q_max`` into the single SDP
-
-        maximise p0  s.t.  Q L1 + L1^T Q >= p0 I,  0 <= q_i <= 1,
-
-    whose value is the largest ratio (the optimum has q_max = 1 unless it is not
-    attained; we rescale by max q afterwards). The returned Q is packaged with
-    :func:`formjax.lemma1` (``choice="custom"``), which recomputes p0, q_min, q_max and
-    c_min in NumPy and checks positive definiteness, and relabelled ``"optimized"``.
-
-    Args:
-        L1: the ``(N, N)`` follower Laplacian block (or a Graph).
-        tol: entries of q below ``tol`` are lifted to ``tol`` (Q must be positive).
-
-    Raises:
-        AssumptionError: if no diagonal Q > 0 gives a positive p0 (L1 is then not a
-            nonsingular M-matrix).
-    """
-    import cvxpy as cp
-
-    if isinstance(L1, Graph):
-        L1 = L1.L1
-    L1 = as_matrix("L1", L1, (None, None))
-    n = L1.shape[0]
-    q = cp.Variable(n)
-    p0 = cp.Variable()
-    Q = cp.diag(q)
-    sym = Q @ L1 + L1.T @ Q
-    prob = cp.Problem(cp.Maximize(p0), [(sym + sym.T) / 2 >> p0 * np.eye(n), q >= 0, q <= 1])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        prob.solve(solver=cp.CLARABEL)
-    if prob.status not in _SOLVED or p0.value is None or p0.value <= 0:
-        raise AssumptionError(
-            "Lemma 1: no positive diagonal Q makes Q L1 + L1^T Q positive definite "
-            f"(solver status {prob.status}); L1 is not a nonsingular M-matrix"
-        )
-    qv = np.maximum(np.asarray(q.value, dtype=np.float64), tol)
-    qv = qv / qv.max()
-    res = lemma1(L1, "custom", q=qv)
-    return dataclasses.replace(res, choice="optimized")
+_SOLVED = _cvx.SOLVED
 
 
 # --------------------------------------------------------------------------------------
@@ -125,8 +77,6 @@ class GainsCertificate:
 
 
 def _blocks(system, c, K, observer_gain, gamma):
-    from .dynamics import error_system_matrix
-
     params = system.make_params(c, K, observer_gain, gamma=gamma)
     Acl = error_system_matrix(system, params)
     N, n, _, s = system.dims
@@ -135,76 +85,67 @@ def _blocks(system, c, K, observer_gain, gamma):
     return Acl, G, E, N, n
 
 
-def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per-agent"):
-    """The S-procedure matrix in ``(z, eps, d)``; it must be <= 0 (NumPy).
+def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per-agent", xp=None):
+    """The S-procedure matrix in ``(z, eps, d)``; it must be <= 0.
 
     ``V' + alpha V - sigma ||d||^2 + sum_i tau_i (gamma^2 ||e_i + d_i||^2 - ||eps_i||^2)``
     as a quadratic form, with ``V = z^T P z``, ``z' = Acl z + G eps`` and
     ``e = E z``. With ``multiplier="stacked"`` tau has one entry and the constraint is
-    Lemma 5's ``||eps||^2 <= 2 gamma^2 (||e||^2 + ||d||^2)`` instead.
+    Lemma 5's ``||eps||^2 <= 2 gamma^2 (||e||^2 + ||d||^2)`` instead. Written once for
+    every backend (``xp``: :data:`formjax.theorem1.NUMPY`, the default, or
+    :func:`formjax.theorem1.cvxpy_backend`): the certificate's solver, its NumPy re-check
+    and the S-procedure design all build it here.
     """
-    tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
+    xp = t1.NUMPY if xp is None else xp
     ne = E.shape[0]
     if multiplier == "per-agent":
-        T = np.kron(np.diag(tau), np.eye(n))
-        g2T, g2Td = gamma**2 * T, gamma**2 * T
+        spread, g2 = np.kron(np.eye(ne // n), np.ones((n, 1))), gamma**2
     else:
-        T = tau[0] * np.eye(ne)
-        g2T, g2Td = 2 * gamma**2 * T, 2 * gamma**2 * T
+        spread, g2 = np.ones((ne, 1)), 2 * gamma**2
+    if xp is t1.NUMPY:
+        tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
+    T = xp.diag(spread @ tau)
     Z = np.zeros((G.shape[1], ne))
-    m11 = Acl.T @ P + P @ Acl + alpha * P + E.T @ g2T @ E
-    return np.block(
+    m11 = Acl.T @ P + P @ Acl + alpha * P + g2 * (E.T @ T @ E)
+    return xp.block(
         [
-            [m11, P @ G, E.T @ g2T],
+            [m11, P @ G, g2 * (E.T @ T)],
             [G.T @ P, -T, Z],
-            [g2T @ E, Z.T, g2Td - sigma * np.eye(ne)],
+            [g2 * (T @ E), Z.T, g2 * T - sigma * np.eye(ne)],
         ]
     )
 
 
+def _sym_expr(X):
+    return (X + X.T) / 2
+
+
 class _GainsProgram:
-    def __init__(self, Acl, G, E, n, gamma, multiplier, lmi_margin):
+    """min sigma s.t. the S-procedure matrix <= -lmi_margin I and ||e||^2 <= V, alpha fixed."""
+
+    def __init__(self, Acl, G, E, n, gamma, multiplier, lmi_margin, solver=None):
         import cvxpy as cp
 
         nz, ne = Acl.shape[0], E.shape[0]
-        N = ne // n
+        self.solver = solver
         self.P = cp.Variable((nz, nz), symmetric=True)
-        self.tau = cp.Variable(N if multiplier == "per-agent" else 1, nonneg=True)
+        self.tau = cp.Variable(ne // n if multiplier == "per-agent" else 1, nonneg=True)
         self.sigma = cp.Variable(nonneg=True)
         self.alpha = cp.Parameter(nonneg=True)
-        if multiplier == "per-agent":
-            T = cp.diag(np.kron(np.eye(N), np.ones((n, 1))) @ self.tau)
-            g2 = gamma**2
-        else:
-            T = self.tau[0] * np.eye(ne)
-            g2 = 2 * gamma**2
-        Z = np.zeros((G.shape[1], ne))
-        m11 = Acl.T @ self.P + self.P @ Acl + self.alpha * self.P + g2 * (E.T @ T @ E)
-        big = cp.bmat(
-            [
-                [m11, self.P @ G, g2 * (E.T @ T)],
-                [G.T @ self.P, -T, Z],
-                [g2 * (T @ E), Z.T, g2 * T - self.sigma * np.eye(ne)],
-            ]
-        )
-        big = (big + big.T) / 2
+        big = sprocedure_matrix(
+            Acl, G, E, self.P, self.tau, self.sigma, self.alpha, gamma, n, multiplier,
+            xp=t1.cvxpy_backend(),
+        )  # fmt: skip
         norm = cp.bmat([[self.P, E.T], [E, np.eye(ne)]])
-        norm = (norm + norm.T) / 2
         self.prob = cp.Problem(
-            cp.Minimize(self.sigma), [big << -lmi_margin * np.eye(big.shape[0]), norm >> 0]
+            cp.Minimize(self.sigma),
+            [_sym_expr(big) << -lmi_margin * np.eye(big.shape[0]), _sym_expr(norm) >> 0],
         )
 
     def solve(self, alpha):
-        import cvxpy as cp
-
         self.alpha.value = alpha
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            try:
-                self.prob.solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                return None
-        if self.prob.status not in _SOLVED or self.sigma.value is None:
+        status = _cvx.solve(self.prob, self.solver)
+        if status not in _SOLVED or self.sigma.value is None:
             return None
         return (
             np.array(self.P.value),
@@ -224,6 +165,7 @@ def gains_certificate(
     multiplier: str = "per-agent",
     n_alpha: int = 12,
     lmi_margin: float = 1e-7,
+    solver: str | None = None,
 ) -> GainsCertificate:
     """Certified decay rate and ultimate bound for fixed gains (beyond the paper).
 
@@ -255,12 +197,11 @@ def gains_certificate(
         n_alpha: number of alphas tried for the bound.
         lmi_margin: the solver must make the S-procedure matrix <= -lmi_margin I, so
             that its NumPy recomputation is strictly negative despite round-off.
+        solver: cvxpy solver (default Clarabel, SCS as the fallback).
 
     Returns:
         A :class:`GainsCertificate`; ``ok=False`` (with infinite bound) when none exists.
     """
-    from .synthesis import formation_sup_norm
-
     if multiplier not in ("per-agent", "stacked"):
         raise ValueError(f"`multiplier` must be 'per-agent' or 'stacked', got {multiplier!r}")
     gamma = (
@@ -293,7 +234,7 @@ def gains_certificate(
     )
     if abscissa >= 0:
         return empty
-    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin)
+    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin, solver)
     hi = -2.0 * abscissa  # V decays at most at twice the slowest linear rate
     lo = 0.0
     if prog.solve(hi * 1e-6) is None:

@@ -10,14 +10,15 @@ Laplacian is ``D - Adj`` with the row sums on the diagonal; the leader hears no 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Literal
 
 import numpy as np
 
 from ._checks import as_matrix
-from ._errors import AssumptionError, SpanningTreeError
+from ._errors import AssumptionError, ShapeError, SpanningTreeError
 
-__all__ = ["Graph", "Lemma1", "QChoice", "lemma1", "random_spanning_digraph"]
+__all__ = ["Graph", "Lemma1", "QChoice", "lemma1", "optimized_q", "random_spanning_digraph"]
 
 QChoice = Literal["lemma", "paper"]
 
@@ -106,8 +107,6 @@ class Graph:
 
 
 def _shape_error(shape):
-    from ._errors import ShapeError
-
     return ShapeError(f"`adjacency` must be square (N + 1, N + 1) with N >= 1, got {shape}")
 
 
@@ -146,7 +145,7 @@ def lemma1(L1, choice: QChoice | str = "lemma", q=None) -> Lemma1:
     Computes ``q = (L1^T)^{-1} 1`` and takes ``Q = diag(q)`` (``choice="lemma"``, the
     lemma's own construction) or ``Q = diag(1/q)`` (``choice="paper"``, the one that
     reproduces the printed Q = diag(0.3846, 0.3571, 0.5556, 0.7143), p0 = 0.2573; see
-    NOTES.md). Then ``p0 = lambda_min(Q L1 + L1^T Q)`` and ``c >= 2 q_max / p0``.
+    docs/theory.md). Then ``p0 = lambda_min(Q L1 + L1^T Q)`` and ``c >= 2 q_max / p0``.
 
     Args:
         L1: ``(N, N)`` follower block of the Laplacian (or a :class:`Graph`).
@@ -173,8 +172,6 @@ def lemma1(L1, choice: QChoice | str = "lemma", q=None) -> Lemma1:
     L1 = as_matrix("L1", L1, (None, None))
     n = L1.shape[0]
     if L1.shape != (n, n):
-        from ._errors import ShapeError
-
         raise ShapeError(f"`L1` must be square, got {L1.shape}")
     if choice in ("lemma", "paper"):
         if q is not None:
@@ -224,6 +221,59 @@ def lemma1(L1, choice: QChoice | str = "lemma", q=None) -> Lemma1:
         c_min=2.0 * qmax / p0,
         residual_eigenvalues=eig,
     )
+
+
+def optimized_q(L1, *, tol: float = 1e-9, solver: str | None = None) -> Lemma1:
+    """Lemma 1 with the diagonal Q > 0 that maximises ``p0 / q_max``.
+
+    ``p0 / q_max`` with ``p0 = lambda_min(Q L1 + L1^T Q)`` is homogeneous of degree 0
+    in q, hence quasi-concave; fixing the scale by ``q_i <= 1`` turns the bisection
+    over ``t = p0 / q_max`` into the single SDP
+
+        maximise p0  s.t.  Q L1 + L1^T Q >= p0 I,  0 <= q_i <= 1,
+
+    whose value is the largest ratio (the optimum has q_max = 1 unless it is not
+    attained; we rescale by max q afterwards). The returned Q is packaged with
+    :func:`lemma1` (``choice="custom"``), which recomputes p0, q_min, q_max and
+    c_min in NumPy and checks positive definiteness, and relabelled ``"optimized"``.
+
+    Args:
+        L1: the ``(N, N)`` follower Laplacian block (or a Graph).
+        tol: entries of q below ``tol`` are lifted to ``tol`` (Q must be positive).
+        solver: a cvxpy solver name (default Clarabel).
+
+    Raises:
+        AssumptionError: if no diagonal Q > 0 gives a positive p0 (L1 is then not a
+            nonsingular M-matrix).
+    """
+    import cvxpy as cp
+
+    if isinstance(L1, Graph):
+        L1 = L1.L1
+    L1 = as_matrix("L1", L1, (None, None))
+    n = L1.shape[0]
+    q = cp.Variable(n)
+    p0 = cp.Variable()
+    Q = cp.diag(q)
+    sym = Q @ L1 + L1.T @ Q
+    prob = cp.Problem(cp.Maximize(p0), [(sym + sym.T) / 2 >> p0 * np.eye(n), q >= 0, q <= 1])
+    status = "not solved"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            prob.solve(solver=solver or cp.CLARABEL)
+            status = prob.status
+        except cp.error.SolverError as exc:
+            status = f"solver error ({exc})"
+    if status not in ("optimal", "optimal_inaccurate") or p0.value is None or p0.value <= 0:
+        raise AssumptionError(
+            "Lemma 1: no positive diagonal Q makes Q L1 + L1^T Q positive definite "
+            f"(solver status {status}); L1 is not a nonsingular M-matrix"
+        )
+    qv = np.maximum(np.asarray(q.value, dtype=np.float64), tol)
+    qv = qv / qv.max()
+    res = lemma1(L1, "custom", q=qv)
+    return dataclasses.replace(res, choice="optimized")
 
 
 def random_spanning_digraph(

@@ -36,6 +36,7 @@ __all__ = [
     "Formation",
     "check_formation_feasibility",
     "estimate_lipschitz",
+    "formation_sup_norm",
     "input_decomposition",
 ]
 
@@ -294,3 +295,23 @@ def check_formation_feasibility(
             "tracked by inputs through B; change d(t) or A."
         )
     return report
+
+
+def formation_sup_norm(
+    formation: Formation, *, t_max: float | None = None, samples: int = 4001, params=None
+) -> float:
+    """``eps0 = sup_t ||d(t)||`` (stacked over followers) on a time grid (Assumption 2).
+
+    The grid spans ``[0, t_max]`` (default ``20 pi``, several periods of the paper's
+    ring). A grid maximum is a lower estimate of the supremum; for the paper's ring
+    ``||d(t)|| = 2 sqrt(3)`` is constant, so the grid value is exact there.
+
+    Raises:
+        ValueError: if ``t_max`` is not positive or d(t) is not finite on the grid.
+    """
+    t_max = 20 * np.pi if t_max is None else positive_scalar("t_max", t_max)
+    ts = jnp.linspace(0.0, t_max, int(samples))
+    d = np.asarray(jax.vmap(lambda t: formation(t, params))(ts))
+    if not np.all(np.isfinite(d)):
+        raise ValueError("`formation` d(t) must be finite on [0, t_max] (Assumption 2)")
+    return float(np.max(np.sqrt(np.sum(d**2, axis=(1, 2)))))

@@ -1,53 +1,41 @@
 """Theorem 1 of Wang et al. (2017): gain synthesis from the LMIs (12)-(13), with proof.
 
-The LMIs are solved with cvxpy and the Clarabel interior-point solver in NumPy float64,
-outside JAX. Every design is returned together with an *independent* certificate that is
-recomputed in NumPy from the returned matrices (the solver's status is never trusted on
-its own) and with the certified ultimate bound on the formation error.
+Every formula of the theorem comes from :mod:`formjax.theorem1` (written once, generic
+over NumPy / jax.numpy / cvxpy); this module solves, checks and explains. The LMIs are
+solved with cvxpy (Clarabel by default, SCS as a fallback) in NumPy float64, outside JAX.
+Every design is returned together with an *independent* certificate recomputed in NumPy
+from the returned matrices (the solver's status is never trusted on its own) and with the
+certified ultimate bound on the formation error. The proof also uses ``c p0 / q_max >= 2``,
+i.e. ``c >= 2 q_max / p0`` (Lemma 1); it is checked.
 
-Reconstruction used (``shared/paper/NOTES.md``, Theorem 1), with ``X = F^T B^T B F``::
-
-    r1 = q_max (p1 ||L1||_2^2 + 1) / kappa
-    r2 = 2 p1 / c - q_max / (kappa q_min)
-    r3 = q_max p1 kappa lambda_max(X) / q_min
-
-    (12)  [[A W + W A^T - 2 B B^T + 2 kappa I,  W                               ],
-           [W,                                 -(q_min / (2 gamma^2 r1 + kappa1)) I]] < 0
-    (13)  M S + S^T M - r2 X + (r3 + kappa1 / q_min) I < 0
-
-    K = -B^T P, P = W^{-1}   (10)        L = p1 M^{-1} (B F)^T   (11)
-
-``lambda_max(L1)`` of the paper is read as the spectral norm ``||L1||_2`` (the largest
-singular value): L1 of a directed graph is not symmetric, and the proof bounds
-``||(Q^{1/2} L1 (x) I) eps||^2 <= q_max ||L1||_2^2 ||eps||^2``, which needs the norm.
-The proof also uses ``c p0 / q_max >= 2``, i.e. ``c >= 2 q_max / p0`` (Lemma 1); it is
-checked.
-
-The two LMIs share no matrix variable: (12) is in W only and (13) in M only; the
-scalars couple them. Each is solved as its own strictly convex program
-
-replaced by log-det (analytic-centre) objectives, see :class:`_Programs`:
+The two LMIs share no matrix variable: (12) is in W only and (13) in M only; the scalars
+couple them. Each is solved as its own strictly convex program (log-det barriers, the
+analytic centre, :func:`formjax.theorem1.barrier12` / ``barrier13``)::
 
     (12)  minimise -log det(-(12)) - log det W
     (13)  minimise -log det(-(13)) - log det M + tr(M) / r2
 
-strictly convex, so the solution is unique and smooth in (c, kappa, p1, gamma, kappa1).
-``margin`` (default 1e-6) keeps the inequalities numerically strict; the real robustness
-margin is kappa1.
+so the solution is unique and smooth in (c, kappa, p1, gamma, kappa1). ``margin``
+(default 1e-6) keeps the inequalities numerically strict; the real robustness margin is
+kappa1. See ``docs/theory.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-import warnings
 from typing import Any
 
 import numpy as np
+from scipy.optimize import minimize, minimize_scalar
 
-from ._checks import as_matrix, positive_scalar
+from . import _cvx
+from . import theorem1 as t1
+from ._checks import positive_scalar
 from ._errors import InfeasibleLMIError
-from .graph import Lemma1, lemma1
+from .graph import Lemma1, lemma1, optimized_q
+from .model import formation_sup_norm
+from .theorem1 import Plant, Theorem1Scalars, theorem1_scalars
 
 __all__ = [
     "Certificate",
@@ -59,7 +47,6 @@ __all__ = [
     "UltimateBound",
     "best_design",
     "check_certificate",
-    "differentiable_synthesis",
     "feasibility_map",
     "formation_sup_norm",
     "largest_certifiable_gamma",
@@ -71,140 +58,44 @@ __all__ = [
     "ultimate_bound",
 ]
 
-_SOLVED = ("optimal", "optimal_inaccurate")
+_SOLVED = _cvx.SOLVED
 _OBJECTIVE = "(12): min -logdet(-LMI12) - logdet W; (13): min -logdet(-LMI13) - logdet M + tr(M)/r2"
+_plant = t1.plant
 
 
-# --------------------------------------------------------------------------------------
-# problem data
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class _Plant:
-    A: np.ndarray
-    B: np.ndarray
-    F: np.ndarray
-    S: np.ndarray
-    L1: np.ndarray
-
-    @property
-    def X(self) -> np.ndarray:
-        BF = self.B @ self.F
-        return BF.T @ BF
-
-
-def _plant(system) -> _Plant:
-    """Accept a FormationSystem (or anything with A, B, F, S, L1 attributes)."""
-    try:
-        mats = [
-            np.asarray(getattr(system, k), dtype=np.float64) for k in ("A", "B", "F", "S", "L1")
-        ]
-    except AttributeError:
-        raise TypeError(
-            "`system` must be a FormationSystem (or have attributes A, B, F, S, L1), "
-            f"got {type(system).__name__}"
-        ) from None
-    return _Plant(*mats)
-
-
-def _lemma(system_or_L1, q) -> Lemma1:
+def _lemma(system_or_L1, q, solver: str | None = None) -> Lemma1:
+    """Lemma 1's Q from a name (``"paper"``, ``"lemma"``, ``"optimized"``) or a Lemma1."""
     if isinstance(q, Lemma1):
         return q
     L1 = system_or_L1.L1 if hasattr(system_or_L1, "L1") else system_or_L1
     if isinstance(q, str):
         if q == "optimized":
-            from .certificates import optimized_q
-
-            return optimized_q(np.asarray(L1))
+            return optimized_q(np.asarray(L1), solver=solver)
         return lemma1(np.asarray(L1), q)
     raise TypeError(f"`q` must be 'paper', 'lemma', 'optimized' or a Lemma1, got {q!r}")
 
 
-@dataclasses.dataclass(frozen=True)
-class Theorem1Scalars:
-    """The scalars of Theorem 1 (after Eq. (13)) for one choice of (c, kappa, p1, ...).
-
-    Attributes:
-        c, kappa, p1, gamma, kappa1: the design scalars.
-        q_min, q_max: extreme entries of Lemma 1's Q.
-        norm_L1: ``||L1||_2``, the spectral norm (read for lambda_max(L1), see module doc).
-        lam_X: ``lambda_max(F^T B^T B F)``.
-        r1, r2, r3: as defined after (13) / (18).
-    """
-
-    c: float
-    kappa: float
-    p1: float
-    gamma: float
-    kappa1: float
-    q_min: float
-    q_max: float
-    norm_L1: float
-    lam_X: float
-    r1: float
-    r2: float
-    r3: float
-
-    @property
-    def beta(self) -> float:
-        """``q_min / (2 gamma^2 r1 + kappa1)``, the (2, 2) entry of (12) with its sign flipped."""
-        return self.q_min / (2.0 * self.gamma**2 * self.r1 + self.kappa1)
-
-    @property
-    def rho(self) -> float:
-        """``q_max / q_min``."""
-        return self.q_max / self.q_min
+def _sym(X):
+    return (X + X.T) / 2
 
 
-def theorem1_scalars(system, lemma: Lemma1, *, c, kappa, p1, gamma, kappa1) -> Theorem1Scalars:
-    """r1, r2, r3 of Theorem 1 for the given scalars.
+def _kw12(sc: Theorem1Scalars) -> dict:
+    return {"kappa": sc.kappa, "beta": sc.beta}
 
-    Args:
-        system: a FormationSystem (A, B, F, S, L1 are read from it).
-        lemma: Lemma 1's result (q_min, q_max).
-        c, kappa, p1, kappa1: positive design scalars; gamma >= 0 the Lipschitz constant.
 
-    Raises:
-        ValueError: on non-positive scalars (naming the argument).
-    """
-    pl = _plant(system)
-    c = positive_scalar("c", c)
-    kappa = positive_scalar("kappa", kappa)
-    p1 = positive_scalar("p1", p1)
-    kappa1 = positive_scalar("kappa1", kappa1)
-    gamma = positive_scalar("gamma", gamma, allow_zero=True)
-    nL1 = float(np.linalg.norm(pl.L1, 2))
-    lam_X = float(np.linalg.eigvalsh(pl.X)[-1])
-    qmin, qmax = float(lemma.q_min), float(lemma.q_max)
-    return Theorem1Scalars(
-        c=c,
-        kappa=kappa,
-        p1=p1,
-        gamma=gamma,
-        kappa1=kappa1,
-        q_min=qmin,
-        q_max=qmax,
-        norm_L1=nL1,
-        lam_X=lam_X,
-        r1=qmax * (p1 * nL1**2 + 1.0) / kappa,
-        r2=2.0 * p1 / c - qmax / (kappa * qmin),
-        r3=qmax * p1 * kappa * lam_X / qmin,
-    )
+def _kw13(sc: Theorem1Scalars) -> dict:
+    return {"r2": sc.r2, "r3": sc.r3, "margin": sc.margin13}
 
 
 def lmi12_matrix(A, B, W, sc: Theorem1Scalars) -> np.ndarray:
-    """The left-hand side of (12) for a given W (NumPy)."""
-    n = A.shape[0]
-    top = A @ W + W @ A.T - 2.0 * B @ B.T + 2.0 * sc.kappa * np.eye(n)
-    return np.block([[top, W], [W, -sc.beta * np.eye(n)]])
+    """The left-hand side of (12) for a given W (NumPy), see :func:`formjax.theorem1.lmi12`."""
+    return t1.lmi12(t1.NUMPY, np.asarray(A), np.asarray(B), W, **_kw12(sc))
 
 
 def lmi13_matrix(S, B, F, M, sc: Theorem1Scalars) -> np.ndarray:
-    """The left-hand side of (13) for a given M (NumPy)."""
-    BF = B @ F
-    s = S.shape[0]
-    return M @ S + S.T @ M - sc.r2 * BF.T @ BF + (sc.r3 + sc.kappa1 / sc.q_min) * np.eye(s)
+    """The left-hand side of (13) for a given M (NumPy), see :func:`formjax.theorem1.lmi13`."""
+    BF = np.asarray(B) @ np.asarray(F)
+    return t1.lmi13(t1.NUMPY, np.asarray(S), BF.T @ BF, M, **_kw13(sc))
 
 
 # --------------------------------------------------------------------------------------
@@ -270,10 +161,9 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
     N = _null_basis(pl.B)
     if N.shape[1] > 0:
         lam = float(np.linalg.eigvalsh(N.T @ pl.A @ pl.A.T @ N)[0])
-        a = (2.0 * sc.gamma**2 * sc.r1 + sc.kappa1) / sc.q_min
+        a = 1.0 / sc.beta
         val = 2.0 * sc.kappa * a / lam if lam > 0 else np.inf
-        lhs = 2 * sc.gamma**2 * sc.rho * (sc.p1 * sc.norm_L1**2 + 1)
-        lhs += sc.kappa * sc.kappa1 / sc.q_min
+        lhs = sc.kappa * a  # = 2 gamma^2 rho (p1 ||L1||^2 + 1) + kappa kappa1 / q_min
         explicit = f"2 gamma^2 (q_max/q_min)(p1 ||L1||^2 + 1) + kappa kappa1/q_min = {lhs:.4g}"
         out.append(
             NecessaryCondition(
@@ -292,7 +182,7 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
             )
         )
     mu = _exo_gain(pl.S, pl.B @ pl.F)
-    need = sc.r3 + sc.kappa1 / sc.q_min
+    need = sc.r3 + sc.margin13
     val13 = need / (sc.r2 * mu) if sc.r2 * mu > 0 else np.inf
     out.append(
         NecessaryCondition(
@@ -324,6 +214,7 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
     return out
 
 
+# --------------------------------------------------------------------------------------
 # --------------------------------------------------------------------------------------
 # certificates
 # --------------------------------------------------------------------------------------
@@ -358,25 +249,29 @@ class Certificate:
     c_ok: bool
     ok: bool
 
+    _NEGATIVE = (
+        "lmi12_max_eig",
+        "lmi13_max_eig",
+        "P1_margin",
+        "M1_margin",
+        "closed_loop_max_real",
+        "observer_max_real",
+    )
+
     def failures(self) -> list[str]:
         """Names of the checks that failed."""
-        bad = []
-        for name in (
-            "lmi12_max_eig",
-            "lmi13_max_eig",
-            "P1_margin",
-            "M1_margin",
-            "closed_loop_max_real",
-            "observer_max_real",
-        ):
-            if not getattr(self, name) < 0:
-                bad.append(name)
-        for name in ("W_min_eig", "M_min_eig"):
-            if not getattr(self, name) > 0:
-                bad.append(name)
-        if not self.c_ok:
-            bad.append("c_ok")
-        return bad
+        bad = [name for name in self._NEGATIVE if not getattr(self, name) < 0]
+        bad += [name for name in ("W_min_eig", "M_min_eig") if not getattr(self, name) > 0]
+        return bad + ([] if self.c_ok else ["c_ok"])
+
+    @property
+    def worst_lmi_slack(self) -> float:
+        """``-max(lambda_max (12), lambda_max (13))``: positive when both LMIs hold."""
+        return -max(self.lmi12_max_eig, self.lmi13_max_eig)
+
+
+def _max_eig(X) -> float:
+    return float(np.linalg.eigvalsh(_sym(X))[-1])
 
 
 def check_certificate(
@@ -395,60 +290,40 @@ def check_certificate(
         A :class:`Certificate`; ``.ok`` is True only if every check passes.
     """
     pl = _plant(system)
-    W = np.asarray(W, dtype=np.float64)
-    M = np.asarray(M, dtype=np.float64)
-    Wsym, Msym = (W + W.T) / 2, (M + M.T) / 2
-    e12 = float(np.linalg.eigvalsh(_sym(lmi12_matrix(pl.A, pl.B, Wsym, sc)))[-1])
-    e13 = float(np.linalg.eigvalsh(_sym(lmi13_matrix(pl.S, pl.B, pl.F, Msym, sc)))[-1])
+    Wsym = _sym(np.asarray(W, dtype=np.float64))
+    Msym = _sym(np.asarray(M, dtype=np.float64))
     wmin = float(np.linalg.eigvalsh(Wsym)[0])
     mmin = float(np.linalg.eigvalsh(Msym)[0])
-    n = pl.A.shape[0]
-    if wmin > 0:
-        P = np.linalg.inv(Wsym)
-        P1 = (
-            P @ pl.A
-            + pl.A.T @ P
-            + 2 * sc.kappa * P @ P
-            - 2 * P @ pl.B @ pl.B.T @ P
-            + 2 * sc.gamma**2 * sc.r1 / sc.q_min * np.eye(n)
+    p1m = np.inf
+    m1m = _max_eig(t1.matrix_m1(t1.NUMPY, pl.S, pl.X, Msym, r2=sc.r2, r3=sc.r3)) + sc.margin13
+    if wmin > 0 and mmin > 0:
+        P, K0, L0 = t1.gains(t1.NUMPY, pl.B, pl.F, Wsym, Msym, p1=sc.p1)
+        P1 = t1.matrix_p1(
+            t1.NUMPY, pl.A, pl.B, P, kappa=sc.kappa, gamma=sc.gamma, r1=sc.r1, q_min=sc.q_min
         )
-        p1m = float(np.linalg.eigvalsh(_sym(P1))[-1] + sc.kappa1 / sc.q_min)
+        p1m = _max_eig(P1) + sc.margin13
     else:
-        P, p1m = None, np.inf
-    M1 = Msym @ pl.S + pl.S.T @ Msym - sc.r2 * pl.X + sc.r3 * np.eye(pl.S.shape[0])
-    m1m = float(np.linalg.eigvalsh(_sym(M1))[-1] + sc.kappa1 / sc.q_min)
-    if K is None:
-        K = -pl.B.T @ P if P is not None else np.full((pl.B.shape[1], n), np.nan)
-    if observer_gain is None:
-        observer_gain = sc.p1 * np.linalg.solve(Msym, (pl.B @ pl.F).T) if mmin > 0 else np.nan
+        K0 = np.full((pl.B.shape[1], pl.A.shape[0]), np.nan)
+        L0 = np.full((pl.S.shape[0], pl.A.shape[0]), np.nan)
+    K = K0 if K is None else K
+    observer_gain = L0 if observer_gain is None else observer_gain
     cl, ob = closed_loop_abscissae(pl, sc.c, np.asarray(K), np.asarray(observer_gain))
-    c_ok = bool(sc.c >= lemma.c_min * (1 - 1e-12))
-    cert = dict(
-        lmi12_max_eig=e12,
-        lmi13_max_eig=e13,
-        W_min_eig=wmin,
-        M_min_eig=mmin,
-        P1_margin=p1m,
-        M1_margin=m1m,
-        closed_loop_max_real=cl,
-        observer_max_real=ob,
-        c_ok=c_ok,
-    )
-    ok = (
-        e12 < 0
-        and e13 < 0
-        and wmin > 0
-        and mmin > 0
-        and p1m < 0
-        and m1m < 0
-        and cl < 0
-        and ob < 0
-        and c_ok
-    )
-    return Certificate(**cert, ok=bool(ok))
+    cert = {
+        "lmi12_max_eig": _max_eig(lmi12_matrix(pl.A, pl.B, Wsym, sc)),
+        "lmi13_max_eig": _max_eig(lmi13_matrix(pl.S, pl.B, pl.F, Msym, sc)),
+        "W_min_eig": wmin,
+        "M_min_eig": mmin,
+        "P1_margin": p1m,
+        "M1_margin": m1m,
+        "closed_loop_max_real": cl,
+        "observer_max_real": ob,
+        "c_ok": bool(sc.c >= lemma.c_min * (1 - 1e-12)),
+    }
+    ok = all(cert[k] < 0 for k in Certificate._NEGATIVE) and wmin > 0 and mmin > 0
+    return Certificate(**cert, ok=bool(ok and cert["c_ok"]))
 
 
-def closed_loop_abscissae(pl, c, K, observer_gain) -> tuple[float, float]:
+def closed_loop_abscissae(pl: Plant, c, K, observer_gain) -> tuple[float, float]:
     """Largest real parts of A + c lam B K and S - lam L B F over the eigenvalues of L1."""
     lams = np.linalg.eigvals(pl.L1)
     if not np.all(np.isfinite(K)) or not np.all(np.isfinite(observer_gain)):
@@ -459,10 +334,6 @@ def closed_loop_abscissae(pl, c, K, observer_gain) -> tuple[float, float]:
         for lam in lams
     )
     return cl, ob
-
-
-def _sym(X):
-    return (X + X.T) / 2
 
 
 # --------------------------------------------------------------------------------------
@@ -482,8 +353,8 @@ class UltimateBound:
         eps0: ``sup_t ||d(t)||`` used.
         lam_hi: ``q_max max(lambda_max P, lambda_max M)``.
         lam_lo_e, lam_lo_w: ``q_min lambda_min(P)``, ``q_min lambda_min(M)``.
-        notes_e_bound: the (more conservative) formula of NOTES.md, which divides by
-            ``q_min min(lambda_min P, lambda_min M)`` for e as well.
+        notes_e_bound: the (more conservative) formula of docs/theory.md, which divides
+            by ``q_min min(lambda_min P, lambda_min M)`` for e as well.
     """
 
     e_bound: float
@@ -498,32 +369,18 @@ class UltimateBound:
 
 
 def ultimate_bound(P, M, sc: Theorem1Scalars, eps0: float) -> UltimateBound:
-    """The certified ultimate bound of Theorem 1, re-derived.
+    """The certified ultimate bound of Theorem 1 (:func:`formjax.theorem1.bound`).
 
     Derivation. With ``V = e^T (Q (x) P) e + w^T (Q (x) M) w`` (17) (w the observer
     error w_til), the proof's chain (18)-(23) gives, when (12)-(13) hold (i.e.
     ``P1 <= -(kappa1/q_min) I`` and ``M1 <= -(kappa1/q_min) I``, and Q >= q_min I),
-
-        V' <= e^T (Q (x) P1) e + w^T (Q (x) M1) w + 2 gamma^2 r1 ||d||^2
-           <= -kappa1 (||e||^2 + ||w||^2) + 2 gamma^2 r1 ||d||^2.
-
-    Sandwich: ``q_min lambda_min(P) ||e||^2 <= e^T (Q (x) P) e <= q_max lambda_max(P) ||e||^2``
-    and likewise for M, so ``V <= lam_hi (||e||^2 + ||w||^2)`` with
-    ``lam_hi = q_max max(lambda_max P, lambda_max M)``. Hence, with ``||d(t)|| <= eps0``
-    (Assumption 2),
-
-        V' <= -(kappa1 / lam_hi) V + 2 gamma^2 r1 eps0^2,
-
-    and by comparison ``limsup V <= V_inf := 2 gamma^2 r1 eps0^2 lam_hi / kappa1``.
-    Since ``V >= q_min lambda_min(P) ||e||^2``,
-
-        limsup ||e|| <= sqrt( 2 gamma^2 r1 eps0^2 lam_hi / (kappa1 q_min lambda_min(P)) ).
-
-    NOTES.md divides by ``lam_lo = q_min min(lambda_min P, lambda_min M)``; that is also
-    valid but weaker (``lam_lo <= q_min lambda_min P``). We return the sharper one and
-    keep the NOTES.md value in ``notes_e_bound`` for comparison. (``||.||`` is the
-    stacked Euclidean norm over the N followers, and eps0 bounds the stacked ``||d(t)||``,
-    which is what enters through Lemma 5, Eq. (19).)
+    ``V' <= -kappa1 (||e||^2 + ||w||^2) + 2 gamma^2 r1 ||d||^2``. With
+    ``V <= lam_hi (||e||^2 + ||w||^2)`` and ``||d(t)|| <= eps0`` (Assumption 2),
+    ``V' <= -(kappa1 / lam_hi) V + 2 gamma^2 r1 eps0^2``, so
+    ``limsup V <= 2 gamma^2 r1 eps0^2 lam_hi / kappa1`` and, as
+    ``V >= q_min lambda_min(P) ||e||^2``, the bound on ``||e||`` follows. docs/theory.md
+    divides by ``q_min min(lambda_min P, lambda_min M)``: also valid, weaker; kept in
+    ``notes_e_bound``.
 
     Args:
         P, M: the Lyapunov matrices (P = W^{-1}).
@@ -533,39 +390,18 @@ def ultimate_bound(P, M, sc: Theorem1Scalars, eps0: float) -> UltimateBound:
     eps0 = positive_scalar("eps0", eps0, allow_zero=True)
     eP = np.linalg.eigvalsh(_sym(np.asarray(P)))
     eM = np.linalg.eigvalsh(_sym(np.asarray(M)))
-    lam_hi = sc.q_max * max(eP[-1], eM[-1])
-    lam_lo_e = sc.q_min * eP[0]
-    lam_lo_w = sc.q_min * eM[0]
-    V_inf = 2.0 * sc.gamma**2 * sc.r1 * eps0**2 * lam_hi / sc.kappa1
-    return UltimateBound(
-        e_bound=float(np.sqrt(V_inf / lam_lo_e)),
-        w_bound=float(np.sqrt(V_inf / lam_lo_w)),
-        V_bound=float(V_inf),
-        decay_rate=float(sc.kappa1 / lam_hi),
-        eps0=float(eps0),
-        lam_hi=float(lam_hi),
-        lam_lo_e=float(lam_lo_e),
-        lam_lo_w=float(lam_lo_w),
-        notes_e_bound=float(np.sqrt(V_inf / min(lam_lo_e, lam_lo_w))),
+    vals = t1.bound(
+        t1.NUMPY,
+        eP,
+        eM,
+        gamma=sc.gamma,
+        r1=sc.r1,
+        kappa1=sc.kappa1,
+        q_min=sc.q_min,
+        q_max=sc.q_max,
+        eps0=eps0,
     )
-
-
-def formation_sup_norm(
-    formation, *, t_max: float | None = None, samples: int = 4001, params=None
-) -> float:
-    """``eps0 = sup_t ||d(t)||`` (stacked over followers) on a time grid (Assumption 2).
-
-    The grid spans ``[0, t_max]`` (default ``20 pi``, several periods of the paper's
-    ring). A grid maximum is a lower estimate of the supremum; for the paper's ring
-    ``||d(t)|| = 2 sqrt(3)`` is constant, so the grid value is exact there.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    t_max = 20 * np.pi if t_max is None else positive_scalar("t_max", t_max)
-    ts = jnp.linspace(0.0, t_max, int(samples))
-    d = jax.vmap(lambda t: formation(t, params))(ts)
-    return float(np.max(np.sqrt(np.sum(np.asarray(d) ** 2, axis=(1, 2)))))
+    return UltimateBound(eps0=float(eps0), **{k: float(v) for k, v in vals.items()})
 
 
 # --------------------------------------------------------------------------------------
@@ -573,14 +409,33 @@ def formation_sup_norm(
 # --------------------------------------------------------------------------------------
 
 
-def _sym_basis(n: int) -> list[np.ndarray]:
+def _sym_basis(n: int) -> np.ndarray:
     """Basis E_k of symmetric n x n matrices matching ``np.triu_indices(n)``."""
     out = []
     for i, j in zip(*np.triu_indices(n), strict=True):
         E = np.zeros((n, n))
         E[i, j] = E[j, i] = 1.0
         out.append(E)
-    return out
+    return np.array(out)
+
+
+def _from_triu(x, n: int) -> np.ndarray:
+    return np.tensordot(np.asarray(x), _sym_basis(n), axes=1)
+
+
+def affine_terms(barrier, n: int):
+    """The affine maps of a barrier of :mod:`formjax.theorem1` in triu coordinates.
+
+    ``barrier(X) -> (matrices, linear)`` (NumPy) is affine in the symmetric ``(n, n)``
+    X; its maps ``G0 + sum_k x_k Gk`` and linear coefficients are read off by evaluating
+    it at 0 and at the basis matrices (so the polish uses the one definition).
+    """
+    zero, lin0 = barrier(np.zeros((n, n)))
+    basis = _sym_basis(n)
+    vals = [barrier(E) for E in basis]
+    terms = [(G0, np.array([v[0][i] - G0 for v in vals])) for i, G0 in enumerate(zero)]
+    lin = np.array([float(v[1]) - float(lin0) for v in vals])
+    return terms, lin
 
 
 def _polish(terms, lin, x0, steps: int = 8):
@@ -596,11 +451,10 @@ def _polish(terms, lin, x0, steps: int = 8):
     def value(x):
         tot = float(lin @ x)
         for G0, Gs in terms:
-            G = G0 + np.tensordot(x, Gs, axes=1)
-            sign, ld = np.linalg.slogdet(G)
-            if sign <= 0 or not np.all(np.linalg.eigvalsh((G + G.T) / 2) > 0):
+            G = _sym(G0 + np.tensordot(x, Gs, axes=1))
+            if not np.all(np.linalg.eigvalsh(G) > 0):
                 return np.inf
-            tot -= ld
+            tot -= np.linalg.slogdet(G)[1]
         return tot
 
     x = np.asarray(x0, dtype=np.float64).copy()
@@ -611,8 +465,7 @@ def _polish(terms, lin, x0, steps: int = 8):
         g = lin.astype(np.float64).copy()
         H = np.zeros((x.size, x.size))
         for G0, Gs in terms:
-            G = G0 + np.tensordot(x, Gs, axes=1)
-            Gi = np.linalg.inv(G)
+            Gi = np.linalg.inv(G0 + np.tensordot(x, Gs, axes=1))
             GiGs = np.einsum("ij,kjl->kil", Gi, Gs)
             g -= np.einsum("kii->k", GiGs)
             H += np.einsum("kij,lji->kl", GiGs, GiGs)
@@ -635,125 +488,99 @@ def _polish(terms, lin, x0, steps: int = 8):
     return x
 
 
-class _Programs:
-    """cvxpy programs with the scalars as Parameters (compiled once per plant, DPP).
+def _psd(expr):
+    """A cvxpy expression symmetrised (cvxpy needs symmetric operands for ``>>``)."""
+    return (expr + expr.T) / 2
 
-    (12): ``min -log det(-F12(W)) - log det(W)``, the analytic centre of the (bounded)
-    feasible set of (12). (13): ``min -log det(-F13(M)) - log det(M) + theta tr(M)``
-    with ``theta = 1 / r2``; the trace term is needed because the feasible set of (13)
-    is unbounded (for a skew S, M + t I stays feasible). Both objectives are strictly
-    convex and smooth on the interior, so the solution is unique and varies smoothly
-    with the scalars, and it lies well inside the LMIs (the certificate margins are
-    not at solver tolerance).
+
+def _neg_logdet(cp, mats):
+    return sum(-cp.log_det(_psd(G)) for G in mats)
+
+
+class _Programs:
+    """The two analytic-centre programs as cvxpy problems with the scalars as Parameters
+    (compiled once per plant, DPP), built from :func:`formjax.theorem1.barrier12` and
+    ``barrier13``. Both objectives are strictly convex and smooth on the interior, so the
+    solution is unique, varies smoothly with the scalars and lies well inside the LMIs.
     """
 
-    def __init__(self, pl: _Plant, margin: float):
+    def __init__(self, pl: Plant, margin: float):
         import cvxpy as cp
 
         n, s = pl.A.shape[0], pl.S.shape[0]
-        self.margin = margin
+        cvx = t1.cvxpy_backend()
+        self.pl, self.margin = pl, margin
         self.W = cp.Variable((n, n), symmetric=True)
-        self.two_kappa = cp.Parameter(nonneg=True)
-        self.beta = cp.Parameter(nonneg=True)
-        top = pl.A @ self.W + self.W @ pl.A.T - 2.0 * pl.B @ pl.B.T + self.two_kappa * np.eye(n)
-        blk = cp.bmat([[top, self.W], [self.W, -self.beta * np.eye(n)]])
-        blk = (blk + blk.T) / 2
-        self.p12 = cp.Problem(
-            cp.Minimize(-cp.log_det(-blk - margin * np.eye(2 * n)) - cp.log_det(self.W)),
-            [self.W >> margin * np.eye(n)],
-        )
         self.M = cp.Variable((s, s), symmetric=True)
-        self.r2 = cp.Parameter()
-        self.c13 = cp.Parameter()
-        self.theta = cp.Parameter(nonneg=True)
-        lhs = self.M @ pl.S + pl.S.T @ self.M - self.r2 * pl.X + self.c13 * np.eye(s)
-        lhs = (lhs + lhs.T) / 2
+        names = ("kappa", "beta", "r2", "r3", "margin13", "theta")
+        self.par = {k: cp.Parameter(name=k) for k in names}
+        p = self.par
+        mats12 = t1.barrier12(cvx, pl.A, pl.B, self.W, kappa=p["kappa"], beta=p["beta"],
+                              margin=margin)  # fmt: skip
+        mats13, lin13 = t1.barrier13(cvx, pl.S, pl.X, self.M, r2=p["r2"], r3=p["r3"],
+                                     margin13=p["margin13"], theta=p["theta"], margin=margin)  # fmt: skip
+        self.p12 = cp.Problem(cp.Minimize(_neg_logdet(cp, mats12)), [self.W >> margin * np.eye(n)])
         self.p13 = cp.Problem(
-            cp.Minimize(
-                -cp.log_det(-lhs - margin * np.eye(s))
-                - cp.log_det(self.M)
-                + self.theta * cp.trace(self.M)
-            ),
-            [self.M >> margin * np.eye(s)],
+            cp.Minimize(_neg_logdet(cp, mats13) + lin13), [self.M >> margin * np.eye(s)]
         )
 
-        self.pl = pl
+    @staticmethod
+    def values(sc: Theorem1Scalars) -> dict:
+        """The parameter values for the scalars ``sc``."""
+        return {
+            "kappa": sc.kappa,
+            "beta": sc.beta,
+            "r2": sc.r2,
+            "r3": sc.r3,
+            "margin13": sc.margin13,
+            "theta": float(t1.trace_weight(max(abs(sc.r2), 1e-12))),
+        }
 
-    def _terms(self, sc: Theorem1Scalars):
-        """The affine maps of both objectives in the triu coordinates of W and M."""
-        pl, m = self.pl, self.margin
-        n, s = pl.A.shape[0], pl.S.shape[0]
-        I2, In, Is = np.eye(2 * n), np.eye(n), np.eye(s)
-        EW, EM = _sym_basis(n), _sym_basis(s)
-        # -(12) - margin I, affine in W
-        G0 = (
-            np.block(
-                [
-                    [2.0 * pl.B @ pl.B.T - 2.0 * sc.kappa * In, np.zeros((n, n))],
-                    [np.zeros((n, n)), sc.beta * In],
-                ]
-            )
-            - m * I2
+    def barriers(self, sc: Theorem1Scalars):
+        """NumPy barriers of (12), (13) at ``sc`` (for the polish and the autodiff)."""
+        pl, v, m = self.pl, self.values(sc), self.margin
+        b12 = lambda W: (  # noqa: E731
+            t1.barrier12(t1.NUMPY, pl.A, pl.B, W, kappa=v["kappa"], beta=v["beta"], margin=m),
+            0.0,
         )
-        Gs = np.array([-np.block([[pl.A @ E + E @ pl.A.T, E], [E, np.zeros((n, n))]]) for E in EW])
-        t12 = [(G0, Gs), (np.zeros((n, n)), np.array(EW))]
-        H0 = sc.r2 * pl.X - (sc.r3 + sc.kappa1 / sc.q_min) * Is - m * Is
-        Hs = np.array([-(E @ pl.S + pl.S.T @ E) for E in EM])
-        t13 = [(H0, Hs), (np.zeros((s, s)), np.array(EM))]
-        lin13 = np.array([np.trace(E) for E in EM]) / max(abs(sc.r2), 1e-12)  # as theta
-        return (t12, np.zeros(len(EW))), (t13, lin13)
+        b13 = lambda M: t1.barrier13(  # noqa: E731
+            t1.NUMPY, pl.S, pl.X, M, r2=v["r2"], r3=v["r3"], margin13=v["margin13"],
+            theta=v["theta"], margin=m,
+        )  # fmt: skip
+        return b12, b13
 
-    def solve(self, sc: Theorem1Scalars, polish: bool = True, **solver_opts):
-        import cvxpy as cp
-
-        self.two_kappa.value = 2.0 * sc.kappa
-        self.beta.value = sc.beta
-        self.r2.value = sc.r2
-        self.c13.value = sc.r3 + sc.kappa1 / sc.q_min
-        self.theta.value = 1.0 / max(abs(sc.r2), 1e-12)
+    def solve(self, sc: Theorem1Scalars, polish: bool = True, solver: str | None = None):
+        """``[(status12, W), (status13, M)]`` (the matrix is None when not solved)."""
+        for k, v in self.values(sc).items():
+            self.par[k].value = v
         out = []
         for prob, var in ((self.p12, self.W), (self.p13, self.M)):
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", UserWarning)
-                    prob.solve(solver=cp.CLARABEL, **solver_opts)
-                status = prob.status
-            except cp.error.SolverError as exc:
-                status = f"solver_error: {exc}"
+            status = _cvx.solve(prob, solver)
             out.append((status, None if var.value is None else np.array(var.value)))
         if polish:
-            for k, (terms, lin) in enumerate(self._terms(sc)):
+            for k, barrier in enumerate(self.barriers(sc)):
                 status, X = out[k]
                 if status in _SOLVED and X is not None:
                     nn = X.shape[0]
-                    iu = np.triu_indices(nn)
-                    x = _polish(terms, lin, X[iu])
-                    Y = np.zeros((nn, nn))
-                    Y[iu] = x
-                    out[k] = (status, Y + Y.T - np.diag(np.diag(Y)))
+                    x = _polish(*affine_terms(barrier, nn), X[np.triu_indices(nn)])
+                    out[k] = (status, _from_triu(x, nn))
         return out
 
 
-_CACHE: dict[Any, _Programs] = {}
+_CACHE: dict[Any, Any] = {}
 
 
-def _programs(pl: _Plant, margin: float) -> _Programs:
-    key = (
-        pl.A.tobytes(),
-        pl.B.tobytes(),
-        pl.F.tobytes(),
-        pl.S.tobytes(),
-        pl.A.shape,
-        pl.B.shape,
-        pl.S.shape,
-        pl.F.shape,
-        float(margin),
-    )
+def _cached(cls, pl: Plant, *args):
+    key = (cls.__name__, pl.key(), *args)
     if key not in _CACHE:
-        if len(_CACHE) > 16:
+        if len(_CACHE) > 32:
             _CACHE.clear()
-        _CACHE[key] = _Programs(pl, margin)
+        _CACHE[key] = cls(pl, *args)
     return _CACHE[key]
+
+
+def _programs(pl: Plant, margin: float) -> _Programs:
+    return _cached(_Programs, pl, float(margin))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -800,13 +627,18 @@ class Theorem1Design:
     def r3(self) -> float:
         return self.scalars.r3
 
+    @property
+    def e_bound(self) -> float:
+        """The certified ``limsup ||e||``."""
+        return self.bound.e_bound
+
     def params(self, system, **kw):
         """``system.make_params(c, K, observer_gain, ...)`` for simulation."""
         return system.make_params(self.c, self.K, self.observer_gain, **kw)
 
     def to_dict(self) -> dict:
         """JSON-friendly summary."""
-        d = {
+        return {
             "K": self.K.tolist(),
             "observer_gain": self.observer_gain.tolist(),
             "c": self.c,
@@ -819,12 +651,13 @@ class Theorem1Design:
             "p0": self.lemma.p0,
             "c_min": self.lemma.c_min,
             "status": list(self.status),
-            "certificate": dataclasses.asdict(self.certificate),
+            "certificate": {
+                k: v for k, v in dataclasses.asdict(self.certificate).items() if k[0] != "_"
+            },
             "bound": dataclasses.asdict(self.bound),
             "solve_time_s": self.solve_time,
             "objective": self.objective,
         }
-        return d
 
 
 def synthesize(
@@ -838,11 +671,12 @@ def synthesize(
     q: str | Lemma1 = "paper",
     eps0: float | None = None,
     margin: float = 1e-6,
+    solver: str | None = None,
 ) -> Theorem1Design:
     """Solve the LMIs (12)-(13) of Theorem 1 and return the gains with their proof.
 
-    Objective: the two LMIs share no variable, so two programs are solved with
-    Clarabel: ``min -log det(-(12)(W)) - log det W`` (the analytic centre of (12)) and
+    Objective: the two LMIs share no variable, so two programs are solved:
+    ``min -log det(-(12)(W)) - log det W`` (the analytic centre of (12)) and
     ``min -log det(-(13)(M)) - log det M + tr(M)/r2``; both strictly convex, so the
     solution is unique and smooth in the scalars.
 
@@ -856,6 +690,7 @@ def synthesize(
         q: ``"paper"``, ``"lemma"``, ``"optimized"`` or a :class:`~formjax.Lemma1`.
         eps0: ``sup ||d(t)||`` for the bound; default from the system's formation.
         margin: numerical strictness of the LMIs.
+        solver: cvxpy solver (default Clarabel; SCS is tried when it fails).
 
     Returns:
         A :class:`Theorem1Design` whose ``certificate.ok`` is True.
@@ -863,8 +698,10 @@ def synthesize(
     Raises:
         InfeasibleLMIError: naming the LMI that failed, with the necessary conditions
             and their values and what to change.
+        SolverFailedError: (a subclass) when every solver failed numerically.
 
     Example:
+        >>> import jax; jax.config.update("jax_enable_x64", True)
         >>> from formjax import paper_example
         >>> ex = paper_example(gamma=0.005)
         >>> des = synthesize(ex.system, c=6.0, kappa=0.03, p1=400.0, kappa1=1e-4)
@@ -872,18 +709,19 @@ def synthesize(
         True
     """
     pl = _plant(system)
-    lem = _lemma(system, q)
+    lem = _lemma(system, q, solver)
     if gamma is None:
         gamma = float(system.model.gamma)
     margin = positive_scalar("margin", margin)
-    sc = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=p1, gamma=gamma, kappa1=kappa1)
+    sc = theorem1_scalars(pl, lem, c=c, kappa=kappa, p1=p1, gamma=gamma, kappa1=kappa1)
     conds = necessary_conditions(system, sc, lem)
     if not conds[-1].holds:
         raise InfeasibleLMIError(_explain(["c"], conds, sc))
-    progs = _programs(pl, margin)
     t0 = time.perf_counter()
-    (st12, W), (st13, M) = progs.solve(sc)
+    (st12, W), (st13, M) = _programs(pl, margin).solve(sc, solver=solver)
     elapsed = time.perf_counter() - t0
+    for name, st in (("(12)", st12), ("(13)", st13)):
+        _cvx.raise_for(st, f"Theorem 1, LMI {name}")
     failed = [
         name
         for name, st, v in (("(12)", st12, W), ("(13)", st13, M))
@@ -892,10 +730,7 @@ def synthesize(
     if failed:
         raise InfeasibleLMIError(_explain(failed, conds, sc, statuses={"(12)": st12, "(13)": st13}))
     W, M = _sym(W), _sym(M)
-    P = np.linalg.inv(W)
-    P = _sym(P)
-    K = -pl.B.T @ P
-    Lo = sc.p1 * np.linalg.solve(M, (pl.B @ pl.F).T)
+    P, K, Lo = t1.gains(t1.NUMPY, pl.B, pl.F, W, M, p1=sc.p1)
     cert = check_certificate(system, W, M, sc, lem, K, Lo)
     if not cert.ok:
         raise InfeasibleLMIError(
@@ -905,7 +740,6 @@ def synthesize(
         )
     if eps0 is None:
         eps0 = formation_sup_norm(system.formation)
-    bound = ultimate_bound(P, M, sc, eps0)
     return Theorem1Design(
         K=K,
         observer_gain=Lo,
@@ -917,7 +751,7 @@ def synthesize(
         lemma=lem,
         status=(st12, st13),
         certificate=cert,
-        bound=bound,
+        bound=ultimate_bound(P, M, sc, eps0),
         solve_time=elapsed,
         objective=_OBJECTIVE,
     )
@@ -944,120 +778,92 @@ def _explain(failed, conds, sc, statuses=None) -> str:
     return "\n".join(lines)
 
 
-def _check_square(name, X, n):
-    return as_matrix(name, X, (n, n))
-
-
 # --------------------------------------------------------------------------------------
 # feasibility map and the largest certifiable gamma
 # --------------------------------------------------------------------------------------
 
 
-class _MarginPrograms:
-    """max t s.t. (12) <= -t I (W >= 0) and max t s.t. (13) <= -t I (M >= 0), DPP."""
+def _affine_in_p1(fn, **kw) -> tuple[float, float]:
+    """``(a0, a1)`` with ``fn(p1=x, **kw) = a0 + a1 x`` (r1, r2, r3 are affine in p1)."""
+    a0 = float(fn(p1=0.0, **kw))
+    a1 = float(fn(p1=1.0, **kw)) - a0
+    if not np.isclose(float(fn(p1=2.0, **kw)), a0 + 2.0 * a1, rtol=1e-9, atol=1e-12):
+        raise RuntimeError(f"{fn.__name__} is not affine in p1")  # a broken definition
+    return a0, a1
 
-    def __init__(self, pl: _Plant):
+
+class _MarginPrograms:
+    """LMI margins and the two SDPs behind the largest certifiable gamma (cvxpy, DPP).
+
+    * margins: max t s.t. (12) <= -t I (W >= 0), and max t s.t. (13) <= -t I (M >= 0);
+    * beta_min(kappa): min beta s.t. (12) < 0 (the largest ``1/beta`` (12) tolerates);
+    * p1_min: min p1 s.t. (13) < 0 for fixed (c, kappa, kappa1), where r2, r3 are affine
+      in p1 with coefficients read off :func:`formjax.theorem1.r2` / ``r3``.
+    """
+
+    def __init__(self, pl: Plant):
         import cvxpy as cp
 
         n, s = pl.A.shape[0], pl.S.shape[0]
-        self.W = cp.Variable((n, n), symmetric=True)
-        self.t12 = cp.Variable()
-        self.two_kappa = cp.Parameter(nonneg=True)
-        self.beta = cp.Parameter(nonneg=True)
-        top = pl.A @ self.W + self.W @ pl.A.T - 2.0 * pl.B @ pl.B.T + self.two_kappa * np.eye(n)
-        blk = cp.bmat([[top, self.W], [self.W, -self.beta * np.eye(n)]])
-        blk = (blk + blk.T) / 2
+        cvx = t1.cvxpy_backend()
+        self.par = {
+            k: cp.Parameter(name=k)
+            for k in ("kappa", "beta", "r2", "r3", "margin13", "a0", "a1", "b0", "b1")
+        }
+        p = self.par
+        W, self.t12 = cp.Variable((n, n), symmetric=True), cp.Variable()
+        lhs12 = t1.lmi12(cvx, pl.A, pl.B, W, kappa=p["kappa"], beta=p["beta"])
         self.p12 = cp.Problem(
-            cp.Maximize(self.t12), [blk << -self.t12 * np.eye(2 * n), self.W >> 0]
+            cp.Maximize(self.t12), [_psd(lhs12) << -self.t12 * np.eye(2 * n), W >> 0]
         )
-        self.M = cp.Variable((s, s), symmetric=True)
-        self.t13 = cp.Variable()
-        self.r2 = cp.Parameter()
-        self.c13 = cp.Parameter()
-        lhs = self.M @ pl.S + pl.S.T @ self.M - self.r2 * pl.X + self.c13 * np.eye(s)
-        lhs = (lhs + lhs.T) / 2
-        # the margin of (13) is bounded by the eigenvector argument only when r2 mu > 0;
-        # the cap keeps the program bounded otherwise
+        M, self.t13 = cp.Variable((s, s), symmetric=True), cp.Variable()
+        lhs13 = t1.lmi13(cvx, pl.S, pl.X, M, r2=p["r2"], r3=p["r3"], margin=p["margin13"])
+        # the cap keeps the program bounded when r2 mu <= 0
         self.p13 = cp.Problem(
             cp.Maximize(self.t13),
-            [lhs << -self.t13 * np.eye(s), self.M >> 0, self.t13 <= 1e6],
+            [_psd(lhs13) << -self.t13 * np.eye(s), M >> 0, self.t13 <= 1e6],
         )
-        # min beta s.t. (12) <= -margin I: the largest a = 1/beta that (12) tolerates
-        self.Wb = cp.Variable((n, n), symmetric=True)
-        self.bvar = cp.Variable()
-        self.two_kappa_b = cp.Parameter(nonneg=True)
-        topb = (
-            pl.A @ self.Wb + self.Wb @ pl.A.T - 2.0 * pl.B @ pl.B.T + self.two_kappa_b * np.eye(n)
-        )
-        blkb = cp.bmat([[topb, self.Wb], [self.Wb, -self.bvar * np.eye(n)]])
-        blkb = (blkb + blkb.T) / 2
+        Wb, self.bvar = cp.Variable((n, n), symmetric=True), cp.Variable()
+        lhsb = t1.lmi12(cvx, pl.A, pl.B, Wb, kappa=p["kappa"], beta=self.bvar)
         self.pb = cp.Problem(
-            cp.Minimize(self.bvar), [blkb << -1e-9 * np.eye(2 * n), self.Wb >> 1e-9 * np.eye(n)]
+            cp.Minimize(self.bvar), [_psd(lhsb) << -1e-9 * np.eye(2 * n), Wb >> 1e-9 * np.eye(n)]
         )
-        # min p1 s.t. (13) <= -margin I for fixed kappa, c (jointly affine in M and p1)
-        self.Mp = cp.Variable((s, s), symmetric=True)
-        self.p1var = cp.Variable(nonneg=True)
-        self.cr2 = cp.Parameter()  # 2 / c - (kappa1 and Q terms enter below)
-        self.cr2_0 = cp.Parameter()  # q_max / (kappa q_min)
-        self.cr3 = cp.Parameter()  # q_max kappa lam_X / q_min
-        self.ck1 = cp.Parameter()  # kappa1 / q_min
-        r2 = self.cr2 * self.p1var - self.cr2_0
-        lhsp = (
-            self.Mp @ pl.S
-            + pl.S.T @ self.Mp
-            - r2 * pl.X
-            + (self.cr3 * self.p1var + self.ck1) * np.eye(s)
-        )
-        lhsp = (lhsp + lhsp.T) / 2
+        Mp, self.p1var = cp.Variable((s, s), symmetric=True), cp.Variable(nonneg=True)
+        r2p = p["a0"] + p["a1"] * self.p1var
+        r3p = p["b0"] + p["b1"] * self.p1var
+        lhsp = t1.lmi13(cvx, pl.S, pl.X, Mp, r2=r2p, r3=r3p, margin=p["margin13"])
         self.pp = cp.Problem(
-            cp.Minimize(self.p1var), [lhsp << -1e-9 * np.eye(s), self.Mp >> 1e-9 * np.eye(s)]
+            cp.Minimize(self.p1var), [_psd(lhsp) << -1e-9 * np.eye(s), Mp >> 1e-9 * np.eye(s)]
         )
 
-    def margins(self, sc: Theorem1Scalars) -> tuple[float, float]:
-        import cvxpy as cp
+    def _set(self, **kw):
+        for k, v in kw.items():
+            self.par[k].value = float(v)
 
-        self.two_kappa.value = 2.0 * sc.kappa
-        self.beta.value = sc.beta
-        self.r2.value = sc.r2
-        self.c13.value = sc.r3 + sc.kappa1 / sc.q_min
-        self.p12.solve(solver=cp.CLARABEL)
-        self.p13.solve(solver=cp.CLARABEL)
-        m12 = float(self.t12.value) if self.p12.status in _SOLVED else np.nan
-        m13 = float(self.t13.value) if self.p13.status in _SOLVED else np.nan
+    def margins(self, sc: Theorem1Scalars, solver=None) -> tuple[float, float]:
+        self._set(kappa=sc.kappa, beta=sc.beta, r2=sc.r2, r3=sc.r3, margin13=sc.margin13)
+        st12, st13 = _cvx.solve(self.p12, solver), _cvx.solve(self.p13, solver)
+        m12 = float(self.t12.value) if st12 in _SOLVED else np.nan
+        m13 = float(self.t13.value) if st13 in _SOLVED else np.nan
         return m12, m13
 
-    def beta_min(self, kappa: float) -> float:
-        import cvxpy as cp
+    def beta_min(self, kappa: float, solver=None) -> float:
+        self._set(kappa=kappa)
+        st = _cvx.solve(self.pb, solver)
+        return float(self.bvar.value) if st in _SOLVED else np.inf
 
-        self.two_kappa_b.value = 2.0 * kappa
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            self.pb.solve(solver=cp.CLARABEL)
-        return float(self.bvar.value) if self.pb.status in _SOLVED else np.inf
-
-    def p1_min(self, sc: Theorem1Scalars) -> float:
-        import cvxpy as cp
-
-        self.cr2.value = 2.0 / sc.c
-        self.cr2_0.value = sc.q_max / (sc.kappa * sc.q_min)
-        self.cr3.value = sc.q_max * sc.kappa * sc.lam_X / sc.q_min
-        self.ck1.value = sc.kappa1 / sc.q_min
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            self.pp.solve(solver=cp.CLARABEL)
-        return float(self.p1var.value) if self.pp.status in _SOLVED else np.inf
+    def p1_min(self, sc: Theorem1Scalars, solver=None) -> float:
+        a0, a1 = _affine_in_p1(t1.r2, c=sc.c, kappa=sc.kappa, q_min=sc.q_min, q_max=sc.q_max)
+        b0, b1 = _affine_in_p1(
+            t1.r3, kappa=sc.kappa, q_min=sc.q_min, q_max=sc.q_max, lam_X=sc.lam_X
+        )
+        self._set(a0=a0, a1=a1, b0=b0, b1=b1, margin13=sc.margin13)
+        st = _cvx.solve(self.pp, solver)
+        return float(self.p1var.value) if st in _SOLVED else np.inf
 
 
-_MCACHE: dict[Any, _MarginPrograms] = {}
-
-
-def _margin_programs(pl: _Plant) -> _MarginPrograms:
-    key = (pl.A.tobytes(), pl.B.tobytes(), pl.F.tobytes(), pl.S.tobytes(), pl.A.shape, pl.S.shape)
-    if key not in _MCACHE:
-        if len(_MCACHE) > 16:
-            _MCACHE.clear()
-        _MCACHE[key] = _MarginPrograms(pl)
-    return _MCACHE[key]
+def _margin_programs(pl: Plant) -> _MarginPrograms:
+    return _cached(_MarginPrograms, pl)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1118,6 +924,7 @@ def feasibility_map(
     q: str | Lemma1 = "paper",
     kappa=None,
     p1=None,
+    solver: str | None = None,
 ) -> FeasibilityMap:
     """Margins of (12) and (13) over a log grid of (kappa, p1) for fixed c and gamma.
 
@@ -1127,12 +934,12 @@ def feasibility_map(
 
     Args:
         system: the FormationSystem.
-        c, gamma, kappa1, q: as in :func:`synthesize` (gamma defaults to the model's).
+        c, gamma, kappa1, q, solver: as in :func:`synthesize` (gamma defaults to the model's).
         kappa: grid of kappa (default ``logspace(-4, 1, 26)``).
         p1: grid of p1 (default ``logspace(-2, 4, 31)``).
     """
     pl = _plant(system)
-    lem = _lemma(system, q)
+    lem = _lemma(system, q, solver)
     gamma = float(system.model.gamma) if gamma is None else gamma
     kap = np.logspace(-4, 1, 26) if kappa is None else np.asarray(kappa, dtype=np.float64).ravel()
     pp = np.logspace(-2, 4, 31) if p1 is None else np.asarray(p1, dtype=np.float64).ravel()
@@ -1141,8 +948,8 @@ def feasibility_map(
     m13 = np.full((pp.size, kap.size), np.nan)
     for i, p in enumerate(pp):
         for j, k in enumerate(kap):
-            sc = theorem1_scalars(system, lem, c=c, kappa=k, p1=p, gamma=gamma, kappa1=kappa1)
-            m12[i, j], m13[i, j] = progs.margins(sc)
+            sc = theorem1_scalars(pl, lem, c=c, kappa=k, p1=p, gamma=gamma, kappa1=kappa1)
+            m12[i, j], m13[i, j] = progs.margins(sc, solver)
     return FeasibilityMap(kap, pp, m12, m13, float(c), float(gamma), float(kappa1), lem.choice)
 
 
@@ -1151,10 +958,14 @@ class GammaLimit:
     """The largest gamma for which Theorem 1 certifies the system (for fixed c, Q).
 
     Attributes:
-        gamma_max: sup of the certifiable gamma (over kappa > 0, p1 > 0).
-        kappa, p1: where it is attained (p1 = the smallest p1 making (13) feasible).
+        gamma_max: sup of the certifiable gamma (over kappa > 0, p1 > 0); 0 when
+            nothing is certifiable (see ``reason``).
+        kappa, p1: where it is attained (p1 = the smallest p1 making (13) feasible);
+            NaN when gamma_max = 0.
         kappa_grid, gamma_of_kappa: the profile ``gamma*(kappa)``.
         c, kappa1, q_choice: fixed data.
+        c_min: Lemma 1's bound ``2 q_max / p0`` (the proof needs c >= c_min).
+        reason: why gamma_max is 0 (empty when it is positive).
     """
 
     gamma_max: float
@@ -1165,42 +976,90 @@ class GammaLimit:
     c: float
     kappa1: float
     q_choice: str
+    c_min: float = np.nan
+    reason: str = ""
+
+    @property
+    def certifiable(self) -> bool:
+        """Whether some gamma > 0 is certifiable."""
+        return self.gamma_max > 0
+
+    def to_dict(self) -> dict:
+        return {
+            "gamma_max": self.gamma_max,
+            "kappa": self.kappa if np.isfinite(self.kappa) else None,
+            "p1": self.p1 if np.isfinite(self.p1) else None,
+            "c": self.c,
+            "c_min": self.c_min,
+            "kappa1": self.kappa1,
+            "q_choice": self.q_choice,
+            "reason": self.reason,
+        }
+
+    def plot(self, **kw):
+        """The profile gamma*(kappa), see :func:`formjax.plotting.plot_gamma_profile`."""
+        from .plotting.synthesis import plot_gamma_profile
+
+        return plot_gamma_profile(self, **kw)
+
+
+def _gamma_for_forcing(target: float, r1: float) -> float:
+    """The gamma with ``forcing(gamma, r1) = target`` (the forcing is quadratic in gamma)."""
+    unit = float(t1.forcing(gamma=1.0, r1=r1))
+    return float(np.sqrt(max(target, 0.0) / unit)) if unit > 0 else 0.0
 
 
 def largest_certifiable_gamma(
-    system, *, c: float = 6.0, kappa1: float = 1e-6, q: str | Lemma1 = "paper", kappa_grid=None
+    system,
+    *,
+    c: float = 6.0,
+    kappa1: float = 1e-6,
+    q: str | Lemma1 = "paper",
+    kappa_grid=None,
+    solver: str | None = None,
 ) -> GammaLimit:
     """The largest Lipschitz constant gamma that Theorem 1 can certify.
 
+    Every condition of the theorem is respected: ``c >= c_min = 2 q_max / p0`` (Lemma 1;
+    below it nothing is certifiable and gamma_max = 0 with the reason), (12) and (13).
     Exact reduction (no (kappa, p1, gamma) grid needed): for fixed kappa, (12) depends
-    on (p1, gamma) only through ``a = (2 gamma^2 r1 + kappa1)/q_min`` and gets harder as
-    a grows, so it holds iff ``a < 1 / beta_min(kappa)`` with
-    ``beta_min = min beta s.t. [[A W + W A^T - 2 B B^T + 2 kappa I, W], [W, -beta I]] < 0``
-    (an SDP). (13) does not involve gamma and is jointly affine in (M, p1), so its
-    feasible p1 form an interval whose left end ``p1_min(kappa)`` is an SDP too. r1
-    grows with p1, so the best p1 is p1_min and
-
-        gamma*(kappa)^2 = (q_min / beta_min(kappa) - kappa1) / (2 r1(kappa, p1_min(kappa))).
-
+    on (p1, gamma) only through ``1/beta = (2 gamma^2 r1 + kappa1)/q_min`` and gets harder
+    as it grows, so it holds iff ``beta > beta_min(kappa)``, an SDP. (13) does not involve
+    gamma and is jointly affine in (M, p1), so its feasible p1 form an interval whose left
+    end ``p1_min(kappa)`` is an SDP too. r1 grows with p1, so the best p1 is p1_min and
+    ``2 gamma*(kappa)^2 r1(kappa, p1_min) = q_min / beta_min(kappa) - kappa1``.
     gamma_max is the maximum of gamma*(kappa) over a log grid of kappa refined by a
     bounded scalar search.
-    """
-    from scipy.optimize import minimize_scalar
 
+    Raises:
+        SolverFailedError: when the solver fails on every kappa of the grid.
+    """
     pl = _plant(system)
-    lem = _lemma(system, q)
-    progs = _margin_programs(pl)
+    lem = _lemma(system, q, solver)
+    c = positive_scalar("c", c)
+    kappa1 = positive_scalar("kappa1", kappa1)
     kg = np.logspace(-4, 1, 41) if kappa_grid is None else np.asarray(kappa_grid, float).ravel()
+    common = dict(kappa_grid=kg, c=float(c), kappa1=float(kappa1), q_choice=lem.choice)
+    if not c >= lem.c_min * (1 - 1e-12):
+        return GammaLimit(
+            0.0, np.nan, np.nan, gamma_of_kappa=np.zeros_like(kg), c_min=float(lem.c_min),
+            reason=(
+                f"c = {c:g} is below Lemma 1's bound c_min = 2 q_max/p0 = {lem.c_min:.5g} "
+                f"(Q '{lem.choice}'): the proof of Theorem 1 needs c >= c_min, so no gamma > 0 "
+                "is certified; raise c or use q='optimized'"
+            ),
+            **common,
+        )  # fmt: skip
+    progs = _margin_programs(pl)
 
     def profile(k):
-        sc = theorem1_scalars(system, lem, c=c, kappa=k, p1=1.0, gamma=0.0, kappa1=kappa1)
-        p1m = progs.p1_min(sc)
-        bmin = progs.beta_min(k)
+        sc = theorem1_scalars(pl, lem, c=c, kappa=k, p1=1.0, gamma=0.0, kappa1=kappa1)
+        p1m = progs.p1_min(sc, solver)
+        bmin = progs.beta_min(k, solver)
         if not np.isfinite(p1m) or not np.isfinite(bmin) or bmin <= 0:
             return 0.0, p1m
-        r1 = sc.q_max * (p1m * sc.norm_L1**2 + 1.0) / k
-        g2 = (sc.q_min / bmin - kappa1) / (2.0 * r1)
-        return float(np.sqrt(max(g2, 0.0))), p1m
+        r1 = t1.r1(kappa=k, p1=p1m, q_max=sc.q_max, norm_L1=sc.norm_L1)
+        return _gamma_for_forcing(sc.q_min / bmin - kappa1, r1), p1m
 
     vals = np.array([profile(k)[0] for k in kg])
     j = int(np.argmax(vals))
@@ -1215,10 +1074,18 @@ def largest_certifiable_gamma(
         )
         if -res.fun > g_best:
             k_best, g_best = float(np.exp(res.x)), float(-res.fun)
-    p1_best = profile(k_best)[1]
+        return GammaLimit(
+            float(g_best), float(k_best), float(profile(k_best)[1]), gamma_of_kappa=vals,
+            c_min=float(lem.c_min), **common,
+        )  # fmt: skip
     return GammaLimit(
-        float(g_best), float(k_best), float(p1_best), kg, vals, float(c), float(kappa1), lem.choice
-    )
+        0.0, np.nan, np.nan, gamma_of_kappa=vals, c_min=float(lem.c_min),
+        reason=(
+            f"for no kappa in [{kg[0]:.3g}, {kg[-1]:.3g}] are (12) and (13) jointly feasible "
+            f"at c = {c:g}, kappa1 = {kappa1:g}, even at gamma = 0"
+        ),
+        **common,
+    )  # fmt: skip
 
 
 def best_design(
@@ -1229,6 +1096,7 @@ def best_design(
     q: str | Lemma1 = "paper",
     eps0: float | None = None,
     max_evals: int = 300,
+    solver: str | None = None,
 ) -> Theorem1Design:
     """A certified Theorem 1 design with the smallest certified bound found.
 
@@ -1239,16 +1107,18 @@ def best_design(
     Nelder-Mead, re-solving (12)-(13) at each point (infeasible points score +inf).
 
     Raises:
-        InfeasibleLMIError: if gamma exceeds the largest certifiable gamma.
+        InfeasibleLMIError: if gamma exceeds the largest certifiable gamma (or c is
+            below Lemma 1's bound).
     """
-    from scipy.optimize import minimize
-
-    lem = _lemma(system, q)
+    pl = _plant(system)
+    lem = _lemma(system, q, solver)
     gamma = float(system.model.gamma) if gamma is None else positive_scalar("gamma", gamma)
-    lim = largest_certifiable_gamma(system, c=c, kappa1=1e-9, q=lem)
+    lim = largest_certifiable_gamma(system, c=c, kappa1=1e-9, q=lem, solver=solver)
+    if not lim.certifiable:
+        raise InfeasibleLMIError(f"Theorem 1 certifies no gamma > 0: {lim.reason}")
     if not gamma < lim.gamma_max:
         sc = theorem1_scalars(
-            system, lem, c=c, kappa=lim.kappa, p1=max(lim.p1, 1e-9), gamma=gamma, kappa1=1e-9
+            pl, lem, c=c, kappa=lim.kappa, p1=max(lim.p1, 1e-9), gamma=gamma, kappa1=1e-9
         )
         raise InfeasibleLMIError(
             f"gamma = {gamma:g} is not certifiable by Theorem 1 at c = {c:g} with Q "
@@ -1257,32 +1127,35 @@ def best_design(
             + _explain(["(12)", "(13)"], necessary_conditions(system, sc, lem), sc)
         )
     eps0 = formation_sup_norm(system.formation) if eps0 is None else eps0
-    pl = _plant(system)
     progs = _margin_programs(pl)
     kappa = lim.kappa
-    sc0 = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=1.0, gamma=gamma, kappa1=1e-9)
-    p1_lo = progs.p1_min(sc0)
-    cap12 = sc0.q_min / progs.beta_min(kappa)  # (12) holds iff 2 gamma^2 r1 + kappa1 < cap12
-    nl2 = sc0.norm_L1**2
-    p1_hi = (cap12 * kappa / (2 * gamma**2 * sc0.q_max) - 1.0) / nl2
+    sc0 = theorem1_scalars(pl, lem, c=c, kappa=kappa, p1=1.0, gamma=gamma, kappa1=1e-9)
+    p1_lo = progs.p1_min(sc0, solver)
+    cap12 = sc0.q_min / progs.beta_min(kappa, solver)  # (12) holds iff forcing + kappa1 < cap12
+    # r1 is affine in p1: the largest p1 with forcing(gamma, r1(p1)) < cap12
+    a0, a1 = _affine_in_p1(t1.r1, kappa=kappa, q_max=sc0.q_max, norm_L1=sc0.norm_L1)
+    p1_hi = (cap12 / float(t1.forcing(gamma=gamma, r1=1.0)) - a0) / a1
 
     def score(z):
         k, p, k1 = np.exp(z)
         try:
-            d = synthesize(system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0)
+            d = synthesize(
+                system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0,
+                solver=solver,
+            )  # fmt: skip
         except InfeasibleLMIError:
             return np.inf
         return np.log(d.bound.e_bound)
 
     # starts: p1 at several points of its feasible interval; kappa1 half of what both
-    # LMIs leave (the slack of (12) in a, and the margin of (13) at kappa1 = 0)
+    # LMIs leave (the slack of (12) in 1/beta, and the margin of (13) at kappa1 = 0)
     best, best_val = None, np.inf
     span = [0.5] if not p1_hi > p1_lo else [0.1, 0.3, 0.5, 0.7]
     for frac in span:
         p1 = p1_lo * (p1_hi / p1_lo) ** frac if p1_hi > p1_lo else p1_lo * 1.001
-        sc = theorem1_scalars(system, lem, c=c, kappa=kappa, p1=p1, gamma=gamma, kappa1=1e-12)
-        slack12 = cap12 - 2 * gamma**2 * sc.r1
-        t13 = progs.margins(sc)[1]
+        sc = theorem1_scalars(pl, lem, c=c, kappa=kappa, p1=p1, gamma=gamma, kappa1=1e-12)
+        slack12 = cap12 - sc.forcing
+        t13 = progs.margins(sc, solver)[1]
         k1 = 0.5 * min(slack12, sc.q_min * t13) if np.isfinite(t13) else 0.0
         for shrink in (1.0, 0.1, 0.01):
             if k1 * shrink <= 0:
@@ -1304,143 +1177,8 @@ def best_design(
         method="Nelder-Mead",
         options={"maxfev": int(max_evals), "xatol": 1e-3, "fatol": 1e-4},
     )
-    zb = res.x if np.isfinite(res.fun) and res.fun <= score(best) else best
+    zb = res.x if np.isfinite(res.fun) and res.fun <= best_val else best
     k, p, k1 = np.exp(zb)
-    return synthesize(system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0)
-
-
-# --------------------------------------------------------------------------------------
-# differentiable synthesis (for tuning): implicit differentiation of the optimality
-# conditions of the strictly convex programs
-# --------------------------------------------------------------------------------------
-
-
-def _vec2sym(v, n):
-    import jax.numpy as jnp
-
-    iu = np.triu_indices(n)
-    S = jnp.zeros((n, n), dtype=v.dtype).at[iu].set(v)
-    return S + S.T - jnp.diag(jnp.diag(S))
-
-
-def differentiable_synthesis(system, *, q: str | Lemma1 = "paper", eps0=None, margin=1e-6):
-    """Theorem 1 as a differentiable JAX function of (c, kappa, p1, gamma, kappa1).
-
-    Returns ``f(theta) -> dict(K, observer_gain, e_bound, W, M)`` with
-    ``theta = jnp.array([c, kappa, p1, gamma, kappa1])``. The forward pass solves the two
-    programs of :func:`synthesize` with Clarabel (through ``jax.pure_callback``),
-    polished to the exact minimiser by Newton's method on the host. Derivatives come from the
-    implicit function theorem applied to the optimality condition of each program:
-    both objectives are smooth and strictly convex on the interior of the LMI sets and
-    their minimisers are interior points (log-det barriers), so the minimiser
-    ``w*(theta)`` satisfies ``grad_w f(w*, theta) = 0`` and
-
-        dw*/dtheta = -[hess_ww f]^{-1} d(grad_w f)/dtheta,
-
-    implemented as a ``jax.custom_jvp`` (forward mode; reverse mode works by JAX's
-    transposition of the linear tangent map). Infeasible theta give NaN outputs.
-    (The constraints ``W >= margin I``, ``M >= margin I`` are inactive at the
-    minimiser, which the derivation assumes; the outputs K, L and the bound are then
-    smooth functions of theta wherever the extreme eigenvalues in the bound are simple.)
-
-    Example:
-        >>> import jax, jax.numpy as jnp
-        >>> from formjax import paper_example
-        >>> f = differentiable_synthesis(paper_example(gamma=0.005).system)
-        >>> th = jnp.array([6.0, 0.03, 400.0, 0.005, 1e-4])
-        >>> dK = jax.jacfwd(lambda t: f(t)["K"])(th)  # (1, 2, 5)
-    """
-    import jax
-    import jax.numpy as jnp
-
-    pl = _plant(system)
-    lem = _lemma(system, q)
-    eps0 = formation_sup_norm(system.formation) if eps0 is None else float(eps0)
-    n, s = pl.A.shape[0], pl.S.shape[0]
-    A, B, F, S, X = (jnp.asarray(a) for a in (pl.A, pl.B, pl.F, pl.S, pl.X))
-    BF = B @ F
-    nL2 = float(np.linalg.norm(pl.L1, 2)) ** 2
-    lam_X = float(np.linalg.eigvalsh(pl.X)[-1])
-    qmin, qmax = float(lem.q_min), float(lem.q_max)
-    nw, nm = n * (n + 1) // 2, s * (s + 1) // 2
-
-    def scalars(th):
-        c, kappa, p1, gamma, kappa1 = th[0], th[1], th[2], th[3], th[4]
-        r1 = qmax * (p1 * nL2 + 1.0) / kappa
-        r2 = 2.0 * p1 / c - qmax / (kappa * qmin)
-        r3 = qmax * p1 * kappa * lam_X / qmin
-        beta = qmin / (2.0 * gamma**2 * r1 + kappa1)
-        return r1, r2, r3, beta
-
-    def logdet(Xm):
-        sign, ld = jnp.linalg.slogdet(Xm)
-        return jnp.where(sign > 0, ld, -jnp.inf)
-
-    def f12(w, th):
-        _, _, _, beta = scalars(th)
-        W = _vec2sym(w, n)
-        top = A @ W + W @ A.T - 2.0 * B @ B.T + 2.0 * th[1] * jnp.eye(n)
-        blk = jnp.block([[top, W], [W, -beta * jnp.eye(n)]])
-        return -logdet(-blk - margin * jnp.eye(2 * n)) - logdet(W)
-
-    def f13(m, th):
-        _, r2, r3, _ = scalars(th)
-        M = _vec2sym(m, s)
-        lhs = M @ S + S.T @ M - r2 * X + (r3 + th[4] / qmin) * jnp.eye(s)
-        return -logdet(-lhs - margin * jnp.eye(s)) - logdet(M) + jnp.trace(M) / r2
-
-    def host(th):
-        th = np.asarray(th, dtype=np.float64)
-        iu_n, iu_s = np.triu_indices(n), np.triu_indices(s)
-        try:
-            sc = theorem1_scalars(
-                system, lem, c=th[0], kappa=th[1], p1=th[2], gamma=th[3], kappa1=th[4]
-            )
-            (st12, W), (st13, M) = _programs(pl, margin).solve(sc)
-        except (ValueError, InfeasibleLMIError):
-            st12 = st13 = "error"
-            W = M = None
-        w = W[iu_n] if st12 in _SOLVED and W is not None else np.full(nw, np.nan)
-        m = M[iu_s] if st13 in _SOLVED and M is not None else np.full(nm, np.nan)
-        return w.astype(np.float64), m.astype(np.float64)
-
-    @jax.custom_jvp
-    def solve(th):
-        shapes = (
-            jax.ShapeDtypeStruct((nw,), jnp.float64),
-            jax.ShapeDtypeStruct((nm,), jnp.float64),
-        )
-        w, m = jax.pure_callback(host, shapes, th, vmap_method="sequential")
-        return w, m
-
-    @solve.defjvp
-    def _solve_jvp(primals, tangents):
-        (th,), (dth,) = primals, tangents
-        w, m = solve(th)
-        out = []
-        for fun, x in ((f12, w), (f13, m)):
-            H = jax.hessian(fun)(x, th)
-            cross = jax.jvp(lambda t, x=x, fun=fun: jax.grad(fun)(x, t), (th,), (dth,))[1]
-            out.append(-jnp.linalg.solve(H, cross))
-        return (w, m), tuple(out)
-
-    def f(theta):
-        th = jnp.asarray(theta, dtype=jnp.float64)
-        w, m = solve(th)
-        W, M = _vec2sym(w, n), _vec2sym(m, s)
-        P = jnp.linalg.inv(W)
-        r1, _, _, _ = scalars(th)
-        K = -B.T @ P
-        Lo = th[2] * jnp.linalg.solve(M, BF.T)
-        eP, eM = jnp.linalg.eigvalsh(P), jnp.linalg.eigvalsh(M)
-        lam_hi = qmax * jnp.maximum(eP[-1], eM[-1])
-        V_inf = 2.0 * th[3] ** 2 * r1 * eps0**2 * lam_hi / th[4]
-        return {
-            "K": K,
-            "observer_gain": Lo,
-            "e_bound": jnp.sqrt(V_inf / (qmin * eP[0])),
-            "W": W,
-            "M": M,
-        }
-
-    return f
+    return synthesize(
+        system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0, solver=solver
+    )

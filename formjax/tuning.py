@@ -85,13 +85,9 @@ from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
 from .sampling import InitialConditions, sample_run
-from .synthesis import (
-    Theorem1Design,
-    _lemma,
-    differentiable_synthesis,
-    formation_sup_norm,
-    synthesize,
-)
+from .model import formation_sup_norm
+from .synthesis import Theorem1Design, _lemma, synthesize
+from .synthesis_autodiff import differentiable_synthesis
 
 __all__ = [
     "DESIGN_NAMES",

@@ -311,7 +311,7 @@ def test_cli_report_and_json(tmp_path, capsys):
 
 
 def test_differentiable_synthesis_matches_finite_differences(ex005, design):
-    from formjax.synthesis import differentiable_synthesis
+    from formjax.synthesis_autodiff import differentiable_synthesis
 
     f = differentiable_synthesis(ex005.system)
     th = jnp.array([6.0, 0.03, 400.0, 0.005, 1e-4])

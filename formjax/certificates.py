@@ -133,9 +133,18 @@ class _GainsProgram:
         self.sigma = cp.Variable(nonneg=True)
         self.alpha = cp.Parameter(nonneg=True)
         big = sprocedure_matrix(
-            Acl, G, E, self.P, self.tau, self.sigma, self.alpha, gamma, n, multiplier,
+            Acl,
+            G,
+            E,
+            self.P,
+            self.tau,
+            self.sigma,
+            self.alpha,
+            gamma,
+            n,
+            multiplier,
             xp=t1.cvxpy_backend(),
-        )  # fmt: skip
+        )
         norm = cp.bmat([[self.P, E.T], [E, np.eye(ne)]])
         self.prob = cp.Problem(
             cp.Minimize(self.sigma),

@@ -515,10 +515,20 @@ class _Programs:
         names = ("kappa", "beta", "r2", "r3", "margin13", "theta")
         self.par = {k: cp.Parameter(name=k) for k in names}
         p = self.par
-        mats12 = t1.barrier12(cvx, pl.A, pl.B, self.W, kappa=p["kappa"], beta=p["beta"],
-                              margin=margin)  # fmt: skip
-        mats13, lin13 = t1.barrier13(cvx, pl.S, pl.X, self.M, r2=p["r2"], r3=p["r3"],
-                                     margin13=p["margin13"], theta=p["theta"], margin=margin)  # fmt: skip
+        mats12 = t1.barrier12(
+            cvx, pl.A, pl.B, self.W, kappa=p["kappa"], beta=p["beta"], margin=margin
+        )
+        mats13, lin13 = t1.barrier13(
+            cvx,
+            pl.S,
+            pl.X,
+            self.M,
+            r2=p["r2"],
+            r3=p["r3"],
+            margin13=p["margin13"],
+            theta=p["theta"],
+            margin=margin,
+        )
         self.p12 = cp.Problem(cp.Minimize(_neg_logdet(cp, mats12)), [self.W >> margin * np.eye(n)])
         self.p13 = cp.Problem(
             cp.Minimize(_neg_logdet(cp, mats13) + lin13), [self.M >> margin * np.eye(s)]
@@ -544,9 +554,16 @@ class _Programs:
             0.0,
         )
         b13 = lambda M: t1.barrier13(  # noqa: E731
-            t1.NUMPY, pl.S, pl.X, M, r2=v["r2"], r3=v["r3"], margin13=v["margin13"],
-            theta=v["theta"], margin=m,
-        )  # fmt: skip
+            t1.NUMPY,
+            pl.S,
+            pl.X,
+            M,
+            r2=v["r2"],
+            r3=v["r3"],
+            margin13=v["margin13"],
+            theta=v["theta"],
+            margin=m,
+        )
         return b12, b13
 
     def solve(self, sc: Theorem1Scalars, polish: bool = True, solver: str | None = None):
@@ -1042,14 +1059,18 @@ def largest_certifiable_gamma(
     common = dict(kappa_grid=kg, c=float(c), kappa1=float(kappa1), q_choice=lem.choice)
     if not c >= lem.c_min * (1 - 1e-12):
         return GammaLimit(
-            0.0, np.nan, np.nan, gamma_of_kappa=np.zeros_like(kg), c_min=float(lem.c_min),
+            0.0,
+            np.nan,
+            np.nan,
+            gamma_of_kappa=np.zeros_like(kg),
+            c_min=float(lem.c_min),
             reason=(
                 f"c = {c:g} is below Lemma 1's bound c_min = 2 q_max/p0 = {lem.c_min:.5g} "
                 f"(Q '{lem.choice}'): the proof of Theorem 1 needs c >= c_min, so no gamma > 0 "
                 "is certified; raise c or use q='optimized'"
             ),
             **common,
-        )  # fmt: skip
+        )
     progs = _margin_programs(pl)
 
     def profile(k):
@@ -1075,17 +1096,25 @@ def largest_certifiable_gamma(
         if -res.fun > g_best:
             k_best, g_best = float(np.exp(res.x)), float(-res.fun)
         return GammaLimit(
-            float(g_best), float(k_best), float(profile(k_best)[1]), gamma_of_kappa=vals,
-            c_min=float(lem.c_min), **common,
-        )  # fmt: skip
+            float(g_best),
+            float(k_best),
+            float(profile(k_best)[1]),
+            gamma_of_kappa=vals,
+            c_min=float(lem.c_min),
+            **common,
+        )
     return GammaLimit(
-        0.0, np.nan, np.nan, gamma_of_kappa=vals, c_min=float(lem.c_min),
+        0.0,
+        np.nan,
+        np.nan,
+        gamma_of_kappa=vals,
+        c_min=float(lem.c_min),
         reason=(
             f"for no kappa in [{kg[0]:.3g}, {kg[-1]:.3g}] are (12) and (13) jointly feasible "
             f"at c = {c:g}, kappa1 = {kappa1:g}, even at gamma = 0"
         ),
         **common,
-    )  # fmt: skip
+    )
 
 
 def best_design(
@@ -1140,9 +1169,16 @@ def best_design(
         k, p, k1 = np.exp(z)
         try:
             d = synthesize(
-                system, c=c, kappa=k, p1=p, gamma=gamma, kappa1=k1, q=lem, eps0=eps0,
+                system,
+                c=c,
+                kappa=k,
+                p1=p,
+                gamma=gamma,
+                kappa1=k1,
+                q=lem,
+                eps0=eps0,
                 solver=solver,
-            )  # fmt: skip
+            )
         except InfeasibleLMIError:
             return np.inf
         return np.log(d.bound.e_bound)

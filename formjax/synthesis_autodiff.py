@@ -88,9 +88,16 @@ def differentiable_synthesis(
     def f13(m, th):
         sc = scalars(th)
         mats, lin = t1.barrier13(
-            t1.JAX, S, X, _vec2sym(m, s), r2=sc["r2"], r3=sc["r3"], margin13=sc["margin13"],
-            theta=sc["theta"], margin=margin,
-        )  # fmt: skip
+            t1.JAX,
+            S,
+            X,
+            _vec2sym(m, s),
+            r2=sc["r2"],
+            r3=sc["r3"],
+            margin13=sc["margin13"],
+            theta=sc["theta"],
+            margin=margin,
+        )
         return -sum(_logdet(G) for G in mats) + lin
 
     def host(th):
@@ -133,9 +140,15 @@ def differentiable_synthesis(
         P, K, Lo = t1.gains(t1.JAX, B, F, W, M, p1=th[2])
         sc = scalars(th)
         b = t1.bound(
-            t1.JAX, jnp.linalg.eigvalsh(P), jnp.linalg.eigvalsh(M), gamma=th[3], r1=sc["r1"],
-            kappa1=th[4], eps0=eps0, **fixed,
-        )  # fmt: skip
+            t1.JAX,
+            jnp.linalg.eigvalsh(P),
+            jnp.linalg.eigvalsh(M),
+            gamma=th[3],
+            r1=sc["r1"],
+            kappa1=th[4],
+            eps0=eps0,
+            **fixed,
+        )
         return {
             "K": K,
             "observer_gain": Lo,

@@ -72,14 +72,28 @@ __all__ = [
 
 #: NumPy as the array backend
 NUMPY = types.SimpleNamespace(
-    name="numpy", eye=np.eye, block=np.block, trace=np.trace, linalg=np.linalg,
-    maximum=np.maximum, minimum=np.minimum, sqrt=np.sqrt, diag=np.diag,
-)  # fmt: skip
+    name="numpy",
+    eye=np.eye,
+    block=np.block,
+    trace=np.trace,
+    linalg=np.linalg,
+    maximum=np.maximum,
+    minimum=np.minimum,
+    sqrt=np.sqrt,
+    diag=np.diag,
+)
 #: jax.numpy as the array backend (traceable, differentiable)
 JAX = types.SimpleNamespace(
-    name="jax", eye=jnp.eye, block=jnp.block, trace=jnp.trace, linalg=jnp.linalg,
-    maximum=jnp.maximum, minimum=jnp.minimum, sqrt=jnp.sqrt, diag=jnp.diag,
-)  # fmt: skip
+    name="jax",
+    eye=jnp.eye,
+    block=jnp.block,
+    trace=jnp.trace,
+    linalg=jnp.linalg,
+    maximum=jnp.maximum,
+    minimum=jnp.minimum,
+    sqrt=jnp.sqrt,
+    diag=jnp.diag,
+)
 
 
 @functools.cache
@@ -113,7 +127,7 @@ def r3(*, kappa, p1, q_min, q_max, lam_X):
 
 
 def forcing(*, gamma, r1):
-    """``2 gamma^2 r1``: the gain of ``||d(t)||^2`` in ``V' <= -kappa1 |.|^2 + 2 gamma^2 r1 |d|^2``."""
+    """``2 gamma^2 r1``: the gain of ``||d(t)||^2`` in the bound on ``V'`` of the proof."""
     return 2.0 * gamma**2 * r1
 
 
@@ -175,7 +189,7 @@ def barrier12(xp, A, B, W, *, kappa, beta, margin):
 
 
 def barrier13(xp, S, X, M, *, r2, r3, margin13, theta, margin):
-    """``(matrices, linear term)`` of the objective of (13): ``-(13) - margin I``, M, ``theta tr M``."""
+    """``(matrices, linear)`` of the objective of (13): ``-(13) - margin I``, M; ``theta tr M``."""
     s = S.shape[0]
     lhs = lmi13(xp, S, X, M, r2=r2, r3=r3, margin=margin13)
     return [-lhs - margin * xp.eye(s), M], theta * xp.trace(M)

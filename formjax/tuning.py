@@ -84,8 +84,8 @@ from ._errors import InfeasibleLMIError
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
-from .sampling import InitialConditions, sample_run
 from .model import formation_sup_norm
+from .sampling import InitialConditions, sample_run
 from .synthesis import Theorem1Design, _lemma, synthesize
 from .synthesis_autodiff import differentiable_synthesis
 

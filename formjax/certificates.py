@@ -10,6 +10,7 @@ NumPy. (Lemma 1's optimised Q, :func:`formjax.graph.optimized_q`, lives with the
 from __future__ import annotations
 
 import dataclasses
+import types
 
 import numpy as np
 
@@ -20,7 +21,13 @@ from .dynamics import error_system_matrix
 from .graph import optimized_q  # noqa: F401  (formjax.certificates.optimized_q, kept)
 from .model import formation_sup_norm
 
-__all__ = ["GainsCertificate", "gains_certificate", "sprocedure_matrix"]
+__all__ = [
+    "GainsCertificate",
+    "gain_blocks",
+    "gains_certificate",
+    "sprocedure_matrix",
+    "verify_sprocedure",
+]
 
 _SOLVED = _cvx.SOLVED
 
@@ -76,13 +83,24 @@ class GainsCertificate:
         return d
 
 
+def gain_blocks(system, c, K, observer_gain):
+    """``(Acl, G, E)`` of ``z' = Acl z + G eps``, ``e = E z`` for the gains (NumPy).
+
+    Acl is :func:`formjax.error_system_matrix` (the one definition of (14)/(16)),
+    ``G = [I; L1 (x) L]`` and ``E = [I, 0]``. Affine in ``(c K, L)``.
+    """
+    gains = types.SimpleNamespace(c=float(c), K=np.atleast_2d(K), observer_gain=observer_gain)
+    Acl = error_system_matrix(system, gains)
+    N, n, _, s = system.dims
+    G = np.vstack([np.eye(N * n), np.kron(np.asarray(system.L1), np.asarray(observer_gain))])
+    E = np.hstack([np.eye(N * n), np.zeros((N * n, N * s))])
+    return Acl, G, E
+
+
 def _blocks(system, c, K, observer_gain, gamma):
     params = system.make_params(c, K, observer_gain, gamma=gamma)
-    Acl = error_system_matrix(system, params)
-    N, n, _, s = system.dims
-    G = np.vstack([np.eye(N * n), np.kron(np.asarray(system.L1), np.asarray(params.observer_gain))])
-    E = np.hstack([np.eye(N * n), np.zeros((N * n, N * s))])
-    return Acl, G, E, N, n
+    Acl, G, E = gain_blocks(system, params.c, params.K, params.observer_gain)
+    return Acl, G, E, system.dims[0], system.dims[1]
 
 
 def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per-agent", xp=None):
@@ -118,6 +136,24 @@ def sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per
 
 def _sym_expr(X):
     return (X + X.T) / 2
+
+
+def verify_sprocedure(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per-agent"):
+    """NumPy re-check of one S-procedure solution: ``(ok, lmi max eig, e factor, tau, P)``.
+
+    ``ok`` needs the S-procedure matrix negative definite, P positive definite and
+    sigma >= 0; the e factor ``lambda_max(E P^-1 E^T)`` is recomputed so that
+    ``||e||^2 <= factor V`` holds exactly (the solver's normalisation makes it <= 1 only
+    up to round-off).
+    """
+    P = (P + P.T) / 2
+    tau = np.maximum(np.atleast_1d(tau), 0.0)  # multipliers must be >= 0; clip round-off
+    mat = sprocedure_matrix(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier)
+    lmi_eig = float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
+    p_min = float(np.linalg.eigvalsh(P)[0])
+    ok = lmi_eig < 0 and p_min > 0 and sigma >= 0
+    ef = float(np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1]) if p_min > 0 else np.inf
+    return ok, lmi_eig, ef, tau, P
 
 
 class _GainsProgram:
@@ -175,6 +211,7 @@ def gains_certificate(
     n_alpha: int = 12,
     lmi_margin: float = 1e-7,
     solver: str | None = None,
+    extra_alphas=(),
 ) -> GainsCertificate:
     """Certified decay rate and ultimate bound for fixed gains (beyond the paper).
 
@@ -207,6 +244,7 @@ def gains_certificate(
         lmi_margin: the solver must make the S-procedure matrix <= -lmi_margin I, so
             that its NumPy recomputation is strictly negative despite round-off.
         solver: cvxpy solver (default Clarabel, SCS as the fallback).
+        extra_alphas: further alphas (below the certified rate) to try for the bound.
 
     Returns:
         A :class:`GainsCertificate`; ``ok=False`` (with infinite bound) when none exists.
@@ -260,18 +298,7 @@ def gains_certificate(
     ne = E.shape[0]
 
     def verify(a, sol):
-        """NumPy re-check of one solution: (ok, lmi max eig, e factor, tau, P)."""
-        P, tau, sigma = sol
-        P = (P + P.T) / 2
-        tau = np.maximum(tau, 0.0)  # multipliers must be >= 0; clip solver round-off
-        mat = sprocedure_matrix(Acl, G, E, P, tau, sigma, a, gamma, n, multiplier)
-        lmi_eig = float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
-        p_min = float(np.linalg.eigvalsh(P)[0])
-        ok = lmi_eig < 0 and p_min > 0 and sigma >= 0
-        # ||e||^2 <= lambda_max(E P^-1 E^T) V exactly (the normalisation makes it <= 1
-        # up to round-off; the recomputed value keeps the bound rigorous)
-        ef = float(np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1]) if p_min > 0 else np.inf
-        return ok, lmi_eig, ef, tau, P
+        return verify_sprocedure(Acl, G, E, *sol, a, gamma, n, multiplier)
 
     # the certified rate: the largest bisected alpha whose solution passes the re-check
     rate = 0.0
@@ -283,7 +310,9 @@ def gains_certificate(
             break
         a *= 0.97
     candidates = []
-    for a in lo * np.geomspace(0.02, 0.999, n_alpha):
+    tried = list(lo * np.geomspace(0.02, 0.999, n_alpha))
+    tried += [float(a) for a in np.atleast_1d(extra_alphas) if 0 < a < lo]
+    for a in tried:
         sol = prog.solve(a)
         if sol is not None:
             candidates.append((sol[2] / a, a, sol))

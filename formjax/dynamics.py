@@ -22,6 +22,7 @@ from ._checks import as_matrix, positive_scalar
 from ._errors import ShapeError
 from .graph import Graph
 from .model import AgentModel, Formation, check_formation_feasibility, input_decomposition
+from .stability import check_error_system
 
 __all__ = [
     "FormationSystem",
@@ -134,11 +135,16 @@ class FormationSystem(eqx.Module):
     ) -> Params:
         """Validated :class:`Params` (shapes checked, NumPy float64 arrays).
 
+        The linear error system (14)/(16) is checked for every eigenvalue of L1; an
+        unstable loop warns (:class:`~formjax.UnstableLoopWarning`) naming the mode.
+        ``gamma`` defaults to the model's ``gamma`` (a default only: Params is where
+        the simulation reads gamma and the formation parameters).
+
         Raises:
             ShapeError: e.g. "`K` must have shape (1, 2), got (2, 1)".
         """
         _, n, m, s = self.dims
-        return Params(
+        params = Params(
             c=np.float64(positive_scalar("c", c, allow_zero=True)),
             K=as_matrix("K", np.atleast_2d(np.asarray(K, float)), (m, n)),
             observer_gain=as_matrix("observer_gain", observer_gain, (s, n)),
@@ -150,6 +156,8 @@ class FormationSystem(eqx.Module):
             S_true=as_matrix("S_true", self.S if S_true is None else S_true, (s, s)),
             formation=self.formation.params if formation is None else formation,
         )
+        check_error_system(self, params)
+        return params
 
     def check_state(self, y: State) -> State:
         """Check the shapes of a state; returns it unchanged."""

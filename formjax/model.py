@@ -41,6 +41,10 @@ __all__ = [
 ]
 
 
+#: a nonlinearity whose sampled Lipschitz constant is below this is taken to be pre-scaled
+_UNDER_NORMALISED = 0.5
+
+
 def _rank(mat: np.ndarray) -> int:
     s = np.linalg.svd(mat, compute_uv=False)
     return int(np.sum(s > max(mat.shape) * np.finfo(float).eps * max(s.max(initial=0), 1.0)))
@@ -73,9 +77,13 @@ class AgentModel(eqx.Module):
             imaginary axis).
         nonlinearity: traceable map ``(n,) -> (n,)`` with ``nonlinearity(0) = 0`` and
             Lipschitz constant <= 1; the agent's phi is ``gamma * nonlinearity``.
-        gamma: declared Lipschitz constant of phi (>= 0).
-        check_lipschitz: sample the Jacobian of phi and warn (LipschitzWarning) when
-            the estimate exceeds gamma.
+        gamma: declared Lipschitz constant of phi (>= 0). It is only the *default*
+            that :meth:`FormationSystem.make_params` puts into :class:`Params`; the
+            simulation, sweeps and gradients read gamma from Params alone.
+        check_lipschitz: sample the Jacobian of the nonlinearity and warn
+            (LipschitzWarning) when phi's estimate exceeds gamma, or when the nonlinearity
+            is far below Lipschitz constant 1 (a nonlinearity scaled twice, e.g.
+            ``nonlinearity=lambda x: 0.01 * jnp.sin(x), gamma=0.01``).
 
     Raises:
         ShapeError: on inconsistent shapes, naming the argument.
@@ -158,9 +166,19 @@ class AgentModel(eqx.Module):
             raise NonlinearityError(
                 f"phi(0) = 0 is required (Section 2), got nonlinearity(0) = {np.asarray(out0)}"
             )
-        if check_lipschitz and self.gamma > 0:
+        if check_lipschitz:
             est = estimate_lipschitz(nonlinearity, n)
-            if est > 1.0 + 1e-6:
+            if est < _UNDER_NORMALISED and self.gamma > 0:
+                warnings.warn(
+                    f"`nonlinearity` has a sampled Lipschitz constant of only {est:.3g} while "
+                    f"gamma = {self.gamma:.4g} also scales it: phi = gamma * nonlinearity has "
+                    f"Lipschitz constant about {self.gamma * est:.3g}, not gamma. Pass the "
+                    "normalised function (e.g. jnp.sin, Lipschitz constant 1) and put the "
+                    "scale in gamma only (it is scaled twice otherwise)",
+                    LipschitzWarning,
+                    stacklevel=2,
+                )
+            if self.gamma > 0 and est > 1.0 + 1e-6:
                 warnings.warn(
                     f"sampled Lipschitz constant of phi = gamma * nonlinearity is "
                     f"{self.gamma * est:.4g}, above the declared gamma = {self.gamma:.4g}: the "
@@ -168,6 +186,11 @@ class AgentModel(eqx.Module):
                     LipschitzWarning,
                     stacklevel=2,
                 )
+
+    @property
+    def default_gamma(self) -> float:
+        """The gamma that Params get when none is given (``gamma`` is the same value)."""
+        return float(self.gamma)
 
     @property
     def n(self) -> int:

@@ -1,0 +1,624 @@
+"""One entry point for gain designs, each returned with its proof: :func:`design`.
+
+Methods:
+
+* ``"theorem1"``: the LMIs (12)-(13) of the paper (:func:`formjax.synthesize`, or
+  :func:`formjax.best_design` when kappa and p1 are not given); the proof is Theorem 1's
+  certificate and bound.
+* ``"s-procedure"``: gains chosen to minimise the certified ultimate bound of the stacked
+  error system (14)/(16), the Lipschitz term handled by per-follower S-procedure
+  multipliers as in :func:`formjax.gains_certificate` (:func:`sprocedure_design`).
+* ``"lqr"`` and ``"place"``: linear baselines (Riccati or pole placement), with the
+  S-procedure certificate when one exists.
+
+**Sign convention.** Protocol (5) applies ``u_i = c K z_i + ...``: the *plus* sign. The
+gains of ``control.lqr`` or ``scipy.signal.place_poles`` are for ``u = -K x``; they are
+converted explicitly by :func:`from_standard_gain` (``K = -K_std / c``), never silently.
+Every design's Params are checked by :meth:`FormationSystem.make_params`, which warns
+when a mode ``A + c lam B K`` or ``S - lam L B F`` of the error system is unstable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from . import _cvx
+from . import theorem1 as t1
+from ._checks import as_matrix, positive_scalar
+from ._errors import InfeasibleLMIError
+from .certificates import (
+    GainsCertificate,
+    _GainsProgram,
+    gain_blocks,
+    gains_certificate,
+    sprocedure_matrix,
+    verify_sprocedure,
+)
+from .model import formation_sup_norm
+from .stability import ModeStability, error_system_modes
+from .synthesis import best_design, synthesize
+
+__all__ = [
+    "METHODS",
+    "Design",
+    "SProcedureDesign",
+    "SProcedureLimit",
+    "design",
+    "from_standard_gain",
+    "largest_sprocedure_gamma",
+    "lqr_gains",
+    "place_gains",
+    "sprocedure_design",
+]
+
+METHODS = ("theorem1", "s-procedure", "lqr", "place")
+
+
+def from_standard_gain(K_std, c: float) -> np.ndarray:
+    """The K of protocol (5) (``u = +c K z``) from a gain of the ``u = -K_std x`` convention.
+
+    ``K = -K_std / c``, so that ``c K = -K_std``: the loop ``A + c lam B K`` of mode lam
+    equals the textbook ``A - lam B K_std``.
+    """
+    c = positive_scalar("c", c)
+    return -np.atleast_2d(np.asarray(K_std, dtype=np.float64)) / c
+
+
+def _min_re_eig(L1) -> float:
+    return float(np.min(np.linalg.eigvals(np.asarray(L1)).real))
+
+
+def lqr_gains(system, *, c: float | None = None, Q=None, R=None, Q_obs=None):
+    """Riccati baseline ``(c, K, L)`` that makes every mode of (14)/(16) stable.
+
+    With ``P`` from ``A^T P + P A - P B R^-1 B^T P + Q = 0``, ``K_std = R^-1 B^T P`` (the
+    ``u = -K_std x`` gain) and ``c >= 1 / (2 min Re lam(L1))``, every block
+    ``A - c lam B K_std`` is Hurwitz (the classic consensus-region argument); the K of (5)
+    is ``-K_std`` (:func:`from_standard_gain` with c = 1 folded into c). The observer gain
+    is the dual: ``Y`` from ``S Y + Y S^T - Y C^T C Y + Q_obs = 0`` with ``C = B F`` and
+    ``L = k Y C^T``, ``k = max(1, 1 / (2 min Re lam))``. Without c, c = k.
+    """
+    A, B, F, S = (np.asarray(a, dtype=np.float64) for a in (system.A, system.B, system.F, system.S))
+    n, m, s = A.shape[0], B.shape[1], S.shape[0]
+    Q = np.eye(n) if Q is None else as_matrix("Q", Q, (n, n))
+    R = np.eye(m) if R is None else as_matrix("R", R, (m, m))
+    Qo = np.eye(s) if Q_obs is None else as_matrix("Q_obs", Q_obs, (s, s))
+    lam = _min_re_eig(system.L1)
+    c = max(1.0, 1.0 / (2.0 * lam)) if c is None else positive_scalar("c", c)
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    K_std = np.linalg.solve(R, B.T @ P)
+    C = B @ F
+    Y = scipy.linalg.solve_continuous_are(S.T, C.T, Qo, np.eye(C.shape[0]))
+    # c K = -c_needed K_std whatever c is: the argument needs 2 c_needed min Re lam >= 1
+    c_needed = max(1.0, 1.0 / (2.0 * lam))
+    K = from_standard_gain(K_std * c_needed, c)
+    return float(c), K, c_needed * Y @ C.T
+
+
+def place_gains(system, poles, observer_poles, *, c: float = 1.0):
+    """Pole-placement baseline ``(c, K, L)``.
+
+    ``K_std = place_poles(A, B, poles)`` is the ``u = -K_std x`` gain of the mode with
+    the smallest ``|lam|`` of L1, ``lam_0``: ``K = -K_std / (c lam_0)``
+    (:func:`from_standard_gain`), so ``A + c lam_0 B K = A - B K_std`` has exactly
+    ``poles``; likewise ``L = L_std / lam_0`` with ``L_std^T = place_poles(S^T, (B F)^T,
+    observer_poles)``. The other modes are not placed; :func:`design` reports their
+    stability.
+    """
+    A, B, F, S = (np.asarray(a, dtype=np.float64) for a in (system.A, system.B, system.F, system.S))
+    lams = np.linalg.eigvals(np.asarray(system.L1))
+    lam0 = lams[np.argmin(np.abs(lams))]
+    if abs(lam0.imag) > 1e-9:
+        raise ValueError(
+            "`place` needs a real eigenvalue of L1 of smallest modulus, got "
+            f"{complex(lam0):.4g}; use method='lqr' for this graph"
+        )
+    K_std = scipy.signal.place_poles(A, B, np.asarray(poles)).gain_matrix
+    L_std = scipy.signal.place_poles(S.T, (B @ F).T, np.asarray(observer_poles)).gain_matrix.T
+    c = positive_scalar("c", c)
+    return float(c), from_standard_gain(K_std / lam0.real, c), L_std / lam0.real
+
+
+# --------------------------------------------------------------------------------------
+# the S-procedure design
+# --------------------------------------------------------------------------------------
+
+
+def _affine_basis(fun, shape):
+    """``fun(X) = F0 + sum_k X_k (F_k - F0)`` for an affine ``fun`` of a ``shape`` matrix."""
+    zero = fun(np.zeros(shape))
+    out = []
+    for k in range(int(np.prod(shape))):
+        E = np.zeros(int(np.prod(shape)))
+        E[k] = 1.0
+        out.append([f - f0 for f, f0 in zip(fun(E.reshape(shape)), zero, strict=True)])
+    return zero, out
+
+
+class _GainStep:
+    """For fixed P: the best ``sigma / alpha`` over (c K, L, tau, sigma, alpha), by LMIs.
+
+    ``Acl`` and ``G`` are affine in (c K, L); their maps are read off
+    :func:`formjax.certificates.gain_blocks` at a basis, so the LMI is the one
+    :func:`formjax.certificates.sprocedure_matrix` builds for the certificate. With P
+    fixed the matrix is affine in (c K, L, tau, sigma, alpha) jointly; the ratio
+    sigma / alpha (the squared bound up to constants) is minimised by Dinkelbach steps
+    ``min sigma - r alpha`` with r the last ratio.
+    """
+
+    def __init__(self, system, gamma, multiplier, lmi_margin, solver, gain_radius):
+        import cvxpy as cp
+
+        N, n, m, s = system.dims
+        self.solver, self.n = solver, n
+        self.Kc = cp.Variable((m, n))
+        self.L = cp.Variable((s, n))
+        kzero, kbasis = _affine_basis(
+            lambda Kc: gain_blocks(system, 1.0, Kc, np.zeros((s, n)))[:2], (m, n)
+        )
+        _, lbasis = _affine_basis(
+            lambda L: gain_blocks(system, 1.0, np.zeros((m, n)), L)[:2], (s, n)
+        )
+        Kflat, Lflat = cp.vec(self.Kc, order="C"), cp.vec(self.L, order="C")
+        self.Acl = kzero[0] + sum(Kflat[k] * b[0] for k, b in enumerate(kbasis))
+        self.Acl = self.Acl + sum(Lflat[k] * b[0] for k, b in enumerate(lbasis))
+        self.G = kzero[1] + sum(Lflat[k] * b[1] for k, b in enumerate(lbasis))
+        self.E = gain_blocks(system, 1.0, np.zeros((m, n)), np.zeros((s, n)))[2]
+        self.gamma, self.multiplier, self.lmi_margin = gamma, multiplier, lmi_margin
+        self.radius = gain_radius
+        self.tau = cp.Variable(N if multiplier == "per-agent" else 1, nonneg=True)
+        self.sigma = cp.Variable(nonneg=True)
+        self.alpha = cp.Variable(nonneg=True)
+
+    def solve(self, P, ratio, Kc0, L0, dinkelbach: int = 2):
+        """``(c K, L, alpha)`` or None; ``ratio`` is the current sigma / alpha."""
+        import cvxpy as cp
+
+        big = sprocedure_matrix(
+            self.Acl,
+            self.G,
+            self.E,
+            P,
+            self.tau,
+            self.sigma,
+            self.alpha,
+            self.gamma,
+            self.n,
+            self.multiplier,
+            xp=t1.cvxpy_backend(),
+        )
+        cons = [(big + big.T) / 2 << -self.lmi_margin * np.eye(big.shape[0])]
+        if self.radius is not None:
+            # a trust region keeps the gains near the last certified ones (the LMI is
+            # only valid for this P, and the gains must stay reasonable for simulation)
+            cons += [
+                cp.norm(self.Kc - Kc0, "fro") <= self.radius * max(np.linalg.norm(Kc0), 1.0),
+                cp.norm(self.L - L0, "fro") <= self.radius * max(np.linalg.norm(L0), 1.0),
+            ]
+        r = cp.Parameter(nonneg=True)
+        prob = cp.Problem(cp.Minimize(self.sigma - r * self.alpha), cons)
+        out = None
+        for _ in range(dinkelbach):
+            r.value = ratio
+            status = _cvx.solve(prob, self.solver)
+            if status not in _cvx.SOLVED or self.alpha.value is None or self.alpha.value <= 0:
+                break
+            out = (np.array(self.Kc.value), np.array(self.L.value), float(self.alpha.value))
+            ratio = float(self.sigma.value) / float(self.alpha.value)
+        return out
+
+
+def _best_alpha(system, Kc, L, alpha0, gamma, eps0, multiplier, lmi_margin, solver, spread):
+    """For fixed gains: P, tau, sigma at alphas around alpha0, each re-checked in NumPy.
+
+    Returns ``(bound, alpha, P, tau, sigma)`` of the best verified alpha, or None.
+    """
+    Acl, G, E = gain_blocks(system, 1.0, Kc, L)
+    hi = -2.0 * float(np.max(np.linalg.eigvals(Acl).real))
+    if not hi > 0:
+        return None
+    n = system.dims[1]
+    prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin, solver)
+    best = None
+    for a in np.unique(np.minimum(alpha0 * np.asarray(spread), 0.999 * hi)):
+        sol = prog.solve(a)
+        if sol is None:
+            continue
+        ok, _, ef, tau, P = verify_sprocedure(Acl, G, E, *sol, a, gamma, n, multiplier)
+        bound = float(np.sqrt(sol[2] * ef / a) * eps0)
+        if ok and (best is None or bound < best[0]):
+            best = (bound, float(a), P, tau, sol[2])
+    return best
+
+
+@dataclasses.dataclass(frozen=True)
+class SProcedureDesign:
+    """Gains designed to minimise the S-procedure certificate of (14)/(16).
+
+    Attributes:
+        c, K, observer_gain: the design (only c K matters in (14)/(16); c is kept as given).
+        certificate: the :class:`~formjax.GainsCertificate` of the final gains, recomputed
+            from scratch by :func:`formjax.gains_certificate`.
+        history: per iteration, the certified bound of the iterate (each re-checked in
+            NumPy) and whether it was accepted.
+        initial_bound: the certificate of the initial gains.
+        gamma, eps0: the Lipschitz constant and ``sup ||d||`` used.
+        wall_time: seconds.
+    """
+
+    c: float
+    K: np.ndarray
+    observer_gain: np.ndarray
+    certificate: GainsCertificate
+    history: list[dict]
+    initial_bound: float
+    gamma: float
+    eps0: float
+    wall_time: float
+
+    @property
+    def e_bound(self) -> float:
+        """The certified ``limsup ||e||``."""
+        return float(self.certificate.e_bound)
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """The certified bound of every accepted iterate."""
+        return np.array([h["e_bound"] for h in self.history if h["accepted"]])
+
+    def params(self, system, **kw):
+        """Simulation Params of the design (gamma defaults to the design's)."""
+        kw.setdefault("gamma", self.gamma)
+        return system.make_params(self.c, self.K, self.observer_gain, **kw)
+
+    def to_dict(self) -> dict:
+        return {
+            "c": self.c,
+            "K": self.K.tolist(),
+            "observer_gain": self.observer_gain.tolist(),
+            "certificate": self.certificate.to_dict(),
+            "history": self.history,
+            "initial_bound": self.initial_bound,
+            "gamma": self.gamma,
+            "eps0": self.eps0,
+            "wall_time_s": self.wall_time,
+        }
+
+    def plot(self, ax=None):
+        """The certified bound over the iterations (log scale)."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5, 3.2))
+        h = [r for r in self.history if r["accepted"]]
+        ax.semilogy([r["iteration"] for r in h], [r["e_bound"] for r in h], "o-")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("certified limsup ||e||")
+        ax.set_title(f"S-procedure design, gamma = {self.gamma:g}")
+        return ax.figure
+
+
+def sprocedure_design(
+    system,
+    c: float,
+    K,
+    observer_gain,
+    *,
+    gamma: float | None = None,
+    eps0: float | None = None,
+    iterations: int = 8,
+    multiplier: str = "per-agent",
+    gain_radius: float | None = 0.5,
+    n_alpha: int = 8,
+    rel_tol: float = 1e-3,
+    lmi_margin: float = 1e-7,
+    solver: str | None = None,
+) -> SProcedureDesign:
+    """(c K, L) minimising the certified ultimate bound of (14)/(16), by alternating LMIs.
+
+    The certificate of :func:`formjax.gains_certificate` seeks ``P, tau, sigma`` with the
+    S-procedure matrix (:func:`formjax.certificates.sprocedure_matrix`) negative; it is
+    bilinear in ``(P, (c K, L))``. The design alternates two convex steps, each of which
+    keeps the previous point feasible, so the certified bound never increases:
+
+    1. gains fixed: :func:`formjax.gains_certificate` (an LMI in P, tau, sigma for each
+       alpha of a grid; the bound ``sqrt(sigma lambda_max(E P^-1 E^T) / alpha) eps0``);
+    2. P and alpha fixed: min sigma over ``(c K, L, tau, sigma)``, an LMI because
+       ``Acl`` and ``G = [I; L1 (x) L]`` are affine in ``(c K, L)`` (within a trust
+       region of relative radius ``gain_radius`` around the last gains).
+
+    Every iterate is re-certified from scratch in NumPy (step 1 with its re-check), and
+    only a certified decrease is accepted; the result is the best certified iterate.
+
+    Args:
+        system: the FormationSystem; c, K, observer_gain: a starting design (its loop must
+            be stable; e.g. the published gains or :func:`lqr_gains`).
+        gamma: the Lipschitz constant to certify (default the model's).
+        eps0: ``sup ||d(t)||`` (default from the formation).
+        iterations: alternations (>= 0).
+        multiplier: ``"per-agent"`` or ``"stacked"`` (see gains_certificate).
+        gain_radius: trust-region radius relative to the gains' norm (None: none).
+        n_alpha: alphas tried per certificate.
+        rel_tol: stop when an iteration improves the bound by less than this fraction.
+        solver: cvxpy solver (default Clarabel, SCS as the fallback).
+
+    Raises:
+        InfeasibleLMIError: if the starting gains have no certificate at this gamma.
+    """
+    t0 = time.perf_counter()
+    gamma = (
+        float(system.model.gamma)
+        if gamma is None
+        else positive_scalar("gamma", gamma, allow_zero=True)
+    )
+    eps0 = formation_sup_norm(system.formation) if eps0 is None else positive_scalar("eps0", eps0)
+    if not (isinstance(iterations, int | np.integer) and iterations >= 0):
+        raise ValueError(f"`iterations` must be an integer >= 0, got {iterations!r}")
+    c = positive_scalar("c", c)
+    cert_kw = dict(
+        gamma=gamma,
+        eps0=eps0,
+        multiplier=multiplier,
+        n_alpha=n_alpha,
+        lmi_margin=lmi_margin,
+        solver=solver,
+    )
+    Kc = c * np.atleast_2d(np.asarray(K, dtype=np.float64))
+    L = np.asarray(observer_gain, dtype=np.float64)
+    cert = gains_certificate(system, 1.0, Kc, L, **cert_kw)
+    if not cert.ok:
+        raise InfeasibleLMIError(
+            f"the starting gains have no S-procedure certificate at gamma = {gamma:g} "
+            f"(linear abscissa {cert.linear_abscissa:.4g}); start from gains that certify "
+            "(e.g. a smaller gamma's design) or lower gamma"
+        )
+    initial = float(cert.e_bound)
+    history = [{"iteration": 0, "e_bound": initial, "alpha": cert.alpha, "accepted": True}]
+    step = _GainStep(system, gamma, multiplier, lmi_margin, solver, gain_radius)
+    cur = (initial, Kc, L, cert.alpha, cert.P, cert.sigma)
+    spread = np.geomspace(0.6, 1.6, max(int(n_alpha), 1))
+    fails = 0
+    for it in range(1, int(iterations) + 1):
+        bound0, Kc0, L0, alpha0, P0, sigma0 = cur
+        sol = step.solve(P0, sigma0 / alpha0, Kc0, L0)
+        new = None
+        if sol is not None:
+            Kc1, L1, alpha1 = sol
+            # every iterate is re-certified from its gains alone (P re-optimised, NumPy)
+            new = _best_alpha(
+                system, Kc1, L1, alpha1, gamma, eps0, multiplier, lmi_margin, solver, spread
+            )
+        better = new is not None and new[0] < bound0
+        history.append(
+            {
+                "iteration": it,
+                "e_bound": None if new is None else new[0],
+                "alpha": None if new is None else new[1],
+                "accepted": bool(better),
+                "radius": step.radius,
+            }
+        )
+        if better:
+            cur = (new[0], Kc1, L1, new[1], new[2], new[4])
+            fails = 0 if new[0] < bound0 * (1 - rel_tol) else fails + 1
+            if step.radius is not None:
+                step.radius = min(2.0, 1.5 * step.radius)
+        else:
+            fails += 1
+            if step.radius is not None:
+                step.radius = 0.5 * step.radius  # a smaller trust region, then try again
+        if fails >= 3:
+            break
+    Kc, L = cur[1], cur[2]
+    # the final gains' certificate from scratch (gains_certificate: its own alpha search)
+    final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[cur[3]], **cert_kw)
+    best = (Kc, L, final)
+    Kc, L, cert = best
+    return SProcedureDesign(
+        c=float(c),
+        K=Kc / c,
+        observer_gain=L,
+        certificate=cert,
+        history=history,
+        initial_bound=initial,
+        gamma=float(gamma),
+        eps0=float(eps0),
+        wall_time=time.perf_counter() - t0,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class SProcedureLimit:
+    """The largest gamma the S-procedure design certifies (by bisection).
+
+    Attributes:
+        gamma_max: the largest gamma with a certified design found.
+        design: that design.
+        tried: ``(gamma, certified, bound)`` for every bisection point.
+    """
+
+    gamma_max: float
+    design: SProcedureDesign | None
+    tried: list[tuple[float, bool, float]]
+
+    def to_dict(self) -> dict:
+        return {
+            "gamma_max": self.gamma_max,
+            "tried": [list(t) for t in self.tried],
+            "design": None if self.design is None else self.design.to_dict(),
+        }
+
+
+def largest_sprocedure_gamma(
+    system, c, K, observer_gain, *, lo: float = 0.0, hi: float = 1.0, steps: int = 10, **kw
+) -> SProcedureLimit:
+    """Bisection on gamma for the S-procedure design started from each certified design.
+
+    At each gamma the design starts from the best design certified so far (or the given
+    gains), so a larger gamma is reached by continuation. ``kw`` goes to
+    :func:`sprocedure_design`.
+    """
+    lo, hi = positive_scalar("lo", lo, allow_zero=True), positive_scalar("hi", hi)
+    start = (float(c), np.asarray(K, float), np.asarray(observer_gain, float))
+    best, tried = None, []
+    for _ in range(int(steps)):
+        mid = 0.5 * (lo + hi) if lo > 0 else hi / 2 if not tried else 0.5 * (lo + hi)
+        try:
+            d = sprocedure_design(system, *start, gamma=mid, **kw)
+            ok = d.certificate.ok
+        except InfeasibleLMIError:
+            d, ok = None, False
+        tried.append((float(mid), bool(ok), float(d.e_bound) if ok else float("inf")))
+        if ok:
+            lo, best = mid, d
+            start = (d.c, d.K, d.observer_gain)
+        else:
+            hi = mid
+    return SProcedureLimit(float(lo), best, tried)
+
+
+# --------------------------------------------------------------------------------------
+# the entry point
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Design:
+    """Gains with their proof, whatever the method.
+
+    Attributes:
+        method: one of :data:`METHODS`.
+        c, K, observer_gain: the gains of protocol (5) and observer (6) (``u = +c K z``).
+        gamma: the Lipschitz constant the proof is for.
+        certified: whether a certificate holds (Theorem 1's or the S-procedure's).
+        e_bound: the certified ``limsup ||e||`` (inf without a certificate).
+        certificate: the proof object (:class:`~formjax.Certificate` with
+            ``details.bound`` for Theorem 1, a :class:`~formjax.GainsCertificate`
+            otherwise, or None).
+        stability: the worst mode of the linear error system (14)/(16).
+        details: the method's own result (Theorem1Design, SProcedureDesign, ...).
+    """
+
+    method: str
+    c: float
+    K: np.ndarray
+    observer_gain: np.ndarray
+    gamma: float
+    certified: bool
+    e_bound: float
+    certificate: Any
+    stability: ModeStability
+    details: Any = None
+
+    def params(self, system, **kw):
+        """Simulation Params (gamma defaults to the design's)."""
+        kw.setdefault("gamma", self.gamma)
+        return system.make_params(self.c, self.K, self.observer_gain, **kw)
+
+    def to_dict(self) -> dict:
+        det = self.details.to_dict() if hasattr(self.details, "to_dict") else None
+        return {
+            "method": self.method,
+            "c": self.c,
+            "K": np.asarray(self.K).tolist(),
+            "observer_gain": np.asarray(self.observer_gain).tolist(),
+            "gamma": self.gamma,
+            "certified": self.certified,
+            "e_bound": self.e_bound if np.isfinite(self.e_bound) else None,
+            "stability": self.stability.describe(),
+            "details": det,
+        }
+
+    def plot(self, **kw):
+        """The method's figure when it has one (the S-procedure's iteration history)."""
+        if not hasattr(self.details, "plot"):
+            raise NotImplementedError(f"method {self.method!r} has no figure")
+        return self.details.plot(**kw)
+
+
+def design(
+    system,
+    method: str = "theorem1",
+    *,
+    gamma: float | None = None,
+    c: float | None = None,
+    solver: str | None = None,
+    certify: bool = True,
+    start=None,
+    **options,
+) -> Design:
+    """Design gains for ``system`` by ``method`` and return them with their proof.
+
+    Args:
+        system: the FormationSystem.
+        method: ``"theorem1"``, ``"s-procedure"``, ``"lqr"`` or ``"place"``.
+        gamma: the Lipschitz constant to certify (default the model's).
+        c: coupling gain (default: 6 for Theorem 1, the Riccati choice for lqr, 1 for
+            place, the start's c for the S-procedure).
+        solver: cvxpy solver (default Clarabel, SCS tried when it fails).
+        certify: for lqr / place, also compute the S-procedure certificate.
+        start: for ``"s-procedure"``: ``(c, K, L)`` to start from (default the lqr
+            baseline); or a :class:`Design`.
+        options: passed to the method: Theorem 1 ``kappa, p1, kappa1, q, eps0``; lqr
+            ``Q, R, Q_obs``; place ``poles, observer_poles``; S-procedure the options of
+            :func:`sprocedure_design`.
+
+    Raises:
+        ValueError: on an unknown method (naming the choices).
+        InfeasibleLMIError: when the method cannot produce a certified design (for
+            Theorem 1 and the S-procedure); SolverFailedError when the solver fails.
+    """
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
+    gamma = (
+        float(system.model.gamma)
+        if gamma is None
+        else positive_scalar("gamma", gamma, allow_zero=True)
+    )
+    if method == "theorem1":
+        c = 6.0 if c is None else c
+        if "kappa" in options or "p1" in options:
+            det = synthesize(system, c=c, gamma=gamma, solver=solver, **options)
+        else:
+            det = best_design(system, c=c, gamma=gamma, solver=solver, **options)
+        cert, bound, certified = det.certificate, det.bound.e_bound, det.certificate.ok
+        cc, K, L = det.c, det.K, det.observer_gain
+    elif method == "s-procedure":
+        if isinstance(start, Design):
+            start = (start.c, start.K, start.observer_gain)
+        if start is None:
+            start = lqr_gains(system)
+        c0, K0, L0 = start
+        if c is not None:
+            K0, c0 = np.asarray(K0) * c0 / c, c
+        det = sprocedure_design(system, c0, K0, L0, gamma=gamma, solver=solver, **options)
+        cert, bound, certified = det.certificate, det.e_bound, det.certificate.ok
+        cc, K, L = det.c, det.K, det.observer_gain
+    else:
+        if method == "lqr":
+            cc, K, L = lqr_gains(system, c=c, **options)
+        else:
+            cc, K, L = place_gains(system, c=1.0 if c is None else c, **options)
+        det = None
+        cert = gains_certificate(system, cc, K, L, gamma=gamma, solver=solver) if certify else None
+        certified = bool(cert is not None and cert.ok)
+        bound = float(cert.e_bound) if certified else np.inf
+    stab = error_system_modes(system.A, system.B, system.F, system.S, system.L1, cc, K, L)
+    return Design(
+        method=method,
+        c=float(cc),
+        K=np.asarray(K),
+        observer_gain=np.asarray(L),
+        gamma=float(gamma),
+        certified=bool(certified),
+        e_bound=float(bound),
+        certificate=cert,
+        stability=stab,
+        details=det,
+    )

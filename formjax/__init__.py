@@ -16,7 +16,9 @@ from ._errors import (
     NonlinearityError,
     ObservabilityError,
     ShapeError,
+    SolverFailedError,
     SpanningTreeError,
+    UnstableLoopWarning,
 )
 from .dynamics import FormationSystem, Params, State, error_system_matrix, vector_field
 from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
@@ -31,11 +33,22 @@ from .model import (
     input_decomposition,
 )
 from .sampling import InitialConditions, exosystem_modes, sample_run
+from .stability import ModeStability, check_error_system, error_system_modes
 
 __version__ = "0.1.0"
 
 # Theorem 1 synthesis and certificates (issue 3)
 from .certificates import GainsCertificate, gains_certificate
+from .design import (
+    Design,
+    SProcedureDesign,
+    design,
+    from_standard_gain,
+    largest_sprocedure_gamma,
+    lqr_gains,
+    place_gains,
+    sprocedure_design,
+)
 
 # batched Monte Carlo engine and studies (issue 4)
 from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stability_limit
@@ -79,4 +92,10 @@ from .tuning import (
     TuningResult,
     evaluate_designs,
     tune,
+    tune_sprocedure,
+)
+
+# the public names: everything imported above except the submodules themselves
+__all__ = sorted(
+    k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"
 )

@@ -108,7 +108,8 @@ def place_gains(system, poles, observer_poles, *, c: float = 1.0):
     the smallest ``|lam|`` of L1, ``lam_0``: ``K = -K_std / (c lam_0)``
     (:func:`from_standard_gain`), so ``A + c lam_0 B K = A - B K_std`` has exactly
     ``poles``; likewise ``L = L_std / lam_0`` with ``L_std^T = place_poles(S^T, (B F)^T,
-    observer_poles)``. The other modes are not placed; :func:`design` reports their
+    observer_poles)`` placing ``S - L_std' F`` (L acts only through ``L B``, so
+    ``L_std = L_std' B^+``). The other modes are not placed; :func:`design` reports their
     stability.
     """
     A, B, F, S = (np.asarray(a, dtype=np.float64) for a in (system.A, system.B, system.F, system.S))
@@ -120,7 +121,9 @@ def place_gains(system, poles, observer_poles, *, c: float = 1.0):
             f"{complex(lam0):.4g}; use method='lqr' for this graph"
         )
     K_std = scipy.signal.place_poles(A, B, np.asarray(poles)).gain_matrix
-    L_std = scipy.signal.place_poles(S.T, (B @ F).T, np.asarray(observer_poles)).gain_matrix.T
+    # L enters only through L B (s x m): place S - L_std F, then L = L_std B^+
+    L_std = scipy.signal.place_poles(S.T, F.T, np.asarray(observer_poles)).gain_matrix.T
+    L_std = L_std @ np.linalg.pinv(B)
     c = positive_scalar("c", c)
     return float(c), from_standard_gain(K_std / lam0.real, c), L_std / lam0.real
 

@@ -70,30 +70,17 @@ __all__ = [
     "trace_weight",
 ]
 
+_OPS = ("eye", "block", "trace", "linalg", "maximum", "minimum", "sqrt", "diag")
+
+
+def _namespace(module) -> types.SimpleNamespace:
+    return types.SimpleNamespace(name=module.__name__, **{k: getattr(module, k) for k in _OPS})
+
+
 #: NumPy as the array backend
-NUMPY = types.SimpleNamespace(
-    name="numpy",
-    eye=np.eye,
-    block=np.block,
-    trace=np.trace,
-    linalg=np.linalg,
-    maximum=np.maximum,
-    minimum=np.minimum,
-    sqrt=np.sqrt,
-    diag=np.diag,
-)
+NUMPY = _namespace(np)
 #: jax.numpy as the array backend (traceable, differentiable)
-JAX = types.SimpleNamespace(
-    name="jax",
-    eye=jnp.eye,
-    block=jnp.block,
-    trace=jnp.trace,
-    linalg=jnp.linalg,
-    maximum=jnp.maximum,
-    minimum=jnp.minimum,
-    sqrt=jnp.sqrt,
-    diag=jnp.diag,
-)
+JAX = _namespace(jnp)
 
 
 @functools.cache

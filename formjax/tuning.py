@@ -81,13 +81,15 @@ import numpy as np
 
 from ._checks import positive_scalar
 from ._errors import InfeasibleLMIError
+from .design import SProcedureDesign, sprocedure_design
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
 from .model import formation_sup_norm
 from .sampling import InitialConditions, sample_run
-from .synthesis import Theorem1Design, _lemma, synthesize
+from .synthesis import Theorem1Design, _lemma, necessary_conditions, synthesize
 from .synthesis_autodiff import differentiable_synthesis
+from .theorem1 import theorem1_scalars
 
 __all__ = [
     "DESIGN_NAMES",
@@ -99,6 +101,7 @@ __all__ = [
     "evaluate_designs",
     "finite_difference_gradient",
     "tune",
+    "tune_sprocedure",
 ]
 
 #: the design scalars, in the order of the physical vector ``x``
@@ -550,6 +553,12 @@ class TuningResult:
         return {k: [h.get(k) for h in self.history] for k in keys}
 
     @property
+    def boundary_events(self) -> dict:
+        """How often the feasibility boundary intervened: NaN implicit gradients, their
+        finite-difference replacements, infeasible candidates and projected steps."""
+        return dict(self.settings.get("boundary_events", {}))
+
+    @property
     def losses(self) -> np.ndarray:
         return np.array([h["loss"] for h in self.history], dtype=np.float64)
 
@@ -673,6 +682,46 @@ def tune(
     if eval_runs:
         evaluator = _Evaluator(objective, int(eval_runs), int(eval_seed))
 
+    boundary = {"nan_gradient": 0, "fd_fallback": 0, "infeasible_candidates": 0, "projected": 0}
+
+    def loss_at(x) -> float:
+        try:
+            return float(objective.value_and_grad(x, grad_mode, indices=tuned_idx)[0])
+        except (InfeasibleLMIError, ValueError):
+            return float("nan")
+
+    def _feasible_side_gradient(x, f0, rel: float = 1e-4):
+        """Central differences where both sides are feasible, else the feasible side."""
+        g = np.full(4, np.nan)
+        for i in tuned_idx:
+            h = rel * abs(x[i])
+            fp, fm = (loss_at(x + sgn * h * np.eye(4)[i]) for sgn in (1.0, -1.0))
+            if np.isfinite(fp) and np.isfinite(fm):
+                g[i] = (fp - fm) / (2 * h)
+            elif np.isfinite(fp) or np.isfinite(fm):
+                g[i] = (fp - f0) / h if np.isfinite(fp) else (f0 - fm) / h
+        return g
+
+    def boundary_normal(point: DesignPoint) -> np.ndarray:
+        """Outward normal, in z, of the (13) boundary: grad of log of its necessary value."""
+
+        def val(zz):
+            p = _from_z(zz, point, c_min, tuned)
+            sc = theorem1_scalars(
+                objective.system,
+                objective.lemma,
+                c=p.c,
+                kappa=p.kappa,
+                p1=p.p1,
+                gamma=objective.design_gamma,
+                kappa1=p.kappa1,
+            )
+            return np.log(necessary_conditions(objective.system, sc, objective.lemma)[1].value)
+
+        z0 = _to_z(point, c_min, tuned)
+        h = 1e-6
+        return np.array([(val(z0 + h * e) - val(z0 - h * e)) / (2 * h) for e in np.eye(z0.size)])
+
     def attempt(point: DesignPoint):
         """Check a candidate; return (record pieces) or a rejection reason."""
         try:
@@ -691,6 +740,12 @@ def tune(
             )
         loss, grad, aux = objective.value_and_grad(point.as_array(), grad_mode, indices=tuned_idx)
         loss, grad = float(loss), np.asarray(grad, dtype=np.float64)
+        if np.isfinite(loss) and not np.all(np.isfinite(grad[list(tuned_idx)])):
+            # the implicit derivative does not exist here (an LMI at the edge of
+            # feasibility): finite differences of the loss on the feasible side instead
+            boundary["nan_gradient"] += 1
+            grad = _feasible_side_gradient(point.as_array(), loss)
+            boundary["fd_fallback"] += int(np.all(np.isfinite(grad[list(tuned_idx)])))
         if not (np.isfinite(loss) and np.all(np.isfinite(grad[list(tuned_idx)]))):
             return None, f"non-finite loss or gradient (loss = {loss}, failed runs = " + (
                 f"{int(aux['failed'])})" if "failed" in aux else "n/a)"
@@ -744,15 +799,33 @@ def tune(
         updates, new_state = opt.update(gz, opt_state, jnp.asarray(z))
         updates = np.asarray(updates, dtype=np.float64)
         scale, reasons = trust, []
-        for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
-            cand_z = z + scale * updates
-            cand = _from_z(cand_z, point, c_min, tuned)
-            res, why = attempt(cand)
+        res, projected = None, False
+        for direction in ("gradient", "projected"):
+            if direction == "projected":
+                if not any(r.startswith("LMI") for r in reasons):
+                    break
+                # projected step: drop the component of the update that leaves the set
+                # where (13) can hold, and lean slightly inwards
+                nrm = boundary_normal(point)
+                nn = float(nrm @ nrm)
+                if not (np.isfinite(nn) and nn > 0):
+                    break
+                updates = updates - max(0.0, float(updates @ nrm)) / nn * nrm
+                updates = updates - 0.05 * np.linalg.norm(updates) * nrm / np.sqrt(nn)
+                scale, projected = trust, True
+            for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
+                cand_z = z + scale * updates
+                cand = _from_z(cand_z, point, c_min, tuned)
+                res, why = attempt(cand)
+                if res is not None:
+                    break
+                reasons.append(why)
+                boundary["infeasible_candidates"] += int(why.startswith("LMI"))
+                scale *= 0.5
             if res is not None:
+                boundary["projected"] += int(projected)
                 break
-            reasons.append(why)
-            scale *= 0.5
-        else:
+        if res is None:
             # every pulled-back candidate failed: the design stays where it is (recorded
             # as a rejected step), the optimiser restarts with a 16x smaller trust factor
             stalls += 1
@@ -777,6 +850,7 @@ def tune(
         trust = min(1.0, 1.5 * scale)
         rec = record(step, point, des, loss, grad, aux, n_back, recompiled)
         rec["step_scale"] = scale
+        rec["projected_step"] = projected
         if reasons:
             rec["rejections"] = reasons
         history.append(rec)
@@ -800,6 +874,7 @@ def tune(
         "q_choice": objective.lemma.choice,
         "eps0": objective.eps0,
         "coordinates": "z = (log(c - c_min), log kappa, log p1, log kappa1)",
+        "boundary_events": dict(boundary),
     }
     if isinstance(objective, EmpiricalObjective):
         settings.update(
@@ -996,4 +1071,32 @@ def evaluate_designs(
         horizon=float(o.horizon),
         tail=float(o.tail),
         plant_gamma=gammas.pop(),
+    )
+
+
+def tune_sprocedure(
+    system: FormationSystem,
+    start: Params,
+    *,
+    gamma: float | None = None,
+    iterations: int = 8,
+    **kw,
+) -> SProcedureDesign:
+    """Certified tuning with the S-procedure certificate: (c K, L) minimising its bound.
+
+    The certificate of :func:`formjax.gains_certificate` is not a smooth function of the
+    gains (an SDP's optimal value), so instead of gradient steps this runs the alternating
+    LMIs of :func:`formjax.design.sprocedure_design` from the gains in ``start`` (e.g. the
+    published ones); every accepted iterate carries a certificate re-checked in NumPy.
+    """
+    if not isinstance(start, Params):
+        raise TypeError(f"`start` must be Params (c, K, observer_gain), got {type(start).__name__}")
+    return sprocedure_design(
+        system,
+        float(start.c),
+        start.K,
+        start.observer_gain,
+        gamma=gamma,
+        iterations=iterations,
+        **kw,
     )

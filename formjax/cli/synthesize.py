@@ -34,6 +34,14 @@ def add_arguments(parser) -> None:
         default="paper",
         help="Lemma 1's Q: diag(1/q) (paper), diag(q) (lemma) or max p0/q_max",
     )
+    parser.add_argument(
+        "--method",
+        choices=("theorem1", "s-procedure", "lqr"),
+        default="theorem1",
+        help="design method: Theorem 1's LMIs (default); gains minimising the S-procedure "
+        "certificate of (14)/(16), started from the published gains; or the Riccati baseline "
+        "(formjax.design)",
+    )
     parser.add_argument("--c", type=float, default=6.0, help="coupling gain c")
     parser.add_argument("--kappa", type=float, default=None, help="kappa of Theorem 1")
     parser.add_argument("--p1", type=float, default=None, help="observer scale p1 of (11)")
@@ -97,7 +105,7 @@ def _design_report(des, out) -> dict:
     )
     out(
         f"  certified ultimate bound: limsup ||e|| <= {b.e_bound:.5g} "
-        f"(NOTES.md formula {b.notes_e_bound:.5g}), eps0 = {b.eps0:.5g}, "
+        f"(docs/theory.md formula {b.notes_e_bound:.5g}), eps0 = {b.eps0:.5g}, "
         f"V decay rate {b.decay_rate:.3g} /s"
     )
     return des.to_dict()
@@ -107,8 +115,9 @@ def run(args) -> int:
     """Run the subcommand; returns the exit status."""
     from .. import paper_example
     from .._errors import InfeasibleLMIError
-    from ..certificates import gains_certificate, optimized_q
-    from ..graph import lemma1
+    from ..certificates import gains_certificate
+    from ..design import design
+    from ..graph import lemma1, optimized_q
     from ..synthesis import (
         best_design,
         feasibility_map,
@@ -152,7 +161,26 @@ def run(args) -> int:
         )
     status = 0
 
-    if args.kappa is not None or args.p1 is not None:
+    if args.method != "theorem1":
+        start = (float(ex.params.c), ex.params.K, ex.params.observer_gain)
+        try:
+            des = design(system, args.method, gamma=args.gamma, start=start)
+        except InfeasibleLMIError as exc:
+            out(f"\n{args.method} design: NO CERTIFIED DESIGN: {str(exc).splitlines()[0]}")
+            result["design"] = {"infeasible": str(exc)}
+            status = 1
+        else:
+            out(f"\n{args.method} design at gamma = {args.gamma:g}:")
+            out(f"  c = {des.c:g}, K = {_fmt(des.K)}, L = {_fmt(des.observer_gain)}")
+            out(f"  {des.stability.describe()}")
+            verdict = "CERTIFIED" if des.certified else "not certified"
+            out(f"  S-procedure certificate: {verdict}, limsup ||e|| <= {des.e_bound:.5g}")
+            result["design"] = des.to_dict()
+            if args.simulate and des.certified:
+                result["design"]["simulation"] = _simulate(
+                    ex, None, args, out, bound=des.e_bound, params=des.params(system)
+                )
+    elif args.kappa is not None or args.p1 is not None:
         if args.kappa is None or args.p1 is None:
             print("error: give both --kappa and --p1 (or neither)")
             return 2
@@ -179,18 +207,15 @@ def run(args) -> int:
             status = 1
     else:
         lim = largest_certifiable_gamma(system, c=args.c, q=lem, kappa1=1e-9)
-        result["gamma_limit"] = {
-            "gamma_max": lim.gamma_max,
-            "kappa": lim.kappa,
-            "p1": lim.p1,
-            "c": lim.c,
-            "q_choice": lim.q_choice,
-        }
-        out(
-            f"\nLargest gamma Theorem 1 certifies at c = {args.c:g}, Q = {args.q_choice}: "
-            f"{lim.gamma_max:.5g} (supremum, approached at kappa = {lim.kappa:.4g}, "
-            f"p1 = {lim.p1:.4g}; kappa1 -> 0)"
-        )
+        result["gamma_limit"] = lim.to_dict()
+        if lim.certifiable:
+            out(
+                f"\nLargest gamma Theorem 1 certifies at c = {args.c:g}, Q = {args.q_choice}: "
+                f"{lim.gamma_max:.5g} (supremum, approached at kappa = {lim.kappa:.4g}, "
+                f"p1 = {lim.p1:.4g}; kappa1 -> 0)"
+            )
+        else:
+            out(f"\nTheorem 1 certifies no gamma at c = {args.c:g}: {lim.reason}")
         for k, v in lems.items():
             if k == args.q_choice:
                 continue
@@ -198,7 +223,9 @@ def run(args) -> int:
             g_k = largest_certifiable_gamma(system, c=c_k, q=v, kappa1=1e-9).gamma_max
             out(f"  with Q = {k}: {g_k:.5g} at c = {c_k:g}")
             result["gamma_limit"][f"gamma_max_{k}"] = g_k
-        if args.gamma < lim.gamma_max:
+        if not lim.certifiable:
+            result["design"] = {"infeasible": lim.reason}
+        elif args.gamma < lim.gamma_max:
             out(f"\nBest certified design at gamma = {args.gamma:g} (minimising the bound):")
             des = best_design(system, c=args.c, gamma=args.gamma, q=lem)
             result["design"] = _design_report(des, out)
@@ -276,7 +303,7 @@ def run(args) -> int:
     return status
 
 
-def _simulate(ex, des, args, out, bound=None) -> dict:
+def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
     """Monte Carlo check: N runs from ``sample_run``, vmapped diffrax (formjax.simulate)."""
     import jax
     import jax.numpy as jnp
@@ -285,7 +312,8 @@ def _simulate(ex, des, args, out, bound=None) -> dict:
     from ..simulate import simulate
 
     system = ex.system
-    params = ex.params if des is None else des.params(system)
+    if params is None:
+        params = ex.params if des is None else des.params(system)
     bound = des.bound.e_bound if bound is None else bound
     key = jax.random.PRNGKey(0)
     y0 = jax.vmap(lambda i: sample_run(key, i, system, ex.initial))(jnp.arange(args.simulate))

@@ -26,6 +26,14 @@ def add_arguments(parser) -> None:
     """Options of ``formjax tune``."""
     parser.add_argument("--steps", type=int, default=10, help="optimiser steps")
     parser.add_argument("--mode", choices=("empirical", "certified"), default="empirical")
+    parser.add_argument(
+        "--certificate",
+        choices=("theorem1", "s-procedure"),
+        default="theorem1",
+        help="certified mode: minimise Theorem 1's bound over (c, kappa, p1) (default), or "
+        "design (c K, L) minimising the S-procedure certificate of (14)/(16) by alternating "
+        "LMIs from the published gains (--steps alternations)",
+    )
     parser.add_argument("--out", default="tune_out", metavar="DIR", help="output directory")
     parser.add_argument(
         "--gamma",
@@ -139,6 +147,8 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ex = paper_example(a_row2=args.a_row2, gamma=gamma, q_choice="paper")
     system = ex.system
+    if args.mode == "certified" and args.certificate == "s-procedure":
+        return _run_sprocedure(args, ex, gamma, out)
     options = EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear)
     t0 = time.perf_counter()
     if args.mode == "empirical":
@@ -281,4 +291,36 @@ def run(args) -> int:
         plt.close(fig)
     files = sorted(p.name for p in out.iterdir())
     print(f"wrote {out}/: {', '.join(files)}" + (f" (parquet: {err})" if err else ""))
+    return 0
+
+
+def _run_sprocedure(args, ex, gamma, out) -> int:
+    """``tune --mode certified --certificate s-procedure``: the S-procedure design."""
+    from .._io import write_json
+    from ..engine import EngineOptions
+    from ..tuning import evaluate_designs, tune_sprocedure
+
+    res = tune_sprocedure(ex.system, ex.params, gamma=gamma, iterations=args.steps)
+    for h in res.history:
+        bound = "n/a" if h["e_bound"] is None else f"{h['e_bound']:.6g}"
+        print(f"iteration {h['iteration']:3d}  certified bound {bound}  accepted {h['accepted']}")
+    print(
+        f"S-procedure design at gamma {gamma:g}: certified limsup ||e|| "
+        f"{res.initial_bound:.6g} (published gains) -> {res.e_bound:.6g}"
+    )
+    designs = {"published (paper)": ex.params, "s-procedure": res.params(ex.system, gamma=gamma)}
+    held = evaluate_designs(
+        ex.system,
+        designs,
+        runs=args.heldout,
+        seed=args.heldout_seed,
+        initial=ex.initial,
+        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
+    )
+    for name in held.names:
+        st = held.stats[name]
+        print(f"  {name:18s} held-out max tail ||e|| {st.get('max', float('nan')):.6g}")
+    write_json(out / "design.json", res.to_dict())
+    write_json(out / "heldout.json", held.to_dict())
+    print(f"wrote {out}/: design.json, heldout.json")
     return 0

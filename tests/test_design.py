@@ -1,0 +1,165 @@
+"""The design entry point, the fixed gamma limit, stability and scaling checks (issues 11, 14).
+
+References formjax did not produce: the closed form of the largest certifiable gamma (by
+hand from the necessary conditions, see tests/test_synthesis.py), Lyapunov/Riccati facts
+(scipy), eigenvalues of the error system assembled here with explicit Kronecker products.
+"""
+
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formjax as fj
+from formjax import InfeasibleLMIError, UnstableLoopWarning
+from formjax._errors import LipschitzWarning, SolverFailedError
+from formjax.design import design, from_standard_gain, lqr_gains, sprocedure_design
+from formjax.synthesis import best_design, largest_certifiable_gamma, synthesize
+
+L1_PAPER = np.array([[2, 0, -1, 0], [-1, 1, 0, 0], [0, -1, 2, -1], [-1, 0, 0, 2]], float)
+
+
+@pytest.fixture(scope="module")
+def double_integrator():
+    """3 followers, x'' = u + disturbance (a sinusoid of frequency 0.5), fixed offsets."""
+    model = fj.AgentModel(
+        A=[[0.0, 1.0], [0.0, 0.0]],
+        B=[[0.0], [1.0]],
+        F=[[1.0, 0.0]],
+        S=[[0.0, 0.5], [-0.5, 0.0]],
+        nonlinearity=jnp.sin,
+        gamma=0.01,
+    )
+    graph = fj.Graph([[0, 0, 0, 0], [1, 0, 0, 1], [0, 1, 0, 0], [0, 0, 1, 0]])
+    offsets = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]])
+    formation = fj.Formation(lambda t, p: p, offsets, 3, 2)
+    return fj.FormationSystem(model, graph, formation)
+
+
+def _error_matrix(system, c, K, L):
+    A, B, F, S = (np.asarray(a) for a in (system.A, system.B, system.F, system.S))
+    L1 = np.asarray(system.L1)
+    N, n, s = L1.shape[0], A.shape[0], S.shape[0]
+    top = np.hstack([np.kron(np.eye(N), A) + c * np.kron(L1, B @ K), -np.kron(np.eye(N), B @ F)])
+    bot = np.hstack([np.zeros((N * s, N * n)), np.kron(np.eye(N), S) - np.kron(L1, L @ B @ F)])
+    return np.vstack([top, bot])
+
+
+def test_largest_gamma_closed_form_on_both_sides_of_lemma1_bound(paper):
+    # gamma_max^2 = 1 / (2 rho (2 c^2 rho^2 ||L1||^2 + 1)) for c >= c_min, 0 below it
+    lem = fj.lemma1(L1_PAPER, "paper")
+    rho, n2 = lem.q_max / lem.q_min, np.linalg.svd(L1_PAPER, compute_uv=False)[0] ** 2
+    grid = np.logspace(-2.5, -1, 7)  # the optimum kappa = 1/(2 c rho) lies inside
+    for c in (1.0, lem.c_min * 1.001, 8.0):
+        lim = largest_certifiable_gamma(paper.system, c=c, kappa1=1e-9, kappa_grid=grid)
+        if c < lem.c_min:
+            assert lim.gamma_max == 0.0 and not lim.certifiable
+            assert "below Lemma 1's bound c_min" in lim.reason and f"{lem.c_min:.5g}" in lim.reason
+            assert np.isnan(lim.kappa)
+        else:
+            closed = 1 / np.sqrt(2 * rho * (2 * c**2 * rho**2 * n2 + 1))
+            assert lim.gamma_max == pytest.approx(closed, rel=1e-4) and lim.reason == ""
+    with pytest.raises(InfeasibleLMIError, match="certifies no gamma > 0: c = 1 is below"):
+        best_design(paper.system, c=1.0, gamma=0.005)
+
+
+def test_cli_synthesize_below_lemma1_bound_no_traceback(capsys):
+    from formjax.cli import main
+
+    assert main(["synthesize", "--c", "1", "--gamma", "0.005", "--no-published"]) == 0
+    out = capsys.readouterr().out
+    assert "Theorem 1 certifies no gamma at c = 1: c = 1 is below Lemma 1's bound" in out
+
+
+def test_double_integrator_no_raw_solver_error(double_integrator):
+    sys3 = double_integrator
+    lim = largest_certifiable_gamma(sys3, c=6.0, q="lemma", kappa_grid=np.logspace(-3, 0, 7))
+    if lim.certifiable:
+        des = best_design(sys3, c=6.0, q="lemma", gamma=0.5 * lim.gamma_max, max_evals=10)
+        assert des.certificate.ok
+    else:
+        assert lim.reason
+        with pytest.raises(InfeasibleLMIError):
+            best_design(sys3, c=6.0, q="lemma", max_evals=10)
+    # an unknown solver is refused by name, a failing one is a typed one-line error
+    with pytest.raises(ValueError, match="`solver` must be one of the installed"):
+        largest_certifiable_gamma(sys3, c=6.0, q="lemma", solver="NOPE")
+    assert issubclass(SolverFailedError, InfeasibleLMIError)
+
+
+def test_lqr_baseline_sign_convention_and_stability(double_integrator):
+    sys3 = double_integrator
+    c, K, L = lqr_gains(sys3)
+    lam = np.linalg.eigvals(np.asarray(sys3.L1))
+    assert c >= 1 / (2 * lam.real.min()) - 1e-12
+    assert np.linalg.eigvals(_error_matrix(sys3, c, K, L)).real.max() < 0
+    # K is -K_std scaled: the textbook u = -K_std x gain from scipy's Riccati solution
+    import scipy.linalg
+
+    A, B = np.asarray(sys3.A), np.asarray(sys3.B)
+    K_std = B.T @ scipy.linalg.solve_continuous_are(A, B, np.eye(2), np.eye(1))
+    np.testing.assert_allclose(c * K, -max(1.0, 1 / (2 * lam.real.min())) * K_std, rtol=1e-10)
+    np.testing.assert_allclose(from_standard_gain(K_std, 2.0), -K_std / 2.0)
+    # the u = -K x gain used as-is makes the loop unstable, and make_params says which mode
+    with pytest.warns(UnstableLoopWarning, match=r"UNSTABLE.*A \+ c lam B K.*negated"):
+        sys3.make_params(c, -K, L)
+    assert np.linalg.eigvals(_error_matrix(sys3, c, -K, L)).real.max() > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnstableLoopWarning)
+        sys3.make_params(c, K, L)  # a stable loop does not warn
+    d = design(sys3, "lqr")
+    assert d.stability.stable and d.stability.max_real == pytest.approx(
+        np.linalg.eigvals(_error_matrix(sys3, c, K, L)).real.max(), rel=1e-8
+    )
+
+
+def test_place_baseline_places_the_smallest_mode(paper):
+    poles, obs = [-2.0, -3.0], [-1.0, -1.5]
+    d = design(paper.system, "place", poles=poles, observer_poles=obs, certify=False)
+    lam = np.linalg.eigvals(L1_PAPER)
+    lam0 = lam[np.argmin(np.abs(lam))].real
+    A, B = np.asarray(paper.system.A), np.asarray(paper.system.B)
+    got = np.sort(np.linalg.eigvals(A + d.c * lam0 * B @ d.K).real)
+    np.testing.assert_allclose(got, np.sort(poles), rtol=1e-8)
+    assert d.certificate is None and not d.certified
+
+
+def test_nonlinearity_scaled_twice_warns():
+    kw = dict(A=[[-1, 1], [0, 0]], B=[[0], [1]], F=[[1, 1]], S=[[0, -0.1], [0.1, 0]])
+    with pytest.warns(LipschitzWarning, match="scaled twice"):
+        fj.AgentModel(**kw, nonlinearity=lambda x: 0.01 * jnp.sin(x), gamma=0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LipschitzWarning)
+        m = fj.AgentModel(**kw, nonlinearity=jnp.sin, gamma=0.01)
+    assert m.default_gamma == 0.01
+
+
+def test_design_entry_point_theorem1_and_bad_method(paper):
+    ex = fj.paper_example(gamma=0.005)
+    d = design(ex.system, "theorem1", gamma=0.005, kappa=0.03, p1=400.0, kappa1=1e-4)
+    ref = synthesize(ex.system, gamma=0.005, c=6.0, kappa=0.03, p1=400.0, kappa1=1e-4)
+    np.testing.assert_allclose(d.K, ref.K, rtol=1e-10)
+    assert d.certified and d.e_bound == pytest.approx(ref.bound.e_bound, rel=1e-10)
+    assert d.stability.stable
+    with pytest.raises(ValueError, match="`method` must be one of"):
+        design(paper.system, "magic")
+
+
+def test_sprocedure_design_never_worsens_and_recertifies(paper):
+    p = paper.params
+    d = sprocedure_design(
+        paper.system, float(p.c), p.K, p.observer_gain, gamma=0.03, iterations=1, n_alpha=3
+    )
+    assert d.certificate.ok and d.e_bound <= d.initial_bound * (1 + 1e-9)
+    # the final certificate is re-checked independently here: S-procedure matrix < 0
+    from formjax.certificates import gain_blocks, sprocedure_matrix
+
+    c = d.certificate
+    Acl, G, E = gain_blocks(paper.system, d.c, d.K, d.observer_gain)
+    np.testing.assert_allclose(Acl, _error_matrix(paper.system, d.c, d.K, d.observer_gain))
+    mat = sprocedure_matrix(Acl, G, E, c.P, c.tau, c.sigma, c.alpha, 0.03, 2)
+    assert np.linalg.eigvalsh((mat + mat.T) / 2).max() < 0
+    assert np.linalg.eigvalsh(c.P).min() > 0
+    ef = np.linalg.eigvalsh(E @ np.linalg.solve(c.P, E.T)).max()
+    assert d.e_bound == pytest.approx(np.sqrt(c.sigma * ef / c.alpha) * c.eps0, rel=1e-9)

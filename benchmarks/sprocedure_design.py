@@ -40,9 +40,7 @@ def main():
         pub = fj.gains_certificate(ex.system, ex.params.c, ex.params.K, ex.params.observer_gain)
         d = sprocedure_design(ex.system, *start_gains(ex), gamma=gamma, iterations=ITER)
         t_design = time.perf_counter() - t0
-        study = fj.run_study(
-            ex.system, d.params(ex.system), runs=RUNS, certified_bound=d.e_bound
-        )
+        study = fj.run_study(ex.system, d.params(ex.system), runs=RUNS, certified_bound=d.e_bound)
         s = study.summary
         ub = np.asarray(study.metrics["ultimate_bound"])
         rec = {

@@ -183,6 +183,15 @@ class _Chain:
         out = self._synth(th)
         return out["K"], out["observer_gain"], out["e_bound"]
 
+    def _scalar_kw(self, point: DesignPoint) -> dict:
+        return dict(
+            c=point.c, kappa=point.kappa, p1=point.p1, gamma=self.design_gamma, kappa1=point.kappa1
+        )
+
+    def scalars(self, point: DesignPoint):
+        """Theorem 1's scalars (r1, r2, r3, ...) at ``point`` and the design gamma."""
+        return theorem1_scalars(self.system, self.lemma, **self._scalar_kw(point))
+
     def design(self, point: DesignPoint) -> Theorem1Design:
         """Theorem 1 solved in NumPy with its independent certificate (raises if none)."""
         if not point.c >= self.c_min:
@@ -191,11 +200,7 @@ class _Chain:
             )
         return synthesize(
             self.system,
-            c=point.c,
-            kappa=point.kappa,
-            p1=point.p1,
-            gamma=self.design_gamma,
-            kappa1=point.kappa1,
+            **self._scalar_kw(point),
             q=self.lemma,
             eps0=self.eps0,
         )
@@ -707,15 +712,7 @@ def tune(
 
         def val(zz):
             p = _from_z(zz, point, c_min, tuned)
-            sc = theorem1_scalars(
-                objective.system,
-                objective.lemma,
-                c=p.c,
-                kappa=p.kappa,
-                p1=p.p1,
-                gamma=objective.design_gamma,
-                kappa1=p.kappa1,
-            )
+            sc = objective.scalars(p)
             return np.log(necessary_conditions(objective.system, sc, objective.lemma)[1].value)
 
         z0 = _to_z(point, c_min, tuned)

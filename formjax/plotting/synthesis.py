@@ -12,6 +12,15 @@ def _signed_log(m: np.ndarray) -> np.ndarray:
     return np.sign(m) * np.log10(1.0 + np.abs(m) / 1e-6)
 
 
+def figure_and_axes(ax, figsize):
+    """``(fig, ax)``: a new figure of ``figsize`` when ``ax`` is None, else ax's figure."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        return plt.subplots(figsize=figsize)
+    return ax.figure, ax
+
+
 def plot_feasibility_map(fmap, *, fig=None, axes=None):
     """Heat maps of the margins of (12) and (13) over the (kappa, p1) grid.
 
@@ -77,12 +86,7 @@ def plot_gamma_profile(limit, *, ax=None):
     Returns:
         The matplotlib figure.
     """
-    import matplotlib.pyplot as plt
-
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-    else:
-        fig = ax.figure
+    fig, ax = figure_and_axes(ax, (5, 3.5))
     g = np.where(limit.gamma_of_kappa > 0, limit.gamma_of_kappa, np.nan)
     ax.loglog(limit.kappa_grid, g, "-o", ms=3)
     ax.axhline(limit.gamma_max, color="k", ls=":", lw=1)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .synthesis import figure_and_axes
+
 __all__ = ["plot_bound_comparison", "plot_tuning_history"]
 
 
@@ -77,12 +79,7 @@ def plot_bound_comparison(heldout, *, certified=None, ax=None):
     Returns:
         The matplotlib figure.
     """
-    import matplotlib.pyplot as plt
-
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    else:
-        fig = ax.figure
+    fig, ax = figure_and_axes(ax, (5.5, 3.8))
     top = 0.0
     for name in heldout.names:
         u = np.sort(heldout.ultimate_bound[name][np.isfinite(heldout.ultimate_bound[name])])

@@ -11,6 +11,9 @@ __all__ = ["DEFAULT_SOLVER", "FALLBACK_SOLVER", "SOLVED", "solve"]
 DEFAULT_SOLVER = "CLARABEL"
 FALLBACK_SOLVER = "SCS"
 SOLVED = ("optimal", "optimal_inaccurate")
+# a fallback is a second opinion, not a long search: bounded work (its answers are
+# re-checked in NumPy like every other solver's)
+_FALLBACK_OPTIONS = {"SCS": {"max_iters": 5000}}
 
 
 def solve(prob, solver: str | None = None, *, fallback: str | None = FALLBACK_SOLVER, **opts):
@@ -33,10 +36,11 @@ def solve(prob, solver: str | None = None, *, fallback: str | None = FALLBACK_SO
         )
     errors = []
     for name in names:
+        kw = opts if name == names[0] else _FALLBACK_OPTIONS.get(name, {})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             try:
-                prob.solve(solver=name, **(opts if name == names[0] else {}))
+                prob.solve(solver=name, **kw)
                 return prob.status
             except cp.error.SolverError as exc:
                 errors.append(f"{name}: {str(exc).splitlines()[0][:120]}")

@@ -423,17 +423,8 @@ def sprocedure_design(
     final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[cur[3]], **cert_kw)
     best = (Kc, L, final)
     Kc, L, cert = best
-    return SProcedureDesign(
-        c=float(c),
-        K=Kc / c,
-        observer_gain=L,
-        certificate=cert,
-        history=history,
-        initial_bound=initial,
-        gamma=float(gamma),
-        eps0=float(eps0),
-        wall_time=time.perf_counter() - t0,
-    )
+    wall = time.perf_counter() - t0
+    return SProcedureDesign(float(c), Kc / c, L, cert, history, initial, gamma, eps0, wall)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -136,6 +136,10 @@ def _exo_gain(S: np.ndarray, BF: np.ndarray) -> float:
     return float(min(vals))
 
 
+def _condition(lmi: str, text: str, value: float, advice: str) -> NecessaryCondition:
+    return NecessaryCondition(lmi, text, float(value), bool(value < 1.0), advice)
+
+
 def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[NecessaryCondition]:
     """Necessary conditions of (12), (13) and of the proof's use of Lemma 1.
 
@@ -166,35 +170,31 @@ def necessary_conditions(system, sc: Theorem1Scalars, lemma: Lemma1) -> list[Nec
         lhs = sc.kappa * a  # = 2 gamma^2 rho (p1 ||L1||^2 + 1) + kappa kappa1 / q_min
         explicit = f"2 gamma^2 (q_max/q_min)(p1 ||L1||^2 + 1) + kappa kappa1/q_min = {lhs:.4g}"
         out.append(
-            NecessaryCondition(
-                lmi="(12)",
-                text=(
+            _condition(
+                "(12)",
+                (
                     "(12) needs 2 kappa (2 gamma^2 r1 + kappa1)/q_min < lambda_min(N^T A A^T N) "
                     f"(N spans ker B^T; here {lam:.4g}), i.e. "
                     f"2 gamma^2 (q_max/q_min)(p1 ||L1||^2 + 1) < 1 up to the kappa1 term "
                     f"when lambda_min = 2; normalised value {val:.4g} (must be < 1); {explicit}"
                 ),
-                value=float(val),
-                holds=bool(val < 1.0),
-                advice=(
-                    "decrease p1 or gamma, or use a Q with smaller q_max/q_min, or a smaller kappa1"
-                ),
+                val,
+                "decrease p1 or gamma, or use a Q with smaller q_max/q_min, or a smaller kappa1",
             )
         )
     mu = _exo_gain(pl.S, pl.B @ pl.F)
     need = sc.r3 + sc.margin13
     val13 = need / (sc.r2 * mu) if sc.r2 * mu > 0 else np.inf
     out.append(
-        NecessaryCondition(
-            lmi="(13)",
-            text=(
+        _condition(
+            "(13)",
+            (
                 f"(13) needs r2 mu > r3 + kappa1/q_min with mu = min over eigenvectors of S of "
                 f"|B F v|^2 = {mu:.4g}: r2 = {sc.r2:.4g}, r3 = {sc.r3:.4g}; normalised value "
                 f"(r3 + kappa1/q_min)/(r2 mu) = {val13:.4g} (must be < 1)"
             ),
-            value=float(val13),
-            holds=bool(val13 < 1.0),
-            advice=(
+            val13,
+            (
                 "increase p1 (r2 - r3 grows with p1 only while "
                 "kappa < 2 / (c (q_max/q_min) lambda_max(X))), choose kappa near "
                 "1 / (c (q_max/q_min) lambda_max(X)), or lower c towards c_min"
@@ -390,17 +390,8 @@ def ultimate_bound(P, M, sc: Theorem1Scalars, eps0: float) -> UltimateBound:
     eps0 = positive_scalar("eps0", eps0, allow_zero=True)
     eP = np.linalg.eigvalsh(_sym(np.asarray(P)))
     eM = np.linalg.eigvalsh(_sym(np.asarray(M)))
-    vals = t1.bound(
-        t1.NUMPY,
-        eP,
-        eM,
-        gamma=sc.gamma,
-        r1=sc.r1,
-        kappa1=sc.kappa1,
-        q_min=sc.q_min,
-        q_max=sc.q_max,
-        eps0=eps0,
-    )
+    names = ("gamma", "r1", "kappa1", "q_min", "q_max")
+    vals = t1.bound(t1.NUMPY, eP, eM, eps0=eps0, **{k: getattr(sc, k) for k in names})
     return UltimateBound(eps0=float(eps0), **{k: float(v) for k, v in vals.items()})
 
 

@@ -16,7 +16,9 @@ from ._errors import (
     NonlinearityError,
     ObservabilityError,
     ShapeError,
+    SolverFailedError,
     SpanningTreeError,
+    UnstableLoopWarning,
 )
 from .dynamics import (
     EdgeWeights,
@@ -27,13 +29,14 @@ from .dynamics import (
     vector_field,
 )
 from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
-from .graph import Graph, Lemma1, lemma1, random_spanning_digraph
+from .graph import Graph, Lemma1, lemma1, optimized_q, random_spanning_digraph
 from .model import (
     AgentModel,
     FeasibilityReport,
     Formation,
     check_formation_feasibility,
     estimate_lipschitz,
+    formation_sup_norm,
     input_decomposition,
 )
 from .sampling import (
@@ -43,11 +46,22 @@ from .sampling import (
     has_spanning_tree,
     sample_run,
 )
+from .stability import ModeStability, check_error_system, error_system_modes
 
 __version__ = "0.1.0"
 
 # Theorem 1 synthesis and certificates (issue 3)
-from .certificates import GainsCertificate, gains_certificate, optimized_q
+from .certificates import GainsCertificate, gains_certificate
+from .design import (
+    Design,
+    SProcedureDesign,
+    design,
+    from_standard_gain,
+    largest_sprocedure_gamma,
+    lqr_gains,
+    place_gains,
+    sprocedure_design,
+)
 
 # batched Monte Carlo engine and studies (issue 4)
 from .engine import (
@@ -91,15 +105,14 @@ from .synthesis import (
     UltimateBound,
     best_design,
     check_certificate,
-    differentiable_synthesis,
     feasibility_map,
-    formation_sup_norm,
     largest_certifiable_gamma,
     necessary_conditions,
     synthesize,
     theorem1_scalars,
     ultimate_bound,
 )
+from .synthesis_autodiff import differentiable_synthesis
 
 # gradient-based tuning of (c, kappa, p1) (issue 5)
 from .tuning import (
@@ -110,4 +123,10 @@ from .tuning import (
     TuningResult,
     evaluate_designs,
     tune,
+    tune_sprocedure,
+)
+
+# the public names: everything imported above except the submodules themselves
+__all__ = sorted(
+    k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"
 )

@@ -36,8 +36,13 @@ __all__ = [
     "Formation",
     "check_formation_feasibility",
     "estimate_lipschitz",
+    "formation_sup_norm",
     "input_decomposition",
 ]
+
+
+#: a nonlinearity whose sampled Lipschitz constant is below this is taken to be pre-scaled
+_UNDER_NORMALISED = 0.5
 
 
 def _rank(mat: np.ndarray) -> int:
@@ -72,9 +77,13 @@ class AgentModel(eqx.Module):
             imaginary axis).
         nonlinearity: traceable map ``(n,) -> (n,)`` with ``nonlinearity(0) = 0`` and
             Lipschitz constant <= 1; the agent's phi is ``gamma * nonlinearity``.
-        gamma: declared Lipschitz constant of phi (>= 0).
-        check_lipschitz: sample the Jacobian of phi and warn (LipschitzWarning) when
-            the estimate exceeds gamma.
+        gamma: declared Lipschitz constant of phi (>= 0). It is only the *default*
+            that :meth:`FormationSystem.make_params` puts into :class:`Params`; the
+            simulation, sweeps and gradients read gamma from Params alone.
+        check_lipschitz: sample the Jacobian of the nonlinearity and warn
+            (LipschitzWarning) when phi's estimate exceeds gamma, or when the nonlinearity
+            is far below Lipschitz constant 1 (a nonlinearity scaled twice, e.g.
+            ``nonlinearity=lambda x: 0.01 * jnp.sin(x), gamma=0.01``).
 
     Raises:
         ShapeError: on inconsistent shapes, naming the argument.
@@ -157,9 +166,19 @@ class AgentModel(eqx.Module):
             raise NonlinearityError(
                 f"phi(0) = 0 is required (Section 2), got nonlinearity(0) = {np.asarray(out0)}"
             )
-        if check_lipschitz and self.gamma > 0:
+        if check_lipschitz:
             est = estimate_lipschitz(nonlinearity, n)
-            if est > 1.0 + 1e-6:
+            if est < _UNDER_NORMALISED and self.gamma > 0:
+                warnings.warn(
+                    f"`nonlinearity` has a sampled Lipschitz constant of only {est:.3g} while "
+                    f"gamma = {self.gamma:.4g} also scales it: phi = gamma * nonlinearity has "
+                    f"Lipschitz constant about {self.gamma * est:.3g}, not gamma. Pass the "
+                    "normalised function (e.g. jnp.sin, Lipschitz constant 1) and put the "
+                    "scale in gamma only (it is scaled twice otherwise)",
+                    LipschitzWarning,
+                    stacklevel=2,
+                )
+            if self.gamma > 0 and est > 1.0 + 1e-6:
                 warnings.warn(
                     f"sampled Lipschitz constant of phi = gamma * nonlinearity is "
                     f"{self.gamma * est:.4g}, above the declared gamma = {self.gamma:.4g}: the "
@@ -167,6 +186,11 @@ class AgentModel(eqx.Module):
                     LipschitzWarning,
                     stacklevel=2,
                 )
+
+    @property
+    def default_gamma(self) -> float:
+        """The gamma that Params get when none is given (``gamma`` is the same value)."""
+        return float(self.gamma)
 
     @property
     def n(self) -> int:
@@ -294,3 +318,23 @@ def check_formation_feasibility(
             "tracked by inputs through B; change d(t) or A."
         )
     return report
+
+
+def formation_sup_norm(
+    formation: Formation, *, t_max: float | None = None, samples: int = 4001, params=None
+) -> float:
+    """``eps0 = sup_t ||d(t)||`` (stacked over followers) on a time grid (Assumption 2).
+
+    The grid spans ``[0, t_max]`` (default ``20 pi``, several periods of the paper's
+    ring). A grid maximum is a lower estimate of the supremum; for the paper's ring
+    ``||d(t)|| = 2 sqrt(3)`` is constant, so the grid value is exact there.
+
+    Raises:
+        ValueError: if ``t_max`` is not positive or d(t) is not finite on the grid.
+    """
+    t_max = 20 * np.pi if t_max is None else positive_scalar("t_max", t_max)
+    ts = jnp.linspace(0.0, t_max, int(samples))
+    d = np.asarray(jax.vmap(lambda t: formation(t, params))(ts))
+    if not np.all(np.isfinite(d)):
+        raise ValueError("`formation` d(t) must be finite on [0, t_max] (Assumption 2)")
+    return float(np.max(np.sqrt(np.sum(d**2, axis=(1, 2)))))

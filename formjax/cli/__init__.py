@@ -1,16 +1,20 @@
 """The ``formjax`` command line.
 
 Each subcommand lives in its own module ``formjax.cli.<name>`` that defines
-``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. The CLI turns
+``HELP`` (one line), ``add_arguments(parser)``, optionally ``check(args)`` (checks that
+involve several options) and ``run(args) -> int``. Options are validated by the helpers of
+:mod:`formjax.cli._args` before any computation: a bad value is answered with one line
+naming the option and the allowed range, exit status 2, and nothing written. The CLI turns
 on float64 (``jax_enable_x64``) before any JAX work, as every shipped workflow does.
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import importlib.util
 import sys
+
+from ._args import ArgError, CliParser, HelpFormatter
 
 # name -> module; a subcommand whose module is not part of this build is not offered.
 COMMANDS = {
@@ -22,9 +26,9 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> CliParser:
     """The argument parser with every available subcommand."""
-    parser = argparse.ArgumentParser(
+    parser = CliParser(
         prog="formjax",
         description=(
             "Leader-follower formation control with disturbance observers for Lipschitz "
@@ -44,10 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=mod.HELP,
             description=getattr(mod, "DESCRIPTION", mod.HELP),
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=HelpFormatter,
         )
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _check=getattr(mod, "check", None), _parser=p)
     return parser
 
 
@@ -58,10 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2
-    import jax
+    try:
+        if args._check is not None:
+            args._check(args)
+        import jax
 
-    jax.config.update("jax_enable_x64", True)
-    return int(args._run(args) or 0)
+        jax.config.update("jax_enable_x64", True)
+        return int(args._run(args) or 0)
+    except ArgError as err:
+        args._parser.error(str(err))
 
 
 if __name__ == "__main__":

@@ -14,14 +14,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ._args import existing_dir, writable_dir
+
 HELP = "benchmark formjax against scipy, NumPy, numba, C and diffrax (needs the repository)"
 DESCRIPTION = (
     "Run benchmarks/run_all.py of a formjax source checkout: every entry first proves its "
     "accuracy (ultimate bound within 1e-4 of DOP853 on 50 runs), then wall time, runs/s, "
     "ns per run per RHS evaluation, compile time, peak memory and ratios to formjax are "
     "tabulated, with scaling plots, the gradient cost and the fraction of peak. Writes "
-    "results.json, table.md and PNGs to --out. The full table takes about 15 minutes on 2 "
-    "cores; --quick takes a few."
+    "results.json, table.md and PNGs to --out. The full suite is long (the README quotes "
+    "its running time); --quick uses small sizes."
 )
 
 SCRIPT = Path("benchmarks") / "run_all.py"
@@ -29,7 +31,12 @@ SCRIPT = Path("benchmarks") / "run_all.py"
 
 def add_arguments(parser) -> None:
     """Options of ``formjax bench``."""
-    parser.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="small sizes; writes to ./bench_quick unless --out is given, so the tracked "
+        "benchmarks/results stay as they are",
+    )
     parser.add_argument(
         "--long",
         action="store_true",
@@ -39,13 +46,17 @@ def add_arguments(parser) -> None:
         "--out",
         default=None,
         metavar="DIR",
-        help="output directory (default: benchmarks/results of the checkout)",
+        type=writable_dir,
+        help="output directory (checked writable before anything runs); when omitted "
+        "benchmarks/results of the checkout, or ./bench_quick with --quick",
     )
     parser.add_argument(
         "--repo",
         default=None,
         metavar="DIR",
-        help="formjax source checkout holding benchmarks/ (default: searched)",
+        type=existing_dir,
+        help="formjax source checkout holding benchmarks/; when omitted $FORMJAX_REPO, the "
+        "current directory and its parents, then the package's source tree are searched",
     )
 
 
@@ -89,7 +100,8 @@ def run(args) -> int:
         cmd.append("--quick")
     if args.long:
         cmd.append("--long")
-    if args.out is not None:
-        cmd += ["--out", str(args.out)]
+    out = "bench_quick" if args.out is None and args.quick else args.out
+    if out is not None:
+        cmd += ["--out", os.path.abspath(out)]
     print("running:", " ".join(cmd), flush=True)
     return subprocess.call(cmd, cwd=script.parent.parent)

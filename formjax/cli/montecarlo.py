@@ -5,7 +5,17 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
+
+from ._args import (
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    require,
+    writable_dir,
+)
+from ._files import save_figure
+from ._progress import StudyProgress, announce_compile
 
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
@@ -17,22 +27,71 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs", type=int, default=10_000, help="number of runs")
-    p.add_argument("--horizon", type=float, default=60.0, help="final time T (s)")
-    p.add_argument("--tail", type=float, default=20.0, help="tail window length tau (s)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
-    p.add_argument("--out", default="montecarlo_out", help="output directory")
-    p.add_argument("--chunk", type=int, default=2048, help="runs per compiled chunk")
-    p.add_argument("--devices", type=int, default=1, help="XLA devices (CPU: host split)")
-    p.add_argument("--resume", action="store_true", help="continue a study in --out")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step (default: automatic)")
-    p.add_argument("--gamma", type=float, default=0.03, help="Lipschitz constant of phi")
-    p.add_argument("--a-row2", choices=("zero", "one"), default="zero", help="A's second row")
+    """Options of ``formjax montecarlo``."""
+    p.add_argument("--runs", type=positive_int, default=10_000, help="number of runs (>= 1)")
+    p.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=60.0,
+        help="final time T (s, > 0, a multiple of the 0.05 s observation step)",
+    )
+    p.add_argument(
+        "--tail",
+        type=positive_float,
+        default=20.0,
+        help="tail window length tau (s, 0 < tau < T, a multiple of 0.05 s); the ultimate "
+        "bound of a run is max ||e(t)|| over [T - tau, T]",
+    )
+    p.add_argument("--seed", type=nonneg_int, default=0, help="PRNG seed (integer >= 0)")
+    p.add_argument(
+        "--out",
+        type=writable_dir,
+        default="montecarlo_out",
+        help="output directory (created if missing; checked writable before anything runs)",
+    )
+    p.add_argument(
+        "--chunk",
+        type=positive_int,
+        default=2048,
+        help="runs per compiled chunk (>= 1; rounded up to a multiple of 8 x devices)",
+    )
+    p.add_argument(
+        "--devices",
+        type=positive_int,
+        default=1,
+        help="XLA devices to shard each chunk over (>= 1; on the CPU the host is split)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the study in --out (same options); without it an existing study "
+        "in --out is an error",
+    )
+    p.add_argument(
+        "--dt",
+        type=positive_float,
+        default=None,
+        help="RK4 step (s, > 0, dividing 0.05 s); when omitted the largest stable step "
+        "dividing 0.05 s is chosen",
+    )
+    p.add_argument(
+        "--gamma",
+        type=nonneg_float,
+        default=0.03,
+        help="Lipschitz constant (>= 0) of phi",
+    )
+    p.add_argument(
+        "--a-row2",
+        choices=("zero", "one"),
+        default="zero",
+        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
+    )
     p.add_argument(
         "--certified-bound",
-        type=float,
+        type=positive_float,
         default=None,
-        help="a certified ultimate bound of ||e|| to compare the runs with (see --certify)",
+        help="a certified ultimate bound (> 0) of ||e|| to compare the runs with; when "
+        "omitted none (see --certify)",
     )
     p.add_argument(
         "--certify",
@@ -40,29 +99,56 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="compute the certified bound of the published gains at --gamma with the "
         "S-procedure certificate (formjax.gains_certificate, a few seconds) and compare",
     )
-    p.add_argument("--traces", type=int, default=200, help="runs whose ||e(t)|| is plotted")
+    p.add_argument(
+        "--traces",
+        type=nonneg_int,
+        default=200,
+        help="runs (>= 0) whose ||e(t)|| is drawn in error_band.png",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no compile notice, no progress bar")
 
 
-class ProgressBar:
-    """A one-line progress bar on stderr with runs/s and the estimated time left."""
+OBS_DT = 0.05  # the engine's default observation step (EngineOptions.obs_dt)
 
-    def __init__(self, stream=None, width: int = 30):
-        self.stream = sys.stderr if stream is None else stream
-        self.width = width
-        self.t0 = time.perf_counter()
 
-    def __call__(self, done: int, total: int, seconds: float) -> None:
-        frac = done / total if total else 1.0
-        rate = done / seconds if seconds > 0 else float("nan")
-        eta = (total - done) / rate if rate and rate == rate and rate > 0 else float("nan")
-        fill = round(self.width * frac)
-        bar = "#" * fill + "-" * (self.width - fill)
-        self.stream.write(f"\r[{bar}] {done}/{total} runs  {rate:,.0f} runs/s  ETA {eta:,.1f} s   ")
-        if done >= total:
-            self.stream.write("\n")
-        self.stream.flush()
+def _multiple_of(value: float, step: float) -> bool:
+    k = round(value / step)
+    return k >= 1 and abs(value - k * step) <= 1e-9 * max(1.0, value)
+
+
+def check(args: argparse.Namespace) -> None:
+    """Checks that involve several options (each names the one to change)."""
+    require(
+        args.tail < args.horizon,
+        "--tail",
+        f"must be < --horizon = {args.horizon:g} (the window [T - tau, T] must start after "
+        f"t = 0), got {args.tail:g}",
+    )
+    for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
+        require(
+            _multiple_of(val, OBS_DT),
+            opt,
+            f"must be a multiple of the observation step {OBS_DT:g} s, got {val:g}",
+        )
+    if args.dt is not None:
+        require(
+            _multiple_of(OBS_DT, args.dt),
+            "--dt",
+            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125), got {args.dt:g}",
+        )
+    require(
+        not (args.certify and args.certified_bound is not None),
+        "--certify",
+        "give --certify or --certified-bound, not both",
+    )
+    manifest = os.path.join(args.out, "manifest.json")
+    require(
+        args.resume or not os.path.exists(manifest),
+        "--out",
+        f"{args.out!r} already holds a study; pass --resume to continue it or choose "
+        "another directory",
+    )
 
 
 def _table(summary: dict) -> str:
@@ -112,6 +198,8 @@ def run(args: argparse.Namespace) -> int:
                     f"certified (S-procedure, published gains, gamma = {args.gamma}): "
                     f"limsup ||e|| <= {cert.e_bound:.4g}, decay rate {cert.decay_rate:.4g} 1/s"
                 )
+        announce_compile(f"the batched engine for {args.devices} device(s)", enabled=not args.quiet)
+        progress = None if args.quiet else StudyProgress()
         res = run_study(
             ex.system,
             ex.params,
@@ -125,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             certified_bound=args.certified_bound,
             n_traces=0 if args.no_plots else args.traces,
-            progress=None if args.quiet else ProgressBar(),
+            progress=progress,
         )
     except (ValueError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -155,7 +243,6 @@ def _plots(res, args) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     from ..plotting.montecarlo import (
         plot_bound_distribution,
@@ -172,5 +259,4 @@ def _plots(res, args) -> None:
     if res.traces is not None:
         figs["error_band.png"] = plot_error_band(*res.traces)
     for name, fig in figs.items():
-        fig.savefig(os.path.join(args.out, name), dpi=110)
-        plt.close(fig)
+        save_figure(fig, os.path.join(args.out, name), dpi=110)

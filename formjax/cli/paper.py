@@ -3,27 +3,29 @@
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
+import os
 import time
 
-import numpy as np
+from ._args import (
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    require,
+    writable_dir,
+)
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
     "Simulates the numerical example of Section 5 (4 followers, 1 leader, the published gains "
-    "c = 6, K and L) from one random initial state, writes PNG figures equivalent to the "
+    "K and L) from one random initial state, writes PNG figures equivalent to the "
     "paper's Figs. 2-6 and summary.json (Lemma 1's Q, p0 and the c bound for both choices of Q, "
     "eig(L1), the closed-loop eigenvalues of the error system (14)/(16), the final and "
     "tail-window maximum of ||e||, the solver and every option used), and prints a short "
-    "summary. The options expose the ambiguities of the printed paper (see NOTES.md)."
+    "summary. The options expose the ambiguities of the printed paper (docs/theory.md)."
 )
 
 SOLVERS = ("tsit5", "dopri5", "dopri8", "kvaerno5")
-CITATION = (
-    "Wang, Zuo, Gong et al., Formation control with disturbance rejection for a class of "
-    "Lipschitz nonlinear systems, Sci China Inf Sci 2017, 60(7):070202"
-)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out",
         default="paper_out",
         metavar="DIR",
-        help="output directory for the PNG figures and summary.json (created if missing)",
+        type=writable_dir,
+        help="output directory for the PNG figures and summary.json (created if missing; "
+        "checked writable before anything runs)",
     )
     parser.add_argument(
         "--a-row2",
@@ -43,10 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--gamma",
-        type=float,
+        type=nonneg_float,
         default=0.03,
-        help="Lipschitz constant g of phi(x) = g [sin x1; sin x2]: 0.03 in the text, 0.05 in "
-        "the captions of Figs. 4-5",
+        help="Lipschitz constant g >= 0 of phi(x) = g [sin x1; sin x2]: 0.03 in the text, "
+        "0.05 in the captions of Figs. 4-5",
     )
     parser.add_argument(
         "--q-choice",
@@ -59,50 +63,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--c",
-        type=float,
+        type=positive_float,
         default=6.0,
-        help="coupling gain c of protocol (5); the paper uses 6",
+        help="coupling gain c > 0 of protocol (5), the paper's value",
     )
     parser.add_argument(
         "--seed",
-        type=int,
+        type=nonneg_int,
         default=0,
-        help="PRNG seed of the random initial state: x_i(0) uniform in [-20, 20]^2, the "
-        "leader at the origin, one random disturbance (amplitude 0.5-1.5, random phase) per "
-        "follower, eta_i(0) = 0",
+        help="PRNG seed (integer >= 0) of the random initial state: x_i(0) uniform in "
+        "[-20, 20]^2, the leader at the origin, one random disturbance (amplitude 0.5-1.5, "
+        "random phase) per follower, eta_i(0) = 0",
     )
     parser.add_argument(
         "--horizon",
-        type=float,
+        type=positive_float,
         default=80.0,
-        help="simulated time in seconds; it must be long enough for the tail window to "
+        help="simulated time in seconds (> 0); it must be long enough for the tail window to "
         "start after the slow observer modes have decayed (tau ~ 11.5 s, so >= 60 s)",
     )
     parser.add_argument(
         "--tail",
-        type=float,
+        type=positive_float,
         default=20.0,
-        help="length in seconds of the final window over which max ||e(t)|| is reported "
-        "(the empirical ultimate bound)",
+        help="length in seconds (0 < tail <= horizon) of the final window over which "
+        "max ||e(t)|| is reported (the empirical ultimate bound)",
     )
     parser.add_argument(
         "--plot-until",
-        type=float,
+        type=positive_float,
         default=20.0,
-        help="end of the time axis of the figures in seconds (the paper shows 0-20 s; "
+        help="end of the time axis of the figures in seconds, at most the horizon (the "
+        "paper shows 0-20 s; "
         "snapshots are taken at 0, 1/4, 1/2, 3/4 and all of it)",
     )
     parser.add_argument(
         "--zoom",
-        type=float,
+        type=positive_float,
         default=5.0,
-        help="end of the zoomed panel of the formation-error figures in seconds",
+        help="end of the zoomed panel of the formation-error figures in seconds (> 0)",
     )
     parser.add_argument(
         "--save-dt",
-        type=float,
+        type=positive_float,
         default=0.01,
-        help="spacing in seconds of the saved time grid (figures and the tail maximum)",
+        help="spacing in seconds (0 < save-dt <= tail) of the saved time grid (figures and "
+        "the tail maximum)",
     )
     parser.add_argument(
         "--solver",
@@ -111,17 +117,58 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="diffrax solver with PID step-size control (tsit5 is accurate and fastest here)",
     )
     parser.add_argument(
-        "--rtol", type=float, default=1e-8, help="relative tolerance of the step-size controller"
+        "--rtol",
+        type=positive_float,
+        default=1e-8,
+        help="relative tolerance (> 0) of the step-size controller",
     )
     parser.add_argument(
-        "--atol", type=float, default=1e-8, help="absolute tolerance of the step-size controller"
+        "--atol",
+        type=positive_float,
+        default=1e-8,
+        help="absolute tolerance (> 0) of the step-size controller",
     )
-    parser.add_argument("--max-steps", type=int, default=200_000, help="step budget of the solver")
-    parser.add_argument("--dpi", type=int, default=150, help="resolution of the PNG figures")
+    parser.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=200_000,
+        help="step budget of the solver (integer >= 1); a run that uses it up is reported as "
+        "failed, with exit status 1",
+    )
+    parser.add_argument(
+        "--dpi", type=positive_int, default=150, help="resolution of the PNG figures (1 to 1200)"
+    )
     parser.add_argument(
         "--no-figures",
         action="store_true",
         help="write summary.json only (no PNGs, no matplotlib)",
+    )
+
+
+def check(args: argparse.Namespace) -> None:
+    """Checks that involve several options (each names the one to change)."""
+    require(
+        args.tail < args.horizon,
+        "--tail",
+        f"must be < --horizon = {args.horizon:g} (the window must start after t = 0), "
+        f"got {args.tail:g}",
+    )
+    require(args.dpi <= 1200, "--dpi", f"must be an integer in [1, 1200], got {args.dpi}")
+    require(
+        args.plot_until <= args.horizon,
+        "--plot-until",
+        f"must be <= --horizon = {args.horizon:g}, got {args.plot_until:g}",
+    )
+    require(
+        args.save_dt <= args.tail,
+        "--save-dt",
+        f"must be <= --tail = {args.tail:g} (the tail window needs saved points), "
+        f"got {args.save_dt:g}",
+    )
+    require(
+        args.horizon / args.save_dt <= 10_000_000,
+        "--save-dt",
+        f"gives {args.horizon / args.save_dt:.3g} saved points; at most 1e7 (raise --save-dt)",
     )
 
 
@@ -136,209 +183,53 @@ def _solver(name: str):
     }[name]()
 
 
-def _lemma_dict(lem) -> dict:
-    return {
-        "choice": lem.choice,
-        "Q_construction": "diag(1/q)" if lem.choice == "paper" else "diag(q)",
-        "Q_diag": [float(v) for v in lem.q],
-        "p0": float(lem.p0),
-        "q_min": float(lem.q_min),
-        "q_max": float(lem.q_max),
-        "c_bound": float(lem.c_min),
-        "c_bound_formula": "c >= 2 q_max / p0",
-    }
-
-
-def _complex_list(z) -> dict:
-    z = np.asarray(z, dtype=complex)
-    order = np.lexsort((z.imag, z.real))
-    z = z[order]
-    return {"real": [float(v) for v in z.real], "imag": [float(v) for v in z.imag]}
-
-
-def _check(args) -> None:
-    if not args.horizon > 0:
-        raise SystemExit(f"formjax paper: --horizon must be > 0, got {args.horizon}")
-    if not 0 < args.tail <= args.horizon:
-        raise SystemExit(f"formjax paper: --tail must be in (0, horizon], got {args.tail}")
-    if not 0 < args.plot_until <= args.horizon:
-        raise SystemExit(
-            f"formjax paper: --plot-until must be in (0, horizon = {args.horizon}], "
-            f"got {args.plot_until}"
-        )
-    if not 0 < args.save_dt <= args.horizon:
-        raise SystemExit(f"formjax paper: --save-dt must be in (0, horizon], got {args.save_dt}")
-    if args.gamma < 0:
-        raise SystemExit(f"formjax paper: --gamma must be >= 0, got {args.gamma}")
-
-
 def run(args) -> int:
     """Run the Section 5 reproduction; returns 0 when the simulation succeeded."""
-    _check(args)
     t_start = time.perf_counter()
-    import jax
-    import jax.numpy as jnp
+    from .._io import write_json
+    from ..examples import reproduce_section5
 
-    from ..dynamics import error_system_matrix
-    from ..examples import PAPER_K, PAPER_OBSERVER_GAIN, paper_example
-    from ..graph import lemma1
-    from ..sampling import sample_run
-    from ..simulate import simulate
-
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ex = paper_example(a_row2=args.a_row2, gamma=args.gamma, q_choice=args.q_choice)
-    system = ex.system
-    params = system.make_params(args.c, PAPER_K, PAPER_OBSERVER_GAIN)
-    other = "lemma" if args.q_choice == "paper" else "paper"
-    lem, lem_other = ex.lemma, lemma1(system.L1, other)
-
-    M = error_system_matrix(system, params)
-    eig_err = np.linalg.eigvals(M)
-    eig_L1 = np.linalg.eigvals(np.asarray(system.L1))
-
-    y0 = sample_run(jax.random.PRNGKey(args.seed), 0, system, ex.initial)
-    n_save = round(args.horizon / args.save_dt) + 1
-    ts = jnp.linspace(0.0, args.horizon, n_save)
-    t_sim = time.perf_counter()
-    traj = simulate(
-        system,
-        params,
-        y0,
-        args.horizon,
-        saveat=ts,
+    res = reproduce_section5(
+        a_row2=args.a_row2,
+        gamma=args.gamma,
+        q_choice=args.q_choice,
+        c=args.c,
+        seed=args.seed,
+        horizon=args.horizon,
+        tail=args.tail,
+        save_dt=args.save_dt,
         solver=_solver(args.solver),
         rtol=args.rtol,
         atol=args.atol,
         max_steps=args.max_steps,
     )
-    jax.block_until_ready(traj.ys)
-    t_sim = time.perf_counter() - t_sim
-
-    e_norm = np.asarray(traj.error_norm)
-    w_norm = np.asarray(traj.observer_error_norm)
-    tail_max = float(traj.tail_max(args.tail))
-    figures = []
-    if not args.no_figures:
-        figures = _figures(traj, out, args)
-
-    slow = float(np.max(eig_err.real))
-    summary = {
-        "paper": CITATION,
-        "options": {
-            k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"
-        },
-        "lemma1": _lemma_dict(lem),
-        "lemma1_other_choice": _lemma_dict(lem_other),
-        "c": float(args.c),
-        "c_satisfies_bound": {
-            lem.choice: bool(args.c >= lem.c_min),
-            lem_other.choice: bool(args.c >= lem_other.c_min),
-        },
-        "gains": {
-            "K": np.asarray(params.K).tolist(),
-            "observer_gain_L": np.asarray(params.observer_gain).tolist(),
-        },
-        "A": np.asarray(system.A).tolist(),
-        "eig_L1": _complex_list(eig_L1),
-        "error_system_eigenvalues": {
-            **_complex_list(eig_err),
-            "ordering": "(e_1..e_N, w_til_1..w_til_N), linear part of (14)/(16)",
-            "min_real": float(np.min(eig_err.real)),
-            "max_real": slow,
-            "slowest_time_constant_s": float(-1.0 / slow) if slow < 0 else None,
-            "hurwitz": bool(slow < 0),
-        },
-        "simulation": {
-            "ok": bool(traj.ok),
-            "status": traj.message,
-            "horizon_s": float(args.horizon),
-            "saved_points": n_save,
-            "num_steps": int(traj.num_steps),
-            "num_rejected_steps": int(traj.num_rejected_steps),
-            "solver": {
-                "name": type(_solver(args.solver)).__name__,
-                "stepsize_controller": "PIDController",
-                "rtol": args.rtol,
-                "atol": args.atol,
-                "max_steps": args.max_steps,
-            },
-            "seed": args.seed,
-            "initial_state": {
-                "leader": np.asarray(y0.leader).tolist(),
-                "x": np.asarray(y0.x).tolist(),
-                "w": np.asarray(y0.w).tolist(),
-                "eta": np.asarray(y0.eta).tolist(),
-            },
-            "e_norm_initial": float(e_norm[0]),
-            "e_norm_final": float(e_norm[-1]),
-            "tail_window_s": [float(args.horizon - args.tail), float(args.horizon)],
-            "e_norm_tail_max": tail_max,
-            "w_til_norm_initial": float(w_norm[0]),
-            "w_til_norm_final": float(w_norm[-1]),
-            "simulation_wall_s": round(t_sim, 3),
-        },
-        "figures": figures,
-        "total_wall_s": None,
-    }
+    summary = {"options": {k: v for k, v in vars(args).items() if not k.startswith("_")}}
+    summary.update(res.summary())
+    os.makedirs(args.out, exist_ok=True)
+    summary["figures"] = [] if args.no_figures else _save_figures(res, args)
     summary["total_wall_s"] = round(time.perf_counter() - t_start, 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _print_summary(summary, out)
-    return 0 if traj.ok else 1
+    write_json(os.path.join(args.out, "summary.json"), summary)
+    _print_summary(summary, args.out)
+    if not res.ok:
+        print(f"formjax paper: the simulation failed: {res.trajectory.message}")
+    return 0 if res.ok else 1
 
 
-def _figures(traj, out: pathlib.Path, args) -> list[str]:
+def _save_figures(res, args) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
-    from ..plotting.paper import (
-        plot_formation_errors,
-        plot_observer_errors,
-        plot_snapshots,
-        plot_trajectories,
-    )
+    from ..plotting.paper import section5_figures
+    from ._files import save_figure
 
-    T = args.plot_until
-    names = []
-
-    def save(fig, name):
-        fig.savefig(out / name, dpi=args.dpi)
-        plt.close(fig)
-        names.append(name)
-
-    fig, axes = plt.subplots(1, 2, figsize=(12.0, 5.5), layout="constrained")
-    plot_trajectories(traj, t_max=T, ax=axes[0])
-    plot_trajectories(
-        traj,
-        t_min=T / 2,
-        t_max=T,
-        ax=axes[1],
-        title=f"Steady formation, t = {T / 2:g} to {T:g} s",
-    )
-    fig.suptitle(f"Fig. 2: trajectories in the $x_1$-$x_2$ plane (gamma = {args.gamma:g})")
-    save(fig, "fig2_trajectories.png")
-
-    fig = plot_snapshots(traj, tuple(T * k / 4 for k in range(5)))
-    fig.suptitle(
-        "Fig. 3: formation snapshots (numbers: followers; hollow: desired $x_0 + d_i$; "
-        "\u2605: leader)"
-    )
-    save(fig, "fig3_snapshots.png")
-
-    for comp, num in ((0, 4), (1, 5)):
-        fig = plot_formation_errors(traj, comp, t_max=T, zoom=min(args.zoom, T))
-        fig.suptitle(f"Fig. {num}: formation errors of state {comp + 1} (gamma = {args.gamma:g})")
-        save(fig, f"fig{num}_formation_error_state{comp + 1}.png")
-
-    fig = plot_observer_errors(traj, t_max=T)
-    fig.suptitle("Fig. 6: disturbance-estimation errors $\\hat w_i - w_i$")
-    save(fig, "fig6_disturbance_estimation_error.png")
-    return names
+    figs = section5_figures(res.trajectory, t_max=args.plot_until, zoom=args.zoom, gamma=args.gamma)
+    for name, fig in figs.items():
+        save_figure(fig, os.path.join(args.out, name), dpi=args.dpi)
+    return list(figs)
 
 
-def _print_summary(s: dict, out: pathlib.Path) -> None:
+def _print_summary(s: dict, out: str) -> None:
     lem, oth, sim = s["lemma1"], s["lemma1_other_choice"], s["simulation"]
     ev = s["error_system_eigenvalues"]
     eig_l1 = ", ".join(
@@ -364,7 +255,7 @@ def _print_summary(s: dict, out: pathlib.Path) -> None:
         f"  ||e||: initial {sim['e_norm_initial']:.4g}, final {sim['e_norm_final']:.4g}, "
         f"max over t in [{sim['tail_window_s'][0]:g}, {sim['tail_window_s'][1]:g}] s = "
         f"{sim['e_norm_tail_max']:.4g}",
-        f"  wrote {out / 'summary.json'}"
+        f"  wrote {os.path.join(out, 'summary.json')}"
         + (f" and {len(s['figures'])} figures" if s["figures"] else ""),
         f"  total time {s['total_wall_s']:.1f} s",
     ]

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
+
+from ._args import (
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    require,
+    writable_file,
+)
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -27,29 +35,59 @@ def add_arguments(parser) -> None:
         default="zero",
         help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
     )
-    parser.add_argument("--gamma", type=float, default=0.03, help="Lipschitz constant of phi")
+    parser.add_argument(
+        "--gamma",
+        type=nonneg_float,
+        default=0.03,
+        help="Lipschitz constant (>= 0) of phi that Theorem 1 must cover",
+    )
     parser.add_argument(
         "--q-choice",
         choices=("paper", "lemma", "optimized"),
         default="paper",
-        help="Lemma 1's Q: diag(1/q) (paper), diag(q) (lemma) or max p0/q_max",
+        help="Lemma 1's Q: diag(1/q) ('paper', the printed numbers), diag(q) ('lemma', "
+        "q = (L1^T)^-1 1) or the diagonal Q maximising p0/q_max ('optimized')",
     )
-    parser.add_argument("--c", type=float, default=6.0, help="coupling gain c")
-    parser.add_argument("--kappa", type=float, default=None, help="kappa of Theorem 1")
-    parser.add_argument("--p1", type=float, default=None, help="observer scale p1 of (11)")
+    parser.add_argument(
+        "--c", type=positive_float, default=6.0, help="coupling gain c (> 0) of protocol (5)"
+    )
+    parser.add_argument(
+        "--kappa",
+        type=positive_float,
+        default=None,
+        help="kappa (> 0) of Theorem 1; with --p1 solves at this point (omit both to search "
+        "for the best design)",
+    )
+    parser.add_argument(
+        "--p1",
+        type=positive_float,
+        default=None,
+        help="observer scale p1 (> 0) of (11); give it together with --kappa",
+    )
     parser.add_argument(
         "--kappa1",
-        type=float,
+        type=positive_float,
         default=None,
-        help="margin kappa1 (default 1e-4 with --kappa/--p1; optimised otherwise)",
+        help="margin kappa1 (> 0) of the LMIs; when omitted 1e-4 with --kappa/--p1, "
+        "optimised otherwise",
     )
     parser.add_argument(
         "--scan",
         action="store_true",
-        help="map the margins of (12), (13) on a log (kappa, p1) grid",
+        help="map the margins of (12), (13) on a log (kappa, p1) grid and draw them to --png",
     )
-    parser.add_argument("--grid", type=int, default=25, help="points per axis of --scan")
-    parser.add_argument("--png", default="synthesis_scan.png", help="figure written by --scan")
+    parser.add_argument(
+        "--grid",
+        type=positive_int,
+        default=25,
+        help="points per axis of --scan (1 to 400)",
+    )
+    parser.add_argument(
+        "--png",
+        type=writable_file,
+        default="synthesis_scan.png",
+        help="figure written by --scan (its folder must exist and be writable)",
+    )
     parser.add_argument(
         "--no-published",
         action="store_true",
@@ -57,15 +95,47 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--simulate",
-        type=int,
+        type=nonneg_int,
         default=0,
         metavar="N",
-        help="simulate N random initial conditions of each certified design and compare "
-        "||e(t)|| with its certified bound",
+        help="simulate N >= 0 random initial conditions of each certified design and compare "
+        "||e(t)|| with its certified bound (0: no simulation)",
     )
-    parser.add_argument("--horizon", type=float, default=60.0, help="simulated time (s)")
-    parser.add_argument("--window", type=float, default=20.0, help="tail window (s)")
-    parser.add_argument("--json", metavar="PATH", default=None, help="write the results as JSON")
+    parser.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=60.0,
+        help="simulated time of --simulate (s, > 0)",
+    )
+    parser.add_argument(
+        "--window",
+        type=positive_float,
+        default=20.0,
+        help="tail window of --simulate (s, 0 < window <= horizon)",
+    )
+    parser.add_argument(
+        "--json",
+        metavar="PATH",
+        type=writable_file,
+        default=None,
+        help="write the results as JSON to PATH (its folder must exist and be writable); "
+        "when omitted nothing is written",
+    )
+
+
+def check(args) -> None:
+    """Checks that involve several options."""
+    require(
+        (args.kappa is None) == (args.p1 is None),
+        "--kappa" if args.kappa is None else "--p1",
+        "give both --kappa and --p1, or neither",
+    )
+    require(args.grid <= 400, "--grid", f"must be an integer in [1, 400], got {args.grid}")
+    require(
+        args.window <= args.horizon,
+        "--window",
+        f"must be <= --horizon = {args.horizon:g}, got {args.window:g}",
+    )
 
 
 def _fmt(a) -> str:
@@ -97,7 +167,7 @@ def _design_report(des, out) -> dict:
     )
     out(
         f"  certified ultimate bound: limsup ||e|| <= {b.e_bound:.5g} "
-        f"(NOTES.md formula {b.notes_e_bound:.5g}), eps0 = {b.eps0:.5g}, "
+        f"(conservative form {b.notes_e_bound:.5g}, docs/theory.md), eps0 = {b.eps0:.5g}, "
         f"V decay rate {b.decay_rate:.3g} /s"
     )
     return des.to_dict()
@@ -107,6 +177,7 @@ def run(args) -> int:
     """Run the subcommand; returns the exit status."""
     from .. import paper_example
     from .._errors import InfeasibleLMIError
+    from .._io import write_json
     from ..certificates import gains_certificate, optimized_q
     from ..graph import lemma1
     from ..synthesis import (
@@ -152,10 +223,7 @@ def run(args) -> int:
         )
     status = 0
 
-    if args.kappa is not None or args.p1 is not None:
-        if args.kappa is None or args.p1 is None:
-            print("error: give both --kappa and --p1 (or neither)")
-            return 2
+    if args.kappa is not None:
         kappa1 = 1e-4 if args.kappa1 is None else args.kappa1
         out(f"\nDesign at kappa = {args.kappa:g}, p1 = {args.p1:g}, kappa1 = {kappa1:g}:")
         t0 = time.perf_counter()
@@ -241,11 +309,9 @@ def run(args) -> int:
         import matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from ._files import save_figure
 
-        fig = fm.plot()
-        fig.savefig(args.png, dpi=120)
-        plt.close(fig)
+        save_figure(fm.plot(), args.png, dpi=120)
         out(f"  heat map written to {args.png}")
         result["scan"] = fm.to_dict()
     if not args.no_published:
@@ -270,8 +336,7 @@ def run(args) -> int:
                 ex, None, args, out, bound=cert.e_bound
             )
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2, default=_json_default)
+        write_json(args.json, result)
         print(f"\nJSON written to {args.json}")
     return status
 
@@ -318,13 +383,3 @@ def _simulate(ex, des, args, out, bound=None) -> dict:
         f"{res['inside_bound_whole_run']}"
     )
     return res
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    return str(o)

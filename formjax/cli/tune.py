@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
-import json
-import pathlib
+import os
 import time
 
 import numpy as np
+
+from ._args import (
+    ArgError,
+    fraction,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    require,
+    writable_dir,
+)
+from ._files import save_figure
+from ._progress import StepProgress, announce_compile
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -24,82 +36,198 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     """Options of ``formjax tune``."""
-    parser.add_argument("--steps", type=int, default=10, help="optimiser steps")
-    parser.add_argument("--mode", choices=("empirical", "certified"), default="empirical")
-    parser.add_argument("--out", default="tune_out", metavar="DIR", help="output directory")
+    parser.add_argument(
+        "--steps", type=nonneg_int, default=10, help="optimiser steps (>= 0; 0 evaluates x0)"
+    )
+    parser.add_argument(
+        "--mode",
+        choices=("empirical", "certified"),
+        default="empirical",
+        help="the loss: 'empirical' is a smooth statistic (--statistic) of the simulated "
+        "tail-window maximum of ||e|| over --runs fixed runs, with (K, L) from Theorem 1 at "
+        "--design-gamma and the plant at --gamma; 'certified' is Theorem 1's certified "
+        "ultimate bound at --gamma (no simulation in the loss, --eval-runs runs per step "
+        "for reference)",
+    )
+    parser.add_argument(
+        "--out",
+        type=writable_dir,
+        default="tune_out",
+        metavar="DIR",
+        help="output directory (created at the end, after a successful run; checked "
+        "writable before anything runs)",
+    )
     parser.add_argument(
         "--gamma",
-        type=float,
+        type=nonneg_float,
         default=None,
-        help="plant gamma (default 0.03 empirical, 0.005 certified)",
+        help="plant gamma (>= 0); when omitted 0.03 (the paper's) in empirical mode, 0.005 "
+        "in certified mode (Theorem 1 cannot certify 0.03)",
     )
     parser.add_argument(
         "--design-gamma",
-        type=float,
+        type=nonneg_float,
         default=0.005,
-        help="gamma at which (12)-(13) are solved in empirical mode (must be certifiable)",
+        help="gamma (>= 0) at which (12)-(13) are solved in empirical mode; Theorem 1 must "
+        "certify it at the initial point (checked before anything is written)",
     )
-    parser.add_argument("--a-row2", choices=("zero", "one"), default="zero")
-    parser.add_argument("--q-choice", choices=("paper", "lemma", "optimized"), default="paper")
-    parser.add_argument("--c", type=float, default=6.0, help="initial c")
-    parser.add_argument("--kappa", type=float, default=0.03, help="initial kappa")
-    parser.add_argument("--p1", type=float, default=400.0, help="initial p1")
-    parser.add_argument("--kappa1", type=float, default=1e-2, help="initial (or fixed) kappa1")
     parser.add_argument(
-        "--tune", default="c,kappa,p1", help="comma-separated scalars to tune (c,kappa,p1,kappa1)"
+        "--a-row2",
+        choices=("zero", "one"),
+        default="zero",
+        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
+    )
+    parser.add_argument(
+        "--q-choice",
+        choices=("paper", "lemma", "optimized"),
+        default="paper",
+        help="Lemma 1's Q used in Theorem 1: diag(1/q) ('paper', the printed numbers), "
+        "diag(q) ('lemma', q = (L1^T)^-1 1) or the diagonal Q maximising p0/q_max "
+        "('optimized'); it sets Lemma 1's lower bound on c and enters the LMIs",
+    )
+    parser.add_argument(
+        "--c",
+        type=positive_float,
+        default=6.0,
+        help="initial coupling gain c (> 0, at least Lemma 1's bound)",
+    )
+    parser.add_argument("--kappa", type=positive_float, default=0.03, help="initial kappa (> 0)")
+    parser.add_argument("--p1", type=positive_float, default=400.0, help="initial p1 (> 0)")
+    parser.add_argument(
+        "--kappa1", type=positive_float, default=1e-2, help="initial (or fixed) kappa1 (> 0)"
+    )
+    parser.add_argument(
+        "--tune",
+        default="c,kappa,p1",
+        help="comma-separated, distinct scalars to tune, from c, kappa, p1, kappa1 (the "
+        "others stay at their initial values)",
     )
     parser.add_argument(
         "--min-lmi-margin",
-        type=float,
+        type=nonneg_float,
         default=0.0,
-        help="reject iterates whose LMI (12) or (13) slack is below this (0: certificate only)",
+        help="reject iterates whose LMI (12) or (13) slack is below this (>= 0; 0: the "
+        "certificate alone decides)",
     )
-    parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (log coords)")
-    parser.add_argument("--grad", choices=("forward", "reverse"), default="forward")
-    parser.add_argument("--runs", type=int, default=16, help="training runs (empirical)")
-    parser.add_argument("--heldout", type=int, default=256, help="held-out runs")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the training runs")
-    parser.add_argument("--heldout-seed", type=int, default=1, help="seed of the held-out runs")
-    parser.add_argument("--eval-runs", type=int, default=16, help="per-step runs (certified)")
-    parser.add_argument("--horizon", type=float, default=60.0, help="simulated time (s)")
-    parser.add_argument("--tail", type=float, default=20.0, help="tail window (s)")
-    parser.add_argument("--temperature", type=float, default=1e-3, help="soft-max T")
-    parser.add_argument("--statistic", choices=("mean", "cvar"), default="mean")
-    parser.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
-    parser.add_argument("--energy-weight", type=float, default=0.0, help="control-energy weight")
     parser.add_argument(
-        "--linear", choices=("dense", "sparse"), default="dense", help="engine's linear form"
+        "--lr",
+        type=positive_float,
+        default=0.1,
+        help="Adam learning rate (> 0) in log coordinates (0.1 is about 10 %% per step)",
+    )
+    parser.add_argument(
+        "--grad",
+        choices=("forward", "reverse"),
+        default="forward",
+        help="how the gradient of the loss is computed: 'forward' (jvp, one tangent per "
+        "tuned scalar, cheapest for few scalars) or 'reverse' (vjp through the simulation, "
+        "memory grows with the horizon)",
+    )
+    parser.add_argument(
+        "--runs", type=positive_int, default=16, help="training runs (>= 1, empirical mode)"
+    )
+    parser.add_argument(
+        "--heldout",
+        type=positive_int,
+        default=256,
+        help="fresh runs (>= 1) on which initial, tuned and published gains are compared",
+    )
+    parser.add_argument(
+        "--seed", type=nonneg_int, default=0, help="seed of the training runs (>= 0)"
+    )
+    parser.add_argument(
+        "--heldout-seed",
+        type=nonneg_int,
+        default=1,
+        help="seed of the held-out runs (>= 0, differ from --seed for a fair check)",
+    )
+    parser.add_argument(
+        "--eval-runs",
+        type=nonneg_int,
+        default=16,
+        help="runs simulated per step in certified mode, for reference (>= 0)",
+    )
+    parser.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=60.0,
+        help="simulated time (s, > 0, a multiple of 0.05 s)",
+    )
+    parser.add_argument(
+        "--tail",
+        type=positive_float,
+        default=20.0,
+        help="tail window (s, 0 < tail < horizon, a multiple of 0.05 s)",
+    )
+    parser.add_argument(
+        "--temperature",
+        type=positive_float,
+        default=1e-3,
+        help="temperature T (> 0, units of ||e||) of the soft tail maximum; smaller is "
+        "closer to the hard maximum and less smooth",
+    )
+    parser.add_argument(
+        "--statistic",
+        choices=("mean", "cvar"),
+        default="mean",
+        help="how the per-run soft tail maxima are combined into the empirical loss: "
+        "'mean' over the runs, or 'cvar', the mean of the worst (1 - alpha) fraction",
+    )
+    parser.add_argument(
+        "--alpha", type=fraction, default=0.9, help="CVaR level in (0, 1) of --statistic cvar"
+    )
+    parser.add_argument(
+        "--energy-weight",
+        type=nonneg_float,
+        default=0.0,
+        help="weight (>= 0) of the mean control energy added to the empirical loss",
+    )
+    parser.add_argument(
+        "--linear",
+        choices=("dense", "sparse"),
+        default="dense",
+        help="the engine's linear form: 'dense' compiles faster, 'sparse' scales with the "
+        "graph's non-zeros",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar, no step lines")
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
+DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
 
 
-def _write_parquet(path, columns) -> str | None:
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:  # pragma: no cover - pyarrow is a dependency
-        return "pyarrow missing"
-    cols = {}
-    for k, v in columns.items():
-        if k == "rejections":
-            v = [None if r is None else json.dumps(r) for r in v]
-        cols[k] = v
-    pq.write_table(pa.table(cols), path)
-    return None
+def check(args) -> None:
+    """Checks that involve several options (pure Python, before any computation)."""
+    names = [t.strip() for t in args.tune.split(",") if t.strip()]
+    require(
+        bool(names) and set(names) <= set(DESIGN_NAMES) and len(set(names)) == len(names),
+        "--tune",
+        f"must list distinct names from {', '.join(DESIGN_NAMES)}, got {args.tune!r}",
+    )
+    require(
+        args.tail < args.horizon,
+        "--tail",
+        f"must be < --horizon = {args.horizon:g}, got {args.tail:g}",
+    )
+    for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
+        k = round(val / 0.05)
+        require(
+            k >= 1 and abs(val - 0.05 * k) <= 1e-9 * max(1.0, val),
+            opt,
+            f"must be a multiple of the observation step 0.05 s, got {val:g}",
+        )
+
+
+def _record_line(t0):
+    def fmt(rec) -> str:
+        flag = "" if rec.get("accepted", True) else "  (rejected, design kept)"
+        return (
+            f"step {rec['step']:3d}  loss {rec['loss']:.6g}  c {rec['c']:.5g}  "
+            f"kappa {rec['kappa']:.5g}  p1 {rec['p1']:.5g}  kappa1 {rec['kappa1']:.4g}  "
+            f"backtracks {rec['backtracks']}  [{time.perf_counter() - t0:.1f} s]{flag}"
+        )
+
+    return fmt
 
 
 def _surrogate(objective, x) -> dict:
@@ -122,8 +250,12 @@ def _surrogate(objective, x) -> dict:
 
 
 def run(args) -> int:
+    """Tune, check on held-out runs, then write every output file (nothing on failure)."""
+    from .._errors import InfeasibleLMIError
+    from .._io import write_json, write_parquet
     from ..engine import EngineOptions
     from ..examples import paper_example
+    from ..synthesis import synthesize
     from ..tuning import (
         CertifiedObjective,
         DesignPoint,
@@ -132,14 +264,28 @@ def run(args) -> int:
         tune,
     )
 
-    if args.steps < 0:
-        raise SystemExit("formjax tune: --steps must be >= 0")
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     ex = paper_example(a_row2=args.a_row2, gamma=gamma, q_choice="paper")
     system = ex.system
     options = EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear)
+    design_gamma = args.design_gamma if args.mode == "empirical" else gamma
+    try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
+        synthesize(
+            system,
+            c=args.c,
+            kappa=args.kappa,
+            p1=args.p1,
+            gamma=design_gamma,
+            kappa1=args.kappa1,
+            q=args.q_choice,
+        )
+    except InfeasibleLMIError as err:
+        raise ArgError(
+            "--design-gamma" if args.mode == "empirical" else "--gamma",
+            f"Theorem 1 has no certified design at gamma = {design_gamma:g} and the "
+            f"initial point c = {args.c:g}, kappa = {args.kappa:g}, p1 = {args.p1:g}, "
+            f"kappa1 = {args.kappa1:g}: {str(err).splitlines()[0]}",
+        ) from None
     t0 = time.perf_counter()
     if args.mode == "empirical":
         obj = EmpiricalObjective(
@@ -160,36 +306,34 @@ def run(args) -> int:
         obj = CertifiedObjective(system, gamma=gamma, q=args.q_choice)
     x0 = DesignPoint(args.c, args.kappa, args.p1, args.kappa1)
 
-    def progress(rec):
-        flag = "" if rec.get("accepted", True) else "  (rejected, design kept)"
-        print(
-            f"step {rec['step']:3d}  loss {rec['loss']:.6g}  c {rec['c']:.5g}  "
-            f"kappa {rec['kappa']:.5g}  p1 {rec['p1']:.5g}  kappa1 {rec['kappa1']:.4g}  "
-            f"backtracks {rec['backtracks']}  [{time.perf_counter() - t0:.1f} s]{flag}",
-            flush=True,
-        )
-
     print(
         f"formjax tune: mode {args.mode}, plant gamma {gamma:g}, design gamma "
-        f"{obj.design_gamma:g}, tuning {args.tune}, {args.steps} steps, grad {args.grad}"
+        f"{obj.design_gamma:g}, tuning {args.tune}, {args.steps} steps, grad {args.grad}",
+        flush=True,
     )
-    res = tune(
-        obj,
-        x0,
-        steps=args.steps,
-        tuned=args.tune,
-        learning_rate=args.lr,
-        grad_mode=args.grad,
-        min_lmi_margin=args.min_lmi_margin,
-        eval_runs=args.eval_runs if args.mode == "certified" else 0,
-        callback=progress,
-    )
+    announce_compile("the loss and its gradient", enabled=not args.quiet)
+    progress = None if args.quiet else StepProgress(args.steps, _record_line(t0))
+    try:
+        res = tune(
+            obj,
+            x0,
+            steps=args.steps,
+            tuned=args.tune,
+            learning_rate=args.lr,
+            grad_mode=args.grad,
+            min_lmi_margin=args.min_lmi_margin,
+            eval_runs=args.eval_runs if args.mode == "certified" else 0,
+            callback=progress,
+        )
+    finally:
+        if progress is not None:
+            progress.close()
     print(f"stopped: {res.stopped}; best loss {min(res.losses):.6g} (initial {res.losses[0]:.6g})")
 
-    surrogate = None
+    files: dict[str, object] = {}
     if args.mode == "empirical":
         surrogate = _surrogate(obj, res.initial.as_array())
-        (out / "surrogate.json").write_text(json.dumps(_jsonable(surrogate), indent=2))
+        files["surrogate.json"] = surrogate
         print(
             f"soft tail max (T = {surrogate['temperature']:g}) {surrogate['soft']:.6g} vs hard "
             f"{surrogate['hard']:.6g} ({100 * surrogate['relative_gap']:.2f} % below); "
@@ -201,15 +345,15 @@ def run(args) -> int:
     designs = {
         "initial": des0.params(system, gamma=gamma),
         "tuned": res.best_design.params(system, gamma=gamma),
+        "published (paper)": ex.params,
     }
-    designs["published (paper)"] = ex.params
     held = evaluate_designs(
         system,
         designs,
         runs=args.heldout,
         seed=args.heldout_seed,
         initial=ex.initial,
-        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
+        options=options,
     )
     covers = gamma <= obj.design_gamma * (1 + 1e-12)
     certified = {
@@ -240,9 +384,8 @@ def run(args) -> int:
     all_cert = all(h["certificate_ok"] for h in accepted)
     print(f"every accepted iterate certified at the design gamma: {all_cert} ({len(accepted)})")
 
-    (out / "history.json").write_text(json.dumps(_jsonable(res.to_dict()), indent=2))
-    err = _write_parquet(out / "history.parquet", res.columns())
-    design = {
+    files["history.json"] = res.to_dict()
+    files["design.json"] = {
         "design": res.best_design.to_dict(),
         "design_point": res.best.to_dict(),
         "design_gamma": obj.design_gamma,
@@ -255,8 +398,7 @@ def run(args) -> int:
             "cover the simulated plant, whose gamma is larger"
         ),
     }
-    (out / "design.json").write_text(json.dumps(_jsonable(design), indent=2))
-    summary = {
+    files["heldout.json"] = {
         "heldout": held.to_dict(),
         "improvement_mean": imp,
         "improvement_p95": held.improvement("initial", "tuned", "p95"),
@@ -264,21 +406,37 @@ def run(args) -> int:
         "all_accepted_iterates_certified": all_cert,
         "wall_time_s": time.perf_counter() - t0,
     }
-    (out / "heldout.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    figures = {}
     if not args.no_plots:
         import matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         from ..plotting.tuning import plot_bound_comparison, plot_tuning_history
 
-        fig = plot_tuning_history(res)
-        fig.savefig(out / "tuning_history.png", dpi=120)
-        plt.close(fig)
-        fig = plot_bound_comparison(held, certified=certified if covers else None)
-        fig.savefig(out / "bound_before_after.png", dpi=120)
-        plt.close(fig)
-    files = sorted(p.name for p in out.iterdir())
-    print(f"wrote {out}/: {', '.join(files)}" + (f" (parquet: {err})" if err else ""))
+        figures["tuning_history.png"] = plot_tuning_history(res)
+        figures["bound_before_after.png"] = plot_bound_comparison(
+            held, certified=certified if covers else None
+        )
+
+    # every result exists in memory before the first file is written
+    os.makedirs(args.out, exist_ok=True)
+    for name, doc in files.items():
+        write_json(os.path.join(args.out, name), doc)
+    write_parquet(os.path.join(args.out, "history.parquet"), _history_columns(res.columns()))
+    for name, fig in figures.items():
+        save_figure(fig, os.path.join(args.out, name), dpi=120)
+    names = sorted([*files, "history.parquet", *figures])
+    print(f"wrote {args.out}/: {', '.join(names)}")
     return 0
+
+
+def _history_columns(columns: dict) -> dict:
+    """History columns for Parquet: lists and dicts (rejections) as JSON text."""
+    from .._io import dumps_json
+
+    out = {}
+    for k, v in columns.items():
+        if any(isinstance(x, list | dict) for x in v):
+            v = [None if x is None else dumps_json(x, indent=None).strip() for x in v]
+        out[k] = v
+    return out

@@ -17,6 +17,7 @@ __all__ = [
     "plot_observer_errors",
     "plot_snapshots",
     "plot_trajectories",
+    "section5_figures",
 ]
 
 
@@ -236,3 +237,49 @@ def plot_observer_errors(traj, *, t_max: float = 20.0, zoom_from: float | None =
             a.grid(True, alpha=0.3)
             a.legend(loc="best", fontsize=8)
     return fig
+
+
+def section5_figures(traj, *, t_max: float = 20.0, zoom: float = 5.0, gamma=None) -> dict:
+    """Figs. 2-6 of the paper from one run, keyed by the PNG file names ``formjax paper`` uses.
+
+    Args:
+        traj: a Trajectory of one run saved at least up to ``t_max``.
+        t_max: end of the time axes (s); the snapshots are at 0, 1/4, 1/2, 3/4 and all of it.
+        zoom: end of the zoomed panel of Figs. 4-5 (s, capped at ``t_max``).
+        gamma: shown in the titles when given.
+
+    Returns:
+        ``{file name: Figure}``; close them after saving.
+    """
+    import matplotlib.pyplot as plt
+
+    g = "" if gamma is None else f" (gamma = {float(gamma):g})"
+    figs = {}
+    fig, axes = plt.subplots(1, 2, figsize=(12.0, 5.5), layout="constrained")
+    plot_trajectories(traj, t_max=t_max, ax=axes[0])
+    plot_trajectories(
+        traj,
+        t_min=t_max / 2,
+        t_max=t_max,
+        ax=axes[1],
+        title=f"Steady formation, t = {t_max / 2:g} to {t_max:g} s",
+    )
+    fig.suptitle(f"Fig. 2: trajectories in the $x_1$-$x_2$ plane{g}")
+    figs["fig2_trajectories.png"] = fig
+
+    fig = plot_snapshots(traj, tuple(t_max * k / 4 for k in range(5)))
+    fig.suptitle(
+        "Fig. 3: formation snapshots (numbers: followers; hollow: desired $x_0 + d_i$; "
+        "\u2605: leader)"
+    )
+    figs["fig3_snapshots.png"] = fig
+
+    for comp, num in ((0, 4), (1, 5)):
+        fig = plot_formation_errors(traj, comp, t_max=t_max, zoom=min(zoom, t_max))
+        fig.suptitle(f"Fig. {num}: formation errors of state {comp + 1}{g}")
+        figs[f"fig{num}_formation_error_state{comp + 1}.png"] = fig
+
+    fig = plot_observer_errors(traj, t_max=t_max)
+    fig.suptitle("Fig. 6: disturbance-estimation errors $\\hat w_i - w_i$")
+    figs["fig6_disturbance_estimation_error.png"] = fig
+    return figs

@@ -1,0 +1,203 @@
+"""Every command answers every bad value with one line naming the option, exit 2, no file.
+
+Each case runs ``formjax.cli.main`` in-process in an empty working directory; validation
+happens before any JAX work, so a case takes milliseconds (the infeasible design gamma of
+``tune``, which needs one Theorem 1 solve, about a second or two).
+"""
+
+import os
+
+import pytest
+
+from formjax.cli import build_parser, main
+
+BAD = {
+    "paper": [
+        (["--c", "-1"], "--c"),
+        (["--c", "0"], "--c"),
+        (["--dpi", "0"], "--dpi"),
+        (["--dpi", "1.5"], "--dpi"),
+        (["--dpi", "5000"], "--dpi"),
+        (["--max-steps", "0"], "--max-steps"),
+        (["--rtol", "-1"], "--rtol"),
+        (["--rtol", "inf"], "--rtol"),
+        (["--atol", "0"], "--atol"),
+        (["--gamma", "-1"], "--gamma"),
+        (["--gamma", "nan"], "--gamma"),
+        (["--horizon", "0"], "--horizon"),
+        (["--tail", "0"], "--tail"),
+        (["--tail", "80"], "--tail"),
+        (["--horizon", "10", "--tail", "20"], "--tail"),
+        (["--plot-until", "100"], "--plot-until"),
+        (["--save-dt", "0"], "--save-dt"),
+        (["--save-dt", "30"], "--save-dt"),
+        (["--seed", "-1"], "--seed"),
+        (["--seed", "x"], "--seed"),
+        (["--zoom", "0"], "--zoom"),
+        (["--solver", "euler"], "--solver"),
+        (["--a-row2", "two"], "--a-row2"),
+        (["--out", ""], "--out"),
+        (["--out", "{file}"], "--out"),
+        (["--out", "{file}/sub"], "--out"),
+        (["--out", "{readonly}"], "--out"),
+    ],
+    "synthesize": [
+        (["--gamma", "-1"], "--gamma"),
+        (["--c", "0"], "--c"),
+        (["--c", "abc"], "--c"),
+        (["--kappa", "0"], "--kappa"),
+        (["--kappa", "1"], "--p1"),
+        (["--p1", "1"], "--kappa"),
+        (["--kappa", "1", "--p1", "-3"], "--p1"),
+        (["--kappa1", "0"], "--kappa1"),
+        (["--grid", "0"], "--grid"),
+        (["--grid", "1000"], "--grid"),
+        (["--simulate", "-1"], "--simulate"),
+        (["--horizon", "0"], "--horizon"),
+        (["--window", "100"], "--window"),
+        (["--q-choice", "best"], "--q-choice"),
+        (["--json", "/nonexistent/x.json"], "--json"),
+        (["--json", ""], "--json"),
+        (["--json", "{dir}"], "--json"),
+        (["--json", "{readonly}/x.json"], "--json"),
+        (["--png", "/nonexistent/a.png"], "--png"),
+    ],
+    "montecarlo": [
+        (["--traces", "-1"], "--traces"),
+        (["--certified-bound", "-1"], "--certified-bound"),
+        (["--certified-bound", "0"], "--certified-bound"),
+        (["--out", ""], "--out"),
+        (["--out", "{file}"], "--out"),
+        (["--out", "{readonly}"], "--out"),
+        (["--out", "{study}"], "--out"),
+        (["--tail", "60"], "--tail"),
+        (["--tail", "70"], "--tail"),
+        (["--tail", "0.02"], "--tail"),
+        (["--horizon", "60.01"], "--horizon"),
+        (["--runs", "0"], "--runs"),
+        (["--runs", "1e4"], "--runs"),
+        (["--chunk", "0"], "--chunk"),
+        (["--devices", "0"], "--devices"),
+        (["--dt", "0"], "--dt"),
+        (["--dt", "0.03"], "--dt"),
+        (["--gamma", "nan"], "--gamma"),
+        (["--seed", "-1"], "--seed"),
+        (["--certify", "--certified-bound", "1"], "--certify"),
+    ],
+    "tune": [
+        (["--runs", "0"], "--runs"),
+        (["--lr", "nan"], "--lr"),
+        (["--lr", "0"], "--lr"),
+        (["--steps", "-1"], "--steps"),
+        (["--alpha", "1"], "--alpha"),
+        (["--temperature", "0"], "--temperature"),
+        (["--heldout", "0"], "--heldout"),
+        (["--eval-runs", "-2"], "--eval-runs"),
+        (["--tail", "60"], "--tail"),
+        (["--horizon", "0"], "--horizon"),
+        (["--tune", "c,foo"], "--tune"),
+        (["--tune", "c,c"], "--tune"),
+        (["--tune", ""], "--tune"),
+        (["--energy-weight", "-1"], "--energy-weight"),
+        (["--min-lmi-margin", "-1"], "--min-lmi-margin"),
+        (["--mode", "exact"], "--mode"),
+        (["--grad", "sideways"], "--grad"),
+        (["--statistic", "median"], "--statistic"),
+        (["--out", "{file}"], "--out"),
+        (["--out", "{readonly}"], "--out"),
+        (["--design-gamma", "1", "--steps", "0"], "--design-gamma"),
+    ],
+    "bench": [
+        (["--out", ""], "--out"),
+        (["--out", "{file}"], "--out"),
+        (["--repo", "/nonexistent"], "--repo"),
+    ],
+}
+CASES = [
+    pytest.param(cmd, argv, opt, id=f"{cmd} {' '.join(argv)}")
+    for cmd, cases in BAD.items()
+    for argv, opt in cases
+]
+
+
+@pytest.fixture
+def places(tmp_path, monkeypatch):
+    """An empty working directory plus a regular file, a read-only folder, an old study."""
+    work = tmp_path / "work"
+    work.mkdir()
+    (tmp_path / "afile.txt").write_text("not a directory\n")
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "manifest.json").write_text("{}\n")
+    if os.geteuid() == 0:
+        # root writes through permission bits; /sys refuses new entries even to root
+        readonly = "/sys/formjax-test-readonly"
+    else:
+        ro = tmp_path / "readonly"
+        ro.mkdir()
+        ro.chmod(0o555)
+        readonly = str(ro)
+    monkeypatch.chdir(work)
+    return {
+        "file": str(tmp_path / "afile.txt"),
+        "dir": str(tmp_path),
+        "readonly": readonly,
+        "study": str(study),
+    }
+
+
+def _snapshot(root):
+    return sorted(
+        os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs
+    )
+
+
+@pytest.mark.parametrize(("cmd", "argv", "option"), CASES)
+def test_bad_value_exits_2_with_one_line(cmd, argv, option, places, tmp_path, capsys):
+    argv = [a.format(**places) for a in argv]
+    before = _snapshot(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main([cmd, *argv])
+    assert exc.value.code == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"formjax {cmd}: error: argument {option}"), lines[0]
+    assert out == ""
+    assert _snapshot(tmp_path) == before
+    assert not os.path.exists("/sys/formjax-test-readonly")
+
+
+def test_every_command_is_covered():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert set(sub.choices) == set(BAD)
+
+
+def _subparsers():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sub.choices.items()
+
+
+@pytest.mark.parametrize(("name", "parser"), list(_subparsers()), ids=lambda v: str(v)[:12])
+def test_help_explains_every_option_with_its_default_once(name, parser):
+    text = parser.format_help()
+    for action in parser._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        assert action.help and len(action.help) > 10, (name, action.dest)
+        # the default appears in the formatter's suffix only, never also in the help text
+        assert "default" not in action.help.lower(), (name, action.dest, action.help)
+        if action.default not in (None, False):
+            assert f"(default: {action.default})" in " ".join(text.split()), (name, action.dest)
+
+
+def test_tune_help_explains_mode_q_choice_grad_statistic():
+    parser = dict(_subparsers())["tune"]
+    helps = {a.dest: a.help for a in parser._actions}
+    for dest, words in {
+        "mode": ("empirical", "certified"),
+        "q_choice": ("diag(1/q)", "diag(q)"),
+        "grad": ("forward", "reverse"),
+        "statistic": ("mean", "cvar"),
+    }.items():
+        assert all(w in helps[dest] for w in words), (dest, helps[dest])

@@ -288,5 +288,6 @@ def test_cli_montecarlo(tmp_path, capsys):
     assert "runs/s" in cap.err and "ETA" in cap.err
     for name in ("manifest.json", "summary.json", "bound_distribution.png", "error_band.png"):
         assert (out / name).exists(), name
-    rc = main(["montecarlo", "--runs", "0", "--out", str(tmp_path / "bad")])
-    assert rc == 2 and "`runs` must be a positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["montecarlo", "--runs", "0", "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2 and "--runs: must be an integer >= 1" in capsys.readouterr().err

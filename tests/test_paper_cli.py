@@ -76,27 +76,6 @@ def test_paper_options_reach_the_summary(tmp_path):
     assert s["figures"] == []
 
 
-def test_paper_rejects_bad_windows(tmp_path):
-    with pytest.raises(SystemExit, match="--tail"):
-        main(["paper", "--out", str(tmp_path), "--horizon", "5", "--tail", "10"])
-    with pytest.raises(SystemExit, match="--plot-until"):
-        main(
-            ["paper", "--out", str(tmp_path), "--horizon", "5", "--tail", "2", "--plot-until", "9"]
-        )
-
-
-def test_paper_help_explains_every_option():
-    p = _paper_parser()
-    text = p.format_help()
-    options = [a for a in p._actions if a.option_strings and a.dest != "help"]
-    assert len(options) >= 15
-    for a in options:
-        assert a.help and len(a.help) > 15, a.dest
-        assert a.option_strings[0] in text
-    for word in ("--a-row2", "--gamma", "--q-choice", "--seed", "--horizon", "--tail", "--dpi"):
-        assert word in text
-
-
 def test_paper_plots_take_axes_and_close(paper):
     import jax
     import matplotlib

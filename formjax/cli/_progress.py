@@ -24,7 +24,7 @@ class StudyProgress:
     Chunks finished before a ``--resume`` count as done.
     """
 
-    def __init__(self, unit: str = "run"):
+    def __init__(self, unit: str = "runs"):
         self.unit = unit
         self.bar = None
 
@@ -32,7 +32,14 @@ class StudyProgress:
         from tqdm import tqdm
 
         if self.bar is None:
-            self.bar = tqdm(total=total, unit=self.unit, file=sys.stderr, dynamic_ncols=True)
+            self.bar = tqdm(
+                total=total,
+                unit=self.unit,
+                file=sys.stderr,
+                dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} {unit} "
+                "[{elapsed}, ETA {remaining}, {rate_fmt}]",
+            )
             self.bar.start_t = time.time() - seconds
         self.bar.n = done
         self.bar.refresh()

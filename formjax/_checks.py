@@ -5,11 +5,12 @@ from __future__ import annotations
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ._errors import ShapeError
+from ._errors import PrecisionWarning, ShapeError
 
-_x64_warned = False
+_x64_warned: set[str] = set()
 
 
 def as_matrix(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -44,14 +45,31 @@ def positive_scalar(name: str, value, *, allow_zero: bool = False) -> float:
     return v
 
 
+def float_dtype() -> np.dtype:
+    """The floating dtype JAX computes in now: float64 with x64 enabled, else float32."""
+    return np.dtype(jnp.result_type(float))
+
+
+def dtype_rtol(rtol: float, dtype=None, *, ulps: float = 64.0) -> float:
+    """``rtol`` raised to ``ulps`` units of round-off of ``dtype`` (default: JAX's float).
+
+    A tolerance written for float64 (``1e-9``) is below float32's round-off (``1.2e-7``);
+    checks that compare JAX results with zero use this so float32 runs are judged by
+    float32's accuracy.
+    """
+    eps = float(np.finfo(float_dtype() if dtype is None else dtype).eps)
+    return max(float(rtol), ulps * eps)
+
+
 def warn_if_no_x64(where: str) -> None:
-    """Warn once per process when a float64 workflow runs with x64 disabled."""
-    global _x64_warned
-    if not _x64_warned and not jax.config.jax_enable_x64:
-        _x64_warned = True
+    """Warn once per place and process when a float64 workflow runs with x64 disabled."""
+    if where not in _x64_warned and not jax.config.jax_enable_x64:
+        _x64_warned.add(where)
         warnings.warn(
-            f"{where}: jax_enable_x64 is off, so formjax computes in float32. "
-            "Call jax.config.update('jax_enable_x64', True) before any JAX work "
-            "for the float64 accuracy the tests and benchmarks assume.",
+            f"{where}: jax_enable_x64 is off, so formjax computes in float32 (JAX's default; "
+            "round-off about 1e-7 instead of 1e-16). For the float64 accuracy the tests, the "
+            "CLI and the benchmarks use, call jax.config.update('jax_enable_x64', True) "
+            "before any JAX work (or set JAX_ENABLE_X64=1).",
+            PrecisionWarning,
             stacklevel=3,
         )

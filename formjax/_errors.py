@@ -16,6 +16,7 @@ __all__ = [
     "LipschitzWarning",
     "NonlinearityError",
     "ObservabilityError",
+    "PrecisionWarning",
     "ShapeError",
     "SpanningTreeError",
 ]
@@ -59,3 +60,7 @@ class InfeasibleLMIError(ValueError):
 
 class LipschitzWarning(UserWarning):
     """The sampled Lipschitz constant of phi exceeds the declared gamma."""
+
+
+class PrecisionWarning(UserWarning):
+    """formjax computes in float32 because JAX's x64 mode is off."""

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_matrix, positive_scalar
+from ._checks import as_matrix, positive_scalar, warn_if_no_x64
 from ._errors import ShapeError
 from .graph import Graph
 from .model import AgentModel, Formation, check_formation_feasibility, input_decomposition
@@ -71,7 +71,8 @@ class FormationSystem(eqx.Module):
         formation: the formation d(t); condition (26) of Remark 3 is checked on
             ``feasibility_grid`` and the command input ``v_i = -Bbar A d_i + Bbar d_i'``
             is built from it.
-        feasibility_grid: times for the Remark 3 check (default 0..60 s).
+        feasibility_grid: times for the Remark 3 check (default 0..60 s); a simulation
+            past its last time checks the rest of its horizon.
 
     Raises:
         ShapeError: if the graph, model and formation disagree on N or n.
@@ -88,6 +89,7 @@ class FormationSystem(eqx.Module):
     Bbar: jax.Array
     formation: Formation
     adjacency: np.ndarray
+    feasibility_horizon: float = eqx.field(static=True)
 
     def __init__(
         self, model: AgentModel, graph: Graph, formation: Formation, *, feasibility_grid=None
@@ -101,7 +103,10 @@ class FormationSystem(eqx.Module):
                 f"`formation` has {formation.n_followers} followers, the graph has "
                 f"{graph.n_followers}"
             )
-        check_formation_feasibility(model, formation, feasibility_grid)
+        warn_if_no_x64("formjax.FormationSystem")
+        report = check_formation_feasibility(model, formation, feasibility_grid)
+        # simulations beyond this time re-check Remark 3 up to their horizon
+        self.feasibility_horizon = report.t_max
         self.model = model
         self.A, self.B, self.F, self.S = (
             np.asarray(a) for a in (model.A, model.B, model.F, model.S)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from ._checks import as_matrix, positive_scalar
+from ._checks import as_matrix, dtype_rtol, positive_scalar
 from ._errors import (
     ControllabilityError,
     ExosystemAssumptionError,
@@ -246,6 +246,7 @@ class FeasibilityReport(eqx.Module):
     worst_time: float
     worst_follower: int
     tolerance: float
+    t_max: float = 0.0  # the last time checked
 
 
 def check_formation_feasibility(
@@ -265,7 +266,8 @@ def check_formation_feasibility(
         model: the agent model.
         formation: the formation d(t).
         t_grid: times to check (default ``linspace(0, 60, 6001)``).
-        rtol: tolerance relative to ``max(1, max |A d|, max |d'|)``.
+        rtol: tolerance relative to ``max(1, max |A d|, max |d'|)``, raised to 64 units
+            of round-off of the computing dtype (float32 without x64).
         raise_on_failure: raise instead of returning a failing report.
 
     Raises:
@@ -278,13 +280,14 @@ def check_formation_feasibility(
     res = jnp.einsum("ij,tkj->tki", jnp.asarray(btil), Ad - dd)
     res_norm = np.asarray(jnp.linalg.norm(res, axis=-1)) if btil.size else np.zeros(d.shape[:2])
     scale = max(1.0, float(jnp.max(jnp.abs(Ad))), float(jnp.max(jnp.abs(dd))))
-    tol = rtol * scale
+    tol = dtype_rtol(rtol, d.dtype) * scale
     t_idx, i_idx = np.unravel_index(int(np.argmax(res_norm)), res_norm.shape)
     report = FeasibilityReport(
         max_residual=float(res_norm.max()),
         worst_time=float(ts[t_idx]),
         worst_follower=int(i_idx) + 1,
         tolerance=tol,
+        t_max=float(ts[-1]),
     )
     if raise_on_failure and report.max_residual > tol:
         raise FormationFeasibilityError(

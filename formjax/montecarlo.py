@@ -34,10 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import warn_if_no_x64
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
 from .metrics import finalize
 from .sampling import InitialConditions
+from .simulate import check_horizon
 
 __all__ = [
     "PERCENTILES",
@@ -391,6 +393,8 @@ def run_study(
         raise ValueError(f"`seed` must be an integer, got {seed!r}")
     initial = InitialConditions() if initial is None else initial
     options = (EngineOptions() if options is None else options).resolve(system, params)
+    warn_if_no_x64("formjax.run_study")
+    check_horizon(system, params, options.horizon)
     if devices is None:
         dev_list = [jax.local_devices()[0]]
     elif isinstance(devices, int | np.integer):

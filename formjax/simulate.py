@@ -7,22 +7,17 @@ control inputs u_i, ||e(t)||) with a status flag. Failures (step budget exhauste
 non-finite states, a solver breakdown) are reported in ``Trajectory.status`` and never
 raised, so a run can sit inside ``jax.jit`` or ``jax.vmap``.
 
-Default solver and why. The error system of the paper's example has eigenvalues from
-about -58.5 to -0.086 (NOTES.md): stiff-ish, so explicit methods are partly step-size
-limited by stability. Measured on the example over 60 s (x64, CPU, against scipy DOP853
-at rtol = atol = 1e-12; max error relative to the largest state entry)::
+Default solver and why. The error system of the paper's example spans time scales from
+about 1/60 s to about 12 s (its eigenvalues, ``docs/theory.md``): mildly stiff, so an
+explicit method's step is partly limited by stability, but not enough for an implicit
+method (Kvaerno5) to pay for its linear solves. The default is therefore Tsit5 with a PID
+(here: integral) controller at rtol = atol = 1e-8; the README quotes the measured accuracy
+against scipy's DOP853 and the cost of the alternatives. Every choice can be overridden.
 
-    solver      rtol=atol   steps   wall     rel. error
-    Tsit5       1e-6        3232    0.06 s   3.5e-7
-    Tsit5       1e-8        7547    0.25 s   1.1e-9
-    Dopri8      1e-8        3028    0.25 s   1.8e-8
-    Dopri8      1e-10       5152    0.39 s   2.2e-10
-    Kvaerno5    1e-8        3177    0.62 s   1.6e-7
-
-The stiffness is mild enough that the implicit Kvaerno5 does not pay for its linear
-solves, so the default is Tsit5 with a PID (here: integral) controller at
-rtol = atol = 1e-8, about 1e-9 relative accuracy at a quarter of a second per minute of
-simulated time. Every choice can be overridden.
+Before integrating, :func:`simulate` checks what a jit-compiled solve could only report as
+an opaque error: the shapes of ``params`` and ``y0`` against the system, and Remark 3's
+condition (26) over any part of ``[t0, t1]`` beyond the grid checked when the
+:class:`~formjax.dynamics.FormationSystem` was built.
 """
 
 from __future__ import annotations
@@ -36,7 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import warn_if_no_x64
+from ._errors import FormationFeasibilityError, ShapeError
 from .dynamics import FormationSystem, Params, State, vector_field
+from .model import check_formation_feasibility
 
 __all__ = [
     "DEFAULT_ATOL",
@@ -48,6 +45,8 @@ __all__ = [
     "STATUS_OK",
     "STATUS_SOLVER_FAILED",
     "Trajectory",
+    "check_horizon",
+    "check_params",
     "default_solver",
     "simulate",
 ]
@@ -148,6 +147,66 @@ class Trajectory(eqx.Module):
         vals = getattr(self, quantity)
         mask = self.ts >= self.ts[..., -1:] - window
         return jnp.max(jnp.where(mask, vals, -jnp.inf), axis=-1)
+
+
+def _is_concrete(tree) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def check_params(system: FormationSystem, params: Params) -> Params:
+    """Check the shapes of ``params`` against ``system``; returns them unchanged.
+
+    Raises:
+        TypeError: if ``params`` is not a :class:`~formjax.dynamics.Params`.
+        ShapeError: naming the field, the expected and the received shape, e.g.
+            "`params.K` must have shape (m, n) = (1, 2), got (2, 1)".
+    """
+    if not isinstance(params, Params):
+        raise TypeError(
+            f"`params` must be a formjax Params (see FormationSystem.make_params), got "
+            f"{type(params).__name__}"
+        )
+    _, n, m, s = system.dims
+    for name, want, label in (
+        ("c", (), "()"),
+        ("K", (m, n), "(m, n)"),
+        ("observer_gain", (s, n), "(s, n)"),
+        ("gamma", (), "()"),
+        ("S_true", (s, s), "(s, s)"),
+    ):
+        got = tuple(jnp.shape(getattr(params, name)))
+        if got != want:
+            raise ShapeError(
+                f"`params.{name}` must have shape {label} = {want}, got {got}; build params "
+                "with system.make_params(c, K, observer_gain)"
+            )
+    return params
+
+
+def check_horizon(system: FormationSystem, params: Params, t1: float, *, per_second=100) -> None:
+    """Remark 3's condition (26) on the part of ``[0, t1]`` not checked at construction.
+
+    A :class:`~formjax.dynamics.FormationSystem` checks (26) on its ``feasibility_grid``
+    (0 to 60 s by default). For a longer horizon the rest, up to ``t1``, is checked here
+    with the formation parameters of ``params`` (``per_second`` points per second).
+    Nothing is done for traced parameters (inside ``jax.jit``); check outside jit then.
+
+    Raises:
+        FormationFeasibilityError: naming the horizon and the first failing time.
+    """
+    start = float(system.feasibility_horizon)
+    if not float(t1) > start or not _is_concrete(params.formation):
+        return
+    count = min(max(int((float(t1) - start) * per_second), 2), 1_000_000)
+    grid = jnp.linspace(start, float(t1), count + 1)
+    formation = eqx.tree_at(lambda f: f.params, system.formation, params.formation)
+    try:
+        check_formation_feasibility(system.model, formation, grid)
+    except FormationFeasibilityError as err:
+        raise FormationFeasibilityError(
+            f"the horizon t1 = {float(t1):g} s reaches beyond the Remark 3 check made when the "
+            f"system was built (0 to {start:g} s), and there: {err}"
+        ) from None
 
 
 def _all_finite(tree):
@@ -263,8 +322,7 @@ def simulate(
         stepsize_controller: default ``PIDController(rtol=rtol, atol=atol)``; when
             given, ``rtol``/``atol`` are not used. With ``diffrax.ConstantStepSize()``
             pass ``dt0``.
-        rtol, atol: tolerances of the default controller (1e-8 each: about 1e-9
-            relative accuracy on the paper's example).
+        rtol, atol: tolerances of the default controller (1e-8 each).
         dt0: initial step; None lets the controller choose.
         max_steps: step budget; reaching it gives ``status == STATUS_MAX_STEPS``.
         adjoint: diffrax adjoint for gradients. The default
@@ -278,7 +336,9 @@ def simulate(
         A :class:`Trajectory`.
 
     Raises:
-        ShapeError: if ``y0`` does not match the system's dimensions.
+        ShapeError: if ``y0`` or ``params`` do not match the system's dimensions.
+        FormationFeasibilityError: if Remark 3 fails within ``[t0, t1]`` beyond the grid
+            checked at construction (see :func:`check_horizon`).
         ValueError: on a bad ``n_save``, ``max_steps`` or ``saveat`` (checked outside
             jit where the values are concrete).
 
@@ -293,6 +353,7 @@ def simulate(
         (True, (201, 4, 2))
     """
     system.check_state(y0)
+    check_params(system, params)
     if int(max_steps) < 1:
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps}")
     dtype = jnp.result_type(float)
@@ -312,6 +373,8 @@ def simulate(
     concrete = not isinstance(t0, jax.core.Tracer) and not isinstance(t1, jax.core.Tracer)
     if concrete and not float(t1) > float(t0):
         raise ValueError(f"`t1` must be greater than t0 = {float(t0)}, got {float(t1)}")
+    if concrete:
+        check_horizon(system, params, float(t1))
     if saveat is None:
         if int(n_save) < 2:
             raise ValueError(f"`n_save` must be >= 2, got {n_save}")

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import PrecisionWarning, ShapeError
+from ._errors import NonFiniteError, PrecisionWarning, ShapeError
 
 _x64_warned: set[str] = set()
 
@@ -29,7 +29,7 @@ def as_matrix(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
         want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
         raise ShapeError(f"`{name}` must have shape {want}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"`{name}` must be finite, got {arr!r}")
+        raise NonFiniteError(f"`{name}` must be finite, got {arr.tolist()}")
     return arr
 
 

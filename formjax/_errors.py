@@ -14,6 +14,7 @@ __all__ = [
     "FormationFeasibilityError",
     "InfeasibleLMIError",
     "LipschitzWarning",
+    "NonFiniteError",
     "NonlinearityError",
     "ObservabilityError",
     "PrecisionWarning",
@@ -24,6 +25,10 @@ __all__ = [
 
 class ShapeError(ValueError):
     """An array argument has the wrong shape."""
+
+
+class NonFiniteError(ValueError):
+    """An argument holds NaN or infinity where finite values are required."""
 
 
 class AssumptionError(ValueError):

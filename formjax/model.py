@@ -25,6 +25,7 @@ from ._errors import (
     ExosystemAssumptionError,
     FormationFeasibilityError,
     LipschitzWarning,
+    NonFiniteError,
     NonlinearityError,
     ObservabilityError,
     ShapeError,
@@ -145,6 +146,7 @@ class AgentModel(eqx.Module):
                 f"Assumption 1 fails: the eigenvalues of S must be distinct, got "
                 f"{np.round(eig, 6).tolist()}"
             )
+        _check_traceable(nonlinearity, n)
         try:
             out0 = jnp.asarray(nonlinearity(jnp.zeros(n)))
         except Exception as err:
@@ -189,6 +191,25 @@ class AgentModel(eqx.Module):
         return g * self.nonlinearity(x)
 
 
+def _check_traceable(fn: Callable, n: int) -> None:
+    """NonlinearityError unless ``fn`` accepts a traced ``(n,)`` array (jit, vmap, grad)."""
+    if isinstance(fn, np.ufunc):
+        hint = f"jnp.{fn.__name__}" if hasattr(jnp, fn.__name__) else "its jax.numpy version"
+        raise NonlinearityError(
+            f"`nonlinearity` = np.{fn.__name__} is a NumPy ufunc, which JAX cannot trace; "
+            f"use {hint}"
+        )
+    try:
+        jax.eval_shape(fn, jax.ShapeDtypeStruct((n,), jnp.result_type(float)))
+    except Exception as err:
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise NonlinearityError(
+            f"`nonlinearity` must be JAX-traceable (written with jax.numpy, no NumPy or "
+            f"Python control flow on values); calling it on a traced array of shape ({n},) "
+            f"failed: {type(err).__name__}: {first}"
+        ) from err
+
+
 def input_decomposition(B) -> tuple[np.ndarray, np.ndarray]:
     """``(Bbar, Btil)`` of Remark 3: ``[Bbar; Btil]`` nonsingular, ``Bbar B = I``, ``Btil B = 0``.
 
@@ -212,6 +233,7 @@ class Formation(eqx.Module):
 
     Raises:
         ShapeError: if ``fn(0, params)`` does not have shape ``(n_followers, n)``.
+        NonFiniteError: if d(0) or d'(0) holds NaN or infinity.
     """
 
     fn: Callable = eqx.field(static=True)
@@ -226,6 +248,12 @@ class Formation(eqx.Module):
             raise ShapeError(
                 f"`formation` must return shape (n_followers, n) = ({self.n_followers}, "
                 f"{self.n}) at t = 0.0, got {out.shape}"
+            )
+        d0, rate0 = self.value_and_rate(0.0)
+        if not (bool(jnp.all(jnp.isfinite(d0))) and bool(jnp.all(jnp.isfinite(rate0)))):
+            raise NonFiniteError(
+                f"`formation` must be finite: d(0) = {np.asarray(d0).tolist()}, d'(0) = "
+                f"{np.asarray(rate0).tolist()} (check the formation function and its params)"
             )
 
     def __call__(self, t, params=None):
@@ -272,6 +300,7 @@ def check_formation_feasibility(
 
     Raises:
         FormationFeasibilityError: with the worst residual, its time and its follower.
+        NonFiniteError: if d(t) or d'(t) is not finite at a grid time.
     """
     ts = jnp.linspace(0.0, 60.0, 6001) if t_grid is None else jnp.asarray(t_grid, float)
     _, btil = input_decomposition(model.B)
@@ -279,6 +308,12 @@ def check_formation_feasibility(
     Ad = jnp.einsum("ij,tkj->tki", jnp.asarray(model.A), d)
     res = jnp.einsum("ij,tkj->tki", jnp.asarray(btil), Ad - dd)
     res_norm = np.asarray(jnp.linalg.norm(res, axis=-1)) if btil.size else np.zeros(d.shape[:2])
+    finite = np.asarray(
+        jnp.all(jnp.isfinite(d), axis=(1, 2)) & jnp.all(jnp.isfinite(dd), axis=(1, 2))
+    )
+    if not finite.all():
+        bad = float(ts[int(np.argmin(finite))])
+        raise NonFiniteError(f"`formation` d(t) or d'(t) is not finite at t = {bad:.6g} s")
     scale = max(1.0, float(jnp.max(jnp.abs(Ad))), float(jnp.max(jnp.abs(dd))))
     tol = dtype_rtol(rtol, d.dtype) * scale
     t_idx, i_idx = np.unravel_index(int(np.argmax(res_norm)), res_norm.shape)

@@ -84,8 +84,14 @@ def test_nonlinearity_checks():
         model(nonlinearity=jnp.cos)
     with pytest.raises(formjax.NonlinearityError, match=r"must map shape \(2,\) to \(2,\)"):
         model(nonlinearity=lambda x: x[:1])
-    with pytest.raises(formjax.NonlinearityError, match="failed on zeros"):
+    with pytest.raises(formjax.NonlinearityError, match=r"traced array of shape \(2,\) failed"):
         model(nonlinearity=lambda x: x @ jnp.ones((3, 3)))
+    with pytest.raises(formjax.NonlinearityError, match=r"np.sin is a NumPy ufunc.*use jnp.sin"):
+        model(nonlinearity=np.sin)
+    with pytest.raises(formjax.NonlinearityError, match="`nonlinearity` must be JAX-traceable"):
+        model(nonlinearity=lambda x: np.tanh(np.asarray(x)))
+    with pytest.raises(formjax.NonlinearityError, match="`nonlinearity` must be JAX-traceable"):
+        model(nonlinearity=lambda x: x if float(x[0]) > 0 else -x)
     with pytest.raises(TypeError, match="`nonlinearity` must be callable"):
         model(nonlinearity=1.0)
     with pytest.raises(ValueError, match="`gamma` must be finite and >= 0"):
@@ -130,6 +136,18 @@ def test_formation_value_and_rate():
         formjax.ShapeError, match=r"shape \(n_followers, n\) = \(4, 2\) .* got \(2, 4\)"
     ):
         Formation(lambda t, p: jnp.zeros((2, 4)), None, n_followers=4, n=2)
+
+
+def test_non_finite_formation_is_rejected():
+    from formjax._errors import NonFiniteError
+
+    params = dict(formjax.paper_formation().params, radius=jnp.asarray(np.nan))
+    with pytest.raises(NonFiniteError, match=r"`formation` must be finite: d\(0\) = \[\[nan"):
+        Formation(formjax.examples.ring_formation, params, n_followers=4, n=2)
+    # finite at t = 0, infinite later: the Remark 3 grid check names the time
+    late = Formation(lambda t, p: jnp.full((4, 2), jnp.log(5.0 - t)), None, n_followers=4, n=2)
+    with pytest.raises(NonFiniteError, match=r"not finite at t = 5"):
+        check_formation_feasibility(model(), late, np.linspace(0.0, 10.0, 11))
 
 
 def _partly_infeasible(t, p):

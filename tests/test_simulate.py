@@ -149,6 +149,42 @@ def test_argument_errors(paper, y0):
         simulate(paper.system, paper.params, y0, -1.0)
 
 
+def test_params_shapes_checked_before_the_solve(paper, y0):
+    K_wrong = np.asarray(paper.params.K).T  # (n, m) instead of (m, n)
+    with pytest.raises(
+        formjax.ShapeError, match=r"`params.K` must have shape \(m, n\) = \(1, 2\), got \(2, 1\)"
+    ):
+        simulate(paper.system, paper.params._replace(K=K_wrong), y0, 1.0)
+    bad_L = np.zeros((2, 3))
+    with pytest.raises(formjax.ShapeError, match=r"`params.observer_gain` .* got \(2, 3\)"):
+        simulate(paper.system, paper.params._replace(observer_gain=bad_L), y0, 1.0)
+    with pytest.raises(TypeError, match="`params` must be a formjax Params"):
+        simulate(paper.system, tuple(paper.params), y0, 1.0)
+
+
+def _late_drift(t, p):
+    """The paper's ring; after 70 s follower 1 drifts along x1 alone (violates (26))."""
+    ang = t + p["phases"]
+    d = jnp.stack([jnp.sin(ang) - jnp.cos(ang), 2.0 * jnp.sin(ang)], axis=-1)
+    return d.at[0, 0].add(jnp.where(t > 70.0, (t - 70.0) ** 2, 0.0))
+
+
+def test_remark3_checked_over_the_whole_horizon(paper, y0):
+    phases = jnp.arange(4) * jnp.pi / 2
+    formation = formjax.Formation(_late_drift, {"phases": phases}, n_followers=4, n=2)
+    system = formjax.FormationSystem(paper.system.model, formjax.paper_graph(), formation)
+    assert system.feasibility_horizon == 60.0  # the default construction grid
+    params = system.make_params(6.0, K0, L0)
+    with pytest.raises(
+        formjax.FormationFeasibilityError,
+        match=r"horizon t1 = 80 s reaches beyond .* \(0 to 60 s\).*Remark 3.*follower 1",
+    ):
+        simulate(system, params, y0, 80.0, n_save=3)
+    from formjax.simulate import check_horizon
+
+    check_horizon(system, params, 69.0)  # feasible up to 70 s: no error
+
+
 def test_one_run_does_not_recompile(y0):
     """jit of one run, and the eager entry point, compile once for new c, K, observer gain.
 

@@ -39,6 +39,16 @@ def test_console_script_exists_and_resolves():
     assert callable(getattr(importlib.import_module(module), func))
     assert meta["project"]["requires-python"].startswith(">=3.11")
     deps = " ".join(meta["project"]["dependencies"])
-    for pkg in ("jax", "diffrax", "optax", "cvxpy", "clarabel", "matplotlib", "numpy", "scipy"):
+    for pkg in (
+        "jax",
+        "diffrax",
+        "optax",
+        "cvxpy",
+        "clarabel",
+        "matplotlib",
+        "numpy",
+        "scipy",
+        "tqdm",
+    ):
         assert pkg in deps
     assert "test" in meta["project"]["optional-dependencies"]

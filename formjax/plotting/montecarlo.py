@@ -31,7 +31,10 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
 
     Args:
         metrics: per-run columns (``failed`` and ``ultimate_bound`` at least).
-        certified_bound: drawn as a vertical line when given (e.g. Theorem 1's bound).
+        certified_bound: drawn as a vertical line when given (e.g. Theorem 1's bound). A
+            bound far beyond the data (more than 1.5 times the largest run) is not drawn to
+            scale, which would squeeze the data into a sliver: the axes keep the data's
+            range and an arrow at the right edge gives the bound's value.
         ax: a pair of axes ``(hist, ecdf)``; new ones when None.
     """
     fig, axes = _axes(ax, ncols=2, figsize=(10, 4))
@@ -47,11 +50,27 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
     n_fail = int(np.sum(metrics["failed"]))
     h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
     if certified_bound is not None:
+        top = float(xs[-1]) if xs.size else 0.0
+        label = f"certified {certified_bound:.3g}"
         for a in (h, e):
-            a.axvline(
-                certified_bound, color="C3", ls="--", label=f"certified {certified_bound:.3g}"
+            if xs.size == 0 or certified_bound <= 1.5 * top:
+                a.axvline(certified_bound, color="C3", ls="--", label=label)
+                continue
+            a.set_xlim(right=top * 1.05 + 1e-300)
+            a.annotate(
+                f"{label}\n({certified_bound / top:.3g} x the largest run)",
+                xy=(1.0, 0.6),
+                xycoords="axes fraction",
+                xytext=(-40, 0),
+                textcoords="offset points",
+                ha="right",
+                va="center",
+                color="C3",
+                fontsize=8,
+                arrowprops={"arrowstyle": "->", "color": "C3"},
             )
-        e.legend(loc="lower right")
+        if e.get_legend_handles_labels()[0]:
+            e.legend(loc="lower right")
     return fig
 
 

@@ -83,7 +83,7 @@ def test_command_input_satisfies_condition_9(paper):
 
 
 def test_error_system_matrix_against_blockwise_reference(paper):
-    """error_system_matrix equals (14)/(16) assembled block by block; NOTES.md's spectrum."""
+    """error_system_matrix equals (14)/(16) assembled block by block (docs/theory.md)."""
     M = formjax.error_system_matrix(paper.system, paper.params)
     ref = linear_error_matrix(PAPER_ADJ, A0, B0, F0, S0, 6.0, K0, L0)
     np.testing.assert_allclose(M, ref, atol=1e-14)

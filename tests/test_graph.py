@@ -51,7 +51,7 @@ def test_lemma1_reproduces_printed_numbers():
 
 
 def test_lemma1_lemma_choice():
-    """Q = diag(q): q = (2.6, 2.8, 1.8, 1.4), p0 = 1.8599, 2 q_max / p0 = 3.011 (NOTES.md)."""
+    """Q = diag(q): q = (2.6, 2.8, 1.8, 1.4), p0 = 1.8599, 2 q_max / p0 = 3.011 (docs/theory.md)."""
     res = lemma1(formjax.paper_graph(), "lemma")
     np.testing.assert_allclose(res.q, [2.6, 2.8, 1.8, 1.4], rtol=1e-12)
     assert res.p0 == pytest.approx(1.8599, abs=1e-4)

@@ -64,9 +64,9 @@ print("small sizes" if SMALL else "default sizes", f"(horizon {HORIZON:g} s)")
 # hold the offsets d_i(t) of a ring that rotates around the leader.
 #
 # `fj.paper_example()` builds all of it. The printed paper is garbled in places (see
-# `docs/theory.md`, Section 8); those places are options: A's second row (`a_row2`), gamma (0.03 in the
-# text, 0.05 in two figure captions) and the choice of Lemma 1's Q (`q_choice`). We use
-# the defaults: A = [[-1, 1], [0, 0]], gamma = 0.03, and the paper's Q.
+# `docs/theory.md`, Section 8); those places are options: A's second row (`a_row2`),
+# gamma (0.03 in the text, 0.05 in two figure captions) and the choice of Lemma 1's Q
+# (`q_choice`). We use the defaults: A = [[-1, 1], [0, 0]], gamma = 0.03, and the paper's Q.
 
 # %%
 ex = fj.paper_example()

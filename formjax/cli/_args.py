@@ -22,9 +22,14 @@ import os
 import tempfile
 
 __all__ = [
+    "OBS_DT",
     "ArgError",
     "CliParser",
     "HelpFormatter",
+    "add_a_row2",
+    "add_q_choice",
+    "add_window",
+    "check_window",
     "existing_dir",
     "finite_float",
     "fraction",
@@ -163,3 +168,82 @@ def require(ok: bool, option: str, message: str) -> None:
     """Raise :class:`ArgError` naming ``option`` unless ``ok``."""
     if not ok:
         raise ArgError(option, message)
+
+
+# --- options shared by several commands ------------------------------------------------
+
+OBS_DT = 0.05  # the engine's observation step (EngineOptions.obs_dt)
+
+Q_HELP = {
+    "paper": "'paper' is Q = diag(1/q), which reproduces the printed numbers",
+    "lemma": "'lemma' is the lemma's own Q = diag(q) with q = (L1^T)^-1 1",
+    "optimized": "'optimized' is the diagonal Q maximising p0/q_max (an SDP)",
+}
+
+
+def add_a_row2(parser) -> None:
+    """``--a-row2``: the illegible second row of the example's A."""
+    parser.add_argument(
+        "--a-row2",
+        choices=("zero", "one"),
+        default="zero",
+        help="the garbled second row of A: 'zero' gives A = [[-1, 1], [0, 0]] (the likely "
+        "reading), 'one' gives A = [[-1, 1], [1, 0]]",
+    )
+
+
+def add_q_choice(parser, choices=("paper", "lemma", "optimized"), *, role: str) -> None:
+    """``--q-choice``: Lemma 1's Q; ``role`` says where Q enters in this command."""
+    parser.add_argument(
+        "--q-choice",
+        choices=choices,
+        default="paper",
+        help="Lemma 1's Q: " + "; ".join(Q_HELP[c] for c in choices) + f". {role}",
+    )
+
+
+def add_window(parser, *, horizon: float, tail: float, grid: bool) -> None:
+    """``--horizon`` and ``--tail``; ``grid``: both must be multiples of :data:`OBS_DT`."""
+    on_grid = f", a multiple of {OBS_DT:g} s" if grid else ""
+    parser.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=horizon,
+        help=f"simulated time T (s, > 0{on_grid}); the tail window should start after the "
+        "slow observer modes have decayed",
+    )
+    parser.add_argument(
+        "--tail",
+        type=positive_float,
+        default=tail,
+        help=f"length tau of the final window [T - tau, T] (s, 0 < tau < T{on_grid}) over "
+        "which max ||e(t)|| is taken: the empirical ultimate bound",
+    )
+
+
+def _on_grid(value: float, step: float) -> bool:
+    k = round(value / step)
+    return k >= 1 and abs(value - k * step) <= 1e-9 * max(1.0, value)
+
+
+def check_window(args, *, grid: bool) -> None:
+    """``--tail`` below ``--horizon`` and, with ``grid``, both on the observation grid."""
+    require(
+        args.tail < args.horizon,
+        "--tail",
+        f"must be < --horizon = {args.horizon:g} (the window [T - tau, T] must start after "
+        f"t = 0), got {args.tail:g}",
+    )
+    if grid:
+        for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
+            require(
+                _on_grid(val, OBS_DT),
+                opt,
+                f"must be a multiple of the observation step {OBS_DT:g} s, got {val:g}",
+            )
+    if grid and getattr(args, "dt", None) is not None:
+        require(
+            _on_grid(OBS_DT, args.dt),
+            "--dt",
+            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125), got {args.dt:g}",
+        )

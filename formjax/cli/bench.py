@@ -14,14 +14,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ._args import existing_dir, writable_dir
+from . import _args
 
 HELP = "benchmark formjax against scipy, NumPy, numba, C and diffrax (needs the repository)"
 DESCRIPTION = (
     "Run benchmarks/run_all.py of a formjax source checkout: every entry first proves its "
     "accuracy (ultimate bound within 1e-4 of DOP853 on 50 runs), then wall time, runs/s, "
     "ns per run per RHS evaluation, compile time, peak memory and ratios to formjax are "
-    "tabulated, with scaling plots, the gradient cost and the fraction of peak. Writes "
+    "tabulated, with scaling plots, the gradient cost and the _args.fraction of peak. Writes "
     "results.json, table.md and PNGs to --out. The full suite is long (the README quotes "
     "its running time); --quick uses small sizes."
 )
@@ -46,7 +46,7 @@ def add_arguments(parser) -> None:
         "--out",
         default=None,
         metavar="DIR",
-        type=writable_dir,
+        type=_args.writable_dir,
         help="output directory (checked writable before anything runs); when omitted "
         "benchmarks/results of the checkout, or ./bench_quick with --quick",
     )
@@ -54,7 +54,7 @@ def add_arguments(parser) -> None:
         "--repo",
         default=None,
         metavar="DIR",
-        type=existing_dir,
+        type=_args.existing_dir,
         help="formjax source checkout holding benchmarks/; when omitted $FORMJAX_REPO, the "
         "current directory and its parents, then the package's source tree are searched",
     )

@@ -6,14 +6,7 @@ import argparse
 import os
 import sys
 
-from ._args import (
-    nonneg_float,
-    nonneg_int,
-    positive_float,
-    positive_int,
-    require,
-    writable_dir,
-)
+from . import _args
 from ._files import save_figure
 from ._progress import StudyProgress, announce_compile
 
@@ -28,36 +21,24 @@ DESCRIPTION = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``formjax montecarlo``."""
-    p.add_argument("--runs", type=positive_int, default=10_000, help="number of runs (>= 1)")
-    p.add_argument(
-        "--horizon",
-        type=positive_float,
-        default=60.0,
-        help="final time T (s, > 0, a multiple of the 0.05 s observation step)",
-    )
-    p.add_argument(
-        "--tail",
-        type=positive_float,
-        default=20.0,
-        help="tail window length tau (s, 0 < tau < T, a multiple of 0.05 s); the ultimate "
-        "bound of a run is max ||e(t)|| over [T - tau, T]",
-    )
-    p.add_argument("--seed", type=nonneg_int, default=0, help="PRNG seed (integer >= 0)")
+    p.add_argument("--runs", type=_args.positive_int, default=10_000, help="number of runs (>= 1)")
+    _args.add_window(p, horizon=60.0, tail=20.0, grid=True)
+    p.add_argument("--seed", type=_args.nonneg_int, default=0, help="PRNG seed (integer >= 0)")
     p.add_argument(
         "--out",
-        type=writable_dir,
+        type=_args.writable_dir,
         default="montecarlo_out",
         help="output directory (created if missing; checked writable before anything runs)",
     )
     p.add_argument(
         "--chunk",
-        type=positive_int,
+        type=_args.positive_int,
         default=2048,
         help="runs per compiled chunk (>= 1; rounded up to a multiple of 8 x devices)",
     )
     p.add_argument(
         "--devices",
-        type=positive_int,
+        type=_args.positive_int,
         default=1,
         help="XLA devices to shard each chunk over (>= 1; on the CPU the host is split)",
     )
@@ -69,26 +50,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--dt",
-        type=positive_float,
+        type=_args.positive_float,
         default=None,
         help="RK4 step (s, > 0, dividing 0.05 s); when omitted the largest stable step "
         "dividing 0.05 s is chosen",
     )
     p.add_argument(
         "--gamma",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.03,
         help="Lipschitz constant (>= 0) of phi",
     )
-    p.add_argument(
-        "--a-row2",
-        choices=("zero", "one"),
-        default="zero",
-        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
-    )
+    _args.add_a_row2(p)
     p.add_argument(
         "--certified-bound",
-        type=positive_float,
+        type=_args.positive_float,
         default=None,
         help="a certified ultimate bound (> 0) of ||e|| to compare the runs with; when "
         "omitted none (see --certify)",
@@ -101,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--traces",
-        type=nonneg_int,
+        type=_args.nonneg_int,
         default=200,
         help="runs (>= 0) whose ||e(t)|| is drawn in error_band.png",
     )
@@ -109,41 +85,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no compile notice, no progress bar")
 
 
-OBS_DT = 0.05  # the engine's default observation step (EngineOptions.obs_dt)
-
-
-def _multiple_of(value: float, step: float) -> bool:
-    k = round(value / step)
-    return k >= 1 and abs(value - k * step) <= 1e-9 * max(1.0, value)
-
-
 def check(args: argparse.Namespace) -> None:
     """Checks that involve several options (each names the one to change)."""
-    require(
-        args.tail < args.horizon,
-        "--tail",
-        f"must be < --horizon = {args.horizon:g} (the window [T - tau, T] must start after "
-        f"t = 0), got {args.tail:g}",
-    )
-    for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
-        require(
-            _multiple_of(val, OBS_DT),
-            opt,
-            f"must be a multiple of the observation step {OBS_DT:g} s, got {val:g}",
-        )
-    if args.dt is not None:
-        require(
-            _multiple_of(OBS_DT, args.dt),
-            "--dt",
-            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125), got {args.dt:g}",
-        )
-    require(
+    _args.check_window(args, grid=True)
+    _args.require(
         not (args.certify and args.certified_bound is not None),
         "--certify",
         "give --certify or --certified-bound, not both",
     )
     manifest = os.path.join(args.out, "manifest.json")
-    require(
+    _args.require(
         args.resume or not os.path.exists(manifest),
         "--out",
         f"{args.out!r} already holds a study; pass --resume to continue it or choose "
@@ -229,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     print(_table(s))
     if args.certified_bound is not None:
         print(
-            f"certified bound {s['certified_bound']:.4g}: fraction of runs above it "
+            f"certified bound {s['certified_bound']:.4g}: _args.fraction of runs above it "
             f"{s['fraction_above_certified']:.3g}, certified / max observed "
             f"{s['certified_over_observed']:.3g}"
         )

@@ -6,14 +6,7 @@ import argparse
 import os
 import time
 
-from ._args import (
-    nonneg_float,
-    nonneg_int,
-    positive_float,
-    positive_int,
-    require,
-    writable_dir,
-)
+from . import _args
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
@@ -26,6 +19,20 @@ DESCRIPTION = (
 )
 
 SOLVERS = ("tsit5", "dopri5", "dopri8", "kvaerno5")
+# options passed unchanged to formjax.examples.reproduce_section5
+SECTION5_OPTIONS = (
+    "a_row2",
+    "gamma",
+    "q_choice",
+    "c",
+    "seed",
+    "horizon",
+    "tail",
+    "save_dt",
+    "rtol",
+    "atol",
+    "max_steps",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,64 +41,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out",
         default="paper_out",
         metavar="DIR",
-        type=writable_dir,
+        type=_args.writable_dir,
         help="output directory for the PNG figures and summary.json (created if missing; "
         "checked writable before anything runs)",
     )
-    parser.add_argument(
-        "--a-row2",
-        choices=("zero", "one"),
-        default="zero",
-        help="the garbled second row of A: 'zero' gives A = [[-1, 1], [0, 0]] (most likely "
-        "reading), 'one' gives A = [[-1, 1], [1, 0]]",
-    )
+    _args.add_a_row2(parser)
     parser.add_argument(
         "--gamma",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.03,
         help="Lipschitz constant g >= 0 of phi(x) = g [sin x1; sin x2]: 0.03 in the text, "
         "0.05 in the captions of Figs. 4-5",
     )
-    parser.add_argument(
-        "--q-choice",
-        choices=("paper", "lemma"),
-        default="paper",
-        help="Lemma 1's Q: 'paper' is Q = diag(1/q) (reproduces the printed Q, p0 = 0.2573, "
-        "c >= 5.55), 'lemma' is the lemma's own Q = diag(q) with q = (L1^T)^-1 1; "
-        "Q enters only the reported c bound, not the simulation; summary.json reports "
-        "both choices, labelled",
+    _args.add_q_choice(
+        parser,
+        ("paper", "lemma"),
+        role="Q enters only the reported c bound (c >= 2 q_max/p0), not the simulation; "
+        "summary.json reports both choices, labelled",
     )
     parser.add_argument(
         "--c",
-        type=positive_float,
+        type=_args.positive_float,
         default=6.0,
         help="coupling gain c > 0 of protocol (5), the paper's value",
     )
     parser.add_argument(
         "--seed",
-        type=nonneg_int,
+        type=_args.nonneg_int,
         default=0,
         help="PRNG seed (integer >= 0) of the random initial state: x_i(0) uniform in "
         "[-20, 20]^2, the leader at the origin, one random disturbance (amplitude 0.5-1.5, "
         "random phase) per follower, eta_i(0) = 0",
     )
-    parser.add_argument(
-        "--horizon",
-        type=positive_float,
-        default=80.0,
-        help="simulated time in seconds (> 0); it must be long enough for the tail window to "
-        "start after the slow observer modes have decayed (tau ~ 11.5 s, so >= 60 s)",
-    )
-    parser.add_argument(
-        "--tail",
-        type=positive_float,
-        default=20.0,
-        help="length in seconds (0 < tail <= horizon) of the final window over which "
-        "max ||e(t)|| is reported (the empirical ultimate bound)",
-    )
+    _args.add_window(parser, horizon=80.0, tail=20.0, grid=False)
     parser.add_argument(
         "--plot-until",
-        type=positive_float,
+        type=_args.positive_float,
         default=20.0,
         help="end of the time axis of the figures in seconds, at most the horizon (the "
         "paper shows 0-20 s; "
@@ -99,13 +84,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--zoom",
-        type=positive_float,
+        type=_args.positive_float,
         default=5.0,
         help="end of the zoomed panel of the formation-error figures in seconds (> 0)",
     )
     parser.add_argument(
         "--save-dt",
-        type=positive_float,
+        type=_args.positive_float,
         default=0.01,
         help="spacing in seconds (0 < save-dt <= tail) of the saved time grid (figures and "
         "the tail maximum)",
@@ -118,25 +103,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--rtol",
-        type=positive_float,
+        type=_args.positive_float,
         default=1e-8,
         help="relative tolerance (> 0) of the step-size controller",
     )
     parser.add_argument(
         "--atol",
-        type=positive_float,
+        type=_args.positive_float,
         default=1e-8,
         help="absolute tolerance (> 0) of the step-size controller",
     )
     parser.add_argument(
         "--max-steps",
-        type=positive_int,
+        type=_args.positive_int,
         default=200_000,
         help="step budget of the solver (integer >= 1); a run that uses it up is reported as "
         "failed, with exit status 1",
     )
     parser.add_argument(
-        "--dpi", type=positive_int, default=150, help="resolution of the PNG figures (1 to 1200)"
+        "--dpi",
+        type=_args.positive_int,
+        default=150,
+        help="resolution of the PNG figures (1 to 1200)",
     )
     parser.add_argument(
         "--no-figures",
@@ -147,25 +135,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check(args: argparse.Namespace) -> None:
     """Checks that involve several options (each names the one to change)."""
-    require(
-        args.tail < args.horizon,
-        "--tail",
-        f"must be < --horizon = {args.horizon:g} (the window must start after t = 0), "
-        f"got {args.tail:g}",
-    )
-    require(args.dpi <= 1200, "--dpi", f"must be an integer in [1, 1200], got {args.dpi}")
-    require(
+    _args.check_window(args, grid=False)
+    _args.require(args.dpi <= 1200, "--dpi", f"must be an integer in [1, 1200], got {args.dpi}")
+    _args.require(
         args.plot_until <= args.horizon,
         "--plot-until",
         f"must be <= --horizon = {args.horizon:g}, got {args.plot_until:g}",
     )
-    require(
+    _args.require(
         args.save_dt <= args.tail,
         "--save-dt",
         f"must be <= --tail = {args.tail:g} (the tail window needs saved points), "
         f"got {args.save_dt:g}",
     )
-    require(
+    _args.require(
         args.horizon / args.save_dt <= 10_000_000,
         "--save-dt",
         f"gives {args.horizon / args.save_dt:.3g} saved points; at most 1e7 (raise --save-dt)",
@@ -190,18 +173,7 @@ def run(args) -> int:
     from ..examples import reproduce_section5
 
     res = reproduce_section5(
-        a_row2=args.a_row2,
-        gamma=args.gamma,
-        q_choice=args.q_choice,
-        c=args.c,
-        seed=args.seed,
-        horizon=args.horizon,
-        tail=args.tail,
-        save_dt=args.save_dt,
-        solver=_solver(args.solver),
-        rtol=args.rtol,
-        atol=args.atol,
-        max_steps=args.max_steps,
+        **{name: getattr(args, name) for name in SECTION5_OPTIONS}, solver=_solver(args.solver)
     )
     summary = {"options": {k: v for k, v in vars(args).items() if not k.startswith("_")}}
     summary.update(res.summary())

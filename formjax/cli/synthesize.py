@@ -6,14 +6,7 @@ import time
 
 import numpy as np
 
-from ._args import (
-    nonneg_float,
-    nonneg_int,
-    positive_float,
-    positive_int,
-    require,
-    writable_file,
-)
+from . import _args
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -29,44 +22,33 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     """Options of ``formjax synthesize``."""
-    parser.add_argument(
-        "--a-row2",
-        choices=("zero", "one"),
-        default="zero",
-        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
-    )
+    _args.add_a_row2(parser)
     parser.add_argument(
         "--gamma",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.03,
         help="Lipschitz constant (>= 0) of phi that Theorem 1 must cover",
     )
+    _args.add_q_choice(parser, role="It sets Lemma 1's lower bound on c and enters the LMIs.")
     parser.add_argument(
-        "--q-choice",
-        choices=("paper", "lemma", "optimized"),
-        default="paper",
-        help="Lemma 1's Q: diag(1/q) ('paper', the printed numbers), diag(q) ('lemma', "
-        "q = (L1^T)^-1 1) or the diagonal Q maximising p0/q_max ('optimized')",
-    )
-    parser.add_argument(
-        "--c", type=positive_float, default=6.0, help="coupling gain c (> 0) of protocol (5)"
+        "--c", type=_args.positive_float, default=6.0, help="coupling gain c (> 0) of protocol (5)"
     )
     parser.add_argument(
         "--kappa",
-        type=positive_float,
+        type=_args.positive_float,
         default=None,
         help="kappa (> 0) of Theorem 1; with --p1 solves at this point (omit both to search "
         "for the best design)",
     )
     parser.add_argument(
         "--p1",
-        type=positive_float,
+        type=_args.positive_float,
         default=None,
         help="observer scale p1 (> 0) of (11); give it together with --kappa",
     )
     parser.add_argument(
         "--kappa1",
-        type=positive_float,
+        type=_args.positive_float,
         default=None,
         help="margin kappa1 (> 0) of the LMIs; when omitted 1e-4 with --kappa/--p1, "
         "optimised otherwise",
@@ -78,13 +60,13 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--grid",
-        type=positive_int,
+        type=_args.positive_int,
         default=25,
         help="points per axis of --scan (1 to 400)",
     )
     parser.add_argument(
         "--png",
-        type=writable_file,
+        type=_args.writable_file,
         default="synthesis_scan.png",
         help="figure written by --scan (its folder must exist and be writable)",
     )
@@ -95,7 +77,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--simulate",
-        type=nonneg_int,
+        type=_args.nonneg_int,
         default=0,
         metavar="N",
         help="simulate N >= 0 random initial conditions of each certified design and compare "
@@ -103,20 +85,20 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--horizon",
-        type=positive_float,
+        type=_args.positive_float,
         default=60.0,
         help="simulated time of --simulate (s, > 0)",
     )
     parser.add_argument(
         "--window",
-        type=positive_float,
+        type=_args.positive_float,
         default=20.0,
         help="tail window of --simulate (s, 0 < window <= horizon)",
     )
     parser.add_argument(
         "--json",
         metavar="PATH",
-        type=writable_file,
+        type=_args.writable_file,
         default=None,
         help="write the results as JSON to PATH (its folder must exist and be writable); "
         "when omitted nothing is written",
@@ -125,13 +107,13 @@ def add_arguments(parser) -> None:
 
 def check(args) -> None:
     """Checks that involve several options."""
-    require(
+    _args.require(
         (args.kappa is None) == (args.p1 is None),
         "--kappa" if args.kappa is None else "--p1",
         "give both --kappa and --p1, or neither",
     )
-    require(args.grid <= 400, "--grid", f"must be an integer in [1, 400], got {args.grid}")
-    require(
+    _args.require(args.grid <= 400, "--grid", f"must be an integer in [1, 400], got {args.grid}")
+    _args.require(
         args.window <= args.horizon,
         "--window",
         f"must be <= --horizon = {args.horizon:g}, got {args.window:g}",

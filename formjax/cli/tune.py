@@ -7,16 +7,7 @@ import time
 
 import numpy as np
 
-from ._args import (
-    ArgError,
-    fraction,
-    nonneg_float,
-    nonneg_int,
-    positive_float,
-    positive_int,
-    require,
-    writable_dir,
-)
+from . import _args
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
 
@@ -37,7 +28,7 @@ DESCRIPTION = (
 def add_arguments(parser) -> None:
     """Options of ``formjax tune``."""
     parser.add_argument(
-        "--steps", type=nonneg_int, default=10, help="optimiser steps (>= 0; 0 evaluates x0)"
+        "--steps", type=_args.nonneg_int, default=10, help="optimiser steps (>= 0; 0 evaluates x0)"
     )
     parser.add_argument(
         "--mode",
@@ -51,7 +42,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--out",
-        type=writable_dir,
+        type=_args.writable_dir,
         default="tune_out",
         metavar="DIR",
         help="output directory (created at the end, after a successful run; checked "
@@ -59,42 +50,35 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--gamma",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=None,
         help="plant gamma (>= 0); when omitted 0.03 (the paper's) in empirical mode, 0.005 "
         "in certified mode (Theorem 1 cannot certify 0.03)",
     )
     parser.add_argument(
         "--design-gamma",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.005,
         help="gamma (>= 0) at which (12)-(13) are solved in empirical mode; Theorem 1 must "
         "certify it at the initial point (checked before anything is written)",
     )
-    parser.add_argument(
-        "--a-row2",
-        choices=("zero", "one"),
-        default="zero",
-        help="second row of A: [0, 0] ('zero') or [1, 0] ('one')",
-    )
-    parser.add_argument(
-        "--q-choice",
-        choices=("paper", "lemma", "optimized"),
-        default="paper",
-        help="Lemma 1's Q used in Theorem 1: diag(1/q) ('paper', the printed numbers), "
-        "diag(q) ('lemma', q = (L1^T)^-1 1) or the diagonal Q maximising p0/q_max "
-        "('optimized'); it sets Lemma 1's lower bound on c and enters the LMIs",
+    _args.add_a_row2(parser)
+    _args.add_q_choice(
+        parser,
+        role="It sets Lemma 1's lower bound on c and enters the LMIs (12)-(13).",
     )
     parser.add_argument(
         "--c",
-        type=positive_float,
+        type=_args.positive_float,
         default=6.0,
         help="initial coupling gain c (> 0, at least Lemma 1's bound)",
     )
-    parser.add_argument("--kappa", type=positive_float, default=0.03, help="initial kappa (> 0)")
-    parser.add_argument("--p1", type=positive_float, default=400.0, help="initial p1 (> 0)")
     parser.add_argument(
-        "--kappa1", type=positive_float, default=1e-2, help="initial (or fixed) kappa1 (> 0)"
+        "--kappa", type=_args.positive_float, default=0.03, help="initial kappa (> 0)"
+    )
+    parser.add_argument("--p1", type=_args.positive_float, default=400.0, help="initial p1 (> 0)")
+    parser.add_argument(
+        "--kappa1", type=_args.positive_float, default=1e-2, help="initial (or fixed) kappa1 (> 0)"
     )
     parser.add_argument(
         "--tune",
@@ -104,14 +88,14 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--min-lmi-margin",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.0,
         help="reject iterates whose LMI (12) or (13) slack is below this (>= 0; 0: the "
         "certificate alone decides)",
     )
     parser.add_argument(
         "--lr",
-        type=positive_float,
+        type=_args.positive_float,
         default=0.1,
         help="Adam learning rate (> 0) in log coordinates (0.1 is about 10 %% per step)",
     )
@@ -124,44 +108,33 @@ def add_arguments(parser) -> None:
         "memory grows with the horizon)",
     )
     parser.add_argument(
-        "--runs", type=positive_int, default=16, help="training runs (>= 1, empirical mode)"
+        "--runs", type=_args.positive_int, default=16, help="training runs (>= 1, empirical mode)"
     )
     parser.add_argument(
         "--heldout",
-        type=positive_int,
+        type=_args.positive_int,
         default=256,
         help="fresh runs (>= 1) on which initial, tuned and published gains are compared",
     )
     parser.add_argument(
-        "--seed", type=nonneg_int, default=0, help="seed of the training runs (>= 0)"
+        "--seed", type=_args.nonneg_int, default=0, help="seed of the training runs (>= 0)"
     )
     parser.add_argument(
         "--heldout-seed",
-        type=nonneg_int,
+        type=_args.nonneg_int,
         default=1,
         help="seed of the held-out runs (>= 0, differ from --seed for a fair check)",
     )
     parser.add_argument(
         "--eval-runs",
-        type=nonneg_int,
+        type=_args.nonneg_int,
         default=16,
         help="runs simulated per step in certified mode, for reference (>= 0)",
     )
-    parser.add_argument(
-        "--horizon",
-        type=positive_float,
-        default=60.0,
-        help="simulated time (s, > 0, a multiple of 0.05 s)",
-    )
-    parser.add_argument(
-        "--tail",
-        type=positive_float,
-        default=20.0,
-        help="tail window (s, 0 < tail < horizon, a multiple of 0.05 s)",
-    )
+    _args.add_window(parser, horizon=60.0, tail=20.0, grid=True)
     parser.add_argument(
         "--temperature",
-        type=positive_float,
+        type=_args.positive_float,
         default=1e-3,
         help="temperature T (> 0, units of ||e||) of the soft tail maximum; smaller is "
         "closer to the hard maximum and less smooth",
@@ -174,11 +147,11 @@ def add_arguments(parser) -> None:
         "'mean' over the runs, or 'cvar', the mean of the worst (1 - alpha) fraction",
     )
     parser.add_argument(
-        "--alpha", type=fraction, default=0.9, help="CVaR level in (0, 1) of --statistic cvar"
+        "--alpha", type=_args.fraction, default=0.9, help="CVaR level in (0, 1) of --statistic cvar"
     )
     parser.add_argument(
         "--energy-weight",
-        type=nonneg_float,
+        type=_args.nonneg_float,
         default=0.0,
         help="weight (>= 0) of the mean control energy added to the empirical loss",
     )
@@ -199,23 +172,12 @@ DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
 def check(args) -> None:
     """Checks that involve several options (pure Python, before any computation)."""
     names = [t.strip() for t in args.tune.split(",") if t.strip()]
-    require(
+    _args.require(
         bool(names) and set(names) <= set(DESIGN_NAMES) and len(set(names)) == len(names),
         "--tune",
         f"must list distinct names from {', '.join(DESIGN_NAMES)}, got {args.tune!r}",
     )
-    require(
-        args.tail < args.horizon,
-        "--tail",
-        f"must be < --horizon = {args.horizon:g}, got {args.tail:g}",
-    )
-    for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
-        k = round(val / 0.05)
-        require(
-            k >= 1 and abs(val - 0.05 * k) <= 1e-9 * max(1.0, val),
-            opt,
-            f"must be a multiple of the observation step 0.05 s, got {val:g}",
-        )
+    _args.check_window(args, grid=True)
 
 
 def _record_line(t0):
@@ -280,7 +242,7 @@ def run(args) -> int:
             q=args.q_choice,
         )
     except InfeasibleLMIError as err:
-        raise ArgError(
+        raise _args.ArgError(
             "--design-gamma" if args.mode == "empirical" else "--gamma",
             f"Theorem 1 has no certified design at gamma = {design_gamma:g} and the "
             f"initial point c = {args.c:g}, kappa = {args.kappa:g}, p1 = {args.p1:g}, "

@@ -172,8 +172,11 @@ def _late_drift(t, p):
 def test_remark3_checked_over_the_whole_horizon(paper, y0):
     phases = jnp.arange(4) * jnp.pi / 2
     formation = formjax.Formation(_late_drift, {"phases": phases}, n_followers=4, n=2)
-    system = formjax.FormationSystem(paper.system.model, formjax.paper_graph(), formation)
-    assert system.feasibility_horizon == 60.0  # the default construction grid
+    grid = np.linspace(0.0, 60.0, 601)
+    system = formjax.FormationSystem(
+        paper.system.model, formjax.paper_graph(), formation, feasibility_grid=grid
+    )
+    assert system.feasibility_horizon == 60.0
     params = system.make_params(6.0, K0, L0)
     with pytest.raises(
         formjax.FormationFeasibilityError,

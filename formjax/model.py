@@ -277,6 +277,12 @@ class FeasibilityReport(eqx.Module):
     t_max: float = 0.0  # the last time checked
 
 
+@eqx.filter_jit
+def _values_and_rates(formation: Formation, ts):
+    """(d(t), d'(t)) on a grid: one compiled program instead of many eager small ops."""
+    return jax.vmap(formation.value_and_rate)(ts)
+
+
 def check_formation_feasibility(
     model: AgentModel,
     formation: Formation,
@@ -304,7 +310,7 @@ def check_formation_feasibility(
     """
     ts = jnp.linspace(0.0, 60.0, 6001) if t_grid is None else jnp.asarray(t_grid, float)
     _, btil = input_decomposition(model.B)
-    d, dd = jax.vmap(formation.value_and_rate)(ts)  # (T, N, n)
+    d, dd = _values_and_rates(formation, ts)  # (T, N, n)
     Ad = jnp.einsum("ij,tkj->tki", jnp.asarray(model.A), d)
     res = jnp.einsum("ij,tkj->tki", jnp.asarray(btil), Ad - dd)
     res_norm = np.asarray(jnp.linalg.norm(res, axis=-1)) if btil.size else np.zeros(d.shape[:2])

@@ -201,3 +201,18 @@ def test_tune_help_explains_mode_q_choice_grad_statistic():
         "statistic": ("mean", "cvar"),
     }.items():
         assert all(w in helps[dest] for w in words), (dest, helps[dest])
+
+
+def test_study_progress_reports_rate_and_eta_without_the_compile(capsys):
+    from formjax.cli._progress import StudyProgress, announce_compile
+
+    announce_compile("the batched engine")
+    bar = StudyProgress()
+    for done in (16, 32, 48):
+        bar(done, 48, seconds=done / 16.0)  # 16 runs per second after the compile
+    err = capsys.readouterr().err
+    assert err.startswith("compiling the batched engine")
+    assert "48/48 runs" in err and "ETA" in err
+    last = [s for s in err.split("\r") if "48/48 runs" in s][-1]
+    rate = float(last.split("runs/s")[0].split()[-1])
+    assert 12 < rate < 20, last  # back-dated by `seconds`: about 16 runs/s

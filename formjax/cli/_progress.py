@@ -19,8 +19,8 @@ def announce_compile(what: str, *, enabled: bool = True) -> None:
 class StudyProgress:
     """``progress(done, total, seconds)`` callback of :func:`formjax.run_study` as a tqdm bar.
 
-    The bar starts at the first completed chunk and is back-dated by ``seconds`` (the
-    time since the compiled loop started), so its rate and ETA exclude the compile time.
+    The bar starts at the first completed chunk and its clock is ``seconds`` (the time
+    since the compiled loop started), so its rate and ETA exclude the compile time.
     Chunks finished before a ``--resume`` count as done.
     """
 
@@ -40,7 +40,7 @@ class StudyProgress:
                 bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} {unit} "
                 "[{elapsed}, ETA {remaining}, {rate_fmt}]",
             )
-            self.bar.start_t = time.time() - seconds
+        self.bar.start_t = time.time() - seconds  # elapsed = run_study's clock
         self.bar.n = done
         self.bar.refresh()
         if done >= total:

@@ -14,8 +14,10 @@ __all__ = [
     "FormationFeasibilityError",
     "InfeasibleLMIError",
     "LipschitzWarning",
+    "NonFiniteError",
     "NonlinearityError",
     "ObservabilityError",
+    "PrecisionWarning",
     "ShapeError",
     "SpanningTreeError",
 ]
@@ -23,6 +25,10 @@ __all__ = [
 
 class ShapeError(ValueError):
     """An array argument has the wrong shape."""
+
+
+class NonFiniteError(ValueError):
+    """An argument holds NaN or infinity where finite values are required."""
 
 
 class AssumptionError(ValueError):
@@ -67,3 +73,7 @@ class SolverFailedError(InfeasibleLMIError):
 
 class UnstableLoopWarning(UserWarning):
     """The linear part of the error system (14)/(16) has an eigenvalue with Re >= 0."""
+
+
+class PrecisionWarning(UserWarning):
+    """formjax computes in float32 because JAX's x64 mode is off."""

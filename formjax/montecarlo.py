@@ -47,6 +47,8 @@ from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
 from .metrics import finalize
 from .sampling import GRAPH_STREAM, InitialConditions
 from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
+from ._checks import warn_if_no_x64
+from .simulate import check_horizon
 
 __all__ = [
     "PERCENTILES",
@@ -773,6 +775,7 @@ def run_study(
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
     chunk = _round_chunk(chunk, len(dev_list), runs)
+    warn_if_no_x64("formjax.run_study")
     if out is not None:
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):
@@ -782,6 +785,7 @@ def run_study(
         system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
     )
     _guard(est, allow_large)
+    check_horizon(system, params, options.horizon)
     options = options.resolve(system, params, initial=initial, seed=seed)
 
     manifest = _manifest(system, params, options, initial, seed, runs)

@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from . import _args
+
 HELP = "benchmark formjax against scipy, NumPy, numba, C and diffrax (needs the repository)"
 DESCRIPTION = (
     "Run benchmarks/run_all.py of a formjax source checkout: every entry first proves its "
@@ -45,6 +47,7 @@ def add_arguments(parser) -> None:
         "--out",
         default=None,
         metavar="DIR",
+        type=_args.writable_dir,
         help="output directory (default: benchmarks/results of the checkout; with --quick "
         "benchmarks/local/quick, untracked)",
     )
@@ -52,7 +55,9 @@ def add_arguments(parser) -> None:
         "--repo",
         default=None,
         metavar="DIR",
-        help="formjax source checkout holding benchmarks/ (default: searched)",
+        type=_args.existing_dir,
+        help="formjax source checkout holding benchmarks/; when omitted $FORMJAX_REPO, the "
+        "current directory and its parents, then the package's source tree are searched",
     )
 
 
@@ -96,7 +101,8 @@ def run(args) -> int:
         cmd.append("--quick")
     if args.long:
         cmd.append("--long")
-    if args.out is not None:
-        cmd += ["--out", str(args.out)]
+    out = "bench_quick" if args.out is None and args.quick else args.out
+    if out is not None:
+        cmd += ["--out", os.path.abspath(out)]
     print("running:", " ".join(cmd), flush=True)
     return subprocess.call(cmd, cwd=script.parent.parent)

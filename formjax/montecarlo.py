@@ -42,13 +42,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
+from ._checks import warn_if_no_x64
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
 from .metrics import finalize
 from .sampling import GRAPH_STREAM, InitialConditions
-from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
-from ._checks import warn_if_no_x64
 from .simulate import check_horizon
+from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
 
 __all__ = [
     "PERCENTILES",

@@ -41,6 +41,17 @@ from .engine import BatchEngine, EngineOptions, RawMetrics, fast_sin, rk4_stabil
 from .metrics import metrics_from_samples, observation_grid
 from .montecarlo import StudyResult, SweepResult, load_study, run_study, summarize, sweep
 
+# scenario files, named nonlinearities and formations (issue 11)
+from .scenario import (
+    GAIN_METHODS,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    paper_scenario_path,
+    scenario_path,
+    scenario_template,
+)
+
 # single-run simulation (issue 2)
 from .simulate import (
     STATUS_MAX_STEPS,

@@ -19,6 +19,7 @@ COMMANDS = {
     "montecarlo": "formjax.cli.montecarlo",
     "tune": "formjax.cli.tune",
     "bench": "formjax.cli.bench",
+    "scenario": "formjax.cli.scenario",
 }
 
 
@@ -61,7 +62,24 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except Exception as err:
+        if not _is_user_error(err):
+            raise
+        msg = " ".join(str(err).split())
+        print(f"formjax {args.command}: error: {type(err).__name__}: {msg}", file=sys.stderr)
+        return 2
+
+
+def _is_user_error(err: Exception) -> bool:
+    """The package's typed errors, scenario errors, missing files and solver failures: one
+    line, no traceback."""
+    from .._errors import AssumptionError, InfeasibleLMIError, ShapeError
+
+    if isinstance(err, AssumptionError | InfeasibleLMIError | ShapeError | FileNotFoundError):
+        return True
+    return hasattr(err, "key") or type(err).__module__.startswith("cvxpy")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from ._scenario import add_scenario_argument, engine_options, system_from_args
+
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
     "Integrates N closed loops of the paper's example (random follower states in [-20, 20]^2 "
@@ -43,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--traces", type=int, default=200, help="runs whose ||e(t)|| is plotted")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_scenario_argument(p)
 
 
 class ProgressBar:
@@ -88,13 +91,11 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
-    from ..engine import EngineOptions
-    from ..examples import paper_example
     from ..montecarlo import run_study
 
     try:
-        options = EngineOptions(horizon=args.horizon, tail=args.tail, dt=args.dt)
-        ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+        ex = system_from_args(args)
+        options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
 

@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 
+from ._scenario import add_scenario_argument, system_from_args
+
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
     "Simulates the numerical example of Section 5 (4 followers, 1 leader, the published gains "
@@ -123,6 +125,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write summary.json only (no PNGs, no matplotlib)",
     )
+    add_scenario_argument(parser)
 
 
 def _solver(name: str):
@@ -180,18 +183,21 @@ def run(args) -> int:
     import jax.numpy as jnp
 
     from ..dynamics import error_system_matrix
-    from ..examples import PAPER_K, PAPER_OBSERVER_GAIN, paper_example
+    from ..examples import PAPER_K, PAPER_OBSERVER_GAIN
     from ..graph import lemma1
     from ..sampling import sample_run
     from ..simulate import simulate
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ex = paper_example(a_row2=args.a_row2, gamma=args.gamma, q_choice=args.q_choice)
+    ex = system_from_args(args)
     system = ex.system
-    params = system.make_params(args.c, PAPER_K, PAPER_OBSERVER_GAIN)
+    if not args.scenario:
+        params = system.make_params(args.c, PAPER_K, PAPER_OBSERVER_GAIN)
+    else:  # the file's gains; --c applies to the paper's example
+        params, args.c = ex.params, float(ex.params.c)
     other = "lemma" if args.q_choice == "paper" else "paper"
-    lem, lem_other = ex.lemma, lemma1(system.L1, other)
+    lem, lem_other = lemma1(system.L1, args.q_choice), lemma1(system.L1, other)
 
     M = error_system_matrix(system, params)
     eig_err = np.linalg.eigvals(M)

@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+from ._scenario import add_scenario_argument, system_from_args
+
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
     "Solve the LMIs (12)-(13) of Theorem 1 for the paper's Section 5 example and report the "
@@ -66,6 +68,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--horizon", type=float, default=60.0, help="simulated time (s)")
     parser.add_argument("--window", type=float, default=20.0, help="tail window (s)")
     parser.add_argument("--json", metavar="PATH", default=None, help="write the results as JSON")
+    add_scenario_argument(parser)
 
 
 def _fmt(a) -> str:
@@ -105,7 +108,6 @@ def _design_report(des, out) -> dict:
 
 def run(args) -> int:
     """Run the subcommand; returns the exit status."""
-    from .. import paper_example
     from .._errors import InfeasibleLMIError
     from ..certificates import gains_certificate, optimized_q
     from ..graph import lemma1
@@ -118,7 +120,7 @@ def run(args) -> int:
         theorem1_scalars,
     )
 
-    ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+    ex = system_from_args(args)
     system = ex.system
     lems = {
         "paper": lemma1(system.L1, "paper"),

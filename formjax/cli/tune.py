@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 
+from ._scenario import add_scenario_argument, engine_options, system_from_args, write_tuned_scenario
+
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
     "Tune the coupling gain c and Theorem 1's kappa and p1 (optionally kappa1) of the paper's "
@@ -71,6 +73,7 @@ def add_arguments(parser) -> None:
         "--linear", choices=("dense", "sparse"), default="dense", help="engine's linear form"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    add_scenario_argument(parser)
 
 
 def _jsonable(obj):
@@ -122,8 +125,6 @@ def _surrogate(objective, x) -> dict:
 
 
 def run(args) -> int:
-    from ..engine import EngineOptions
-    from ..examples import paper_example
     from ..tuning import (
         CertifiedObjective,
         DesignPoint,
@@ -137,9 +138,11 @@ def run(args) -> int:
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ex = paper_example(a_row2=args.a_row2, gamma=gamma, q_choice="paper")
-    system = ex.system
-    options = EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear)
+    ex = system_from_args(args, gamma=gamma)
+    gamma, system = float(ex.params.gamma), ex.system
+    options = engine_options(
+        args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
+    )
     t0 = time.perf_counter()
     if args.mode == "empirical":
         obj = EmpiricalObjective(
@@ -209,7 +212,7 @@ def run(args) -> int:
         runs=args.heldout,
         seed=args.heldout_seed,
         initial=ex.initial,
-        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
+        options=options,
     )
     covers = gamma <= obj.design_gamma * (1 + 1e-12)
     certified = {
@@ -256,6 +259,7 @@ def run(args) -> int:
         ),
     }
     (out / "design.json").write_text(json.dumps(_jsonable(design), indent=2))
+    write_tuned_scenario(args, ex, res.best_design, out / "scenario.toml")
     summary = {
         "heldout": held.to_dict(),
         "improvement_mean": imp,

@@ -1,0 +1,595 @@
+"""Scenario files: a whole study (agents, graph, formation, gains, sampling, engine) in TOML.
+
+A scenario is read with the standard library's :mod:`tomllib` and validated by the small,
+explicit checks below (no schema library): every table accepts a fixed set of keys, every
+value is checked for type, shape and finiteness, and the package's own typed errors
+(:class:`~formjax.SpanningTreeError`, :class:`~formjax.ControllabilityError`,
+:class:`~formjax.FormationFeasibilityError`, ...) are re-raised with the TOML key that caused
+them, e.g. ``scenario key `graph.adjacency`: Assumption 4 fails ...``. Validation happens
+before anything is simulated.
+
+Tables (see :func:`scenario_template` for a commented file)::
+
+    name, description, runs, seed            top level (runs and seed: study defaults)
+    [model]      A, B, F, S, nonlinearity, gamma, lipschitz, check_lipschitz
+    [graph]      adjacency  |  [graph.random] followers, extra_edge_prob, leader_links, seed
+    [formation]  family = "paper_ring" | "polygon" | "offsets" | "pkg.mod:fn", family keys
+    [gains]      method = "explicit" (c, K, observer_gain) | "paper" | "theorem1" (c, gamma,
+                 q, kappa, p1, kappa1)
+    [initial]    the fields of formjax.InitialConditions
+    [engine]     the fields of formjax.EngineOptions
+
+Design methods are looked up in :data:`GAIN_METHODS` (name -> accepted keys and a builder),
+so a new method is one entry there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import importlib.resources
+import math
+import os
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from .dynamics import FormationSystem, Params
+from .engine import EngineOptions
+from .formations import FORMATIONS, builder_keys, entry_point_formation
+from .graph import Graph, random_spanning_digraph
+from .model import AgentModel
+from .nonlinearities import resolve_nonlinearity
+from .sampling import InitialConditions
+
+__all__ = [
+    "GAIN_METHODS",
+    "Scenario",
+    "ScenarioError",
+    "load_scenario",
+    "paper_scenario_path",
+    "scenario_path",
+    "scenario_template",
+    "scenario_to_toml",
+    "set_key",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario key is unknown, missing, of the wrong type or shape, or not finite.
+
+    Attributes:
+        key: the dotted TOML key path (``"model.gamma"``, ``"graph.adjacency"``).
+    """
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"scenario key `{key}`: {message}")
+        self.key = key
+
+
+# --------------------------------------------------------------------------------------
+# small explicit validation
+# --------------------------------------------------------------------------------------
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _number(path: str, v, *, integer: bool = False, minimum: float | None = None) -> float:
+    if integer:
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise ScenarioError(path, f"expected an integer, got {type(v).__name__} {v!r}")
+    elif not _is_number(v):
+        raise ScenarioError(path, f"expected a number, got {type(v).__name__} {v!r}")
+    if not math.isfinite(v):
+        raise ScenarioError(path, f"must be finite, got {v!r}")
+    if minimum is not None and v < minimum:
+        raise ScenarioError(path, f"must be >= {minimum:g}, got {v!r}")
+    return v
+
+
+def _matrix(path: str, v) -> np.ndarray:
+    """A 2-D list of numbers (rows), finite."""
+    if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+        raise ScenarioError(
+            path, f"expected a matrix as a list of rows, e.g. [[1.0, 0.0]], got {v!r}"
+        )
+    widths = {len(r) for r in v}
+    if len(widths) != 1 or 0 in widths:
+        raise ScenarioError(path, f"rows must be non-empty, of one length, got {sorted(widths)}")
+    for i, row in enumerate(v):
+        for j, x in enumerate(row):
+            if not _is_number(x):
+                raise ScenarioError(path, f"entry [{i}][{j}] must be a number, got {x!r}")
+    arr = np.asarray(v, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+        raise ScenarioError(path, f"must be finite, entry {bad} is {arr[tuple(bad)]}")
+    return arr
+
+
+def _vector(path: str, v, length: int | None = None) -> np.ndarray:
+    if not isinstance(v, list) or not all(_is_number(x) for x in v):
+        raise ScenarioError(path, f"expected a list of numbers, got {v!r}")
+    arr = np.asarray(v, dtype=np.float64)
+    if length is not None and arr.shape != (length,):
+        raise ScenarioError(path, f"expected {length} numbers, got {len(v)}")
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(path, f"must be finite, got {v!r}")
+    return arr
+
+
+def _string(path: str, v) -> str:
+    if not isinstance(v, str):
+        raise ScenarioError(path, f"expected a string, got {type(v).__name__} {v!r}")
+    return v
+
+
+def _boolean(path: str, v) -> bool:
+    if not isinstance(v, bool):
+        raise ScenarioError(path, f"expected true or false, got {v!r}")
+    return v
+
+
+def _table(path: str, v) -> dict:
+    if not isinstance(v, Mapping):
+        raise ScenarioError(path, f"expected a table, got {type(v).__name__} {v!r}")
+    return dict(v)
+
+
+def _check_keys(path: str, table: Mapping, allowed, required=()) -> None:
+    for k in table:
+        if k not in allowed:
+            raise ScenarioError(
+                _join(path, k), f"unknown key; `{path or 'top level'}` accepts {sorted(allowed)}"
+            )
+    for k in required:
+        if k not in table:
+            raise ScenarioError(_join(path, k), "is required")
+
+
+_ARG_NAME = re.compile(r"`(\w+)`")
+
+
+@contextlib.contextmanager
+def _at(path: str | Mapping[str, str]):
+    """Re-raise errors of the package with the scenario key in front.
+
+    ``path`` is a key, or a map from the argument name quoted in the error (`A`, `K`) to
+    the key (its ``""`` entry the fallback). The error keeps its type
+    (a SpanningTreeError stays one) and gains a ``key`` attribute.
+    """
+    try:
+        yield
+    except ScenarioError:
+        raise
+    except (ValueError, TypeError) as err:
+        if isinstance(path, Mapping):
+            m = _ARG_NAME.search(str(err))
+            key = path.get(m.group(1), path[""]) if m else path[""]
+        else:
+            key = path
+        try:
+            new = type(err)(f"scenario key `{key}`: {err}")
+        except Exception:
+            new = ScenarioError(key, str(err))
+        new.key = key  # type: ignore[attr-defined]
+        raise new from err
+
+
+# --------------------------------------------------------------------------------------
+# the sections
+# --------------------------------------------------------------------------------------
+
+
+def _model(t: dict) -> AgentModel:
+    p = "model"
+    _check_keys(
+        p,
+        t,
+        {"A", "B", "F", "S", "nonlinearity", "gamma", "lipschitz", "check_lipschitz"},
+        ("A", "B", "F", "S"),
+    )
+    mats = {k: _matrix(f"{p}.{k}", t[k]) for k in ("A", "B", "F", "S")}
+    spec = _string(f"{p}.nonlinearity", t.get("nonlinearity", "sin"))
+    lip = t.get("lipschitz")
+    if lip is not None:
+        lip = _number(f"{p}.lipschitz", lip)
+        if lip <= 0:
+            raise ScenarioError(f"{p}.lipschitz", f"must be > 0, got {lip!r}")
+    with _at(f"{p}.nonlinearity" if lip is None else f"{p}.lipschitz"):
+        nl = resolve_nonlinearity(spec, lip)
+    if "gamma" in t:
+        gamma = _number(f"{p}.gamma", t["gamma"], minimum=0.0)
+    elif ":" in spec:
+        gamma = nl.lipschitz  # phi is the user's function itself
+    else:
+        raise ScenarioError(f"{p}.gamma", "is required with a registry nonlinearity")
+    check = _boolean(f"{p}.check_lipschitz", t.get("check_lipschitz", True))
+    keys = {k: f"{p}.{k}" for k in ("A", "B", "F", "S", "gamma")}
+    keys.update(nonlinearity=f"{p}.nonlinearity", L1=f"{p}.A")
+    keys[""] = f"{p}.nonlinearity"
+    from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
+
+    try:
+        with _at(keys):
+            return AgentModel(nonlinearity=nl.fn, gamma=gamma, check_lipschitz=check, **mats)
+    except ControllabilityError as err:
+        err.key = f"{p}.A, {p}.B"  # type: ignore[attr-defined]
+        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.A`, `{p}.B`")) from err
+    except ObservabilityError as err:
+        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.S`, `{p}.F`")) from err
+    except ExosystemAssumptionError as err:
+        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.S`")) from err
+
+
+def _graph(t: dict) -> Graph:
+    p = "graph"
+    _check_keys(p, t, {"adjacency", "random"})
+    if ("adjacency" in t) == ("random" in t):
+        raise ScenarioError(p, "give exactly one of `adjacency` (a matrix) or [graph.random]")
+    if "adjacency" in t:
+        adj = _matrix(f"{p}.adjacency", t["adjacency"])
+        with _at(f"{p}.adjacency"):
+            return Graph(adj)
+    r = _table(f"{p}.random", t["random"])
+    q = f"{p}.random"
+    _check_keys(q, r, {"followers", "extra_edge_prob", "leader_links", "seed"}, ("followers",))
+    n = int(_number(f"{q}.followers", r["followers"], integer=True, minimum=1))
+    prob = _number(f"{q}.extra_edge_prob", r.get("extra_edge_prob", 0.2), minimum=0.0)
+    if prob > 1:
+        raise ScenarioError(f"{q}.extra_edge_prob", f"must be in [0, 1], got {prob!r}")
+    links = int(_number(f"{q}.leader_links", r.get("leader_links", 1), integer=True, minimum=1))
+    seed = int(_number(f"{q}.seed", r.get("seed", 0), integer=True, minimum=0))
+    with _at(q):
+        return random_spanning_digraph(n, extra_edge_prob=prob, leader_links=links, seed=seed)
+
+
+def _formation(t: dict, n_followers: int, n: int):
+    p = "formation"
+    family = _string(f"{p}.family", t.get("family", ""))
+    keys = {k: v for k, v in t.items() if k != "family"}
+    if ":" in family:
+        _check_keys(p, keys, {"params"})
+        params = _table(f"{p}.params", keys.get("params", {}))
+        for k, v in params.items():
+            if _is_number(v):
+                _number(f"{p}.params.{k}", v)
+            elif isinstance(v, list) and v and isinstance(v[0], list):
+                _matrix(f"{p}.params.{k}", v)
+            else:
+                _vector(f"{p}.params.{k}", v)
+        with _at({"": f"{p}.family", "formation": f"{p}.family"}):
+            return entry_point_formation(n_followers, n, function=family, params=params)
+    if family not in FORMATIONS:
+        raise ScenarioError(
+            f"{p}.family",
+            f"unknown formation {family!r}; choose one of {sorted(FORMATIONS)} or an entry "
+            "point 'package.module:function'",
+        )
+    builder = FORMATIONS[family]
+    allowed, required = builder_keys(builder)
+    _check_keys(p, keys, allowed, required)
+    for k, v in keys.items():
+        if _is_number(v):
+            _number(f"{p}.{k}", v)
+        elif isinstance(v, list) and v and isinstance(v[0], list):
+            keys[k] = _matrix(f"{p}.{k}", v)
+        else:
+            _vector(f"{p}.{k}", v)
+    with _at({"": f"{p}.family", **{k: f"{p}.{k}" for k in allowed}}):
+        return builder(n_followers, n, **keys)
+
+
+# --- gains: one entry per design method ------------------------------------------------
+
+
+def _gains_explicit(system: FormationSystem, t: dict, p: str) -> Params:
+    K = _matrix(f"{p}.K", t["K"])
+    L = _matrix(f"{p}.observer_gain", t["observer_gain"])
+    c = _number(f"{p}.c", t["c"], minimum=0.0)
+    with _at({"": p, "c": f"{p}.c", "K": f"{p}.K", "observer_gain": f"{p}.observer_gain"}):
+        return system.make_params(c, K, L)
+
+
+def _gains_paper(system: FormationSystem, t: dict, p: str) -> Params:
+    from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
+
+    with _at(f"{p}.method"):
+        return system.make_params(PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN)
+
+
+def _gains_theorem1(system: FormationSystem, t: dict, p: str) -> Params:
+    from .synthesis import best_design, synthesize
+
+    c = _number(f"{p}.c", t.get("c", 6.0), minimum=0.0)
+    gamma = t.get("gamma")
+    gamma = None if gamma is None else _number(f"{p}.gamma", gamma, minimum=0.0)
+    q = _string(f"{p}.q", t.get("q", "lemma"))
+    if q not in ("paper", "lemma", "optimized"):
+        raise ScenarioError(f"{p}.q", f"must be 'paper', 'lemma' or 'optimized', got {q!r}")
+    scal = {k: _number(f"{p}.{k}", t[k]) for k in ("kappa", "p1", "kappa1") if k in t}
+    if ("kappa" in scal) != ("p1" in scal):
+        raise ScenarioError(f"{p}.kappa", "give both `kappa` and `p1` (or neither: best design)")
+    with _at({"": p, "gamma": f"{p}.gamma", "c": f"{p}.c", "q": f"{p}.q"}), _solver_errors(p):
+        if "kappa" in scal:
+            des = synthesize(system, c=c, gamma=gamma, q=q, **scal)
+        else:
+            if "kappa1" in scal:
+                raise ScenarioError(f"{p}.kappa1", "only with `kappa` and `p1`")
+            des = best_design(system, c=c, gamma=gamma, q=q)
+    return des.params(system)
+
+
+@contextlib.contextmanager
+def _solver_errors(p: str):
+    try:
+        yield
+    except Exception as err:  # a raw cvxpy SolverError must not reach the user as a traceback
+        if type(err).__module__.startswith("cvxpy"):
+            raise ScenarioError(f"{p}.method", f"the LMI solver failed: {err}") from err
+        raise
+
+
+_THEOREM1_KEYS = {"c", "gamma", "q", "kappa", "p1", "kappa1"}
+
+#: method -> (accepted keys, required keys, builder(system, table, key_path) -> Params).
+#: Add a design method (e.g. ``formjax.design(system, method="lqr")``) as one entry here.
+GAIN_METHODS: dict[str, tuple[set, set, Callable[[FormationSystem, dict, str], Params]]] = {
+    "explicit": ({"c", "K", "observer_gain"}, {"c", "K", "observer_gain"}, _gains_explicit),
+    "paper": (set(), set(), _gains_paper),
+    "theorem1": (_THEOREM1_KEYS, set(), _gains_theorem1),
+}
+
+
+def _gains(t: dict, system: FormationSystem) -> Params:
+    p = "gains"
+    method = _string(f"{p}.method", t.get("method", "explicit"))
+    if method not in GAIN_METHODS:
+        raise ScenarioError(
+            f"{p}.method", f"unknown method {method!r}; choose one of {sorted(GAIN_METHODS)}"
+        )
+    allowed, required, build = GAIN_METHODS[method]
+    rest = {k: v for k, v in t.items() if k != "method"}
+    _check_keys(p, rest, allowed, required)
+    return build(system, rest, p)
+
+
+# --- sampling and engine ------------------------------------------------------------------
+
+
+def _dataclass_table(path: str, t: dict, cls, fields) -> dict:
+    """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
+    defaults = {f.name: f.default for f in fields}
+    _check_keys(path, t, set(defaults))
+    out = {}
+    for k, v in t.items():
+        d, kp = defaults[k], f"{path}.{k}"
+        if isinstance(d, bool):
+            out[k] = _boolean(kp, v)
+        elif isinstance(d, str):
+            out[k] = _string(kp, v)
+        elif isinstance(d, tuple):
+            out[k] = tuple(float(x) for x in _vector(kp, v, len(d)))
+        elif isinstance(d, int) and not isinstance(d, float) and d is not None:
+            out[k] = _number(kp, v, integer=True)
+        else:
+            out[k] = float(_number(kp, v))
+    with _at({"": path, **{k: f"{path}.{k}" for k in defaults}}):
+        return {"value": cls(**out)}
+
+
+def _initial(t: dict) -> InitialConditions:
+    fields = dataclasses.fields(InitialConditions)
+    return _dataclass_table("initial", t, InitialConditions, fields)["value"]
+
+
+def _engine(t: dict) -> EngineOptions:
+    return _dataclass_table("engine", t, EngineOptions, dataclasses.fields(EngineOptions))["value"]
+
+
+# --------------------------------------------------------------------------------------
+# the public API
+# --------------------------------------------------------------------------------------
+
+_TOP = {"name", "description", "runs", "seed", "model", "graph", "formation", "gains"}
+_TOP |= {"initial", "engine"}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario.
+
+    Attributes:
+        name: the scenario's name (file stem when not given).
+        system: the :class:`~formjax.FormationSystem` (model, graph, formation).
+        params: the gains and gamma as :class:`~formjax.Params`.
+        initial: the :class:`~formjax.InitialConditions` distribution.
+        options: :class:`~formjax.EngineOptions` from ``[engine]``, or None (the defaults).
+        runs, seed: study defaults from the top level, or None.
+        source: the parsed TOML as a dict (a deep copy; edit it and reload to vary).
+        path: the file read, or None.
+    """
+
+    name: str
+    system: FormationSystem
+    params: Params
+    initial: InitialConditions
+    options: EngineOptions | None
+    runs: int | None
+    seed: int | None
+    source: dict
+    path: str | None = None
+
+    def study_kwargs(self) -> dict:
+        """``run_study`` keyword arguments this scenario fixes (initial, options, runs, seed)."""
+        kw: dict[str, Any] = {"initial": self.initial, "options": self.options}
+        if self.runs is not None:
+            kw["runs"] = self.runs
+        if self.seed is not None:
+            kw["seed"] = self.seed
+        return kw
+
+    def with_values(self, values: Mapping[str, Any]) -> Scenario:
+        """A new scenario with dotted keys of the source replaced (``{"model.gamma": 0.05}``)."""
+        src = copy.deepcopy(self.source)
+        for k, v in values.items():
+            set_key(src, k, v)
+        return load_scenario(src, name=self.name)
+
+
+def set_key(source: dict, dotted: str, value) -> None:
+    """Set ``source[a][b][c] = value`` for ``dotted = "a.b.c"``, creating tables as needed.
+
+    Raises:
+        ScenarioError: if a key on the way is not a table.
+    """
+    if not isinstance(dotted, str) or not dotted or any(not p for p in dotted.split(".")):
+        raise ScenarioError(str(dotted), "expected a dotted key path such as 'model.gamma'")
+    parts = dotted.split(".")
+    t = source
+    for i, part in enumerate(parts[:-1]):
+        nxt = t.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(".".join(parts[: i + 1]), "is not a table")
+        t = nxt
+    t[parts[-1]] = value.tolist() if isinstance(value, np.ndarray) else value
+
+
+def load_scenario(
+    path_or_dict: str | os.PathLike | Mapping, *, name: str | None = None
+) -> Scenario:
+    """Read and validate a scenario file (or an already parsed dict).
+
+    Args:
+        path_or_dict: a TOML file, or a dict with the same structure.
+        name: overrides the scenario's ``name``.
+
+    Returns:
+        A :class:`Scenario`.
+
+    Raises:
+        ScenarioError: unknown, missing, mistyped, misshaped or non-finite keys; the
+            message starts with ``scenario key `<dotted.path>`:``.
+        AssumptionError: the package's typed errors (SpanningTreeError,
+            ControllabilityError, FormationFeasibilityError, ...) with the key in front.
+        FileNotFoundError: if the file does not exist.
+
+    Example:
+        >>> sc = load_scenario(paper_scenario_path())
+        >>> sc.system.dims
+        (4, 2, 1, 2)
+    """
+    path = None
+    if isinstance(path_or_dict, Mapping):
+        source = copy.deepcopy(dict(path_or_dict))
+    else:
+        path = os.fspath(path_or_dict)
+        with open(path, "rb") as fh:
+            try:
+                source = tomllib.load(fh)
+            except tomllib.TOMLDecodeError as err:
+                raise ScenarioError("(file)", f"{path} is not valid TOML: {err}") from None
+    _check_keys("", source, _TOP, ("model", "graph", "formation", "gains"))
+    nm = name or source.get("name")
+    nm = (
+        _string("name", nm)
+        if nm is not None
+        else (os.path.splitext(os.path.basename(path))[0] if path else "scenario")
+    )
+    if "description" in source:
+        _string("description", source["description"])
+    runs = source.get("runs")
+    runs = None if runs is None else int(_number("runs", runs, integer=True, minimum=1))
+    seed = source.get("seed")
+    seed = None if seed is None else int(_number("seed", seed, integer=True, minimum=0))
+    tables = {k: _table(k, source[k]) for k in ("model", "graph", "formation", "gains")}
+    initial = _initial(_table("initial", source.get("initial", {})))
+    options = _engine(_table("engine", source["engine"])) if "engine" in source else None
+    model = _model(tables["model"])
+    graph = _graph(tables["graph"])
+    formation = _formation(tables["formation"], graph.n_followers, model.n)
+    with _at("formation"):
+        system = FormationSystem(model, graph, formation)
+    params = _gains(tables["gains"], system)
+    return Scenario(nm, system, params, initial, options, runs, seed, copy.deepcopy(source), path)
+
+
+def scenario_path(name: str) -> str:
+    """Path of a scenario shipped in ``formjax/scenarios`` (e.g. ``"double_integrator"``)."""
+    res = importlib.resources.files("formjax") / "scenarios" / f"{name}.toml"
+    if not res.is_file():
+        shipped = sorted(
+            p.name[:-5]
+            for p in (importlib.resources.files("formjax") / "scenarios").iterdir()
+            if p.name.endswith(".toml")
+        )
+        raise ValueError(f"no packaged scenario {name!r}; shipped: {shipped}")
+    return os.fspath(res)
+
+
+def paper_scenario_path() -> str:
+    """Path of the packaged ``paper.toml`` (the Section 5 example, equal to ``paper_example()``)."""
+    return scenario_path("paper")
+
+
+def scenario_template(preset: str = "paper") -> str:
+    """A commented TOML scenario: ``"paper"`` (Section 5) or ``"blank"`` (every key explained,
+    a small double integrator to edit)."""
+    if preset not in ("paper", "blank"):
+        raise ValueError(f"`preset` must be 'paper' or 'blank', got {preset!r}")
+    with open(scenario_path(preset), encoding="utf-8") as fh:
+        return fh.read()
+
+
+# --------------------------------------------------------------------------------------
+# writing (tune writes its tuned scenario with this)
+# --------------------------------------------------------------------------------------
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        x = float(v)
+        if math.isnan(x):
+            return "nan"
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return repr(x)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, np.ndarray):
+        return _toml_value(v.tolist())
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} to TOML")
+
+
+def scenario_to_toml(source: Mapping, header: str = "") -> str:
+    """TOML text of a scenario dict (numbers written exactly: ``float`` repr round-trips)."""
+    lines = [f"# {h}" for h in header.splitlines()] if header else []
+
+    def emit(prefix: str, t: Mapping):
+        scalars = {k: v for k, v in t.items() if not isinstance(v, Mapping)}
+        subs = {k: v for k, v in t.items() if isinstance(v, Mapping)}
+        if prefix and (scalars or not subs):
+            lines.extend(["", f"[{prefix}]"])
+        for k, v in scalars.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in subs.items():
+            emit(_join(prefix, k), v)
+
+    emit("", source)
+    return "\n".join(lines).lstrip("\n") + "\n"

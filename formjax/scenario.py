@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
 from .dynamics import FormationSystem, Params
 from .engine import EngineOptions
 from .formations import FORMATIONS, builder_keys, entry_point_formation
@@ -161,23 +162,28 @@ _ARG_NAME = re.compile(r"`(\w+)`")
 
 
 @contextlib.contextmanager
-def _at(path: str | Mapping[str, str]):
+def _at(path: str | Mapping[str, str], by_type: Mapping[type, str] | None = None):
     """Re-raise errors of the package with the scenario key in front.
 
     ``path`` is a key, or a map from the argument name quoted in the error (`A`, `K`) to
-    the key (its ``""`` entry the fallback). The error keeps its type
-    (a SpanningTreeError stays one) and gains a ``key`` attribute.
+    the key (its ``""`` entry the fallback); ``by_type`` maps error types to keys first.
+    The error keeps its type (a SpanningTreeError stays one) and gains a ``key`` attribute.
     """
     try:
         yield
     except ScenarioError:
         raise
     except (ValueError, TypeError) as err:
-        if isinstance(path, Mapping):
+        typed = [k for t, k in (by_type or {}).items() if isinstance(err, t)]
+        if typed:
+            key = typed[0]
+        elif isinstance(path, Mapping):
             m = _ARG_NAME.search(str(err))
             key = path.get(m.group(1), path[""]) if m else path[""]
         else:
             key = path
+        if type(err) in (ValueError, TypeError):
+            raise ScenarioError(key, str(err)) from err
         try:
             new = type(err)(f"scenario key `{key}`: {err}")
         except Exception:
@@ -216,20 +222,14 @@ def _model(t: dict) -> AgentModel:
         raise ScenarioError(f"{p}.gamma", "is required with a registry nonlinearity")
     check = _boolean(f"{p}.check_lipschitz", t.get("check_lipschitz", True))
     keys = {k: f"{p}.{k}" for k in ("A", "B", "F", "S", "gamma")}
-    keys.update(nonlinearity=f"{p}.nonlinearity", L1=f"{p}.A")
-    keys[""] = f"{p}.nonlinearity"
-    from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
-
-    try:
-        with _at(keys):
-            return AgentModel(nonlinearity=nl.fn, gamma=gamma, check_lipschitz=check, **mats)
-    except ControllabilityError as err:
-        err.key = f"{p}.A, {p}.B"  # type: ignore[attr-defined]
-        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.A`, `{p}.B`")) from err
-    except ObservabilityError as err:
-        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.S`, `{p}.F`")) from err
-    except ExosystemAssumptionError as err:
-        raise type(err)(str(err).replace(f"`{p}.nonlinearity`", f"`{p}.S`")) from err
+    keys.update({"nonlinearity": f"{p}.nonlinearity", "": f"{p}.nonlinearity"})
+    by_type = {
+        ControllabilityError: f"{p}.A, {p}.B",
+        ObservabilityError: f"{p}.S, {p}.F",
+        ExosystemAssumptionError: f"{p}.S",
+    }
+    with _at(keys, by_type):
+        return AgentModel(nonlinearity=nl.fn, gamma=gamma, check_lipschitz=check, **mats)
 
 
 def _graph(t: dict) -> Graph:

@@ -62,6 +62,7 @@ from .simulate import (
     default_solver,
     simulate,
 )
+from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
 from .synthesis import (
     Certificate,
     FeasibilityMap,

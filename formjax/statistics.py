@@ -1,0 +1,327 @@
+"""Statistics robustness studies report: exceedance probabilities, bootstrap intervals, sweeps.
+
+- :func:`exceedance`: the probability that a run's ultimate bound exceeds a threshold, with
+  the exact (Clopper-Pearson) binomial interval. Failed (diverged) runs count as exceeding
+  by default: a run that diverged certainly left any finite bound (they are also reported).
+- :func:`bootstrap_quantiles`: percentile-bootstrap intervals on reported quantiles,
+  seeded and vectorised over resamples (in blocks, so memory stays bounded).
+- :func:`sweep_scenario`: one :func:`~formjax.run_study` per value of a scenario field (a
+  dotted key such as ``"model.gamma"``, ``"gains.c"``, ``"graph.random.extra_edge_prob"``, or
+  a callable ``(scenario, value) -> scenario``), returned as a tidy :class:`pandas.DataFrame`
+  (one row per swept value); :func:`formjax.plotting.sweep.plot_sweep` draws one figure per
+  swept field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Exceedance",
+    "bootstrap_quantiles",
+    "clopper_pearson",
+    "exceedance",
+    "sweep_scenario",
+]
+
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact two-sided binomial interval for a proportion ``k / n``.
+
+    ``lo = Beta^-1(alpha/2; k, n - k + 1)`` (0 when k = 0) and
+    ``hi = Beta^-1(1 - alpha/2; k + 1, n - k)`` (1 when k = n), alpha = 1 - confidence.
+
+    Raises:
+        ValueError: unless ``0 <= k <= n``, ``n >= 1`` and ``0 < confidence < 1``.
+
+    Example:
+        >>> lo, hi = clopper_pearson(0, 100)
+        >>> lo, round(hi, 4)
+        (0.0, 0.0362)
+    """
+    from scipy.stats import beta
+
+    k, n = _count("k", k), _count("n", n)
+    if n < 1 or k > n:
+        raise ValueError(f"need 0 <= k <= n and n >= 1, got k = {k}, n = {n}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
+    alpha = 1.0 - confidence
+    lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return lo, hi
+
+
+def _count(name, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+        raise ValueError(f"`{name}` must be a non-negative integer, got {v!r}")
+    return int(v)
+
+
+@dataclasses.dataclass(frozen=True)
+class Exceedance:
+    """P(metric > threshold) over a study's runs, with its exact interval.
+
+    Attributes:
+        threshold: the user's threshold.
+        metric: the per-run column compared (default ``ultimate_bound``).
+        exceed: runs above the threshold (failed runs included when ``failed="exceed"``).
+        runs: runs counted (all, or the non-failed ones with ``failed="exclude"``).
+        failures: failed runs in the study (always reported).
+        probability: ``exceed / runs``.
+        interval: Clopper-Pearson ``(lo, hi)`` at ``confidence``.
+        confidence: the interval's level.
+        failed: how failed runs were counted (``"exceed"`` or ``"exclude"``).
+    """
+
+    threshold: float
+    metric: str
+    exceed: int
+    runs: int
+    failures: int
+    probability: float
+    interval: tuple[float, float]
+    confidence: float
+    failed: str
+
+    def to_dict(self) -> dict:
+        """JSON-friendly fields."""
+        return dataclasses.asdict(self)
+
+
+def _metrics(metrics_or_result) -> Mapping[str, np.ndarray]:
+    m = getattr(metrics_or_result, "metrics", metrics_or_result)
+    if not isinstance(m, Mapping):
+        raise TypeError(
+            f"expected a StudyResult or its per-run `metrics` dict, got {type(m).__name__}"
+        )
+    return m
+
+
+def exceedance(
+    metrics_or_result,
+    threshold: float,
+    *,
+    metric: str = "ultimate_bound",
+    confidence: float = 0.95,
+    failed: str = "exceed",
+) -> Exceedance:
+    """Probability that a run's ``metric`` exceeds ``threshold``, with a Clopper-Pearson interval.
+
+    Args:
+        metrics_or_result: a :class:`~formjax.StudyResult` or its ``metrics`` dict (needs the
+            ``failed`` column and ``metric``).
+        threshold: a finite number.
+        metric: the per-run column (default ``ultimate_bound``).
+        confidence: the interval's level (default 0.95).
+        failed: ``"exceed"`` (default: a diverged run exceeds any bound) or ``"exclude"``.
+
+    Raises:
+        ValueError: on an unknown column, a non-finite threshold, or no run to count.
+    """
+    m = _metrics(metrics_or_result)
+    threshold = float(threshold)
+    if not np.isfinite(threshold):
+        raise ValueError(f"`threshold` must be finite, got {threshold!r}")
+    if failed not in ("exceed", "exclude"):
+        raise ValueError(f"`failed` must be 'exceed' or 'exclude', got {failed!r}")
+    for col in ("failed", metric):
+        if col not in m:
+            raise ValueError(f"`{col}` is not a per-run column; have {sorted(m)}")
+    bad = np.asarray(m["failed"], bool)
+    vals = np.asarray(m[metric], np.float64)
+    ok = ~bad & np.isfinite(vals)
+    above = ok & (vals > threshold)
+    if failed == "exceed":
+        k, n = int(above.sum() + (~ok).sum()), int(vals.size)
+    else:
+        k, n = int(above.sum()), int(ok.sum())
+    if n == 0:
+        raise ValueError("no run to count (every run failed and failed='exclude')")
+    return Exceedance(
+        threshold=threshold,
+        metric=metric,
+        exceed=k,
+        runs=n,
+        failures=int(bad.sum()),
+        probability=k / n,
+        interval=clopper_pearson(k, n, confidence),
+        confidence=float(confidence),
+        failed=failed,
+    )
+
+
+def bootstrap_quantiles(
+    values,
+    q: Sequence[float] = (50, 95, 99),
+    *,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    block: int = 256,
+) -> dict[float, tuple[float, float, float]]:
+    """Percentile-bootstrap intervals of quantiles: ``{q: (estimate, lo, hi)}``.
+
+    Resamples the values with replacement ``n_boot`` times (NumPy ``default_rng(seed)``,
+    ``block`` resamples at a time, all quantiles of a block in one ``np.percentile`` call)
+    and takes the ``(1 -/+ confidence) / 2`` percentiles of each quantile's bootstrap
+    distribution. Non-finite values are rejected: drop failed runs first (and count them).
+
+    Raises:
+        ValueError: on an empty or non-finite sample, or q outside [0, 100].
+    """
+    x = np.asarray(values, np.float64).reshape(-1)
+    if x.size == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(
+            "`values` must be a non-empty finite sample (drop failed runs first), got "
+            f"{x.size} values, {int(np.sum(~np.isfinite(x)))} non-finite"
+        )
+    qs = np.asarray(q, np.float64).reshape(-1)
+    if np.any((qs < 0) | (qs > 100)):
+        raise ValueError(f"`q` must be percentiles in [0, 100], got {qs.tolist()}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
+    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
+    rng = np.random.default_rng(seed)
+    stats = np.empty((n_boot, qs.size))
+    for start in range(0, n_boot, block):
+        b = min(block, n_boot - start)
+        idx = rng.integers(0, x.size, size=(b, x.size))
+        stats[start : start + b] = np.percentile(x[idx], qs, axis=1).T
+    a = (1 - confidence) / 2 * 100
+    lo, hi = np.percentile(stats, [a, 100 - a], axis=0)
+    est = np.percentile(x, qs)
+    return {
+        float(qq): (float(e), float(low), float(high))
+        for qq, e, low, high in zip(qs, est, lo, hi, strict=True)
+    }
+
+
+def _label(field) -> str:
+    return field if isinstance(field, str) else getattr(field, "__name__", repr(field))
+
+
+def sweep_scenario(
+    scenario,
+    fields: Mapping[str | Callable, Sequence] | None = None,
+    *,
+    field: str | Callable | None = None,
+    values: Sequence | None = None,
+    runs: int | None = None,
+    seed: int | None = None,
+    threshold: float | None = None,
+    quantiles: Sequence[float] = (50, 95, 99),
+    n_boot: int = 1000,
+    confidence: float = 0.95,
+    metric: str = "ultimate_bound",
+    study_kw: Mapping[str, Any] | None = None,
+):
+    """Sweep scenario fields one at a time, one :func:`~formjax.run_study` per value.
+
+    Args:
+        scenario: a :class:`~formjax.Scenario` (or a path / dict for
+            :func:`~formjax.load_scenario`).
+        fields: ``{field: values}``; a field is a dotted key of the scenario file
+            (``"model.gamma"``, ``"gains.c"``, ``"graph.random.extra_edge_prob"``) or a
+            callable ``(scenario, value) -> Scenario``. Each field is swept with the others
+            at the file's values. ``field=`` / ``values=`` sweep a single one.
+        runs, seed: per point (default the scenario's, else 256 runs and seed 0). Every
+            point uses the same seed, so points differ only by the swept field.
+        threshold: also report P(metric > threshold) with its Clopper-Pearson interval.
+        quantiles: reported quantiles, each with a bootstrap interval (``n_boot``
+            resamples, ``confidence``).
+        metric: the per-run column summarised.
+        study_kw: more :func:`~formjax.run_study` arguments (``chunk``, ``devices``, ...).
+
+    Returns:
+        A tidy :class:`pandas.DataFrame`, one row per (field, value): ``field``, ``value``,
+        ``runs``, ``failures``, ``unsettled``, ``mean``, ``std``, ``max`` (over non-failed
+        runs), ``p<q>``, ``p<q>_lo``, ``p<q>_hi``, and with a threshold ``threshold``,
+        ``p_exceed``, ``p_exceed_lo``, ``p_exceed_hi``.
+
+    Raises:
+        ScenarioError and the package's typed errors: for a value that makes the scenario
+        invalid (e.g. a graph without a spanning tree), before any study of that field runs.
+    """
+    import pandas as pd
+
+    from .montecarlo import run_study
+    from .scenario import Scenario, load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if fields is None:
+        if field is None or values is None:
+            raise ValueError("give `fields={field: values}` or both `field=` and `values=`")
+        fields = {field: values}
+    elif field is not None or values is not None:
+        raise ValueError("give either `fields` or `field=`/`values=`, not both")
+    runs = runs if runs is not None else (sc.runs or 256)
+    seed = seed if seed is not None else (sc.seed or 0)
+    # build (and so validate) every point before the first study
+    points = []
+    for f, vals in fields.items():
+        vals = list(np.asarray(vals).tolist() if isinstance(vals, np.ndarray) else vals)
+        if not vals:
+            raise ValueError(f"no values to sweep for {_label(f)!r}")
+        for v in vals:
+            new = f(sc, v) if callable(f) else sc.with_values({f: v})
+            if not isinstance(new, Scenario):
+                raise TypeError(f"{_label(f)!r} must return a Scenario, got {type(new).__name__}")
+            points.append((_label(f), v, new))
+    rows = []
+    prev = None
+    for label, v, new in points:
+        system = new.system
+        # same structure, new numbers: reuse the previous system (and its compiled program)
+        if prev is not None and _same_structure(prev, system):
+            system = prev
+        prev = system
+        kw = {"initial": new.initial, "options": new.options, **(study_kw or {})}
+        res = run_study(system, new.params, runs=runs, seed=seed, **kw)
+        rows.append(_row(label, v, res.metrics, metric, quantiles, threshold, n_boot, confidence))
+    return pd.DataFrame(rows)
+
+
+def _same_structure(a, b) -> bool:
+    """True when two systems differ at most in the model's declared gamma (the simulated
+    gamma travels in params), so one compiled program serves both."""
+    import equinox as eqx
+
+    try:
+        b2 = eqx.tree_at(lambda s: s.model.gamma, b, a.model.gamma)
+        return bool(eqx.tree_equal(a, b2))
+    except Exception:
+        return False
+
+
+def _row(label, v, m, metric, quantiles, threshold, n_boot, confidence) -> dict:
+    bad = np.asarray(m["failed"], bool)
+    vals = np.asarray(m[metric], np.float64)[~bad]
+    row: dict[str, Any] = {
+        "field": label,
+        "value": v,
+        "runs": int(bad.size),
+        "failures": int(bad.sum()),
+        "unsettled": int(np.sum(~np.asarray(m["settled"], bool) & ~bad)) if "settled" in m else 0,
+        "mean": float(vals.mean()) if vals.size else np.nan,
+        "std": float(vals.std(ddof=1)) if vals.size > 1 else np.nan,
+        "max": float(vals.max()) if vals.size else np.nan,
+    }
+    boot = (
+        bootstrap_quantiles(vals, quantiles, n_boot=n_boot, confidence=confidence)
+        if (vals.size)
+        else {float(q): (np.nan,) * 3 for q in quantiles}
+    )
+    for q, (est, lo, hi) in boot.items():
+        name = f"p{q:g}"
+        row[name], row[f"{name}_lo"], row[f"{name}_hi"] = est, lo, hi
+    if threshold is not None:
+        ex = exceedance(m, threshold, metric=metric, confidence=confidence)
+        row["threshold"] = ex.threshold
+        row["p_exceed"] = ex.probability
+        row["p_exceed_lo"], row["p_exceed_hi"] = ex.interval
+    return row

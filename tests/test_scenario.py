@@ -411,3 +411,29 @@ def test_cli_double_integrator_tune_writes_a_scenario_read_back(tmp_path, capsys
         == 0
     )
     assert "CERTIFIED" in capsys.readouterr().out
+
+
+def test_cli_flags_and_file_defaults_merge():
+    from formjax.cli import build_parser
+    from formjax.cli._scenario import engine_options, system_from_args
+
+    di = fj.scenario_path("double_integrator")
+    parser = build_parser()
+    args = parser.parse_args(["montecarlo", "--scenario", di, "--gamma", "0.01", "--tail", "3"])
+    setup = system_from_args(args)
+    assert float(setup.params.gamma) == 0.01 and args.gamma == 0.01
+    assert (args.runs, args.seed) == (1000, 0)  # the file's study defaults
+    opts = engine_options(args, setup.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+    assert (opts.horizon, opts.tail, opts.dt) == (40.0, 3.0, None)  # file horizon, flag tail
+    args = parser.parse_args(["montecarlo", "--scenario", di, "--runs", "7"])
+    system_from_args(args)
+    assert args.runs == 7 and args.gamma == 0.005
+    with pytest.raises(SystemExit, match="--a-row2 is for the paper's example"):
+        system_from_args(parser.parse_args(["montecarlo", "--scenario", di, "--a-row2", "one"]))
+    # without a scenario: the paper's example, every flag applies as before
+    args = parser.parse_args(["montecarlo", "--gamma", "0.05", "--horizon", "30"])
+    setup = system_from_args(args)
+    assert float(setup.params.gamma) == 0.05 and setup.options is None
+    assert engine_options(args, None, horizon=args.horizon, tail=args.tail, dt=args.dt) == (
+        fj.EngineOptions(horizon=30.0, tail=20.0)
+    )

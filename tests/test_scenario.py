@@ -379,9 +379,12 @@ def test_cli_double_integrator_synthesize_montecarlo_from_file(tmp_path, capsys)
 def test_cli_double_integrator_tune_writes_a_scenario_read_back(tmp_path, capsys):
     di = fj.scenario_path("double_integrator")
     out = tmp_path / "tune"
-    argv = ["tune", "--scenario", di, "--q-choice", "lemma", "--c", "3", "--kappa", "0.05"]
-    argv += ["--p1", "200", "--kappa1", "1e-3", "--steps", "0", "--runs", "2", "--heldout", "2"]
-    argv += ["--horizon", "2", "--tail", "1", "--no-plots", "--out", str(out)]
+    # certified mode: Theorem 1's bound as the loss (no simulated training runs), so the
+    # only simulation is the held-out check; the empirical mode shares this scenario path
+    argv = ["tune", "--scenario", di, "--mode", "certified", "--q-choice", "lemma", "--c", "3"]
+    argv += ["--kappa", "0.05", "--p1", "200", "--kappa1", "1e-3", "--steps", "1"]
+    argv += ["--eval-runs", "0", "--heldout", "2", "--horizon", "2", "--tail", "1"]
+    argv += ["--no-plots", "--out", str(out)]
     assert _cli(argv) == 0
     capsys.readouterr()
     tuned = fj.load_scenario(out / "scenario.toml")

@@ -367,7 +367,7 @@ def _gains(t: dict, system: FormationSystem) -> Params:
 # --- sampling and engine ------------------------------------------------------------------
 
 
-def _dataclass_table(path: str, t: dict, cls, fields) -> dict:
+def _dataclass_table(path: str, t: dict, cls, fields):
     """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
     defaults = {f.name: f.default for f in fields}
     _check_keys(path, t, set(defaults))
@@ -380,21 +380,21 @@ def _dataclass_table(path: str, t: dict, cls, fields) -> dict:
             out[k] = _string(kp, v)
         elif isinstance(d, tuple):
             out[k] = tuple(float(x) for x in _vector(kp, v, len(d)))
-        elif isinstance(d, int) and not isinstance(d, float) and d is not None:
+        elif isinstance(d, int):
             out[k] = _number(kp, v, integer=True)
         else:
             out[k] = float(_number(kp, v))
     with _at({"": path, **{k: f"{path}.{k}" for k in defaults}}):
-        return {"value": cls(**out)}
+        return cls(**out)
 
 
 def _initial(t: dict) -> InitialConditions:
     fields = dataclasses.fields(InitialConditions)
-    return _dataclass_table("initial", t, InitialConditions, fields)["value"]
+    return _dataclass_table("initial", t, InitialConditions, fields)
 
 
 def _engine(t: dict) -> EngineOptions:
-    return _dataclass_table("engine", t, EngineOptions, dataclasses.fields(EngineOptions))["value"]
+    return _dataclass_table("engine", t, EngineOptions, dataclasses.fields(EngineOptions))
 
 
 # --------------------------------------------------------------------------------------

@@ -440,3 +440,20 @@ def test_cli_flags_and_file_defaults_merge():
     assert engine_options(args, None, horizon=args.horizon, tail=args.tail, dt=args.dt) == (
         fj.EngineOptions(horizon=30.0, tail=20.0)
     )
+
+
+def test_entry_point_formation_equals_the_named_family():
+    src = _source("paper")
+    src["formation"] = {
+        "family": "formjax.examples:ring_formation",
+        "params": {"phases": (np.arange(4) * np.pi / 2).tolist(), "radius": 1.0, "omega": 1.0},
+    }
+    sc = fj.load_scenario(src)
+    ref = fj.paper_formation(4)
+    for t in (0.0, 0.7, 3.1):
+        np.testing.assert_array_equal(
+            np.asarray(sc.system.formation(jnp.asarray(t))), np.asarray(ref(jnp.asarray(t)))
+        )
+    src["formation"]["params"]["radius"] = [1.0, math.nan]
+    with pytest.raises(fj.ScenarioError, match=re.escape("`formation.params.radius`: must be")):
+        fj.load_scenario(src)

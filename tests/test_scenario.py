@@ -311,6 +311,7 @@ def _cli(argv):
     return main(argv)
 
 
+@pytest.mark.slow
 def test_cli_montecarlo_paper_scenario_equals_default_study(tmp_path, capsys):
     """Acceptance: `montecarlo --scenario paper.toml` gives today's per-run results."""
     from formjax._io import read_parquet
@@ -353,6 +354,7 @@ def test_cli_scenario_init_check_and_one_line_errors(tmp_path, capsys, di_source
         assert "SpanningTreeError: scenario key `graph.adjacency`: Assumption 4 fails" in err
 
 
+@pytest.mark.slow
 def test_cli_double_integrator_synthesize_montecarlo_from_file(tmp_path, capsys):
     di = fj.scenario_path("double_integrator")
     argv = ["synthesize", "--scenario", di, "--q-choice", "lemma", "--c", "3"]

@@ -11,7 +11,7 @@ before anything is simulated.
 Tables (see :func:`scenario_template` for a commented file)::
 
     name, description, runs, seed            top level (runs and seed: study defaults)
-    [model]      A, B, F, S, nonlinearity, gamma, lipschitz, check_lipschitz
+    [model]      A, B, F, S, S_true, nonlinearity, gamma, lipschitz, check_lipschitz
     [graph]      adjacency  |  [graph.random] followers, extra_edge_prob, leader_links, seed
     [formation]  family = "paper_ring" | "polygon" | "offsets" | "pkg.mod:fn", family keys
     [gains]      method = "explicit" (c, K, observer_gain) | "paper" | "theorem1" (c, gamma,
@@ -202,7 +202,7 @@ def _model(t: dict) -> AgentModel:
     _check_keys(
         p,
         t,
-        {"A", "B", "F", "S", "nonlinearity", "gamma", "lipschitz", "check_lipschitz"},
+        {"A", "B", "F", "S", "S_true", "nonlinearity", "gamma", "lipschitz", "check_lipschitz"},
         ("A", "B", "F", "S"),
     )
     mats = {k: _matrix(f"{p}.{k}", t[k]) for k in ("A", "B", "F", "S")}
@@ -516,11 +516,18 @@ def load_scenario(
     initial = _initial(_table("initial", source.get("initial", {})))
     options = _engine(_table("engine", source["engine"])) if "engine" in source else None
     model = _model(tables["model"])
+    s_true = tables["model"].get("S_true")
+    s_true = None if s_true is None else _matrix("model.S_true", s_true)
     graph = _graph(tables["graph"])
     formation = _formation(tables["formation"], graph.n_followers, model.n)
     with _at("formation"):
         system = FormationSystem(model, graph, formation)
     params = _gains(tables["gains"], system)
+    if s_true is not None:  # the exosystem that really generates w; the observer uses S
+        with _at("model.S_true"):
+            params = system.make_params(
+                params.c, params.K, params.observer_gain, gamma=params.gamma, S_true=s_true
+            )
     return Scenario(nm, system, params, initial, options, runs, seed, copy.deepcopy(source), path)
 
 

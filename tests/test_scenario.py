@@ -135,6 +135,13 @@ BAD = [
     ),
     # wrong types
     ("gamma a string", _set("model.gamma", "small"), "model.gamma", fj.ScenarioError),
+    ("S_true wrong shape", _set("model.S_true", [[0.0, 1.0]]), "model.S_true", fj.ShapeError),
+    (
+        "S_true nan",
+        _set("model.S_true", [[0.0, math.nan], [0.0, 0.0]]),
+        "model.S_true",
+        fj.ScenarioError,
+    ),
     ("horizon a string", _set("engine.horizon", "60"), "engine.horizon", fj.ScenarioError),
     ("fast_sin not a bool", _set("engine.fast_sin", 1), "engine.fast_sin", fj.ScenarioError),
     ("runs a float", _set("runs", 10.5), "runs", fj.ScenarioError),
@@ -459,3 +466,14 @@ def test_entry_point_formation_equals_the_named_family():
     src["formation"]["params"]["radius"] = [1.0, math.nan]
     with pytest.raises(fj.ScenarioError, match=re.escape("`formation.params.radius`: must be")):
         fj.load_scenario(src)
+
+
+def test_true_exosystem_mismatch(di_source):
+    src = copy.deepcopy(di_source)
+    s_true = (1.2 * np.asarray(src["model"]["S"])).tolist()
+    src["model"]["S_true"] = s_true
+    sc = fj.load_scenario(src)
+    np.testing.assert_array_equal(sc.params.S_true, np.asarray(s_true))
+    np.testing.assert_array_equal(sc.system.S, np.asarray(di_source["model"]["S"]))
+    ref = fj.load_scenario(di_source)
+    assert bool(eqx.tree_equal(sc.params._replace(S_true=ref.params.S_true), ref.params))

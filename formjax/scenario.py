@@ -439,12 +439,66 @@ class Scenario:
             kw["seed"] = self.seed
         return kw
 
+    def error_system_eigenvalues(self) -> np.ndarray:
+        """Eigenvalues of the linear part of the error system (14)/(16) with these gains."""
+        from .dynamics import error_system_matrix
+
+        return np.linalg.eigvals(np.asarray(error_system_matrix(self.system, self.params)))
+
+    def error_system_abscissa(self) -> float:
+        """Largest real part of :meth:`error_system_eigenvalues` (< 0: a stable loop)."""
+        return float(np.max(self.error_system_eigenvalues().real))
+
+    def describe(self) -> list[str]:
+        """Summary lines: dimensions, nonlinearity, graph and Lemma 1, gains, the error
+        system's slowest mode (or its unstable one), engine options that are not defaults."""
+        from .graph import lemma1
+
+        system, params = self.system, self.params
+        N, n, m, s = system.dims
+        adj = np.asarray(system.adjacency)
+        eig = self.error_system_eigenvalues()
+        worst = eig[int(np.argmax(eig.real))]
+        lem = lemma1(system.L1, "lemma")
+        nl = system.model.nonlinearity
+        stab = (
+            f"slowest eigenvalue real part {worst.real:.4g} (time constant {-1 / worst.real:.3g} s)"
+            if worst.real < 0
+            else f"NOT stable: eigenvalue {complex(worst):.4g} (Re >= 0)"
+        )
+        return [
+            f"scenario {self.name!r}" + (f" ({self.path})" if self.path else ""),
+            f"  N = {N} followers, n = {n}, m = {m}, s = {s}; nonlinearity "
+            f"{self.source['model'].get('nonlinearity', 'sin')} "
+            f"({getattr(nl, '__name__', type(nl).__name__)}), gamma = {float(params.gamma):g}",
+            f"  graph: {int(np.count_nonzero(adj))} edges, "
+            f"{int(np.count_nonzero(adj[1:, 0]))} follower(s) hear the leader; Lemma 1 "
+            f"(Q = diag(q)): p0 = {lem.p0:.4g}, c >= 2 q_max/p0 = {lem.c_min:.4g}",
+            f"  formation: {self.source['formation'].get('family')}; gains: "
+            f"{self.source['gains'].get('method', 'explicit')}, c = {float(params.c):g}, "
+            f"K = {np.asarray(params.K).round(5).tolist()}",
+            f"  error system (14)/(16): {stab}",
+            f"  engine: {_changed_options(self.options)}; runs = {self.runs}, seed = {self.seed}",
+        ]
+
     def with_values(self, values: Mapping[str, Any]) -> Scenario:
         """A new scenario with dotted keys of the source replaced (``{"model.gamma": 0.05}``)."""
         src = copy.deepcopy(self.source)
         for k, v in values.items():
             set_key(src, k, v)
         return load_scenario(src, name=self.name)
+
+
+def _changed_options(options) -> str:
+    if options is None:
+        return "defaults"
+    base = EngineOptions()
+    diff = [
+        f"{f.name} = {getattr(options, f.name)!r}"
+        for f in dataclasses.fields(options)
+        if getattr(options, f.name) != getattr(base, f.name)
+    ]
+    return ", ".join(diff) + " (others default)" if diff else "defaults"
 
 
 def set_key(source: dict, dotted: str, value) -> None:

@@ -477,3 +477,31 @@ def test_true_exosystem_mismatch(di_source):
     np.testing.assert_array_equal(sc.system.S, np.asarray(di_source["model"]["S"]))
     ref = fj.load_scenario(di_source)
     assert bool(eqx.tree_equal(sc.params._replace(S_true=ref.params.S_true), ref.params))
+
+
+def test_error_system_modes_and_check_flags_an_unstable_loop(di_source, tmp_path, capsys):
+    sc = fj.load_scenario(di_source).with_values({"model.gamma": 0.0})
+    # (14)/(16) with gamma = 0 are block triangular: eig(I (x) A + c L1 (x) B K) and
+    # eig(I (x) S - L1 (x) L B F), built here with np.kron from the file's numbers
+    m = di_source["model"]
+    A, B, F, S = (np.asarray(m[k]) for k in ("A", "B", "F", "S"))
+    g = di_source["gains"]
+    K, L, c = np.asarray(g["K"]), np.asarray(g["observer_gain"]), g["c"]
+    adj = np.asarray(di_source["graph"]["adjacency"])
+    L1 = (np.diag(adj.sum(1)) - adj)[1:, 1:]
+    I3 = np.eye(3)
+    ref = np.concatenate(
+        [
+            np.linalg.eigvals(np.kron(I3, A) + c * np.kron(L1, B @ K)),
+            np.linalg.eigvals(np.kron(I3, S) - np.kron(L1, L @ B @ F)),
+        ]
+    )
+    assert sc.error_system_abscissa() == pytest.approx(np.max(ref.real), abs=1e-9)
+    # an LQR-style gain with the wrong sign for u = +c K z: check exits 1 naming the mode
+    src = copy.deepcopy(di_source)
+    src["gains"]["K"] = [[1.0, 1.5]]
+    bad = tmp_path / "unstable.toml"
+    bad.write_text(fsc.scenario_to_toml(src))
+    assert _cli(["scenario", "check", str(bad)]) == 1
+    out = capsys.readouterr()
+    assert "NOT stable: eigenvalue" in out.out and "UNSTABLE" in out.err

@@ -86,6 +86,17 @@ from .montecarlo import (
     sweep,
 )
 
+# scenario files, named nonlinearities and formations (issue 11)
+from .scenario import (
+    GAIN_METHODS,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    paper_scenario_path,
+    scenario_path,
+    scenario_template,
+)
+
 # single-run simulation (issue 2)
 from .simulate import (
     STATUS_MAX_STEPS,
@@ -96,6 +107,7 @@ from .simulate import (
     default_solver,
     simulate,
 )
+from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
 from .synthesis import (
     Certificate,
     FeasibilityMap,

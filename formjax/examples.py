@@ -283,6 +283,7 @@ def reproduce_section5(
     rtol: float = 1e-8,
     atol: float = 1e-8,
     max_steps: int = DEFAULT_MAX_STEPS,
+    setup=None,
 ) -> Section5Run:
     """Simulate the Section 5 example once from a random initial state.
 
@@ -298,12 +299,20 @@ def reproduce_section5(
         tail: length of the final window of the empirical ultimate bound (s).
         save_dt: spacing of the saved time grid (s).
         solver: a diffrax solver (default Tsit5); rtol, atol, max_steps: its controller.
+        setup: another problem instead of the paper's example: any object with
+            ``system``, ``params`` and ``initial`` (e.g. a :class:`formjax.Scenario`); its
+            gains are simulated and ``a_row2``, ``gamma`` and ``c`` are not used.
 
     Returns:
         A :class:`Section5Run` (``.summary()`` gives the reported numbers).
     """
-    ex = paper_example(a_row2=a_row2, gamma=gamma, q_choice=q_choice)
-    params = ex.system.make_params(c, PAPER_K, PAPER_OBSERVER_GAIN)
+    if setup is None:
+        ex = paper_example(a_row2=a_row2, gamma=gamma, q_choice=q_choice)
+        params = ex.system.make_params(c, PAPER_K, PAPER_OBSERVER_GAIN)
+    else:
+        params = setup.params
+        lem = lemma1(setup.system.L1, q_choice)
+        ex = PaperExample(setup.system, params, lem, setup.initial, {"source": "scenario"})
     y0 = sample_run(jax.random.PRNGKey(seed), 0, ex.system, ex.initial)
     solver = diffrax.Tsit5() if solver is None else solver
     ts = jnp.linspace(0.0, horizon, round(horizon / save_dt) + 1)

@@ -9,6 +9,7 @@ import sys
 from . import _args
 from ._files import save_figure
 from ._progress import StudyProgress, announce_compile
+from ._scenario import add_scenario_argument, engine_options, system_from_args
 
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
@@ -96,6 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no compile notice, no progress bar")
+    add_scenario_argument(p)
 
 
 def check(args: argparse.Namespace) -> None:
@@ -138,14 +140,12 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
-    from ..engine import EngineOptions
-    from ..examples import paper_example
     from ..montecarlo import run_study
     from ..store import StudyLockedError
 
     try:
-        options = EngineOptions(horizon=args.horizon, tail=args.tail, dt=args.dt)
-        ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+        ex = system_from_args(args)
+        options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
 

@@ -7,6 +7,7 @@ import os
 import time
 
 from . import _args
+from ._scenario import add_scenario_argument, system_from_args
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
@@ -131,6 +132,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write summary.json only (no PNGs, no matplotlib)",
     )
+    add_scenario_argument(parser)
 
 
 def check(args: argparse.Namespace) -> None:
@@ -172,8 +174,13 @@ def run(args) -> int:
     from .._io import write_json
     from ..examples import reproduce_section5
 
+    setup = system_from_args(args) if args.scenario else None
+    if setup is not None:  # the file's gains; --c applies to the paper's example
+        args.c = float(setup.params.c)
     res = reproduce_section5(
-        **{name: getattr(args, name) for name in SECTION5_OPTIONS}, solver=_solver(args.solver)
+        **{name: getattr(args, name) for name in SECTION5_OPTIONS},
+        solver=_solver(args.solver),
+        setup=setup,
     )
     summary = {"options": {k: v for k, v in vars(args).items() if not k.startswith("_")}}
     summary.update(res.summary())

@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from . import _args
+from ._scenario import add_scenario_argument, system_from_args
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -111,6 +112,7 @@ def add_arguments(parser) -> None:
         help="write the results as JSON to PATH (its folder must exist and be writable); "
         "when omitted nothing is written",
     )
+    add_scenario_argument(parser)
 
 
 def check(args) -> None:
@@ -165,7 +167,6 @@ def _design_report(des, out) -> dict:
 
 def run(args) -> int:
     """Run the subcommand; returns the exit status."""
-    from .. import paper_example
     from .._errors import InfeasibleLMIError
     from .._io import write_json
     from ..certificates import gains_certificate
@@ -180,7 +181,7 @@ def run(args) -> int:
         theorem1_scalars,
     )
 
-    ex = paper_example(a_row2=args.a_row2, gamma=args.gamma)
+    ex = system_from_args(args)
     system = ex.system
     lems = {
         "paper": lemma1(system.L1, "paper"),

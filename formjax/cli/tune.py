@@ -10,6 +10,7 @@ import numpy as np
 from . import _args
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
+from ._scenario import add_scenario_argument, engine_options, system_from_args, write_tuned_scenario
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -172,6 +173,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no step lines")
+    add_scenario_argument(parser)
 
 
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
@@ -223,8 +225,6 @@ def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
     from .._errors import InfeasibleLMIError
     from .._io import write_json, write_parquet
-    from ..engine import EngineOptions
-    from ..examples import paper_example
     from ..synthesis import synthesize
     from ..tuning import (
         CertifiedObjective,
@@ -235,11 +235,13 @@ def run(args) -> int:
     )
 
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
-    ex = paper_example(a_row2=args.a_row2, gamma=gamma, q_choice="paper")
-    system = ex.system
+    ex = system_from_args(args, gamma=gamma)
+    gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
-    options = EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear)
+    options = engine_options(
+        args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
+    )
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
         synthesize(
@@ -397,7 +399,8 @@ def run(args) -> int:
     write_parquet(os.path.join(args.out, "history.parquet"), _history_columns(res.columns()))
     for name, fig in figures.items():
         save_figure(fig, os.path.join(args.out, name), dpi=120)
-    names = sorted([*files, "history.parquet", *figures])
+    write_tuned_scenario(args, ex, res.best_design, os.path.join(args.out, "scenario.toml"))
+    names = sorted([*files, "history.parquet", *figures, "scenario.toml"])
     print(f"wrote {args.out}/: {', '.join(names)}")
     return 0
 

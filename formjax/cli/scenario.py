@@ -1,0 +1,57 @@
+"""``formjax scenario``: write a commented scenario template, or validate a scenario file."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+HELP = "scenario files: `init` writes a commented template, `check FILE` validates one"
+DESCRIPTION = (
+    "A scenario TOML file describes a whole study (agents, nonlinearity, graph, formation, "
+    "gains, initial conditions, engine options); every command takes it with --scenario FILE. "
+    "`formjax scenario init [--preset paper|blank] [--out FILE]` writes a commented template "
+    "(to stdout without --out); `formjax scenario check FILE` validates it, naming any wrong "
+    "key, and prints a summary (dimensions, graph, Lemma 1, the error system's slowest mode)."
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``formjax scenario``."""
+    sub = parser.add_subparsers(dest="action", metavar="ACTION")
+    p = sub.add_parser("init", help="write a commented scenario template")
+    p.add_argument("--preset", choices=("paper", "blank"), default="paper")
+    p.add_argument("--out", metavar="FILE", default=None, help="file to write (default stdout)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p = sub.add_parser("check", help="validate a scenario file and print a summary")
+    p.add_argument("file", metavar="FILE")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.action == "init":
+        from ..scenario import scenario_template
+
+        text = scenario_template(args.preset)
+        if args.out is None:
+            sys.stdout.write(text)
+            return 0
+        if os.path.exists(args.out) and not args.force:
+            print(f"error: {args.out} exists (use --force to overwrite)", file=sys.stderr)
+            return 2
+        from .._io import atomic_write_text
+
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out} (preset {args.preset}); check it with `formjax scenario check`")
+        return 0
+    if args.action == "check":
+        from ..scenario import load_scenario
+
+        sc = load_scenario(args.file)  # errors become one line in formjax.cli.main
+        print("\n".join(sc.describe()))
+        if sc.error_system_abscissa() >= 0:
+            print("UNSTABLE: the error system (14)/(16) has a mode with Re >= 0", file=sys.stderr)
+            return 1
+        print("OK")
+        return 0
+    print("usage: formjax scenario {init,check} ... (see --help)", file=sys.stderr)
+    return 2

@@ -6,6 +6,7 @@ happens before any JAX work, so a case takes milliseconds (the infeasible design
 """
 
 import os
+import re
 
 import pytest
 
@@ -83,6 +84,8 @@ BAD = {
         (["--gamma", "nan"], "--gamma"),
         (["--seed", "-1"], "--seed"),
         (["--certify", "--certified-bound", "1"], "--certify"),
+        (["--scenario", "/nonexistent/s.toml"], "--scenario"),
+        (["--scenario", "{dir}"], "--scenario"),
     ],
     "tune": [
         (["--runs", "0"], "--runs"),
@@ -106,6 +109,14 @@ BAD = {
         (["--out", "{file}"], "--out"),
         (["--out", "{readonly}"], "--out"),
         (["--design-gamma", "1", "--steps", "0"], "--design-gamma"),
+    ],
+    "scenario": [
+        (["init", "--preset", "nope"], "--preset"),
+        (["init", "--out", "/nonexistent/x.toml"], "--out"),
+        (["init", "--out", "{dir}"], "--out"),
+        (["init", "--out", "{file}"], "--out"),
+        (["check", "/nonexistent/s.toml"], "FILE"),
+        (["check", "{dir}"], "FILE"),
     ],
     "bench": [
         (["--out", ""], "--out"),
@@ -162,7 +173,8 @@ def test_bad_value_exits_2_with_one_line(cmd, argv, option, places, tmp_path, ca
     out, err = capsys.readouterr()
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith(f"formjax {cmd}: error: argument {option}"), lines[0]
+    # a command with actions (scenario init / check) names the action too
+    assert re.match(rf"formjax {cmd}( \w+)?: error: argument {option}", lines[0]), lines[0]
     assert out == ""
     assert _snapshot(tmp_path) == before
     assert not os.path.exists("/sys/formjax-test-readonly")

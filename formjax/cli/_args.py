@@ -148,6 +148,13 @@ def existing_dir(text: str) -> str:
     return text
 
 
+def readable_file(text: str) -> str:
+    """A file that exists and can be read."""
+    if not text.strip() or not os.path.isfile(text) or not os.access(text, os.R_OK):
+        raise argparse.ArgumentTypeError(f"must be an existing, readable file, got {text!r}")
+    return text
+
+
 def writable_file(text: str) -> str:
     """A file path whose folder exists and is writable; the file itself may exist."""
     if not text.strip():

@@ -13,6 +13,8 @@ import argparse
 import dataclasses
 from typing import Any, NamedTuple
 
+from . import _args
+
 
 class ScenarioSetup(NamedTuple):
     """What a command simulates: ``(system, params, initial, options)`` (+ the scenario)."""
@@ -29,8 +31,9 @@ def add_scenario_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenario",
         metavar="FILE",
+        type=_args.readable_file,
         default=None,
-        help="a scenario TOML file (see `formjax scenario init`); default: the paper's example",
+        help="a scenario TOML file (see `formjax scenario init`); when omitted, the paper's example",
     )
     parser.set_defaults(_scenario_parser=parser)
 

@@ -48,7 +48,7 @@ def add_arguments(parser) -> None:
         default=None,
         metavar="DIR",
         type=_args.writable_dir,
-        help="output directory (default: benchmarks/results of the checkout; with --quick "
+        help="output directory (checked writable first); when omitted benchmarks/results of the checkout, with --quick "
         "benchmarks/local/quick, untracked)",
     )
     parser.add_argument(

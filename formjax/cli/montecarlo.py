@@ -81,7 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="ADDRESS",
         help="run each chunk as a task on a Dask cluster: a scheduler address "
-        "(tcp://host:8786) or local:N for N local worker processes (default: this process; "
+        "(tcp://host:8786) or local:N for N local worker processes (when omitted, this process; "
         "needs pip install 'formjax[cluster]'); --devices is then per worker 1",
     )
     p.add_argument(

@@ -6,6 +6,8 @@ import argparse
 import os
 import sys
 
+from . import _args
+
 HELP = "scenario files: `init` writes a commented template, `check FILE` validates one"
 DESCRIPTION = (
     "A scenario TOML file describes a whole study (agents, nonlinearity, graph, formation, "
@@ -20,11 +22,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``formjax scenario``."""
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
     p = sub.add_parser("init", help="write a commented scenario template")
-    p.add_argument("--preset", choices=("paper", "blank"), default="paper")
-    p.add_argument("--out", metavar="FILE", default=None, help="file to write (default stdout)")
+    p.add_argument(
+        "--preset",
+        choices=("paper", "blank"),
+        default="paper",
+        help="'paper' is the paper's Section 5 example, 'blank' a skeleton to fill in",
+    )
+    p.add_argument(
+        "--out",
+        metavar="FILE",
+        type=_args.writable_file,
+        default=None,
+        help="file to write (its folder must exist); when omitted the template goes to stdout",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p = sub.add_parser("check", help="validate a scenario file and print a summary")
-    p.add_argument("file", metavar="FILE")
+    p.add_argument("file", metavar="FILE", type=_args.readable_file, help="the scenario file")
+
+
+def check(args: argparse.Namespace) -> None:
+    """Checks that involve several options (before anything is written)."""
+    if getattr(args, "action", None) == "init" and args.out is not None:
+        _args.require(
+            args.force or not os.path.exists(args.out),
+            "--out",
+            f"{args.out!r} exists; pass --force to overwrite it",
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,9 +58,6 @@ def run(args: argparse.Namespace) -> int:
         if args.out is None:
             sys.stdout.write(text)
             return 0
-        if os.path.exists(args.out) and not args.force:
-            print(f"error: {args.out} exists (use --force to overwrite)", file=sys.stderr)
-            return 2
         from .._io import atomic_write_text
 
         atomic_write_text(args.out, text)

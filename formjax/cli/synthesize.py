@@ -51,7 +51,7 @@ def add_arguments(parser) -> None:
         "--method",
         choices=("theorem1", "s-procedure", "lqr"),
         default="theorem1",
-        help="design method: Theorem 1's LMIs (default); gains minimising the S-procedure "
+        help="design method: Theorem 1's LMIs; gains minimising the S-procedure "
         "certificate of (14)/(16), started from the published gains; or the Riccati baseline "
         "(formjax.design)",
     )

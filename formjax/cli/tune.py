@@ -45,7 +45,7 @@ def add_arguments(parser) -> None:
         "--certificate",
         choices=("theorem1", "s-procedure"),
         default="theorem1",
-        help="certified mode: minimise Theorem 1's bound over (c, kappa, p1) (default), or "
+        help="certified mode: minimise Theorem 1's bound over (c, kappa, p1), or "
         "design (c K, L) minimising the S-procedure certificate of (14)/(16) by alternating "
         "LMIs from the published gains (--steps alternations)",
     )

@@ -33,7 +33,8 @@ def add_scenario_argument(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         type=_args.readable_file,
         default=None,
-        help="a scenario TOML file (see `formjax scenario init`); when omitted, the paper's example",
+        help="a scenario TOML file (see `formjax scenario init`); when omitted, the paper's "
+        "example",
     )
     parser.set_defaults(_scenario_parser=parser)
 

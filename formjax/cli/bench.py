@@ -48,8 +48,8 @@ def add_arguments(parser) -> None:
         default=None,
         metavar="DIR",
         type=_args.writable_dir,
-        help="output directory (checked writable first); when omitted benchmarks/results of the checkout, with --quick "
-        "benchmarks/local/quick, untracked)",
+        help="output directory (checked writable first); when omitted benchmarks/results of "
+        "the checkout, or with --quick benchmarks/local/quick (untracked)",
     )
     parser.add_argument(
         "--repo",

@@ -1,0 +1,783 @@
+"""A fully distributed variant of the protocol: adaptive coupling gains (Remark 4).
+
+The static protocol (5)-(6) needs one global number, the coupling gain
+``c >= 2 q_max / p0`` of Lemma 1, which depends on the whole Laplacian. Here every
+follower integrates its own gain ``c_i(t)`` from what it hears, so no follower needs
+the eigenvalues of L1, q, p0 or c_min.
+
+Construction followed. The gain law is the node-based adaptive protocol of
+
+* Z. Li, G. Wen, Z. Duan, W. Ren, "Designing fully distributed consensus protocols for
+  linear multi-agent systems with directed graphs", IEEE Trans. Automatic Control
+  60(4):1152-1157, 2015 (leader-follower case, directed graph with a spanning tree
+  rooted at the leader): ``u_i = (c_i + rho_i) K xi_i``, ``c_i' = xi_i^T Gamma xi_i``,
+  ``rho_i = xi_i^T P xi_i``, ``Gamma = P B B^T P``, ``K = -B^T P``, where P > 0 solves
+  ``A^T P + P A - 2 P B B^T P < 0`` (their P^{-1}; our P is the paper's W^{-1} of (10));
+
+with ``rho_weight = 0`` it is the simpler node-based law ``u_i = c_i K xi_i`` of
+Z. Li, W. Ren, X. Liu, L. Xie, "Distributed consensus of linear multi-agent systems
+with adaptive dynamic protocols", Automatica 49(7):1986-1995, 2013, proven there for
+undirected graphs. Here xi_i is the relative state z_i of (5).
+
+What is this module's own adaptation (not in those papers):
+
+1. **Disturbance observer (6).** The paper's observer cancels the neighbours' feedback
+   inputs through the term ``c L B K sum_j l_ij z_j``. With per-follower gains the
+   neighbours' inputs are ``g_j K z_j``, ``g_j = c_j + rho_j``, so the term becomes
+   ``L B K sum_j l_ij g_j z_j``: each follower uses its in-neighbours' z_j and c_j (one
+   hop further than z_i itself, as Remark 2 already notes for the static observer).
+   With it, the observer error obeys **exactly** the static error equation (16),
+   whatever the gains do (proven by the derivation in :func:`adaptive_vector_field`,
+   checked along trajectories in the tests).
+2. **Leakage and dead zone.** The Lipschitz term ``phi(x_i) - phi(x_0)`` does not vanish
+   on the formation (x_i - x_0 = d_i != 0), nor does w_til, so z_i keeps a residual and
+   the pure integrator ``c_i' = z_i^T Gamma z_i`` creeps up for ever. The gain law is
+   therefore the sigma-modification of robust adaptive control (P. A. Ioannou, J. Sun,
+   *Robust Adaptive Control*, Prentice Hall 1996, Sec. 8.5) with an optional dead zone
+   delta::
+
+       c_i' = max(z_i^T Gamma z_i - delta, 0) - sigma (c_i - c0)
+
+What is proven and what is only observed:
+
+* Proven here (elementary, the c-equation is linear in c_i with a non-negative input
+  r_i = max(z_i^T Gamma z_i - delta, 0)): for sigma > 0,
+  ``c_i(t) = c0 + (c_i(0) - c0) e^{-sigma t} + int_0^t e^{-sigma (t - s)} r_i(s) ds``,
+  hence ``min(c_i(0), c0) <= c_i(t)`` and
+  ``c_i(t) <= c0 + (c_i(0) - c0) e^{-sigma t} + (1 - e^{-sigma t}) max_{s <= t} r_i(s) / sigma``
+  (:func:`gain_bound`): the gains stay bounded whenever the relative states do, and
+  ``limsup c_i <= c0 + limsup r_i / sigma``. The observer identity (16) of item 1.
+* Proven in the cited papers, for their setting only: with no disturbance, no
+  nonlinearity, no formation and sigma = delta = 0, z -> 0 and every c_i converges
+  (directed graphs with rho_weight = 1; undirected graphs for rho_weight = 0).
+* **Not proven:** uniform ultimate boundedness of the full adaptive loop with the
+  observer, the Lipschitz term and sigma-modification, and anything for rho_weight = 0
+  on directed graphs. These are observed in simulation (tests and
+  :func:`compare_protocols`), not certified.
+
+Layout. :class:`AdaptiveState` is :class:`formjax.State` plus the gains ``c (N,)``;
+:class:`AdaptiveParams` holds everything tunable. :func:`adaptive_vector_field` is the
+one pure vector field ``f(t, y, (system, params))``; it evaluates the static vector
+field of :mod:`formjax.dynamics` at the per-follower gains and adds only what differs.
+:func:`simulate_adaptive` integrates one run with diffrax; :func:`compare_protocols`
+runs batched Monte Carlo comparisons against the static protocol (``jax.vmap`` of the
+single-run solves, in chunks). The batched fixed-step engine (formjax.engine) does not
+carry the adaptive state yet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_matrix, positive_scalar, warn_if_no_x64
+from ._errors import AssumptionError, ShapeError
+from .dynamics import FormationSystem, Params, State
+from .graph import lemma1, random_spanning_digraph
+from .metrics import metrics_from_samples, observation_grid
+from .model import Formation
+from .sampling import InitialConditions, sample_run
+from .simulate import (
+    DEFAULT_ATOL,
+    DEFAULT_MAX_STEPS,
+    DEFAULT_RTOL,
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_SOLVER_FAILED,
+    Trajectory,
+    default_solver,
+    simulate,
+)
+
+__all__ = [
+    "AdaptiveParams",
+    "AdaptiveState",
+    "ProtocolComparison",
+    "adaptive_params",
+    "adaptive_state",
+    "adaptive_vector_field",
+    "compare_protocols",
+    "feedback_gains",
+    "gain_bound",
+    "random_graph_systems",
+    "simulate_adaptive",
+]
+
+
+class AdaptiveState(NamedTuple):
+    """The closed-loop :class:`formjax.State` plus the per-follower coupling gains."""
+
+    leader: Any  # (n,)
+    x: Any  # (N, n)
+    w: Any  # (N, s)
+    eta: Any  # (N, s)
+    c: Any  # (N,)
+
+    @property
+    def base(self) -> State:
+        """The state without the gains."""
+        return State(leader=self.leader, x=self.x, w=self.w, eta=self.eta)
+
+
+class AdaptiveParams(NamedTuple):
+    """Everything tunable in the adaptive loop (all arrays; traced by jit).
+
+    Attributes:
+        K: feedback gain ``(m, n)``.
+        observer_gain: observer gain L ``(s, n)`` of (6) (not the Laplacian).
+        gamma: scale of the nonlinearity.
+        S_true: exosystem that generates w.
+        formation: formation parameters for ``d(t, params)``.
+        Gamma: ``(n, n)`` adaptation weight of ``c_i' = z_i^T Gamma z_i - ...``.
+        sigma: leakage rate (sigma-modification), >= 0.
+        c0: the value the leakage pulls the gains towards (also their default start).
+        dead_zone: delta, no adaptation while ``z_i^T Gamma z_i <= delta``.
+        P: ``(n, n)`` matrix of ``rho_i = z_i^T P z_i`` (Li et al. 2015).
+        rho_weight: 1 for the directed-graph law ``g_i = c_i + rho_i``, 0 for ``g_i = c_i``.
+    """
+
+    K: Any
+    observer_gain: Any
+    gamma: Any
+    S_true: Any
+    formation: Any
+    Gamma: Any
+    sigma: Any
+    c0: Any
+    dead_zone: Any
+    P: Any
+    rho_weight: Any
+
+    def static(self, c) -> Params:
+        """The static :class:`formjax.Params` with coupling gain ``c`` (scalar or (N, 1))."""
+        return Params(
+            c=c,
+            K=self.K,
+            observer_gain=self.observer_gain,
+            gamma=self.gamma,
+            S_true=self.S_true,
+            formation=self.formation,
+        )
+
+
+def adaptive_params(
+    system: FormationSystem,
+    K,
+    observer_gain,
+    *,
+    Gamma=None,
+    gamma_weight: float = 1.0,
+    sigma: float = 0.05,
+    c0: float = 1.0,
+    dead_zone: float = 0.0,
+    P=None,
+    rho_weight: float = 0.0,
+    gamma=None,
+    S_true=None,
+    formation=None,
+) -> AdaptiveParams:
+    """Validated :class:`AdaptiveParams` from agent-level data only (no graph quantity).
+
+    Args:
+        system: the network (gives n, m, s and the model).
+        K, observer_gain: the feedback and observer gains (e.g. the published ones).
+        Gamma: adaptation weight; default ``gamma_weight * K^T K`` (= P B B^T P).
+        gamma_weight: scalar weight of the default Gamma (> 0).
+        sigma: leakage rate (>= 0; 0 gives the pure integrator, which may drift).
+        c0: leakage target and default initial gain (>= 0).
+        dead_zone: delta >= 0.
+        P: ``(n, n)`` with ``B^T P = -K`` and ``A^T P + P A - 2 P B B^T P < 0``; needed
+            only when ``rho_weight > 0`` (checked then).
+        rho_weight: weight of rho_i (>= 0).
+        gamma, S_true, formation: as for :meth:`FormationSystem.make_params`.
+
+    Raises:
+        ShapeError: on wrongly shaped gains.
+        AssumptionError: when ``rho_weight > 0`` and P violates the conditions above.
+
+    Example:
+        >>> import jax
+        >>> jax.config.update("jax_enable_x64", True)
+        >>> import formjax as fj
+        >>> ex = fj.paper_example()
+        >>> p = adaptive_params(ex.system, ex.params.K, ex.params.observer_gain, sigma=0.1)
+        >>> p.Gamma.shape
+        (2, 2)
+    """
+    base = system.make_params(c0, K, observer_gain, gamma=gamma, S_true=S_true, formation=formation)
+    n = system.model.n
+    Kn = np.asarray(base.K)
+    if Gamma is None:
+        Gamma = positive_scalar("gamma_weight", gamma_weight) * Kn.T @ Kn
+    Gamma = as_matrix("Gamma", Gamma, (n, n))
+    if np.linalg.eigvalsh(0.5 * (Gamma + Gamma.T)).min() < -1e-12 * max(1.0, abs(Gamma).max()):
+        raise ValueError("`Gamma` must be positive semidefinite")
+    rho_weight = positive_scalar("rho_weight", rho_weight, allow_zero=True)
+    if P is None:
+        if rho_weight > 0:
+            raise ValueError("`rho_weight` > 0 needs `P` (rho_i = z_i^T P z_i)")
+        P = np.zeros((n, n))
+    P = as_matrix("P", P, (n, n))
+    if rho_weight > 0:
+        _check_riccati_matrix(system, Kn, P)
+    return AdaptiveParams(
+        K=base.K,
+        observer_gain=base.observer_gain,
+        gamma=base.gamma,
+        S_true=base.S_true,
+        formation=base.formation,
+        Gamma=Gamma,
+        sigma=np.float64(positive_scalar("sigma", sigma, allow_zero=True)),
+        c0=np.float64(positive_scalar("c0", c0, allow_zero=True)),
+        dead_zone=np.float64(positive_scalar("dead_zone", dead_zone, allow_zero=True)),
+        P=P,
+        rho_weight=np.float64(rho_weight),
+    )
+
+
+def _check_riccati_matrix(system, K, P):
+    A, B = np.asarray(system.A), np.asarray(system.B)
+    scale = max(1.0, abs(P).max())
+    if not np.allclose(P, P.T, atol=1e-12 * scale) or np.linalg.eigvalsh(P).min() <= 0:
+        raise AssumptionError("`P` must be symmetric positive definite (Li et al. 2015)")
+    if np.abs(B.T @ P + K).max() > 1e-9 * scale:
+        raise AssumptionError(
+            f"`P` must satisfy K = -B^T P (Eq. (10)); max |B^T P + K| = "
+            f"{np.abs(B.T @ P + K).max():.3g}"
+        )
+    ric = A.T @ P + P @ A - 2 * P @ B @ B.T @ P
+    top = np.linalg.eigvalsh(0.5 * (ric + ric.T)).max()
+    if top >= 0:
+        raise AssumptionError(
+            f"`P` must satisfy A^T P + P A - 2 P B B^T P < 0 (Li et al. 2015); its largest "
+            f"eigenvalue is {top:.3g}"
+        )
+
+
+def adaptive_state(y: State, c) -> AdaptiveState:
+    """Extend a :class:`formjax.State` (e.g. from :func:`formjax.sample_run`) by gains ``c``."""
+    N = jnp.shape(y.x)[0]
+    c = jnp.broadcast_to(jnp.asarray(c, dtype=jnp.result_type(y.x)), (N,))
+    return AdaptiveState(leader=y.leader, x=y.x, w=y.w, eta=y.eta, c=c)
+
+
+def _quadratic(z, M):
+    """Row-wise z_i^T M z_i, shape (N,)."""
+    return jnp.sum((z @ M) * z, axis=-1)
+
+
+def feedback_gains(z, c, params: AdaptiveParams):
+    """Each follower's feedback gain ``g_i = c_i + rho_weight z_i^T P z_i``, shape (N,).
+
+    Row i uses only follower i's own z_i and c_i.
+    """
+    return c + params.rho_weight * _quadratic(z, params.P)
+
+
+def gain_rate(z, c, params: AdaptiveParams):
+    """``c_i' = max(z_i^T Gamma z_i - delta, 0) - sigma (c_i - c0)``, shape (N,) (own data)."""
+    drive = jnp.maximum(_quadratic(z, params.Gamma) - params.dead_zone, 0.0)
+    return drive - params.sigma * (c - params.c0)
+
+
+def adaptive_vector_field(t, y: AdaptiveState, args) -> AdaptiveState:
+    """The adaptive closed loop, for all followers at once (Laplacian form).
+
+    With ``g_i = c_i + rho_weight z_i^T P z_i`` (rows are agents)::
+
+        z     = L1 (x - d) + L2 x0^T                            (5), row i: i's neighbours
+        u     = g z K^T + v - w_hat F^T                          (5) with c -> g_i
+        eta'  = eta S^T + z (S L - L A)^T - (L1 (g z)) (L B K)^T  (6) with neighbours' g_j
+        c'    = max(diag(z Gamma z^T) - delta, 0) - sigma (c - c0)
+        x', w', x0' as in :meth:`formjax.FormationSystem.vector_field`
+
+    It is computed as the static vector field at the per-follower gains ``c = g[:, None]``
+    (which already gives u and x', w', x0') plus the one term that differs: the static
+    observer uses ``g_i (L1 z)_i`` where the neighbours' inputs need ``(L1 (g z))_i``, so
+    eta' gets ``sum_j l_ij (g_i - g_j) z_j (L B K)^T``; the diagonal term cancels and
+    only in-neighbours j (``a_ij != 0``) contribute.
+
+    Why (16) survives: with (9) exact, ``e' = A e + B g K z - B F w_til + eps`` row-wise,
+    so ``z_i' = sum_j l_ij (A e_j + B g_j K z_j - B F w_til_j + eps_j)``; adding
+    ``L z_i'`` to eta_i' the ``L B K sum_j l_ij g_j z_j`` terms cancel and
+    ``w_til' = (I (x) S - L1 (x) L B F) w_til + (L1 (x) L) eps``, independent of the gains.
+
+    Args:
+        t: time.
+        y: the :class:`AdaptiveState`.
+        args: ``(system, params)`` with ``params`` an :class:`AdaptiveParams`.
+    """
+    system, p = args
+    z = system.relative_state(t, y, p)
+    g = feedback_gains(z, y.c, p)
+    static = system.vector_field(t, y.base, p.static(g[:, None]))
+    LBK = p.observer_gain @ system.B @ p.K
+    L1 = system.L1
+    correction = (g[:, None] * (L1 @ z) - L1 @ (g[:, None] * z)) @ LBK.T
+    return AdaptiveState(
+        leader=static.leader,
+        x=static.x,
+        w=static.w,
+        eta=static.eta + correction,
+        c=gain_rate(z, y.c, p),
+    )
+
+
+def gain_bound(ts, r, c_init, params: AdaptiveParams):
+    """The sigma-modification bounds of the gains along a run (NumPy).
+
+    For ``sigma > 0`` and ``r_i(t) = max(z_i^T Gamma z_i - delta, 0)``::
+
+        lower_i(t) = c0 + (c_i(0) - c0) e^{-sigma t}  (>= min(c_i(0), c0))
+        upper_i(t) = lower_i(t) + (1 - e^{-sigma t}) max_{s <= t} r_i(s) / sigma
+
+    Both follow from the variation-of-constants formula of the linear gain equation.
+    ``max_{s <= t}`` is taken over the samples given, so the samples must be dense
+    enough to catch the peaks of r.
+
+    Args:
+        ts: ``(T,)`` times starting at the initial time.
+        r: ``(T, N)`` samples of r_i.
+        c_init: ``(N,)`` initial gains.
+        params: gives sigma and c0.
+
+    Returns:
+        ``(lower, upper)``, each ``(T, N)``.
+    """
+    sigma = float(params.sigma)
+    if not sigma > 0:
+        raise ValueError(f"`params.sigma` must be > 0 for a gain bound, got {sigma}")
+    ts = np.asarray(ts, float)
+    decay = np.exp(-sigma * (ts - ts[0]))[:, None]
+    c0 = float(params.c0)
+    lower = c0 + (np.asarray(c_init, float)[None, :] - c0) * decay
+    upper = lower + (1.0 - decay) * np.maximum.accumulate(np.asarray(r, float), axis=0) / sigma
+    return lower, upper
+
+
+def drive(system: FormationSystem, t, y: AdaptiveState, params: AdaptiveParams):
+    """``r_i(t) = max(z_i^T Gamma z_i - delta, 0)`` at one time, shape (N,)."""
+    z = system.relative_state(t, y, params)
+    return jnp.maximum(_quadratic(z, params.Gamma) - params.dead_zone, 0.0)
+
+
+def _outputs(system, params, ts, ys):
+    def one(t, y):
+        z = system.relative_state(t, y, params)
+        static = params.static(feedback_gains(z, y.c, params)[:, None])
+        return (
+            system.formation_error(t, y.base, static),
+            system.observer_error(t, y.base, static),
+            system.control_input(t, y.base, static),
+        )
+
+    e, w_til, u = jax.vmap(one)(ts, ys)
+    return e, w_til, u, jnp.linalg.norm(e.reshape(e.shape[0], -1), axis=-1)
+
+
+def _finite(tree):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(tree)]))
+
+
+@eqx.filter_jit
+def _solve_adaptive(system, params, y0, t0, t1, ts, solver, controller, max_steps, bound):
+    def diverged(t, y, args, **kwargs):
+        big = jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(y)]))
+        return ~(_finite(y) & (big < bound))
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(adaptive_vector_field),
+        solver,
+        t0,
+        t1,
+        None,
+        y0,
+        args=(system, params),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        event=diffrax.Event(diverged),
+        throw=False,
+    )
+    R = diffrax.RESULTS
+    ok = (sol.result == R.successful) & _finite(sol.ys) & _finite(y0)
+    status = jnp.where(
+        ok,
+        STATUS_OK,
+        jnp.where(
+            sol.result == R.max_steps_reached,
+            STATUS_MAX_STEPS,
+            jnp.where(sol.result == R.internal_error, STATUS_SOLVER_FAILED, STATUS_NONFINITE),
+        ),
+    )
+    e, w_til, u, e_norm = _outputs(system, params, sol.ts, sol.ys)
+    return Trajectory(
+        ts=sol.ts,
+        ys=sol.ys,
+        formation_error=e,
+        observer_error=w_til,
+        control_input=u,
+        error_norm=e_norm,
+        status=status.astype(jnp.int32),
+        num_steps=sol.stats["num_steps"],
+        num_rejected_steps=sol.stats["num_rejected_steps"],
+    )
+
+
+def simulate_adaptive(
+    system: FormationSystem,
+    params: AdaptiveParams,
+    y0: State | AdaptiveState,
+    t1,
+    *,
+    t0=0.0,
+    saveat=None,
+    n_save: int = 1001,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    divergence_threshold: float = 1e12,
+) -> Trajectory:
+    """Integrate the adaptive closed loop from ``y0`` over ``[t0, t1]`` (one run).
+
+    The solver defaults are those of :func:`formjax.simulate` (Tsit5, PID controller at
+    rtol = atol = 1e-8). A plain :class:`formjax.State` starts with ``c_i(0) = c0``.
+    Nothing is raised from inside the solve; see ``Trajectory.status``.
+
+    Returns:
+        A :class:`formjax.Trajectory` whose ``ys`` is an :class:`AdaptiveState` (the gains
+        are ``traj.ys.c``, ``(T, N)``) and whose ``control_input`` uses the adaptive gains.
+
+    Raises:
+        ShapeError: if ``y0`` does not match the system's dimensions.
+        ValueError: on bad ``t1``, ``n_save``, ``max_steps`` or ``saveat``.
+
+    Example:
+        >>> import jax
+        >>> jax.config.update("jax_enable_x64", True)
+        >>> import formjax as fj
+        >>> ex = fj.paper_example()
+        >>> p = fj.adaptive_params(ex.system, ex.params.K, ex.params.observer_gain)
+        >>> y0 = fj.sample_run(jax.random.PRNGKey(0), 0, ex.system, ex.initial)
+        >>> traj = fj.simulate_adaptive(ex.system, p, y0, 10.0, n_save=11)
+        >>> bool(traj.ok), traj.ys.c.shape
+        (True, (11, 4))
+    """
+    N = system.n_followers
+    if not isinstance(y0, AdaptiveState):
+        y0 = adaptive_state(y0, params.c0)
+    system.check_state(y0.base)
+    if tuple(jnp.shape(y0.c)) != (N,):
+        raise ShapeError(f"state.c must have shape ({N},), got {tuple(jnp.shape(y0.c))}")
+    if int(max_steps) < 1:
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps}")
+    warn_if_no_x64("formjax.simulate_adaptive")
+    dtype = jnp.result_type(float)
+    y0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), y0)
+    gains = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dtype=dtype), params._replace(formation=None)
+    )
+    params = gains._replace(formation=jax.tree_util.tree_map(jnp.asarray, params.formation))
+    if not float(t1) > float(t0):
+        raise ValueError(f"`t1` must be greater than t0 = {float(t0)}, got {float(t1)}")
+    if saveat is None:
+        if int(n_save) < 2:
+            raise ValueError(f"`n_save` must be >= 2, got {n_save}")
+        ts = np.linspace(float(t0), float(t1), int(n_save))
+    else:
+        ts = np.asarray(saveat, dtype=float)
+        if ts.ndim != 1 or ts.size < 1 or np.any(np.diff(ts) < 0):
+            raise ValueError("`saveat` must be a 1-D increasing array of times")
+        if ts[0] < float(t0) or ts[-1] > float(t1):
+            raise ValueError(f"`saveat` must lie within [t0, t1] = [{float(t0)}, {float(t1)}]")
+    solver = default_solver() if solver is None else solver
+    return _solve_adaptive(
+        system,
+        params,
+        y0,
+        jnp.asarray(t0, dtype),
+        jnp.asarray(t1, dtype),
+        jnp.asarray(ts, dtype),
+        solver,
+        diffrax.PIDController(rtol=rtol, atol=atol),
+        int(max_steps),
+        jnp.asarray(divergence_threshold, dtype),
+    )
+
+
+# --- batched Monte Carlo comparison with the static protocol ----------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolComparison:
+    """Per-run metrics of the static and adaptive protocols over graphs and runs.
+
+    Attributes:
+        protocols: the protocol names, in order (static ones first, then the adaptive
+            variants).
+        metrics: ``{protocol: {column: (R,) array}}``, R = graphs x runs per graph; the
+            columns of :func:`formjax.metrics_from_samples` (``ultimate_bound``,
+            ``settling_time``, ``failed``, ...) plus ``gain_final`` and ``gain_max``
+            (max over followers of c_i(T) and of max_t c_i(t); the constant c for a
+            static protocol) and ``graph``, the graph index of each run.
+        gains_final: ``{adaptive variant: (R, N) array}`` of c_i(T).
+        static_gains: ``{protocol: (G,) array}``, the static c used on each graph.
+        settings: horizon, tail, tolerances, sizes.
+    """
+
+    protocols: tuple[str, ...]
+    metrics: dict
+    gains_final: dict
+    static_gains: dict
+    settings: dict
+
+    def summary(self) -> list[dict]:
+        """One row per protocol: counts and quantiles over the runs that did not fail."""
+        rows = []
+        for name in self.protocols:
+            m = self.metrics[name]
+            ok = ~m["failed"]
+            row = {"protocol": name, "runs": int(ok.size), "failed": int((~ok).sum())}
+            for col in ("ultimate_bound", "settling_time", "gain_final", "gain_max"):
+                v = m[col][ok]
+                for q, label in ((50, "median"), (95, "p95")):
+                    row[f"{col}_{label}"] = float(np.percentile(v, q)) if v.size else np.nan
+                row[f"{col}_max"] = float(v.max()) if v.size else np.nan
+            rows.append(row)
+        return rows
+
+    def markdown(self) -> str:
+        """The summary as a Markdown table (for a README)."""
+        head = (
+            "| protocol | runs | failed | ultimate bound median / p95 / max | "
+            "settling time (s) median / p95 | gain c_i(T) median / max | max_t c_i(t) |\n"
+            "|---|---:|---:|---|---|---|---:|\n"
+        )
+        lines = []
+        for r in self.summary():
+            lines.append(
+                f"| {r['protocol']} | {r['runs']} | {r['failed']} | "
+                f"{r['ultimate_bound_median']:.4g} / {r['ultimate_bound_p95']:.4g} / "
+                f"{r['ultimate_bound_max']:.4g} | {r['settling_time_median']:.3g} / "
+                f"{r['settling_time_p95']:.3g} | {r['gain_final_median']:.3g} / "
+                f"{r['gain_final_max']:.3g} | {r['gain_max_max']:.3g} |"
+            )
+        return head + "\n".join(lines) + "\n"
+
+
+def random_graph_systems(
+    model, n_followers: int, n_graphs: int, *, seed=0, extra_edge_prob: float = 0.2
+) -> list[FormationSystem]:
+    """Systems on ``n_graphs`` graphs from :func:`formjax.random_spanning_digraph`.
+
+    The formation is the rotating ring of Section 5 with the followers evenly spaced,
+    phases ``2 pi (i - 1) / N``; graph k uses ``seed = (seed, k)``.
+    """
+    from .examples import ring_formation
+
+    ring = {
+        "phases": jnp.asarray(2 * np.pi * np.arange(n_followers) / n_followers),
+        "radius": jnp.asarray(1.0),
+        "omega": jnp.asarray(1.0),
+    }
+    formation = Formation(ring_formation, ring, n_followers=n_followers, n=2)
+    return [
+        FormationSystem(
+            model,
+            random_spanning_digraph(
+                n_followers, extra_edge_prob=extra_edge_prob, seed=np.random.SeedSequence([seed, k])
+            ),
+            formation,
+        )
+        for k in range(int(n_graphs))
+    ]
+
+
+def _with_graph(system: FormationSystem, L1, L2):
+    return eqx.tree_at(lambda s: (s.L1, s.L2), system, (L1, L2))
+
+
+def compare_protocols(
+    systems: FormationSystem | Sequence[FormationSystem],
+    params: Params,
+    adaptive: AdaptiveParams | dict[str, AdaptiveParams],
+    *,
+    runs_per_graph: int,
+    key,
+    static_gains: Sequence[float | str] = (6.0, "c_min"),
+    q_choice: str = "lemma",
+    initial: InitialConditions | None = None,
+    horizon: float = 60.0,
+    tail: float = 20.0,
+    obs_dt: float = 0.05,
+    chunk: int = 128,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    progress: bool = False,
+) -> ProtocolComparison:
+    """Monte Carlo comparison of the static protocol with the adaptive one.
+
+    Every graph gets ``runs_per_graph`` runs; run r (graph ``r // runs_per_graph``) starts
+    from ``sample_run(key, r, system, initial)`` and the same initial state is simulated
+    under every protocol. Each protocol is a ``jax.vmap`` of its single-run diffrax solve
+    (:func:`formjax.simulate` for the static protocol, :func:`simulate_adaptive`) over a
+    chunk of (graph, run) pairs; the graphs enter as traced Laplacian blocks, so one
+    compiled program serves all graphs of the same size. Metrics follow
+    :func:`formjax.metrics_from_samples` on the grid ``observation_grid(horizon, obs_dt)``.
+
+    Args:
+        systems: one system or several with equal dimensions (e.g. built on
+            :func:`formjax.random_spanning_digraph` graphs) and the same formation.
+        params: static gains K, observer gain, gamma (its ``c`` is not used).
+        adaptive: the adaptive parameters (same K and observer gain for a fair test), or
+            a dict ``{name: AdaptiveParams}`` to compare several variants.
+        runs_per_graph: runs on each graph.
+        key: PRNG key.
+        static_gains: the static coupling gains to compare: numbers, or ``"c_min"`` for
+            each graph's Lemma 1 bound ``2 q_max / p0`` (with ``q_choice``).
+        q_choice: the Q of Lemma 1 for ``"c_min"`` (``"lemma"`` is valid on any graph).
+        initial: initial-condition distribution (default :class:`InitialConditions`).
+        horizon, tail, obs_dt: simulated time, tail window of the ultimate bound, grid.
+        chunk: runs per vmapped solve.
+        rtol, atol, max_steps: solver settings (Tsit5, PID controller).
+        progress: show a tqdm bar over chunks.
+
+    Returns:
+        A :class:`ProtocolComparison`.
+    """
+    systems = [systems] if isinstance(systems, FormationSystem) else list(systems)
+    if not systems:
+        raise ValueError("`systems` must hold at least one FormationSystem")
+    dims = systems[0].dims
+    for k, s in enumerate(systems):
+        if s.dims != dims:
+            raise ShapeError(f"`systems[{k}]` has dims {s.dims}, systems[0] has {dims}")
+    if isinstance(adaptive, AdaptiveParams):
+        adaptive = {"adaptive": adaptive}
+    N, n = dims[0], dims[1]
+    for name, f in [("params", params.formation)] + [(k, a.formation) for k, a in adaptive.items()]:
+        shape = tuple(jnp.shape(systems[0].formation(0.0, f)))
+        if shape != (N, n):
+            raise ShapeError(
+                f"the formation parameters of `{name}` give d(0) of shape {shape}, the systems "
+                f"need ({N}, {n}); build them with systems[0].make_params / adaptive_params"
+            )
+    if int(runs_per_graph) < 1 or int(chunk) < 1:
+        raise ValueError("`runs_per_graph` and `chunk` must be positive integers")
+    grid = observation_grid(horizon, obs_dt)
+    initial = InitialConditions() if initial is None else initial
+    base = systems[0]
+    L1s = np.stack([np.asarray(s.L1) for s in systems])
+    L2s = np.stack([np.asarray(s.L2) for s in systems])
+    names, cs = [], []
+    for g in static_gains:
+        if isinstance(g, str):
+            if g != "c_min":
+                raise ValueError(f"`static_gains` entries must be numbers or 'c_min', got {g!r}")
+            names.append(f"static, c = c_min ({q_choice} Q)")
+            cs.append(np.array([lemma1(s.L1, q_choice).c_min for s in systems]))
+        else:
+            names.append(f"static, c = {float(g):g}")
+            cs.append(np.full(len(systems), positive_scalar("static_gains", g)))
+    R = len(systems) * int(runs_per_graph)
+    sim_kw = dict(saveat=grid, rtol=rtol, atol=atol, max_steps=max_steps)
+    t1 = float(grid[-1])
+    dtype = jnp.result_type(float)
+    gains = params._replace(formation=None)
+    gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), gains)
+    params = gains._replace(formation=params.formation)
+
+    L1s_j, L2s_j = jnp.asarray(L1s), jnp.asarray(L2s)
+
+    def initial_state(gi, r):
+        system = _with_graph(base, L1s_j[gi], L2s_j[gi])
+        return system, sample_run(key, r, system, initial)
+
+    @eqx.filter_jit
+    def static_batch(gi, r, c):
+        def one(gi, r, c):
+            system, y0 = initial_state(gi, r)
+            tr = simulate(system, params._replace(c=c), y0, t1, **sim_kw)
+            return tr.formation_error, tr.observer_error, tr.control_input, tr.status
+
+        return jax.vmap(one)(gi, r, c)
+
+    @eqx.filter_jit
+    def adaptive_batch(gi, r, ap):
+        def one(gi, r):
+            system, y0 = initial_state(gi, r)
+            tr = simulate_adaptive(system, ap, y0, t1, **sim_kw)
+            return tr.formation_error, tr.observer_error, tr.control_input, tr.status, tr.ys.c
+
+        return jax.vmap(one)(gi, r)
+
+    metrics = {n: [] for n in [*names, *adaptive]}
+    finals = {n: [] for n in adaptive}
+    starts = range(0, R, int(chunk))
+    if progress:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="compare_protocols", unit="chunk")
+    for start in starts:
+        idx = np.arange(start, start + int(chunk))
+        valid = idx < R
+        idx = np.where(valid, idx, R - 1)  # pad the last chunk: one compiled shape
+        gi = idx // int(runs_per_graph)
+        for name, c in zip(names, cs, strict=True):
+            out = jax.device_get(static_batch(jnp.asarray(gi), jnp.asarray(idx), c[gi]))
+            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, c[gi])
+        for name, ap in adaptive.items():
+            out = jax.device_get(adaptive_batch(jnp.asarray(gi), jnp.asarray(idx), ap))
+            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, out[4])
+            finals[name].append(np.asarray(out[4])[valid, -1, :])
+    columns = {n: _stack(rows) for n, rows in metrics.items()}
+    return ProtocolComparison(
+        protocols=tuple(columns),
+        metrics=columns,
+        gains_final={n: np.concatenate(v) for n, v in finals.items()},
+        static_gains=dict(zip(names, cs, strict=True)),
+        settings={
+            "n_graphs": len(systems),
+            "runs_per_graph": int(runs_per_graph),
+            "horizon": horizon,
+            "tail": tail,
+            "obs_dt": obs_dt,
+            "rtol": rtol,
+            "atol": atol,
+            "chunk": int(chunk),
+            "solver": "Tsit5 + PIDController",
+        },
+    )
+
+
+def _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, gains):
+    e, w_til, u, status = (np.asarray(a) for a in out[:4])
+    gains = np.asarray(gains)
+    rows = []
+    for b in np.flatnonzero(valid):
+        m = metrics_from_samples(
+            grid, e[b], w_til[b], u[b], horizon=horizon, tail=tail, obs_dt=obs_dt
+        )
+        m["failed"] = bool(m["failed"] or status[b] != STATUS_OK)
+        if gains.ndim == 1:  # a static gain per run
+            m["gain_final"] = m["gain_max"] = float(gains[b])
+        else:  # (T, N) adaptive gains
+            m["gain_final"] = float(gains[b, -1].max())
+            m["gain_max"] = float(gains[b].max())
+        m["graph"] = int(gi[b])
+        rows.append(m)
+    return rows
+
+
+def _stack(rows):
+    return {k: np.asarray([r[k] for r in rows]) for k in rows[0]}

@@ -1,0 +1,347 @@
+"""The adaptive-gain (fully distributed) protocol: references, locality, bounded gains."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import formjax as fj
+from formjax import adaptive as ad
+
+# B^T P = -K for the published K, and A^T P + P A - 2 P B B^T P < 0 (checked by adaptive_params)
+P_PAPER = np.array([[0.5, -0.0333], [-0.0333, 0.6113]])
+
+
+def _params(system, paper, **kw):
+    return ad.adaptive_params(system, paper.params.K, paper.params.observer_gain, **kw)
+
+
+def _random_state(system, key, scale=3.0):
+    N, n, _, s = system.dims
+    k = jax.random.split(key, 5)
+    return ad.AdaptiveState(
+        leader=scale * jax.random.normal(k[0], (n,)),
+        x=scale * jax.random.normal(k[1], (N, n)),
+        w=jax.random.normal(k[2], (N, s)),
+        eta=scale * jax.random.normal(k[3], (N, s)),
+        c=1.0 + jax.random.uniform(k[4], (N,)),
+    )
+
+
+# --- an independent NumPy implementation, one agent at a time ---------------------------
+
+
+def _numpy_rhs(t, y, adj, A, B, F, S, K, Lo, g, Gamma, sigma, c0, P, rho, phases):
+    N = adj.shape[0] - 1
+    n, s = A.shape[0], S.shape[0]
+    x0 = y[:n]
+    x = y[n : n + N * n].reshape(N, n)
+    w = y[n + N * n : n + N * (n + s)].reshape(N, s)
+    eta = y[n + N * (n + s) : n + N * (n + 2 * s)].reshape(N, s)
+    c = y[n + N * (n + 2 * s) :]
+    ang = t + phases
+    d = np.stack([np.sin(ang) - np.cos(ang), 2 * np.sin(ang)], axis=1)
+    dd = np.stack([np.cos(ang) + np.sin(ang), 2 * np.cos(ang)], axis=1)
+    Bbar = np.linalg.pinv(B)
+    pos = np.vstack([x0, x - d])  # x_j - d_j, leader first (d_0 = 0)
+    z = np.zeros((N, n))
+    for i in range(N):
+        for j in range(N + 1):
+            z[i] += adj[i + 1, j] * (pos[i + 1] - pos[j])
+    gains = np.array([c[i] + rho * z[i] @ P @ z[i] for i in range(N)])
+    dx, dw, deta, dc = (np.zeros_like(a) for a in (x, w, eta, c))
+    for i in range(N):
+        v = Bbar @ (dd[i] - A @ d[i])
+        u = gains[i] * K @ z[i] + v - F @ (eta[i] + Lo @ z[i])
+        dx[i] = A @ x[i] + B @ u + g * np.sin(x[i]) + B @ F @ w[i]
+        dw[i] = S @ w[i]
+        # sum_j l_ij u_fb_j over followers: own degree times own input minus the neighbours'
+        nb = adj[i + 1].sum() * gains[i] * K @ z[i]
+        for j in range(N):
+            nb = nb - adj[i + 1, j + 1] * gains[j] * K @ z[j]
+        deta[i] = S @ eta[i] + (S @ Lo - Lo @ A) @ z[i] - Lo @ B @ nb
+        dc[i] = max(z[i] @ Gamma @ z[i], 0.0) - sigma * (c[i] - c0)
+    dleader = A @ x0 + g * np.sin(x0)
+    return np.concatenate([dleader, dx.ravel(), dw.ravel(), deta.ravel(), dc])
+
+
+def test_against_numpy_loops_and_scipy_dop853(paper, key):
+    sys_ = paper.system
+    p = _params(sys_, paper, sigma=0.1, c0=1.5, P=P_PAPER, rho_weight=1.0, gamma_weight=2.0)
+    y0 = ad.adaptive_state(fj.sample_run(key, 3, sys_, paper.initial), 1.5)
+    y0 = y0._replace(x=y0.x / 4.0)  # a moderate start keeps the reference solve short
+    args = (
+        np.asarray(sys_.adjacency),
+        *(np.asarray(a) for a in (sys_.A, sys_.B, sys_.F, sys_.S, p.K, p.observer_gain)),
+        float(p.gamma),
+        np.asarray(p.Gamma),
+        0.1,
+        1.5,
+        P_PAPER,
+        1.0,
+        np.asarray(sys_.formation.params["phases"]),
+    )
+    flat0 = np.concatenate([np.ravel(np.asarray(a)) for a in y0])
+    # the vector fields agree pointwise at the initial state
+    f_fj = ad.adaptive_vector_field(0.3, y0, (sys_, p))
+    f_fj = np.concatenate([np.ravel(np.asarray(a)) for a in f_fj])
+    f_np = _numpy_rhs(0.3, flat0, *args)
+    np.testing.assert_allclose(f_fj, f_np, rtol=1e-12, atol=1e-10)
+    T = 4.0
+    ref = solve_ivp(_numpy_rhs, (0.0, T), flat0, method="DOP853", rtol=1e-10, atol=1e-10, args=args)
+    assert ref.success
+    traj = ad.simulate_adaptive(sys_, p, y0, T, n_save=2, rtol=1e-10, atol=1e-10)
+    assert bool(traj.ok)
+    got = np.concatenate([np.ravel(np.asarray(a[-1])) for a in traj.ys])
+    np.testing.assert_allclose(got, ref.y[:, -1], rtol=0, atol=1e-7 * np.abs(ref.y).max())
+
+
+def test_frozen_gains_reduce_to_the_static_protocol(paper, key):
+    """sigma = Gamma = rho = 0 and c_i = c: the static vector field, exactly."""
+    sys_ = paper.system
+    p = _params(sys_, paper, Gamma=np.zeros((2, 2)), sigma=0.0, c0=6.0)
+    y = _random_state(sys_, key)._replace(c=jnp.full((4,), 6.0))
+    got = ad.adaptive_vector_field(1.1, y, (sys_, p))
+    want = fj.vector_field(1.1, y.base, (sys_, paper.params))
+    for a, b in zip(got.base, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-12)
+    np.testing.assert_array_equal(got.c, 0.0)
+
+
+def test_observer_error_obeys_16_whatever_the_gains(paper, key):
+    """(16): w_til' = (I (x) S - L1 (x) L B F) w_til + (L1 (x) L) eps, with adaptive gains."""
+    sys_ = paper.system
+    p = _params(sys_, paper, sigma=0.2, P=P_PAPER, rho_weight=1.0)
+    L1, S, B, F = (np.asarray(a) for a in (sys_.L1, sys_.S, sys_.B, sys_.F))
+    Lo = np.asarray(p.observer_gain)
+    for k in range(3):
+        y = _random_state(sys_, jax.random.fold_in(key, k))
+        t = 0.7 * k
+        f = ad.adaptive_vector_field(t, y, (sys_, p))
+
+        _, rate = jax.jvp(
+            lambda tt, yy: sys_.observer_error(tt, yy.base, p.static(0.0)),
+            (jnp.asarray(t), y),
+            (jnp.asarray(1.0), f),
+        )
+        eps = np.asarray(sys_.phi(y.x, p.gamma) - sys_.phi(y.leader, p.gamma)[None, :])
+        wt = np.asarray(sys_.observer_error(t, y.base, p.static(0.0)))
+        want = wt @ S.T - L1 @ wt @ (Lo @ B @ F).T + L1 @ eps @ Lo.T
+        np.testing.assert_allclose(rate, want, rtol=1e-10, atol=1e-9)
+
+
+# --- locality: each follower uses its neighbours' data only ------------------------------
+
+
+@eqx.filter_jit
+def _jacobian(system, params, y):
+    return jax.jacfwd(lambda yy: ad.adaptive_vector_field(0.4, yy, (system, params)))(y)
+
+
+def _dependency(system, params, y):
+    """dep[field][i, j]: does follower i's derivative depend on follower j's ``field``?"""
+    jac = _jacobian(system, params, y)
+    N = system.n_followers
+    dep = {}
+    for name in ("x", "w", "eta", "c"):
+        total = np.zeros((N, N))
+        for out in ("x", "w", "eta", "c"):
+            block = np.abs(np.asarray(getattr(getattr(jac, out), name)))
+            o = int(np.prod(np.shape(getattr(y, out))[1:]))
+            i = int(np.prod(np.shape(getattr(y, name))[1:]))
+            total += block.reshape(N, o, N, i).sum(axis=(1, 3))
+        dep[name] = total > 0
+    return dep
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+@pytest.mark.parametrize("rho_weight", [0.0, 1.0])
+def test_follower_update_uses_only_neighbour_data(paper, key, seed, rho_weight):
+    graph = fj.random_spanning_digraph(6, extra_edge_prob=0.15, seed=seed)
+    system = fj.FormationSystem(
+        paper.system.model, graph, ad.random_graph_systems(paper.system.model, 6, 1)[0].formation
+    )
+    p = _params(system, paper, sigma=0.05, P=P_PAPER, rho_weight=rho_weight)
+    y = _random_state(system, jax.random.fold_in(key, seed))
+    dep = _dependency(system, p, y)
+    a1 = np.asarray(graph.adjacency)[1:, 1:] > 0  # follower i hears follower j
+    eye = np.eye(6, dtype=bool)
+    one_hop = eye | a1
+    two_hop = one_hop | ((a1.astype(int) @ a1.astype(int)) > 0)
+    # a follower's gain c_j reaches follower i only through i's observer: j an in-neighbour
+    assert not np.any(dep["c"] & ~one_hop)
+    assert np.all(dep["c"][a1])  # and every in-neighbour's gain is used
+    # w_j, eta_j enter only through follower j's own input: i's rates see only its own
+    assert not np.any((dep["w"] | dep["eta"]) & ~eye)
+    # states: z_i needs the in-neighbours, the observer their z_j: two hops at most
+    assert not np.any(dep["x"] & ~two_hop)
+    assert np.all(dep["x"][a1])
+    if np.any(two_hop & ~one_hop):
+        assert np.any(dep["x"] & ~one_hop)  # Remark 2: the observer does reach two hops
+
+
+def test_perturbing_a_non_neighbour_leaves_a_follower_unchanged(paper, key):
+    # chain leader -> 1 -> 2 -> 3 -> 4 -> 5: follower 5 hears 4, which hears 3
+    adj = np.zeros((6, 6))
+    for i in range(1, 6):
+        adj[i, i - 1] = 1.0
+    graph = fj.Graph(adj)
+    formation = ad.random_graph_systems(paper.system.model, 5, 1)[0].formation
+    system = fj.FormationSystem(paper.system.model, graph, formation)
+    p = _params(system, paper, sigma=0.05, P=P_PAPER, rho_weight=1.0)
+    y = _random_state(system, key)
+    f = ad.adaptive_vector_field(0.2, y, (system, p))
+    for j in (0, 1):  # followers 1 and 2: three or more hops from follower 5
+        moved = y._replace(x=y.x.at[j].add(5.0), c=y.c.at[j].add(3.0), eta=y.eta.at[j].add(2.0))
+        g = ad.adaptive_vector_field(0.2, moved, (system, p))
+        for name in ("x", "w", "eta", "c"):
+            np.testing.assert_array_equal(getattr(f, name)[4], getattr(g, name)[4])
+    moved = y._replace(c=y.c.at[3].add(3.0))  # follower 4's gain: an in-neighbour of 5
+    assert not np.allclose(ad.adaptive_vector_field(0.2, moved, (system, p)).eta[4], f.eta[4])
+
+
+def test_no_global_graph_quantity_on_the_adaptive_path(paper, key, monkeypatch):
+    graph = fj.random_spanning_digraph(3, seed=11)
+    formation = ad.random_graph_systems(paper.system.model, 3, 1)[0].formation
+    system = fj.FormationSystem(paper.system.model, graph, formation)
+    p = _params(system, paper, sigma=0.05, P=P_PAPER, rho_weight=1.0)
+    y0 = fj.sample_run(key, 0, system, paper.initial)
+
+    def forbidden(*a, **k):
+        raise AssertionError("the adaptive path used a global graph quantity")
+
+    import formjax.graph
+
+    for mod, name in [
+        (np.linalg, "eig"),
+        (np.linalg, "eigvals"),
+        (np.linalg, "eigvalsh"),
+        (np.linalg, "eigh"),
+        (jnp.linalg, "eig"),
+        (jnp.linalg, "eigvals"),
+        (jnp.linalg, "eigvalsh"),
+        (formjax.graph, "lemma1"),
+        (fj, "lemma1"),
+        (ad, "lemma1"),
+    ]:
+        monkeypatch.setattr(mod, name, forbidden)
+    traj = ad.simulate_adaptive(system, p, y0, 2.0, n_save=3, rtol=1e-6, atol=1e-6)
+    assert bool(traj.ok)
+
+
+# --- bounded, converging gains ------------------------------------------------------------
+
+
+def _check_run(system, p, y0, T, dt):
+    traj = ad.simulate_adaptive(system, p, y0, T, n_save=round(T / dt) + 1, rtol=1e-9, atol=1e-9)
+    assert bool(traj.ok), traj.message
+    ts = np.asarray(traj.ts)
+    c = np.asarray(traj.ys.c)
+    r = np.asarray(jax.vmap(lambda t, y: ad.drive(system, t, y, p))(traj.ts, traj.ys))
+    return traj, ts, c, r
+
+
+def test_sigma_modification_bound_on_the_paper_example(paper, key):
+    sys_ = paper.system
+    p = _params(sys_, paper, sigma=0.1, c0=1.0)
+    y0 = fj.sample_run(key, 0, sys_, paper.initial)
+    traj, ts, c, r = _check_run(sys_, p, y0, 40.0, 0.01)
+    lower, upper = ad.gain_bound(ts, r, c[0], p)
+    slack = 1e-6 * upper.max()
+    assert np.all(c >= lower - slack) and np.all(c <= upper + slack)
+    # the bound is not vacuous: the gains rise well above c0 and the bound is within 3x
+    assert c.max() > 1.5 and upper.max() < 3 * c.max()
+    # the variation-of-constants formula holds: c(t) from the recorded drive r(t)
+    sigma = float(p.sigma)
+    decay = np.exp(-sigma * ts)[:, None]
+    integrand = r / decay
+    steps = 0.5 * np.diff(ts)[:, None] * (integrand[1:] + integrand[:-1])
+    integral = np.concatenate([np.zeros((1, 4)), np.cumsum(steps, axis=0)])
+    recon = 1.0 + (c[0] - 1.0) * decay + decay * integral
+    np.testing.assert_allclose(recon, c, rtol=0, atol=2e-3 * c.max())
+    # after the transient the gains leak back towards c0 and the error stays small
+    assert np.all(np.abs(c[-1] - 1.0) < 0.5 * (c.max(axis=0) - 1.0) + 0.05)
+    assert float(traj.tail_max(10.0)) < 0.1
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_gains_bounded_and_converge_on_random_digraphs(paper, key, seed):
+    system = ad.random_graph_systems(paper.system.model, 5, 1, seed=seed)[0]
+    y0 = fj.sample_run(key, seed, system, paper.initial)
+    # pure integrator (sigma = 0): c_i' >= 0, so the gains rise and level off
+    p0 = _params(system, paper, sigma=0.0, c0=1.0)
+    traj, ts, c, _ = _check_run(system, p0, y0, 40.0, 0.05)
+    assert np.all(np.diff(c, axis=0) >= -1e-9)
+    late = c[-1] - c[np.searchsorted(ts, 30.0)]
+    assert np.all(late < 1e-3 * (c[-1] - c[0]) + 1e-6), late
+    assert float(traj.tail_max(10.0)) < 0.15
+    # with leakage the gains obey the derived bound
+    p1 = _params(system, paper, sigma=0.05, c0=1.0)
+    traj, ts, c, r = _check_run(system, p1, y0, 40.0, 0.05)
+    lower, upper = ad.gain_bound(ts, r, c[0], p1)
+    assert np.all(c >= lower - 1e-6) and np.all(c <= upper * (1 + 1e-3))
+    assert float(traj.tail_max(10.0)) < 0.15
+
+
+# --- batched comparison ---------------------------------------------------------------------
+
+
+def test_compare_protocols_equals_single_runs(paper, key):
+    systems = ad.random_graph_systems(paper.system.model, 3, 2, seed=9)
+    static = systems[0].make_params(6.0, paper.params.K, paper.params.observer_gain)
+    p = _params(systems[0], paper, sigma=0.05)
+    res = ad.compare_protocols(
+        systems, static, p, runs_per_graph=2, key=key, horizon=4.0, tail=2.0, chunk=3
+    )
+    assert res.protocols == ("static, c = 6", "static, c = c_min (lemma Q)", "adaptive")
+    grid = fj.observation_grid(4.0)
+    for r in (0, 3):  # run 3 sits on graph 1, in the padded second chunk
+        g = r // 2
+        y0 = fj.sample_run(key, r, systems[g], fj.InitialConditions())
+        tr = ad.simulate_adaptive(systems[g], p, y0, 4.0, saveat=grid, rtol=1e-6, atol=1e-6)
+        want = fj.metrics_from_samples(
+            grid, tr.formation_error, tr.observer_error, tr.control_input, horizon=4.0, tail=2.0
+        )
+        m = res.metrics["adaptive"]
+        assert m["graph"][r] == g
+        np.testing.assert_allclose(m["ultimate_bound"][r], want["ultimate_bound"], rtol=1e-9)
+        np.testing.assert_allclose(m["gain_max"][r], np.asarray(tr.ys.c).max(), rtol=1e-9)
+        c_min = fj.lemma1(systems[g].L1, "lemma").c_min
+        np.testing.assert_allclose(
+            res.metrics["static, c = c_min (lemma Q)"]["gain_final"][r], c_min
+        )
+    assert res.gains_final["adaptive"].shape == (4, 3)
+    table = res.markdown()
+    assert table.count("\n") == 2 + 3 and "| adaptive | 4 | 0 |" in table
+
+
+# --- bad input --------------------------------------------------------------------------------
+
+
+def test_errors_name_the_argument(paper):
+    sys_ = paper.system
+    K, Lo = paper.params.K, paper.params.observer_gain
+    with pytest.raises(ValueError, match="`rho_weight` > 0 needs `P`"):
+        ad.adaptive_params(sys_, K, Lo, rho_weight=1.0)
+    with pytest.raises(fj.AssumptionError, match=r"K = -B\^T P"):
+        ad.adaptive_params(sys_, K, Lo, rho_weight=1.0, P=np.eye(2))
+    bad = np.array([[5.0, -0.0333], [-0.0333, 0.6113]])
+    with pytest.raises(fj.AssumptionError, match="A\\^T P \\+ P A - 2 P B B\\^T P < 0"):
+        ad.adaptive_params(sys_, K, Lo, rho_weight=1.0, P=bad)
+    with pytest.raises(ValueError, match="`sigma` must be finite and >= 0"):
+        ad.adaptive_params(sys_, K, Lo, sigma=-1.0)
+    with pytest.raises(fj.ShapeError, match="`Gamma` must have shape"):
+        ad.adaptive_params(sys_, K, Lo, Gamma=np.eye(3))
+    p = ad.adaptive_params(sys_, K, Lo, sigma=0.0)
+    with pytest.raises(ValueError, match="sigma` must be > 0 for a gain bound"):
+        ad.gain_bound(np.zeros(2), np.zeros((2, 4)), np.ones(4), p)
+    y0 = ad.adaptive_state(fj.sample_run(jax.random.PRNGKey(0), 0, sys_), 1.0)
+    with pytest.raises(fj.ShapeError, match=r"state.c must have shape \(4,\)"):
+        ad.simulate_adaptive(sys_, p, y0._replace(c=jnp.ones(3)), 1.0)
+    other = ad.random_graph_systems(sys_.model, 3, 1)
+    with pytest.raises(fj.ShapeError, match="formation parameters of `params`"):
+        ad.compare_protocols(other, paper.params, p, runs_per_graph=1, key=jax.random.PRNGKey(0))

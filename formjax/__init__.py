@@ -80,3 +80,16 @@ from .tuning import (
     evaluate_designs,
     tune,
 )
+
+# fully distributed variant: adaptive coupling gains (issue 14, Remark 4)
+from .adaptive import (
+    AdaptiveParams,
+    AdaptiveState,
+    ProtocolComparison,
+    adaptive_params,
+    adaptive_state,
+    adaptive_vector_field,
+    compare_protocols,
+    gain_bound,
+    simulate_adaptive,
+)

@@ -81,6 +81,7 @@ from .tuning import (
     tune,
 )
 
+# isort: split
 # fully distributed variant: adaptive coupling gains (issue 14, Remark 4)
 from .adaptive import (
     AdaptiveParams,

@@ -112,19 +112,19 @@ __all__ = [
 ]
 
 
-class AdaptiveState(NamedTuple):
-    """The closed-loop :class:`formjax.State` plus the per-follower coupling gains."""
+# State's fields (leader (n,), x (N, n), w (N, s), eta (N, s)) followed by c (N,)
+_AdaptiveFields = NamedTuple("_AdaptiveFields", [(f, Any) for f in (*State._fields, "c")])
 
-    leader: Any  # (n,)
-    x: Any  # (N, n)
-    w: Any  # (N, s)
-    eta: Any  # (N, s)
-    c: Any  # (N,)
+
+class AdaptiveState(_AdaptiveFields):
+    """The closed-loop :class:`formjax.State` plus the per-follower coupling gains c (N,)."""
+
+    __slots__ = ()
 
     @property
     def base(self) -> State:
         """The state without the gains."""
-        return State(leader=self.leader, x=self.x, w=self.w, eta=self.eta)
+        return State(*self[: len(State._fields)])
 
 
 class AdaptiveParams(NamedTuple):
@@ -158,14 +158,8 @@ class AdaptiveParams(NamedTuple):
 
     def static(self, c) -> Params:
         """The static :class:`formjax.Params` with coupling gain ``c`` (scalar or (N, 1))."""
-        return Params(
-            c=c,
-            K=self.K,
-            observer_gain=self.observer_gain,
-            gamma=self.gamma,
-            S_true=self.S_true,
-            formation=self.formation,
-        )
+        shared = {f: getattr(self, f) for f in Params._fields if f != "c"}
+        return Params(c=c, **shared)
 
 
 def adaptive_params(
@@ -266,7 +260,7 @@ def adaptive_state(y: State, c) -> AdaptiveState:
     """Extend a :class:`formjax.State` (e.g. from :func:`formjax.sample_run`) by gains ``c``."""
     N = jnp.shape(y.x)[0]
     c = jnp.broadcast_to(jnp.asarray(c, dtype=jnp.result_type(y.x)), (N,))
-    return AdaptiveState(leader=y.leader, x=y.x, w=y.w, eta=y.eta, c=c)
+    return AdaptiveState(*y, c)
 
 
 def _quadratic(z, M):
@@ -393,20 +387,12 @@ def _solve_adaptive(system, params, y0, t0, t1, ts, solver, controller, max_step
         big = jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(y)]))
         return ~(_finite(y) & (big < bound))
 
+    # the same solve as formjax.simulate's, with the adaptive vector field and state
+    term, event = diffrax.ODETerm(adaptive_vector_field), diffrax.Event(diverged)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(adaptive_vector_field),
-        solver,
-        t0,
-        t1,
-        None,
-        y0,
-        args=(system, params),
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        event=diffrax.Event(diverged),
-        throw=False,
-    )
+        term, solver, t0, t1, None, y0, args=(system, params), saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
+    )  # fmt: skip
     R = diffrax.RESULTS
     ok = (sol.result == R.successful) & _finite(sol.ys) & _finite(y0)
     status = jnp.where(

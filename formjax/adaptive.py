@@ -588,8 +588,8 @@ def random_graph_systems(
     ]
 
 
-def _with_graph(system: FormationSystem, L1, L2):
-    return eqx.tree_at(lambda s: (s.L1, s.L2), system, (L1, L2))
+def _with_graph(system: FormationSystem, L1, L2, adjacency):
+    return eqx.tree_at(lambda s: (s.L1, s.L2, s.adjacency), system, (L1, L2, adjacency))
 
 
 def compare_protocols(
@@ -683,10 +683,11 @@ def compare_protocols(
     gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), gains)
     params = gains._replace(formation=params.formation)
 
+    adjs = jnp.asarray(np.stack([np.asarray(s.adjacency) for s in systems]))
     L1s_j, L2s_j = jnp.asarray(L1s), jnp.asarray(L2s)
 
     def initial_state(gi, r):
-        system = _with_graph(base, L1s_j[gi], L2s_j[gi])
+        system = _with_graph(base, L1s_j[gi], L2s_j[gi], adjs[gi])
         return system, sample_run(key, r, system, initial)
 
     @eqx.filter_jit

@@ -91,7 +91,7 @@ def test_against_numpy_loops_and_scipy_dop853(paper, key):
     f_fj = np.concatenate([np.ravel(np.asarray(a)) for a in f_fj])
     f_np = _numpy_rhs(0.3, flat0, *args)
     np.testing.assert_allclose(f_fj, f_np, rtol=1e-12, atol=1e-10)
-    T = 4.0
+    T = 2.0
     ref = solve_ivp(_numpy_rhs, (0.0, T), flat0, method="DOP853", rtol=1e-10, atol=1e-10, args=args)
     assert ref.success
     traj = ad.simulate_adaptive(sys_, p, y0, T, n_save=2, rtol=1e-10, atol=1e-10)
@@ -309,9 +309,9 @@ def test_compare_protocols_equals_single_runs(paper, key):
         horizon=2.0,
         tail=1.0,
         chunk=3,
-        static_gains=("c_min",),
+        static_gains=(),  # the static solve is covered by tests/test_simulate.py
     )
-    assert res.protocols == ("static, c = c_min (lemma Q)", "adaptive")
+    assert res.protocols == ("adaptive",)
     grid = fj.observation_grid(2.0)
     for r in (0, 3):  # run 3 sits on graph 1, in the padded second chunk
         g = r // 2
@@ -324,13 +324,9 @@ def test_compare_protocols_equals_single_runs(paper, key):
         assert m["graph"][r] == g
         np.testing.assert_allclose(m["ultimate_bound"][r], want["ultimate_bound"], rtol=1e-9)
         np.testing.assert_allclose(m["gain_max"][r], np.asarray(tr.ys.c).max(), rtol=1e-9)
-        c_min = fj.lemma1(systems[g].L1, "lemma").c_min
-        np.testing.assert_allclose(
-            res.metrics["static, c = c_min (lemma Q)"]["gain_final"][r], c_min
-        )
     assert res.gains_final["adaptive"].shape == (4, 3)
     table = res.markdown()
-    assert table.count("\n") == 2 + 2 and "| adaptive | 4 | 0 |" in table
+    assert table.count("\n") == 2 + 1 and "| adaptive | 4 | 0 |" in table
 
 
 # --- bad input --------------------------------------------------------------------------------

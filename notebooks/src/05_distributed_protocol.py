@@ -141,18 +141,16 @@ paper_cmp = ad.compare_protocols(
     horizon=HORIZON,
     tail=TAIL,
     chunk=CHUNK,
+    max_steps=20000,  # bounds the cost of a run that cannot be integrated (counted as failed)
 )
 print(f"paper's graph, {RUNS} runs per protocol, {time.perf_counter() - t0:.0f} s")
 print(paper_cmp.markdown())
 
 # %%
 systems = ad.random_graph_systems(system.model, 6, GRAPHS, seed=7)
-adaptive6 = {
-    "sigma = 0.05": ad.adaptive_params(systems[0], K, L, sigma=0.05, c0=1.0),
-    "sigma = 0.05, + rho (Li 2015)": ad.adaptive_params(
-        systems[0], K, L, sigma=0.05, c0=1.0, P=P, rho_weight=1.0
-    ),
-}
+# without rho: from these large initial errors the cubic rho term makes the start so stiff
+# that Tsit5 rejects every step on some random graphs (counted as failed; see the README)
+adaptive6 = {"sigma = 0.05": ad.adaptive_params(systems[0], K, L, sigma=0.05, c0=1.0)}
 t0 = time.perf_counter()
 graph_cmp = ad.compare_protocols(
     systems,
@@ -165,6 +163,7 @@ graph_cmp = ad.compare_protocols(
     horizon=HORIZON,
     tail=TAIL,
     chunk=CHUNK,
+    max_steps=20000,  # bounds the cost of a run that cannot be integrated (counted as failed)
 )
 c_min = graph_cmp.static_gains["static, c = c_min (lemma Q)"]
 print(f"{GRAPHS} random digraphs (N = 6) x {PER_GRAPH} runs, {time.perf_counter() - t0:.0f} s")
@@ -191,7 +190,8 @@ plt.show()
 #   settles more slowly than with c = 6.
 # * The transient drives the gains up to several times c0 in some runs (max_t c_i(t)).
 #   With the rho term of Li et al. 2015, the extra gain comes from rho_i instead and
-#   c_i itself stays lower.
+#   c_i itself stays lower; but from large initial errors rho_i is in the thousands and
+#   the explicit solver cannot get started on some runs (they show up as failed).
 #
 # None of this is a certificate: boundedness of the adaptive loop with the observer and
 # the Lipschitz term is observed here, not proven.

@@ -142,3 +142,17 @@ from .tuning import (
 __all__ = sorted(
     k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"
 )
+
+# isort: split
+# fully distributed variant: adaptive coupling gains (issue 14, Remark 4)
+from .adaptive import (
+    AdaptiveParams,
+    AdaptiveState,
+    ProtocolComparison,
+    adaptive_params,
+    adaptive_state,
+    adaptive_vector_field,
+    compare_protocols,
+    gain_bound,
+    simulate_adaptive,
+)

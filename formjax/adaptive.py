@@ -142,6 +142,8 @@ class AdaptiveParams(NamedTuple):
         dead_zone: delta, no adaptation while ``z_i^T Gamma z_i <= delta``.
         P: ``(n, n)`` matrix of ``rho_i = z_i^T P z_i`` (Li et al. 2015).
         rho_weight: 1 for the directed-graph law ``g_i = c_i + rho_i``, 0 for ``g_i = c_i``.
+        graph: None (the system's graph); kept for :class:`formjax.Params` compatibility,
+            whose relative state (5) reads it.
     """
 
     K: Any
@@ -155,6 +157,7 @@ class AdaptiveParams(NamedTuple):
     dead_zone: Any
     P: Any
     rho_weight: Any
+    graph: Any = None
 
     def static(self, c) -> Params:
         """The static :class:`formjax.Params` with coupling gain ``c`` (scalar or (N, 1))."""

@@ -472,8 +472,8 @@ class EngineOptions:
             return r.denominator, 1
         if r.denominator != 1:
             raise ValueError(
-                f"`obs_dt` = {self.obs_dt} must be a positive integer multiple of dt = {dt} "
-                "(or dt an integer multiple of obs_dt)"
+                f"`dt` = {dt} must be obs_dt / k or k obs_dt for an integer k (obs_dt = "
+                f"{self.obs_dt}), got {r.numerator}/{r.denominator} obs_dt"
             )
         if integrator == "rk4":
             raise ValueError(f"RK4 needs `dt` <= `obs_dt` = {self.obs_dt}, got {dt}")

@@ -108,7 +108,7 @@ def test_lqr_baseline_sign_convention_and_stability(double_integrator):
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnstableLoopWarning)
         sys3.make_params(c, K, L)  # a stable loop does not warn
-    d = design(sys3, "lqr")
+    d = design(sys3, "lqr", certify=False)
     assert d.stability.stable and d.stability.max_real == pytest.approx(
         np.linalg.eigvals(_error_matrix(sys3, c, K, L)).real.max(), rel=1e-8
     )

@@ -771,11 +771,11 @@ def run_study(
     n_traces = int(n_traces)
     if n_traces < 0:
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
+    warn_if_no_x64("formjax.run_study")
     initial = InitialConditions() if initial is None else initial
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
     chunk = _round_chunk(chunk, len(dev_list), runs)
-    warn_if_no_x64("formjax.run_study")
     if out is not None:
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):

@@ -370,11 +370,13 @@ def _gains(t: dict, system: FormationSystem) -> Params:
 def _dataclass_table(path: str, t: dict, cls, fields):
     """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
     defaults = {f.name: f.default for f in fields}
+    # a field whose default is None takes its kind from the annotation (`bool | None`)
+    flags = {f.name for f in fields if str(f.type).split("|")[0].strip() == "bool"}
     _check_keys(path, t, set(defaults))
     out = {}
     for k, v in t.items():
         d, kp = defaults[k], f"{path}.{k}"
-        if isinstance(d, bool):
+        if isinstance(d, bool) or k in flags:
             out[k] = _boolean(kp, v)
         elif isinstance(d, str):
             out[k] = _string(kp, v)

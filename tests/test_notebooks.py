@@ -28,7 +28,7 @@ def _builder():
     return mod
 
 
-def test_three_notebooks_exist():
+def test_the_notebooks_exist():
     assert NAMES == [
         "01_paper_example",
         "02_monte_carlo_robustness",

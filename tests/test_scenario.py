@@ -313,21 +313,25 @@ def test_random_graph_and_theorem1_gains(di_source):
 
 
 def _cli(argv):
+    """Exit status of ``formjax.cli.main(argv)`` (argument errors exit through SystemExit)."""
     from formjax.cli import main
 
-    return main(argv)
+    try:
+        return main(argv)
+    except SystemExit as stop:
+        return stop.code
 
 
 @pytest.mark.slow
 def test_cli_montecarlo_paper_scenario_equals_default_study(tmp_path, capsys):
     """Acceptance: `montecarlo --scenario paper.toml` gives today's per-run results."""
-    from formjax._io import read_parquet
+    from formjax.montecarlo import load_study
 
     out = tmp_path / "mc"
     argv = ["montecarlo", "--runs", "64", "--horizon", "10", "--tail", "5", "--seed", "3"]
     argv += ["--chunk", "64", "--no-plots", "--quiet", "--out", str(out)]
     assert _cli([*argv, "--scenario", fj.paper_scenario_path()]) == 0
-    got = read_parquet(out / "chunks" / "chunk_000000.parquet")
+    got = load_study(out)[1]
     ex = fj.paper_example()
     ref = fj.run_study(
         ex.system,

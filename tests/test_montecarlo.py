@@ -19,7 +19,8 @@ from formjax.metrics import finalize
 from formjax.montecarlo import load_study, run_study, summarize, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHORT = EngineOptions(horizon=2.0, tail=1.0)
+# an explicit, unchecked step: these tests are about the loop and the store, not accuracy
+SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 RUNS = 40
 
 
@@ -43,7 +44,8 @@ import formjax
 from formjax.engine import EngineOptions
 from formjax.montecarlo import run_study
 ex = formjax.paper_example()
-SHORT = EngineOptions(horizon=2.0, tail=1.0)
+# an explicit, unchecked step: these tests are about the loop and the store, not accuracy
+SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 """
 
 

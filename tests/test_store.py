@@ -29,7 +29,8 @@ from formjax.montecarlo import (
 from formjax.store import StudyLock, StudyLockedError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHORT = EngineOptions(horizon=2.0, tail=1.0)
+# an explicit, unchecked step: these tests are about the loop and the store, not accuracy
+SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 COLS = ("run", "failed", "settled", "ultimate_bound", "peak_error", "control_energy")
 
 

@@ -86,7 +86,10 @@ print(
 # the tail window began, are kept and counted.
 
 # %%
-options = fj.EngineOptions(horizon=HORIZON, tail=TAIL)
+# at small sizes (a smoke run) one fixed step; at default sizes the engine picks the step
+# that meets its accuracy target for each study
+STEP = {"dt": 0.1, "check_dt": False} if SMALL else {}
+options = fj.EngineOptions(horizon=HORIZON, tail=TAIL, **STEP)
 t0 = time.perf_counter()
 study = fj.run_study(
     system, params, runs=RUNS, seed=0, options=options, chunk=CHUNK, certified_bound=cert.e_bound
@@ -288,7 +291,7 @@ study_big = fj.run_study(
     runs=GRAPH_RUNS,
     seed=0,
     chunk=CHUNK,
-    options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense"),
+    options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense", **STEP),
 )
 sb = study_big.summary
 print(

@@ -4,9 +4,34 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import jax
-import numpy as np
-import pytest
+
+def _share_compiled_programs() -> None:
+    """One persistent XLA compilation cache for this test session (tests only).
+
+    Many tests, notebook kernels and CLI subprocesses compile identical programs; JAX's
+    persistent cache lets each compile once per session. The directory is created by the
+    first process (the pytest controller) and inherited by xdist workers and subprocesses
+    through the environment; it is removed when the controller exits, so runs stay
+    independent. Only compiled executables are cached, never results.
+    """
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    import atexit
+    import shutil
+    import tempfile
+
+    path = tempfile.mkdtemp(prefix="formjax-test-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+
+
+_share_compiled_programs()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -1,11 +1,14 @@
 """The ``formjax`` command line.
 
 Each subcommand lives in its own module ``formjax.cli.<name>`` that defines
-``HELP`` (one line), ``add_arguments(parser)``, optionally ``check(args)`` (checks that
-involve several options) and ``run(args) -> int``. Options are validated by the helpers of
-:mod:`formjax.cli._args` before any computation: a bad value is answered with one line
-naming the option and the allowed range, exit status 2, and nothing written. The CLI turns
-on float64 (``jax_enable_x64``) before any JAX work, as every shipped workflow does.
+``HELP`` (one line), optionally ``check(args)`` (checks that involve several options) and
+``run(args) -> int``. Its options are data: ``options.toml`` (beside this module) defines
+every option once, and :func:`formjax.cli._args.add_options` builds the parser from it (a
+module with sub-actions defines ``add_arguments(parser)`` instead). Options are validated by
+the helpers of :mod:`formjax.cli._args` before any computation: a bad value is answered
+with one line naming the option and the allowed range, exit status 2, and nothing written.
+The CLI turns on float64 (``jax_enable_x64``) before any JAX work, as every shipped
+workflow does.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import importlib
 import importlib.util
 import sys
 
-from ._args import ArgError, CliParser, HelpFormatter
+from ._args import ArgError, CliParser, HelpFormatter, add_options
 
 # name -> module; a subcommand whose module is not part of this build is not offered.
 COMMANDS = {
@@ -51,7 +54,10 @@ def build_parser() -> CliParser:
             description=getattr(mod, "DESCRIPTION", mod.HELP),
             formatter_class=HelpFormatter,
         )
-        mod.add_arguments(p)
+        if hasattr(mod, "add_arguments"):
+            mod.add_arguments(p)
+        else:
+            add_options(p, name)
         p.set_defaults(_run=mod.run, _check=getattr(mod, "check", None), _parser=p)
     return parser
 

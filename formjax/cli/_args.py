@@ -17,27 +17,33 @@ probe writability with a temporary file that is removed at once.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import tempfile
+import tomllib
+from importlib import resources
 
 __all__ = [
+    "ENVELOPE_DT",
     "OBS_DT",
     "ArgError",
     "CliParser",
     "HelpFormatter",
-    "add_a_row2",
-    "add_q_choice",
-    "add_window",
+    "add_options",
     "check_window",
     "existing_dir",
     "finite_float",
     "fraction",
     "nonneg_float",
     "nonneg_int",
+    "option_spec",
+    "option_table",
     "positive_float",
     "positive_int",
+    "readable_file",
     "require",
+    "require_engine_grid",
     "writable_dir",
     "writable_file",
 ]
@@ -177,55 +183,86 @@ def require(ok: bool, option: str, message: str) -> None:
         raise ArgError(option, message)
 
 
-# --- options shared by several commands ------------------------------------------------
+# --- the options of every command, from options.toml ----------------------------------------
 
 OBS_DT = 0.05  # the engine's observation step (EngineOptions.obs_dt)
+ENVELOPE_DT = 0.5  # the engine's envelope block (EngineOptions.envelope_dt): divides the horizon
 
-Q_HELP = {
-    "paper": "'paper' is Q = diag(1/q), which reproduces the printed numbers",
-    "lemma": "'lemma' is the lemma's own Q = diag(q) with q = (L1^T)^-1 1",
-    "optimized": "'optimized' is the diagonal Q maximising p0/q_max (an SDP)",
+VALIDATORS = {
+    f.__name__: f
+    for f in (
+        finite_float,
+        positive_float,
+        nonneg_float,
+        fraction,
+        positive_int,
+        nonneg_int,
+        writable_dir,
+        existing_dir,
+        readable_file,
+        writable_file,
+    )
 }
+_OPTION_KEYS = {"flag", "positional", "type", "choices", "choice_help", "action", "default"}
+_OPTION_KEYS |= {"metavar", "help", "engine_help", "more"}
 
 
-def add_a_row2(parser) -> None:
-    """``--a-row2``: the illegible second row of the example's A."""
-    parser.add_argument(
-        "--a-row2",
-        choices=("zero", "one"),
-        default="zero",
-        help="the garbled second row of A: 'zero' gives A = [[-1, 1], [0, 0]] (the likely "
-        "reading), 'one' gives A = [[-1, 1], [1, 0]]",
-    )
+@functools.cache
+def option_table() -> dict:
+    """``options.toml`` (packaged beside this module): ``{"option": ..., "command": ...}``."""
+    text = resources.files(__package__).joinpath("options.toml").read_text(encoding="utf-8")
+    return tomllib.loads(text)
 
 
-def add_q_choice(parser, choices=("paper", "lemma", "optimized"), *, role: str) -> None:
-    """``--q-choice``: Lemma 1's Q; ``role`` says where Q enters in this command."""
-    parser.add_argument(
-        "--q-choice",
-        choices=choices,
-        default="paper",
-        help="Lemma 1's Q: " + "; ".join(Q_HELP[c] for c in choices) + f". {role}",
-    )
+def option_spec(command: str, name: str) -> dict:
+    """The option ``name`` as ``command`` declares it: the shared definition with the
+    command's defaults, ``unset`` list and ``[command.COMMAND.NAME]`` table applied."""
+    table = option_table()
+    cmd = table["command"][command]
+    spec = {**table["option"][name], **cmd.get(name, {})}
+    if name in cmd.get("defaults", {}):
+        spec["default"] = cmd["defaults"][name]
+    if name in cmd.get("unset", ()):
+        spec.pop("default", None)
+    unknown = set(spec) - _OPTION_KEYS
+    if unknown:
+        raise KeyError(f"options.toml: option {name!r} of {command!r} has unknown keys {unknown}")
+    return spec
 
 
-def add_window(parser, *, horizon: float, tail: float, grid: bool) -> None:
-    """``--horizon`` and ``--tail``; ``grid``: both must be multiples of :data:`OBS_DT`."""
-    on_grid = f", a multiple of {OBS_DT:g} s" if grid else ""
-    parser.add_argument(
-        "--horizon",
-        type=positive_float,
-        default=horizon,
-        help=f"simulated time T (s, > 0{on_grid}); the tail window should start after the "
-        "slow observer modes have decayed",
-    )
-    parser.add_argument(
-        "--tail",
-        type=positive_float,
-        default=tail,
-        help=f"length tau of the final window [T - tau, T] (s, 0 < tau < T{on_grid}) over "
-        "which max ||e(t)|| is taken: the empirical ultimate bound",
-    )
+def _help(spec: dict, engine: bool) -> str:
+    """The help text: the option's, each offered choice's, the engine note, the command's."""
+    parts = [spec["help"]]
+    parts += [spec["choice_help"][c] for c in spec.get("choices", ()) if "choice_help" in spec]
+    if engine and "engine_help" in spec:
+        parts.append(spec["engine_help"])
+    if "more" in spec:
+        parts.append(spec["more"])
+    text = "; ".join(parts).format(obs_dt=f"{OBS_DT:g}", envelope_dt=f"{ENVELOPE_DT:g}")
+    return text.replace("%", "%%")  # argparse formats help strings with %
+
+
+def add_options(parser: argparse.ArgumentParser, command: str) -> None:
+    """Add every option of ``command`` (a key of options.toml's ``[command]``), in order."""
+    cmd = option_table()["command"][command]
+    for name in cmd["options"]:
+        spec = option_spec(command, name)
+        kw: dict = {"help": _help(spec, cmd.get("engine", False))}
+        if spec.get("action"):
+            kw["action"] = spec["action"]
+        else:
+            kw["default"] = spec.get("default")
+            if "type" in spec:
+                kw["type"] = VALIDATORS[spec["type"]]
+            if "choices" in spec:
+                kw["choices"] = tuple(spec["choices"])
+        if "metavar" in spec:
+            kw["metavar"] = spec["metavar"]
+        if spec.get("positional"):
+            kw.pop("default")
+            parser.add_argument(name, **kw)
+        else:
+            parser.add_argument(spec.get("flag", f"--{name}"), **kw)
 
 
 def _on_grid(value: float, step: float) -> bool:
@@ -233,8 +270,18 @@ def _on_grid(value: float, step: float) -> bool:
     return k >= 1 and abs(value - k * step) <= 1e-9 * max(1.0, value)
 
 
+def require_engine_grid(horizon: float, tail: float, *, horizon_opt: str, tail_opt: str) -> None:
+    """The engine's grid: the horizon a multiple of :data:`ENVELOPE_DT`, the tail of
+    :data:`OBS_DT` (``*_opt`` name the options)."""
+    for opt, val, step, what in (
+        (horizon_opt, horizon, ENVELOPE_DT, "the engine's envelope block"),
+        (tail_opt, tail, OBS_DT, "the observation step"),
+    ):
+        require(_on_grid(val, step), opt, f"must be a multiple of {what} {step:g} s, got {val:g}")
+
+
 def check_window(args, *, grid: bool) -> None:
-    """``--tail`` below ``--horizon`` and, with ``grid``, both on the observation grid."""
+    """``--tail`` below ``--horizon`` and, with ``grid``, both on the engine's grid."""
     require(
         args.tail < args.horizon,
         "--tail",
@@ -242,12 +289,7 @@ def check_window(args, *, grid: bool) -> None:
         f"t = 0), got {args.tail:g}",
     )
     if grid:
-        for opt, val in (("--horizon", args.horizon), ("--tail", args.tail)):
-            require(
-                _on_grid(val, OBS_DT),
-                opt,
-                f"must be a multiple of the observation step {OBS_DT:g} s, got {val:g}",
-            )
+        require_engine_grid(args.horizon, args.tail, horizon_opt="--horizon", tail_opt="--tail")
     if grid and getattr(args, "dt", None) is not None:
         require(
             _on_grid(OBS_DT, args.dt),

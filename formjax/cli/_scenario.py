@@ -9,11 +9,8 @@ defaults, replace the file's ``[engine]`` values.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from typing import Any, NamedTuple
-
-from . import _args
 
 
 class ScenarioSetup(NamedTuple):
@@ -26,22 +23,10 @@ class ScenarioSetup(NamedTuple):
     scenario: Any = None  # formjax.Scenario, or None for the paper's example
 
 
-def add_scenario_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--scenario FILE`` (remembering the parser, to tell given flags from defaults)."""
-    parser.add_argument(
-        "--scenario",
-        metavar="FILE",
-        type=_args.readable_file,
-        default=None,
-        help="a scenario TOML file (see `formjax scenario init`); when omitted, the paper's "
-        "example",
-    )
-    parser.set_defaults(_scenario_parser=parser)
-
-
 def _given(args, name: str) -> bool:
-    """True when ``--name`` was set to something other than its default."""
-    parser = getattr(args, "_scenario_parser", None)
+    """True when ``--name`` was set to something other than its default (``args._parser``
+    is the command's parser, set by :func:`formjax.cli.build_parser`)."""
+    parser = getattr(args, "_parser", None)
     if parser is None or not hasattr(args, name):
         return False
     return getattr(args, name) != parser.get_default(name)

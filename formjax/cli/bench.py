@@ -14,8 +14,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-from . import _args
-
 HELP = "benchmark formjax against scipy, NumPy, numba, C and diffrax (needs the repository)"
 DESCRIPTION = (
     "Run benchmarks/run_all.py of a formjax source checkout: every entry first proves its "
@@ -29,36 +27,6 @@ DESCRIPTION = (
 )
 
 SCRIPT = Path("benchmarks") / "run_all.py"
-
-
-def add_arguments(parser) -> None:
-    """Options of ``formjax bench``."""
-    parser.add_argument(
-        "--quick",
-        action="store_true",
-        help="1,000 runs, fast sections only, into benchmarks/local/quick (a few minutes)",
-    )
-    parser.add_argument(
-        "--long",
-        action="store_true",
-        help="also 1,000,000 runs and larger graphs (longer than 15 minutes)",
-    )
-    parser.add_argument(
-        "--out",
-        default=None,
-        metavar="DIR",
-        type=_args.writable_dir,
-        help="output directory (checked writable first); when omitted benchmarks/results of "
-        "the checkout, or with --quick benchmarks/local/quick (untracked)",
-    )
-    parser.add_argument(
-        "--repo",
-        default=None,
-        metavar="DIR",
-        type=_args.existing_dir,
-        help="formjax source checkout holding benchmarks/; when omitted $FORMJAX_REPO, the "
-        "current directory and its parents, then the package's source tree are searched",
-    )
 
 
 def find_script(repo=None) -> Path:
@@ -101,8 +69,7 @@ def run(args) -> int:
         cmd.append("--quick")
     if args.long:
         cmd.append("--long")
-    out = "bench_quick" if args.out is None and args.quick else args.out
-    if out is not None:
-        cmd += ["--out", os.path.abspath(out)]
+    if args.out is not None:  # else run_all.py's own: benchmarks/results or local/quick
+        cmd += ["--out", os.path.abspath(args.out)]
     print("running:", " ".join(cmd), flush=True)
     return subprocess.call(cmd, cwd=script.parent.parent)

@@ -9,95 +9,17 @@ import sys
 from . import _args
 from ._files import save_figure
 from ._progress import StudyProgress, announce_compile
-from ._scenario import add_scenario_argument, engine_options, system_from_args
+from ._scenario import engine_options, system_from_args
 
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
     "Integrates N closed loops of the paper's example (random follower states in [-20, 20]^2 "
-    "and random disturbances per follower) with the batched RK4 engine, writes per-run "
-    "metrics as Parquet chunks (atomically, resumable) with a JSON manifest, summary.json "
-    "and plots, and prints a summary table. Runs are independent of --chunk and --devices."
+    "and random disturbances per follower) with the batched engine (formjax.engine: the "
+    "exponential integrator for small networks such as this one, RK4 for large ones; the "
+    "step chosen by accuracy unless --dt), writes per-run metrics as Parquet chunks "
+    "(atomically, resumable) with a JSON manifest, summary.json and plots, and prints a "
+    "summary table. Runs are independent of --chunk and --devices."
 )
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``formjax montecarlo``."""
-    p.add_argument("--runs", type=_args.positive_int, default=10_000, help="number of runs (>= 1)")
-    _args.add_window(p, horizon=60.0, tail=20.0, grid=True)
-    p.add_argument("--seed", type=_args.nonneg_int, default=0, help="PRNG seed (integer >= 0)")
-    p.add_argument(
-        "--out",
-        type=_args.writable_dir,
-        default="montecarlo_out",
-        help="output directory (created if missing; checked writable before anything runs)",
-    )
-    p.add_argument(
-        "--chunk",
-        type=_args.positive_int,
-        default=2048,
-        help="runs per compiled chunk (>= 1; rounded up to a multiple of 8 x devices)",
-    )
-    p.add_argument(
-        "--devices",
-        type=_args.positive_int,
-        default=1,
-        help="XLA devices to shard each chunk over (>= 1; on the CPU the host is split)",
-    )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the study in --out (same options); without it an existing study "
-        "in --out is an error",
-    )
-    p.add_argument(
-        "--dt",
-        type=_args.positive_float,
-        default=None,
-        help="RK4 step (s, > 0, dividing 0.05 s); when omitted the largest stable step "
-        "dividing 0.05 s is chosen",
-    )
-    p.add_argument(
-        "--gamma",
-        type=_args.nonneg_float,
-        default=0.03,
-        help="Lipschitz constant (>= 0) of phi",
-    )
-    _args.add_a_row2(p)
-    p.add_argument(
-        "--certified-bound",
-        type=_args.positive_float,
-        default=None,
-        help="a certified ultimate bound (> 0) of ||e|| to compare the runs with; when "
-        "omitted none (see --certify)",
-    )
-    p.add_argument(
-        "--certify",
-        action="store_true",
-        help="compute the certified bound of the published gains at --gamma with the "
-        "S-procedure certificate (formjax.gains_certificate, a few seconds) and compare",
-    )
-    p.add_argument(
-        "--cluster",
-        default=None,
-        metavar="ADDRESS",
-        help="run each chunk as a task on a Dask cluster: a scheduler address "
-        "(tcp://host:8786) or local:N for N local worker processes (when omitted, this process; "
-        "needs pip install 'formjax[cluster]'); --devices is then per worker 1",
-    )
-    p.add_argument(
-        "--allow-large",
-        action="store_true",
-        help="run even when the memory / disk estimate says the study does not fit",
-    )
-    p.add_argument(
-        "--traces",
-        type=_args.nonneg_int,
-        default=200,
-        help="runs (>= 0) whose ||e(t)|| is drawn in error_band.png",
-    )
-    p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--quiet", action="store_true", help="no compile notice, no progress bar")
-    add_scenario_argument(p)
 
 
 def check(args: argparse.Namespace) -> None:
@@ -196,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     print(_table(s))
     if args.certified_bound is not None:
         print(
-            f"certified bound {s['certified_bound']:.4g}: _args.fraction of runs above it "
+            f"certified bound {s['certified_bound']:.4g}: fraction of runs above it "
             f"{s['fraction_above_certified']:.3g}, certified / max observed "
             f"{s['certified_over_observed']:.3g}"
         )

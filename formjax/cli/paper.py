@@ -7,7 +7,7 @@ import os
 import time
 
 from . import _args
-from ._scenario import add_scenario_argument, system_from_args
+from ._scenario import system_from_args
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
@@ -19,7 +19,6 @@ DESCRIPTION = (
     "summary. The options expose the ambiguities of the printed paper (docs/theory.md)."
 )
 
-SOLVERS = ("tsit5", "dopri5", "dopri8", "kvaerno5")
 # options passed unchanged to formjax.examples.reproduce_section5
 SECTION5_OPTIONS = (
     "a_row2",
@@ -34,105 +33,6 @@ SECTION5_OPTIONS = (
     "atol",
     "max_steps",
 )
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``formjax paper``."""
-    parser.add_argument(
-        "--out",
-        default="paper_out",
-        metavar="DIR",
-        type=_args.writable_dir,
-        help="output directory for the PNG figures and summary.json (created if missing; "
-        "checked writable before anything runs)",
-    )
-    _args.add_a_row2(parser)
-    parser.add_argument(
-        "--gamma",
-        type=_args.nonneg_float,
-        default=0.03,
-        help="Lipschitz constant g >= 0 of phi(x) = g [sin x1; sin x2]: 0.03 in the text, "
-        "0.05 in the captions of Figs. 4-5",
-    )
-    _args.add_q_choice(
-        parser,
-        ("paper", "lemma"),
-        role="Q enters only the reported c bound (c >= 2 q_max/p0), not the simulation; "
-        "summary.json reports both choices, labelled",
-    )
-    parser.add_argument(
-        "--c",
-        type=_args.positive_float,
-        default=6.0,
-        help="coupling gain c > 0 of protocol (5), the paper's value",
-    )
-    parser.add_argument(
-        "--seed",
-        type=_args.nonneg_int,
-        default=0,
-        help="PRNG seed (integer >= 0) of the random initial state: x_i(0) uniform in "
-        "[-20, 20]^2, the leader at the origin, one random disturbance (amplitude 0.5-1.5, "
-        "random phase) per follower, eta_i(0) = 0",
-    )
-    _args.add_window(parser, horizon=80.0, tail=20.0, grid=False)
-    parser.add_argument(
-        "--plot-until",
-        type=_args.positive_float,
-        default=20.0,
-        help="end of the time axis of the figures in seconds, at most the horizon (the "
-        "paper shows 0-20 s; "
-        "snapshots are taken at 0, 1/4, 1/2, 3/4 and all of it)",
-    )
-    parser.add_argument(
-        "--zoom",
-        type=_args.positive_float,
-        default=5.0,
-        help="end of the zoomed panel of the formation-error figures in seconds (> 0)",
-    )
-    parser.add_argument(
-        "--save-dt",
-        type=_args.positive_float,
-        default=0.01,
-        help="spacing in seconds (0 < save-dt <= tail) of the saved time grid (figures and "
-        "the tail maximum)",
-    )
-    parser.add_argument(
-        "--solver",
-        choices=SOLVERS,
-        default="tsit5",
-        help="diffrax solver with PID step-size control (tsit5 is accurate and fastest here)",
-    )
-    parser.add_argument(
-        "--rtol",
-        type=_args.positive_float,
-        default=1e-8,
-        help="relative tolerance (> 0) of the step-size controller",
-    )
-    parser.add_argument(
-        "--atol",
-        type=_args.positive_float,
-        default=1e-8,
-        help="absolute tolerance (> 0) of the step-size controller",
-    )
-    parser.add_argument(
-        "--max-steps",
-        type=_args.positive_int,
-        default=200_000,
-        help="step budget of the solver (integer >= 1); a run that uses it up is reported as "
-        "failed, with exit status 1",
-    )
-    parser.add_argument(
-        "--dpi",
-        type=_args.positive_int,
-        default=150,
-        help="resolution of the PNG figures (1 to 1200)",
-    )
-    parser.add_argument(
-        "--no-figures",
-        action="store_true",
-        help="write summary.json only (no PNGs, no matplotlib)",
-    )
-    add_scenario_argument(parser)
 
 
 def check(args: argparse.Namespace) -> None:

@@ -18,26 +18,18 @@ DESCRIPTION = (
 )
 
 
+ACTIONS = {
+    "init": "write a commented scenario template",
+    "check": "validate a scenario file and print a summary",
+}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``formjax scenario``."""
+    """The actions of ``formjax scenario``, each with its options from options.toml."""
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
-    p = sub.add_parser("init", help="write a commented scenario template")
-    p.add_argument(
-        "--preset",
-        choices=("paper", "blank"),
-        default="paper",
-        help="'paper' is the paper's Section 5 example, 'blank' a skeleton to fill in",
-    )
-    p.add_argument(
-        "--out",
-        metavar="FILE",
-        type=_args.writable_file,
-        default=None,
-        help="file to write (its folder must exist); when omitted the template goes to stdout",
-    )
-    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
-    p = sub.add_parser("check", help="validate a scenario file and print a summary")
-    p.add_argument("file", metavar="FILE", type=_args.readable_file, help="the scenario file")
+    for action, text in ACTIONS.items():
+        p = sub.add_parser(action, help=text, description=text, formatter_class=_args.HelpFormatter)
+        _args.add_options(p, f"scenario {action}")
 
 
 def check(args: argparse.Namespace) -> None:

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from . import _args
-from ._scenario import add_scenario_argument, system_from_args
+from ._scenario import system_from_args
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -19,100 +19,6 @@ DESCRIPTION = (
     "maps the LMI margins over a (kappa, p1) grid and draws them. Exit status 1 when "
     "explicit --kappa/--p1 give no certified design."
 )
-
-
-def add_arguments(parser) -> None:
-    """Options of ``formjax synthesize``."""
-    _args.add_a_row2(parser)
-    parser.add_argument(
-        "--gamma",
-        type=_args.nonneg_float,
-        default=0.03,
-        help="Lipschitz constant (>= 0) of phi that Theorem 1 must cover",
-    )
-    _args.add_q_choice(parser, role="It sets Lemma 1's lower bound on c and enters the LMIs.")
-    parser.add_argument(
-        "--c", type=_args.positive_float, default=6.0, help="coupling gain c (> 0) of protocol (5)"
-    )
-    parser.add_argument(
-        "--kappa",
-        type=_args.positive_float,
-        default=None,
-        help="kappa (> 0) of Theorem 1; with --p1 solves at this point (omit both to search "
-        "for the best design)",
-    )
-    parser.add_argument(
-        "--p1",
-        type=_args.positive_float,
-        default=None,
-        help="observer scale p1 (> 0) of (11); give it together with --kappa",
-    )
-    parser.add_argument(
-        "--method",
-        choices=("theorem1", "s-procedure", "lqr"),
-        default="theorem1",
-        help="design method: Theorem 1's LMIs; gains minimising the S-procedure "
-        "certificate of (14)/(16), started from the published gains; or the Riccati baseline "
-        "(formjax.design)",
-    )
-    parser.add_argument(
-        "--kappa1",
-        type=_args.positive_float,
-        default=None,
-        help="margin kappa1 (> 0) of the LMIs; when omitted 1e-4 with --kappa/--p1, "
-        "optimised otherwise",
-    )
-    parser.add_argument(
-        "--scan",
-        action="store_true",
-        help="map the margins of (12), (13) on a log (kappa, p1) grid and draw them to --png",
-    )
-    parser.add_argument(
-        "--grid",
-        type=_args.positive_int,
-        default=25,
-        help="points per axis of --scan (1 to 400)",
-    )
-    parser.add_argument(
-        "--png",
-        type=_args.writable_file,
-        default="synthesis_scan.png",
-        help="figure written by --scan (its folder must exist and be writable)",
-    )
-    parser.add_argument(
-        "--no-published",
-        action="store_true",
-        help="skip the S-procedure certificate of the published gains",
-    )
-    parser.add_argument(
-        "--simulate",
-        type=_args.nonneg_int,
-        default=0,
-        metavar="N",
-        help="simulate N >= 0 random initial conditions of each certified design and compare "
-        "||e(t)|| with its certified bound (0: no simulation)",
-    )
-    parser.add_argument(
-        "--horizon",
-        type=_args.positive_float,
-        default=60.0,
-        help="simulated time of --simulate (s, > 0)",
-    )
-    parser.add_argument(
-        "--window",
-        type=_args.positive_float,
-        default=20.0,
-        help="tail window of --simulate (s, 0 < window <= horizon)",
-    )
-    parser.add_argument(
-        "--json",
-        metavar="PATH",
-        type=_args.writable_file,
-        default=None,
-        help="write the results as JSON to PATH (its folder must exist and be writable); "
-        "when omitted nothing is written",
-    )
-    add_scenario_argument(parser)
 
 
 def check(args) -> None:

@@ -49,6 +49,7 @@ __all__ = [
     "check_certificate",
     "feasibility_map",
     "formation_sup_norm",
+    "gamma_limits_by_q",
     "largest_certifiable_gamma",
     "lmi12_matrix",
     "lmi13_matrix",
@@ -1106,6 +1107,40 @@ def largest_certifiable_gamma(
         ),
         **common,
     )
+
+
+def gamma_limits_by_q(
+    system,
+    q=("paper", "lemma", "optimized"),
+    *,
+    c: float = 6.0,
+    kappa1: float = 1e-9,
+    solver: str | None = None,
+) -> dict[str, GammaLimit]:
+    """:func:`largest_certifiable_gamma` for several of Lemma 1's Q choices, each at an
+    admissible coupling gain.
+
+    A choice whose bound ``c_min = 2 q_max / p0`` exceeds ``c`` certifies nothing at ``c``,
+    which says nothing about the choice itself, so each choice is evaluated at
+    ``max(c, c_min)`` (the returned GammaLimit's ``c``).
+
+    Args:
+        system: the FormationSystem.
+        q: the choices: names (``"paper"``, ``"lemma"``, ``"optimized"``) or Lemma1 objects.
+        c: the coupling gain to use where it is admissible.
+        kappa1: the LMIs' margin (small: the supremum as kappa1 -> 0).
+        solver: cvxpy solver name (default Clarabel).
+
+    Returns:
+        ``{choice: GammaLimit}`` in the order given.
+    """
+    out = {}
+    for choice in q:
+        lem = _lemma(system, choice, solver)
+        out[lem.choice] = largest_certifiable_gamma(
+            system, c=max(float(c), float(lem.c_min)), kappa1=kappa1, q=lem, solver=solver
+        )
+    return out
 
 
 def best_design(

@@ -101,6 +101,7 @@ __all__ = [
     "TuningResult",
     "evaluate_designs",
     "finite_difference_gradient",
+    "surrogate_check",
     "tune",
     "tune_sprocedure",
 ]
@@ -489,6 +490,37 @@ def finite_difference_gradient(fun, x, *, rel_step: float = 1e-5, indices=(0, 1,
         xm[i] -= h
         out.append((float(fun(xp)) - float(fun(xm))) / (2.0 * h))
     return np.array(out)
+
+
+def surrogate_check(objective: EmpiricalObjective, x) -> dict:
+    """How well the soft tail maximum stands in for the hard one at the design point x.
+
+    The empirical loss replaces the tail-window maximum of ||e|| by a temperature-weighted
+    log-mean-exp (smooth in the design). This compares the two at x: their values (the
+    statistic over the objective's runs), the relative gap ``1 - soft / hard`` (positive:
+    the surrogate lies below), the forward-mode gradient of the soft one and central finite
+    differences of the hard one (relative step 1e-4; each evaluation re-solves (12)-(13)),
+    both with respect to (c, kappa, p1).
+
+    Args:
+        objective: the EmpiricalObjective being tuned.
+        x: the physical design point ``(c, kappa, p1, kappa1)``.
+
+    Returns:
+        ``{"temperature", "soft", "hard", "relative_gap", "grad_soft_c_kappa_p1",
+        "grad_hard_fd_c_kappa_p1"}`` (plain floats and lists, ready for JSON).
+    """
+    _, grad, aux = objective.value_and_grad(x, "forward")
+    hard = jax.jit(lambda y: objective.loss_and_aux(y)[1]["hard_bound"])
+    soft_value, hard_value = float(aux["soft_bound"]), float(aux["hard_bound"])
+    return {
+        "temperature": objective.temperature,
+        "soft": soft_value,
+        "hard": hard_value,
+        "relative_gap": 1.0 - soft_value / hard_value,
+        "grad_soft_c_kappa_p1": np.asarray(grad)[:3].tolist(),
+        "grad_hard_fd_c_kappa_p1": finite_difference_gradient(hard, x, rel_step=1e-4).tolist(),
+    }
 
 
 # --------------------------------------------------------------------------------------

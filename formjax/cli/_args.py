@@ -39,6 +39,7 @@ __all__ = [
     "nonneg_int",
     "option_spec",
     "option_table",
+    "pick",
     "positive_float",
     "positive_int",
     "readable_file",
@@ -175,6 +176,11 @@ def writable_file(text: str) -> str:
         )
     _probe(folder)
     return text
+
+
+def pick(args, *names: str) -> dict:
+    """``{name: args.name}`` for options passed unchanged to a library call."""
+    return {name: getattr(args, name) for name in names}
 
 
 def require(ok: bool, option: str, message: str) -> None:

@@ -90,19 +90,12 @@ def run(args: argparse.Namespace) -> int:
         res = run_study(
             ex.system,
             ex.params,
-            runs=args.runs,
-            seed=args.seed,
             initial=ex.initial,
             options=options,
-            chunk=args.chunk,
-            devices=args.devices,
-            out=args.out,
-            resume=args.resume,
-            certified_bound=args.certified_bound,
             n_traces=0 if args.no_plots else args.traces,
             progress=progress,
-            cluster=args.cluster,
-            allow_large=args.allow_large,
+            **_args.pick(args, "runs", "seed", "chunk", "devices", "out", "resume"),
+            **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )
     except (ValueError, FileExistsError, StudyLockedError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -78,7 +78,7 @@ def run(args) -> int:
     if setup is not None:  # the file's gains; --c applies to the paper's example
         args.c = float(setup.params.c)
     res = reproduce_section5(
-        **{name: getattr(args, name) for name in SECTION5_OPTIONS},
+        **_args.pick(args, *SECTION5_OPTIONS),
         solver=_solver(args.solver),
         setup=setup,
     )

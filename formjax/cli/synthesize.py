@@ -81,6 +81,7 @@ def run(args) -> int:
     from ..synthesis import (
         best_design,
         feasibility_map,
+        gamma_limits_by_q,
         largest_certifiable_gamma,
         necessary_conditions,
         synthesize,
@@ -173,13 +174,10 @@ def run(args) -> int:
             )
         else:
             out(f"\nTheorem 1 certifies no gamma at c = {args.c:g}: {lim.reason}")
-        for k, v in lems.items():
-            if k == args.q_choice:
-                continue
-            c_k = max(args.c, v.c_min)
-            g_k = largest_certifiable_gamma(system, c=c_k, q=v, kappa1=1e-9).gamma_max
-            out(f"  with Q = {k}: {g_k:.5g} at c = {c_k:g}")
-            result["gamma_limit"][f"gamma_max_{k}"] = g_k
+        others = [v for k, v in lems.items() if k != args.q_choice]
+        for k, other in gamma_limits_by_q(system, others, c=args.c, kappa1=1e-9).items():
+            out(f"  with Q = {k}: {other.gamma_max:.5g} at c = {other.c:g}")
+            result["gamma_limit"][f"gamma_max_{k}"] = other.gamma_max
         if not lim.certifiable:
             result["design"] = {"infeasible": lim.reason}
         elif args.gamma < lim.gamma_max:

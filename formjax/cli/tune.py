@@ -52,25 +52,6 @@ def _record_line(t0):
     return fmt
 
 
-def _surrogate(objective, x) -> dict:
-    """Soft vs hard tail maximum at x: values, the soft gradient and FD of the hard one."""
-    import jax
-
-    from ..tuning import finite_difference_gradient
-
-    _, grad, aux = objective.value_and_grad(x, "forward")
-    hard = jax.jit(lambda y: objective.loss_and_aux(y)[1]["hard_bound"])
-    fd_hard = finite_difference_gradient(hard, x, rel_step=1e-4)
-    return {
-        "temperature": objective.temperature,
-        "soft": float(aux["soft_bound"]),
-        "hard": float(aux["hard_bound"]),
-        "relative_gap": float(1 - float(aux["soft_bound"]) / float(aux["hard_bound"])),
-        "grad_soft_c_kappa_p1": np.asarray(grad)[:3].tolist(),
-        "grad_hard_fd_c_kappa_p1": fd_hard.tolist(),
-    }
-
-
 def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
     from .._errors import InfeasibleLMIError
@@ -81,6 +62,7 @@ def run(args) -> int:
         DesignPoint,
         EmpiricalObjective,
         evaluate_designs,
+        surrogate_check,
         tune,
     )
 
@@ -94,15 +76,7 @@ def run(args) -> int:
     )
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
-        synthesize(
-            system,
-            c=args.c,
-            kappa=args.kappa,
-            p1=args.p1,
-            gamma=design_gamma,
-            kappa1=args.kappa1,
-            q=args.q_choice,
-        )
+        synthesize(system, gamma=design_gamma, q=args.q_choice, **_args.pick(args, *DESIGN_NAMES))
     except InfeasibleLMIError as err:
         raise _args.ArgError(
             "--design-gamma" if args.mode == "empirical" else "--gamma",
@@ -116,15 +90,11 @@ def run(args) -> int:
             system,
             design_gamma=args.design_gamma,
             plant_gamma=gamma,
-            runs=args.runs,
-            seed=args.seed,
             initial=ex.initial,
             options=options,
-            temperature=args.temperature,
-            statistic=args.statistic,
-            alpha=args.alpha,
-            energy_weight=args.energy_weight,
             q=args.q_choice,
+            **_args.pick(args, "runs", "seed", "temperature", "statistic", "alpha"),
+            energy_weight=args.energy_weight,
         )
     else:
         obj = CertifiedObjective(system, gamma=gamma, q=args.q_choice)
@@ -135,20 +105,13 @@ def run(args) -> int:
         f"{obj.design_gamma:g}, tuning {args.tune}, {args.steps} steps, grad {args.grad}",
         flush=True,
     )
+    settings = {"tuned": args.tune, "learning_rate": args.lr, "grad_mode": args.grad}
+    settings.update(_args.pick(args, "steps", "min_lmi_margin"))
+    settings["eval_runs"] = args.eval_runs if args.mode == "certified" else 0
     announce_compile("the loss and its gradient", enabled=not args.quiet)
     progress = None if args.quiet else StepProgress(args.steps, _record_line(t0))
     try:
-        res = tune(
-            obj,
-            x0,
-            steps=args.steps,
-            tuned=args.tune,
-            learning_rate=args.lr,
-            grad_mode=args.grad,
-            min_lmi_margin=args.min_lmi_margin,
-            eval_runs=args.eval_runs if args.mode == "certified" else 0,
-            callback=progress,
-        )
+        res = tune(obj, x0, callback=progress, **settings)
     finally:
         if progress is not None:
             progress.close()
@@ -156,7 +119,7 @@ def run(args) -> int:
 
     files: dict[str, object] = {}
     if args.mode == "empirical":
-        surrogate = _surrogate(obj, res.initial.as_array())
+        surrogate = surrogate_check(obj, res.initial.as_array())
         files["surrogate.json"] = surrogate
         print(
             f"soft tail max (T = {surrogate['temperature']:g}) {surrogate['soft']:.6g} vs hard "

@@ -138,13 +138,14 @@ class FormationSystem(eqx.Module):
 
     @property
     def graph(self) -> Graph:
-        """The communication graph."""
+        """The communication graph, rebuilt from ``adjacency`` (the system itself keeps
+        only the NumPy arrays it needs: L1, L2 and the adjacency)."""
         return Graph(self.adjacency)
 
     @property
     def n_followers(self) -> int:
-        """N."""
-        return self.L1.shape[0]
+        """N, the number of followers (the leader is not counted)."""
+        return int(self.L1.shape[0])
 
     @property
     def dims(self) -> tuple[int, int, int, int]:

@@ -268,18 +268,10 @@ def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max
         throw=False,
     )
     ys = sol.ys
-    e, w_til, u, e_norm = _outputs(system, params, sol.ts, ys)
-    return Trajectory(
-        ts=sol.ts,
-        ys=ys,
-        formation_error=e,
-        observer_error=w_til,
-        control_input=u,
-        error_norm=e_norm,
-        status=_status_code(sol.result, y0, ys),
-        num_steps=sol.stats["num_steps"],
-        num_rejected_steps=sol.stats["num_rejected_steps"],
-    )
+    outputs = _outputs(system, params, sol.ts, ys)  # e, w_til, u and ||e||, in field order
+    status = _status_code(sol.result, y0, ys)
+    steps = (sol.stats["num_steps"], sol.stats["num_rejected_steps"])
+    return Trajectory(sol.ts, ys, *outputs, status, *steps)
 
 
 def simulate(

@@ -506,21 +506,9 @@ class _Programs:
         self.M = cp.Variable((s, s), symmetric=True)
         names = ("kappa", "beta", "r2", "r3", "margin13", "theta")
         self.par = {k: cp.Parameter(name=k) for k in names}
-        p = self.par
-        mats12 = t1.barrier12(
-            cvx, pl.A, pl.B, self.W, kappa=p["kappa"], beta=p["beta"], margin=margin
-        )
-        mats13, lin13 = t1.barrier13(
-            cvx,
-            pl.S,
-            pl.X,
-            self.M,
-            r2=p["r2"],
-            r3=p["r3"],
-            margin13=p["margin13"],
-            theta=p["theta"],
-            margin=margin,
-        )
+        b12, b13 = self._barrier_functions(cvx, self.par)
+        mats12, _ = b12(self.W)
+        mats13, lin13 = b13(self.M)
         self.p12 = cp.Problem(cp.Minimize(_neg_logdet(cp, mats12)), [self.W >> margin * np.eye(n)])
         self.p13 = cp.Problem(
             cp.Minimize(_neg_logdet(cp, mats13) + lin13), [self.M >> margin * np.eye(s)]
@@ -538,25 +526,23 @@ class _Programs:
             "theta": float(t1.trace_weight(max(abs(sc.r2), 1e-12))),
         }
 
+    def _barrier_functions(self, xp, v):
+        """``W -> (matrices, linear)`` of (12) and ``M -> (matrices, linear)`` of (13) in the
+        backend ``xp``, with the scalars ``v`` (cvxpy Parameters or numbers, by name)."""
+        pl, m = self.pl, self.margin
+        kw13 = {k: v[k] for k in ("r2", "r3", "margin13", "theta")}
+
+        def b12(W):
+            return t1.barrier12(xp, pl.A, pl.B, W, kappa=v["kappa"], beta=v["beta"], margin=m), 0.0
+
+        def b13(M):
+            return t1.barrier13(xp, pl.S, pl.X, M, **kw13, margin=m)
+
+        return b12, b13
+
     def barriers(self, sc: Theorem1Scalars):
         """NumPy barriers of (12), (13) at ``sc`` (for the polish and the autodiff)."""
-        pl, v, m = self.pl, self.values(sc), self.margin
-        b12 = lambda W: (  # noqa: E731
-            t1.barrier12(t1.NUMPY, pl.A, pl.B, W, kappa=v["kappa"], beta=v["beta"], margin=m),
-            0.0,
-        )
-        b13 = lambda M: t1.barrier13(  # noqa: E731
-            t1.NUMPY,
-            pl.S,
-            pl.X,
-            M,
-            r2=v["r2"],
-            r3=v["r3"],
-            margin13=v["margin13"],
-            theta=v["theta"],
-            margin=m,
-        )
-        return b12, b13
+        return self._barrier_functions(t1.NUMPY, self.values(sc))
 
     def solve(self, sc: Theorem1Scalars, polish: bool = True, solver: str | None = None):
         """``[(status12, W), (status13, M)]`` (the matrix is None when not solved)."""
@@ -624,17 +610,10 @@ class Theorem1Design:
     solve_time: float
     objective: str
 
-    @property
-    def r1(self) -> float:
-        return self.scalars.r1
-
-    @property
-    def r2(self) -> float:
-        return self.scalars.r2
-
-    @property
-    def r3(self) -> float:
-        return self.scalars.r3
+    # Theorem 1's r1, r2, r3, read from the scalars
+    r1 = property(lambda self: self.scalars.r1)
+    r2 = property(lambda self: self.scalars.r2)
+    r3 = property(lambda self: self.scalars.r3)
 
     @property
     def e_bound(self) -> float:
@@ -749,21 +728,10 @@ def synthesize(
         )
     if eps0 is None:
         eps0 = formation_sup_norm(system.formation)
-    return Theorem1Design(
-        K=K,
-        observer_gain=Lo,
-        c=sc.c,
-        P=P,
-        W=W,
-        M=M,
-        scalars=sc,
-        lemma=lem,
-        status=(st12, st13),
-        certificate=cert,
-        bound=ultimate_bound(P, M, sc, eps0),
-        solve_time=elapsed,
-        objective=_OBJECTIVE,
-    )
+    bound = ultimate_bound(P, M, sc, eps0)
+    # the fields in order: K, observer_gain, c, P, W, M, scalars, lemma, status, certificate, ...
+    proof = (sc, lem, (st12, st13), cert, bound)
+    return Theorem1Design(K, Lo, sc.c, P, W, M, *proof, solve_time=elapsed, objective=_OBJECTIVE)
 
 
 def _explain(failed, conds, sc, statuses=None) -> str:
@@ -994,16 +962,12 @@ class GammaLimit:
         return self.gamma_max > 0
 
     def to_dict(self) -> dict:
-        return {
-            "gamma_max": self.gamma_max,
-            "kappa": self.kappa if np.isfinite(self.kappa) else None,
-            "p1": self.p1 if np.isfinite(self.p1) else None,
-            "c": self.c,
-            "c_min": self.c_min,
-            "kappa1": self.kappa1,
-            "q_choice": self.q_choice,
-            "reason": self.reason,
-        }
+        """JSON-friendly summary (without the profile); kappa and p1 None when NaN."""
+        keys = ("gamma_max", "kappa", "p1", "c", "c_min", "kappa1", "q_choice", "reason")
+        out = {k: getattr(self, k) for k in keys}
+        for k in ("kappa", "p1"):
+            out[k] = out[k] if np.isfinite(out[k]) else None
+        return out
 
     def plot(self, **kw):
         """The profile gamma*(kappa), see :func:`formjax.plotting.plot_gamma_profile`."""
@@ -1191,20 +1155,12 @@ def best_design(
     a0, a1 = _affine_in_p1(t1.r1, kappa=kappa, q_max=sc0.q_max, norm_L1=sc0.norm_L1)
     p1_hi = (cap12 / float(t1.forcing(gamma=gamma, r1=1.0)) - a0) / a1
 
+    fixed = dict(c=c, gamma=gamma, q=lem, eps0=eps0, solver=solver)
+
     def score(z):
         k, p, k1 = np.exp(z)
         try:
-            d = synthesize(
-                system,
-                c=c,
-                kappa=k,
-                p1=p,
-                gamma=gamma,
-                kappa1=k1,
-                q=lem,
-                eps0=eps0,
-                solver=solver,
-            )
+            d = synthesize(system, kappa=k, p1=p, kappa1=k1, **fixed)
         except InfeasibleLMIError:
             return np.inf
         return np.log(d.bound.e_bound)

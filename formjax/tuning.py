@@ -915,29 +915,14 @@ def tune(
         "boundary_events": dict(boundary),
     }
     if isinstance(objective, EmpiricalObjective):
-        settings.update(
-            runs=objective.runs,
-            seed=objective.seed,
-            temperature=objective.temperature,
-            statistic=objective.statistic,
-            alpha=objective.alpha,
-            energy_weight=objective.energy_weight,
-            dt=objective.dt,
-            horizon=objective.base_options.horizon,
-            tail=objective.base_options.tail,
-            recompilations=objective.recompilations,
-        )
-    return TuningResult(
-        mode=objective.mode,
-        history=history,
-        initial=x0,
-        final=point,
-        best=best,
-        best_design=best_des,
-        settings=settings,
-        stopped=stopped,
-        wall_time=time.perf_counter() - t_start,
-    )
+        names = ("runs", "seed", "temperature", "statistic", "alpha", "energy_weight", "dt")
+        settings.update({k: getattr(objective, k) for k in names})
+        window = objective.base_options
+        settings.update(horizon=window.horizon, tail=window.tail)
+        settings["recompilations"] = objective.recompilations
+    wall = time.perf_counter() - t_start
+    # mode, history, initial, final, best, best_design, settings, stopped, wall_time
+    return TuningResult(objective.mode, history, x0, point, best, best_des, settings, stopped, wall)
 
 
 class _Evaluator:
@@ -1008,17 +993,9 @@ class HeldOutResult:
         return 1.0 - self.stats[after][stat] / self.stats[before][stat]
 
     def to_dict(self) -> dict:
-        return {
-            "names": self.names,
-            "stats": self.stats,
-            "failed": self.failed,
-            "runs": self.runs,
-            "seed": self.seed,
-            "dt": self.dt,
-            "horizon": self.horizon,
-            "tail": self.tail,
-            "plant_gamma": self.plant_gamma,
-        }
+        """JSON-friendly summary (everything but the per-run bounds)."""
+        keys = ("names", "stats", "failed", "runs", "seed", "dt", "horizon", "tail", "plant_gamma")
+        return {k: getattr(self, k) for k in keys}
 
     def plot(self, **kw):
         """ECDFs of the bound, see :func:`formjax.plotting.plot_bound_comparison`."""

@@ -5,12 +5,14 @@ happens before any JAX work, so a case takes milliseconds (the infeasible design
 ``tune``, which needs one Theorem 1 solve, about a second or two).
 """
 
+import argparse
 import os
 import re
+import subprocess
 
 import pytest
 
-from formjax.cli import build_parser, main
+from formjax.cli import COMMANDS, _args, build_parser, main
 
 BAD = {
     "paper": [
@@ -56,6 +58,8 @@ BAD = {
         (["--simulate", "-1"], "--simulate"),
         (["--horizon", "0"], "--horizon"),
         (["--window", "100"], "--window"),
+        (["--simulate", "2", "--horizon", "60.05"], "--horizon"),
+        (["--simulate", "2", "--window", "0.02"], "--window"),
         (["--q-choice", "best"], "--q-choice"),
         (["--json", "/nonexistent/x.json"], "--json"),
         (["--json", ""], "--json"),
@@ -75,6 +79,7 @@ BAD = {
         (["--tail", "70"], "--tail"),
         (["--tail", "0.02"], "--tail"),
         (["--horizon", "60.01"], "--horizon"),
+        (["--horizon", "60.05"], "--horizon"),  # on the 0.05 s grid, not the 0.5 s blocks
         (["--runs", "0"], "--runs"),
         (["--runs", "1e4"], "--runs"),
         (["--chunk", "0"], "--chunk"),
@@ -98,6 +103,7 @@ BAD = {
         (["--eval-runs", "-2"], "--eval-runs"),
         (["--tail", "60"], "--tail"),
         (["--horizon", "0"], "--horizon"),
+        (["--horizon", "10.25", "--tail", "5"], "--horizon"),
         (["--tune", "c,foo"], "--tune"),
         (["--tune", "c,c"], "--tune"),
         (["--tune", ""], "--tune"),
@@ -185,9 +191,15 @@ def test_every_command_is_covered():
     assert set(sub.choices) == set(BAD)
 
 
-def _subparsers():
-    sub = next(a for a in build_parser()._actions if a.dest == "command")
-    return sub.choices.items()
+def _subparsers(parser=None, prefix=""):
+    """(name, parser) of every command and action (``scenario init``), depth first."""
+    parser = build_parser() if parser is None else parser
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out += [(prefix + name, sub), *_subparsers(sub, prefix + name + " ")]
+    return out
 
 
 @pytest.mark.parametrize(("name", "parser"), list(_subparsers()), ids=lambda v: str(v)[:12])
@@ -228,3 +240,48 @@ def test_study_progress_reports_rate_and_eta_without_the_compile(capsys):
     last = [s for s in err.split("\r") if "48/48 runs" in s][-1]
     rate = float(last.split("runs/s")[0].split()[-1])
     assert 12 < rate < 20, last  # back-dated by `seconds`: about 16 runs/s
+
+
+def test_options_toml_defines_each_option_once_and_every_command_uses_it():
+    table = _args.option_table()
+    used = [name for cmd in table["command"].values() for name in cmd["options"]]
+    assert set(used) == set(table["option"])  # nothing defined and left unused
+    for command, cmd in table["command"].items():
+        assert len(set(cmd["options"])) == len(cmd["options"]), command
+        assert set(cmd.get("defaults", {})) <= set(cmd["options"]), command
+        for name in cmd["options"]:
+            spec = _args.option_spec(command, name)  # raises on an unknown key
+            assert spec.get("type") is None or spec["type"] in _args.VALIDATORS
+    parsers = dict(_subparsers())
+    assert {c for c in table["command"]} == {n for n, p in parsers.items() if n != "scenario"}
+    assert set(COMMANDS) <= set(parsers)
+    # shared options: one definition, so the same flag, validator and choices everywhere
+    for name in ("seed", "gamma", "a-row2", "horizon", "tail", "quiet", "no-plots", "scenario"):
+        kinds = set()
+        for command, cmd in table["command"].items():
+            if name in cmd["options"]:
+                act = next(a for a in parsers[command]._actions if a.dest == name.replace("-", "_"))
+                kinds.add((tuple(act.option_strings), act.type, act.choices, type(act)))
+        assert len(kinds) == 1, (name, kinds)
+
+
+def test_engine_help_states_the_engine_defaults():
+    from formjax.engine import EXP_MAX_STATE, EngineOptions
+
+    o = EngineOptions()
+    assert (_args.OBS_DT, _args.ENVELOPE_DT) == (o.obs_dt, o.envelope_dt)
+    helps = {a.dest: a.help for a in dict(_subparsers())["montecarlo"]._actions}
+    rtol = f"{o.rtol:.0e}".replace("e-0", "e-")  # 1e-5
+    for fact in (f"{o.obs_dt:g} s", f"{o.envelope_dt:g} s", rtol, f"first {o.pilot_runs} runs"):
+        assert fact in helps["dt"], (fact, helps["dt"])
+    assert f"{EXP_MAX_STATE} states" in helps["dt"] and "RK4 step" not in helps["dt"]
+    assert f"{o.envelope_dt:g} s envelope" in helps["horizon"]
+
+
+@pytest.mark.parametrize("argv", [["--quick"], ["--quick", "--out", "{dir}"]])
+def test_bench_passes_out_only_when_given(argv, places, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(subprocess, "call", lambda cmd, cwd: calls.append(cmd) or 0)
+    assert main(["bench", *[a.format(**places) for a in argv]]) == 0
+    (cmd,) = calls
+    assert cmd[2:] == ["--quick"] if len(argv) == 1 else ["--quick", "--out", places["dir"]]

@@ -34,6 +34,10 @@ def check(args) -> None:
         "--window",
         f"must be <= --horizon = {args.horizon:g}, got {args.window:g}",
     )
+    if args.simulate:  # the runs go through the batched engine
+        _args.require_engine_grid(
+            args.horizon, args.window, horizon_opt="--horizon", tail_opt="--window"
+        )
 
 
 def _fmt(a) -> str:

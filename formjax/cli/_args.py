@@ -1,6 +1,10 @@
-"""Argument validation shared by every ``formjax`` command.
+"""The options of every ``formjax`` command, and their validation.
 
-Two kinds of helpers:
+Every option is data: ``options.toml`` beside this module defines each one once (flag,
+validator, default, metavar, help) and lists, per command, which options it takes and the
+defaults or help that differ there; :func:`add_options` builds a command's parser from it.
+
+Two kinds of validators:
 
 * ``type=`` callables for argparse (:func:`positive_float`, :func:`nonneg_int`,
   :func:`writable_dir`, ...). They raise :class:`argparse.ArgumentTypeError`, which argparse

@@ -10,7 +10,7 @@ import numpy as np
 from . import _args
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
-from ._scenario import add_scenario_argument, engine_options, system_from_args, write_tuned_scenario
+from ._scenario import engine_options, system_from_args, write_tuned_scenario
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -24,156 +24,6 @@ DESCRIPTION = (
     "(fresh runs: initial vs tuned vs the published gains), surrogate.json (soft vs hard "
     "tail maximum) and two PNGs."
 )
-
-
-def add_arguments(parser) -> None:
-    """Options of ``formjax tune``."""
-    parser.add_argument(
-        "--steps", type=_args.nonneg_int, default=10, help="optimiser steps (>= 0; 0 evaluates x0)"
-    )
-    parser.add_argument(
-        "--mode",
-        choices=("empirical", "certified"),
-        default="empirical",
-        help="the loss: 'empirical' is a smooth statistic (--statistic) of the simulated "
-        "tail-window maximum of ||e|| over --runs fixed runs, with (K, L) from Theorem 1 at "
-        "--design-gamma and the plant at --gamma; 'certified' is Theorem 1's certified "
-        "ultimate bound at --gamma (no simulation in the loss, --eval-runs runs per step "
-        "for reference)",
-    )
-    parser.add_argument(
-        "--certificate",
-        choices=("theorem1", "s-procedure"),
-        default="theorem1",
-        help="certified mode: minimise Theorem 1's bound over (c, kappa, p1), or "
-        "design (c K, L) minimising the S-procedure certificate of (14)/(16) by alternating "
-        "LMIs from the published gains (--steps alternations)",
-    )
-    parser.add_argument(
-        "--out",
-        type=_args.writable_dir,
-        default="tune_out",
-        metavar="DIR",
-        help="output directory (created at the end, after a successful run; checked "
-        "writable before anything runs)",
-    )
-    parser.add_argument(
-        "--gamma",
-        type=_args.nonneg_float,
-        default=None,
-        help="plant gamma (>= 0); when omitted 0.03 (the paper's) in empirical mode, 0.005 "
-        "in certified mode (Theorem 1 cannot certify 0.03)",
-    )
-    parser.add_argument(
-        "--design-gamma",
-        type=_args.nonneg_float,
-        default=0.005,
-        help="gamma (>= 0) at which (12)-(13) are solved in empirical mode; Theorem 1 must "
-        "certify it at the initial point (checked before anything is written)",
-    )
-    _args.add_a_row2(parser)
-    _args.add_q_choice(
-        parser,
-        role="It sets Lemma 1's lower bound on c and enters the LMIs (12)-(13).",
-    )
-    parser.add_argument(
-        "--c",
-        type=_args.positive_float,
-        default=6.0,
-        help="initial coupling gain c (> 0, at least Lemma 1's bound)",
-    )
-    parser.add_argument(
-        "--kappa", type=_args.positive_float, default=0.03, help="initial kappa (> 0)"
-    )
-    parser.add_argument("--p1", type=_args.positive_float, default=400.0, help="initial p1 (> 0)")
-    parser.add_argument(
-        "--kappa1", type=_args.positive_float, default=1e-2, help="initial (or fixed) kappa1 (> 0)"
-    )
-    parser.add_argument(
-        "--tune",
-        default="c,kappa,p1",
-        help="comma-separated, distinct scalars to tune, from c, kappa, p1, kappa1 (the "
-        "others stay at their initial values)",
-    )
-    parser.add_argument(
-        "--min-lmi-margin",
-        type=_args.nonneg_float,
-        default=0.0,
-        help="reject iterates whose LMI (12) or (13) slack is below this (>= 0; 0: the "
-        "certificate alone decides)",
-    )
-    parser.add_argument(
-        "--lr",
-        type=_args.positive_float,
-        default=0.1,
-        help="Adam learning rate (> 0) in log coordinates (0.1 is about 10 %% per step)",
-    )
-    parser.add_argument(
-        "--grad",
-        choices=("forward", "reverse"),
-        default="forward",
-        help="how the gradient of the loss is computed: 'forward' (jvp, one tangent per "
-        "tuned scalar, cheapest for few scalars) or 'reverse' (vjp through the simulation, "
-        "memory grows with the horizon)",
-    )
-    parser.add_argument(
-        "--runs", type=_args.positive_int, default=16, help="training runs (>= 1, empirical mode)"
-    )
-    parser.add_argument(
-        "--heldout",
-        type=_args.positive_int,
-        default=256,
-        help="fresh runs (>= 1) on which initial, tuned and published gains are compared",
-    )
-    parser.add_argument(
-        "--seed", type=_args.nonneg_int, default=0, help="seed of the training runs (>= 0)"
-    )
-    parser.add_argument(
-        "--heldout-seed",
-        type=_args.nonneg_int,
-        default=1,
-        help="seed of the held-out runs (>= 0, differ from --seed for a fair check)",
-    )
-    parser.add_argument(
-        "--eval-runs",
-        type=_args.nonneg_int,
-        default=16,
-        help="runs simulated per step in certified mode, for reference (>= 0)",
-    )
-    _args.add_window(parser, horizon=60.0, tail=20.0, grid=True)
-    parser.add_argument(
-        "--temperature",
-        type=_args.positive_float,
-        default=1e-3,
-        help="temperature T (> 0, units of ||e||) of the soft tail maximum; smaller is "
-        "closer to the hard maximum and less smooth",
-    )
-    parser.add_argument(
-        "--statistic",
-        choices=("mean", "cvar"),
-        default="mean",
-        help="how the per-run soft tail maxima are combined into the empirical loss: "
-        "'mean' over the runs, or 'cvar', the mean of the worst (1 - alpha) fraction",
-    )
-    parser.add_argument(
-        "--alpha", type=_args.fraction, default=0.9, help="CVaR level in (0, 1) of --statistic cvar"
-    )
-    parser.add_argument(
-        "--energy-weight",
-        type=_args.nonneg_float,
-        default=0.0,
-        help="weight (>= 0) of the mean control energy added to the empirical loss",
-    )
-    parser.add_argument(
-        "--linear",
-        choices=("dense", "sparse"),
-        default="dense",
-        help="the engine's linear form: 'dense' compiles faster, 'sparse' scales with the "
-        "graph's non-zeros",
-    )
-    parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, no step lines")
-    add_scenario_argument(parser)
 
 
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
@@ -202,25 +52,6 @@ def _record_line(t0):
     return fmt
 
 
-def _surrogate(objective, x) -> dict:
-    """Soft vs hard tail maximum at x: values, the soft gradient and FD of the hard one."""
-    import jax
-
-    from ..tuning import finite_difference_gradient
-
-    _, grad, aux = objective.value_and_grad(x, "forward")
-    hard = jax.jit(lambda y: objective.loss_and_aux(y)[1]["hard_bound"])
-    fd_hard = finite_difference_gradient(hard, x, rel_step=1e-4)
-    return {
-        "temperature": objective.temperature,
-        "soft": float(aux["soft_bound"]),
-        "hard": float(aux["hard_bound"]),
-        "relative_gap": float(1 - float(aux["soft_bound"]) / float(aux["hard_bound"])),
-        "grad_soft_c_kappa_p1": np.asarray(grad)[:3].tolist(),
-        "grad_hard_fd_c_kappa_p1": fd_hard.tolist(),
-    }
-
-
 def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
     from .._errors import InfeasibleLMIError
@@ -231,6 +62,7 @@ def run(args) -> int:
         DesignPoint,
         EmpiricalObjective,
         evaluate_designs,
+        surrogate_check,
         tune,
     )
 
@@ -244,15 +76,7 @@ def run(args) -> int:
     )
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
-        synthesize(
-            system,
-            c=args.c,
-            kappa=args.kappa,
-            p1=args.p1,
-            gamma=design_gamma,
-            kappa1=args.kappa1,
-            q=args.q_choice,
-        )
+        synthesize(system, gamma=design_gamma, q=args.q_choice, **_args.pick(args, *DESIGN_NAMES))
     except InfeasibleLMIError as err:
         raise _args.ArgError(
             "--design-gamma" if args.mode == "empirical" else "--gamma",
@@ -266,15 +90,11 @@ def run(args) -> int:
             system,
             design_gamma=args.design_gamma,
             plant_gamma=gamma,
-            runs=args.runs,
-            seed=args.seed,
             initial=ex.initial,
             options=options,
-            temperature=args.temperature,
-            statistic=args.statistic,
-            alpha=args.alpha,
-            energy_weight=args.energy_weight,
             q=args.q_choice,
+            **_args.pick(args, "runs", "seed", "temperature", "statistic", "alpha"),
+            energy_weight=args.energy_weight,
         )
     else:
         obj = CertifiedObjective(system, gamma=gamma, q=args.q_choice)
@@ -285,20 +105,13 @@ def run(args) -> int:
         f"{obj.design_gamma:g}, tuning {args.tune}, {args.steps} steps, grad {args.grad}",
         flush=True,
     )
+    settings = {"tuned": args.tune, "learning_rate": args.lr, "grad_mode": args.grad}
+    settings.update(_args.pick(args, "steps", "min_lmi_margin"))
+    settings["eval_runs"] = args.eval_runs if args.mode == "certified" else 0
     announce_compile("the loss and its gradient", enabled=not args.quiet)
     progress = None if args.quiet else StepProgress(args.steps, _record_line(t0))
     try:
-        res = tune(
-            obj,
-            x0,
-            steps=args.steps,
-            tuned=args.tune,
-            learning_rate=args.lr,
-            grad_mode=args.grad,
-            min_lmi_margin=args.min_lmi_margin,
-            eval_runs=args.eval_runs if args.mode == "certified" else 0,
-            callback=progress,
-        )
+        res = tune(obj, x0, callback=progress, **settings)
     finally:
         if progress is not None:
             progress.close()
@@ -306,7 +119,7 @@ def run(args) -> int:
 
     files: dict[str, object] = {}
     if args.mode == "empirical":
-        surrogate = _surrogate(obj, res.initial.as_array())
+        surrogate = surrogate_check(obj, res.initial.as_array())
         files["surrogate.json"] = surrogate
         print(
             f"soft tail max (T = {surrogate['temperature']:g}) {surrogate['soft']:.6g} vs hard "

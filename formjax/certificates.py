@@ -23,9 +23,14 @@ from .model import formation_sup_norm
 
 __all__ = [
     "GainsCertificate",
+    "SteadyStateCertificate",
+    "formation_period",
     "gain_blocks",
     "gains_certificate",
     "sprocedure_matrix",
+    "steady_response",
+    "steady_state_certificate",
+    "steady_sup",
     "verify_sprocedure",
 ]
 
@@ -156,6 +161,76 @@ def verify_sprocedure(Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier="per
     return ok, lmi_eig, ef, tau, P
 
 
+def _alpha_search(prog, verify, hi, n_alpha, extra_alphas=(), rtol=1e-3):
+    """The certified decay rate and the alpha of the smallest certified bound.
+
+    Only solutions that pass the NumPy re-check ``verify`` count, in the bisection for
+    the largest alpha (the decay rate) as in the bound: a solver's claim of feasibility
+    near the edge (an inaccurate answer, or a fallback solver's) moves nothing. The bound
+    ``sigma e_factor / alpha`` is minimised over a log grid of alphas below the rate,
+    then refined: by golden-section steps (in log alpha) around the best grid point, or,
+    when the best is the rate itself, by alphas approaching it from below (the minimum
+    then sits within a fraction of a percent of the rate).
+
+    Returns ``(rate, (alpha, sigma, lmi_eig, e_factor, tau, P))`` or None.
+    """
+    cache = {}
+
+    def certified(a):
+        a = float(a)
+        if a not in cache:
+            sol = prog.solve(a)
+            chk = None if sol is None else verify(a, sol)
+            cache[a] = None if chk is None or not chk[0] else (sol[2] * chk[2] / a, a, sol, chk)
+        return cache[a]
+
+    lo = hi * 1e-6
+    if certified(lo) is None:
+        return None
+    for _ in range(40):  # geometric bisection on the certified alpha
+        mid = np.sqrt(lo * hi)
+        if certified(mid) is not None:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo < 1 + rtol:
+            break
+    rate = lo
+    grid = list(lo * np.geomspace(0.02, 1.0, max(int(n_alpha), 2)))
+    grid += [float(a) for a in np.atleast_1d(extra_alphas) if 0 < a < lo]
+    grid = sorted(set(grid))
+    vals = [certified(a) for a in grid]
+    vals_b = [np.inf if v is None else v[0] for v in vals]
+    k = int(np.argmin(vals_b))
+    if k == len(grid) - 1:
+        # the bound still falls at the rate: approach the edge from below
+        for frac in (0.03, 0.01, 0.003, 0.001, 0.0003):
+            certified(lo * (1 - frac))
+    else:
+        # golden section on log alpha in the bracket around the best grid point
+        x_lo, x_hi = np.log(grid[max(k - 1, 0)] if k > 0 else grid[0] / 2), np.log(grid[k + 1])
+        g = (np.sqrt(5) - 1) / 2
+        x1, x2 = x_hi - g * (x_hi - x_lo), x_lo + g * (x_hi - x_lo)
+
+        def value(x):
+            v = certified(np.exp(x))
+            return np.inf if v is None else v[0]
+
+        f1, f2 = value(x1), value(x2)
+        for _ in range(6):
+            if f1 <= f2:
+                x_hi, x2, f2 = x2, x1, f1
+                x1 = x_hi - g * (x_hi - x_lo)
+                f1 = value(x1)
+            else:
+                x_lo, x1, f1 = x1, x2, f2
+                x2 = x_lo + g * (x_hi - x_lo)
+                f2 = value(x2)
+    best = min((v for v in cache.values() if v is not None), key=lambda v: v[0])
+    _, a, sol, (_, lmi_eig, ef, tau, P) = best
+    return max(rate, a), (a, sol[2], lmi_eig, ef, tau, P)
+
+
 class _GainsProgram:
     """min sigma s.t. the S-procedure matrix <= -lmi_margin I and ||e||^2 <= V, alpha fixed."""
 
@@ -282,51 +357,15 @@ def gains_certificate(
     if abscissa >= 0:
         return empty
     prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin, solver)
-    hi = -2.0 * abscissa  # V decays at most at twice the slowest linear rate
-    lo = 0.0
-    if prog.solve(hi * 1e-6) is None:
+    found = _alpha_search(
+        prog, lambda a, sol: verify_sprocedure(Acl, G, E, *sol, a, gamma, n, multiplier),
+        -2.0 * abscissa, n_alpha, extra_alphas,
+    )  # fmt: skip
+    if found is None:
         return empty
-    lo = hi * 1e-6
-    for _ in range(30):
-        mid = np.sqrt(lo * hi) if lo > 0 else hi / 2
-        if prog.solve(mid) is not None:
-            lo = mid
-        else:
-            hi = mid
-        if hi / lo < 1.001:
-            break
+    rate, chosen = found
     ne = E.shape[0]
-
-    def verify(a, sol):
-        return verify_sprocedure(Acl, G, E, *sol, a, gamma, n, multiplier)
-
-    # the certified rate: the largest bisected alpha whose solution passes the re-check
-    rate = 0.0
-    a = lo
-    for _ in range(20):
-        sol = prog.solve(a)
-        if sol is not None and verify(a, sol)[0]:
-            rate = a
-            break
-        a *= 0.97
-    candidates = []
-    tried = list(lo * np.geomspace(0.02, 0.999, n_alpha))
-    tried += [float(a) for a in np.atleast_1d(extra_alphas) if 0 < a < lo]
-    for a in tried:
-        sol = prog.solve(a)
-        if sol is not None:
-            candidates.append((sol[2] / a, a, sol))
-    candidates.sort(key=lambda c: c[0])
-    chosen = None
-    for _, a, sol in candidates:
-        ok, lmi_eig, ef, tau, P = verify(a, sol)
-        if ok:
-            chosen = (a, sol[2], lmi_eig, ef, tau, P)
-            break
-    if chosen is None:
-        return dataclasses.replace(empty, decay_rate=rate)
     a, sigma, lmi_eig, e_factor, tau, P = chosen
-    rate = max(rate, a)  # a verified certificate at alpha = a certifies that rate too
     nrm_eig = float(np.linalg.eigvalsh(np.block([[P, E.T], [E, np.eye(ne)]]))[0])
     ok = True
     return GainsCertificate(
@@ -344,4 +383,200 @@ def gains_certificate(
         linear_abscissa=abscissa,
         lmi_margin=lmi_margin,
         multiplier=multiplier,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# the steady-state certificate: the formation's periodic response plus a residual
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SteadyStateCertificate:
+    """``limsup ||e|| <= steady_sup + residual.e_bound`` for a periodic formation.
+
+    Attributes:
+        ok: True when the residual's S-procedure certificate holds (re-checked in NumPy).
+        e_bound: the certified ``limsup ||e(t)||``.
+        steady_sup: an upper bound of ``sup_t ||e_p(t)||``, the periodic response of the
+            linear error system to the formation's input ``phi(d(t))`` (grid maximum
+            plus the grid and truncation terms below).
+        grid_max: the maximum of ``||e_p||`` on the evaluation grid.
+        grid_term: the bound on the rise of ``||e_p||`` between grid points.
+        truncation_term: the bound on the neglected harmonics.
+        residual: the :class:`GainsCertificate` of ``e - e_p`` (its ``eps0`` is
+            ``steady_sup``).
+        period: the formation's period; samples: points per period of ``phi(d(t))``.
+        steady_e: ``||e_p(t)||`` on the grid (for plots).
+    """
+
+    ok: bool
+    e_bound: float
+    steady_sup: float
+    grid_max: float
+    grid_term: float
+    truncation_term: float
+    residual: GainsCertificate
+    period: float
+    samples: int
+    steady_e: np.ndarray
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["residual"] = self.residual.to_dict()
+        d.pop("steady_e")
+        return d
+
+
+def formation_period(formation) -> float:
+    """The period of d(t) for formations with an ``omega`` parameter: ``2 pi / |omega|``."""
+    par = formation.params
+    if isinstance(par, dict) and "omega" in par and float(np.abs(par["omega"])) > 0:
+        return float(2 * np.pi / abs(float(par["omega"])))
+    raise ValueError("`period` is required: the formation has no `omega` parameter to read it from")
+
+
+def steady_response(system, c, K, observer_gain, *, gamma, period, samples=256):
+    """Fourier coefficients of ``e_p``, the periodic solution of the linear error system
+    ``z' = Acl z + G phi(d(t))`` (the leader at rest at the origin, ``phi(0) = 0``).
+
+    Returns ``(coef (samples, N n) complex, omega)`` with ``e_p(t) = sum_k coef_k
+    exp(i k omega t)``, k in FFT order. ``phi(d(t))`` is sampled at ``samples`` points
+    per period; the periodicity of d(t) is checked on the grid.
+    """
+    import jax
+
+    Acl, G, E = gain_blocks(system, c, K, observer_gain)
+    T, M = float(period), int(samples)
+    ts = np.arange(M + 1) * (T / M)
+    d = np.asarray(jax.vmap(lambda t: system.formation(t))(ts), dtype=np.float64)
+    scale = max(float(np.max(np.abs(d))), 1.0)
+    if np.max(np.abs(d[-1] - d[0])) > 1e-9 * scale:
+        raise ValueError(f"`period`: the formation d(t) is not {T:g}-periodic")
+    nl = jax.vmap(jax.vmap(system.model.nonlinearity))
+    w = float(gamma) * np.asarray(nl(d[:M]), dtype=np.float64).reshape(M, -1)
+    what = np.fft.fft(w, axis=0) / M
+    k = np.fft.fftfreq(M, d=1.0 / M)
+    omega = 2 * np.pi / T
+    nz = Acl.shape[0]
+    coef = np.empty((M, E.shape[0]), dtype=np.complex128)
+    for j in range(M):
+        coef[j] = E @ np.linalg.solve(1j * k[j] * omega * np.eye(nz) - Acl, G @ what[j])
+    return coef, omega
+
+
+def steady_sup(system, c, K, observer_gain, *, gamma, period, samples=256, refine=16):
+    """An upper bound of ``sup_t ||e_p(t)||`` (see :func:`steady_state_certificate`).
+
+    Returns ``(bound, grid maximum, grid term, truncation term, ||e_p|| on the grid)``.
+    """
+    coef, omega = steady_response(
+        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples
+    )
+    M = coef.shape[0]
+    k = np.fft.fftfreq(M, d=1.0 / M)
+    keep = np.abs(k) < M / 4  # the highest quarter estimates the truncation error
+    trunc = float(np.sum(np.linalg.norm(coef[~keep], axis=1)))
+    # e_p on a refined grid: zero-padded inverse FFT of the kept harmonics
+    R = M * int(refine)
+    padded = np.zeros((R, coef.shape[1]), dtype=np.complex128)
+    kk = k[keep].astype(int)
+    padded[kk % R] = coef[keep]
+    ep = np.fft.ifft(padded, axis=0) * R
+    if np.max(np.abs(ep.imag)) > 1e-9 * max(np.max(np.abs(ep.real)), 1e-300):
+        raise ValueError("the periodic response is not real: the formation input is complex")
+    norms = np.linalg.norm(ep.real, axis=1)
+    rate = float(np.sum(np.abs(kk) * omega * np.linalg.norm(coef[keep], axis=1)))
+    grid_term = 0.5 * (period / R) * rate
+    steady = float(norms.max() + grid_term + trunc)
+    return steady, float(norms.max()), float(grid_term), trunc, norms
+
+
+def _rescaled(system, c, K, observer_gain, gamma, cert, eps0):
+    """``cert`` re-checked in NumPy on these gains, its bound rescaled to ``eps0``."""
+    if not cert.ok or cert.gamma != gamma:
+        return dataclasses.replace(cert, ok=False, e_bound=np.inf, eps0=eps0)
+    Acl, G, E = gain_blocks(system, c, K, observer_gain)
+    n = system.dims[1]
+    ok, lmi_eig, ef, _, _ = verify_sprocedure(
+        Acl, G, E, cert.P, cert.tau, cert.sigma, cert.alpha, gamma, n, cert.multiplier
+    )
+    bound = float(np.sqrt(cert.sigma * ef / cert.alpha) * eps0) if ok else np.inf
+    return dataclasses.replace(cert, ok=ok, e_bound=bound, eps0=float(eps0), lmi_max_eig=lmi_eig)
+
+
+def steady_state_certificate(
+    system,
+    c,
+    K,
+    observer_gain,
+    *,
+    gamma: float | None = None,
+    period: float | None = None,
+    samples: int = 256,
+    refine: int = 16,
+    residual_of: GainsCertificate | None = None,
+    **certificate_kw,
+) -> SteadyStateCertificate:
+    """A certified ultimate bound that uses the formation itself (beyond the paper).
+
+    :func:`gains_certificate` treats ``phi(d(t))`` as an unknown input of size
+    ``gamma ||d||``; here it is known. With the leader at rest at the origin,
+    ``eps_i = phi(e_i + d_i) = w_i(t) + delta_i`` with ``w_i = phi(d_i(t))`` periodic and
+    ``||delta_i|| <= gamma ||e_i||``. The linear error system's periodic response
+    ``z_p`` to ``w`` (one linear solve per harmonic) gives ``e_p``; the rest
+    ``z - z_p`` obeys ``z' = Acl z + G delta`` with ``||delta_i|| <= gamma ||(e - e_p)_i
+    + e_p,i||``: the S-procedure certificate of :func:`gains_certificate` with ``e_p`` in
+    the place of d. So ``limsup ||e|| <= sup ||e_p|| + sqrt(sigma ef / alpha) sup ||e_p||``.
+
+    ``sup ||e_p||`` is bounded from above: the maximum on a grid of ``samples * refine``
+    points, plus ``h/2 sum_k |k| omega ||coef_k||`` (the most ``||e_p||`` can rise
+    between grid points of spacing h), plus the sum of the highest quarter of the
+    harmonics' norms as the truncation term (the coefficients of the smooth ``phi(d)``
+    decay geometrically; the term is below 1e-15 for the paper's ring).
+
+    Args:
+        system, c, K, observer_gain: the loop; gamma: Lipschitz constant (default the
+            model's; also the scale of ``phi = gamma * nonlinearity``).
+        period: the period of d(t) (default ``2 pi / omega`` of the formation).
+        samples: points per period for ``phi(d(t))`` (a power of 2 is fastest).
+        refine: grid refinement for the maximum of ``||e_p||``.
+        residual_of: a :class:`GainsCertificate` already found for these gains and
+            gamma: its (P, tau, sigma, alpha) are re-checked in NumPy on these gains and
+            rescaled to ``eps0 = steady_sup`` instead of solving again (the bound is
+            linear in eps0).
+        certificate_kw: passed to :func:`gains_certificate` (n_alpha, solver, ...).
+    """
+    gamma = (
+        float(system.model.gamma)
+        if gamma is None
+        else positive_scalar("gamma", gamma, allow_zero=True)
+    )
+    period = formation_period(system.formation) if period is None else period
+    period = positive_scalar("period", period)
+    if not (isinstance(samples, int | np.integer) and samples >= 8):
+        raise ValueError(f"`samples` must be an integer >= 8, got {samples!r}")
+    if not (isinstance(refine, int | np.integer) and refine >= 1):
+        raise ValueError(f"`refine` must be an integer >= 1, got {refine!r}")
+    steady, grid_max, grid_term, trunc, norms = steady_sup(
+        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples, refine=refine
+    )
+    if residual_of is None:
+        residual = gains_certificate(
+            system, c, K, observer_gain, gamma=gamma, eps0=steady, **certificate_kw
+        )
+    else:
+        residual = _rescaled(system, c, K, observer_gain, gamma, residual_of, steady)
+    ok = bool(residual.ok)
+    return SteadyStateCertificate(
+        ok=ok,
+        e_bound=float(steady + residual.e_bound) if ok else np.inf,
+        steady_sup=steady,
+        grid_max=grid_max,
+        grid_term=float(grid_term),
+        truncation_term=trunc,
+        residual=residual,
+        period=float(period),
+        samples=int(samples),
+        steady_e=norms,
     )

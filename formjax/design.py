@@ -21,6 +21,7 @@ when a mode ``A + c lam B K`` or ``S - lam L B F`` of the error system is unstab
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any
 
@@ -34,10 +35,14 @@ from ._checks import as_matrix, positive_scalar
 from ._errors import InfeasibleLMIError
 from .certificates import (
     GainsCertificate,
+    SteadyStateCertificate,
     _GainsProgram,
+    formation_period,
     gain_blocks,
     gains_certificate,
     sprocedure_matrix,
+    steady_state_certificate,
+    steady_sup,
     verify_sprocedure,
 )
 from .model import formation_sup_norm
@@ -247,7 +252,11 @@ class SProcedureDesign:
     Attributes:
         c, K, observer_gain: the design (only c K matters in (14)/(16); c is kept as given).
         certificate: the :class:`~formjax.GainsCertificate` of the final gains, recomputed
-            from scratch by :func:`formjax.gains_certificate`.
+            from scratch by :func:`formjax.gains_certificate` (the formation's input
+            treated as unknown, of size ``gamma ||d||``).
+        steady: the :class:`~formjax.certificates.SteadyStateCertificate` of the final
+            gains (periodic formations; None otherwise): the formation's periodic
+            response plus the residual certified by ``certificate``.
         history: per iteration, the certified bound of the iterate (each re-checked in
             NumPy) and whether it was accepted.
         initial_bound: the certificate of the initial gains.
@@ -264,11 +273,15 @@ class SProcedureDesign:
     gamma: float
     eps0: float
     wall_time: float
+    steady: SteadyStateCertificate | None = None
 
     @property
     def e_bound(self) -> float:
-        """The certified ``limsup ||e||``."""
-        return float(self.certificate.e_bound)
+        """The certified ``limsup ||e||``: the smaller of the two certificates."""
+        b = float(self.certificate.e_bound)
+        if self.steady is not None and self.steady.ok:
+            b = min(b, float(self.steady.e_bound))
+        return b
 
     @property
     def bounds(self) -> np.ndarray:
@@ -286,6 +299,8 @@ class SProcedureDesign:
             "K": self.K.tolist(),
             "observer_gain": self.observer_gain.tolist(),
             "certificate": self.certificate.to_dict(),
+            "steady": None if self.steady is None else self.steady.to_dict(),
+            "e_bound": self.e_bound,
             "history": self.history,
             "initial_bound": self.initial_bound,
             "gamma": self.gamma,
@@ -322,6 +337,8 @@ def sprocedure_design(
     rel_tol: float = 1e-3,
     lmi_margin: float = 1e-7,
     solver: str | None = None,
+    certificate: str = "auto",
+    period: float | None = None,
 ) -> SProcedureDesign:
     """(c K, L) minimising the certified ultimate bound of (14)/(16), by alternating LMIs.
 
@@ -337,7 +354,12 @@ def sprocedure_design(
        region of relative radius ``gain_radius`` around the last gains).
 
     Every iterate is re-certified from scratch in NumPy (step 1 with its re-check), and
-    only a certified decrease is accepted; the result is the best certified iterate.
+    only a certified decrease is accepted. With ``certificate="steady-state"`` (the
+    default ``"auto"`` when the formation is periodic) the result is the accepted iterate
+    with the smallest :func:`formjax.certificates.steady_state_certificate`
+    ``sup ||e_p|| (1 + r)``, r the iterate's bound / eps0 (the alternation minimises r,
+    the factor of the formation's periodic response in that certificate); otherwise the
+    last accepted iterate.
 
     Args:
         system: the FormationSystem; c, K, observer_gain: a starting design (its loop must
@@ -350,6 +372,9 @@ def sprocedure_design(
         n_alpha: alphas tried per certificate.
         rel_tol: stop when an iteration improves the bound by less than this fraction.
         solver: cvxpy solver (default Clarabel, SCS as the fallback).
+        certificate: ``"steady-state"``, ``"class"`` (the formation's input treated as
+            unknown only) or ``"auto"`` (steady-state when the period is known).
+        period: the formation's period (default ``2 pi / omega`` when it has one).
 
     Raises:
         InfeasibleLMIError: if the starting gains have no certificate at this gamma.
@@ -364,6 +389,17 @@ def sprocedure_design(
     if not (isinstance(iterations, int | np.integer) and iterations >= 0):
         raise ValueError(f"`iterations` must be an integer >= 0, got {iterations!r}")
     c = positive_scalar("c", c)
+    if certificate not in ("auto", "steady-state", "class"):
+        raise ValueError(
+            f"`certificate` must be 'auto', 'steady-state' or 'class', got {certificate!r}"
+        )
+    if certificate != "class" and period is None:
+        try:
+            period = formation_period(system.formation)
+        except ValueError:
+            if certificate == "steady-state":
+                raise
+            certificate = "class"
     cert_kw = dict(
         gamma=gamma,
         eps0=eps0,
@@ -383,6 +419,7 @@ def sprocedure_design(
         )
     initial = float(cert.e_bound)
     history = [{"iteration": 0, "e_bound": initial, "alpha": cert.alpha, "accepted": True}]
+    accepted = [(initial, Kc, L, cert.alpha)]
     step = _GainStep(system, gamma, multiplier, lmi_margin, solver, gain_radius)
     cur = (initial, Kc, L, cert.alpha, cert.P, cert.sigma)
     spread = np.geomspace(0.6, 1.6, max(int(n_alpha), 1))
@@ -409,6 +446,7 @@ def sprocedure_design(
         )
         if better:
             cur = (new[0], Kc1, L1, new[1], new[2], new[4])
+            accepted.append((new[0], Kc1, L1, new[1]))
             fails = 0 if new[0] < bound0 * (1 - rel_tol) else fails + 1
             if step.radius is not None:
                 step.radius = min(2.0, 1.5 * step.radius)
@@ -418,63 +456,183 @@ def sprocedure_design(
                 step.radius = 0.5 * step.radius  # a smaller trust region, then try again
         if fails >= 3:
             break
-    Kc, L = cur[1], cur[2]
+    chosen = accepted[-1]
+    if certificate != "class":
+        # rank the accepted iterates by the steady-state bound sup||e_p|| (1 + bound/eps0)
+        def steady_rank(it):
+            sup = steady_sup(system, 1.0, it[1], it[2], gamma=gamma, period=period, refine=2)
+            return sup[0] * (1 + it[0] / eps0)
+
+        chosen = min(accepted, key=steady_rank)
+    Kc, L = chosen[1], chosen[2]
     # the final gains' certificate from scratch (gains_certificate: its own alpha search)
-    final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[cur[3]], **cert_kw)
-    best = (Kc, L, final)
-    Kc, L, cert = best
+    final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[chosen[3]], **cert_kw)
+    steady = None
+    if certificate != "class":
+        steady = steady_state_certificate(
+            system, 1.0, Kc, L, gamma=gamma, period=period, residual_of=final
+        )
     wall = time.perf_counter() - t0
-    return SProcedureDesign(float(c), Kc / c, L, cert, history, initial, gamma, eps0, wall)
+    return SProcedureDesign(
+        float(c), Kc / c, L, final, history, initial, gamma, eps0, wall, steady=steady
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class SProcedureLimit:
-    """The largest gamma the S-procedure design certifies (by bisection).
+    """The largest gamma the S-procedure design certifies (alternating bisections).
 
     Attributes:
-        gamma_max: the largest gamma with a certified design found.
-        design: that design.
-        tried: ``(gamma, certified, bound)`` for every bisection point.
+        gamma_max: the largest gamma with certified gains found.
+        fixed_gain_gamma: the largest gamma certified for the starting gains alone.
+        design: the gains certified at ``gamma_max`` with their certificate.
+        tried: ``(gamma, certified, stage)`` for every point tested (stage ``"gains
+            fixed"`` or ``"P fixed"``).
+        rounds: ``gamma_max`` after each alternation.
     """
 
     gamma_max: float
+    fixed_gain_gamma: float
     design: SProcedureDesign | None
-    tried: list[tuple[float, bool, float]]
+    tried: list[tuple[float, bool, str]]
+    rounds: list[float]
 
     def to_dict(self) -> dict:
         return {
             "gamma_max": self.gamma_max,
+            "fixed_gain_gamma": self.fixed_gain_gamma,
             "tried": [list(t) for t in self.tried],
+            "rounds": self.rounds,
             "design": None if self.design is None else self.design.to_dict(),
         }
 
 
-def largest_sprocedure_gamma(
-    system, c, K, observer_gain, *, lo: float = 0.0, hi: float = 1.0, steps: int = 10, **kw
-) -> SProcedureLimit:
-    """Bisection on gamma for the S-procedure design started from each certified design.
+class _Feasibility:
+    """Is there a certificate at gamma? Gains fixed (P free) or P fixed (gains free)."""
 
-    At each gamma the design starts from the best design certified so far (or the given
-    gains), so a larger gamma is reached by continuation. ``kw`` goes to
-    :func:`sprocedure_design`.
-    """
-    lo, hi = positive_scalar("lo", lo, allow_zero=True), positive_scalar("hi", hi)
-    start = (float(c), np.asarray(K, float), np.asarray(observer_gain, float))
-    best, tried = None, []
-    for _ in range(int(steps)):
-        mid = 0.5 * (lo + hi) if lo > 0 else hi / 2 if not tried else 0.5 * (lo + hi)
-        try:
-            d = sprocedure_design(system, *start, gamma=mid, **kw)
-            ok = d.certificate.ok
-        except InfeasibleLMIError:
-            d, ok = None, False
-        tried.append((float(mid), bool(ok), float(d.e_bound) if ok else float("inf")))
-        if ok:
-            lo, best = mid, d
-            start = (d.c, d.K, d.observer_gain)
+    def __init__(self, system, multiplier, lmi_margin, solver, alpha_frac, gain_radius):
+        self.system, self.n = system, system.dims[1]
+        self.kw = (multiplier, lmi_margin, solver)
+        self.alpha_frac, self.gain_radius = alpha_frac, gain_radius
+        self.tried = []
+
+    def gains_fixed(self, Kc, L, gamma):
+        """``(P, tau, sigma, alpha)`` re-checked in NumPy, or None."""
+        multiplier, lmi_margin, solver = self.kw
+        Acl, G, E = gain_blocks(self.system, 1.0, Kc, L)
+        abscissa = float(np.max(np.linalg.eigvals(Acl).real))
+        out = None
+        if abscissa < 0:
+            a = -2.0 * abscissa * self.alpha_frac
+            prog = _GainsProgram(Acl, G, E, self.n, gamma, multiplier, lmi_margin, solver)
+            sol = prog.solve(a)
+            if sol is not None:
+                ok = verify_sprocedure(Acl, G, E, *sol, a, gamma, self.n, multiplier)[0]
+                out = (*sol, a) if ok else None
+        self.tried.append((float(gamma), out is not None, "gains fixed"))
+        return out
+
+    def p_fixed(self, P, sigma, alpha, Kc, L, gamma):
+        """Gains certified at gamma found with P fixed (then re-certified with P free)."""
+        multiplier, lmi_margin, solver = self.kw
+        step = _GainStep(self.system, gamma, multiplier, lmi_margin, solver, self.gain_radius)
+        sol = step.solve(P, sigma / alpha, Kc, L, dinkelbach=1)
+        out = None
+        if sol is not None:
+            cert = self.gains_fixed(sol[0], sol[1], gamma)
+            out = None if cert is None else (sol[0], sol[1], cert)
+        self.tried.append((float(gamma), out is not None, "P fixed"))
+        return out
+
+
+def _bisect(test, lo, hi, rtol):
+    """Largest x in [lo, hi] with test(x) not None, given test(lo) = lo_val; geometric."""
+    best = None
+    while hi / lo > 1 + rtol:
+        mid = np.sqrt(lo * hi)
+        val = test(mid)
+        if val is not None:
+            lo, best = mid, val
         else:
             hi = mid
-    return SProcedureLimit(float(lo), best, tried)
+    return lo, best
+
+
+def largest_sprocedure_gamma(
+    system,
+    c,
+    K,
+    observer_gain,
+    *,
+    lo: float = 1e-3,
+    hi: float = 10.0,
+    rounds: int = 4,
+    rtol: float = 0.01,
+    gain_radius: float | None = 1.0,
+    multiplier: str = "per-agent",
+    lmi_margin: float = 1e-7,
+    alpha_frac: float = 1e-3,
+    solver: str | None = None,
+    certify: bool = True,
+) -> SProcedureLimit:
+    """The largest gamma for which the S-procedure design finds certified gains.
+
+    A certificate exists at gamma when the S-procedure LMI is feasible at some alpha > 0
+    (sigma is then finite; the bound may be large). The bilinear search alternates two
+    bisections on gamma (relative tolerance ``rtol``), each point certified from scratch
+    with the gains fixed and re-checked in NumPy:
+
+    1. gains fixed: the largest gamma with a certificate (P, tau, sigma free, alpha a
+       fraction ``alpha_frac`` of the linear decay rate);
+    2. P of that certificate fixed: the largest gamma for which some gains (within a
+       trust region of relative radius ``gain_radius``) satisfy the LMI; those gains
+       are then re-certified at that gamma with P free (step 1's test).
+
+    Each round can only raise the certified gamma; the search stops after ``rounds`` or
+    when a round gains less than ``rtol``. With ``certify``, the final gains get a full
+    :func:`formjax.gains_certificate` at ``gamma_max`` (its bound).
+    """
+    t0 = time.perf_counter()
+    lo, hi = positive_scalar("lo", lo), positive_scalar("hi", hi)
+    if not hi > lo:
+        raise ValueError(f"`hi` must be > `lo`, got lo = {lo:g}, hi = {hi:g}")
+    if not (isinstance(rounds, int | np.integer) and rounds >= 0):
+        raise ValueError(f"`rounds` must be an integer >= 0, got {rounds!r}")
+    c = positive_scalar("c", c)
+    Kc = c * np.atleast_2d(np.asarray(K, dtype=np.float64))
+    L = np.asarray(observer_gain, dtype=np.float64)
+    feas = _Feasibility(system, multiplier, lmi_margin, solver, alpha_frac, gain_radius)
+    cert = feas.gains_fixed(Kc, L, lo)
+    if cert is None:
+        return SProcedureLimit(0.0, 0.0, None, feas.tried, [])
+    g, found = _bisect(functools.partial(feas.gains_fixed, Kc, L), lo, hi, rtol)
+    cert = found or cert
+    fixed, history = g, [g]
+    for _ in range(int(rounds)):
+        P, _, sigma, alpha = cert
+        g1, found = _bisect(functools.partial(feas.p_fixed, P, sigma, alpha, Kc, L), g, hi, rtol)
+        if found is None:
+            break
+        Kc, L, cert = found
+        # the new gains with P free again: push gamma further
+        g2, more = _bisect(functools.partial(feas.gains_fixed, Kc, L), g1, hi, rtol)
+        cert = more or cert
+        gained = max(g1, g2) / g
+        g = max(g1, g2)
+        history.append(g)
+        if gained < 1 + rtol:
+            break
+    design_out = None
+    if certify:
+        gc = gains_certificate(
+            system, 1.0, Kc, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
+            solver=solver, n_alpha=6,
+        )  # fmt: skip
+        design_out = SProcedureDesign(
+            float(c), Kc / c, L, gc, [], float(gc.e_bound), float(g), float(gc.eps0),
+            time.perf_counter() - t0,
+        )  # fmt: skip
+    return SProcedureLimit(float(g), float(fixed), design_out, feas.tried, history)
 
 
 # --------------------------------------------------------------------------------------

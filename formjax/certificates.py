@@ -184,9 +184,17 @@ def _alpha_search(prog, verify, hi, n_alpha, extra_alphas=(), rtol=1e-3):
             cache[a] = None if chk is None or not chk[0] else (sol[2] * chk[2] / a, a, sol, chk)
         return cache[a]
 
-    lo = hi * 1e-6
-    if certified(lo) is None:
+    # the rate usually sits close to its bound hi (= -2 x the linear abscissa): probe
+    # downwards first, then bisect between the last failure and the first success
+    lo = None
+    for frac in (1 - rtol, 0.99, 0.9, 0.5, 0.1, 1e-2, 1e-4, 1e-6):
+        if certified(hi * frac) is not None:
+            lo = hi * frac
+            break
+        top = hi * frac
+    if lo is None:
         return None
+    hi = top if lo < hi * (1 - rtol) else hi
     for _ in range(40):  # geometric bisection on the certified alpha
         mid = np.sqrt(lo * hi)
         if certified(mid) is not None:
@@ -204,7 +212,8 @@ def _alpha_search(prog, verify, hi, n_alpha, extra_alphas=(), rtol=1e-3):
     k = int(np.argmin(vals_b))
     if k == len(grid) - 1:
         # the bound still falls at the rate: approach the edge from below
-        for frac in (0.03, 0.01, 0.003, 0.001, 0.0003):
+        # (a solver's accuracy fades within a few 0.1 % of the edge: denser there)
+        for frac in (0.01, 0.005, 0.002, 0.0015, 0.001, 0.0005):
             certified(lo * (1 - frac))
     else:
         # golden section on log alpha in the bracket around the best grid point

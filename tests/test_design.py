@@ -151,7 +151,7 @@ def test_sprocedure_design_never_worsens_and_recertifies(paper):
     d = sprocedure_design(
         paper.system, float(p.c), p.K, p.observer_gain, gamma=0.03, iterations=1, n_alpha=3
     )
-    assert d.certificate.ok and d.e_bound <= d.initial_bound * (1 + 1e-9)
+    assert d.certificate.ok and d.certificate.e_bound <= d.initial_bound * (1 + 1e-9)
     # the final certificate is re-checked independently here: S-procedure matrix < 0
     from formjax.certificates import gain_blocks, sprocedure_matrix
 
@@ -162,4 +162,127 @@ def test_sprocedure_design_never_worsens_and_recertifies(paper):
     assert np.linalg.eigvalsh((mat + mat.T) / 2).max() < 0
     assert np.linalg.eigvalsh(c.P).min() > 0
     ef = np.linalg.eigvalsh(E @ np.linalg.solve(c.P, E.T)).max()
-    assert d.e_bound == pytest.approx(np.sqrt(c.sigma * ef / c.alpha) * c.eps0, rel=1e-9)
+    assert c.e_bound == pytest.approx(np.sqrt(c.sigma * ef / c.alpha) * c.eps0, rel=1e-9)
+    # the steady-state certificate reuses that residual, rescaled to sup ||e_p||
+    st = d.steady
+    assert st.ok and d.e_bound == st.e_bound < c.e_bound
+    assert st.residual.e_bound == pytest.approx(c.e_bound * st.steady_sup / c.eps0, rel=1e-9)
+
+
+def _independent_sprocedure(Acl, gamma, L1, Lo, alpha, n=2):
+    """min sigma of the per-follower S-procedure LMI at alpha, written out here from
+    (z, eps, d) with explicit Kronecker products; returns the certified sqrt(sigma ef / a)."""
+    import cvxpy as cp
+
+    N = L1.shape[0]
+    ne, nz = N * n, Acl.shape[0]
+    G = np.vstack([np.eye(ne), np.kron(L1, Lo)])
+    E = np.hstack([np.eye(ne), np.zeros((ne, nz - ne))])
+    P = cp.Variable((nz, nz), symmetric=True)
+    tau, sigma = cp.Variable(N, nonneg=True), cp.Variable(nonneg=True)
+    T = cp.kron(cp.diag(tau), np.eye(n))
+    g2 = gamma**2
+    M = cp.bmat(
+        [
+            [Acl.T @ P + P @ Acl + alpha * P + g2 * E.T @ T @ E, P @ G, g2 * E.T @ T],
+            [G.T @ P, -T, np.zeros((ne, ne))],
+            [g2 * T @ E, np.zeros((ne, ne)), g2 * T - sigma * np.eye(ne)],
+        ]
+    )
+    norm = cp.bmat([[P, E.T], [E, np.eye(ne)]])
+    cons = [(M + M.T) / 2 << -1e-7 * np.eye(nz + 2 * ne), (norm + norm.T) / 2 >> 0]
+    prob = cp.Problem(cp.Minimize(sigma), cons)
+    try:
+        prob.solve(solver="CLARABEL")
+    except cp.error.SolverError:  # counted as not certified
+        return np.inf
+    if prob.status not in ("optimal", "optimal_inaccurate"):
+        return np.inf
+    Mv = M.value  # the answer counts only if it passes its own NumPy check
+    if np.linalg.eigvalsh((Mv + Mv.T) / 2).max() >= 0 or np.linalg.eigvalsh(P.value).min() <= 0:
+        return np.inf
+    ef = np.linalg.eigvalsh(E @ np.linalg.solve(P.value, E.T)).max()
+    return np.sqrt(sigma.value * ef / alpha)
+
+
+@pytest.fixture(scope="module")
+def published_certificate(paper):
+    p = paper.params
+    gains = (float(p.c), np.asarray(p.K), np.asarray(p.observer_gain))
+    return gains, fj.gains_certificate(paper.system, *gains, gamma=0.03)
+
+
+def test_published_gains_certificate_is_the_minimum_over_alpha(paper, published_certificate):
+    # issue 13: 0.1943 before the refactor, 0.1963 after it (an SCS fallback answer moved
+    # the alpha bisection past what the re-check accepts, so the grid's top alpha sat on
+    # an inaccurate solution); pinned against an LMI written out here at several alphas
+    (c, K, L), cert = published_certificate
+    Acl = _error_matrix(paper.system, c, K, L)
+    eps0 = 2 * np.sqrt(3)  # ||d(t)|| of the ring, constant
+    assert cert.ok and cert.eps0 == pytest.approx(eps0, rel=1e-12)
+    assert cert.decay_rate < -2 * np.linalg.eigvals(Acl).real.max()
+    alphas = [cert.alpha] + [f * cert.decay_rate for f in (0.5, 0.9, 0.99, 0.998)]
+    refs = [_independent_sprocedure(Acl, 0.03, L1_PAPER, L, a) * eps0 for a in alphas]
+    # no alpha does better by more than 0.1 %, and the best of them matches to 0.2 %
+    assert min(refs) * (1 - 2e-3) <= cert.e_bound <= min(refs) * (1 + 1e-3)
+    assert cert.e_bound < 0.1945  # the regressed 0.1963 is gone
+
+
+def test_steady_state_certificate_against_scipy_periodic_orbit_and_simulation(
+    paper, published_certificate
+):
+    import scipy.integrate
+    import scipy.linalg
+
+    from formjax.certificates import steady_state_certificate
+
+    (c, K, L), cert = published_certificate
+    g = 0.03
+    st = steady_state_certificate(paper.system, c, K, L, gamma=g, residual_of=cert)
+    Acl = _error_matrix(paper.system, c, K, L)
+    G = np.vstack([np.eye(8), np.kron(L1_PAPER, L)])
+    th = np.arange(4) * np.pi / 2
+
+    def d(t):
+        return np.stack([np.sin(t + th) - np.cos(t + th), 2 * np.sin(t + th)], -1).ravel()
+
+    def linear(t, z):
+        return Acl @ z + G @ (g * np.sin(d(t)))
+
+    kw = dict(method="DOP853", rtol=1e-11, atol=1e-13)
+    T = 2 * np.pi
+    zT = scipy.integrate.solve_ivp(linear, (0, T), np.zeros(16), **kw).y[:, -1]
+    z0 = np.linalg.solve(np.eye(16) - scipy.linalg.expm(Acl * T), zT)  # the periodic orbit
+    ts = np.linspace(0, T, 4001)
+    orbit = scipy.integrate.solve_ivp(linear, (0, T), z0, t_eval=ts, **kw).y
+    np.testing.assert_allclose(orbit[:, -1], z0, atol=1e-9)
+    sup = np.linalg.norm(orbit[:8], axis=0).max()
+    assert st.grid_max == pytest.approx(sup, rel=1e-6) and st.steady_sup >= st.grid_max
+    assert st.residual.e_bound == pytest.approx(cert.e_bound * st.steady_sup / cert.eps0)
+    # the nonlinear error system (14)/(16) itself: eps = phi(e + d) - phi(0)
+    sim = scipy.integrate.solve_ivp(
+        lambda t, z: Acl @ z + G @ (g * np.sin(z[:8] + d(t))),
+        (0, 100),
+        np.r_[np.full(8, 5.0), np.zeros(8)],
+        t_eval=np.linspace(60, 100, 4001),
+        method="LSODA",
+        rtol=1e-9,
+        atol=1e-11,
+    )
+    tail = np.linalg.norm(sim.y[:8], axis=0).max()
+    assert tail <= st.e_bound <= 1.1 * tail  # sound and within 10 % here
+    assert st.e_bound < cert.e_bound / 5
+
+
+def test_largest_gamma_fixed_gains_is_the_lmi_edge(paper, published_certificate):
+    from formjax.design import largest_sprocedure_gamma
+
+    (c, K, L), _ = published_certificate
+    lim = largest_sprocedure_gamma(
+        paper.system, c, K, L, lo=0.6, hi=1.2, rounds=0, rtol=0.2, certify=False
+    )
+    assert 0.6 <= lim.gamma_max < 1.2 and lim.fixed_gain_gamma == lim.gamma_max
+    Acl = _error_matrix(paper.system, c, K, L)
+    alpha = -2 * np.linalg.eigvals(Acl).real.max() * 1e-3
+    assert np.isfinite(_independent_sprocedure(Acl, lim.gamma_max, L1_PAPER, L, alpha))
+    assert _independent_sprocedure(Acl, 1.2 * lim.gamma_max, L1_PAPER, L, alpha) == np.inf

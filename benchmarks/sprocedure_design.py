@@ -13,6 +13,7 @@ import warnings
 import jax
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 2)
 
 import numpy as np  # noqa: E402
 
@@ -49,7 +50,9 @@ def main():
         t0 = time.perf_counter()
         pub = steady_state_certificate(ex.system, *pub_gains, gamma=gamma)
         eps0 = fj.formation_sup_norm(ex.system.formation)
-        d = sprocedure_design(ex.system, *start_gains(ex), gamma=gamma, iterations=ITER)
+        d = sprocedure_design(
+            ex.system, *start_gains(ex), gamma=gamma, iterations=ITER, steady_rounds=4
+        )
         t_design = time.perf_counter() - t0
         study = fj.run_study(ex.system, d.params(ex.system), runs=RUNS, certified_bound=d.e_bound)
         ub = np.asarray(study.metrics["ultimate_bound"])

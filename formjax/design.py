@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import scipy.signal
 
 from . import _cvx
@@ -314,9 +315,13 @@ class SProcedureDesign:
 
         if ax is None:
             _, ax = plt.subplots(figsize=(5, 3.2))
-        h = [r for r in self.history if r["accepted"]]
-        ax.semilogy([r["iteration"] for r in h], [r["e_bound"] for r in h], "o-")
-        ax.set_xlabel("iteration")
+        steps = [k for k, r in enumerate(self.history) if r["accepted"]]
+        ax.semilogy(steps, [self.history[k]["e_bound"] for k in steps], "o-", label="class")
+        st = [k for k in steps if self.history[k].get("steady_bound") is not None]
+        if st:
+            ax.semilogy(st, [self.history[k]["steady_bound"] for k in st], "s-", label="steady")
+            ax.legend()
+        ax.set_xlabel("step (alternations, then steady-state rounds)")
         ax.set_ylabel("certified limsup ||e||")
         ax.set_title(f"S-procedure design, gamma = {self.gamma:g}")
         return ax.figure
@@ -339,6 +344,7 @@ def sprocedure_design(
     solver: str | None = None,
     certificate: str = "auto",
     period: float | None = None,
+    steady_rounds: int = 2,
 ) -> SProcedureDesign:
     """(c K, L) minimising the certified ultimate bound of (14)/(16), by alternating LMIs.
 
@@ -375,6 +381,9 @@ def sprocedure_design(
         certificate: ``"steady-state"``, ``"class"`` (the formation's input treated as
             unknown only) or ``"auto"`` (steady-state when the period is known).
         period: the formation's period (default ``2 pi / omega`` when it has one).
+        steady_rounds: with the steady-state certificate, rounds of a local search
+            (Nelder-Mead within the trust region) that lower ``sup ||e_p||``, each result
+            certified from scratch and accepted only when its certified bound falls.
 
     Raises:
         InfeasibleLMIError: if the starting gains have no certificate at this gamma.
@@ -472,10 +481,63 @@ def sprocedure_design(
         steady = steady_state_certificate(
             system, 1.0, Kc, L, gamma=gamma, period=period, residual_of=final
         )
+        for rnd in range(int(steady_rounds)):
+            # the steady-state bound is about sup ||e_p|| (1 + r): lower sup ||e_p|| by a
+            # derivative-free local search, then certify the new gains from scratch
+            Kc1, L1 = _lower_steady_sup(system, Kc, L, gamma, period, gain_radius or 0.5)
+            cert1 = gains_certificate(system, 1.0, Kc1, L1, **cert_kw)
+            st1 = None
+            if cert1.ok:
+                st1 = steady_state_certificate(
+                    system, 1.0, Kc1, L1, gamma=gamma, period=period, residual_of=cert1
+                )
+            better = st1 is not None and st1.ok and st1.e_bound < steady.e_bound * (1 - rel_tol)
+            history.append(
+                {
+                    "iteration": f"steady {rnd + 1}",
+                    "e_bound": float(cert1.e_bound),
+                    "steady_bound": None if st1 is None else float(st1.e_bound),
+                    "alpha": float(cert1.alpha),
+                    "accepted": bool(better),
+                }
+            )
+            if not better:
+                break
+            Kc, L, final, steady = Kc1, L1, cert1, st1
     wall = time.perf_counter() - t0
     return SProcedureDesign(
         float(c), Kc / c, L, final, history, initial, gamma, eps0, wall, steady=steady
     )
+
+
+def _lower_steady_sup(system, Kc, L, gamma, period, radius, max_evals=300):
+    """Nelder-Mead on ``sup ||e_p||`` over (c K, L) within a relative trust region,
+    keeping the loop at least half as fast as it was (linear abscissa)."""
+    shapes = (Kc.shape, L.shape)
+    x0 = np.concatenate([Kc.ravel(), L.ravel()])
+    scale = max(float(np.linalg.norm(x0)), 1.0)
+
+    def unpack(x):
+        return x[: Kc.size].reshape(shapes[0]), x[Kc.size :].reshape(shapes[1])
+
+    def abscissa(x):
+        Acl = gain_blocks(system, 1.0, *unpack(x))[0]
+        return float(np.max(np.linalg.eigvals(Acl).real))
+
+    ab0 = abscissa(x0)
+
+    def objective(x):
+        if np.linalg.norm(x - x0) > radius * scale or abscissa(x) > 0.5 * ab0:
+            return np.inf
+        return steady_sup(
+            system, 1.0, *unpack(x), gamma=gamma, period=period, samples=128, refine=2
+        )[0]
+
+    res = scipy.optimize.minimize(
+        objective, x0, method="Nelder-Mead", options={"maxfev": max_evals, "xatol": 1e-8}
+    )
+    x = res.x if np.isfinite(res.fun) and res.fun < objective(x0) else x0
+    return unpack(x)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -149,7 +149,14 @@ def test_design_entry_point_theorem1_and_bad_method(paper):
 def test_sprocedure_design_never_worsens_and_recertifies(paper):
     p = paper.params
     d = sprocedure_design(
-        paper.system, float(p.c), p.K, p.observer_gain, gamma=0.03, iterations=1, n_alpha=3
+        paper.system,
+        float(p.c),
+        p.K,
+        p.observer_gain,
+        gamma=0.03,
+        iterations=1,
+        n_alpha=3,
+        steady_rounds=1,
     )
     assert d.certificate.ok and d.certificate.e_bound <= d.initial_bound * (1 + 1e-9)
     # the final certificate is re-checked independently here: S-procedure matrix < 0
@@ -193,7 +200,9 @@ def _independent_sprocedure(Acl, gamma, L1, Lo, alpha, n=2):
     cons = [(M + M.T) / 2 << -1e-7 * np.eye(nz + 2 * ne), (norm + norm.T) / 2 >> 0]
     prob = cp.Problem(cp.Minimize(sigma), cons)
     try:
-        prob.solve(solver="CLARABEL")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below
+            prob.solve(solver="CLARABEL")
     except cp.error.SolverError:  # counted as not certified
         return np.inf
     if prob.status not in ("optimal", "optimal_inaccurate"):

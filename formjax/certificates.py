@@ -24,6 +24,7 @@ from .model import formation_sup_norm
 __all__ = [
     "GainsCertificate",
     "SteadyStateCertificate",
+    "formation_input",
     "formation_period",
     "gain_blocks",
     "gains_certificate",
@@ -445,17 +446,14 @@ def formation_period(formation) -> float:
     raise ValueError("`period` is required: the formation has no `omega` parameter to read it from")
 
 
-def steady_response(system, c, K, observer_gain, *, gamma, period, samples=256):
-    """Fourier coefficients of ``e_p``, the periodic solution of the linear error system
-    ``z' = Acl z + G phi(d(t))`` (the leader at rest at the origin, ``phi(0) = 0``).
+def formation_input(system, *, gamma, period, samples=256):
+    """FFT coefficients (FFT order, ``(samples, N n)``) of ``phi(d(t))`` over one period.
 
-    Returns ``(coef (samples, N n) complex, omega)`` with ``e_p(t) = sum_k coef_k
-    exp(i k omega t)``, k in FFT order. ``phi(d(t))`` is sampled at ``samples`` points
-    per period; the periodicity of d(t) is checked on the grid.
+    The leader is at rest at the origin, so the input of (14)/(16) at e = 0 is
+    ``eps = phi(d(t))``. The periodicity of d(t) is checked on the grid.
     """
     import jax
 
-    Acl, G, E = gain_blocks(system, c, K, observer_gain)
     T, M = float(period), int(samples)
     ts = np.arange(M + 1) * (T / M)
     d = np.asarray(jax.vmap(lambda t: system.formation(t))(ts), dtype=np.float64)
@@ -464,23 +462,36 @@ def steady_response(system, c, K, observer_gain, *, gamma, period, samples=256):
         raise ValueError(f"`period`: the formation d(t) is not {T:g}-periodic")
     nl = jax.vmap(jax.vmap(system.model.nonlinearity))
     w = float(gamma) * np.asarray(nl(d[:M]), dtype=np.float64).reshape(M, -1)
-    what = np.fft.fft(w, axis=0) / M
+    return np.fft.fft(w, axis=0) / M
+
+
+def steady_response(system, c, K, observer_gain, *, gamma, period, samples=256, what=None):
+    """Fourier coefficients of ``e_p``, the periodic solution of the linear error system
+    ``z' = Acl z + G phi(d(t))`` (the leader at rest at the origin, ``phi(0) = 0``).
+
+    Returns ``(coef (samples, N n) complex, omega)`` with ``e_p(t) = sum_k coef_k
+    exp(i k omega t)``, k in FFT order; ``what``: :func:`formation_input` (computed
+    when not given).
+    """
+    Acl, G, E = gain_blocks(system, c, K, observer_gain)
+    if what is None:
+        what = formation_input(system, gamma=gamma, period=period, samples=samples)
+    M = what.shape[0]
     k = np.fft.fftfreq(M, d=1.0 / M)
-    omega = 2 * np.pi / T
+    omega = 2 * np.pi / float(period)
     nz = Acl.shape[0]
-    coef = np.empty((M, E.shape[0]), dtype=np.complex128)
-    for j in range(M):
-        coef[j] = E @ np.linalg.solve(1j * k[j] * omega * np.eye(nz) - Acl, G @ what[j])
+    lhs = 1j * (k * omega)[:, None, None] * np.eye(nz) - Acl  # one system per harmonic
+    coef = np.linalg.solve(lhs, (what @ G.T)[:, :, None])[:, :, 0] @ E.T
     return coef, omega
 
 
-def steady_sup(system, c, K, observer_gain, *, gamma, period, samples=256, refine=16):
+def steady_sup(system, c, K, observer_gain, *, gamma, period, samples=256, refine=16, what=None):
     """An upper bound of ``sup_t ||e_p(t)||`` (see :func:`steady_state_certificate`).
 
     Returns ``(bound, grid maximum, grid term, truncation term, ||e_p|| on the grid)``.
     """
     coef, omega = steady_response(
-        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples
+        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples, what=what
     )
     M = coef.shape[0]
     k = np.fft.fftfreq(M, d=1.0 / M)

@@ -7,7 +7,9 @@ Methods:
   certificate and bound.
 * ``"s-procedure"``: gains chosen to minimise the certified ultimate bound of the stacked
   error system (14)/(16), the Lipschitz term handled by per-follower S-procedure
-  multipliers as in :func:`formjax.gains_certificate` (:func:`sprocedure_design`).
+  multipliers as in :func:`formjax.gains_certificate` (:func:`sprocedure_design`); for a
+  periodic formation the bound is the steady-state certificate
+  (:func:`formjax.certificates.steady_state_certificate`).
 * ``"lqr"`` and ``"place"``: linear baselines (Riccati or pole placement), with the
   S-procedure certificate when one exists.
 
@@ -38,6 +40,7 @@ from .certificates import (
     GainsCertificate,
     SteadyStateCertificate,
     _GainsProgram,
+    formation_input,
     formation_period,
     gain_blocks,
     gains_certificate,
@@ -260,7 +263,8 @@ class SProcedureDesign:
             response plus the residual certified by ``certificate``.
         history: per iteration, the certified bound of the iterate (each re-checked in
             NumPy) and whether it was accepted.
-        initial_bound: the certificate of the initial gains.
+        initial_bound: the certified bound of the initial gains, of the same kind as
+            :attr:`e_bound` (the smaller of the two certificates).
         gamma, eps0: the Lipschitz constant and ``sup ||d||`` used.
         wall_time: seconds.
     """
@@ -469,18 +473,29 @@ def sprocedure_design(
     if certificate != "class":
         # rank the accepted iterates by the steady-state bound sup||e_p|| (1 + bound/eps0)
         def steady_rank(it):
-            sup = steady_sup(system, 1.0, it[1], it[2], gamma=gamma, period=period, refine=2)
+            sup = steady_sup(system, 1.0, it[1], it[2], gamma=gamma, period=period)
             return sup[0] * (1 + it[0] / eps0)
 
         chosen = min(accepted, key=steady_rank)
     Kc, L = chosen[1], chosen[2]
     # the final gains' certificate from scratch (gains_certificate: its own alpha search)
-    final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[chosen[3]], **cert_kw)
+    if chosen is accepted[0]:
+        final = cert  # the start's own certificate (gains_certificate, from scratch)
+    else:
+        final = gains_certificate(system, 1.0, Kc, L, extra_alphas=[chosen[3]], **cert_kw)
     steady = None
     if certificate != "class":
         steady = steady_state_certificate(
             system, 1.0, Kc, L, gamma=gamma, period=period, residual_of=final
         )
+        # the initial gains' bound of the same kind as the result's
+        initial = min(
+            initial,
+            steady_state_certificate(
+                system, 1.0, accepted[0][1], accepted[0][2], gamma=gamma, period=period,
+                residual_of=cert,
+            ).e_bound,
+        )  # fmt: skip
         for rnd in range(int(steady_rounds)):
             # the steady-state bound is about sup ||e_p|| (1 + r): lower sup ||e_p|| by a
             # derivative-free local search, then certify the new gains from scratch
@@ -494,7 +509,8 @@ def sprocedure_design(
             better = st1 is not None and st1.ok and st1.e_bound < steady.e_bound * (1 - rel_tol)
             history.append(
                 {
-                    "iteration": f"steady {rnd + 1}",
+                    "iteration": len(history),
+                    "stage": f"steady-state round {rnd + 1}",
                     "e_bound": float(cert1.e_bound),
                     "steady_bound": None if st1 is None else float(st1.e_bound),
                     "alpha": float(cert1.alpha),
@@ -525,13 +541,13 @@ def _lower_steady_sup(system, Kc, L, gamma, period, radius, max_evals=300):
         return float(np.max(np.linalg.eigvals(Acl).real))
 
     ab0 = abscissa(x0)
+    what = formation_input(system, gamma=gamma, period=period, samples=128)
 
     def objective(x):
         if np.linalg.norm(x - x0) > radius * scale or abscissa(x) > 0.5 * ab0:
             return np.inf
-        return steady_sup(
-            system, 1.0, *unpack(x), gamma=gamma, period=period, samples=128, refine=2
-        )[0]
+        kc, lo = unpack(x)
+        return steady_sup(system, 1.0, kc, lo, gamma=gamma, period=period, refine=2, what=what)[0]
 
     res = scipy.optimize.minimize(
         objective, x0, method="Nelder-Mead", options={"maxfev": max_evals, "xatol": 1e-8}

@@ -158,7 +158,8 @@ def test_sprocedure_design_never_worsens_and_recertifies(paper):
         n_alpha=3,
         steady_rounds=1,
     )
-    assert d.certificate.ok and d.certificate.e_bound <= d.initial_bound * (1 + 1e-9)
+    assert d.certificate.ok and d.certificate.e_bound <= d.history[0]["e_bound"] * (1 + 1e-9)
+    assert d.e_bound <= d.initial_bound
     # the final certificate is re-checked independently here: S-procedure matrix < 0
     from formjax.certificates import gain_blocks, sprocedure_matrix
 

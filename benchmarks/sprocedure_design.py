@@ -37,7 +37,7 @@ def start_gains(ex):
 
 
 def _fmt(x):
-    return np.array2string(np.asarray(x), precision=4, separator=", ")
+    return str(np.round(np.asarray(x, dtype=float), 4).tolist())
 
 
 def main():

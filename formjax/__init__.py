@@ -156,3 +156,9 @@ from .adaptive import (
     gain_bound,
     simulate_adaptive,
 )
+
+# isort: split
+# the steady-state S-procedure certificate (issue 14, session 3)
+from .certificates import SteadyStateCertificate, steady_state_certificate
+
+__all__ += ["SteadyStateCertificate", "steady_state_certificate"]

@@ -9,8 +9,13 @@ workers need no shared file system, the study directory has one writer, and the 
 table is the one a single process would write, bit for bit: a run's result depends only on
 its id, and the chunk program is the same one.
 
-Workers compile the chunk program once (cached per worker process) and run with the
-client's float64 setting. At most ``4 x workers`` tasks are in flight, so the client's
+The study is pickled with :func:`dumps`, which ships every object that is a module
+attribute (``jax.numpy.sin`` for one) by its import path, so a worker sees the very object
+the client does. cloudpickle alone rebuilds a jitted function such as ``jnp.sin`` as a new
+object, and the engine, which recognises an element-wise sine by identity to put its fast
+polynomial sine in the loop, then compiled XLA's sine instead: 1 ulp apart in a few runs,
+and slower. Workers compile the chunk program once (cached per worker process) and run
+with the client's float64 setting. At most ``4 x workers`` tasks are in flight, so the client's
 memory does not grow with the number of chunks.
 
 Dask distributed is an optional dependency (``pip install formjax[cluster]``).
@@ -18,10 +23,15 @@ Dask distributed is an optional dependency (``pip install formjax[cluster]``).
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib
+import io
+import pickle
+import types
 from collections.abc import Iterator, Sequence
 
-__all__ = ["connect", "map_chunks"]
+__all__ = ["connect", "dumps", "map_chunks"]
 
 _WORKER_SPECS: dict[str, object] = {}
 
@@ -34,6 +44,50 @@ def _require():
             "`cluster=` needs Dask distributed: pip install 'formjax[cluster]'"
         ) from err
     return distributed
+
+
+def _import_attr(module: str, qualname: str):
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _module_attr(obj) -> tuple[str, str] | None:
+    """``(module, qualname)`` when ``obj`` is that attribute of an importable module."""
+    if isinstance(obj, type | types.FunctionType | types.ModuleType):
+        return None  # cloudpickle's own rules (by reference when importable)
+    try:
+        module, name = obj.__module__, obj.__qualname__
+    except AttributeError:
+        return None
+    if not (isinstance(module, str) and isinstance(name, str)) or module == "__main__":
+        return None
+    try:
+        return (module, name) if _import_attr(module, name) is obj else None
+    except (ImportError, AttributeError):
+        return None
+
+
+@functools.cache
+def _pickler_class():
+    import cloudpickle
+
+    class _ByReference(cloudpickle.Pickler):
+        def reducer_override(self, obj):
+            ref = _module_attr(obj)
+            if ref is not None:
+                return _import_attr, ref
+            return super().reducer_override(obj)
+
+    return _ByReference
+
+
+def dumps(obj) -> bytes:
+    """cloudpickle ``obj``, with module attributes (e.g. ``jnp.sin``) by reference."""
+    buf = io.BytesIO()
+    _pickler_class()(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buf.getvalue()
 
 
 def connect(cluster):
@@ -92,10 +146,9 @@ def map_chunks(client, spec, tasks: Sequence[tuple[int, int]]) -> Iterator[tuple
     Yields ``(columns, compile_seconds)`` pairs in completion order.
     """
     distributed = _require()
-    import cloudpickle
     import jax
 
-    blob = cloudpickle.dumps(spec)
+    blob = dumps(spec)
     digest = hashlib.sha256(blob).hexdigest()
     x64 = bool(jax.config.jax_enable_x64)
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))

@@ -14,9 +14,11 @@ attribute (``jax.numpy.sin`` for one) by its import path, so a worker sees the v
 the client does. cloudpickle alone rebuilds a jitted function such as ``jnp.sin`` as a new
 object, and the engine, which recognises an element-wise sine by identity to put its fast
 polynomial sine in the loop, then compiled XLA's sine instead: 1 ulp apart in a few runs,
-and slower. Workers compile the chunk program once (cached per worker process) and run
-with the client's float64 setting. At most ``4 x workers`` tasks are in flight, so the client's
-memory does not grow with the number of chunks.
+and slower. A worker refuses a study whose client runs other versions of formjax, jax,
+jaxlib, numpy or Python (or another machine architecture). Workers compile the chunk
+program once (cached per worker process) and run with the client's float64 setting. At
+most ``4 x workers`` tasks are in flight, so the client's memory does not grow with the
+number of chunks.
 
 Dask distributed is an optional dependency (``pip install formjax[cluster]``).
 """
@@ -124,13 +126,44 @@ def connect(cluster):
     return client, client.close
 
 
-def _worker_chunk(blob: bytes, digest: str, x64: bool, first: int, n: int):
+def _software() -> dict[str, str]:
+    """What a chunk's bits depend on besides the study: the versions of the stack."""
+    import platform
+
+    import jax
+    import jaxlib
+    import numpy
+
+    from . import __version__
+
+    return {
+        "formjax": __version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+    }
+
+
+def _worker_chunk(blob: bytes, digest: str, x64: bool, software: dict, first: int, n: int):
     """Run on a worker: unpickle the study once per process, compute one chunk."""
     spec = _WORKER_SPECS.get(digest)
     if spec is None:
         import cloudpickle
         import jax
 
+        mine = _software()
+        if mine != software:
+            diff = ", ".join(
+                f"{k} {mine.get(k)} here, {software.get(k)} on the client"
+                for k in sorted(set(mine) | set(software))
+                if mine.get(k) != software.get(k)
+            )
+            raise RuntimeError(
+                f"this worker's software differs from the client's ({diff}): its chunks "
+                "would not be bitwise those of one process; install the same versions"
+            )
         jax.config.update("jax_enable_x64", x64)  # the client's precision, set in the worker
         spec = cloudpickle.loads(blob)
         _WORKER_SPECS.clear()
@@ -151,13 +184,21 @@ def map_chunks(client, spec, tasks: Sequence[tuple[int, int]]) -> Iterator[tuple
     blob = dumps(spec)
     digest = hashlib.sha256(blob).hexdigest()
     x64 = bool(jax.config.jax_enable_x64)
+    software = _software()
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     window = 4 * n_workers
     pending = iter(tasks)
 
     def submit(first, n):
         return client.submit(
-            _worker_chunk, blob, digest, x64, first, n, key=f"formjax-{digest[:16]}-{first}-{n}"
+            _worker_chunk,
+            blob,
+            digest,
+            x64,
+            software,
+            first,
+            n,
+            key=f"formjax-{digest[:16]}-{first}-{n}",
         )
 
     ac = distributed.as_completed()

@@ -53,6 +53,14 @@ def test_study_reaches_workers_with_the_same_kernel(paper):
     assert cloudpickle.loads(dumps(f))(3.0) == 6.0
 
 
+def test_worker_refuses_other_software():
+    from formjax.cluster import _software, _worker_chunk
+
+    client_side = dict(_software(), jax="0.0.1")
+    with pytest.raises(RuntimeError, match=r"jax .* here, 0\.0\.1 on the client"):
+        _worker_chunk(b"", "never-seen", True, client_side, 0, 8)
+
+
 def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):
     cluster = distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None

@@ -848,6 +848,13 @@ def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+def _row_sum(x):
+    """Sum over the last axis as a product with ones: XLA:CPU's matrix-vector product gives
+    each row the same operations whatever the number of rows, its reduce does not (rows
+    differ by an ulp from about 512 rows on; measured)."""
+    return _mm(x, jnp.ones(x.shape[-1], x.dtype))
+
+
 _EXPM_DEGREE = 14
 _EXPM_MAX_SQUARINGS = 20
 
@@ -1034,13 +1041,13 @@ class BatchEngine:
     def _norms(self, e, wt, u):
         """(||e||, ||e_i|| (B, k, N), ||w_til||, ||u||^2) from ``(B, k, .)`` outputs."""
         N, n, _, _ = self.dims
-        ef2 = jnp.sum(jnp.square(e.reshape(*e.shape[:2], N, n)), axis=-1)
-        ne = _safe_sqrt(jnp.sum(ef2, axis=-1))
+        ef2 = _row_sum(jnp.square(e.reshape(*e.shape[:2], N, n)))
+        ne = _safe_sqrt(_row_sum(ef2))
         return (
             ne,
             _safe_sqrt(ef2),
-            _safe_sqrt(jnp.sum(jnp.square(wt), axis=-1)),
-            jnp.sum(jnp.square(u), axis=-1),
+            _safe_sqrt(_row_sum(jnp.square(wt))),
+            _row_sum(jnp.square(u)),
         )
 
     # --- exponential kernel ----------------------------------------------------------------
@@ -1245,7 +1252,7 @@ class BatchEngine:
         out["peak"] = jnp.maximum(c["peak"], jnp.max(ne, axis=1))
         out["peak_w"] = jnp.maximum(c["peak_w"], jnp.max(nw, axis=1))
         uu_prev = jnp.concatenate([c["uu"][:, None], uu[:, :-1]], axis=1)
-        out["energy"] = c["energy"] + jnp.sum((0.5 * o.obs_dt) * (uu_prev + uu), axis=1)
+        out["energy"] = c["energy"] + _row_sum((0.5 * o.obs_dt) * (uu_prev + uu))
         out["uu"], out["ne"], out["nw"] = uu[:, -1], ne[:, -1], nw[:, -1]
         T_s = o.soft_temperature
         if T_s is not None:
@@ -1255,7 +1262,7 @@ class BatchEngine:
             # mask the exponent, not its value: exp of an unmasked argument before the
             # tail overflows, and 0 * inf in the where's gradient is NaN
             arg = jnp.where(in_tail, (ne - m_fin[:, None]) / T_s, -jnp.inf)
-            acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + jnp.sum(jnp.exp(arg), axis=1)
+            acc = c["soft_a"] * jnp.exp((m_old - m_fin) / T_s) + _row_sum(jnp.exp(arg))
             out["soft_m"], out["soft_a"] = m_new, acc
         return out
 

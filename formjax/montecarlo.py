@@ -44,7 +44,7 @@ import numpy as np
 from . import _io
 from ._checks import warn_if_no_x64
 from .dynamics import FormationSystem, Params
-from .engine import SIMD_PAD, BatchEngine, EngineOptions, flatten_state
+from .engine import SIMD_PAD, BatchEngine, EngineOptions, _row_sum, flatten_state
 from .metrics import finalize
 from .sampling import GRAPH_STREAM, InitialConditions
 from .simulate import check_horizon
@@ -255,7 +255,7 @@ def chunk_runner(
         # per run, element-wise over its own (N, s) block: the same operations whatever
         # the chunk (a reduction over a batch-minor layout was not)
         w = states.w
-        amp = jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1), axis=-1))
+        amp = jnp.sqrt(jnp.max(_row_sum(w * w), axis=-1))  # a row sum independent of B
         extra = {"disturbance_amplitude": amp}
         adj = None
         if graphs is not None:

@@ -13,7 +13,9 @@ Compilation is excluded from both: the in-process study compiles before its loop
 cluster workers are warmed up by a small study with the same scenario first (each worker
 compiles once). Prints runs/s of both, their ratio, and the overhead per task:
 ``(wall_cluster - wall_inprocess) x workers / tasks``, plus Dask's round trip for an empty
-task. Checks that both paths give the same per-run table (bitwise). Timings are noisy when
+task, and, less sensitive to other load on the machine, the workers' compute per task
+(Dask's task stream) against the in-process time per chunk and the worker time spent outside
+any task. Checks that both paths give the same per-run table (bitwise). Timings are noisy when
 other processes share the machine; the load average is printed.
 """
 
@@ -77,10 +79,16 @@ t0 = time.perf_counter()
 for _ in range(200):
     client.submit(int, 0, pure=False).result()
 roundtrip = (time.perf_counter() - t0) / 200
-r = run_study(ex.system, ex.params, runs=runs, chunk=chunk, initial=ex.initial, cluster=client)
+with distributed.get_task_stream(client) as ts:
+    r = run_study(ex.system, ex.params, runs=runs, chunk=chunk, initial=ex.initial,
+                  cluster=client)
+# seconds the workers spent computing the study's tasks (Dask's own record)
+busy = [ss["stop"] - ss["start"] for task in ts.data if task["key"].startswith("formjax")
+        for ss in task["startstops"] if ss["action"] == "compute"]
 t = r.summary["timing"]
 print(json.dumps({"wall_s": t["elapsed_s"], "compile_s": t["compile_s"], "chunk": t["chunk"],
-                  "roundtrip_s": roundtrip, "digest": digest(r.metrics)}))
+                  "roundtrip_s": roundtrip, "busy_s": sum(busy), "tasks": len(busy),
+                  "digest": digest(r.metrics)}))
 client.close(); cluster.close()
 """
 )
@@ -121,10 +129,20 @@ def main() -> None:
         f"Dask, {a.workers} local workers: {a.runs} runs in {clu['wall_s']:.2f} s "
         f"({r_cl:,.0f} runs/s; {tasks} tasks of {clu['chunk']} runs)"
     )
+    # per task: a worker's compute (Dask's task stream) against one device's share of an
+    # in-process chunk of the same runs, and the worker time spent outside any task
+    per_in = inp["wall_s"] / -(-a.runs // inp["chunk"])
+    per_task = clu["busy_s"] / max(1, clu["tasks"])
+    idle = (clu["wall_s"] * a.workers - clu["busy_s"]) / max(1, clu["tasks"])
     print(
         f"cluster / in-process throughput {r_cl / r_in:.3f} (goal >= 0.85); overhead per task "
         f"{overhead * 1e3:.1f} ms; Dask round trip of an empty task "
         f"{clu['roundtrip_s'] * 1e3:.2f} ms"
+    )
+    print(
+        f"per task of {clu['chunk']} runs: worker compute {per_task:.3f} s ({clu['tasks']} "
+        f"tasks) vs {per_in:.3f} s per in-process chunk of {inp['chunk']} runs on "
+        f"{a.workers} devices; worker time outside tasks {idle * 1e3:.1f} ms per task"
     )
     differ = sorted(k for k in inp["digest"] if inp["digest"][k] != clu["digest"].get(k))
     print(

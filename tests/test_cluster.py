@@ -61,7 +61,56 @@ def test_worker_refuses_other_software():
         _worker_chunk(b"", "never-seen", True, client_side, 0, 8)
 
 
-def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):
+# one separate process with two CPU devices, started when the first test needs it and run
+# while the cluster works: the study stored by one process (chunks of 264 runs, one
+# device, M = 264 rows in every product), and the same runs in one chunk of 2056 runs per
+# device on two devices (from 512 rows on, XLA:CPU's reduce rounded rows differently)
+ONE_PROCESS = """
+import sys
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import formjax
+from formjax.engine import EngineOptions
+from formjax.montecarlo import run_study
+ex = formjax.paper_example()
+SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
+assert len(jax.local_devices()) == 2
+kw = dict(runs=int(sys.argv[2]), seed=5, options=SHORT)
+run_study(ex.system, ex.params, out=sys.argv[1] + "/one", chunk=264, devices=1, **kw)
+r = run_study(ex.system, ex.params, chunk=2 * kw["runs"], devices=2, **kw)
+assert r.summary["timing"]["chunk"] == 2 * kw["runs"]
+np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)
+"""
+RUNS, CHUNK = 2056, 264
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """Starts the one-process references; calling the fixture's value waits for them."""
+    out = tmp_path_factory.mktemp("one_process")
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    p = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(ONE_PROCESS), str(out), str(RUNS)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def wait():
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+        return out
+
+    yield wait
+    if p.poll() is None:
+        p.kill()
+        p.wait()
+
+
+def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path, one_process):
     cluster = distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     )
@@ -76,70 +125,44 @@ def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):
             killed.append(victim)
 
     try:
-        kw = dict(runs=48, seed=5, options=SHORT, chunk=8)
         res = run_study(
             paper.system,
             paper.params,
+            runs=RUNS,
+            seed=5,
+            options=SHORT,
+            chunk=CHUNK,
             out=tmp_path / "cluster",
             cluster=client,
             progress=kill_one_worker,
-            **kw,
         )
     finally:
         client.close()
         cluster.close()
-    assert killed and res.summary["timing"]["computed_runs"] == 48
+    assert killed and res.summary["timing"]["computed_runs"] == RUNS
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)
-    one = run_study(paper.system, paper.params, out=tmp_path / "one", **kw)
-    _same_columns(res.metrics, one.metrics)  # bitwise, every column
+    ref = one_process()
     m_cluster, cols = load_study(tmp_path / "cluster")
-    m_one, _ = load_study(tmp_path / "one")
+    m_one, one = load_study(ref / "one")
+    _same_columns(cols, one)  # bitwise, every column
     assert m_cluster == m_one  # the manifest is the same document
     idx = [
         sorted(
             (d["file"], d["first"], d["n"], d["sha256"])
             for d in map(_io.loads_json_strict, f.read_text().splitlines())
         )
-        for f in (tmp_path / "cluster/chunks/index.jsonl", tmp_path / "one/chunks/index.jsonl")
+        for f in (tmp_path / "cluster/chunks/index.jsonl", ref / "one/chunks/index.jsonl")
     ]
-    assert idx[0] == idx[1]  # the same chunk files, byte for byte
-    assert cols["run"].tolist() == list(range(48))
+    assert len(idx[0]) == -(-RUNS // CHUNK) and idx[0] == idx[1]  # the same files, bytes
+    assert cols["run"].tolist() == list(range(RUNS))
 
 
-DEVICES = """
-import sys
-import jax
-jax.config.update("jax_num_cpu_devices", 2)
-jax.config.update("jax_enable_x64", True)
-import numpy as np
-import formjax
-from formjax.engine import EngineOptions
-from formjax.montecarlo import study_columns
-ex = formjax.paper_example()
-SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
-assert len(jax.local_devices()) == 2
-for name, chunk, devices in [("two", 4112, 2), ("one", 2048, 1), ("small", 264, 1)]:
-    cols = study_columns(ex.system, ex.params, runs=2056, seed=11, options=SHORT, chunk=chunk,
-                         devices=devices)
-    np.savez(f"{sys.argv[1]}/{name}.npz", **cols)
-"""
-
-
-def test_bitwise_across_chunk_sizes_and_devices_at_study_sizes(tmp_path):
-    """2056 runs: one chunk of 2056 runs per device on two devices, chunks of 2048 (the
-    second mostly padding) and of 264 on one device: the same bits in every column."""
-    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    p = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(DEVICES), str(tmp_path)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    assert p.returncode == 0, p.stderr[-3000:]
-    two, one, small = (dict(np.load(tmp_path / f"{n}.npz")) for n in ("two", "one", "small"))
-    assert two["run"].tolist() == list(range(2056))
+def test_bitwise_across_chunk_sizes_and_devices_at_study_sizes(one_process):
+    """2056 runs in one chunk of 2056 runs per device on two devices equal the chunks of
+    264 runs on one device (the last one partly padding), bit for bit in every column."""
+    ref = one_process()
+    _, one = load_study(ref / "one")
+    two = dict(np.load(ref / "two_devices.npz"))
+    assert two["run"].tolist() == list(range(RUNS))
     _same_columns(two, one)
-    _same_columns(two, small)

@@ -9,19 +9,31 @@ workers need no shared file system, the study directory has one writer, and the 
 table is the one a single process would write, bit for bit: a run's result depends only on
 its id, and the chunk program is the same one.
 
-Workers compile the chunk program once (cached per worker process) and run with the
-client's float64 setting. At most ``4 x workers`` tasks are in flight, so the client's
-memory does not grow with the number of chunks.
+The study is pickled with :func:`dumps`, which ships every object that is a module
+attribute (``jax.numpy.sin`` for one) by its import path, so a worker sees the very object
+the client does. cloudpickle alone rebuilds a jitted function such as ``jnp.sin`` as a new
+object, and the engine, which recognises an element-wise sine by identity to put its fast
+polynomial sine in the loop, then compiled XLA's sine instead: 1 ulp apart in a few runs,
+and slower. A worker refuses a study whose client runs other versions of formjax, jax,
+jaxlib, numpy or Python (or another machine architecture). Workers compile the chunk
+program once (cached per worker process) and run with the client's float64 setting. At
+most ``4 x workers`` tasks are in flight, so the client's memory does not grow with the
+number of chunks.
 
 Dask distributed is an optional dependency (``pip install formjax[cluster]``).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib
+import io
+import pickle
+import types
 from collections.abc import Iterator, Sequence
 
-__all__ = ["connect", "map_chunks"]
+__all__ = ["connect", "dumps", "map_chunks"]
 
 _WORKER_SPECS: dict[str, object] = {}
 
@@ -34,6 +46,50 @@ def _require():
             "`cluster=` needs Dask distributed: pip install 'formjax[cluster]'"
         ) from err
     return distributed
+
+
+def _import_attr(module: str, qualname: str):
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _module_attr(obj) -> tuple[str, str] | None:
+    """``(module, qualname)`` when ``obj`` is that attribute of an importable module."""
+    if isinstance(obj, type | types.FunctionType | types.ModuleType):
+        return None  # cloudpickle's own rules (by reference when importable)
+    try:
+        module, name = obj.__module__, obj.__qualname__
+    except AttributeError:
+        return None
+    if not (isinstance(module, str) and isinstance(name, str)) or module == "__main__":
+        return None
+    try:
+        return (module, name) if _import_attr(module, name) is obj else None
+    except (ImportError, AttributeError):
+        return None
+
+
+@functools.cache
+def _pickler_class():
+    import cloudpickle
+
+    class _ByReference(cloudpickle.Pickler):
+        def reducer_override(self, obj):
+            ref = _module_attr(obj)
+            if ref is not None:
+                return _import_attr, ref
+            return super().reducer_override(obj)
+
+    return _ByReference
+
+
+def dumps(obj) -> bytes:
+    """cloudpickle ``obj``, with module attributes (e.g. ``jnp.sin``) by reference."""
+    buf = io.BytesIO()
+    _pickler_class()(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buf.getvalue()
 
 
 def connect(cluster):
@@ -70,13 +126,44 @@ def connect(cluster):
     return client, client.close
 
 
-def _worker_chunk(blob: bytes, digest: str, x64: bool, first: int, n: int):
+def _software() -> dict[str, str]:
+    """What a chunk's bits depend on besides the study: the versions of the stack."""
+    import platform
+
+    import jax
+    import jaxlib
+    import numpy
+
+    from . import __version__
+
+    return {
+        "formjax": __version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+    }
+
+
+def _worker_chunk(blob: bytes, digest: str, x64: bool, software: dict, first: int, n: int):
     """Run on a worker: unpickle the study once per process, compute one chunk."""
     spec = _WORKER_SPECS.get(digest)
     if spec is None:
         import cloudpickle
         import jax
 
+        mine = _software()
+        if mine != software:
+            diff = ", ".join(
+                f"{k} {mine.get(k)} here, {software.get(k)} on the client"
+                for k in sorted(set(mine) | set(software))
+                if mine.get(k) != software.get(k)
+            )
+            raise RuntimeError(
+                f"this worker's software differs from the client's ({diff}): its chunks "
+                "would not be bitwise those of one process; install the same versions"
+            )
         jax.config.update("jax_enable_x64", x64)  # the client's precision, set in the worker
         spec = cloudpickle.loads(blob)
         _WORKER_SPECS.clear()
@@ -92,19 +179,26 @@ def map_chunks(client, spec, tasks: Sequence[tuple[int, int]]) -> Iterator[tuple
     Yields ``(columns, compile_seconds)`` pairs in completion order.
     """
     distributed = _require()
-    import cloudpickle
     import jax
 
-    blob = cloudpickle.dumps(spec)
+    blob = dumps(spec)
     digest = hashlib.sha256(blob).hexdigest()
     x64 = bool(jax.config.jax_enable_x64)
+    software = _software()
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     window = 4 * n_workers
     pending = iter(tasks)
 
     def submit(first, n):
         return client.submit(
-            _worker_chunk, blob, digest, x64, first, n, key=f"formjax-{digest[:16]}-{first}-{n}"
+            _worker_chunk,
+            blob,
+            digest,
+            x64,
+            software,
+            first,
+            n,
+            key=f"formjax-{digest[:16]}-{first}-{n}",
         )
 
     ac = distributed.as_completed()

@@ -1,22 +1,116 @@
-"""A study on a real local Dask cluster survives a killed worker and equals a one-process run."""
+"""Studies on a real local Dask cluster, and the bitwise invariance they rely on.
+
+A run's result must depend on its id only: not on the process, the chunk size or the number
+of devices that computed it. The cluster ships the study to its workers pickled, so the
+worker's chunk program must be the client's one.
+"""
 
 import os
 import signal
+import subprocess
+import sys
+import textwrap
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from formjax import _io
-from formjax.engine import EngineOptions
-from formjax.montecarlo import load_study, run_study
+from formjax.engine import BatchEngine, EngineOptions, fast_sin
+from formjax.montecarlo import _Spec, load_study, run_study
+from formjax.sampling import InitialConditions
 
 distributed = pytest.importorskip("distributed")  # the test extra installs it
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # an explicit, unchecked step: these tests are about the loop and the store, not accuracy
 SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 
 
-def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):
+def _same_columns(a, b):
+    assert sorted(a) == sorted(b)
+    for name in a:
+        np.testing.assert_array_equal(np.asarray(a[name]), np.asarray(b[name]), err_msg=name)
+
+
+def test_study_reaches_workers_with_the_same_kernel(paper):
+    """The pickled study keeps `jnp.sin` itself, so a worker compiles the fast sine too.
+
+    (Rebuilt by value, `jnp.sin` is another object and the engine compiled XLA's sine in
+    the workers: 1 ulp apart in a few runs and 2.5x slower.)
+    """
+    import cloudpickle
+
+    from formjax.cluster import dumps
+
+    spec = _Spec(paper.system, paper.params, SHORT, InitialConditions(), 8, 5)
+    back = cloudpickle.loads(dumps(spec))
+    assert back.system.model.nonlinearity is jnp.sin
+    assert BatchEngine(back.system, SHORT)._elementwise is fast_sin
+    assert BatchEngine(paper.system, SHORT)._elementwise is fast_sin
+    # objects that are not module attributes still travel by value
+    f = lambda x: 2.0 * x  # noqa: E731
+    assert cloudpickle.loads(dumps(f))(3.0) == 6.0
+
+
+def test_worker_refuses_other_software():
+    from formjax.cluster import _software, _worker_chunk
+
+    client_side = dict(_software(), jax="0.0.1")
+    with pytest.raises(RuntimeError, match=r"jax .* here, 0\.0\.1 on the client"):
+        _worker_chunk(b"", "never-seen", True, client_side, 0, 8)
+
+
+# one separate process with two CPU devices, started when the first test needs it and run
+# while the cluster works: the study stored by one process (chunks of 264 runs, one
+# device, M = 264 rows in every product), and the same runs in one chunk of 2056 runs per
+# device on two devices (from 512 rows on, XLA:CPU's reduce rounded rows differently)
+ONE_PROCESS = """
+import sys
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import formjax
+from formjax.engine import EngineOptions
+from formjax.montecarlo import run_study
+ex = formjax.paper_example()
+SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
+assert len(jax.local_devices()) == 2
+kw = dict(runs=int(sys.argv[2]), seed=5, options=SHORT)
+run_study(ex.system, ex.params, out=sys.argv[1] + "/one", chunk=264, devices=1, **kw)
+r = run_study(ex.system, ex.params, chunk=2 * kw["runs"], devices=2, **kw)
+assert r.summary["timing"]["chunk"] == 2 * kw["runs"]
+np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)
+"""
+RUNS, CHUNK = 2056, 264
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """Starts the one-process references; calling the fixture's value waits for them."""
+    out = tmp_path_factory.mktemp("one_process")
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    p = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(ONE_PROCESS), str(out), str(RUNS)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def wait():
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+        return out
+
+    yield wait
+    if p.poll() is None:
+        p.kill()
+        p.wait()
+
+
+def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path, one_process):
     cluster = distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     )
@@ -31,41 +125,44 @@ def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path):
             killed.append(victim)
 
     try:
-        kw = dict(runs=48, seed=5, options=SHORT, chunk=8)
         res = run_study(
             paper.system,
             paper.params,
+            runs=RUNS,
+            seed=5,
+            options=SHORT,
+            chunk=CHUNK,
             out=tmp_path / "cluster",
             cluster=client,
             progress=kill_one_worker,
-            **kw,
         )
     finally:
         client.close()
         cluster.close()
-    assert killed and res.summary["timing"]["computed_runs"] == 48
+    assert killed and res.summary["timing"]["computed_runs"] == RUNS
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)
-    one = run_study(paper.system, paper.params, out=tmp_path / "one", **kw)
-    for name in one.metrics:
-        a, b = res.metrics[name], one.metrics[name]
-        if a.dtype.kind == "f":
-            # Known defect (issue 12, open): with the GEMM kernels of engine v2 a chunk
-            # computed in a Dask worker can differ from the same chunk computed in this
-            # process by an ulp in a few runs (measured: 1 of 48). Two plain processes agree
-            # bitwise; the cause is not found yet. Integer and flag columns are exact.
-            np.testing.assert_array_max_ulp(a, b, maxulp=2)
-        else:
-            np.testing.assert_array_equal(a, b, err_msg=name)
+    ref = one_process()
     m_cluster, cols = load_study(tmp_path / "cluster")
-    m_one, _ = load_study(tmp_path / "one")
+    m_one, one = load_study(ref / "one")
+    _same_columns(cols, one)  # bitwise, every column
     assert m_cluster == m_one  # the manifest is the same document
     idx = [
         sorted(
-            (d["file"], d["sha256"]) for d in map(_io.loads_json_strict, f.read_text().splitlines())
+            (d["file"], d["first"], d["n"], d["sha256"])
+            for d in map(_io.loads_json_strict, f.read_text().splitlines())
         )
-        for f in (tmp_path / "cluster/chunks/index.jsonl", tmp_path / "one/chunks/index.jsonl")
+        for f in (tmp_path / "cluster/chunks/index.jsonl", ref / "one/chunks/index.jsonl")
     ]
-    # the same chunks (names, ranges); their bytes agree where the float columns do
-    assert [f for f, _ in idx[0]] == [f for f, _ in idx[1]]
-    assert cols["run"].tolist() == list(range(48))
+    assert len(idx[0]) == -(-RUNS // CHUNK) and idx[0] == idx[1]  # the same files, bytes
+    assert cols["run"].tolist() == list(range(RUNS))
+
+
+def test_bitwise_across_chunk_sizes_and_devices_at_study_sizes(one_process):
+    """2056 runs in one chunk of 2056 runs per device on two devices equal the chunks of
+    264 runs on one device (the last one partly padding), bit for bit in every column."""
+    ref = one_process()
+    _, one = load_study(ref / "one")
+    two = dict(np.load(ref / "two_devices.npz"))
+    assert two["run"].tolist() == list(range(RUNS))
+    _same_columns(two, one)

@@ -331,6 +331,16 @@ class EngineOptions:
             the tail. 0 disables it.
         warmup_factor: the start-up step is ``obs_dt / k``, the largest at most
             ``dt / warmup_factor``.
+        dense_output: exponential integrator, steps longer than obs_dt: how the outputs at
+            the grid points inside a step are computed. ``"exact"``: the scheme's own
+            continuous extension (the stage values of the nonlinearity integrated exactly;
+            a (D + 3r) x (k q) product per step, right in the initial transient whose fast
+            modes change inside a step); ``"hermite"``: cubic Hermite interpolation of the
+            outputs from their values and derivatives at the step ends (a (D + r) x 2q
+            product per step, fourth order where the solution is smooth on the step's
+            scale); ``"auto"`` (default): exact in a phase that starts at t = 0, Hermite
+            after the start-up phase (whose small steps cover the transient). The step
+            choice measures the result either way.
         check_dt: check an explicit dt on the pilot batch (:func:`check_step`) when the
             options are resolved (True); False trusts it (RK4's stability guard still
             applies).
@@ -370,6 +380,7 @@ class EngineOptions:
     max_steps: int = 400_000
     warmup: float = 5.0
     warmup_factor: int = 5
+    dense_output: str = "auto"
     check_dt: bool = True
     step_fraction: float = 0.6
     safety: float = 0.95
@@ -413,6 +424,7 @@ class EngineOptions:
             ("step", ("accuracy", "stability")),
             ("laplacian", ("auto", "dense", "sparse")),
             ("linear", ("sparse", "dense")),
+            ("dense_output", ("auto", "exact", "hermite")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
@@ -482,6 +494,22 @@ class EngineOptions:
                 f"`dt` = {dt} must divide `envelope_dt` = {self.envelope_dt} when it exceeds obs_dt"
             )
         return 1, r.numerator
+
+    def _warmup_step(self, dt) -> float:
+        """The start-up step for main step dt: the largest valid step (``obs_dt / k``, or
+        ``k obs_dt`` dividing ``envelope_dt``) at most ``dt / warmup_factor``. It scales with
+        dt, so that the step choice, which compares dt with a smaller step, refines the
+        start-up phase too (a start-up step fixed at obs_dt for every dt >= 0.25 s made the
+        two pilots identical whenever the bound was set in the start-up phase, and the
+        estimated error exactly 0)."""
+        target = dt / self.warmup_factor
+        if target >= self.obs_dt * (1 - 1e-9):
+            K = self.obs_per_block
+            m = max(
+                m for m in range(1, K + 1) if K % m == 0 and m * self.obs_dt <= target * (1 + 1e-9)
+            )
+            return m * self.obs_dt
+        return self.obs_dt / math.ceil(self.obs_dt / target - 1e-9)
 
     def steps_per_obs(self) -> int:
         """Integrator steps per observation interval (1 when dt >= obs_dt)."""
@@ -653,6 +681,10 @@ def _pilot(system, params, o: EngineOptions, initial, seed):
     return Y0, graphs
 
 
+def _bound_and_flag(raw):
+    return raw.ultimate_bound, raw.finite
+
+
 def _pilot_bounds(system, params, o, dt, Y0, graphs):
     eng = BatchEngine(
         system,
@@ -665,9 +697,10 @@ def _pilot_bounds(system, params, o, dt, Y0, graphs):
             checkpoint=False,
         ),
     )
-    raw = jax.jit(eng.run)(params, Y0, graphs)
-    ub = np.asarray(raw.ultimate_bound, np.float64)
-    ok = np.asarray(raw.finite) & np.isfinite(ub)
+    # only the bound and the flag leave the program: the other metrics are not computed
+    ub, ok = jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))(params, Y0, graphs)
+    ub = np.asarray(ub, np.float64)
+    ok = np.asarray(ok) & np.isfinite(ub)
     return ub, ok
 
 
@@ -844,6 +877,11 @@ def _safe_sqrt(ss):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)
 
 
+def _root(ss):
+    """The norm from a (running maximum of a) squared norm; -inf (an empty window) stays."""
+    return jnp.where(ss < 0, -jnp.inf, _safe_sqrt(ss))
+
+
 def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
@@ -909,11 +947,19 @@ _LAGRANGE = np.linalg.inv(np.vander(np.asarray(_GL_X), 4, increasing=True)).T
 
 
 class ExpStep(NamedTuple):
-    """ETDRK4 matrices of one step size (batch-first products ``Y @ W``)."""
+    """ETDRK4 matrices of one step size (batch-first products ``Y @ W``; r nonlinear rows).
 
-    W_a: Any  # (D + r, D): [E2^T; Q_R^T], the stage map
-    W_new: Any  # (D + 3r, D): [E^T; F1_R^T; 2 F2_R^T; F3_R^T]
-    W_dense: Any  # (D + 3r, k q): outputs at the k grid points inside a step (k > 1)
+    Only the first r entries of the three stages enter the nonlinearity, so the stages are
+    formed on those rows alone (``E = E2 E2`` gives the third stage's linear part from the
+    product ``U E^T`` that the update needs anyway): about 2,100 multiply-adds per step for
+    the paper's example instead of 4,300 for full stages.
+    """
+
+    W_lin: Any  # (D, D + r): [E^T | (E2^T)[:, :r]], the linear parts of the update and a, b
+    Q_T: Any  # (r, r): (h/2 phi_1(M h/2))[:r, :r]^T, the nonlinear part of a and b
+    W_c: Any  # (2 r, r): c_r = (E U)_r + [N(U), N(b)] W_c
+    W_new: Any  # (3 r, D): U_1 = E U + [N(U), N(a) + N(b), N(c)] W_new
+    W_dense: Any  # exact: (D + 3r, k q) outputs at the k grid points; hermite: (D + r, 2 q)
 
 
 class ExpTables(NamedTuple):
@@ -945,6 +991,7 @@ class _Phase(NamedTuple):
     k_obs: int  # grid points per macro interval
     j0: int  # grid index at the phase's start
     t0: float  # time at the phase's start
+    hermite: bool = False  # outputs inside a step by cubic Hermite interpolation
 
 
 class BatchEngine:
@@ -997,8 +1044,7 @@ class BatchEngine:
         nb_w, h_w = 0, None
         if self.integrator == "exp" and o.warmup > 0:
             nb_w = min(round(o.warmup / o.envelope_dt), o.tail_start // K)
-            k = math.ceil(o.warmup_factor * o.obs_dt / o.dt - 1e-9)
-            h_w = o.obs_dt / k
+            h_w = o._warmup_step(o.dt)
             if h_w >= o.dt:
                 nb_w = 0
         phases, j0, t0 = [], 0, 0.0
@@ -1006,7 +1052,9 @@ class BatchEngine:
             if nb == 0:
                 continue
             k_in, k_obs = o._step_layout(h, self.integrator)
-            phases.append(_Phase(h, nb, k_in, k_obs, j0, t0))
+            mode = o.dense_output
+            hermite = mode == "hermite" or (mode == "auto" and j0 > 0)
+            phases.append(_Phase(h, nb, k_in, k_obs, j0, t0, hermite))
             j0 += nb * K
             t0 += nb * o.envelope_dt
         return tuple(phases)
@@ -1032,14 +1080,16 @@ class BatchEngine:
         return gamma * out
 
     def _norms(self, e, wt, u):
-        """(||e||, ||e_i|| (B, k, N), ||w_til||, ||u||^2) from ``(B, k, .)`` outputs."""
+        """Squared norms ``(||e||^2, ||e_i||^2 (B, k, N), ||w_til||^2, ||u||^2)`` from
+        ``(B, k, .)`` outputs. The metrics are maxima of norms, kept as maxima of squares
+        and rooted once at the end (:func:`_root`): sqrt is monotone and correctly rounded,
+        so the numbers are the same, without a square root per grid point."""
         N, n, _, _ = self.dims
         ef2 = jnp.sum(jnp.square(e.reshape(*e.shape[:2], N, n)), axis=-1)
-        ne = _safe_sqrt(jnp.sum(ef2, axis=-1))
         return (
-            ne,
-            _safe_sqrt(ef2),
-            _safe_sqrt(jnp.sum(jnp.square(wt), axis=-1)),
+            jnp.sum(ef2, axis=-1),
+            ef2,
+            jnp.sum(jnp.square(wt), axis=-1),
             jnp.sum(jnp.square(u), axis=-1),
         )
 
@@ -1061,14 +1111,15 @@ class BatchEngine:
         taus = [delta]
         for ph in self.phases:
             taus.append(ph.dt / 2)
-            taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)] if ph.k_obs > 1 else []
+            if ph.k_obs > 1 and not ph.hermite:
+                taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)]
         phis = jax.vmap(lambda tau: jnp.stack(_phi_functions(M * tau, k=4)))(
             jnp.asarray(taus, dtype)
         )
         steps, i = [], 1
         for ph in self.phases:
-            n_dense = ph.k_obs if ph.k_obs > 1 else 0
-            steps.append(self._exp_matrices(C, ph, phis[i], phis[i + 1 : i + 1 + n_dense]))
+            n_dense = ph.k_obs if ph.k_obs > 1 and not ph.hermite else 0
+            steps.append(self._exp_matrices(M, C, ph, phis[i], phis[i + 1 : i + 1 + n_dense]))
             i += 1 + n_dense
         # the particular solution y_p(0) = 0 on a fine grid dividing every h/2 and obs_dt:
         # exact propagator, the forcing integrated against it with its cubic interpolant
@@ -1098,7 +1149,7 @@ class BatchEngine:
         out_offset = _mm(yp[::m_obs], C.T) + off
         return ExpTables(steps, C.T, yp[:, :r], out_offset, jnp.asarray(params.gamma, dtype))
 
-    def _exp_matrices(self, C, phase, p_half, p_dense) -> ExpStep:
+    def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
         r = self.r
         h, k_obs = phase.dt, phase.k_obs
@@ -1106,45 +1157,68 @@ class BatchEngine:
         E, p1, p2, p3 = _double_phis(list(p_half[:4]))
         Q = (h / 2) * q1
         F1, F2, F3 = h * (p1 - 3 * p2 + 4 * p3), h * (p2 - 2 * p3), h * (-p2 + 4 * p3)
-        W_a = jnp.concatenate([E2.T, Q[:, :r].T], axis=0)
-        W_new = jnp.concatenate([E.T, F1[:, :r].T, 2 * F2[:, :r].T, F3[:, :r].T], axis=0)
+        W_lin = jnp.concatenate([E.T, E2[:r].T], axis=1)
+        Q_T = Q[:r, :r].T
+        # c = E2 a + Q (2 N(b) - N(U)) with a = E2 U + Q N(U): c_r = (E U)_r + N(U) (E2 Q -
+        # Q)_r^T + 2 N(b) Q_r^T (E2 E2 is E exactly: _double_phis squares E2)
+        G_T = _mm(E2[:r], Q[:, :r]).T
+        W_c = jnp.concatenate([G_T - Q_T, 2 * Q_T], axis=0)
+        W_new = jnp.concatenate([F1[:, :r].T, 2 * F2[:, :r].T, F3[:, :r].T], axis=0)
         if k_obs == 1:
-            return ExpStep(W_a, W_new, None)
-        # dense output: the quadratic through the stage values of N integrated exactly over
-        # [t, t + theta h] (theta = 1 is the step itself), one map per grid point
-        Ws = []
-        for i in range(k_obs):
-            theta = (i + 1) / k_obs
-            f0, f1, f2, f3 = (p_dense[i, k] for k in range(4))
-            th = theta * h
-            b1 = th * (f1 - 3 * theta * f2 + 4 * theta**2 * f3)
-            b2 = th * (2 * theta * f2 - 4 * theta**2 * f3)
-            b3 = th * (-theta * f2 + 4 * theta**2 * f3)
-            W = jnp.concatenate([f0.T, b1[:, :r].T, b2[:, :r].T, b3[:, :r].T], axis=0)
-            Ws.append(_mm(W, C.T))
-        return ExpStep(W_a, W_new, jnp.concatenate(Ws, axis=1))
+            W_dense = None
+        elif phase.hermite:
+            # value and h times the derivative of the deviation outputs z = C U at a step
+            # end: z' = C M U + C_r N(U)
+            top = jnp.concatenate([C.T, h * _mm(C, M).T], axis=1)
+            bot = jnp.concatenate([jnp.zeros((r, C.shape[0]), C.dtype), h * C[:, :r].T], axis=1)
+            W_dense = jnp.concatenate([top, bot], axis=0)
+        else:
+            # exact dense output: the quadratic through the stage values of N integrated
+            # exactly over [t, t + theta h] (theta = 1 is the step itself), one map per point
+            Ws = []
+            for i in range(k_obs):
+                theta = (i + 1) / k_obs
+                f0, f1, f2, f3 = (p_dense[i, k] for k in range(4))
+                th = theta * h
+                b1 = th * (f1 - 3 * theta * f2 + 4 * theta**2 * f3)
+                b2 = th * (2 * theta * f2 - 4 * theta**2 * f3)
+                b3 = th * (-theta * f2 + 4 * theta**2 * f3)
+                W = jnp.concatenate([f0.T, b1[:, :r].T, b2[:, :r].T, b3[:, :r].T], axis=0)
+                Ws.append(_mm(W, C.T))
+            W_dense = jnp.concatenate(Ws, axis=1)
+        return ExpStep(W_lin, Q_T, W_c, W_new, W_dense)
+
+    def _hermite(self, V0, V1, ph):
+        """Deviation outputs ``(B, k, q)`` at the k grid points of a step from their values
+        and h times their derivatives at both ends (``V = [z, h z']``); exact at the end."""
+        q, k = self.q, ph.k_obs
+        th = np.arange(1, k) / k
+        cf = np.stack([2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th, 3 * th**2 - 2 * th**3])
+        cf = np.concatenate([cf, (th**3 - th**2)[None]], axis=0)[:, None, :, None]
+        z0, d0, z1, d1 = V0[:, None, :q], V0[:, None, q:], V1[:, None, :q], V1[:, None, q:]
+        inner = ((cf[0] * z0 + cf[1] * d0) + cf[2] * z1) + cf[3] * d1
+        return jnp.concatenate([inner, z1], axis=1)
 
     def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
         """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
 
-        Returns ``(U1, N(U1), S)`` with S the stage matrix of the dense output.
+        Returns ``(U1, N(U1), S)`` with S the stage matrix of the exact dense output.
         """
-        r = self.r
+        D = self.D
         ym, ye = tb.yp_rows[i_mid], tb.yp_rows[i_end]
         gam = tb.gamma
 
         def N_(Z, yp):
-            return self._phi_rows(Z[:, :r] + yp[None, :], gam)
+            return self._phi_rows(Z + yp[None, :], gam)
 
-        a = _mm(jnp.concatenate([U, Nu], axis=1), st.W_a)
-        Na = N_(a, ym)
-        b = _mm(jnp.concatenate([U, Na], axis=1), st.W_a)
-        Nb = N_(b, ym)
-        c = _mm(jnp.concatenate([a, 2 * Nb - Nu], axis=1), st.W_a)
-        Nc = N_(c, ye)
-        S = jnp.concatenate([U, Nu, Na + Nb, Nc], axis=1)
-        U1 = _mm(S, st.W_new)
-        return U1, N_(U1, ye), S
+        P = _mm(U, st.W_lin)
+        EU, E2U = P[:, :D], P[:, D:]
+        Na = N_(E2U + _mm(Nu, st.Q_T), ym)
+        Nb = N_(E2U + _mm(Na, st.Q_T), ym)
+        Nc = N_(EU[:, : self.r] + _mm(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye)
+        Ns = jnp.concatenate([Nu, Na + Nb, Nc], axis=1)
+        U1 = EU + _mm(Ns, st.W_new)
+        return U1, N_(U1[:, : self.r], ye), (U, Ns)
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
@@ -1226,7 +1300,7 @@ class BatchEngine:
             uu=uu0,
             ne=ne0,
             nw=nw0,
-            soft_m=jnp.where(in_tail0, ne0, neg),
+            soft_m=jnp.where(in_tail0, _safe_sqrt(ne0), neg),
             soft_a=jnp.where(in_tail0, 1.0, 0.0).astype(dtype) * jnp.ones_like(ne0),
         )
 
@@ -1249,6 +1323,7 @@ class BatchEngine:
         out["uu"], out["ne"], out["nw"] = uu[:, -1], ne[:, -1], nw[:, -1]
         T_s = o.soft_temperature
         if T_s is not None:
+            ne = _safe_sqrt(ne)
             m_new = jnp.maximum(c["soft_m"], jnp.max(jnp.where(in_tail, ne, neg), axis=1))
             m_fin = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
             m_old = jnp.where(jnp.isfinite(c["soft_m"]), c["soft_m"], m_fin)
@@ -1332,12 +1407,17 @@ class BatchEngine:
                     f0 = f_start + 2 * m_half * k
                     return self._exp_step(tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half)
 
-                U, Nu = state
+                U, Nu = state[:2]
                 if ph.k_in == 1:
-                    U1, N1, S = step(mi, U, Nu)
+                    U1, N1, (Us, Ns) = step(mi, U, Nu)
+                    j_next = ph.j0 + mi * ph.k_obs + 1
+                    if ph.k_obs > 1 and ph.hermite:
+                        V1 = _mm(jnp.concatenate([U1, N1], axis=1), st.W_dense)
+                        return (U1, N1, V1), norms_at(self._hermite(state[2], V1, ph), j_next)
                     if ph.k_obs > 1:
+                        S = jnp.concatenate([Us, Ns], axis=1)
                         Zs = _mm(S, st.W_dense).reshape(U.shape[0], ph.k_obs, q)
-                        return (U1, N1), norms_at(Zs, ph.j0 + mi * ph.k_obs + 1)
+                        return (U1, N1), norms_at(Zs, j_next)
                 else:
 
                     def body(i, c):
@@ -1346,6 +1426,17 @@ class BatchEngine:
                     U1, N1 = jax.lax.fori_loop(0, ph.k_in, body, (U, Nu))
                 Zs = _mm(U1, tb.C_T)[:, None, :]
                 return (U1, N1), norms_at(Zs, ph.j0 + mi + 1)
+
+            def enter(pi, ph, state):
+                # a Hermite phase carries the outputs and their derivative at the step end
+                if ph.k_obs > 1 and ph.hermite:
+                    U, Nu = state
+                    V = _mm(jnp.concatenate([U, Nu], axis=1), tb.steps[pi].W_dense)
+                    return (U, Nu, V)
+                return state
+
+            def leave(state):
+                return state[:2]
 
             def final_state(state):
                 return state[0]
@@ -1399,6 +1490,12 @@ class BatchEngine:
             def final_state(Y):
                 return Y
 
+            def enter(pi, ph, Y):
+                return Y
+
+            def leave(Y):
+                return Y
+
         else:
             params = self._rk4_params(params)
             field, outputs = self._rk4_fns(params, graphs)
@@ -1417,6 +1514,12 @@ class BatchEngine:
 
             def final_state(Y):
                 return jax.vmap(lambda y: flatten_state(self.system, y))(Y)
+
+            def enter(pi, ph, Y):
+                return Y
+
+            def leave(Y):
+                return Y
 
         ne0, nf0, nw0, uu0 = (a[:, 0] for a in first)
         carry = (state0, self._init_metrics(ne0, nf0, nw0, uu0))
@@ -1439,13 +1542,18 @@ class BatchEngine:
 
             if o.checkpoint:
                 block = jax.checkpoint(block)
+            carry = (enter(pi, ph, carry[0]), carry[1])
             carry, (env, ys) = jax.lax.scan(block, carry, jnp.arange(ph.n_blocks))
+            carry = (leave(carry[0]), carry[1])
             envs.append(env)
             yss.append(ys)
         state, c = carry
         env = jnp.concatenate(envs, axis=0)
         ys = jnp.concatenate(yss, axis=0) if o.record_error_norm else None
-        env = env.at[0].max(ne0)  # (n_blocks, B)
+        env = _root(env.at[0].max(ne0))  # (n_blocks, B)
+        c = dict(c)
+        for name in ("ub", "ubf", "prev", "peak", "peak_w", "nw", "ne"):
+            c[name] = _root(c[name])
         Xf = final_state(state)
         finite = (
             jnp.all(jnp.isfinite(Xf), axis=1) & jnp.isfinite(c["peak"]) & jnp.isfinite(c["peak_w"])
@@ -1459,7 +1567,7 @@ class BatchEngine:
         if o.record_error_norm:
             Bp = ne0.shape[0]
             seq = jnp.moveaxis(ys, 0, 1).reshape(Bp, -1)  # (B, n_obs)
-            err_norm = jnp.concatenate([ne0[:, None], seq], axis=1).T
+            err_norm = _root(jnp.concatenate([ne0[:, None], seq], axis=1).T)
         return RawMetrics(
             ultimate_bound=c["ub"],
             ultimate_bound_follower=c["ubf"].T,

@@ -39,6 +39,14 @@ def short_engine(paper):
     return BatchEngine(paper.system, opts)
 
 
+@pytest.fixture(scope="module")
+def block5(paper, short_engine):
+    """Five runs, the jitted short engine and its result (one compile for the module)."""
+    Y0 = _initial_block(paper.system, paper.initial, jax.random.PRNGKey(20170702), 5)
+    run = jax.jit(short_engine.run)
+    return Y0, run, run(paper.params, Y0)
+
+
 def test_expm_matches_scipy():
     rng = np.random.default_rng(3)
     for scale in (1e-3, 1.0, 40.0):
@@ -94,11 +102,10 @@ def test_linear_form_reproduces_vector_field(paper, key):
 # --- batch == vmap(single) == loop(single), bitwise -----------------------------------------
 
 
-def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_engine):
-    """Bitwise: the sparse kernel does the same element-wise operations for every run."""
+def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, short_engine, block5):
+    """Bitwise: the kernel does the same operations for every run whatever the batch."""
     eng = short_engine
-    Y0 = _initial_block(paper.system, paper.initial, key, 5)
-    batch = jax.jit(eng.run)(paper.params, Y0)
+    Y0, run, batch = block5
     vm = jax.jit(jax.vmap(eng.run_single, in_axes=(None, 1), out_axes=-1))(paper.params, Y0)
     single = jax.jit(eng.run_single)
     loop = [single(paper.params, Y0[:, i]) for i in range(Y0.shape[1])]
@@ -110,21 +117,20 @@ def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, key, short_eng
         looped = np.stack([np.asarray(getattr(r, name)) for r in loop], axis=-1)
         np.testing.assert_array_equal(b, looped, err_msg=name)
     # a different block size gives the same runs bitwise too
-    part = jax.jit(eng.run)(paper.params, Y0[:, 2:])
+    part = run(paper.params, Y0[:, 2:])
     for name in ("ultimate_bound", "final_observer_error", "envelope"):
         np.testing.assert_array_equal(
             np.asarray(getattr(batch, name))[..., 2:], getattr(part, name), err_msg=name
         )
 
 
-def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, key, short_engine):
+def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, block5):
     """RK4 on the dense linear form, on the vmapped field with per-run graphs (the
     structured kernel) and with the graph as an edge list agree; each is bitwise across
     block sizes; RK4 agrees with ETDRK4."""
     from formjax.dynamics import EdgeWeights
 
-    Y0 = _initial_block(paper.system, paper.initial, key, 5)
-    ref = jax.jit(short_engine.run)(paper.params, Y0)
+    Y0, _, ref = block5
     eng = BatchEngine(paper.system, EngineOptions(**SHORT, dt=0.025, integrator="rk4"))
     run = jax.jit(eng.run)
     adj = np.asarray(paper.system.adjacency)
@@ -190,25 +196,62 @@ def _reference_rhs(ex):
     return rhs, outputs
 
 
-def _reference_metrics(ex, y0, horizon, tail, obs_dt=0.05):
-    """Metrics of one run from DOP853 at rtol = atol = 1e-12 on the observation grid."""
+def _affine_reference(ex):
+    """The reference closed loop as ``y' = M y + g(t) + gamma sin(y[:10])`` (padded), with M
+    and g read off the direct writing above at gamma = 0 (it is affine in y and its forcing
+    is one harmonic of d(t) = sin/cos(t + theta_i)), checked against it at random points:
+    the same independent reference, about 20 times cheaper per evaluation."""
+    import types
+
     rhs, outputs = _reference_rhs(ex)
-    t = observation_grid(horizon, obs_dt)
+    rhs0, _ = _reference_rhs(
+        types.SimpleNamespace(system=ex.system, params=ex.params._replace(gamma=np.float64(0)))
+    )
+    D = 26
+    g0 = rhs0(0.0, np.zeros(D))
+    M = np.stack([rhs0(0.0, np.eye(D)[k]) - g0 for k in range(D)], axis=1)
+    gc = (g0 - rhs0(np.pi, np.zeros(D))) / 2
+    gs = rhs0(np.pi / 2, np.zeros(D)) - (g0 - gc)
+    gk = g0 - gc
+    gam = float(ex.params.gamma)
+
+    def fast(t, y):
+        out = M @ y + gk + gs * np.sin(t) + gc * np.cos(t)
+        out[:10] += gam * np.sin(y[:10])
+        return out
+
+    rng = np.random.default_rng(1)
+    for t in (0.7, 13.1):
+        y = rng.normal(size=D) * 3
+        np.testing.assert_allclose(fast(t, y), rhs(t, y), rtol=1e-12, atol=1e-11)
+    return fast, outputs
+
+
+def _reference_metrics(ex, y0, horizon, tail, obs_dt=(0.05,)):
+    """Metrics of one run from DOP853 at rtol = atol = 1e-12, on each observation grid of
+    ``obs_dt`` (a tuple: one solve, a dict of metrics per grid; a float: its metrics)."""
+    rhs, outputs = _affine_reference(ex)
+    grids = obs_dt if isinstance(obs_dt, tuple) else (obs_dt,)
+    t = observation_grid(horizon, min(grids))
     sol = scipy.integrate.solve_ivp(
         rhs, (0, horizon), np.asarray(y0), method="DOP853", rtol=1e-12, atol=1e-12, t_eval=t
     )
     assert sol.success
     outs = [outputs(tk, yk) for tk, yk in zip(sol.t, sol.y.T, strict=True)]
-    return metrics_from_samples(
-        t,
-        np.stack([o[6] for o in outs]),
-        np.stack([o[7] for o in outs]),
-        np.stack([o[5] for o in outs]),
-        horizon=horizon,
-        tail=tail,
-        obs_dt=obs_dt,
-        envelope_dt=max(0.5, obs_dt),
-    )
+    res = {}
+    for dt in grids:
+        sub = slice(None, None, round(dt / min(grids)))
+        res[dt] = metrics_from_samples(
+            t[sub],
+            np.stack([o[6] for o in outs])[sub],
+            np.stack([o[7] for o in outs])[sub],
+            np.stack([o[5] for o in outs])[sub],
+            horizon=horizon,
+            tail=tail,
+            obs_dt=dt,
+            envelope_dt=max(0.5, dt),
+        )
+    return res if isinstance(obs_dt, tuple) else res[obs_dt]
 
 
 def test_ultimate_bound_matches_dop853_reference(paper, key):
@@ -234,8 +277,16 @@ def _pilot_states(ex, n, seed=0):
     return _initial_block(ex.system, formjax.InitialConditions(), key, n)
 
 
+@pytest.fixture(scope="module")
+def ref30(paper):
+    """DOP853 metrics of the study's first two runs (seed 0), 30 s, tail 10 s, on the
+    0.05 s and the 0.5 s grids (one solve per run)."""
+    Y0 = _pilot_states(paper, 2)
+    return Y0, [_reference_metrics(paper, Y0[:, i], 30.0, 10.0, (0.05, 0.5)) for i in range(2)]
+
+
 @pytest.mark.parametrize("stiffer", [False, True])
-def test_automatic_step_meets_its_tolerance(paper, stiffer):
+def test_automatic_step_meets_its_tolerance(paper, stiffer, ref30):
     """The step chosen by accuracy gives the ultimate bound to rtol against DOP853, on the
     example and on a stiffer, more nonlinear variant (observer gain x 2, gamma x 10)."""
     import types
@@ -250,22 +301,25 @@ def test_automatic_step_meets_its_tolerance(paper, stiffer):
     )
     acc = opts.accuracy
     assert acc.rule == "accuracy" and acc.dt == opts.dt and acc.estimated_error <= rtol
-    Y0 = _pilot_states(ex, 2)
+    Y0, refs = ref30
     got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
     for i in range(2):
-        ref = _reference_metrics(ex, Y0[:, i], 30.0, 10.0)["ultimate_bound"]
+        if stiffer:
+            ref = _reference_metrics(ex, Y0[:, i], 30.0, 10.0)["ultimate_bound"]
+        else:
+            ref = refs[i][0.05]["ultimate_bound"]
         assert abs(float(got[i]) / ref - 1) <= rtol, (i, opts.dt)
 
 
-def test_coarse_observation_grid_is_right(paper):
+def test_coarse_observation_grid_is_right(paper, ref30):
     """obs_dt = 0.5 s: the bound on that grid (a max over fewer points) to rtol."""
     opts = EngineOptions(horizon=30.0, tail=10.0, obs_dt=0.5, pilot_runs=8).resolve(
         paper.system, paper.params
     )
-    Y0 = _pilot_states(paper, 2)
+    Y0, refs = ref30
     got = jax.jit(BatchEngine(paper.system, opts).run)(paper.params, Y0).ultimate_bound
     for i in range(2):
-        ref = _reference_metrics(paper, Y0[:, i], 30.0, 10.0, obs_dt=0.5)["ultimate_bound"]
+        ref = refs[i][0.5]["ultimate_bound"]
         assert abs(float(got[i]) / ref - 1) <= opts.rtol
 
 
@@ -314,10 +368,8 @@ def test_gradients_forward_reverse_and_finite_differences(paper, key):
     assert np.all(np.isfinite(rev))
 
 
-def test_new_params_do_not_recompile(paper, key, short_engine):
-    f = jax.jit(short_engine.run)
-    Y0 = _initial_block(paper.system, paper.initial, key, 5)
-    f(paper.params, Y0)
+def test_new_params_do_not_recompile(paper, block5):
+    Y0, f, _ = block5
     n = f._cache_size()
     f(paper.params._replace(c=np.float64(7.0), gamma=np.float64(0.05)), Y0)
     assert f._cache_size() == n
@@ -379,7 +431,7 @@ def test_bad_initial_block_shape(short_engine, paper):
         short_engine.run(paper.params, jnp.zeros((25, 3)))
 
 
-def test_float32_mode_runs_in_float32_and_agrees_with_float64(paper, key, short_engine):
+def test_float32_mode_runs_in_float32_and_agrees_with_float64(paper, block5):
     def cast(dtype):
         return jax.tree_util.tree_map(
             lambda a: (
@@ -388,9 +440,7 @@ def test_float32_mode_runs_in_float32_and_agrees_with_float64(paper, key, short_
             paper.params,
         )
 
-    Y0 = _initial_block(paper.system, paper.initial, key, 8)
-    run = jax.jit(short_engine.run)
-    o64 = run(cast(jnp.float64), Y0)
+    Y0, run, o64 = block5
     o32 = run(cast(jnp.float32), Y0.astype(jnp.float32))
     assert o32.ultimate_bound.dtype == jnp.float32
     np.testing.assert_allclose(o32.ultimate_bound, o64.ultimate_bound, rtol=1e-3)

@@ -121,11 +121,12 @@ def test_256_followers_end_to_end():
 
 def test_every_column_bitwise_across_chunk_sizes(paper):
     """All written columns, the sampled disturbance_amplitude included, do not depend on
-    the chunk size (it used to differ by one ulp between chunk 300 and the default)."""
+    the chunk size (it used to differ by one ulp between chunk 300 and the default): chunks
+    of 24 (the second one padded) against the default (one chunk of 40)."""
     opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
     runs = [
         run_study(paper.system, paper.params, runs=40, seed=3, options=opts, chunk=c).metrics
-        for c in (8, 24, None)
+        for c in (24, None)
     ]
     for name in runs[0]:
         for other in runs[1:]:

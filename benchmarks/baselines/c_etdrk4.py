@@ -43,13 +43,19 @@ def _build(defs, build_dir=None) -> Path:
 class CExpKernel:
     """ETDRK4 at step ``h`` for the benchmark problem ``p`` (formjax's matrices)."""
 
-    def __init__(self, p, h, block=8, build_dir=None):
+    def __init__(self, p, h, block=8, build_dir=None, dense_output="exact"):
         import jax
 
         from formjax.engine import BatchEngine, EngineOptions
 
         opts = EngineOptions(
-            horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, dt=h, integrator="exp", warmup=0.0
+            horizon=p.horizon,
+            tail=p.tail,
+            obs_dt=p.obs_dt,
+            dt=h,
+            integrator="exp",
+            warmup=0.0,
+            dense_output=dense_output,
         )
         eng = BatchEngine(p.system, opts)
         (ph,) = eng.phases
@@ -57,9 +63,16 @@ class CExpKernel:
         N, n, _m, _s = eng.dims
         self.ne, self.q, self.ko = N * n, eng.q, ph.k_obs
         st = tb.steps[0]
-        self.W_a = np.ascontiguousarray(st.W_a)
-        self.W_new = np.ascontiguousarray(st.W_new)
-        if ph.k_obs > 1:
+        self.W_lin, self.Q_T, self.W_c, self.W_new = (
+            np.ascontiguousarray(a) for a in (st.W_lin, st.Q_T, st.W_c, st.W_new)
+        )
+        herm = ph.k_obs > 1 and ph.hermite
+        if herm:
+            Wd = np.asarray(st.W_dense)
+            self.W_e = np.ascontiguousarray(
+                np.concatenate([Wd[:, : self.ne], Wd[:, eng.q : eng.q + self.ne]], axis=1)
+            )
+        elif ph.k_obs > 1:
             Wd = np.asarray(st.W_dense).reshape(st.W_dense.shape[0], ph.k_obs, eng.q)
             self.W_e = np.ascontiguousarray(Wd[:, :, : self.ne].reshape(Wd.shape[0], -1))
         else:
@@ -77,13 +90,29 @@ class CExpKernel:
             f"-DNE={self.ne}",
             f"-DKO={ph.k_obs}",
             f"-DBL={block}",
+            f"-DHERM={int(herm)}",
         ]
         self.path = _build(defs, build_dir)
         self.lib = ctypes.CDLL(str(self.path))
         dp = ctypes.POINTER(ctypes.c_double)
         L = ctypes.c_long
         self.lib.fj_etdrk4.restype = None
-        self.lib.fj_etdrk4.argtypes = [L, dp, dp, dp, dp, dp, L, dp, L, L, ctypes.c_double, dp]
+        self.lib.fj_etdrk4.argtypes = [
+            L,
+            dp,
+            dp,
+            dp,
+            dp,
+            dp,
+            dp,
+            dp,
+            L,
+            dp,
+            L,
+            L,
+            ctypes.c_double,
+            dp,
+        ]
         self.lib.fj_set_threads.argtypes = [ctypes.c_int]
         if self.lib.fj_dim() != self.dim:
             raise RuntimeError("C kernel dimension mismatch")
@@ -104,7 +133,9 @@ class CExpKernel:
         self.lib.fj_etdrk4(
             len(y0s),
             dp(y0s),
-            dp(self.W_a),
+            dp(self.W_lin),
+            dp(self.Q_T),
+            dp(self.W_c),
             dp(self.W_new),
             dp(self.W_e),
             dp(self.yp),

@@ -4,8 +4,10 @@
  *
  * The scheme is formjax's (formjax/engine.py, "exp"): the same matrices, computed by
  * formjax once per study and passed in (so both integrate exactly the same discrete
- * system), the same nonlinear rows, the same exact dense output of e(t) at the grid points
- * inside a step. Only the ultimate bound is computed (the C RK4 kernel does the same).
+ * system), the same nonlinear rows, the same stages formed on the nonlinear rows only, the
+ * same output of e(t) at the grid points inside a step (exact dense output, or with HERM=1
+ * cubic Hermite interpolation from the step ends). Only the ultimate bound is computed (the
+ * C RK4 kernel does the same).
  *
  * Layout: runs in blocks of BL, structure of arrays (every state component a vector of BL
  * doubles, the innermost loops across runs vectorise); the products Y @ W are loops over
@@ -13,7 +15,7 @@
  *
  * Build: gcc -O3 -march=native -fopenmp -fPIC -shared -DDIM=26 -DNR=10 -DNE=8 -DKO=5 -DBL=8
  *   DIM = D, NR = rows of the nonlinearity (leader + followers' x), NE = N n (the
- *   formation error), KO = grid points per step.
+ *   formation error), KO = grid points per step, HERM = 1 for Hermite output.
  */
 #include <math.h>
 #include <omp.h>
@@ -38,7 +40,10 @@
 #define BL 8
 #endif
 
-#define KA (DIM + NR)
+#ifndef HERM
+#define HERM 0
+#endif
+
 #define KN (DIM + 3 * NR)
 
 static inline double fj_sin(double x) {
@@ -58,13 +63,13 @@ static inline double fj_sin(double x) {
     return (n & 2) ? -v : v;
 }
 
-/* out[j][:] = sum_i in[i][:] W[i][j] for i < K (W row-major, K x J) */
+/* out[j][:] = (base ? base[j][:] : 0) + sum_i in[i][:] W[i][j] for i < K (W: K x J) */
 static inline void gemm(int K, int J, const double *restrict W, double in[][BL],
-                        double out[][BL]) {
+                        double base[][BL], double out[][BL]) {
     for (int j = 0; j < J; j++) {
         double acc[BL];
 #pragma omp simd
-        for (int r = 0; r < BL; r++) acc[r] = 0.0;
+        for (int r = 0; r < BL; r++) acc[r] = base ? base[j][r] : 0.0;
         for (int i = 0; i < K; i++) {
             double w = W[i * J + j];
 #pragma omp simd
@@ -82,22 +87,38 @@ static inline void nonlin(double gamma, const double *restrict yp, double z[][BL
         for (int r = 0; r < BL; r++) out[i][r] = gamma * fj_sin(z[i][r] + yp[i]);
 }
 
+static inline void bound(const double *restrict o, double e[][BL], double *ub) {
+    for (int r = 0; r < BL; r++) {
+        double ss = 0.0;
+        for (int i = 0; i < NE; i++) {
+            double v = e[i][r] + o[i];
+            ss += v * v;
+        }
+        double n = sqrt(ss);
+        ub[r] = n > ub[r] ? n : ub[r];
+    }
+}
+
 int fj_dim(void) { return DIM; }
 
 void fj_set_threads(int n) { omp_set_num_threads(n); }
 
 /*
- * y0 (R, DIM) row-major; W_a (KA, DIM); W_new (KN, DIM); W_e (KN, KO*NE) (e part of the
- * dense output; KO == 1: W_e is C_e^T (DIM, NE)); yp (n_fine + 1, NR) with the half-step
- * of index k at k * m_half; off (n_obs + 1, NE) the e-offsets; out (R,).
+ * y0 (R, DIM) row-major; W_lin (DIM, DIM + NR); Q_T (NR, NR); W_c (2 NR, NR);
+ * W_new (3 NR, DIM); W_e: exact output (KN, KO*NE), Hermite (DIM + NR, 2 NE) = [e, h e'],
+ * KO == 1: C_e^T (DIM, NE); yp (n_fine + 1, NR) with the half-step of index k at
+ * k * m_half; off (n_obs + 1, NE) the e-offsets; out (R,).
  */
-void fj_etdrk4(long R, const double *y0, const double *W_a, const double *W_new,
-               const double *W_e, const double *yp, long m_half, const double *off,
-               long n_steps, long j_tail, double gamma, double *out) {
+void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
+               const double *W_c, const double *W_new, const double *W_e, const double *yp,
+               long m_half, const double *off, long n_steps, long j_tail, double gamma,
+               double *out) {
     long n_blocks = (R + BL - 1) / BL;
 #pragma omp parallel for schedule(dynamic, 4)
     for (long blk = 0; blk < n_blocks; blk++) {
-        double S[KN][BL], A[KA][BL], T[DIM][BL], Nb[NR][BL], Nc[NR][BL], E[KO * NE][BL];
+        /* S = [U, N(U), N(a) + N(b), N(c)]; P = [E U, (E2 U)_r] */
+        double S[KN][BL], P[DIM + NR][BL], X[NR][BL], Na[NR][BL], NB[2 * NR][BL];
+        double E[KO * NE][BL], V[2][2 * NE][BL];
         double ub[BL];
         long base = blk * BL;
         for (int i = 0; i < DIM; i++)
@@ -107,58 +128,49 @@ void fj_etdrk4(long R, const double *y0, const double *W_a, const double *W_new,
             }
         for (int r = 0; r < BL; r++) ub[r] = -INFINITY;
         nonlin(gamma, yp, S, S + DIM); /* N(U0) */
+        if (HERM) gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[0]);
         for (long k = 0; k < n_steps; k++) {
             const double *ym = yp + (2 * k + 1) * m_half * NR;
             const double *ye = yp + (2 * k + 2) * m_half * NR;
-            /* a = [U, Nu] W_a */
-            gemm(KA, DIM, W_a, S, A);
-            nonlin(gamma, ym, A, A + DIM); /* Na, kept beside a */
-            /* b = [U, Na] W_a */
+            gemm(DIM, DIM + NR, W_lin, S, NULL, P);
+            gemm(NR, NR, Q_T, S + DIM, P + DIM, X);
+            nonlin(gamma, ym, X, Na);
+            gemm(NR, NR, Q_T, Na, P + DIM, X);
             for (int i = 0; i < NR; i++)
 #pragma omp simd
-                for (int r = 0; r < BL; r++) {
-                    double t = S[DIM + i][r];
-                    S[DIM + i][r] = A[DIM + i][r];
-                    A[DIM + i][r] = t; /* A holds [a, Nu] now, S holds [U, Na] */
+                for (int r = 0; r < BL; r++) NB[i][r] = S[DIM + i][r];
+            nonlin(gamma, ym, X, NB + NR);
+            gemm(2 * NR, NR, W_c, NB, P, X);
+            nonlin(gamma, ye, X, S + DIM + 2 * NR); /* N(c) */
+            for (int i = 0; i < NR; i++)
+#pragma omp simd
+                for (int r = 0; r < BL; r++) S[DIM + NR + i][r] = Na[i][r] + NB[NR + i][r];
+            if (KO > 1 && !HERM) gemm(KN, KO * NE, W_e, S, NULL, E);
+            gemm(3 * NR, DIM, W_new, S + DIM, P, S); /* U1 = E U + Ns W_new */
+            nonlin(gamma, ye, S, S + DIM);
+            if (KO == 1) gemm(DIM, NE, W_e, S, NULL, E);
+            if (HERM && KO > 1) {
+                int c = (k + 1) & 1;
+                gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[c]);
+                for (int q = 1; q < KO; q++) {
+                    double th = (double)q / KO, t2 = th * th, t3 = t2 * th;
+                    double a0 = 2 * t3 - 3 * t2 + 1, a1 = t3 - 2 * t2 + th, a2 = 3 * t2 - 2 * t3,
+                           a3 = t3 - t2;
+                    for (int i = 0; i < NE; i++)
+#pragma omp simd
+                        for (int r = 0; r < BL; r++)
+                            E[(q - 1) * NE + i][r] = a0 * V[1 - c][i][r] +
+                                                     a1 * V[1 - c][NE + i][r] +
+                                                     a2 * V[c][i][r] + a3 * V[c][NE + i][r];
                 }
-            gemm(KA, DIM, W_a, S, T);
-            nonlin(gamma, ym, T, Nb);
-            /* c = [a, 2 Nb - Nu] W_a; then S = [U, Nu, Na + Nb, Nc] */
-            for (int i = 0; i < NR; i++)
+                for (int i = 0; i < NE; i++)
 #pragma omp simd
-                for (int r = 0; r < BL; r++) {
-                    double nu = A[DIM + i][r], na = S[DIM + i][r];
-                    A[DIM + i][r] = 2.0 * Nb[i][r] - nu;
-                    S[DIM + i][r] = nu;
-                    S[DIM + NR + i][r] = na + Nb[i][r];
-                }
-            gemm(KA, DIM, W_a, A, T);
-            nonlin(gamma, ye, T, Nc);
-            for (int i = 0; i < NR; i++)
-#pragma omp simd
-                for (int r = 0; r < BL; r++) S[DIM + 2 * NR + i][r] = Nc[i][r];
-            /* e at the grid points of this step, then the new state */
-            if (KO > 1) gemm(KN, KO * NE, W_e, S, E);
-            gemm(KN, DIM, W_new, S, T);
-            if (KO == 1) gemm(DIM, NE, W_e, T, E);
+                    for (int r = 0; r < BL; r++) E[(KO - 1) * NE + i][r] = V[c][i][r];
+            }
             for (int q = 0; q < KO; q++) {
                 long j = k * KO + q + 1;
-                if (j < j_tail) continue;
-                const double *o = off + j * NE;
-                for (int r = 0; r < BL; r++) {
-                    double ss = 0.0;
-                    for (int i = 0; i < NE; i++) {
-                        double e = E[q * NE + i][r] + o[i];
-                        ss += e * e;
-                    }
-                    double n = sqrt(ss);
-                    ub[r] = n > ub[r] ? n : ub[r];
-                }
+                if (j >= j_tail) bound(off + j * NE, E + q * NE, ub);
             }
-            for (int i = 0; i < DIM; i++)
-#pragma omp simd
-                for (int r = 0; r < BL; r++) S[i][r] = T[i][r];
-            nonlin(gamma, ye, S, S + DIM);
         }
         for (int r = 0; r < BL; r++)
             if (base + r < R) out[base + r] = ub[r];

@@ -1,0 +1,81 @@
+"""formjax's exponential kernel against the C kernels, in one process, interleaved.
+
+Usage (from the repository root)::
+
+    python benchmarks/ratio.py [--runs 2048] [--reps 3] [--dt 0.25] [--warmup 0]
+
+On a shared machine absolute timings drift with the load; the three entries are timed in
+turn, ``--reps`` times, on the same runs, and the ratios are taken per repetition, so each
+ratio compares numbers measured within seconds of each other. One thread / one XLA device
+each. Prints the runs/s of each entry per repetition and the median ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=2048)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--dt", type=float, default=0.25)
+    ap.add_argument("--warmup", type=float, default=0.0, help="formjax start-up phase (s)")
+    ap.add_argument("--dense", default="auto", help="formjax dense_output")
+    a = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from benchmarks.baselines.c_etdrk4 import CExpKernel
+    from benchmarks.baselines.c_kernel import CKernel
+    from benchmarks.formjax_entry import FormjaxEntry
+    from benchmarks.problem import make_problem
+
+    p = make_problem()
+    y0s = p.initial_states(a.runs)
+    fj = FormjaxEntry(
+        p, dt=a.dt, chunk=a.runs, integrator="exp", warmup=a.warmup, dense_output=a.dense
+    )
+    t = time.perf_counter()
+    fj.compile()
+    print(
+        f"formjax compile {time.perf_counter() - t:.2f} s "
+        f"(dt = {fj.dt}, warmup {a.warmup}, {a.dense})"
+    )
+    crk = CKernel(p)
+    cex = CExpKernel(p, a.dt, dense_output="hermite" if a.dense == "hermite" else "exact")
+    entries = {
+        "formjax exp": lambda: fj.bounds(y0s),
+        "C RK4 0.025": lambda: crk.bounds(y0s, 0.025, threads=1),
+        f"C ETDRK4 {a.dt:g}": lambda: cex.bounds(y0s, threads=1),
+    }
+    ubs = {k: f() for k, f in entries.items()}  # warm-up call, and the bounds
+    ref = ubs["C RK4 0.025"]
+    for k, ub in ubs.items():
+        print(f"{k}: max rel. diff. to C RK4 {np.max(np.abs(ub / ref - 1)):.2e}")
+    rates = {k: [] for k in entries}
+    for _ in range(a.reps):
+        for k, f in entries.items():
+            t = time.perf_counter()
+            f()
+            rates[k].append(a.runs / (time.perf_counter() - t))
+    for k, r in rates.items():
+        print(f"{k:16s} runs/s " + " ".join(f"{x:8.0f}" for x in r))
+    names = list(entries)
+    fjr = np.asarray(rates[names[0]])
+    for k in names[1:]:
+        print(f"formjax / {k}: median {np.median(fjr / np.asarray(rates[k])):.2f}")
+
+
+if __name__ == "__main__":
+    main()

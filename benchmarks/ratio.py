@@ -7,7 +7,9 @@ Usage (from the repository root)::
 On a shared machine absolute timings drift with the load; the three entries are timed in
 turn, ``--reps`` times, on the same runs, and the ratios are taken per repetition, so each
 ratio compares numbers measured within seconds of each other. One thread / one XLA device
-each. Prints the runs/s of each entry per repetition and the median ratios.
+each. Prints the runs/s of each entry per repetition, by wall time and per CPU-second of
+the process (every entry is single-threaded, so the second is less sensitive to other
+processes on the machine), and the median ratios.
 """
 
 from __future__ import annotations
@@ -64,17 +66,25 @@ def main(argv=None):
     for k, ub in ubs.items():
         print(f"{k}: max rel. diff. to C RK4 {np.max(np.abs(ub / ref - 1)):.2e}")
     rates = {k: [] for k in entries}
+    cpu = {k: [] for k in entries}
     for _ in range(a.reps):
         for k, f in entries.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             f()
             rates[k].append(a.runs / (time.perf_counter() - t))
-    for k, r in rates.items():
-        print(f"{k:16s} runs/s " + " ".join(f"{x:8.0f}" for x in r))
+            cpu[k].append(a.runs / (time.process_time() - c))
+    for k in entries:
+        print(
+            f"{k:16s} runs/s wall "
+            + " ".join(f"{x:8.0f}" for x in rates[k])
+            + "   per CPU-second "
+            + " ".join(f"{x:8.0f}" for x in cpu[k])
+        )
     names = list(entries)
-    fjr = np.asarray(rates[names[0]])
-    for k in names[1:]:
-        print(f"formjax / {k}: median {np.median(fjr / np.asarray(rates[k])):.2f}")
+    for label, tab in (("wall", rates), ("CPU time", cpu)):
+        fjr = np.asarray(tab[names[0]])
+        for k in names[1:]:
+            print(f"formjax / {k} ({label}): median {np.median(fjr / np.asarray(tab[k])):.2f}")
 
 
 if __name__ == "__main__":

@@ -227,7 +227,7 @@ def _affine_reference(ex):
     return fast, outputs
 
 
-def _reference_metrics(ex, y0, horizon, tail, obs_dt=(0.05,)):
+def _reference_metrics(ex, y0, horizon, tail, obs_dt=0.05):
     """Metrics of one run from DOP853 at rtol = atol = 1e-12, on each observation grid of
     ``obs_dt`` (a tuple: one solve, a dict of metrics per grid; a float: its metrics)."""
     rhs, outputs = _affine_reference(ex)

@@ -1195,6 +1195,7 @@ class BatchEngine:
         th = np.arange(1, k) / k
         cf = np.stack([2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th, 3 * th**2 - 2 * th**3])
         cf = np.concatenate([cf, (th**3 - th**2)[None]], axis=0)[:, None, :, None]
+        cf = jnp.asarray(cf, V0.dtype)
         z0, d0, z1, d1 = V0[:, None, :q], V0[:, None, q:], V1[:, None, :q], V1[:, None, q:]
         inner = ((cf[0] * z0 + cf[1] * d0) + cf[2] * z1) + cf[3] * d1
         return jnp.concatenate([inner, z1], axis=1)

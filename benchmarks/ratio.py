@@ -33,6 +33,7 @@ def main(argv=None):
     ap.add_argument("--dt", type=float, default=0.25)
     ap.add_argument("--warmup", type=float, default=0.0, help="formjax start-up phase (s)")
     ap.add_argument("--dense", default="auto", help="formjax dense_output")
+    ap.add_argument("--c-dense", default="hermite", help="C ETDRK4 output: exact or hermite")
     a = ap.parse_args(argv)
 
     import jax
@@ -55,11 +56,11 @@ def main(argv=None):
         f"(dt = {fj.dt}, warmup {a.warmup}, {a.dense})"
     )
     crk = CKernel(p)
-    cex = CExpKernel(p, a.dt, dense_output="hermite" if a.dense == "hermite" else "exact")
+    cex = CExpKernel(p, a.dt, dense_output=a.c_dense)
     entries = {
         "formjax exp": lambda: fj.bounds(y0s),
         "C RK4 0.025": lambda: crk.bounds(y0s, 0.025, threads=1),
-        f"C ETDRK4 {a.dt:g}": lambda: cex.bounds(y0s, threads=1),
+        f"C ETDRK4 {a.dt:g} {a.c_dense}": lambda: cex.bounds(y0s, threads=1),
     }
     ubs = {k: f() for k, f in entries.items()}  # warm-up call, and the bounds
     ref = ubs["C RK4 0.025"]

@@ -25,9 +25,11 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     by the stiff linear modes. The batch is laid out runs-first, ``(B, D)``, and every
     product is ``Y @ W`` with the batch as the GEMM's rows: XLA:CPU's GEMM computes each
     row with the same operations whatever the number of rows (measured; the column layout
-    ``W @ Y`` is not), so a run's result is bitwise independent of the batch. Outputs on
-    the observation grid between step ends come from cubic Hermite interpolation of the
-    (affine) outputs, exact at the step ends.
+    ``W @ Y`` is not), so a run's result is bitwise independent of the batch. The stages
+    are formed on the nonlinear rows only (:class:`ExpStep`). Outputs on the observation
+    grid between step ends: the scheme's exact dense output in a phase starting at t = 0,
+    cubic Hermite interpolation from the step ends after the start-up phase
+    (``EngineOptions.dense_output``).
 ``"rk4"`` (explicit)
     Classical RK4. Up to ``EXP_MAX_STATE`` states and one graph for all runs: on the dense
     linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the exponential

@@ -52,6 +52,7 @@ import dataclasses
 import fractions
 import math
 import warnings
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -1016,10 +1017,21 @@ class BatchEngine:
     graph weights do not recompile), differentiable in forward and reverse mode.
     """
 
-    def __init__(self, system: FormationSystem, options: EngineOptions, params=None):
+    def __init__(
+        self,
+        system: FormationSystem,
+        options: EngineOptions,
+        params=None,
+        *,
+        on_block: Callable[[int, int], None] | None = None,
+    ):
         if options.dt is None:
             raise ValueError("`options.dt` is None; call options.resolve(system, params) first")
         self.system = system
+        # progress hook: called on the host as on_block(blocks_done, blocks_total) after each
+        # envelope block of a run() (once per device when sharded); it reads no result, so
+        # the numbers are those of an engine without it
+        self.on_block = on_block
         integ = options.integrator
         if integ == "auto":
             integ = options.integrator_for(system)
@@ -1534,6 +1546,8 @@ class BatchEngine:
         ne0, nf0, nw0, uu0 = (a[:, 0] for a in first)
         carry = (state0, self._init_metrics(ne0, nf0, nw0, uu0))
         envs, yss = [], []
+        total_blocks = sum(ph.n_blocks for ph in self.phases)
+        first_block = 0
         for pi, ph in enumerate(self.phases):
             mpb = K // ph.k_obs
 
@@ -1544,10 +1558,13 @@ class BatchEngine:
                 mets = self._accumulate(mets, js, ne, nf, nw, uu)
                 return (state, mets), ne
 
-            def block(carry, b, mpb=mpb, macro_acc=macro_acc):
+            def block(carry, b, mpb=mpb, macro_acc=macro_acc, first=first_block):
                 mis = b * mpb + jnp.arange(mpb)
                 carry, nes = jax.lax.scan(macro_acc, carry, mis)
                 nes = jnp.moveaxis(nes, 0, 1).reshape(nes.shape[1], -1)  # (B, K)
+                if self.on_block is not None:
+                    # the block's output as an operand orders the call after the block
+                    jax.debug.callback(self._report_block, first + b, total_blocks, nes[0, 0])
                 return carry, (jnp.max(nes, axis=1), nes if o.record_error_norm else None)
 
             if o.checkpoint:
@@ -1555,6 +1572,7 @@ class BatchEngine:
             carry = (enter(pi, ph, carry[0]), carry[1])
             carry, (env, ys) = jax.lax.scan(block, carry, jnp.arange(ph.n_blocks))
             carry = (leave(carry[0]), carry[1])
+            first_block += ph.n_blocks
             envs.append(env)
             yss.append(ys)
         state, c = carry
@@ -1592,6 +1610,9 @@ class BatchEngine:
             soft_bound=soft,
             error_norm=err_norm,
         )
+
+    def _report_block(self, index, total, _marker) -> None:
+        self.on_block(int(index) + 1, int(total))
 
     def run_single(self, params: Params, y0, graph=None, *, tables=None) -> RawMetrics:
         """One run (``y0`` of shape (D,)): :meth:`run` on a block of one, batch axis dropped."""

@@ -227,10 +227,12 @@ def chunk_runner(
     initial: InitialConditions,
     chunk: int,
     devices: Sequence[Any] | None = None,
+    *,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> Callable:
     """A jitted ``f(params, key, start) -> (RawMetrics, extra)`` for runs ``start ..
     start + chunk - 1``; ``start`` is the first run id as a ``(hi, lo)`` uint32 pair
-    (:func:`_start`).
+    (:func:`_start`). ``on_block`` is the engine's progress hook (:class:`BatchEngine`).
 
     Sampling happens inside the program (:func:`run_key` per run; with ``initial.graphs``
     every run also draws its own digraph from the key stream ``GRAPH_STREAM`` and
@@ -240,7 +242,7 @@ def chunk_runner(
     sampled columns: ``disturbance_amplitude`` (max_i ||w_i(0)||) and, with per-run graphs,
     ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
     """
-    engine = BatchEngine(system, options)
+    engine = BatchEngine(system, options, on_block=on_block)
     devices = list(devices) if devices is not None else [jax.local_devices()[0]]
     nd = len(devices)
     if chunk % (nd * SIMD_PAD):
@@ -305,6 +307,23 @@ def chunk_runner(
 _RUNNER_CACHE: dict = {}
 
 
+class _BlockRelay:
+    """The progress hook compiled into in-process chunk programs: forwards the engine's
+    ``(blocks_done, blocks_total)`` to whatever ``target`` the running study set (none: the
+    call does nothing), so one compiled program serves studies with and without a bar."""
+
+    def __init__(self):
+        self.target: Callable[[float], None] | None = None
+
+    def __call__(self, done: int, total: int) -> None:
+        target = self.target
+        if target is not None:
+            target(done / total)
+
+
+_RELAY = _BlockRelay()
+
+
 def _compiled_runner(system, options, initial, chunk, devices, params):
     """The chunk program compiled once per (system, options, initial, chunk, devices).
 
@@ -321,7 +340,7 @@ def _compiled_runner(system, options, initial, chunk, devices, params):
     if hit is not None and hit[0] is system:
         return hit[1], 0.0
     t0 = time.perf_counter()
-    fn = chunk_runner(system, options, initial, chunk, devices)
+    fn = chunk_runner(system, options, initial, chunk, devices, on_block=_RELAY)
     compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
     dt = time.perf_counter() - t0
     if len(_RUNNER_CACHE) > 8:
@@ -524,6 +543,9 @@ def _execute(
     computed = 0
     if cluster is None:
         results: Iterable = (spec.compute(first, n, devices) for first, n in tasks)
+        if progress is not None:  # within a chunk: the engine reports each envelope block
+            sizes = iter([n for _, n in tasks])
+            results = _within_chunks(results, sizes, progress, lambda: done + computed, total, t0)
     else:
         from .cluster import map_chunks
 
@@ -535,6 +557,21 @@ def _execute(
         if progress is not None:
             progress(done + computed, total, time.perf_counter() - t0)
     return {"wall_s": time.perf_counter() - t0, "compile_s": compile_s, "computed": computed}
+
+
+def _within_chunks(results, sizes, progress, done_before, total, t0):
+    """``results`` with the engine's block reports turned into ``progress`` calls."""
+    for n in sizes:
+
+        def partial(fraction, n=n):
+            progress(done_before() + int(fraction * n), total, time.perf_counter() - t0)
+
+        _RELAY.target = partial
+        try:
+            item = next(results)
+        finally:
+            _RELAY.target = None
+        yield item
 
 
 def _device_list(devices) -> list:

@@ -124,6 +124,24 @@ def test_batch_equals_vmap_and_loop_of_single_runs_bitwise(paper, short_engine, 
         )
 
 
+def test_progress_hook_reports_every_block_and_changes_no_number(paper, short_engine, block5):
+    """``on_block`` is called after each envelope block, in order, and the results are
+    bitwise those of the engine without it (the hook reads no result)."""
+    Y0, _, batch = block5
+    calls = []
+    eng = BatchEngine(
+        paper.system, short_engine.options, on_block=lambda d, t: calls.append((d, t))
+    )
+    out = jax.jit(eng.run)(paper.params, Y0)
+    jax.effects_barrier()
+    total = sum(ph.n_blocks for ph in eng.phases)
+    assert total == round(SHORT["horizon"] / SHORT["envelope_dt"])
+    assert sorted(calls) == [(i, total) for i in range(1, total + 1)]
+    for name in batch._fields:
+        if getattr(batch, name) is not None:
+            np.testing.assert_array_equal(getattr(batch, name), getattr(out, name), err_msg=name)
+
+
 def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, block5):
     """RK4 on the dense linear form, on the vmapped field with per-run graphs (the
     structured kernel) and with the graph as an edge list agree; each is bitwise across

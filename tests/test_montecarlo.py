@@ -89,12 +89,32 @@ np.savez(sys.argv[1], **r.metrics)
     _same_runs(reference.metrics, two)
 
 
+def test_progress_moves_within_a_chunk(paper, reference):
+    """The bar moves while a chunk computes (the engine reports each envelope block), and
+    the runs are those of the study without a progress callback."""
+    calls = []
+    res = run_study(
+        paper.system,
+        paper.params,
+        runs=RUNS,
+        seed=3,
+        options=SHORT,
+        chunk=16,
+        progress=lambda done, total, s: calls.append((done, total)),
+    )
+    done = [d for d, _ in calls]
+    assert all(t == RUNS for _, t in calls)
+    assert done == sorted(done) and done[-1] == RUNS
+    assert any(d % 16 and d < RUNS for d in done), f"no report inside a chunk: {done}"
+    _same_runs(res.metrics, reference.metrics)
+
+
 def test_resume_after_kill_equals_uninterrupted(paper, reference, tmp_path):
     out = tmp_path / "study"
     code = (
         PRELUDE
         + """
-slow = lambda done, total, s: time.sleep(0.4)   # slow chunks, so we can kill in the middle
+slow = lambda done, total, s: time.sleep(0.4) if done % 8 == 0 else None  # slow chunks
 run_study(ex.system, ex.params, runs=40, seed=3, options=SHORT, chunk=8, out=sys.argv[1],
           progress=slow)
 """

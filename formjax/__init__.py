@@ -138,6 +138,9 @@ from .tuning import (
     tune_sprocedure,
 )
 
+# uncertainty models sampled per run: link failures, noise, plant parameters (issue 11)
+from .uncertainty import AccuracyWarning, Realisation, Uncertainty
+
 # the public names: everything imported above except the submodules themselves
 __all__ = sorted(
     k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"

@@ -481,9 +481,15 @@ class _Spec:
     initial: InitialConditions
     chunk: int
     seed: int
+    uncertainty: Any = None
 
     def compute(self, first: int, n: int, devices: Sequence[Any]) -> tuple[dict, float]:
         """Columns of runs ``first .. first + n - 1`` and the compile seconds it took."""
+        if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
+            from .uncertainty import uncertain_columns
+
+            spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
+            return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
         run_chunk, compile_s = _compiled_runner(
             self.system, self.options, self.initial, self.chunk, devices, params
@@ -630,7 +636,7 @@ def _versions() -> dict:
     }
 
 
-def _manifest(system, params, options, initial, seed, runs) -> dict:
+def _manifest(system, params, options, initial, seed, runs, uncertainty=None) -> dict:
     """The manifest; its fingerprint covers everything that determines a run but `runs`."""
     body = {
         "format": FORMAT,
@@ -640,6 +646,8 @@ def _manifest(system, params, options, initial, seed, runs) -> dict:
         "scenario": _scenario(system, params),
         "dtype": str(jnp.asarray(params.c).dtype),
     }
+    if uncertainty is not None:  # absent for nominal studies: their fingerprints are kept
+        body["uncertainty"] = uncertainty.to_dict()
     body = _io.to_jsonable(body)
     fingerprint = hashlib.sha256(_io.dumps_json(body, sort_keys=True).encode()).hexdigest()
     return {**body, "fingerprint": fingerprint, "runs": int(runs), "versions": _versions()}
@@ -730,6 +738,7 @@ def run_study(
     progress: Callable[[int, int, float], None] | None = None,
     cluster=None,
     allow_large: bool = False,
+    uncertainty=None,
 ) -> StudyResult:
     """Monte Carlo study of one scenario: ``runs`` closed loops, metrics and statistics.
 
@@ -757,6 +766,10 @@ def run_study(
             local worker processes): each chunk becomes a task there (:mod:`formjax.cluster`);
             the results are those of a one-process study, bit for bit.
         allow_large: run even when :func:`estimate_resources` says it does not fit.
+        uncertainty: a :class:`~formjax.Uncertainty`: link failures, noise, plant
+            parameters, edge weights and saturation sampled per run; the runs use the
+            fixed-step kernel of :mod:`formjax.uncertainty` (one device) and its step
+            check. Part of the manifest fingerprint.
 
     Raises:
         ValueError: on bad arguments, or a manifest in ``out`` that does not match.
@@ -772,6 +785,10 @@ def run_study(
     if n_traces < 0:
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
     warn_if_no_x64("formjax.run_study")
+    if uncertainty is not None:
+        from .uncertainty import check_uncertainty
+
+        check_uncertainty(uncertainty, n_traces)
     initial = InitialConditions() if initial is None else initial
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
@@ -786,10 +803,15 @@ def run_study(
     )
     _guard(est, allow_large)
     check_horizon(system, params, options.horizon)
-    options = options.resolve(system, params, initial=initial, seed=seed)
+    if uncertainty is None:
+        options = options.resolve(system, params, initial=initial, seed=seed)
+    else:
+        from .uncertainty import resolve_options
 
-    manifest = _manifest(system, params, options, initial, seed, runs)
-    spec = _Spec(system, params, options, initial, chunk, seed)
+        options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
+
+    manifest = _manifest(system, params, options, initial, seed, runs, uncertainty)
+    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty)
     client, close_cluster = _open_cluster(cluster)
     where = {"devices": len(dev_list), "chunk": chunk, "cluster": _cluster_name(client)}
     try:

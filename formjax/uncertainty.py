@@ -1,0 +1,803 @@
+"""Uncertainty models sampled per run inside the compiled program.
+
+An :class:`Uncertainty` spec describes what a robustness study varies beyond x(0) and the
+disturbance: link failures, Wiener process and measurement noise, per-run plant
+parameters, random edge weights and actuator saturation. Every random quantity of run i
+comes from ``run_key(fold_in(key, UNCERTAINTY_STREAM), i)`` (a stream apart from the
+initial state's and the graph's, so adding uncertainty leaves x(0), w(0) and the graph of
+run i unchanged), hence a run is reproducible whatever the chunking.
+
+What is sampled, per run:
+
+- **edge weights**: each edge of the run's graph (the system's, or the run's
+  :class:`~formjax.RandomDigraph` draw) gets a weight uniform in ``edge_weights``;
+- **link failures**: each edge is a two-state Markov chain (up -> down at
+  ``failure_rate``, down -> up at ``recovery_rate``, per second), all up at t = 0. The
+  chain is sampled exactly at the observation grid ``t_j = j obs_dt`` with the
+  two-state transition matrix ``P(h) = exp(Q h)``, and the Laplacian is held constant on
+  ``[t_j, t_{j+1})``: switching happens on the observation grid (excursions shorter than
+  one interval are missed), independently of the integrator step;
+- **plant parameters**: follower i's true ``A_i = A + dA_i`` and ``B_i = B + dB_i`` with
+  entries ``N(0, scale^2)`` (``perturbation="gaussian"``) or uniform in
+  ``[-scale, scale]`` (``"interval"``); the controller and observer keep the nominal A, B;
+  the true exosystem ``S_true = (1 + delta) S`` (every disturbance frequency scaled, delta
+  drawn the same way with scale ``frequency``); gamma uniform in the ``gamma`` range;
+- **noise**: ``dx_i = f dt + process_noise dW_i`` on every follower state component, and
+  ``measurement_noise`` white noise added to each follower's relative measurement z_i
+  (which then enters u, the observer and the z shared with neighbours);
+- **saturation**: the plant receives ``clip(u_i, -u_max, u_max)`` componentwise.
+
+The closed loop is the one :meth:`FormationSystem.vector_field`; the perturbed plant adds
+``x_i dA_i^T + (sat(u_i) + F w_i) B_i^T - (u_i + F w_i) B^T`` to it, and measurement noise
+enters by the derivative of that field with respect to an offset of z (exact: the field
+is affine in z). The kernel is fixed-step: classical RK4 for the drift and the Wiener
+increment added once per step, ``y+ = RK4_h(y) + G dW``, which for additive noise has
+strong order 1 (the order of Euler-Maruyama; order 4 without noise). The step obeys the
+RK4 stability rule and is checked by step doubling on the study's first runs with the
+same graph sequence and Brownian path (:func:`resolve_options`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import FormationSystem, Params, State
+from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
+from .sampling import GRAPH_STREAM
+
+__all__ = [
+    "UNCERTAINTY_STREAM",
+    "check_uncertainty",
+    "AccuracyWarning",
+    "Realisation",
+    "Uncertainty",
+    "link_sequence",
+    "resolve_options",
+    "sample_realisation",
+    "simulate_run",
+    "simulate_sde",
+    "uncertain_columns",
+]
+
+#: key stream of the per-run uncertainty draws, apart from x(0)'s and the graph's
+UNCERTAINTY_STREAM = 0x756E63
+
+
+class AccuracyWarning(UserWarning):
+    """The uncertain kernel's step did not meet its tolerance on the pilot runs."""
+
+
+def _nonneg(name, v, *, allow_inf=False):
+    if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
+        raise ValueError(f"`{name}` must be a number, got {v!r}")
+    v = float(v)
+    if math.isnan(v) or v < 0 or (math.isinf(v) and not allow_inf):
+        kind = "a number > 0 (inf: none)" if allow_inf else "a finite number >= 0"
+        raise ValueError(f"`{name}` must be {kind}, got {v!r}")
+    return v
+
+
+def _range(name, v, *, positive=False):
+    if v is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a (lo, hi) pair of numbers, got {v!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi) or (positive and lo <= 0):
+        bound = "0 < lo" if positive else "0 <= lo"
+        raise ValueError(f"`{name}` must be a finite range with {bound} <= hi, got {v!r}")
+    return (lo, hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class Uncertainty:
+    """What a robustness study samples per run (see the module docstring).
+
+    Every field's default switches its model off, so ``Uncertainty()`` is the nominal loop
+    (integrated by the fixed-step kernel of this module).
+
+    Args:
+        failure_rate: rate (1/s) at which each working edge fails.
+        recovery_rate: rate (1/s) at which a failed edge recovers (> 0).
+        edge_weights: ``(lo, hi)``: every edge's weight uniform in it, per run (lo > 0).
+        process_noise: intensity sigma of the Wiener noise on each follower state
+            component (units of x per sqrt(s)).
+        measurement_noise: intensity of the white noise on each component of z_i.
+        perturbation: ``"gaussian"`` (entries N(0, scale^2)) or ``"interval"`` (uniform in
+            [-scale, scale]) for ``A_scale``, ``B_scale`` and ``frequency``.
+        A_scale, B_scale: size of each follower's additive perturbation of A and B.
+        frequency: relative size of the perturbation of the true exosystem,
+            ``S_true = (1 + delta) S`` (delta >= -0.9 is enforced by clipping).
+        gamma: ``(lo, hi)``: the run's gamma uniform in it (None: the params' gamma).
+        u_max: actuator limit, ``|u_i| <= u_max`` componentwise (inf: none).
+        rtol: tolerance of the step check on the ultimate bound (relative).
+
+    Raises:
+        ValueError: one line naming the bad argument.
+    """
+
+    failure_rate: float = 0.0
+    recovery_rate: float = 1.0
+    edge_weights: tuple[float, float] | None = None
+    process_noise: float = 0.0
+    measurement_noise: float = 0.0
+    perturbation: str = "gaussian"
+    A_scale: float = 0.0
+    B_scale: float = 0.0
+    frequency: float = 0.0
+    gamma: tuple[float, float] | None = None
+    u_max: float = math.inf
+    rtol: float = 1e-3
+
+    def __post_init__(self):
+        for name in (
+            "failure_rate",
+            "process_noise",
+            "measurement_noise",
+            "A_scale",
+            "B_scale",
+            "frequency",
+        ):
+            object.__setattr__(self, name, _nonneg(name, getattr(self, name)))
+        rec = _nonneg("recovery_rate", self.recovery_rate)
+        if rec <= 0:
+            raise ValueError(f"`recovery_rate` must be > 0, got {self.recovery_rate!r}")
+        object.__setattr__(self, "recovery_rate", rec)
+        u_max = _nonneg("u_max", self.u_max, allow_inf=True)
+        if u_max <= 0:
+            raise ValueError(f"`u_max` must be > 0 (inf: no saturation), got {self.u_max!r}")
+        object.__setattr__(self, "u_max", u_max)
+        rtol = _nonneg("rtol", self.rtol)
+        if rtol <= 0:
+            raise ValueError(f"`rtol` must be > 0, got {self.rtol!r}")
+        object.__setattr__(self, "rtol", rtol)
+        if self.perturbation not in ("gaussian", "interval"):
+            raise ValueError(
+                f"`perturbation` must be 'gaussian' or 'interval', got {self.perturbation!r}"
+            )
+        object.__setattr__(
+            self, "edge_weights", _range("edge_weights", self.edge_weights, positive=True)
+        )
+        object.__setattr__(self, "gamma", _range("gamma", self.gamma))
+        if math.isfinite(self.u_max) and self.measurement_noise > 0:
+            raise ValueError(
+                "`measurement_noise` > 0 with a finite `u_max` is not supported: white noise "
+                "through a saturation is not additive noise (use one of them)"
+            )
+
+    @property
+    def noisy(self) -> bool:
+        """Whether a Wiener term is integrated."""
+        return self.process_noise > 0 or self.measurement_noise > 0
+
+    @property
+    def switching(self) -> bool:
+        """Whether links fail."""
+        return self.failure_rate > 0
+
+    def to_dict(self) -> dict:
+        """Plain values (for manifests); inf is written as None."""
+        d = dataclasses.asdict(self)
+        d["u_max"] = None if math.isinf(self.u_max) else self.u_max
+        return d
+
+    def values(self, params: Params) -> dict:
+        """The numbers as arrays, traced by the kernel (changing them does not recompile)."""
+        g = (float(params.gamma),) * 2 if self.gamma is None else self.gamma
+        w = (1.0, 1.0) if self.edge_weights is None else self.edge_weights
+        f64 = jnp.result_type(float)
+        return {
+            k: jnp.asarray(v, f64)
+            for k, v in dict(
+                failure_rate=self.failure_rate,
+                recovery_rate=self.recovery_rate,
+                weight_lo=w[0],
+                weight_hi=w[1],
+                process_noise=self.process_noise,
+                measurement_noise=self.measurement_noise,
+                A_scale=self.A_scale,
+                B_scale=self.B_scale,
+                frequency=self.frequency,
+                gamma_lo=g[0],
+                gamma_hi=g[1],
+                u_max=self.u_max,
+            ).items()
+        }
+
+
+class Realisation(NamedTuple):
+    """One run's sampled uncertainty (everything but the link chain and the noise path).
+
+    Attributes:
+        adjacency: ``(N + 1, N + 1)`` weighted adjacency before failures (leader first).
+        dA: ``(N, n, n)`` and dB ``(N, n, m)``: the followers' plant perturbations.
+        S_true: ``(s, s)`` the true exosystem.
+        gamma: the run's gamma.
+        u_max: the actuator limit.
+        p_fail, p_recover: per-interval transition probabilities of each edge's chain.
+        link_key, noise_key: keys of the link chain and of the Brownian path.
+    """
+
+    adjacency: Any
+    dA: Any
+    dB: Any
+    S_true: Any
+    gamma: Any
+    u_max: Any
+    p_fail: Any
+    p_recover: Any
+    link_key: Any
+    noise_key: Any
+
+
+def _draw(key, shape, scale, interval):
+    g = jax.random.normal(key, shape)
+    u = jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+    return scale * jnp.where(interval, u, g)
+
+
+def sample_realisation(
+    system: FormationSystem, values: dict, interval: bool, key, adjacency, obs_dt: float
+) -> Realisation:
+    """Run's :class:`Realisation` from its uncertainty key (traceable).
+
+    Args:
+        system: gives A, B, S and the dimensions.
+        values: :meth:`Uncertainty.values`.
+        interval: ``perturbation == "interval"``.
+        key: the run's uncertainty key.
+        adjacency: the run's ``(N + 1, N + 1)`` adjacency (nominal or its random draw).
+        obs_dt: the switching interval.
+    """
+    N, n, m, _ = system.dims
+    kw, ka, kb, kf, kg, kl, kn = jax.random.split(key, 7)
+    a = jnp.asarray(adjacency)
+    wts = jax.random.uniform(
+        kw, a.shape, minval=values["weight_lo"], maxval=values["weight_hi"], dtype=a.dtype
+    )
+    delta = jnp.maximum(_draw(kf, (), values["frequency"], interval), -0.9)
+    lam, mu = values["failure_rate"], values["recovery_rate"]
+    decay = -jnp.expm1(-(lam + mu) * obs_dt)  # 1 - exp(-(lam + mu) h)
+    return Realisation(
+        adjacency=jnp.where(a > 0, a * wts, 0.0),
+        dA=_draw(ka, (N, n, n), values["A_scale"], interval),
+        dB=_draw(kb, (N, n, m), values["B_scale"], interval),
+        S_true=(1.0 + delta) * jnp.asarray(system.S),
+        gamma=jax.random.uniform(kg, (), minval=values["gamma_lo"], maxval=values["gamma_hi"]),
+        u_max=values["u_max"],
+        p_fail=lam / (lam + mu) * decay,
+        p_recover=mu / (lam + mu) * decay,
+        link_key=kl,
+        noise_key=kn,
+    )
+
+
+def _link_step(real: Realisation, up, j):
+    """Edge states on interval j from those on interval j - 1 (one exact chain step)."""
+    u = jax.random.uniform(jax.random.fold_in(real.link_key, j), up.shape)
+    return jnp.where(up, u >= real.p_fail, u < real.p_recover)
+
+
+def link_sequence(real: Realisation, n_intervals: int):
+    """``(n_intervals, N + 1, N + 1)`` adjacency on each ``[t_j, t_{j+1})`` after failures.
+
+    The same chain the kernel integrates (all links up on interval 0); for references.
+    """
+
+    def body(up, j):
+        up = jnp.where(j == 0, up, _link_step(real, up, j))
+        return up, real.adjacency * up
+
+    up0 = jnp.ones(real.adjacency.shape, bool)
+    return jax.lax.scan(body, up0, jnp.arange(n_intervals))[1]
+
+
+class _MeasuredSystem(FormationSystem):
+    """The system with an offset ``z_noise`` added to every relative measurement z_i."""
+
+    z_noise: Any = None
+
+    def __init__(self, base: FormationSystem, z_noise):
+        for f in dataclasses.fields(base):
+            setattr(self, f.name, getattr(base, f.name))
+        self.z_noise = z_noise
+
+    def relative_state(self, t, y, params):
+        return super().relative_state(t, y, params) + self.z_noise
+
+
+def _tree_axpy(a, x, y):
+    return jax.tree_util.tree_map(lambda xi, yi: a * xi + yi, x, y)
+
+
+class _Loop:
+    """The uncertain closed loop of one run on one switching interval."""
+
+    def __init__(self, system: FormationSystem, params: Params, real: Realisation, adj):
+        self.system = system
+        self.real = real
+        self.p = params._replace(graph=adj, gamma=real.gamma, S_true=real.S_true)
+        self.B = jnp.asarray(system.B)
+        self.F = jnp.asarray(system.F)
+
+    def applied_input(self, t, y, sysm=None):
+        """(u of (5), the input the plant receives)."""
+        u = (self.system if sysm is None else sysm).control_input(t, y, self.p)
+        return u, jnp.clip(u, -self.real.u_max, self.real.u_max)
+
+    def drift(self, t, y: State, z_noise=None) -> State:
+        """The uncertain closed loop's field; ``z_noise`` is added to every z_i."""
+        sysm = self.system if z_noise is None else _MeasuredSystem(self.system, z_noise)
+        f = sysm.vector_field(t, y, self.p)
+        u, u_sat = self.applied_input(t, y, sysm)
+        wf = y.w @ self.F.T
+        Bi = self.B[None] + self.real.dB
+        extra = (
+            jnp.einsum("iab,ib->ia", self.real.dA, y.x)
+            + jnp.einsum("iab,ib->ia", Bi, u_sat + wf)
+            - (u + wf) @ self.B.T
+        )
+        return f._replace(x=f.x + extra)
+
+    def step(self, t, y: State, h, dw=None, values=None) -> State:
+        """``y+ = RK4_h(y) + G dW``; ``dw`` = (process, measurement) increments or None.
+
+        The four RK4 stages (and, with noise, a fifth evaluation at y with the
+        measurement offset, ``G_m dW = f(y, z + sigma dW) - f(y, z)``, exact because the
+        field is affine in z) run as a scan over one copy of the field, which keeps the
+        program small.
+        """
+        noisy = dw is not None
+        coef = np.array(
+            [
+                [0, 0, 1 / 6, 0, 1],
+                [0.5, 0.5, 1 / 3, 0, 0],
+                [0.5, 0.5, 1 / 3, 0, 0],
+                [1, 1, 1 / 6, 0, 0],
+            ]
+            + ([[0, 0, 0, 1, 0]] if noisy else [])
+        )
+        zn = values["measurement_noise"] * dw[1] if noisy else jnp.zeros_like(y.x)
+        zero = jax.tree_util.tree_map(jnp.zeros_like, y)
+
+        def stage(carry, cf):
+            k_prev, acc, k1 = carry
+            c, a, b, m, first = cf[0], cf[1], cf[2], cf[3], cf[4]
+            k = self.drift(t + c * h, _tree_axpy(a * h, k_prev, y), m * zn)
+            k1 = jax.tree_util.tree_map(lambda u, v: jnp.where(first > 0, u, v), k, k1)
+            acc = jax.tree_util.tree_map(lambda s_, u, v: s_ + b * h * u + m * (u - v), acc, k, k1)
+            return (k, acc, k1), None
+
+        (_, acc, _), _ = jax.lax.scan(stage, (zero, zero, zero), jnp.asarray(coef))
+        out = jax.tree_util.tree_map(jnp.add, y, acc)
+        if noisy:
+            out = out._replace(x=out.x + values["process_noise"] * dw[0])
+        return out
+
+    def noise(self, t, y, dw_process, dw_meas, values):
+        """G dW: process noise on x plus the measurement noise through the loop (exact)."""
+        zeros = jnp.zeros_like(y.x)
+        _, g = jax.jvp(
+            lambda zn: self.drift(t, y, zn), (zeros,), (values["measurement_noise"] * dw_meas,)
+        )
+        return g._replace(x=g.x + values["process_noise"] * dw_process)
+
+    def outputs(self, t, y):
+        s, p = self.system, self.p
+        e = s.formation_error(t, y, p)
+        wt = s.observer_error(t, y, p)
+        _, u_sat = self.applied_input(t, y)
+        return e, wt, u_sat
+
+
+class _Static(NamedTuple):
+    n_obs: int
+    k: int  # steps per observation interval
+    r: int  # Brownian sub-increments per step
+    h: float
+    noisy: bool
+    switching: bool
+
+
+def _static(options: EngineOptions, unc: Uncertainty, r: int = 1) -> _Static:
+    k = options.steps_per_obs()
+    return _Static(options.n_obs, k, r, options.obs_dt / k, unc.noisy, unc.switching)
+
+
+def _increments(real: Realisation, st: _Static, j, shape):
+    """Brownian increments of interval j: ``(k, 2, *shape)``, each of r summed draws."""
+    z = jax.random.normal(jax.random.fold_in(real.noise_key, j), (st.k, st.r, 2, *shape))
+    return jnp.sum(z, axis=1) * jnp.sqrt(st.h / st.r)
+
+
+def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
+    """Norms on the observation grid: ``(||e||, ||w_til||, |u|^2, ||e_i||)`` and the end state.
+
+    ``increments``: ``(n_obs, k, 2, N, n)`` Brownian increments to use instead of the
+    run's own (a reference's path).
+    """
+    N, n, _, _ = system.dims
+
+    def norms(t, y, loop):
+        e, wt, u = loop.outputs(t, y)
+        return (
+            jnp.sqrt(jnp.sum(e * e)),
+            jnp.sqrt(jnp.sum(wt * wt)),
+            jnp.sum(u * u),
+            jnp.sqrt(jnp.sum(e * e, axis=1)),
+        )
+
+    def interval(carry, j):
+        y, up = carry
+        if st.switching:
+            up = jnp.where(j == 0, up, _link_step(real, up, j))
+        loop = _Loop(system, params, real, real.adjacency * up)
+        if st.noisy:
+            dW = _increments(real, st, j, (N, n)) if increments is None else increments[j]
+
+        def step(i, y):
+            t = (j * st.k + i) * st.h
+            return loop.step(t, y, st.h, (dW[i, 0], dW[i, 1]) if st.noisy else None, values)
+
+        y = jax.lax.fori_loop(0, st.k, step, y)
+        out = norms((j + 1) * st.k * st.h, y, loop)
+        down = jnp.sum((real.adjacency > 0) & ~up) / jnp.maximum(jnp.sum(real.adjacency > 0), 1)
+        return (y, up), (out, down)
+
+    loop0 = _Loop(system, params, real, real.adjacency)
+    first = norms(0.0, y0, loop0)
+    up0 = jnp.ones(real.adjacency.shape, bool)
+    (yT, _), (rest, down) = jax.lax.scan(interval, (y0, up0), jnp.arange(st.n_obs))
+    series = tuple(jnp.concatenate([a[None], b]) for a, b in zip(first, rest, strict=True))
+    return series, yT, jnp.mean(down)
+
+
+def _raw(series, yT, options: EngineOptions) -> RawMetrics:
+    """One run's :class:`RawMetrics` (scalars; envelope (n_blocks,)) from the grid norms."""
+    ne, nw, uu, nf = series
+    j0 = options.tail_start
+    jp = max(0, j0 - (options.n_obs - j0))
+    prev = jnp.max(ne[jp:j0]) if j0 > jp else -jnp.inf
+    K = options.obs_per_block
+    env = jnp.max(ne[1:].reshape(-1, K), axis=1)
+    env = env.at[0].max(ne[0])
+    peak, peak_w = jnp.max(ne), jnp.max(nw)
+    finite = (
+        jnp.all(jnp.isfinite(ne))
+        & jnp.all(jnp.isfinite(nw))
+        & jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(yT)]))
+        & (peak <= options.divergence_bound)
+        & (peak_w <= options.divergence_bound)
+    )
+    return RawMetrics(
+        ultimate_bound=jnp.max(ne[j0:]),
+        ultimate_bound_follower=jnp.max(nf[j0:], axis=0),
+        previous_window_max=prev,
+        peak_error=peak,
+        peak_observer_error=peak_w,
+        final_observer_error=nw[-1],
+        final_error=ne[-1],
+        control_energy=jnp.sum(0.5 * options.obs_dt * (uu[1:] + uu[:-1])),
+        finite=finite,
+        envelope=env,
+        soft_bound=None,
+        error_norm=ne if options.record_error_norm else None,
+    )
+
+
+def simulate_run(
+    system: FormationSystem,
+    params: Params,
+    real: Realisation,
+    y0: State,
+    values: dict,
+    options: EngineOptions,
+    *,
+    noisy: bool,
+    switching: bool,
+    increments=None,
+    substeps: int = 1,
+):
+    """One run of the uncertain kernel: ``(series, final state, mean link-down fraction)``.
+
+    ``series`` = ``(||e(t_j)||, ||w_til(t_j)||, |u(t_j)|^2, ||e_i(t_j)||)`` on the
+    observation grid (u: the input the plant receives; with measurement noise, its
+    noise-free part). ``options.dt`` must be resolved. ``increments`` replaces the run's
+    Brownian path (``(n_obs, k, 2, N, n)``: process, then measurement noise);
+    ``substeps`` sums that many draws per step (the coarse half of a step-doubling pair).
+    """
+    st = _Static(
+        options.n_obs,
+        options.steps_per_obs(),
+        int(substeps),
+        options.obs_dt / options.steps_per_obs(),
+        bool(noisy),
+        bool(switching),
+    )
+    return _trajectory(system, params, real, y0, values, st, increments)
+
+
+# --------------------------------------------------------------------------------------
+# the batched chunk
+# --------------------------------------------------------------------------------------
+
+
+def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: int = 1):
+    """``f(params, values, key, start) -> (RawMetrics batch-last, extra)`` for one chunk."""
+    from .montecarlo import _run_ids, run_key
+
+    st = _static(options, unc, substeps)
+    graphs = getattr(initial, "graphs", None)
+    interval = unc.perturbation == "interval"
+
+    def one(params, values, key, rid):
+        y0 = initial.sample(run_key(key, rid), system)
+        if graphs is not None:
+            adj, ok = graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), rid))
+        else:
+            adj, ok = jnp.asarray(system.adjacency, jnp.result_type(float)), jnp.bool_(True)
+        ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), rid)
+        real = sample_realisation(system, values, interval, ukey, adj, options.obs_dt)
+        series, yT, down = _trajectory(system, params, real, y0, values, st)
+        raw = _raw(series, yT, options)
+        raw = raw._replace(finite=raw.finite & ok)
+        w = y0.w
+        extra = {
+            "disturbance_amplitude": jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1))),
+            "link_down_fraction": down,
+            "gamma": real.gamma,
+            "frequency_scale": real.S_true[0, 1]
+            / jnp.where(system.S[0, 1] == 0, 1.0, system.S[0, 1]),
+        }
+        if graphs is not None:
+            extra["graph_ok"] = ok
+            extra["graph_edges"] = jnp.sum(adj > 0).astype(jnp.int32)
+        return raw, extra
+
+    def f(params, values, key, start):
+        ids = _run_ids(start, chunk)
+        raw, extra = jax.vmap(one, in_axes=(None, None, None, 0))(params, values, key, ids)
+        raw = raw._replace(
+            ultimate_bound_follower=raw.ultimate_bound_follower.T,
+            envelope=raw.envelope.T,
+            error_norm=None if raw.error_norm is None else raw.error_norm.T,
+        )
+        return raw, extra
+
+    return jax.jit(f)
+
+
+_CACHE: dict = {}
+
+
+def _compiled(system, options, initial, unc, chunk, params, substeps=1):
+    """The chunk program, compiled once per structure; ``(fn, values, compile seconds)``."""
+    import time
+
+    values = unc.values(params)
+    key = (
+        id(system),
+        options,
+        tuple(dataclasses.astuple(initial)),
+        unc.noisy,
+        unc.switching,
+        unc.perturbation,
+        chunk,
+        substeps,
+    )
+    hit = _CACHE.get(key)
+    if hit is not None and hit[0] is system:
+        return hit[1], values, 0.0
+    t0 = time.perf_counter()
+    from .montecarlo import _start
+
+    fn = _chunk_fn(system, options, initial, unc, chunk, substeps)
+    compiled = fn.lower(params, values, jax.random.PRNGKey(0), _start(0)).compile()
+    if len(_CACHE) > 8:
+        _CACHE.clear()
+    _CACHE[key] = (system, compiled)
+    return compiled, values, time.perf_counter() - t0
+
+
+def run_chunk(system, params, options, initial, unc, chunk, seed, first, substeps=1):
+    """``(RawMetrics, extra, compile seconds)`` of runs ``first .. first + chunk - 1``."""
+    from .montecarlo import _start
+
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    fn, values, c_s = _compiled(system, options, initial, unc, chunk, params, substeps)
+    raw, extra = fn(params, values, jax.random.PRNGKey(seed), _start(first))
+    return raw, extra, c_s
+
+
+def uncertain_columns(system, params, options, initial, unc, chunk, seed, first, n):
+    """Columns of runs ``first .. first + n - 1`` (as montecarlo's) and compile seconds."""
+    from .montecarlo import _columns
+
+    raw, extra, c_s = run_chunk(system, params, options, initial, unc, chunk, seed, first)
+    return _columns(raw, extra, options, first, n), c_s
+
+
+# --------------------------------------------------------------------------------------
+# the step: stability rule and step doubling
+# --------------------------------------------------------------------------------------
+
+
+def _pilot_error(system, params, options, initial, unc, seed, dt):
+    """``max_r |ub_r(dt) - ub_r(dt/2)| / ub_r(dt/2)`` on the pilot runs, same paths."""
+    from .metrics import finalize
+
+    n = -(-options.pilot_runs // 8) * 8
+    o1 = dataclasses.replace(options, dt=dt, integrator="rk4", accuracy=None)
+    o2 = dataclasses.replace(options, dt=dt / 2, integrator="rk4", accuracy=None)
+    c1 = finalize(jax.device_get(run_chunk(system, params, o1, initial, unc, n, seed, 0, 2)[0]), o1)
+    c2 = finalize(jax.device_get(run_chunk(system, params, o2, initial, unc, n, seed, 0, 1)[0]), o2)
+    ok = ~c1["failed"] & ~c2["failed"]
+    if not ok.any():
+        return math.inf
+    ub1, ub2 = c1["ultimate_bound"][ok], c2["ultimate_bound"][ok]
+    return float(np.max(np.abs(ub1 - ub2) / np.maximum(np.abs(ub2), 1e-300)))
+
+
+def resolve_options(
+    options: EngineOptions,
+    system: FormationSystem,
+    params: Params,
+    unc: Uncertainty,
+    *,
+    initial=None,
+    seed: int = 0,
+    max_halvings: int = 3,
+) -> EngineOptions:
+    """The kernel's step: RK4 stability rule, then step doubling on the pilot runs.
+
+    The step starts at the largest ``obs_dt / k`` below ``step_fraction`` times the RK4
+    stability limit of the nominal loop (an explicit ``dt`` must stay below ``safety``
+    times it). With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
+    their own graph sequences and Brownian paths) is run at dt and dt/2, the coarse run
+    summing the fine run's Brownian increments in pairs; the difference of the ultimate
+    bounds estimates the error at dt (for strong order 1 about the error itself). An
+    automatic dt is halved until it meets ``unc.rtol`` (at most ``max_halvings`` times);
+    a step that does not meet it warns (:class:`AccuracyWarning`) and is recorded as
+    NOT met in ``options.accuracy``.
+
+    Raises:
+        ValueError: an explicit dt above ``safety`` x the stability limit.
+        StepSizeError: dt would need more than ``max_steps`` steps.
+    """
+    from .sampling import InitialConditions
+
+    initial = InitialConditions() if initial is None else initial
+    h_max = rk4_stability_limit(system, params)
+    if options.dt is None:
+        k = (
+            max(1, math.ceil(options.obs_dt / (options.step_fraction * h_max)))
+            if math.isfinite(h_max)
+            else 1
+        )
+        dt, auto = options.obs_dt / k, True
+    else:
+        dt, auto = float(options.dt), False
+        if dt > options.safety * h_max:
+            raise ValueError(
+                f"`dt` = {dt} exceeds {options.safety} x the RK4 stability limit {h_max:.4g} s "
+                "of these params; use a smaller dt (obs_dt / k) or dt=None"
+            )
+    tried = []
+    note = f"RK4 stability limit {h_max:.4g} s (nominal loop)"
+    if options.check_dt:
+        for _ in range(max_halvings + 1):
+            if round(options.horizon / dt) > options.max_steps:
+                raise StepSizeError(
+                    f"the uncertain kernel needs dt <= {dt:.3g} s, more than `max_steps` = "
+                    f"{options.max_steps} steps"
+                )
+            err = _pilot_error(system, params, options, initial, unc, seed, dt)
+            tried.append((dt, err))
+            if err <= unc.rtol or not auto:
+                break
+            dt = dt / 2
+        err = tried[-1][1]
+        if err > unc.rtol:
+            note += f"; tolerance NOT met: estimated error {err:.3g} > rtol {unc.rtol:g}"
+            warnings.warn(
+                f"uncertain kernel: the step {dt:.4g} s misses rtol = {unc.rtol:g} on the pilot "
+                f"runs (estimated relative error of the ultimate bound {err:.3g})",
+                AccuracyWarning,
+                stacklevel=3,
+            )
+        rule = "accuracy" if auto else "explicit"
+    else:
+        err, rule = math.nan, "stability" if auto else "explicit"
+        note += "; accuracy not estimated (check_dt=False)"
+    choice = StepChoice(
+        "rk4-sde" if unc.noisy else "rk4",
+        float(dt),
+        rule,
+        unc.rtol,
+        float(err),
+        options.pilot_runs if options.check_dt else 0,
+        tuple(tried),
+        note,
+    )
+    return dataclasses.replace(options, dt=dt, integrator="rk4", accuracy=choice)
+
+
+# --------------------------------------------------------------------------------------
+# single runs with diffrax
+# --------------------------------------------------------------------------------------
+
+
+def simulate_sde(
+    system: FormationSystem,
+    params: Params,
+    real: Realisation,
+    y0: State,
+    values: dict,
+    t1: float,
+    *,
+    key,
+    dt: float,
+    solver=None,
+    ts=None,
+    tol: float = 1e-3,
+):
+    """One run of the uncertain loop as an SDE with diffrax on a VirtualBrownianTree.
+
+    The graph is the realisation's weighted adjacency (no failures: use
+    :func:`simulate_run` for switching). Drift and diffusion are those of the batched
+    kernel; the Brownian motion has 2 N n components (process, then measurement).
+
+    Args:
+        key: key of the VirtualBrownianTree (its increments can be read with
+            ``tree.evaluate(t0, t1)`` to drive :func:`simulate_run` on the same path).
+        dt: the solver's fixed step. solver: a diffrax SDE solver (default Heun).
+        ts: save times (default t1 only).
+
+    Returns:
+        ``(solution, tree)``: the diffrax solution (``.ys`` a :class:`State`) and the tree.
+    """
+    import diffrax
+
+    N, n, _, _ = system.dims
+    loop = _Loop(system, params, real, real.adjacency)
+    tree = diffrax.VirtualBrownianTree(0.0, t1, tol=tol, shape=(2, N, n), key=key)
+
+    import lineax as lx
+
+    shape = jax.ShapeDtypeStruct((2, N, n), jnp.result_type(float))
+
+    def diffusion(t, y, args):
+        return lx.FunctionLinearOperator(lambda dw: loop.noise(t, y, dw[0], dw[1], values), shape)
+
+    drift = diffrax.ODETerm(lambda t, y, args: loop.drift(t, y))
+    noise = diffrax.ControlTerm(diffusion, tree)
+    terms = diffrax.MultiTerm(drift, noise)
+    sol = diffrax.diffeqsolve(
+        terms,
+        diffrax.Heun() if solver is None else solver,
+        0.0,
+        t1,
+        dt,
+        y0,
+        saveat=diffrax.SaveAt(ts=ts) if ts is not None else diffrax.SaveAt(t1=True),
+        max_steps=math.ceil(t1 / dt) + 16,
+    )
+    return sol, tree
+
+
+def check_uncertainty(uncertainty, n_traces: int = 0) -> None:
+    """Check ``run_study``'s ``uncertainty`` argument (one line naming it)."""
+    if not isinstance(uncertainty, Uncertainty):
+        raise ValueError(
+            f"`uncertainty` must be a formjax.Uncertainty or None, got {type(uncertainty).__name__}"
+        )
+    if n_traces:
+        raise ValueError("`n_traces` must be 0 with `uncertainty` (traces are nominal runs)")

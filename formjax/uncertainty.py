@@ -30,11 +30,13 @@ What is sampled, per run:
 The closed loop is the one :meth:`FormationSystem.vector_field`; the perturbed plant adds
 ``x_i dA_i^T + (sat(u_i) + F w_i) B_i^T - (u_i + F w_i) B^T`` to it, and measurement noise
 enters by the derivative of that field with respect to an offset of z (exact: the field
-is affine in z). The kernel is fixed-step: classical RK4 for the drift and the Wiener
-increment added once per step, ``y+ = RK4_h(y) + G dW``, which for additive noise has
-strong order 1 (the order of Euler-Maruyama; order 4 without noise). The step obeys the
-RK4 stability rule and is checked by step doubling on the study's first runs with the
-same graph sequence and Brownian path (:func:`resolve_options`).
+is affine in z). The kernel is fixed-step: classical RK4 for the drift, and with noise
+the Wiener increment ``g = G dW`` split around it, ``y+ = RK4_h(y + g/2) + g/2``. For
+additive noise this has strong order 1 (order 4 without noise); on a linear loop its
+stationary covariance is off by about ``(x/2) coth(x/2) - 1 ~ x^2/12`` per mode
+(``x = |lambda| h``), where adding ``G dW`` after the step would be off by O(x). The step
+obeys the RK4 stability rule and is checked by step doubling on the study's first runs
+with the same graph sequence and Brownian path (:func:`resolve_options`).
 """
 
 from __future__ import annotations
@@ -54,12 +56,13 @@ from .sampling import GRAPH_STREAM
 
 __all__ = [
     "UNCERTAINTY_STREAM",
-    "check_uncertainty",
     "AccuracyWarning",
     "Realisation",
     "Uncertainty",
+    "check_uncertainty",
     "link_sequence",
     "resolve_options",
+    "run_inputs",
     "sample_realisation",
     "simulate_run",
     "simulate_sde",
@@ -178,11 +181,6 @@ class Uncertainty:
         """Whether a Wiener term is integrated."""
         return self.process_noise > 0 or self.measurement_noise > 0
 
-    @property
-    def switching(self) -> bool:
-        """Whether links fail."""
-        return self.failure_rate > 0
-
     def to_dict(self) -> dict:
         """Plain values (for manifests); inf is written as None."""
         d = dataclasses.asdict(self)
@@ -209,6 +207,7 @@ class Uncertainty:
                 gamma_lo=g[0],
                 gamma_hi=g[1],
                 u_max=self.u_max,
+                interval=float(self.perturbation == "interval"),
             ).items()
         }
 
@@ -245,20 +244,20 @@ def _draw(key, shape, scale, interval):
 
 
 def sample_realisation(
-    system: FormationSystem, values: dict, interval: bool, key, adjacency, obs_dt: float
+    system: FormationSystem, values: dict, key, adjacency, obs_dt: float
 ) -> Realisation:
     """Run's :class:`Realisation` from its uncertainty key (traceable).
 
     Args:
         system: gives A, B, S and the dimensions.
         values: :meth:`Uncertainty.values`.
-        interval: ``perturbation == "interval"``.
         key: the run's uncertainty key.
         adjacency: the run's ``(N + 1, N + 1)`` adjacency (nominal or its random draw).
         obs_dt: the switching interval.
     """
     N, n, m, _ = system.dims
     kw, ka, kb, kf, kg, kl, kn = jax.random.split(key, 7)
+    interval = values["interval"] > 0
     a = jnp.asarray(adjacency)
     wts = jax.random.uniform(
         kw, a.shape, minval=values["weight_lo"], maxval=values["weight_hi"], dtype=a.dtype
@@ -348,38 +347,29 @@ class _Loop:
         return f._replace(x=f.x + extra)
 
     def step(self, t, y: State, h, dw=None, values=None) -> State:
-        """``y+ = RK4_h(y) + G dW``; ``dw`` = (process, measurement) increments or None.
+        """One step; ``dw`` = (process, measurement) Brownian increments, or None.
 
-        The four RK4 stages (and, with noise, a fifth evaluation at y with the
-        measurement offset, ``G_m dW = f(y, z + sigma dW) - f(y, z)``, exact because the
-        field is affine in z) run as a scan over one copy of the field, which keeps the
-        program small.
+        Without noise, classical RK4. With noise, the increment ``g = G dW`` (state
+        independent: the noise is additive) is split around the RK4 drift step,
+        ``y+ = RK4_h(y + g / 2) + g / 2`` (Strang splitting of the drift and the noise
+        flows). The four stages run as a scan over one copy of the field, which keeps
+        the compiled program small.
         """
-        noisy = dw is not None
-        coef = np.array(
-            [
-                [0, 0, 1 / 6, 0, 1],
-                [0.5, 0.5, 1 / 3, 0, 0],
-                [0.5, 0.5, 1 / 3, 0, 0],
-                [1, 1, 1 / 6, 0, 0],
-            ]
-            + ([[0, 0, 0, 1, 0]] if noisy else [])
-        )
-        zn = values["measurement_noise"] * dw[1] if noisy else jnp.zeros_like(y.x)
+        coef = jnp.asarray([[0, 0, 1 / 6], [0.5, 0.5, 1 / 3], [0.5, 0.5, 1 / 3], [1, 1, 1 / 6]])
+        if dw is not None:
+            half = jax.tree_util.tree_map(lambda v: 0.5 * v, self.noise(t, y, dw[0], dw[1], values))
+            y = jax.tree_util.tree_map(jnp.add, y, half)
         zero = jax.tree_util.tree_map(jnp.zeros_like, y)
 
         def stage(carry, cf):
-            k_prev, acc, k1 = carry
-            c, a, b, m, first = cf[0], cf[1], cf[2], cf[3], cf[4]
-            k = self.drift(t + c * h, _tree_axpy(a * h, k_prev, y), m * zn)
-            k1 = jax.tree_util.tree_map(lambda u, v: jnp.where(first > 0, u, v), k, k1)
-            acc = jax.tree_util.tree_map(lambda s_, u, v: s_ + b * h * u + m * (u - v), acc, k, k1)
-            return (k, acc, k1), None
+            k_prev, acc = carry
+            k = self.drift(t + cf[0] * h, _tree_axpy(cf[1] * h, k_prev, y))
+            return (k, _tree_axpy(cf[2] * h, k, acc)), None
 
-        (_, acc, _), _ = jax.lax.scan(stage, (zero, zero, zero), jnp.asarray(coef))
+        (_, acc), _ = jax.lax.scan(stage, (zero, zero), coef)
         out = jax.tree_util.tree_map(jnp.add, y, acc)
-        if noisy:
-            out = out._replace(x=out.x + values["process_noise"] * dw[0])
+        if dw is not None:
+            out = jax.tree_util.tree_map(jnp.add, out, half)
         return out
 
     def noise(self, t, y, dw_process, dw_meas, values):
@@ -404,12 +394,11 @@ class _Static(NamedTuple):
     r: int  # Brownian sub-increments per step
     h: float
     noisy: bool
-    switching: bool
 
 
 def _static(options: EngineOptions, unc: Uncertainty, r: int = 1) -> _Static:
     k = options.steps_per_obs()
-    return _Static(options.n_obs, k, r, options.obs_dt / k, unc.noisy, unc.switching)
+    return _Static(options.n_obs, k, r, options.obs_dt / k, unc.noisy)
 
 
 def _increments(real: Realisation, st: _Static, j, shape):
@@ -437,8 +426,7 @@ def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
 
     def interval(carry, j):
         y, up = carry
-        if st.switching:
-            up = jnp.where(j == 0, up, _link_step(real, up, j))
+        up = jnp.where(j == 0, up, _link_step(real, up, j))
         loop = _Loop(system, params, real, real.adjacency * up)
         if st.noisy:
             dW = _increments(real, st, j, (N, n)) if increments is None else increments[j]
@@ -502,7 +490,6 @@ def simulate_run(
     options: EngineOptions,
     *,
     noisy: bool,
-    switching: bool,
     increments=None,
     substeps: int = 1,
 ):
@@ -520,7 +507,6 @@ def simulate_run(
         int(substeps),
         options.obs_dt / options.steps_per_obs(),
         bool(noisy),
-        bool(switching),
     )
     return _trajectory(system, params, real, y0, values, st, increments)
 
@@ -530,22 +516,33 @@ def simulate_run(
 # --------------------------------------------------------------------------------------
 
 
+def run_inputs(system, initial, values, key, run_id, obs_dt):
+    """Run ``run_id``'s ``(y0, Realisation, graph ok, adjacency)`` from the study key.
+
+    ``run_id`` is the ``(hi, lo)`` uint32 pair of :func:`formjax.montecarlo.run_key`; x(0)
+    and the graph use the keys a nominal study uses, the uncertainty its own stream.
+    """
+    from .montecarlo import run_key
+
+    graphs = getattr(initial, "graphs", None)
+    y0 = initial.sample(run_key(key, run_id), system)
+    if graphs is not None:
+        adj, ok = graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), run_id))
+    else:
+        adj, ok = jnp.asarray(system.adjacency, jnp.result_type(float)), jnp.bool_(True)
+    ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), run_id)
+    return y0, sample_realisation(system, values, ukey, adj, obs_dt), ok, adj
+
+
 def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: int = 1):
     """``f(params, values, key, start) -> (RawMetrics batch-last, extra)`` for one chunk."""
-    from .montecarlo import _run_ids, run_key
+    from .montecarlo import _run_ids
 
     st = _static(options, unc, substeps)
     graphs = getattr(initial, "graphs", None)
-    interval = unc.perturbation == "interval"
 
     def one(params, values, key, rid):
-        y0 = initial.sample(run_key(key, rid), system)
-        if graphs is not None:
-            adj, ok = graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), rid))
-        else:
-            adj, ok = jnp.asarray(system.adjacency, jnp.result_type(float)), jnp.bool_(True)
-        ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), rid)
-        real = sample_realisation(system, values, interval, ukey, adj, options.obs_dt)
+        y0, real, ok, adj = run_inputs(system, initial, values, key, rid, options.obs_dt)
         series, yT, down = _trajectory(system, params, real, y0, values, st)
         raw = _raw(series, yT, options)
         raw = raw._replace(finite=raw.finite & ok)
@@ -588,8 +585,6 @@ def _compiled(system, options, initial, unc, chunk, params, substeps=1):
         options,
         tuple(dataclasses.astuple(initial)),
         unc.noisy,
-        unc.switching,
-        unc.perturbation,
         chunk,
         substeps,
     )

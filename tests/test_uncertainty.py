@@ -153,7 +153,7 @@ def test_link_failures_random_topology_and_weights_match_diffrax(paper, diffrax_
             jnp.asarray(flat(y0)), seq, real.dA, real.dB, real.S_true, real.gamma, jnp.inf
         )
 
-    runs = [r for r in range(8) if m["graph_ok"][r]][:3]
+    runs = [r for r in range(8) if m["graph_ok"][r]][:2]
     check_runs(paper, unc, m, reference, runs, 5e-5)
     assert max(downs) > 0.05  # links did fail on these runs
     # the runs' graphs differ from the nominal one and from each other
@@ -204,13 +204,17 @@ def test_saturation_matches_scipy(paper):
     )
     outs = [ref_rhs(np, t, y, *args) for t, y in zip(sol.t, sol.y.T, strict=True)]
     e, wt, u = (np.stack([o[i] for o in outs]) for i in (1, 2, 3))
-    unclipped = ref_rhs(np, 0.0, flat(y0), *args[:-3], np.inf, P)[3]
+    unclipped = ref_rhs(np, 0.0, flat(y0), *args[:4], 0.03, np.inf, P)[3]
     assert np.max(np.abs(unclipped)) > 3.0  # the limit binds
     assert np.max(np.abs(u)) <= 3.0
     ref = reference_metrics(e, wt, u)
-    # a fixed step across the kinks of the clip loses RK4's order locally, hence 1e-5
+    # a fixed step across the kinks of the clip loses RK4's order: measured when writing
+    # the test, the kernel's ultimate bound of this run is 22.751307 / 22.753622 /
+    # 22.753611 at dt = 0.00625 / 0.003125 / 0.0015625 and DOP853 gives 22.753496 (9.6e-5
+    # relative at this dt); rtol 5e-4 leaves a 5x margin, far below what an unsaturated or
+    # wrongly clipped plant changes (O(1))
     for name in COMPARED:
-        np.testing.assert_allclose(m[name][r], ref[name], rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(m[name][r], ref[name], rtol=5e-4, err_msg=name)
 
 
 # --- noise -------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ Tables (see :func:`scenario_template` for a commented file)::
                  q, kappa, p1, kappa1)
     [initial]    the fields of formjax.InitialConditions
     [engine]     the fields of formjax.EngineOptions
+    [uncertainty] the fields of formjax.Uncertainty, and random_topology (mean in-degree
+                 of a per-run formjax.RandomDigraph)
 
 Design methods are looked up in :data:`GAIN_METHODS` (name -> accepted keys and a builder),
 so a new method is one entry there.
@@ -399,12 +401,39 @@ def _engine(t: dict) -> EngineOptions:
     return _dataclass_table("engine", t, EngineOptions, dataclasses.fields(EngineOptions))
 
 
+def _uncertainty(t: dict, n_followers: int):
+    """``[uncertainty]``: ``(Uncertainty, RandomDigraph or None)``."""
+    from .sampling import RandomDigraph
+    from .uncertainty import Uncertainty
+
+    p = "uncertainty"
+    names = {f.name for f in dataclasses.fields(Uncertainty)}
+    _check_keys(p, t, names | {"random_topology"})
+    out: dict[str, Any] = {}
+    for k, v in t.items():
+        kp = f"{p}.{k}"
+        if k in ("edge_weights", "gamma"):
+            out[k] = tuple(float(x) for x in _vector(kp, v, 2))
+        elif k == "perturbation":
+            out[k] = _string(kp, v)
+        elif k != "random_topology":
+            out[k] = float(_number(kp, v))
+    with _at({"": p, **{k: f"{p}.{k}" for k in names}}):
+        unc = Uncertainty(**out)
+    graphs = None
+    if "random_topology" in t:
+        deg = float(_number(f"{p}.random_topology", t["random_topology"]))
+        with _at({"": f"{p}.random_topology"}):
+            graphs = RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+    return unc, graphs
+
+
 # --------------------------------------------------------------------------------------
 # the public API
 # --------------------------------------------------------------------------------------
 
 _TOP = {"name", "description", "runs", "seed", "model", "graph", "formation", "gains"}
-_TOP |= {"initial", "engine"}
+_TOP |= {"initial", "engine", "uncertainty"}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -420,6 +449,7 @@ class Scenario:
         runs, seed: study defaults from the top level, or None.
         source: the parsed TOML as a dict (a deep copy; edit it and reload to vary).
         path: the file read, or None.
+        uncertainty: the :class:`~formjax.Uncertainty` of ``[uncertainty]``, or None.
     """
 
     name: str
@@ -431,10 +461,14 @@ class Scenario:
     seed: int | None
     source: dict
     path: str | None = None
+    uncertainty: Any = None
 
     def study_kwargs(self) -> dict:
-        """``run_study`` keyword arguments this scenario fixes (initial, options, runs, seed)."""
+        """``run_study`` keyword arguments this scenario fixes (initial, options, runs, seed,
+        uncertainty)."""
         kw: dict[str, Any] = {"initial": self.initial, "options": self.options}
+        if self.uncertainty is not None:
+            kw["uncertainty"] = self.uncertainty
         if self.runs is not None:
             kw["runs"] = self.runs
         if self.seed is not None:
@@ -584,7 +618,13 @@ def load_scenario(
             params = system.make_params(
                 params.c, params.K, params.observer_gain, gamma=params.gamma, S_true=s_true
             )
-    return Scenario(nm, system, params, initial, options, runs, seed, copy.deepcopy(source), path)
+    unc = None
+    if "uncertainty" in source:
+        unc, graphs = _uncertainty(_table("uncertainty", source["uncertainty"]), graph.n_followers)
+        if graphs is not None:
+            initial = dataclasses.replace(initial, graphs=graphs)
+    src = copy.deepcopy(source)
+    return Scenario(nm, system, params, initial, options, runs, seed, src, path, unc)
 
 
 def scenario_path(name: str) -> str:

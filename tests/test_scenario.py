@@ -220,6 +220,56 @@ BAD = [
         "gains.c",
         fj.ScenarioError,
     ),
+    # [uncertainty] (formjax.Uncertainty)
+    (
+        "uncertainty unknown",
+        _set("uncertainty.failure", 1.0),
+        "uncertainty.failure",
+        fj.ScenarioError,
+    ),
+    (
+        "negative failure rate",
+        _set("uncertainty.failure_rate", -1.0),
+        "uncertainty.failure_rate",
+        fj.ScenarioError,
+    ),
+    (
+        "nan noise",
+        _set("uncertainty.process_noise", math.nan),
+        "uncertainty.process_noise",
+        fj.ScenarioError,
+    ),
+    (
+        "weights shape",
+        _set("uncertainty.edge_weights", [1.0]),
+        "uncertainty.edge_weights",
+        fj.ScenarioError,
+    ),
+    (
+        "weights range",
+        _set("uncertainty.edge_weights", [2.0, 1.0]),
+        "uncertainty.edge_weights",
+        fj.ScenarioError,
+    ),
+    (
+        "perturbation kind",
+        _set("uncertainty.perturbation", "uniform"),
+        "uncertainty.perturbation",
+        fj.ScenarioError,
+    ),
+    ("u_max type", _set("uncertainty.u_max", "big"), "uncertainty.u_max", fj.ScenarioError),
+    (
+        "topology degree",
+        _set("uncertainty.random_topology", 10.0),
+        "uncertainty.random_topology",
+        fj.ScenarioError,
+    ),
+    (
+        "noise through saturation",
+        lambda src: _set("uncertainty", {"u_max": 1.0, "measurement_noise": 0.1})(src),
+        "uncertainty.measurement_noise",
+        fj.ScenarioError,
+    ),
 ]
 
 

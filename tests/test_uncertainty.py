@@ -383,3 +383,43 @@ def test_run_study_checks_uncertainty_and_fingerprint(paper):
         _manifest(s, p, OPT, i, 0, 8)["fingerprint"]
         == _manifest(s, p, OPT, i, 0, 16)["fingerprint"]
     )
+
+
+def test_scenario_uncertainty_table_reaches_the_montecarlo_command(tmp_path, monkeypatch):
+    import formjax.montecarlo
+    from formjax.cli import main
+
+    text = open(fj.paper_scenario_path()).read()
+    text += (
+        "\n[uncertainty]\nfailure_rate = 0.5\nrecovery_rate = 2.0\nedge_weights = [0.5, 1.5]\n"
+        'random_topology = 2.0\nprocess_noise = 0.01\nperturbation = "interval"\n'
+        "A_scale = 0.1\ngamma = [0.0, 0.05]\n"
+    )
+    path = tmp_path / "unc.toml"
+    path.write_text(text)
+    sc = fj.load_scenario(path)
+    want = fj.Uncertainty(
+        failure_rate=0.5,
+        recovery_rate=2.0,
+        edge_weights=(0.5, 1.5),
+        process_noise=0.01,
+        perturbation="interval",
+        A_scale=0.1,
+        gamma=(0.0, 0.05),
+    )
+    assert sc.uncertainty == want and sc.study_kwargs()["uncertainty"] == want
+    assert sc.initial.graphs == fj.RandomDigraph(n_followers=4, mean_in_degree=2.0)
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_study(*args, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(formjax.montecarlo, "run_study", fake_run_study)
+    with pytest.raises(Stop):
+        main(["montecarlo", "--scenario", str(path), "--runs", "8", "--out", str(tmp_path / "o")])
+    assert seen["uncertainty"] == want and seen["initial"].graphs == sc.initial.graphs
+    assert seen["n_traces"] == 0

@@ -145,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         ex = system_from_args(args)
+        unc = getattr(ex.scenario, "uncertainty", None)  # [uncertainty] of a scenario file
         options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
@@ -177,10 +178,11 @@ def run(args: argparse.Namespace) -> int:
             out=args.out,
             resume=args.resume,
             certified_bound=args.certified_bound,
-            n_traces=0 if args.no_plots else args.traces,
+            n_traces=0 if args.no_plots or unc is not None else args.traces,
             progress=progress,
             cluster=args.cluster,
             allow_large=args.allow_large,
+            uncertainty=unc,
         )
     except (ValueError, FileExistsError, StudyLockedError) as err:
         print(f"error: {err}", file=sys.stderr)

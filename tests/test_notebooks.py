@@ -33,6 +33,7 @@ def test_the_notebooks_exist():
         "01_paper_example",
         "02_monte_carlo_robustness",
         "03_gradient_tuning",
+        "04_own_system_robustness",
         "05_distributed_protocol",
     ]
 

@@ -25,6 +25,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import matplotlib  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -122,6 +123,7 @@ def figure(name, label, strengths, results, rows, threshold=None, exceed=None):
             label=f"{tag} ({res.failures} failed)",
         )
     ax1.set_xscale("log")
+    ax1.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax1.set_xlabel("ultimate bound (max ||e|| over the tail)")
     ax1.set_ylabel("fraction of runs")
     ax1.legend(fontsize=8, title=label.split(" (")[0], title_fontsize=8)
@@ -129,6 +131,7 @@ def figure(name, label, strengths, results, rows, threshold=None, exceed=None):
     for q, mk in (("median", "o-"), ("p95", "s--"), ("max", "^:")):
         ax2.plot(x, [r[q] if r[q] is not None else np.nan for r in rows], mk, label=q)
     ax2.set_yscale("log")
+    ax2.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax2.set_xticks(x, [f"{v:g}" for v in strengths])
     ax2.set_xlabel(label)
     ax2.set_ylabel("ultimate bound")
@@ -143,7 +146,7 @@ def figure(name, label, strengths, results, rows, threshold=None, exceed=None):
         tw.plot(x, [r["failed"] / r["runs"] for r in rows], "r+:", label="failed fraction")
         tw.set_ylabel("fraction of runs")
         tw.set_ylim(-0.02, 1.02)
-        tw.legend(fontsize=8, loc="center right")
+        tw.legend(fontsize=8, loc="lower right")
     ax2.legend(fontsize=8, loc="upper left")
     fig.suptitle(f"paper example: {name.replace('_', ' ')}")
     fig.tight_layout()

@@ -482,16 +482,7 @@ def _raw(series, yT, options: EngineOptions) -> RawMetrics:
 
 
 def simulate_run(
-    system: FormationSystem,
-    params: Params,
-    real: Realisation,
-    y0: State,
-    values: dict,
-    options: EngineOptions,
-    *,
-    noisy: bool,
-    increments=None,
-    substeps: int = 1,
+    system, params, real, y0, values, options, *, noisy: bool, increments=None, substeps: int = 1
 ):
     """One run of the uncertain kernel: ``(series, final state, mean link-down fraction)``.
 
@@ -671,13 +662,9 @@ def resolve_options(
 
     initial = InitialConditions() if initial is None else initial
     h_max = rk4_stability_limit(system, params)
-    if options.dt is None:
-        k = (
-            max(1, math.ceil(options.obs_dt / (options.step_fraction * h_max)))
-            if math.isfinite(h_max)
-            else 1
-        )
-        dt, auto = options.obs_dt / k, True
+    if options.dt is None:  # the largest obs_dt / k below step_fraction x the limit
+        ratio = options.obs_dt / (options.step_fraction * h_max)
+        dt, auto = options.obs_dt / max(1, math.ceil(ratio)), True
     else:
         dt, auto = float(options.dt), False
         if dt > options.safety * h_max:

@@ -47,7 +47,9 @@ MODELS = {
     "noise": (
         "process noise intensity (measurement: half of it)",
         (0.001, 0.01, 0.1),
-        lambda v: U(process_noise=v, measurement_noise=v / 2),
+        # the step check compares pathwise tail maxima of noisy runs (strong error, order
+        # 1); 5 % on those is what these distributions can afford at a usable step
+        lambda v: U(process_noise=v, measurement_noise=v / 2, rtol=0.05),
         False,
     ),
     "plant": (
@@ -185,6 +187,8 @@ def main(argv=None):
         fig.savefig(os.path.join(a.out, f"robustness_{name}.png"), dpi=120)
         plt.close(fig)
         report[name] = {"label": label, "strengths": list(strengths), "rows": rows}
+        with open(os.path.join(a.out, f"robustness_{name}.json"), "w", encoding="utf-8") as fh:
+            json.dump(report[name], fh, indent=1, allow_nan=False, default=str)
         for v, row in zip(strengths, rows, strict=True):
             print(
                 f"{name:14s} {v:>8g}: "

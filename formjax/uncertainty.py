@@ -531,6 +531,7 @@ def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: 
 
     st = _static(options, unc, substeps)
     graphs = getattr(initial, "graphs", None)
+    s_norm2 = float(np.sum(np.asarray(system.S) ** 2))  # S_true = (1 + delta) S
 
     def one(params, values, key, rid):
         y0, real, ok, adj = run_inputs(system, initial, values, key, rid, options.obs_dt)
@@ -542,8 +543,7 @@ def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: 
             "disturbance_amplitude": jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1))),
             "link_down_fraction": down,
             "gamma": real.gamma,
-            "frequency_scale": real.S_true[0, 1]
-            / jnp.where(system.S[0, 1] == 0, 1.0, system.S[0, 1]),
+            "frequency_scale": jnp.sum(real.S_true * system.S) / max(s_norm2, 1e-300),
         }
         if graphs is not None:
             extra["graph_ok"] = ok

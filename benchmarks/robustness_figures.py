@@ -70,6 +70,9 @@ MODELS = {
         lambda v: U(gamma=(0.0, v)),
         False,
     ),
+    # the saturated loop's tail maximum is ill-conditioned: at dt = 0.0016 step doubling
+    # still estimated a 22 % error (u_max = 20), so this model runs at a fixed dt and its
+    # estimated errors are recorded (flagged) rather than chased
     "saturation": ("u_max (|u_i| <= u_max)", (20.0, 5.0, 2.0), lambda v: U(u_max=v), False),
     "topology": (
         "edge weights uniform in [1 - s, 1 + s], random digraph per run",
@@ -84,9 +87,12 @@ def _finite(v):
     return float(v) if v is not None and np.isfinite(v) else None
 
 
-def study(ex, unc, runs, horizon, tail, topology):
+FIXED_DT = {"saturation": 0.0125}
+
+
+def study(ex, unc, runs, horizon, tail, topology, dt=None):
     initial = fj.InitialConditions(graphs=TOPOLOGY) if topology else ex.initial
-    options = fj.EngineOptions(horizon=horizon, tail=tail)
+    options = fj.EngineOptions(horizon=horizon, tail=tail, dt=dt)
     res = fj.run_study(
         ex.system,
         ex.params,
@@ -172,7 +178,8 @@ def main(argv=None):
     for name in a.models:
         label, strengths, spec, topo = MODELS[name]
         pairs = [] if topo else [nominal]
-        pairs += [study(ex, spec(v), a.runs, a.horizon, a.tail, topo) for v in strengths]
+        dt = FIXED_DT.get(name)
+        pairs += [study(ex, spec(v), a.runs, a.horizon, a.tail, topo, dt) for v in strengths]
         strengths = strengths if topo else (0.0, *strengths)
         results, rows = [p[0] for p in pairs], [p[1] for p in pairs]
         threshold = exceed = None

@@ -625,6 +625,8 @@ def _pilot_error(system, params, options, initial, unc, seed, dt):
     o2 = dataclasses.replace(options, dt=dt / 2, integrator="rk4", accuracy=None)
     c1 = finalize(jax.device_get(run_chunk(system, params, o1, initial, unc, n, seed, 0, 2)[0]), o1)
     c2 = finalize(jax.device_get(run_chunk(system, params, o2, initial, unc, n, seed, 0, 1)[0]), o2)
+    if np.any(c1["failed"] & ~c2["failed"]):  # failed at dt only: unstable, not the model
+        return math.inf
     ok = ~c1["failed"] & ~c2["failed"]
     if not ok.any():
         return math.inf
@@ -645,8 +647,10 @@ def resolve_options(
     """The kernel's step: RK4 stability rule, then step doubling on the pilot runs.
 
     The step starts at the largest ``obs_dt / k`` below ``step_fraction`` times the RK4
-    stability limit of the nominal loop (an explicit ``dt`` must stay below ``safety``
-    times it). With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
+    stability limit of the nominal loop, and, with per-run graphs or weights above 1, of
+    the loop on the complete digraph at the largest weight (an explicit ``dt`` must stay
+    below ``safety`` times it). A pilot run that fails at dt but not at dt/2 counts as an
+    infinite error. With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
     their own graph sequences and Brownian paths) is run at dt and dt/2, the coarse run
     summing the fine run's Brownian increments in pairs; the difference of the ultimate
     bounds estimates the error at dt (for strong order 1 about the error itself). An
@@ -662,6 +666,14 @@ def resolve_options(
 
     initial = InitialConditions() if initial is None else initial
     h_max = rk4_stability_limit(system, params)
+    w_hi = 1.0 if unc.edge_weights is None else unc.edge_weights[1]
+    if getattr(initial, "graphs", None) is not None or w_hi > 1.0:
+        # per-run graphs: also the complete digraph at the largest weight (the largest
+        # in-degrees, hence the fastest modes by Gershgorin; a heuristic, the pilot checks)
+        N = system.n_followers
+        full = w_hi * (1.0 - np.eye(N + 1))
+        full[0] = 0.0
+        h_max = min(h_max, rk4_stability_limit(system, params._replace(graph=full)))
     if options.dt is None:  # the largest obs_dt / k below step_fraction x the limit
         ratio = options.obs_dt / (options.step_fraction * h_max)
         dt, auto = options.obs_dt / max(1, math.ceil(ratio)), True

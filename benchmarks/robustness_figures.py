@@ -140,7 +140,8 @@ def figure(name, label, strengths, results, rows, threshold=None, exceed=None):
         ax2.plot(x, [r[q] if r[q] is not None else np.nan for r in rows], mk, label=q)
     ax2.set_yscale("log")
     ax2.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax2.set_xticks(x, [f"{v:g}" for v in strengths])
+    nominal = name != "topology"  # strength 0 is the nominal loop (u_max = inf, ...)
+    ax2.set_xticks(x, ["nominal" if nominal and v == 0 else f"{v:g}" for v in strengths])
     ax2.set_xlabel(label)
     ax2.set_ylabel("ultimate bound")
     if exceed is not None:

@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         ex = system_from_args(args)
+        unc = getattr(ex.scenario, "uncertainty", None)  # [uncertainty] of a scenario file
         options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
@@ -92,8 +93,9 @@ def run(args: argparse.Namespace) -> int:
             ex.params,
             initial=ex.initial,
             options=options,
-            n_traces=0 if args.no_plots else args.traces,
+            n_traces=0 if args.no_plots or unc is not None else args.traces,
             progress=progress,
+            uncertainty=unc,
             **_args.pick(args, "runs", "seed", "chunk", "devices", "out", "resume"),
             **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )

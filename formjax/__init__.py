@@ -20,35 +20,7 @@ from ._errors import (
     SpanningTreeError,
     UnstableLoopWarning,
 )
-from .dynamics import (
-    EdgeWeights,
-    FormationSystem,
-    Params,
-    State,
-    error_system_matrix,
-    vector_field,
-)
-from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
-from .graph import Graph, Lemma1, lemma1, optimized_q, random_spanning_digraph
-from .model import (
-    AgentModel,
-    FeasibilityReport,
-    Formation,
-    check_formation_feasibility,
-    estimate_lipschitz,
-    formation_sup_norm,
-    input_decomposition,
-)
-from .sampling import (
-    InitialConditions,
-    RandomDigraph,
-    exosystem_modes,
-    has_spanning_tree,
-    sample_run,
-)
-from .stability import ModeStability, check_error_system, error_system_modes
-
-__version__ = "0.1.0"
+from ._version import __version__
 
 # Theorem 1 synthesis and certificates (issue 3)
 from .certificates import GainsCertificate, gains_certificate
@@ -62,6 +34,14 @@ from .design import (
     place_gains,
     sprocedure_design,
 )
+from .dynamics import (
+    EdgeWeights,
+    FormationSystem,
+    Params,
+    State,
+    error_system_matrix,
+    vector_field,
+)
 
 # batched Monte Carlo engine and studies (issue 4)
 from .engine import (
@@ -73,7 +53,18 @@ from .engine import (
     fast_sin,
     rk4_stability_limit,
 )
+from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
+from .graph import Graph, Lemma1, lemma1, optimized_q, random_spanning_digraph
 from .metrics import metrics_from_samples, observation_grid
+from .model import (
+    AgentModel,
+    FeasibilityReport,
+    Formation,
+    check_formation_feasibility,
+    estimate_lipschitz,
+    formation_sup_norm,
+    input_decomposition,
+)
 from .montecarlo import (
     ResourceError,
     StudyResult,
@@ -84,6 +75,13 @@ from .montecarlo import (
     study_columns,
     summarize,
     sweep,
+)
+from .sampling import (
+    InitialConditions,
+    RandomDigraph,
+    exosystem_modes,
+    has_spanning_tree,
+    sample_run,
 )
 
 # scenario files, named nonlinearities and formations (issue 11)
@@ -107,6 +105,7 @@ from .simulate import (
     default_solver,
     simulate,
 )
+from .stability import ModeStability, check_error_system, error_system_modes
 from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
 from .synthesis import (
     Certificate,

@@ -80,6 +80,7 @@ import numpy as np
 from ._checks import as_matrix, positive_scalar, warn_if_no_x64
 from ._errors import AssumptionError, ShapeError
 from .dynamics import FormationSystem, Params, State
+from .examples import ring_formation
 from .graph import lemma1, random_spanning_digraph
 from .metrics import metrics_from_samples, observation_grid
 from .model import Formation
@@ -571,7 +572,6 @@ def random_graph_systems(
     The formation is the rotating ring of Section 5 with the followers evenly spaced,
     phases ``2 pi (i - 1) / N``; graph k uses ``seed = (seed, k)``.
     """
-    from .examples import ring_formation
 
     ring = {
         "phases": jnp.asarray(2 * np.pi * np.arange(n_followers) / n_followers),

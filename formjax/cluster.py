@@ -33,6 +33,8 @@ import pickle
 import types
 from collections.abc import Iterator, Sequence
 
+from ._version import __version__
+
 __all__ = ["connect", "dumps", "map_chunks"]
 
 _WORKER_SPECS: dict[str, object] = {}
@@ -133,8 +135,6 @@ def _software() -> dict[str, str]:
     import jax
     import jaxlib
     import numpy
-
-    from . import __version__
 
     return {
         "formjax": __version__,

@@ -60,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import EdgeWeights, FormationSystem, Params, State
+from .sampling import InitialConditions, graph_key
 
 __all__ = [
     "SIMD_PAD",
@@ -668,7 +669,6 @@ def _spectral_step_bound(system, params) -> float:
 
 def _pilot(system, params, o: EngineOptions, initial, seed):
     """The pilot batch: initial states (D, P) and per-run graphs (P, N+1, N+1) or None."""
-    from .sampling import InitialConditions, graph_key
 
     initial = InitialConditions() if initial is None else initial
     key = jax.random.PRNGKey(int(seed))

@@ -44,6 +44,7 @@ NumPy; it is the reference other integrators are compared with.
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 __all__ = [
@@ -178,3 +179,13 @@ def metrics_from_samples(
     for i in range(nf.shape[1]):
         out[f"ultimate_bound_{i + 1}"] = float(nf[j0:, i].max())
     return out
+
+
+def chunk_columns(raw, extra, options, start, n_valid) -> dict[str, np.ndarray]:
+    """The table columns of one computed chunk: :func:`finalize` of its raw metrics and its
+    sampled ``extra`` columns, cut to the ``n_valid`` runs from run id ``start`` on."""
+    cols = finalize(jax.device_get(raw), options)
+    cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
+    for name, v in extra.items():  # sampled columns (disturbance_amplitude, graph_ok, ...)
+        cols[name] = np.asarray(v)[:n_valid]
+    return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}

@@ -43,12 +43,15 @@ import numpy as np
 
 from . import _io
 from ._checks import warn_if_no_x64
+from ._version import __version__
+from .cluster import connect, map_chunks
 from .dynamics import FormationSystem, Params
-from .engine import SIMD_PAD, BatchEngine, EngineOptions, _row_sum, flatten_state
-from .metrics import finalize
-from .sampling import GRAPH_STREAM, InitialConditions
+from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
+from .metrics import chunk_columns
+from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon
 from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
+from .uncertainty import check_uncertainty, resolve_options, uncertain_columns
 
 __all__ = [
     "PERCENTILES",
@@ -138,35 +141,6 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
             out["certified_over_median"] = None
             out["certified_note"] = why
     return out
-
-
-# --------------------------------------------------------------------------------------
-# run ids and keys (64-bit)
-# --------------------------------------------------------------------------------------
-
-
-def _start(first: int) -> np.ndarray:
-    """Run id ``first`` as the ``(hi, lo)`` uint32 pair the chunk program takes."""
-    first = int(first)
-    return np.array([first >> 32, first & 0xFFFFFFFF], dtype=np.uint32)
-
-
-def _run_ids(start, chunk: int):
-    """``(chunk, 2)`` uint32 pairs ``(hi, lo)`` of the run ids ``start .. start + chunk - 1``."""
-    start = jnp.asarray(start, jnp.uint32)
-    lo = start[1] + jnp.arange(chunk, dtype=jnp.uint32)  # wraps modulo 2^32 ...
-    hi = start[0] + (lo < start[1]).astype(jnp.uint32)  # ... and carries
-    return jnp.stack([hi, lo], axis=1)
-
-
-def run_key(key, run_id):
-    """PRNG key of one run from its ``(hi, lo)`` uint32 id pair.
-
-    ``fold_in(key, lo)`` when ``hi == 0`` (every id below 2^32: the keys every earlier
-    study used), ``fold_in(fold_in(key, lo), hi)`` above.
-    """
-    k_lo = jax.random.fold_in(key, run_id[1])
-    return jnp.where(run_id[0] == 0, k_lo, jax.random.fold_in(k_lo, run_id[0]))
 
 
 # --------------------------------------------------------------------------------------
@@ -350,8 +324,6 @@ def _compiled_runner(system, options, initial, chunk, devices, params):
 
 
 def _raw_ndims(options: EngineOptions):
-    from .engine import RawMetrics
-
     return RawMetrics(
         ultimate_bound=1,
         ultimate_bound_follower=2,
@@ -505,8 +477,6 @@ class _Spec:
     def compute(self, first: int, n: int, devices: Sequence[Any]) -> tuple[dict, float]:
         """Columns of runs ``first .. first + n - 1`` and the compile seconds it took."""
         if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
-            from .uncertainty import uncertain_columns
-
             spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
             return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
@@ -515,15 +485,7 @@ class _Spec:
         )
         key = jax.random.PRNGKey(self.seed)
         raw, extra = run_chunk(params, key, _start(first))
-        return _columns(raw, extra, self.options, first, n), compile_s
-
-
-def _columns(raw, extra, options, start, n_valid) -> dict[str, np.ndarray]:
-    cols = finalize(jax.device_get(raw), options)
-    cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
-    for name, v in extra.items():  # sampled columns (disturbance_amplitude, graph_ok, ...)
-        cols[name] = np.asarray(v)[:n_valid]
-    return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}
+        return chunk_columns(raw, extra, self.options, first, n), compile_s
 
 
 def _execute(
@@ -553,8 +515,6 @@ def _execute(
             sizes = iter([n for _, n in tasks])
             results = _within_chunks(results, sizes, progress, lambda: done + computed, total, t0)
     else:
-        from .cluster import map_chunks
-
         results = map_chunks(cluster, spec, tasks)
     for cols, c_s in results:
         compile_s = max(compile_s, c_s) if cluster is not None else compile_s + c_s
@@ -661,8 +621,6 @@ def _scenario(system: FormationSystem, params: Params) -> dict:
 
 def _versions() -> dict:
     import pyarrow
-
-    from . import __version__
 
     return {
         "formjax": __version__,
@@ -823,8 +781,6 @@ def run_study(
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
     warn_if_no_x64("formjax.run_study")
     if uncertainty is not None:
-        from .uncertainty import check_uncertainty
-
         check_uncertainty(uncertainty, n_traces)
     initial = InitialConditions() if initial is None else initial
     options = EngineOptions() if options is None else options
@@ -843,8 +799,6 @@ def run_study(
     if uncertainty is None:
         options = options.resolve(system, params, initial=initial, seed=seed)
     else:
-        from .uncertainty import resolve_options
-
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
 
     manifest = _manifest(system, params, options, initial, seed, runs, uncertainty)
@@ -897,8 +851,6 @@ def run_study(
 def _open_cluster(cluster):
     if cluster is None:
         return None, None
-    from .cluster import connect
-
     return connect(cluster)
 
 

@@ -209,3 +209,32 @@ class RandomDigraph(eqx.Module):
         a0 = self._draw(jax.random.fold_in(key, 0))
         _, a, ok = jax.lax.while_loop(cond, body, (jnp.int32(1), a0, has_spanning_tree(a0)))
         return a, ok
+
+
+# --------------------------------------------------------------------------------------
+# run ids and keys (64-bit)
+# --------------------------------------------------------------------------------------
+
+
+def _start(first: int) -> np.ndarray:
+    """Run id ``first`` as the ``(hi, lo)`` uint32 pair the chunk program takes."""
+    first = int(first)
+    return np.array([first >> 32, first & 0xFFFFFFFF], dtype=np.uint32)
+
+
+def _run_ids(start, chunk: int):
+    """``(chunk, 2)`` uint32 pairs ``(hi, lo)`` of the run ids ``start .. start + chunk - 1``."""
+    start = jnp.asarray(start, jnp.uint32)
+    lo = start[1] + jnp.arange(chunk, dtype=jnp.uint32)  # wraps modulo 2^32 ...
+    hi = start[0] + (lo < start[1]).astype(jnp.uint32)  # ... and carries
+    return jnp.stack([hi, lo], axis=1)
+
+
+def run_key(key, run_id):
+    """PRNG key of one run from its ``(hi, lo)`` uint32 id pair.
+
+    ``fold_in(key, lo)`` when ``hi == 0`` (every id below 2^32: the keys every earlier
+    study used), ``fold_in(fold_in(key, lo), hi)`` above.
+    """
+    k_lo = jax.random.fold_in(key, run_id[1])
+    return jnp.where(run_id[0] == 0, k_lo, jax.random.fold_in(k_lo, run_id[0]))

@@ -41,13 +41,16 @@ from typing import Any
 import numpy as np
 
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
-from .dynamics import FormationSystem, Params
+from .dynamics import FormationSystem, Params, error_system_matrix
 from .engine import EngineOptions
+from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
 from .formations import FORMATIONS, builder_keys, entry_point_formation
-from .graph import Graph, random_spanning_digraph
+from .graph import Graph, lemma1, random_spanning_digraph
 from .model import AgentModel
 from .nonlinearities import resolve_nonlinearity
-from .sampling import InitialConditions
+from .sampling import InitialConditions, RandomDigraph
+from .synthesis import best_design, synthesize
+from .uncertainty import Uncertainty
 
 __all__ = [
     "GAIN_METHODS",
@@ -304,14 +307,12 @@ def _gains_explicit(system: FormationSystem, t: dict, p: str) -> Params:
 
 
 def _gains_paper(system: FormationSystem, t: dict, p: str) -> Params:
-    from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
 
     with _at(f"{p}.method"):
         return system.make_params(PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN)
 
 
 def _gains_theorem1(system: FormationSystem, t: dict, p: str) -> Params:
-    from .synthesis import best_design, synthesize
 
     c = _number(f"{p}.c", t.get("c", 6.0), minimum=0.0)
     gamma = t.get("gamma")
@@ -403,8 +404,6 @@ def _engine(t: dict) -> EngineOptions:
 
 def _uncertainty(t: dict, n_followers: int):
     """``[uncertainty]``: ``(Uncertainty, RandomDigraph or None)``."""
-    from .sampling import RandomDigraph
-    from .uncertainty import Uncertainty
 
     p = "uncertainty"
     names = {f.name for f in dataclasses.fields(Uncertainty)}
@@ -477,7 +476,6 @@ class Scenario:
 
     def error_system_eigenvalues(self) -> np.ndarray:
         """Eigenvalues of the linear part of the error system (14)/(16) with these gains."""
-        from .dynamics import error_system_matrix
 
         return np.linalg.eigvals(np.asarray(error_system_matrix(self.system, self.params)))
 
@@ -488,7 +486,6 @@ class Scenario:
     def describe(self) -> list[str]:
         """Summary lines: dimensions, nonlinearity, graph and Lemma 1, gains, the error
         system's slowest mode (or its unstable one), engine options that are not defaults."""
-        from .graph import lemma1
 
         system, params = self.system, self.params
         N, n, m, s = system.dims

@@ -20,6 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from .montecarlo import run_study
+from .scenario import Scenario, load_scenario
+
 __all__ = [
     "Exceedance",
     "bootstrap_quantiles",
@@ -248,9 +251,6 @@ def sweep_scenario(
         invalid (e.g. a graph without a spanning tree), before any study of that field runs.
     """
     import pandas as pd
-
-    from .montecarlo import run_study
-    from .scenario import Scenario, load_scenario
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if fields is None:

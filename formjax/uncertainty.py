@@ -52,7 +52,8 @@ import numpy as np
 
 from .dynamics import FormationSystem, Params, State
 from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
-from .sampling import GRAPH_STREAM
+from .metrics import chunk_columns, finalize
+from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 
 __all__ = [
     "UNCERTAINTY_STREAM",
@@ -510,11 +511,9 @@ def simulate_run(
 def run_inputs(system, initial, values, key, run_id, obs_dt):
     """Run ``run_id``'s ``(y0, Realisation, graph ok, adjacency)`` from the study key.
 
-    ``run_id`` is the ``(hi, lo)`` uint32 pair of :func:`formjax.montecarlo.run_key`; x(0)
+    ``run_id`` is the ``(hi, lo)`` uint32 pair of :func:`formjax.sampling.run_key`; x(0)
     and the graph use the keys a nominal study uses, the uncertainty its own stream.
     """
-    from .montecarlo import run_key
-
     graphs = getattr(initial, "graphs", None)
     y0 = initial.sample(run_key(key, run_id), system)
     if graphs is not None:
@@ -527,8 +526,6 @@ def run_inputs(system, initial, values, key, run_id, obs_dt):
 
 def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: int = 1):
     """``f(params, values, key, start) -> (RawMetrics batch-last, extra)`` for one chunk."""
-    from .montecarlo import _run_ids
-
     st = _static(options, unc, substeps)
     graphs = getattr(initial, "graphs", None)
     s_norm2 = float(np.sum(np.asarray(system.S) ** 2))  # S_true = (1 + delta) S
@@ -583,8 +580,6 @@ def _compiled(system, options, initial, unc, chunk, params, substeps=1):
     if hit is not None and hit[0] is system:
         return hit[1], values, 0.0
     t0 = time.perf_counter()
-    from .montecarlo import _start
-
     fn = _chunk_fn(system, options, initial, unc, chunk, substeps)
     compiled = fn.lower(params, values, jax.random.PRNGKey(0), _start(0)).compile()
     if len(_CACHE) > 8:
@@ -595,8 +590,6 @@ def _compiled(system, options, initial, unc, chunk, params, substeps=1):
 
 def run_chunk(system, params, options, initial, unc, chunk, seed, first, substeps=1):
     """``(RawMetrics, extra, compile seconds)`` of runs ``first .. first + chunk - 1``."""
-    from .montecarlo import _start
-
     params = jax.tree_util.tree_map(jnp.asarray, params)
     fn, values, c_s = _compiled(system, options, initial, unc, chunk, params, substeps)
     raw, extra = fn(params, values, jax.random.PRNGKey(seed), _start(first))
@@ -605,10 +598,8 @@ def run_chunk(system, params, options, initial, unc, chunk, seed, first, substep
 
 def uncertain_columns(system, params, options, initial, unc, chunk, seed, first, n):
     """Columns of runs ``first .. first + n - 1`` (as montecarlo's) and compile seconds."""
-    from .montecarlo import _columns
-
     raw, extra, c_s = run_chunk(system, params, options, initial, unc, chunk, seed, first)
-    return _columns(raw, extra, options, first, n), c_s
+    return chunk_columns(raw, extra, options, first, n), c_s
 
 
 # --------------------------------------------------------------------------------------
@@ -618,8 +609,6 @@ def uncertain_columns(system, params, options, initial, unc, chunk, seed, first,
 
 def _pilot_error(system, params, options, initial, unc, seed, dt):
     """``max_r |ub_r(dt) - ub_r(dt/2)| / ub_r(dt/2)`` on the pilot runs, same paths."""
-    from .metrics import finalize
-
     n = -(-options.pilot_runs // 8) * 8
     o1 = dataclasses.replace(options, dt=dt, integrator="rk4", accuracy=None)
     o2 = dataclasses.replace(options, dt=dt / 2, integrator="rk4", accuracy=None)
@@ -662,8 +651,6 @@ def resolve_options(
         ValueError: an explicit dt above ``safety`` x the stability limit.
         StepSizeError: dt would need more than ``max_steps`` steps.
     """
-    from .sampling import InitialConditions
-
     initial = InitialConditions() if initial is None else initial
     h_max = rk4_stability_limit(system, params)
     w_hi = 1.0 if unc.edge_weights is None else unc.edge_weights[1]

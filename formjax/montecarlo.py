@@ -565,37 +565,24 @@ def _round_chunk(chunk: int | None, n_devices: int, runs: int) -> int:
     return -(-chunk // unit) * unit
 
 
-def study_columns(
-    system: FormationSystem,
-    params: Params,
-    *,
-    runs: int,
-    seed: int = 0,
-    initial: InitialConditions | None = None,
-    options: EngineOptions | None = None,
-    chunk: int | None = None,
-    devices: int | Sequence[Any] | None = None,
-    allow_large: bool = False,
-) -> dict[str, np.ndarray]:
-    """Per-run columns of ``runs`` runs, in memory (no store, no summary).
+def study_columns(system: FormationSystem, params: Params, *, runs: int, **study) -> dict:
+    """Per-run columns of ``runs`` runs, in memory: :func:`run_study`'s ``metrics``.
 
-    The same loop, keys and columns as :func:`run_study`; ``options`` are resolved here
-    (an explicit dt is used as given, without the stability check).
+    Takes run_study's keywords (``seed``, ``initial``, ``options``, ``chunk``, ``devices``,
+    ``allow_large``, ...) except ``out``; the same loop, keys and columns. An explicit dt
+    in ``options`` is used as given, without the accuracy check; a ``chunk`` above
+    ``runs`` is lowered to ``runs``.
     """
-    runs = _check_positive_int("runs", runs, MAX_RUN_ID)
-    if chunk is not None:
-        chunk = min(_check_positive_int("chunk", chunk), runs)
-    seed = _check_seed(seed)
-    initial = InitialConditions() if initial is None else initial
+    if study.get("out") is not None:
+        raise ValueError("`out`: study_columns keeps the columns in memory; use run_study(out=)")
+    options = study.pop("options", None)
     options = EngineOptions() if options is None else options
-    dev_list = _device_list(devices)
-    chunk = _round_chunk(chunk, len(dev_list), runs)
-    _guard(estimate_resources(system, options, runs=runs, chunk=chunk), allow_large)
-    options = options.resolve(system, params, check=options.dt is None, initial=initial, seed=seed)
-    spec = _Spec(system, params, options, initial, chunk, seed)
-    parts: list[dict] = []
-    _execute(spec, missing_ranges(runs, [], chunk), parts.append, devices=dev_list)
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if options.dt is not None:
+        options = dataclasses.replace(options, check_dt=False)
+    chunk = study.get("chunk")
+    if isinstance(chunk, int | np.integer) and not isinstance(chunk, bool) and chunk > runs > 0:
+        study["chunk"] = int(runs)
+    return run_study(system, params, runs=runs, options=options, **study).metrics
 
 
 # --------------------------------------------------------------------------------------

@@ -317,8 +317,9 @@ def adaptive_vector_field(t, y: AdaptiveState, args) -> AdaptiveState:
     g = feedback_gains(z, y.c, p)
     static = system.vector_field(t, y.base, p.static(g[:, None]))
     LBK = p.observer_gain @ system.B @ p.K
-    L1 = system.L1
-    correction = (g[:, None] * (L1 @ z) - L1 @ (g[:, None] * z)) @ LBK.T
+    # L1 through the params' graph (None: the system's), so a batch may carry its graphs
+    L1z, L1gz = system.laplacian_apply(p, z), system.laplacian_apply(p, g[:, None] * z)
+    correction = (g[:, None] * L1z - L1gz) @ LBK.T
     return AdaptiveState(
         leader=static.leader,
         x=static.x,
@@ -366,22 +367,48 @@ def drive(system: FormationSystem, t, y: AdaptiveState, params: AdaptiveParams):
     return jnp.maximum(_quadratic(z, params.Gamma) - params.dead_zone, 0.0)
 
 
-def _outputs(system, params, ts, ys):
-    def one(t, y):
-        z = system.relative_state(t, y, params)
-        static = params.static(feedback_gains(z, y.c, params)[:, None])
-        return (
-            system.formation_error(t, y.base, static),
-            system.observer_error(t, y.base, static),
-            system.control_input(t, y.base, static),
-        )
+def adaptive_outputs(system: FormationSystem, t, y: AdaptiveState, params: AdaptiveParams):
+    """``(e, w_til, u, g)`` at one time: formation error, observer error, input, gains g_i."""
+    z = system.relative_state(t, y, params)
+    g = feedback_gains(z, y.c, params)
+    static = params.static(g[:, None])
+    return (
+        system.formation_error(t, y.base, static),
+        system.observer_error(t, y.base, static),
+        system.control_input(t, y.base, static),
+        g,
+    )
 
-    e, w_til, u = jax.vmap(one)(ts, ys)
+
+def _outputs(system, params, ts, ys):
+    e, w_til, u, _ = jax.vmap(lambda t, y: adaptive_outputs(system, t, y, params))(ts, ys)
     return e, w_til, u, jnp.linalg.norm(e.reshape(e.shape[0], -1), axis=-1)
 
 
 def _finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(tree)]))
+
+
+def _first_step(system, params, y0, t0, t1, controller):
+    """``0.01 ||y0|| / ||f(t0, y0)||`` in the tolerances' RMS norm (at most 1e-6 when tiny).
+
+    diffrax (0.7) applies its Hairer-Wanner first-step rule only to a bare ODETerm, and
+    ``diffeqsolve`` wraps every term first, so ``dt0=None`` always starts at 0.01 s. From
+    large initial errors the rho law's gains g_i = c_i + z_i^T P z_i reach thousands, the
+    Jacobian has eigenvalues near -2e4, a first step of 0.01 s overflows, the error
+    estimate is NaN, the PID factor becomes NaN and every later step is rejected. This is
+    the first half of that rule (the step that makes one Euler step change y by 1 %).
+    """
+    f0 = adaptive_vector_field(t0, y0, (system, params))
+    scale = jax.tree_util.tree_map(lambda y: controller.atol + controller.rtol * jnp.abs(y), y0)
+
+    def rms(tree):
+        leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(jnp.divide, tree, scale))
+        return jnp.sqrt(jnp.mean(jnp.concatenate([jnp.ravel(a) ** 2 for a in leaves])))
+
+    d0, d1 = rms(y0), rms(f0)
+    small = (d0 < 1e-5) | (d1 < 1e-5) | ~jnp.isfinite(d1)
+    return jnp.minimum(jnp.where(small, 1e-6, 0.01 * d0 / jnp.where(small, 1.0, d1)), t1 - t0)
 
 
 @eqx.filter_jit
@@ -392,8 +419,9 @@ def _solve_adaptive(system, params, y0, t0, t1, ts, solver, controller, max_step
 
     # the same solve as formjax.simulate's, with the adaptive vector field and state
     term, event = diffrax.ODETerm(adaptive_vector_field), diffrax.Event(diverged)
+    dt0 = _first_step(system, params, y0, t0, t1, controller)
     sol = diffrax.diffeqsolve(
-        term, solver, t0, t1, None, y0, args=(system, params), saveat=diffrax.SaveAt(ts=ts),
+        term, solver, t0, t1, dt0, y0, args=(system, params), saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
     )  # fmt: skip
     R = diffrax.RESULTS

@@ -81,7 +81,6 @@ from ._checks import as_matrix, positive_scalar, warn_if_no_x64
 from ._errors import AssumptionError, ShapeError
 from .dynamics import FormationSystem, Params, State
 from .graph import lemma1, random_spanning_digraph
-from .metrics import metrics_from_samples, observation_grid
 from .model import Formation
 from .sampling import InitialConditions, sample_run
 from .simulate import (
@@ -94,7 +93,6 @@ from .simulate import (
     STATUS_SOLVER_FAILED,
     Trajectory,
     default_solver,
-    simulate,
 )
 
 __all__ = [
@@ -619,8 +617,11 @@ def random_graph_systems(
     ]
 
 
-def _with_graph(system: FormationSystem, L1, L2, adjacency):
-    return eqx.tree_at(lambda s: (s.L1, s.L2, s.adjacency), system, (L1, L2, adjacency))
+def _graph_seed(seed: int, g: int, n_graphs: int) -> int:
+    """Seed of graph g's runs: ``seed`` itself for one graph, else one drawn from (seed, g)."""
+    if n_graphs == 1:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed), g]).generate_state(1)[0])
 
 
 def compare_protocols(
@@ -629,49 +630,51 @@ def compare_protocols(
     adaptive: AdaptiveParams | dict[str, AdaptiveParams],
     *,
     runs_per_graph: int,
-    key,
+    seed: int = 0,
     static_gains: Sequence[float | str] = (6.0, "c_min"),
     q_choice: str = "lemma",
     initial: InitialConditions | None = None,
-    horizon: float = 60.0,
-    tail: float = 20.0,
-    obs_dt: float = 0.05,
-    chunk: int = 128,
-    rtol: float = 1e-6,
-    atol: float = 1e-6,
-    max_steps: int = DEFAULT_MAX_STEPS,
+    options=None,
+    chunk: int = 256,
     progress: bool = False,
 ) -> ProtocolComparison:
-    """Monte Carlo comparison of the static protocol with the adaptive one.
+    """Monte Carlo comparison of the static protocol with the adaptive one, batched.
 
-    Every graph gets ``runs_per_graph`` runs; run r (graph ``r // runs_per_graph``) starts
-    from ``sample_run(key, r, system, initial)`` and the same initial state is simulated
-    under every protocol. Each protocol is a ``jax.vmap`` of its single-run diffrax solve
-    (:func:`formjax.simulate` for the static protocol, :func:`simulate_adaptive`) over a
-    chunk of (graph, run) pairs; the graphs enter as traced Laplacian blocks, so one
-    compiled program serves all graphs of the same size. Metrics follow
-    :func:`formjax.metrics_from_samples` on the grid ``observation_grid(horizon, obs_dt)``.
+    Every graph g gets ``runs_per_graph`` runs; its run j starts from
+    ``sample_run(PRNGKey(seed_g), j, system, initial)`` under every protocol (``seed_g`` is
+    ``seed`` for one graph, else drawn from ``(seed, g)``). The static protocol runs on the
+    batched engine (:func:`formjax.study_columns`, one study per graph and gain, with the
+    engine's own step choice); the adaptive variants on
+    :func:`formjax.adaptive_engine.run_adaptive_batch` (checked fixed-step RK4, the gains in
+    the batched state, all graphs in one compiled program as traced adjacency matrices).
+    Both compute the metrics of :mod:`formjax.metrics` on the same observation grid.
 
     Args:
-        systems: one system or several with equal dimensions (e.g. built on
-            :func:`formjax.random_spanning_digraph` graphs) and the same formation.
+        systems: one system or several with equal dimensions (e.g. from
+            :func:`random_graph_systems`) and the same formation.
         params: static gains K, observer gain, gamma (its ``c`` is not used).
         adaptive: the adaptive parameters (same K and observer gain for a fair test), or
             a dict ``{name: AdaptiveParams}`` to compare several variants.
         runs_per_graph: runs on each graph.
-        key: PRNG key.
+        seed: integer seed of the initial states.
         static_gains: the static coupling gains to compare: numbers, or ``"c_min"`` for
             each graph's Lemma 1 bound ``2 q_max / p0`` (with ``q_choice``).
         q_choice: the Q of Lemma 1 for ``"c_min"`` (``"lemma"`` is valid on any graph).
-        initial: initial-condition distribution (default :class:`InitialConditions`).
-        horizon, tail, obs_dt: simulated time, tail window of the ultimate bound, grid.
-        chunk: runs per vmapped solve.
-        rtol, atol, max_steps: solver settings (Tsit5, PID controller).
-        progress: show a tqdm bar over chunks.
+        initial: initial-condition distribution (default :class:`InitialConditions`; its
+            ``graphs`` must be None: the graphs are ``systems``).
+        options: :class:`formjax.EngineOptions` (horizon, tail, grid, metric settings,
+            step-choice targets) shared by both engines; default ``EngineOptions()``.
+        chunk: runs per compiled adaptive call (a multiple of 8).
+        progress: tqdm bars.
 
     Returns:
-        A :class:`ProtocolComparison`.
+        A :class:`ProtocolComparison`. Failed runs (non-finite, diverged, or an adaptive
+        run whose own step check failed) are counted, never averaged in.
     """
+    from .adaptive_engine import flatten_adaptive, run_adaptive_batch
+    from .engine import EngineOptions
+    from .montecarlo import study_columns
+
     systems = [systems] if isinstance(systems, FormationSystem) else list(systems)
     if not systems:
         raise ValueError("`systems` must hold at least one FormationSystem")
@@ -689,13 +692,13 @@ def compare_protocols(
                 f"the formation parameters of `{name}` give d(0) of shape {shape}, the systems "
                 f"need ({N}, {n}); build them with systems[0].make_params / adaptive_params"
             )
-    if int(runs_per_graph) < 1 or int(chunk) < 1:
-        raise ValueError("`runs_per_graph` and `chunk` must be positive integers")
-    grid = observation_grid(horizon, obs_dt)
+    if isinstance(runs_per_graph, bool) or int(runs_per_graph) < 1:
+        raise ValueError(f"`runs_per_graph` must be a positive integer, got {runs_per_graph!r}")
     initial = InitialConditions() if initial is None else initial
-    base = systems[0]
-    L1s = np.stack([np.asarray(s.L1) for s in systems])
-    L2s = np.stack([np.asarray(s.L2) for s in systems])
+    if getattr(initial, "graphs", None) is not None:
+        raise ValueError("`initial.graphs` must be None: the graphs of a comparison are `systems`")
+    options = EngineOptions() if options is None else options
+    runs = int(runs_per_graph)
     names, cs = [], []
     for g in static_gains:
         if isinstance(g, str):
@@ -706,96 +709,70 @@ def compare_protocols(
         else:
             names.append(f"static, c = {float(g):g}")
             cs.append(np.full(len(systems), positive_scalar("static_gains", g)))
-    R = len(systems) * int(runs_per_graph)
-    sim_kw = dict(saveat=grid, rtol=rtol, atol=atol, max_steps=max_steps)
-    t1 = float(grid[-1])
-    dtype = jnp.result_type(float)
-    gains = params._replace(formation=None)
-    gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), gains)
-    params = gains._replace(formation=params.formation)
+    seeds = [_graph_seed(seed, g, len(systems)) for g in range(len(systems))]
+    graph_of_run = np.repeat(np.arange(len(systems)), runs)
+    metrics: dict[str, dict] = {}
+    for name, c in zip(names, cs, strict=True):
+        parts = []
+        for g, system in enumerate(systems):
+            cols = study_columns(
+                system,
+                params._replace(c=np.float64(c[g])),
+                runs=runs,
+                seed=seeds[g],
+                initial=initial,
+                options=options,
+                devices=1,
+            )
+            cols["gain_final"] = cols["gain_max"] = np.full(runs, c[g])
+            parts.append(cols)
+        metrics[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
-    adjs = jnp.asarray(np.stack([np.asarray(s.adjacency) for s in systems]))
-    L1s_j, L2s_j = jnp.asarray(L1s), jnp.asarray(L2s)
+    @jax.jit
+    def initial_states(key, c0):
+        def one(j):
+            y = sample_run(key, j, systems[0], initial)
+            return flatten_adaptive(adaptive_state(y, c0)), jnp.sqrt(jnp.max(jnp.sum(y.w**2, -1)))
 
-    def initial_state(gi, r):
-        system = _with_graph(base, L1s_j[gi], L2s_j[gi], adjs[gi])
-        return system, sample_run(key, r, system, initial)
+        return jax.vmap(one)(jnp.arange(runs))
 
-    @eqx.filter_jit
-    def static_batch(gi, r, c):
-        def one(gi, r, c):
-            system, y0 = initial_state(gi, r)
-            tr = simulate(system, params._replace(c=c), y0, t1, **sim_kw)
-            return tr.formation_error, tr.observer_error, tr.control_input, tr.status
-
-        return jax.vmap(one)(gi, r, c)
-
-    @eqx.filter_jit
-    def adaptive_batch(gi, r, ap):
-        def one(gi, r):
-            system, y0 = initial_state(gi, r)
-            tr = simulate_adaptive(system, ap, y0, t1, **sim_kw)
-            return tr.formation_error, tr.observer_error, tr.control_input, tr.status, tr.ys.c
-
-        return jax.vmap(one)(gi, r)
-
-    metrics = {n: [] for n in [*names, *adaptive]}
-    finals = {n: [] for n in adaptive}
-    starts = range(0, R, int(chunk))
-    if progress:
-        from tqdm.auto import tqdm
-
-        starts = tqdm(starts, desc="compare_protocols", unit="chunk")
-    for start in starts:
-        idx = np.arange(start, start + int(chunk))
-        valid = idx < R
-        idx = np.where(valid, idx, R - 1)  # pad the last chunk: one compiled shape
-        gi = idx // int(runs_per_graph)
-        for name, c in zip(names, cs, strict=True):
-            out = jax.device_get(static_batch(jnp.asarray(gi), jnp.asarray(idx), c[gi]))
-            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, c[gi])
-        for name, ap in adaptive.items():
-            out = jax.device_get(adaptive_batch(jnp.asarray(gi), jnp.asarray(idx), ap))
-            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, out[4])
-            finals[name].append(np.asarray(out[4])[valid, -1, :])
-    columns = {n: _stack(rows) for n, rows in metrics.items()}
+    graphs = None
+    if len(systems) > 1:
+        graphs = np.stack([np.asarray(systems[g].adjacency, float) for g in graph_of_run])
+    finals, steps = {}, {}
+    for name, ap in adaptive.items():
+        Y0, amp = zip(
+            *(initial_states(jax.random.PRNGKey(s), jnp.asarray(ap.c0, float)) for s in seeds),
+            strict=True,
+        )
+        res = run_adaptive_batch(
+            systems[0],
+            ap,
+            np.concatenate(Y0),
+            graphs,
+            options=options,
+            chunk=chunk,
+            progress=progress,
+        )
+        metrics[name] = {**res.metrics, "disturbance_amplitude": np.concatenate(amp)}
+        finals[name], steps[name] = res.gains_final, res.step.to_dict()
+    for m in metrics.values():
+        m["graph"] = graph_of_run
+        m["failed"] = np.asarray(m["failed"], bool)
     return ProtocolComparison(
-        protocols=tuple(columns),
-        metrics=columns,
-        gains_final={n: np.concatenate(v) for n, v in finals.items()},
+        protocols=tuple(metrics),
+        metrics=metrics,
+        gains_final=finals,
         static_gains=dict(zip(names, cs, strict=True)),
         settings={
             "n_graphs": len(systems),
-            "runs_per_graph": int(runs_per_graph),
-            "horizon": horizon,
-            "tail": tail,
-            "obs_dt": obs_dt,
-            "rtol": rtol,
-            "atol": atol,
-            "chunk": int(chunk),
-            "solver": "Tsit5 + PIDController",
+            "runs_per_graph": runs,
+            "seeds": seeds,
+            "horizon": options.horizon,
+            "tail": options.tail,
+            "obs_dt": options.obs_dt,
+            "static": "formjax.study_columns (the engine's own step choice)",
+            "adaptive": "formjax.adaptive_engine.run_adaptive_batch (checked RK4)",
+            "adaptive_steps": steps,
         },
     )
-
-
-def _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, gains):
-    e, w_til, u, status = (np.asarray(a) for a in out[:4])
-    gains = np.asarray(gains)
-    rows = []
-    for b in np.flatnonzero(valid):
-        m = metrics_from_samples(
-            grid, e[b], w_til[b], u[b], horizon=horizon, tail=tail, obs_dt=obs_dt
-        )
-        m["failed"] = bool(m["failed"] or status[b] != STATUS_OK)
-        if gains.ndim == 1:  # a static gain per run
-            m["gain_final"] = m["gain_max"] = float(gains[b])
-        else:  # (T, N) adaptive gains
-            m["gain_final"] = float(gains[b, -1].max())
-            m["gain_max"] = float(gains[b].max())
-        m["graph"] = int(gi[b])
-        rows.append(m)
-    return rows
-
-
-def _stack(rows):
-    return {k: np.asarray([r[k] for r in rows]) for k in rows[0]}

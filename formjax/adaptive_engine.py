@@ -115,11 +115,12 @@ class _Raw(NamedTuple):
     feedback_max: Any  # (B,) max over the grid and i of g_i = c_i + rho_i
     gain_max: Any  # (B,) max over the grid and i of c_i
     gains_final: Any  # (B, N) c_i(T)
+    gains_tail: Any  # (B, N) c_i at the start of the tail window
     step_error: Any  # (B,) max over the intervals of the Richardson estimate
 
 
 @eqx.filter_jit
-def _kernel(system, params, Y0, graphs, ks, obs_dt, rtol, atol):
+def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol):
     F = _batched_field(system, params, graphs)
     norms = _batched_norms(system, params, graphs)
 
@@ -134,7 +135,7 @@ def _kernel(system, params, Y0, graphs, ks, obs_dt, rtol, atol):
         return jax.lax.fori_loop(0, steps, lambda i, Z: rk4(t0 + i * h, Z, h), Y)
 
     def interval(carry, jk):
-        (Y, err, gmax, cmax), (j, k) = carry, jk
+        (Y, err, gmax, cmax, ctail), (j, k) = carry, jk
         t0 = j * obs_dt
         dt = obs_dt / k
         Y1 = advance(t0, Y, dt, k)
@@ -143,15 +144,16 @@ def _kernel(system, params, Y0, graphs, ks, obs_dt, rtol, atol):
         est = jnp.max(jnp.abs(Y1 - Y2) / scale, axis=1) / _RICHARDSON
         ne, nw, nu, g, c = norms(t0 + obs_dt, Y1)
         # jnp.maximum propagates NaN: a run that turns non-finite keeps it (and is failed)
-        carry = (Y1, jnp.maximum(err, est), jnp.maximum(gmax, g), jnp.maximum(cmax, c))
+        ctail = jnp.where(j + 1 == j0, Y1[:, -N:], ctail)
+        carry = (Y1, jnp.maximum(err, est), jnp.maximum(gmax, g), jnp.maximum(cmax, c), ctail)
         return carry, (ne, nw, nu)
 
+    N = system.n_followers
     ne0, nw0, nu0, g0, c0 = norms(jnp.zeros_like(obs_dt), Y0)
     err0 = jnp.zeros_like(g0)
-    (Y, err, gmax, cmax), (ne, nw, nu) = jax.lax.scan(
-        interval, (Y0, err0, g0, c0), (jnp.arange(ks.shape[0]), ks)
+    (Y, err, gmax, cmax, ctail), (ne, nw, nu) = jax.lax.scan(
+        interval, (Y0, err0, g0, c0, Y0[:, -N:]), (jnp.arange(ks.shape[0]), ks)
     )
-    N = system.n_followers
     return _Raw(
         e_follower=jnp.concatenate([ne0[None], ne]),
         observer=jnp.concatenate([nw0[None], nw]),
@@ -159,6 +161,7 @@ def _kernel(system, params, Y0, graphs, ks, obs_dt, rtol, atol):
         feedback_max=gmax,
         gain_max=cmax,
         gains_final=Y[:, -N:],
+        gains_tail=ctail,
         step_error=err,
     )
 
@@ -282,6 +285,7 @@ def _simulate(system, params, Y0, graphs, dt, options, rtol, atol):
         jnp.asarray(_pad(Y0, size)),
         None if graphs is None else jnp.asarray(_pad(graphs, size)),
         jnp.asarray(_steps_per_interval(options, dt), jnp.int32),
+        jnp.asarray(round((options.horizon - options.tail) / options.obs_dt), jnp.int32),
         jnp.asarray(options.obs_dt),
         jnp.asarray(rtol),
         jnp.asarray(atol),
@@ -385,7 +389,8 @@ class AdaptiveBatchResult(NamedTuple):
     Attributes:
         metrics: the columns of :func:`formjax.metrics_from_samples` per run, plus
             ``gain_final`` (max_i c_i(T)), ``gain_max`` (max over the grid and i of c_i),
-            ``feedback_max`` (the same for g_i = c_i + rho_i), ``step_error`` (the
+            ``feedback_max`` (the same for g_i = c_i + rho_i), ``gain_tail_change``
+            (max_i |c_i(T) - c_i(T - tail)|), ``step_error`` (the
             largest Richardson estimate), ``stability_limit`` (initial RK4 limit),
             ``refused`` and ``inaccurate``; ``failed`` includes both flags.
         gains_final: ``(B, N)`` c_i(T).
@@ -487,6 +492,7 @@ def run_adaptive_batch(
             feedback_max=raw.feedback_max,
             step_error=raw.step_error,
         )
+        cols["gain_tail_change"] = np.abs(raw.gains_final - raw.gains_tail).max(axis=1)
         parts.append((cols, raw.gains_final))
     metrics = {key: np.concatenate([p[0][key] for p in parts]) for key in parts[0][0]}
     inaccurate = ~(metrics["step_error"] <= 1.0)

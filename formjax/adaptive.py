@@ -635,6 +635,7 @@ def compare_protocols(
     q_choice: str = "lemma",
     initial: InitialConditions | None = None,
     options=None,
+    dt: float | None = None,
     chunk: int = 256,
     progress: bool = False,
 ) -> ProtocolComparison:
@@ -664,6 +665,8 @@ def compare_protocols(
             ``graphs`` must be None: the graphs are ``systems``).
         options: :class:`formjax.EngineOptions` (horizon, tail, grid, metric settings,
             step-choice targets) shared by both engines; default ``EngineOptions()``.
+        dt: the adaptive kernel's step (e.g. an earlier choice's); None chooses it on a
+            pilot. Either way every run checks its own step.
         chunk: runs per compiled adaptive call (a multiple of 8).
         progress: tqdm bars.
 
@@ -751,6 +754,7 @@ def compare_protocols(
             np.concatenate(Y0),
             graphs,
             options=options,
+            dt=dt,
             chunk=chunk,
             progress=progress,
         )

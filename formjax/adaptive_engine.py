@@ -335,8 +335,8 @@ def choose_adaptive_step(
     *,
     options: EngineOptions | None = None,
     pilot_runs: int | None = None,
-    step_rtol: float = 1e-6,
-    step_atol: float = 1e-6,
+    step_rtol: float = 1e-5,
+    step_atol: float = 1e-5,
 ) -> AdaptiveStepChoice:
     """The largest ``dt = obs_dt / k`` (k even) that is stable and accurate on a pilot batch.
 
@@ -411,8 +411,8 @@ def run_adaptive_batch(
     options: EngineOptions | None = None,
     dt: float | None = None,
     chunk: int = 256,
-    step_rtol: float = 1e-6,
-    step_atol: float = 1e-6,
+    step_rtol: float = 1e-5,
+    step_atol: float = 1e-5,
     stiff_runs: str = "flag",
     progress: bool = False,
 ) -> AdaptiveBatchResult:

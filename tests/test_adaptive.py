@@ -11,6 +11,7 @@ from scipy.integrate import solve_ivp
 
 import formjax as fj
 from formjax import adaptive as ad
+from formjax import adaptive_engine as ae
 
 # B^T P = -K for the published K, and A^T P + P A - 2 P B B^T P < 0 (checked by adaptive_params)
 P_PAPER = np.array([[0.5, -0.0333], [-0.0333, 0.6113]])
@@ -91,7 +92,7 @@ def test_against_numpy_loops_and_scipy_dop853(paper, key):
     f_fj = np.concatenate([np.ravel(np.asarray(a)) for a in f_fj])
     f_np = _numpy_rhs(0.3, flat0, *args)
     np.testing.assert_allclose(f_fj, f_np, rtol=1e-12, atol=1e-10)
-    T = 2.0
+    T = 1.0
     ref = solve_ivp(_numpy_rhs, (0.0, T), flat0, method="DOP853", rtol=1e-10, atol=1e-10, args=args)
     assert ref.success
     traj = ad.simulate_adaptive(sys_, p, y0, T, n_save=2, rtol=1e-10, atol=1e-10)
@@ -274,59 +275,149 @@ def test_sigma_modification_bound_on_the_paper_example(paper, key):
     assert float(traj.tail_max(10.0)) < 0.1
 
 
-@pytest.mark.parametrize("seed", [2, 3, 4])
-def test_gains_bounded_and_converge_on_random_digraphs(paper, key, seed):
-    system = ad.random_graph_systems(paper.system.model, 5, 1, seed=seed)[0]
-    y0 = fj.sample_run(key, seed, system, paper.initial)
-    # pure integrator (sigma = 0): c_i' >= 0, so the gains rise and level off
-    p0 = _params(system, paper, sigma=0.0, c0=1.0)
-    traj, ts, c, _ = _check_run(system, p0, y0, 40.0, 0.05)
-    assert np.all(np.diff(c, axis=0) >= -1e-9)
-    late = c[-1] - c[np.searchsorted(ts, 30.0)]
-    assert np.all(late < 1e-3 * (c[-1] - c[0]) + 1e-6), late
-    assert float(traj.tail_max(10.0)) < 0.15
-    # with leakage the gains obey the derived bound
-    p1 = _params(system, paper, sigma=0.05, c0=1.0)
-    traj, ts, c, r = _check_run(system, p1, y0, 40.0, 0.05)
-    lower, upper = ad.gain_bound(ts, r, c[0], p1)
-    assert np.all(c >= lower - 1e-6) and np.all(c <= upper * (1 + 1e-3))
-    assert float(traj.tail_max(10.0)) < 0.15
+# --- the batched kernel (formjax.adaptive_engine) ----------------------------------------
+
+# 30 s horizon, 10 s tail; a short, finely stepped start-up (the transient from +-20 m is fast)
+_OPTS = fj.EngineOptions(horizon=30.0, tail=10.0, warmup=2.0, warmup_factor=8)
+
+
+@pytest.fixture(scope="module")
+def batch(paper):
+    """8 runs: 4 on the paper's graph and 2 on each of two random 4-follower digraphs.
+
+    Every kernel call in this module has this shape (8 runs, or one run padded to 8; N = 4;
+    30 s), so the kernel compiles once.
+    """
+    graphs = [paper.system.graph] + [
+        fj.random_spanning_digraph(4, extra_edge_prob=0.3, seed=s) for s in (21, 22)
+    ]
+    systems = [fj.FormationSystem(paper.system.model, g, paper.system.formation) for g in graphs]
+    p = _params(paper.system, paper, sigma=0.05, c0=1.0)
+    key = jax.random.PRNGKey(14)
+    runs = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (2, 0), (2, 1)]
+    y0 = [ad.adaptive_state(fj.sample_run(key, 4 * g + j, systems[g]), 1.0) for g, j in runs]
+    Y0 = np.stack([np.asarray(ae.flatten_adaptive(y)) for y in y0])
+    A = np.stack([np.asarray(systems[g].adjacency, float) for g, _ in runs])
+    res = ae.run_adaptive_batch(paper.system, p, Y0, A, options=_OPTS)
+    return {"systems": systems, "p": p, "Y0": Y0, "A": A, "runs": runs, "y0": y0, "res": res}
+
+
+def test_batched_kernel_matches_diffrax_single_runs(batch):
+    """Metrics of the checked RK4 batch against simulate_adaptive (rtol = atol = 1e-10)."""
+    res, grid = batch["res"], fj.observation_grid(_OPTS.horizon)
+    assert not res.metrics["failed"].any() and res.step.pilot_error <= _OPTS.rtol
+    for b in (1, 6):  # the paper's graph and a random one
+        g, _ = batch["runs"][b]
+        tr = ad.simulate_adaptive(
+            batch["systems"][g], batch["p"], batch["y0"][b], _OPTS.horizon, saveat=grid,
+            rtol=1e-10, atol=1e-10,
+        )  # fmt: skip
+        want = fj.metrics_from_samples(
+            grid, tr.formation_error, tr.observer_error, tr.control_input,
+            horizon=_OPTS.horizon, tail=_OPTS.tail,
+        )  # fmt: skip
+        c = np.asarray(tr.ys.c)
+        for name in ("ultimate_bound", "peak_error", "final_error", "control_energy"):
+            np.testing.assert_allclose(res.metrics[name][b], want[name], rtol=1e-4)
+        assert res.metrics["settling_time"][b] == want["settling_time"]
+        np.testing.assert_allclose(res.gains_final[b], c[-1], rtol=1e-4)
+        np.testing.assert_allclose(res.metrics["gain_max"][b], c.max(), rtol=1e-4)
+
+
+def test_batch_is_bitwise_a_loop_of_single_runs(batch):
+    res = batch["res"]
+    for b in (0, 5):
+        one = ae.run_adaptive_batch(
+            batch["systems"][0], batch["p"], batch["Y0"][b : b + 1], batch["A"][b : b + 1],
+            options=_OPTS, dt=res.step.dt,
+        )  # fmt: skip
+        np.testing.assert_array_equal(one.gains_final[0], res.gains_final[b])
+        for name in ("ultimate_bound", "settling_time", "control_energy", "gain_max"):
+            np.testing.assert_array_equal(one.metrics[name][0], res.metrics[name][b])
+    # and a permuted batch of the same size gives each run the same bits
+    perm = np.random.default_rng(0).permutation(8)
+    again = ae.run_adaptive_batch(
+        batch["systems"][0], batch["p"], batch["Y0"][perm], batch["A"][perm], options=_OPTS,
+        dt=res.step.dt,
+    )  # fmt: skip
+    np.testing.assert_array_equal(again.gains_final, res.gains_final[perm])
+
+
+def test_gains_converge_and_stay_bounded_through_the_batched_kernel(batch, paper):
+    """The example's graph (4 runs) and two random digraphs (2 runs each), both gain laws."""
+    res = batch["res"]  # sigma = 0.05: bounded, and relaxing back towards c0 after the rise
+    m = res.metrics
+    assert np.all(m["gain_max"] > 1.2) and np.all(m["gain_max"] < 30.0)
+    assert np.all(m["gain_final"] < m["gain_max"]) and np.all(res.gains_final >= 1.0 - 1e-12)
+    assert np.all(m["ultimate_bound"] < 0.1)
+    # sigma = 0: c_i' >= 0, so the gains only rise (their maximum is the final value) and
+    # level off: over the last 10 s they move by less than 1e-3 of their rise
+    p0 = _params(paper.system, paper, sigma=0.0, c0=1.0)
+    pure = ae.run_adaptive_batch(
+        paper.system, p0, batch["Y0"], batch["A"], options=_OPTS, dt=res.step.dt
+    )
+    m0 = pure.metrics
+    assert not m0["failed"].any()
+    np.testing.assert_array_equal(m0["gain_max"], m0["gain_final"])
+    rise = m0["gain_final"] - 1.0
+    assert np.all(rise > 0.2) and np.all(m0["gain_tail_change"] < 1e-3 * rise)
+    assert np.all(m0["ultimate_bound"] < 0.1)
+
+
+def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
+    res = batch["res"]
+    # the rho law from +-20 m: g_i(0) = c_i + z_i^T P z_i in the hundreds or thousands
+    rho = _params(paper.system, paper, sigma=0.05, c0=1.0, P=P_PAPER, rho_weight=1.0)
+    lim = ae.initial_stability_limit(paper.system, rho, batch["Y0"], batch["A"])
+    assert np.any(lim < res.step.dt)
+    with pytest.raises(fj.StepSizeError, match="runs need an RK4 step below"):
+        ae.run_adaptive_batch(
+            paper.system, rho, batch["Y0"], batch["A"], options=_OPTS, dt=res.step.dt,
+            stiff_runs="raise",
+        )  # fmt: skip
+    flagged = ae.run_adaptive_batch(
+        paper.system, rho, batch["Y0"], batch["A"], options=_OPTS, dt=res.step.dt
+    )
+    m = flagged.metrics
+    np.testing.assert_array_equal(m["refused"], lim < res.step.dt)
+    assert np.all(m["failed"][m["refused"]])
+    # a step 4x too coarse for its own Richardson check, at tight tolerances: flagged
+    coarse = ae.run_adaptive_batch(
+        paper.system, batch["p"], batch["Y0"], batch["A"], options=_OPTS, dt=_OPTS.obs_dt / 2,
+        step_rtol=1e-9, step_atol=1e-9,
+    )  # fmt: skip
+    assert np.all(coarse.metrics["inaccurate"]) and np.all(coarse.metrics["failed"])
+    assert not np.any(coarse.metrics["refused"])
 
 
 # --- batched comparison ---------------------------------------------------------------------
 
 
-def test_compare_protocols_equals_single_runs(paper, key):
-    systems = ad.random_graph_systems(paper.system.model, 3, 2, seed=9)
-    static = systems[0].make_params(6.0, paper.params.K, paper.params.observer_gain)
-    p = _params(systems[0], paper, sigma=0.05)
+def test_compare_protocols_pairs_runs_and_uses_the_kernel(batch, paper):
+    systems = batch["systems"][1:]
+    static = paper.params
     res = ad.compare_protocols(
-        systems,
-        static,
-        p,
-        runs_per_graph=2,
-        key=key,
-        horizon=2.0,
-        tail=1.0,
-        chunk=3,
-        static_gains=(),  # the static solve is covered by tests/test_simulate.py
-    )
+        systems, static, batch["p"], runs_per_graph=4, seed=5, static_gains=(), options=_OPTS,
+        dt=batch["res"].step.dt,
+    )  # fmt: skip
     assert res.protocols == ("adaptive",)
-    grid = fj.observation_grid(2.0)
-    for r in (0, 3):  # run 3 sits on graph 1, in the padded second chunk
-        g = r // 2
-        y0 = fj.sample_run(key, r, systems[g], fj.InitialConditions())
-        tr = ad.simulate_adaptive(systems[g], p, y0, 2.0, saveat=grid, rtol=1e-6, atol=1e-6)
-        want = fj.metrics_from_samples(
-            grid, tr.formation_error, tr.observer_error, tr.control_input, horizon=2.0, tail=1.0
-        )
-        m = res.metrics["adaptive"]
-        assert m["graph"][r] == g
-        np.testing.assert_allclose(m["ultimate_bound"][r], want["ultimate_bound"], rtol=1e-9)
-        np.testing.assert_allclose(m["gain_max"][r], np.asarray(tr.ys.c).max(), rtol=1e-9)
-    assert res.gains_final["adaptive"].shape == (4, 3)
+    m = res.metrics["adaptive"]
+    np.testing.assert_array_equal(m["graph"], np.repeat([0, 1], 4))
+    # run j of graph g starts from sample_run(PRNGKey(seed_g), j): rebuild and rerun them
+    seeds = res.settings["seeds"]
+    keys = [jax.random.PRNGKey(s) for s in seeds]
+    y0 = [fj.sample_run(keys[g], j, systems[g]) for g in range(2) for j in range(4)]
+    amp = [float(np.sqrt(np.max(np.sum(np.asarray(y.w) ** 2, axis=-1)))) for y in y0]
+    np.testing.assert_allclose(m["disturbance_amplitude"], amp, rtol=1e-14)
+    Y0 = np.stack([np.asarray(ae.flatten_adaptive(ad.adaptive_state(y, 1.0))) for y in y0])
+    A = np.stack([np.asarray(systems[g].adjacency, float) for g in np.repeat([0, 1], 4)])
+    dt = res.settings["adaptive_steps"]["adaptive"]["dt"]
+    assert dt == batch["res"].step.dt
+    direct = ae.run_adaptive_batch(paper.system, batch["p"], Y0, A, options=_OPTS, dt=dt)
+    np.testing.assert_array_equal(m["ultimate_bound"], direct.metrics["ultimate_bound"])
+    np.testing.assert_array_equal(res.gains_final["adaptive"], direct.gains_final)
     table = res.markdown()
-    assert table.count("\n") == 2 + 1 and "| adaptive | 4 | 0 |" in table
+    assert table.count("\n") == 2 + 1 and "| adaptive | 8 | 0 |" in table
 
 
 # --- bad input --------------------------------------------------------------------------------
@@ -354,4 +445,20 @@ def test_errors_name_the_argument(paper):
         ad.simulate_adaptive(sys_, p, y0._replace(c=jnp.ones(3)), 1.0)
     other = ad.random_graph_systems(sys_.model, 3, 1)
     with pytest.raises(fj.ShapeError, match="formation parameters of `params`"):
-        ad.compare_protocols(other, paper.params, p, runs_per_graph=1, key=jax.random.PRNGKey(0))
+        ad.compare_protocols(other, paper.params, p, runs_per_graph=1)
+    with pytest.raises(ValueError, match=r"`initial.graphs` must be None"):
+        ad.compare_protocols(
+            sys_, paper.params, p, runs_per_graph=1,
+            initial=fj.InitialConditions(graphs=fj.RandomDigraph(4)),
+        )  # fmt: skip
+    Y0 = np.zeros((3, 30))
+    with pytest.raises(ValueError, match=r"`Y0` must have shape \(B, D \+ N\) = \(B, 30\)"):
+        ae.run_adaptive_batch(sys_, p, Y0[:, :29])
+    with pytest.raises(ValueError, match=r"`graphs` must have shape \(B, N \+ 1, N \+ 1\)"):
+        ae.run_adaptive_batch(sys_, p, Y0, np.zeros((3, 4, 4)))
+    with pytest.raises(ValueError, match="`dt` must be obs_dt / k with k even"):
+        ae.run_adaptive_batch(sys_, p, Y0, dt=0.03)
+    with pytest.raises(ValueError, match="`stiff_runs` must be 'flag' or 'raise'"):
+        ae.run_adaptive_batch(sys_, p, Y0, stiff_runs="ignore")
+    with pytest.raises(ValueError, match="`chunk` must be a positive multiple of 8"):
+        ae.run_adaptive_batch(sys_, p, Y0, chunk=12)

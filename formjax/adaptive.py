@@ -82,7 +82,7 @@ from ._errors import AssumptionError, ShapeError
 from .dynamics import FormationSystem, Params, State
 from .graph import lemma1, random_spanning_digraph
 from .model import Formation
-from .sampling import InitialConditions, sample_run
+from .sampling import InitialConditions, graph_key, sample_run
 from .simulate import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
@@ -643,9 +643,13 @@ def compare_protocols(
 
     Every graph g gets ``runs_per_graph`` runs; its run j starts from
     ``sample_run(PRNGKey(seed_g), j, system, initial)`` under every protocol (``seed_g`` is
-    ``seed`` for one graph, else drawn from ``(seed, g)``). The static protocol runs on the
-    batched engine (:func:`formjax.study_columns`, one study per graph and gain, with the
-    engine's own step choice); the adaptive variants on
+    ``seed`` for one graph, else drawn from ``(seed, g)``). With ``initial.graphs`` (a
+    :class:`formjax.RandomDigraph`) and one system, every run draws its own graph instead,
+    from :func:`formjax.sampling.graph_key` ``(PRNGKey(seed), j)``, the same for every
+    protocol; a draw without a spanning tree (``graph_ok`` False) is a failed run.
+
+    The static protocol runs on the batched engine (:func:`formjax.study_columns`, one
+    study per graph and gain, with the engine's own step choice); the adaptive variants on
     :func:`formjax.adaptive_engine.run_adaptive_batch` (checked fixed-step RK4, the gains in
     the batched state, all graphs in one compiled program as traced adjacency matrices).
     Both compute the metrics of :mod:`formjax.metrics` on the same observation grid.
@@ -661,8 +665,8 @@ def compare_protocols(
         static_gains: the static coupling gains to compare: numbers, or ``"c_min"`` for
             each graph's Lemma 1 bound ``2 q_max / p0`` (with ``q_choice``).
         q_choice: the Q of Lemma 1 for ``"c_min"`` (``"lemma"`` is valid on any graph).
-        initial: initial-condition distribution (default :class:`InitialConditions`; its
-            ``graphs`` must be None: the graphs are ``systems``).
+        initial: initial-condition distribution (default :class:`InitialConditions`),
+            optionally with a graph per run (``graphs``).
         options: :class:`formjax.EngineOptions` (horizon, tail, grid, metric settings,
             step-choice targets) shared by both engines; default ``EngineOptions()``.
         dt: the adaptive kernel's step (e.g. an earlier choice's); None chooses it on a
@@ -698,8 +702,14 @@ def compare_protocols(
     if isinstance(runs_per_graph, bool) or int(runs_per_graph) < 1:
         raise ValueError(f"`runs_per_graph` must be a positive integer, got {runs_per_graph!r}")
     initial = InitialConditions() if initial is None else initial
-    if getattr(initial, "graphs", None) is not None:
-        raise ValueError("`initial.graphs` must be None: the graphs of a comparison are `systems`")
+    per_run = getattr(initial, "graphs", None) is not None
+    if per_run and len(systems) > 1:
+        raise ValueError("with `initial.graphs` (a graph per run) pass one system, not a list")
+    if per_run and any(isinstance(g, str) for g in static_gains):
+        raise ValueError(
+            "`static_gains` 'c_min' needs one graph per study; with `initial.graphs` every run "
+            "has its own graph: give numbers"
+        )
     options = EngineOptions() if options is None else options
     runs = int(runs_per_graph)
     names, cs = [], []
@@ -735,19 +745,25 @@ def compare_protocols(
     def initial_states(key, c0):
         def one(j):
             y = sample_run(key, j, systems[0], initial)
-            return flatten_adaptive(adaptive_state(y, c0)), jnp.sqrt(jnp.max(jnp.sum(y.w**2, -1)))
+            amp = jnp.sqrt(jnp.max(jnp.sum(y.w**2, -1)))
+            if not per_run:
+                return flatten_adaptive(adaptive_state(y, c0)), amp, None, None
+            a, ok = initial.graphs.sample(graph_key(key, j))
+            return flatten_adaptive(adaptive_state(y, c0)), amp, a, ok
 
         return jax.vmap(one)(jnp.arange(runs))
 
-    graphs = None
+    graphs, graph_ok = None, np.ones(len(graph_of_run), bool)
     if len(systems) > 1:
         graphs = np.stack([np.asarray(systems[g].adjacency, float) for g in graph_of_run])
     finals, steps = {}, {}
     for name, ap in adaptive.items():
-        Y0, amp = zip(
+        Y0, amp, adj, ok = zip(
             *(initial_states(jax.random.PRNGKey(s), jnp.asarray(ap.c0, float)) for s in seeds),
             strict=True,
         )
+        if per_run:
+            graphs, graph_ok = np.asarray(adj[0]), np.asarray(ok[0])
         res = run_adaptive_batch(
             systems[0],
             ap,
@@ -759,9 +775,12 @@ def compare_protocols(
             progress=progress,
         )
         metrics[name] = {**res.metrics, "disturbance_amplitude": np.concatenate(amp)}
+        if per_run:
+            metrics[name]["graph_ok"] = graph_ok
+            metrics[name]["failed"] = metrics[name]["failed"] | ~graph_ok
         finals[name], steps[name] = res.gains_final, res.step.to_dict()
     for m in metrics.values():
-        m["graph"] = graph_of_run
+        m["graph"] = np.arange(runs) if per_run else graph_of_run
         m["failed"] = np.asarray(m["failed"], bool)
     return ProtocolComparison(
         protocols=tuple(metrics),
@@ -769,7 +788,7 @@ def compare_protocols(
         gains_final=finals,
         static_gains=dict(zip(names, cs, strict=True)),
         settings={
-            "n_graphs": len(systems),
+            "n_graphs": runs if per_run else len(systems),
             "runs_per_graph": runs,
             "seeds": seeds,
             "horizon": options.horizon,

@@ -446,7 +446,7 @@ def test_errors_name_the_argument(paper):
     other = ad.random_graph_systems(sys_.model, 3, 1)
     with pytest.raises(fj.ShapeError, match="formation parameters of `params`"):
         ad.compare_protocols(other, paper.params, p, runs_per_graph=1)
-    with pytest.raises(ValueError, match=r"`initial.graphs` must be None"):
+    with pytest.raises(ValueError, match="'c_min' needs one graph per study"):
         ad.compare_protocols(
             sys_, paper.params, p, runs_per_graph=1,
             initial=fj.InitialConditions(graphs=fj.RandomDigraph(4)),

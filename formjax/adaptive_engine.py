@@ -317,14 +317,23 @@ def _metrics(raw: _Raw, options) -> dict[str, np.ndarray]:
     return {key: np.asarray([r[key] for r in rows]) for key in rows[0]}
 
 
-def _pilot_error(a: dict, b: dict, ra: _Raw, rb: _Raw) -> float:
+def _pilot_error(a: dict, b: dict, ra: _Raw, rb: _Raw) -> tuple[float, float]:
+    """(metrics' relative difference at dt and dt / 2, largest Richardson estimate at dt).
+
+    Runs that fail at both steps (a diverging loop, not a step problem) are left out; a
+    run that fails at one step only makes the step unacceptable (inf).
+    """
+    fa, fb = a["failed"], b["failed"]
+    ok = ~fa & ~fb
+    if np.any(fa != fb) or not ok.any():
+        return math.inf, math.inf
     pairs = [
         (a["ultimate_bound"], b["ultimate_bound"]),
         (ra.gains_final, rb.gains_final),
         (ra.gain_max, rb.gain_max),
     ]
-    errs = [np.max(np.abs(x - y) / np.maximum(np.abs(y), 1e-300)) for x, y in pairs]
-    return float(np.max(errs))
+    errs = [np.max((np.abs(x - y) / np.maximum(np.abs(y), 1e-300))[ok]) for x, y in pairs]
+    return float(np.max(errs)), float(np.max(ra.step_error[ok]))
 
 
 def choose_adaptive_step(
@@ -345,7 +354,8 @@ def choose_adaptive_step(
     stability limit of the pilot (:func:`initial_stability_limit`, times
     ``options.safety``); halve it until the pilot's ultimate bounds, final gains and
     largest gains at dt and dt / 2 agree to ``options.rtol`` and every pilot run's own
-    Richardson estimate is at most 1.
+    Richardson estimate is at most 1 (pilot runs that fail at both steps, a diverging loop,
+    are left out; one that fails at one step only rejects the step).
 
     Raises:
         StepSizeError: when the step would need more than ``options.max_steps`` steps.
@@ -368,10 +378,7 @@ def choose_adaptive_step(
         tried.append(dt)
         ra = _simulate(system, params, Yp, Gp, dt, options, step_rtol, step_atol)
         rb = _simulate(system, params, Yp, Gp, dt / 2, options, step_rtol, step_atol)
-        ma, mb = _metrics(ra, options), _metrics(rb, options)
-        ok = ~ma["failed"] & ~mb["failed"]
-        err = _pilot_error(ma, mb, ra, rb) if ok.all() else math.inf
-        step_err = float(np.max(ra.step_error))
+        err, step_err = _pilot_error(_metrics(ra, options), _metrics(rb, options), ra, rb)
         if err <= options.rtol and step_err <= 1.0:
             return AdaptiveStepChoice(dt, limit, err, step_err, tuple(idx.tolist()), tuple(tried))
         k *= 2

@@ -156,3 +156,9 @@ from .adaptive import (
     gain_bound,
     simulate_adaptive,
 )
+from .adaptive_engine import (
+    AdaptiveBatchResult,
+    AdaptiveStepChoice,
+    choose_adaptive_step,
+    run_adaptive_batch,
+)

@@ -59,10 +59,10 @@ Layout. :class:`AdaptiveState` is :class:`formjax.State` plus the gains ``c (N,)
 :class:`AdaptiveParams` holds everything tunable. :func:`adaptive_vector_field` is the
 one pure vector field ``f(t, y, (system, params))``; it evaluates the static vector
 field of :mod:`formjax.dynamics` at the per-follower gains and adds only what differs.
-:func:`simulate_adaptive` integrates one run with diffrax; :func:`compare_protocols`
-runs batched Monte Carlo comparisons against the static protocol (``jax.vmap`` of the
-single-run solves, in chunks). The batched fixed-step engine (formjax.engine) does not
-carry the adaptive state yet.
+:func:`simulate_adaptive` integrates one run with diffrax. :mod:`formjax.adaptive_engine`
+carries the gains in a batched state ``(B, D + N)`` (checked fixed-step RK4, the graph of
+each run as traced data), and :func:`compare_protocols` runs Monte Carlo comparisons on it
+against the static protocol on the batched engine (:func:`formjax.study_columns`).
 """
 
 from __future__ import annotations

@@ -40,13 +40,14 @@ import numpy as np
 
 import formjax as fj
 from formjax import adaptive as ad
+from formjax import adaptive_engine as ae
 from formjax.plotting import adaptive as adplot
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 HORIZON, TAIL = (10.0, 5.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
-RUNS = 8 if SMALL else 512  # runs on the paper's graph
-GRAPHS, PER_GRAPH = (2, 4) if SMALL else (16, 16)  # random digraphs and runs on each
-CHUNK = 8 if SMALL else 256
+RUNS = 8 if SMALL else 1024  # runs on the paper's graph
+GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
+OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL)  # shared by both batched engines
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print("small sizes" if SMALL else "default sizes", f"({RUNS} runs, {HORIZON:g} s)")
@@ -120,62 +121,100 @@ print(f"upper bound at T: {np.round(upper[-1], 4)}, gains at T: {np.round(c[-1],
 # %% [markdown]
 # ## 2. Many runs and random graphs: static against adaptive
 #
-# `ad.compare_protocols` integrates the same initial states under each protocol, as a
-# `jax.vmap` of the single-run diffrax solves (Tsit5, rtol = atol = 1e-6) in chunks, and
-# computes the metrics of `formjax.metrics` (ultimate bound = max ||e|| over the tail
-# window, settling time into a 10 % tube around it). The static protocol uses the
-# paper's c = 6 and each graph's smallest certified gain c_min = 2 q_max / p0 (global
-# information); the adaptive ones use none.
+# `ad.compare_protocols` integrates the same initial states under each protocol on
+# batched kernels: the static protocol on the engine (`fj.study_columns`, with its own
+# step choice), the adaptive one on `formjax.adaptive_engine.run_adaptive_batch`, where
+# the gains are part of the batched state and every run may carry its own graph as
+# traced data. That kernel is fixed-step RK4 with the step checked twice: chosen on a
+# pilot batch (stable at every pilot run's initial state, and the metrics at dt and dt / 2
+# agree), then checked on every run (a Richardson estimate per observation interval;
+# a run that fails it, or whose initial state needs a smaller step, is flagged and counted
+# as failed). Both compute the metrics of `formjax.metrics` (ultimate bound = max ||e||
+# over the tail window, settling time into a 10 % tube around it). The static protocol
+# uses the paper's c = 6 and the smallest certified gain c_min = 2 q_max / p0 (global
+# information); the adaptive one uses none.
 
 # %%
-adaptive = {k: variants[k] for k in ("sigma = 0.05", "sigma = 0.05, + rho (Li 2015)")}
+adaptive = {"sigma = 0.05": variants["sigma = 0.05"]}
 t0 = time.perf_counter()
 paper_cmp = ad.compare_protocols(
     system,
     params,
     adaptive,
     runs_per_graph=RUNS,
-    key=jax.random.PRNGKey(1),
+    seed=1,
     static_gains=(6.0, "c_min"),
     q_choice="paper",
-    horizon=HORIZON,
-    tail=TAIL,
-    chunk=CHUNK,
-    max_steps=20000,  # bounds the cost of a run that cannot be integrated (counted as failed)
+    options=OPTIONS,
 )
 print(f"paper's graph, {RUNS} runs per protocol, {time.perf_counter() - t0:.0f} s")
 print(paper_cmp.markdown())
+print("adaptive step:", paper_cmp.settings["adaptive_steps"]["sigma = 0.05"]["dt"], "s")
+
+# %% [markdown]
+# The rho law is not in the batched comparison: from these initial errors its gains
+# g_i = c_i + z_i^T P z_i start in the thousands, and the Jacobian of the loop has
+# eigenvalues near -2e4, so a fixed RK4 step would have to be tiny. The kernel computes
+# that limit for every run before integrating and refuses the runs it cannot take (or
+# the whole study, when no step within `max_steps` is stable). Section 1 integrates
+# the rho law with adaptive steps instead.
 
 # %%
-systems = ad.random_graph_systems(system.model, 6, GRAPHS, seed=7)
-# without rho: from these large initial errors the cubic rho term makes the start so stiff
-# that Tsit5 rejects every step on some random graphs (counted as failed; see the README)
-adaptive6 = {"sigma = 0.05": ad.adaptive_params(systems[0], K, L, sigma=0.05, c0=1.0)}
+Y0 = np.stack(
+    [
+        np.asarray(
+            ae.flatten_adaptive(
+                ad.adaptive_state(fj.sample_run(jax.random.PRNGKey(1), j, system), 1.0)
+            )
+        )
+        for j in range(RUNS)
+    ]
+)
+limit = ae.initial_stability_limit(system, variants["sigma = 0.05, + rho (Li 2015)"], Y0)
+step = paper_cmp.settings["adaptive_steps"]["sigma = 0.05"]["dt"]
+print(
+    f"rho law: RK4 stable at t = 0 only below {limit.min():.2g} s on the worst run "
+    f"(median {np.median(limit):.2g} s); {np.sum(limit < step)} of {RUNS} runs would be "
+    f"refused at the step {step:g} s"
+)
+
+# %%
+base = ad.random_graph_systems(system.model, 6, 1)[0]
+initial = fj.InitialConditions(graphs=fj.RandomDigraph(6, mean_in_degree=2.0))
+adaptive6 = {"sigma = 0.05": ad.adaptive_params(base, K, L, sigma=0.05, c0=1.0)}
 t0 = time.perf_counter()
 graph_cmp = ad.compare_protocols(
-    systems,
-    systems[0].make_params(6.0, K, L),
+    base,
+    base.make_params(6.0, K, L),
     adaptive6,
-    runs_per_graph=PER_GRAPH,
-    key=jax.random.PRNGKey(2),
-    static_gains=(6.0, "c_min"),
-    q_choice="lemma",
-    horizon=HORIZON,
-    tail=TAIL,
-    chunk=CHUNK,
-    max_steps=20000,  # bounds the cost of a run that cannot be integrated (counted as failed)
+    runs_per_graph=GRAPH_RUNS,
+    seed=2,
+    static_gains=(6.0,),  # one c per batch: each run's c_min is reported below instead
+    initial=initial,
+    options=OPTIONS,
 )
-c_min = graph_cmp.static_gains["static, c = c_min (lemma Q)"]
-print(f"{GRAPHS} random digraphs (N = 6) x {PER_GRAPH} runs, {time.perf_counter() - t0:.0f} s")
-print(f"c_min over the graphs: {c_min.min():.2f} .. {c_min.max():.2f}")
+print(
+    f"random digraphs (N = 6), a graph per run, {GRAPH_RUNS} runs, {time.perf_counter() - t0:.0f} s"
+)
 print(graph_cmp.markdown())
+key = jax.random.PRNGKey(2)
+adj, ok = jax.vmap(lambda j: initial.graphs.sample(fj.sampling.graph_key(key, j)))(
+    np.arange(GRAPH_RUNS)
+)
+c_min = np.array(
+    [fj.lemma1(fj.Graph(np.asarray(a)).L1, "lemma").c_min for a in np.asarray(adj)[np.asarray(ok)]]
+)
+print(
+    f"c_min over the graphs: {c_min.min():.2f} .. {c_min.max():.2f}; "
+    f"c = 6 is below it on {np.mean(c_min > 6):.0%} of them"
+)
 
 # %%
 fig, axes = plt.subplots(2, 2, figsize=(14, 8), layout="constrained")
 adplot.plot_protocol_bounds(paper_cmp, ax=axes[0, 0])
 axes[0, 0].set_title("paper's graph: ultimate bound")
 adplot.plot_protocol_bounds(graph_cmp, ax=axes[0, 1])
-axes[0, 1].set_title(f"{GRAPHS} random digraphs, N = 6: ultimate bound")
+axes[0, 1].set_title(f"{GRAPH_RUNS} random digraphs, N = 6: ultimate bound")
 adplot.plot_protocol_settling(paper_cmp, ax=axes[1, 0])
 adplot.plot_protocol_settling(graph_cmp, ax=axes[1, 1])
 plt.show()
@@ -190,8 +229,9 @@ plt.show()
 #   settles more slowly than with c = 6.
 # * The transient drives the gains up to several times c0 in some runs (max_t c_i(t)).
 #   With the rho term of Li et al. 2015, the extra gain comes from rho_i instead and
-#   c_i itself stays lower; but from large initial errors rho_i is in the thousands and
-#   the explicit solver cannot get started on some runs (they show up as failed).
+#   c_i itself stays lower; but from large initial errors rho_i is in the thousands, so
+#   only an adaptive-step (or implicit) solver integrates it: the fixed-step kernel
+#   refuses it, with the step it would need.
 #
 # None of this is a certificate: boundedness of the adaptive loop with the observer and
 # the Lipschitz term is observed here, not proven.

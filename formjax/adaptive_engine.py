@@ -399,7 +399,8 @@ class AdaptiveBatchResult(NamedTuple):
             ``feedback_max`` (the same for g_i = c_i + rho_i), ``gain_tail_change``
             (max_i |c_i(T) - c_i(T - tail)|), ``step_error`` (the
             largest Richardson estimate), ``stability_limit`` (initial RK4 limit),
-            ``refused`` and ``inaccurate``; ``failed`` includes both flags.
+            ``dt`` (the step the run ended with, see ``refine``), ``refused`` and
+            ``inaccurate``; ``failed`` includes both flags.
         gains_final: ``(B, N)`` c_i(T).
         step: the :class:`AdaptiveStepChoice` (or the given dt, unchecked on a pilot).
     """
@@ -421,6 +422,7 @@ def run_adaptive_batch(
     step_rtol: float = 1e-5,
     step_atol: float = 1e-5,
     stiff_runs: str = "flag",
+    refine: int = 2,
     progress: bool = False,
 ) -> AdaptiveBatchResult:
     """Integrate a batch of adaptive runs at one checked RK4 step and compute their metrics.
@@ -439,6 +441,9 @@ def run_adaptive_batch(
         step_rtol, step_atol: tolerances of each run's Richardson estimate.
         stiff_runs: ``"flag"`` (a run whose initial stability limit is below dt is
             integrated, flagged ``refused`` and counted as failed) or ``"raise"``.
+        refine: how many times a run that fails its own Richardson check is integrated
+            again at half the step (its ``dt`` column says which step it ended with); a
+            run still failing is flagged ``inaccurate``.
         progress: a tqdm bar over chunks.
 
     Raises:
@@ -482,26 +487,43 @@ def run_adaptive_batch(
             f"{limits.min():.3g} s at t = 0 (dt = {step.dt:.3g}); integrate them with "
             "formjax.simulate_adaptive, or use stiff_runs='flag'"
         )
-    starts = range(0, Y0.shape[0], int(chunk))
-    if progress:
-        from tqdm.auto import tqdm
 
-        starts = tqdm(starts, desc="adaptive batch", unit="chunk")
-    parts = []
-    for a in starts:
-        sl = slice(a, a + int(chunk))
-        G = None if graphs is None else graphs[sl]
-        raw = _simulate(system, params, Y0[sl], G, step.dt, options, step_rtol, step_atol)
-        cols = _metrics(raw, options)
-        cols.update(
-            gain_final=raw.gains_final.max(axis=1),
-            gain_max=raw.gain_max,
-            feedback_max=raw.feedback_max,
-            step_error=raw.step_error,
-        )
-        cols["gain_tail_change"] = np.abs(raw.gains_final - raw.gains_tail).max(axis=1)
-        parts.append((cols, raw.gains_final))
-    metrics = {key: np.concatenate([p[0][key] for p in parts]) for key in parts[0][0]}
+    def integrate(idx, h, bar):
+        parts = []
+        starts = range(0, idx.size, int(chunk))
+        if bar:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc="adaptive batch", unit="chunk")
+        for a in starts:
+            sel = idx[a : a + int(chunk)]
+            G = None if graphs is None else graphs[sel]
+            raw = _simulate(system, params, Y0[sel], G, h, options, step_rtol, step_atol)
+            cols = _metrics(raw, options)
+            cols.update(
+                gain_final=raw.gains_final.max(axis=1),
+                gain_max=raw.gain_max,
+                feedback_max=raw.feedback_max,
+                gain_tail_change=np.abs(raw.gains_final - raw.gains_tail).max(axis=1),
+                step_error=raw.step_error,
+                gains=raw.gains_final,
+            )
+            parts.append(cols)
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+    metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress)
+    metrics["dt"] = np.full(Y0.shape[0], step.dt)
+    h = step.dt
+    for _ in range(int(refine)):  # runs that fail their own check: again at half the step
+        redo = np.flatnonzero(~(metrics["step_error"] <= 1.0) & ~refused)
+        if redo.size == 0 or options.horizon / (h / 2) > options.max_steps:
+            break
+        h = h / 2
+        again = integrate(redo, h, False)
+        for key, v in again.items():
+            metrics[key][redo] = v
+        metrics["dt"][redo] = h
+    gains = metrics.pop("gains")
     inaccurate = ~(metrics["step_error"] <= 1.0)
     metrics.update(
         stability_limit=limits,
@@ -509,7 +531,7 @@ def run_adaptive_batch(
         inaccurate=inaccurate,
         failed=metrics["failed"] | refused | inaccurate,
     )
-    return AdaptiveBatchResult(metrics, np.concatenate([p[1] for p in parts]), step)
+    return AdaptiveBatchResult(metrics, gains, step)
 
 
 def _shapes(system):

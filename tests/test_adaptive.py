@@ -384,7 +384,7 @@ def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
     # a step 4x too coarse for its own Richardson check, at tight tolerances: flagged
     coarse = ae.run_adaptive_batch(
         paper.system, batch["p"], batch["Y0"], batch["A"], options=_OPTS, dt=_OPTS.obs_dt / 2,
-        step_rtol=1e-9, step_atol=1e-9,
+        step_rtol=1e-9, step_atol=1e-9, refine=0,
     )  # fmt: skip
     assert np.all(coarse.metrics["inaccurate"]) and np.all(coarse.metrics["failed"])
     assert not np.any(coarse.metrics["refused"])

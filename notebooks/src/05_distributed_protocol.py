@@ -47,7 +47,10 @@ SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 HORIZON, TAIL = (10.0, 5.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
 RUNS = 8 if SMALL else 1024  # runs on the paper's graph
 GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
-OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL)  # shared by both batched engines
+# shared by both batched engines; small sizes use fixed steps (a smoke test: the step choice
+# on a pilot batch is what the default sizes run)
+OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=0.025 if SMALL else None)
+ADAPTIVE_DT = 0.0125 if SMALL else None  # still checked on every run (Richardson estimate)
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print("small sizes" if SMALL else "default sizes", f"({RUNS} runs, {HORIZON:g} s)")
@@ -146,6 +149,7 @@ paper_cmp = ad.compare_protocols(
     static_gains=(6.0, "c_min"),
     q_choice="paper",
     options=OPTIONS,
+    dt=ADAPTIVE_DT,
 )
 print(f"paper's graph, {RUNS} runs per protocol, {time.perf_counter() - t0:.0f} s")
 print(paper_cmp.markdown())
@@ -192,6 +196,7 @@ graph_cmp = ad.compare_protocols(
     static_gains=(6.0,),  # one c per batch: each run's c_min is reported below instead
     initial=initial,
     options=OPTIONS,
+    dt=ADAPTIVE_DT,
 )
 print(
     f"random digraphs (N = 6), a graph per run, {GRAPH_RUNS} runs, {time.perf_counter() - t0:.0f} s"

@@ -89,12 +89,8 @@ def main():
     print(f"## Random digraphs (N = 6, a graph per run), {a.graph_runs} runs ({wall:.0f} s)\n")
     print(rand.markdown())
     # each run's own Lemma 1 bound, from the graph the runs shared
-    key = jax.random.PRNGKey(2018)
-    draw = jax.jit(jax.vmap(lambda j: initial.graphs.sample(fj.sampling.graph_key(key, j))))
-    adj, ok = (np.asarray(v) for v in draw(np.arange(a.graph_runs)))
-    m = rand.metrics["adaptive, sigma = 0.05"]
-    np.testing.assert_array_equal(ok, m["graph_ok"])  # the graphs the kernel was given
-    cmin = np.array([c_min_of(g) for g in adj[ok]])
+    ok = rand.metrics["adaptive, sigma = 0.05"]["graph_ok"]
+    cmin = np.array([c_min_of(g) for g in rand.graphs[ok]])
     below = float(np.mean(cmin > 6.0))
     print(
         f"c_min over the {ok.sum()} graphs with a spanning tree: min {cmin.min():.3g}, median "

@@ -547,6 +547,8 @@ class ProtocolComparison:
         gains_final: ``{adaptive variant: (R, N) array}`` of c_i(T).
         static_gains: ``{protocol: (G,) array}``, the static c used on each graph.
         settings: horizon, tail, tolerances, sizes.
+        graphs: with a graph per run (``initial.graphs``), the ``(R, N + 1, N + 1)``
+            adjacency matrices every protocol used; else None.
     """
 
     protocols: tuple[str, ...]
@@ -554,6 +556,7 @@ class ProtocolComparison:
     gains_final: dict
     static_gains: dict
     settings: dict
+    graphs: np.ndarray | None = None
 
     def summary(self) -> list[dict]:
         """One row per protocol: counts and quantiles over the runs that did not fail."""
@@ -783,6 +786,7 @@ def compare_protocols(
         m["graph"] = np.arange(runs) if per_run else graph_of_run
         m["failed"] = np.asarray(m["failed"], bool)
     return ProtocolComparison(
+        graphs=graphs if per_run else None,
         protocols=tuple(metrics),
         metrics=metrics,
         gains_final=finals,

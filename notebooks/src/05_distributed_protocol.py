@@ -202,13 +202,8 @@ print(
     f"random digraphs (N = 6), a graph per run, {GRAPH_RUNS} runs, {time.perf_counter() - t0:.0f} s"
 )
 print(graph_cmp.markdown())
-key = jax.random.PRNGKey(2)
-adj, ok = jax.vmap(lambda j: initial.graphs.sample(fj.sampling.graph_key(key, j)))(
-    np.arange(GRAPH_RUNS)
-)
-c_min = np.array(
-    [fj.lemma1(fj.Graph(np.asarray(a)).L1, "lemma").c_min for a in np.asarray(adj)[np.asarray(ok)]]
-)
+ok = graph_cmp.metrics["sigma = 0.05"]["graph_ok"]  # each run's graph has a spanning tree
+c_min = np.array([fj.lemma1(fj.Graph(a).L1, "lemma").c_min for a in graph_cmp.graphs[ok]])
 print(
     f"c_min over the graphs: {c_min.min():.2f} .. {c_min.max():.2f}; "
     f"c = 6 is below it on {np.mean(c_min > 6):.0%} of them"

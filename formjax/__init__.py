@@ -22,8 +22,18 @@ from ._errors import (
 )
 from ._version import __version__
 
+# fully distributed variant: adaptive coupling gains (issue 14, Remark 4); the names are
+# each module's __all__
+from .adaptive import *  # noqa: F403
+from .adaptive_engine import *  # noqa: F403
+
 # Theorem 1 synthesis and certificates (issue 3)
-from .certificates import GainsCertificate, gains_certificate
+from .certificates import (
+    GainsCertificate,
+    SteadyStateCertificate,
+    gains_certificate,
+    steady_state_certificate,
+)
 from .design import (
     Design,
     SProcedureDesign,
@@ -96,15 +106,7 @@ from .scenario import (
 )
 
 # single-run simulation (issue 2)
-from .simulate import (
-    STATUS_MAX_STEPS,
-    STATUS_NONFINITE,
-    STATUS_OK,
-    STATUS_SOLVER_FAILED,
-    Trajectory,
-    default_solver,
-    simulate,
-)
+from .simulate import *  # noqa: F403
 from .stability import ModeStability, check_error_system, error_system_modes
 from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
 from .synthesis import (
@@ -144,23 +146,3 @@ from .uncertainty import AccuracyWarning, Realisation, Uncertainty
 __all__ = sorted(
     k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"
 )
-
-# isort: split
-# fully distributed variant: adaptive coupling gains (issue 14, Remark 4)
-from .adaptive import (
-    AdaptiveParams,
-    AdaptiveState,
-    ProtocolComparison,
-    adaptive_params,
-    adaptive_state,
-    adaptive_vector_field,
-    compare_protocols,
-    gain_bound,
-    simulate_adaptive,
-)
-
-# isort: split
-# the steady-state S-procedure certificate (issue 14, session 3)
-from .certificates import SteadyStateCertificate, steady_state_certificate
-
-__all__ += ["SteadyStateCertificate", "steady_state_certificate"]

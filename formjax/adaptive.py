@@ -59,10 +59,10 @@ Layout. :class:`AdaptiveState` is :class:`formjax.State` plus the gains ``c (N,)
 :class:`AdaptiveParams` holds everything tunable. :func:`adaptive_vector_field` is the
 one pure vector field ``f(t, y, (system, params))``; it evaluates the static vector
 field of :mod:`formjax.dynamics` at the per-follower gains and adds only what differs.
-:func:`simulate_adaptive` integrates one run with diffrax; :func:`compare_protocols`
-runs batched Monte Carlo comparisons against the static protocol (``jax.vmap`` of the
-single-run solves, in chunks). The batched fixed-step engine (formjax.engine) does not
-carry the adaptive state yet.
+:func:`simulate_adaptive` integrates one run with diffrax. :mod:`formjax.adaptive_engine`
+carries the gains in a batched state ``(B, D + N)`` (checked fixed-step RK4, the graph of
+each run as traced data), and :func:`compare_protocols` runs Monte Carlo comparisons on it
+against the static protocol on the batched engine (:func:`formjax.study_columns`).
 """
 
 from __future__ import annotations
@@ -82,9 +82,8 @@ from ._errors import AssumptionError, ShapeError
 from .dynamics import FormationSystem, Params, State
 from .examples import ring_formation
 from .graph import lemma1, random_spanning_digraph
-from .metrics import metrics_from_samples, observation_grid
 from .model import Formation
-from .sampling import InitialConditions, sample_run
+from .sampling import InitialConditions, graph_key, sample_run
 from .simulate import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
@@ -95,7 +94,6 @@ from .simulate import (
     STATUS_SOLVER_FAILED,
     Trajectory,
     default_solver,
-    simulate,
 )
 
 __all__ = [
@@ -318,8 +316,9 @@ def adaptive_vector_field(t, y: AdaptiveState, args) -> AdaptiveState:
     g = feedback_gains(z, y.c, p)
     static = system.vector_field(t, y.base, p.static(g[:, None]))
     LBK = p.observer_gain @ system.B @ p.K
-    L1 = system.L1
-    correction = (g[:, None] * (L1 @ z) - L1 @ (g[:, None] * z)) @ LBK.T
+    # L1 through the params' graph (None: the system's), so a batch may carry its graphs
+    L1z, L1gz = system.laplacian_apply(p, z), system.laplacian_apply(p, g[:, None] * z)
+    correction = (g[:, None] * L1z - L1gz) @ LBK.T
     return AdaptiveState(
         leader=static.leader,
         x=static.x,
@@ -367,22 +366,48 @@ def drive(system: FormationSystem, t, y: AdaptiveState, params: AdaptiveParams):
     return jnp.maximum(_quadratic(z, params.Gamma) - params.dead_zone, 0.0)
 
 
-def _outputs(system, params, ts, ys):
-    def one(t, y):
-        z = system.relative_state(t, y, params)
-        static = params.static(feedback_gains(z, y.c, params)[:, None])
-        return (
-            system.formation_error(t, y.base, static),
-            system.observer_error(t, y.base, static),
-            system.control_input(t, y.base, static),
-        )
+def adaptive_outputs(system: FormationSystem, t, y: AdaptiveState, params: AdaptiveParams):
+    """``(e, w_til, u, g)`` at one time: formation error, observer error, input, gains g_i."""
+    z = system.relative_state(t, y, params)
+    g = feedback_gains(z, y.c, params)
+    static = params.static(g[:, None])
+    return (
+        system.formation_error(t, y.base, static),
+        system.observer_error(t, y.base, static),
+        system.control_input(t, y.base, static),
+        g,
+    )
 
-    e, w_til, u = jax.vmap(one)(ts, ys)
+
+def _outputs(system, params, ts, ys):
+    e, w_til, u, _ = jax.vmap(lambda t, y: adaptive_outputs(system, t, y, params))(ts, ys)
     return e, w_til, u, jnp.linalg.norm(e.reshape(e.shape[0], -1), axis=-1)
 
 
 def _finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(tree)]))
+
+
+def _first_step(system, params, y0, t0, t1, controller):
+    """``0.01 ||y0|| / ||f(t0, y0)||`` in the tolerances' RMS norm (at most 1e-6 when tiny).
+
+    diffrax (0.7) applies its Hairer-Wanner first-step rule only to a bare ODETerm, and
+    ``diffeqsolve`` wraps every term first, so ``dt0=None`` always starts at 0.01 s. From
+    large initial errors the rho law's gains g_i = c_i + z_i^T P z_i reach thousands, the
+    Jacobian has eigenvalues near -2e4, a first step of 0.01 s overflows, the error
+    estimate is NaN, the PID factor becomes NaN and every later step is rejected. This is
+    the first half of that rule (the step that makes one Euler step change y by 1 %).
+    """
+    f0 = adaptive_vector_field(t0, y0, (system, params))
+    scale = jax.tree_util.tree_map(lambda y: controller.atol + controller.rtol * jnp.abs(y), y0)
+
+    def rms(tree):
+        leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(jnp.divide, tree, scale))
+        return jnp.sqrt(jnp.mean(jnp.concatenate([jnp.ravel(a) ** 2 for a in leaves])))
+
+    d0, d1 = rms(y0), rms(f0)
+    small = (d0 < 1e-5) | (d1 < 1e-5) | ~jnp.isfinite(d1)
+    return jnp.minimum(jnp.where(small, 1e-6, 0.01 * d0 / jnp.where(small, 1.0, d1)), t1 - t0)
 
 
 @eqx.filter_jit
@@ -393,8 +418,9 @@ def _solve_adaptive(system, params, y0, t0, t1, ts, solver, controller, max_step
 
     # the same solve as formjax.simulate's, with the adaptive vector field and state
     term, event = diffrax.ODETerm(adaptive_vector_field), diffrax.Event(diverged)
+    dt0 = _first_step(system, params, y0, t0, t1, controller)
     sol = diffrax.diffeqsolve(
-        term, solver, t0, t1, None, y0, args=(system, params), saveat=diffrax.SaveAt(ts=ts),
+        term, solver, t0, t1, dt0, y0, args=(system, params), saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
     )  # fmt: skip
     R = diffrax.RESULTS
@@ -522,6 +548,8 @@ class ProtocolComparison:
         gains_final: ``{adaptive variant: (R, N) array}`` of c_i(T).
         static_gains: ``{protocol: (G,) array}``, the static c used on each graph.
         settings: horizon, tail, tolerances, sizes.
+        graphs: with a graph per run (``initial.graphs``), the ``(R, N + 1, N + 1)``
+            adjacency matrices every protocol used; else None.
     """
 
     protocols: tuple[str, ...]
@@ -529,6 +557,7 @@ class ProtocolComparison:
     gains_final: dict
     static_gains: dict
     settings: dict
+    graphs: np.ndarray | None = None
 
     def summary(self) -> list[dict]:
         """One row per protocol: counts and quantiles over the runs that did not fail."""
@@ -591,8 +620,11 @@ def random_graph_systems(
     ]
 
 
-def _with_graph(system: FormationSystem, L1, L2, adjacency):
-    return eqx.tree_at(lambda s: (s.L1, s.L2, s.adjacency), system, (L1, L2, adjacency))
+def _graph_seed(seed: int, g: int, n_graphs: int) -> int:
+    """Seed of graph g's runs: ``seed`` itself for one graph, else one drawn from (seed, g)."""
+    if n_graphs == 1:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed), g]).generate_state(1)[0])
 
 
 def compare_protocols(
@@ -601,49 +633,58 @@ def compare_protocols(
     adaptive: AdaptiveParams | dict[str, AdaptiveParams],
     *,
     runs_per_graph: int,
-    key,
+    seed: int = 0,
     static_gains: Sequence[float | str] = (6.0, "c_min"),
     q_choice: str = "lemma",
     initial: InitialConditions | None = None,
-    horizon: float = 60.0,
-    tail: float = 20.0,
-    obs_dt: float = 0.05,
-    chunk: int = 128,
-    rtol: float = 1e-6,
-    atol: float = 1e-6,
-    max_steps: int = DEFAULT_MAX_STEPS,
+    options=None,
+    dt: float | None = None,
+    chunk: int = 256,
     progress: bool = False,
 ) -> ProtocolComparison:
-    """Monte Carlo comparison of the static protocol with the adaptive one.
+    """Monte Carlo comparison of the static protocol with the adaptive one, batched.
 
-    Every graph gets ``runs_per_graph`` runs; run r (graph ``r // runs_per_graph``) starts
-    from ``sample_run(key, r, system, initial)`` and the same initial state is simulated
-    under every protocol. Each protocol is a ``jax.vmap`` of its single-run diffrax solve
-    (:func:`formjax.simulate` for the static protocol, :func:`simulate_adaptive`) over a
-    chunk of (graph, run) pairs; the graphs enter as traced Laplacian blocks, so one
-    compiled program serves all graphs of the same size. Metrics follow
-    :func:`formjax.metrics_from_samples` on the grid ``observation_grid(horizon, obs_dt)``.
+    Every graph g gets ``runs_per_graph`` runs; its run j starts from
+    ``sample_run(PRNGKey(seed_g), j, system, initial)`` under every protocol (``seed_g`` is
+    ``seed`` for one graph, else drawn from ``(seed, g)``). With ``initial.graphs`` (a
+    :class:`formjax.RandomDigraph`) and one system, every run draws its own graph instead,
+    from :func:`formjax.sampling.graph_key` ``(PRNGKey(seed), j)``, the same for every
+    protocol; a draw without a spanning tree (``graph_ok`` False) is a failed run.
+
+    The static protocol runs on the batched engine (:func:`formjax.study_columns`, one
+    study per graph and gain, with the engine's own step choice); the adaptive variants on
+    :func:`formjax.adaptive_engine.run_adaptive_batch` (checked fixed-step RK4, the gains in
+    the batched state, all graphs in one compiled program as traced adjacency matrices).
+    Both compute the metrics of :mod:`formjax.metrics` on the same observation grid.
 
     Args:
-        systems: one system or several with equal dimensions (e.g. built on
-            :func:`formjax.random_spanning_digraph` graphs) and the same formation.
+        systems: one system or several with equal dimensions (e.g. from
+            :func:`random_graph_systems`) and the same formation.
         params: static gains K, observer gain, gamma (its ``c`` is not used).
         adaptive: the adaptive parameters (same K and observer gain for a fair test), or
             a dict ``{name: AdaptiveParams}`` to compare several variants.
         runs_per_graph: runs on each graph.
-        key: PRNG key.
+        seed: integer seed of the initial states.
         static_gains: the static coupling gains to compare: numbers, or ``"c_min"`` for
             each graph's Lemma 1 bound ``2 q_max / p0`` (with ``q_choice``).
         q_choice: the Q of Lemma 1 for ``"c_min"`` (``"lemma"`` is valid on any graph).
-        initial: initial-condition distribution (default :class:`InitialConditions`).
-        horizon, tail, obs_dt: simulated time, tail window of the ultimate bound, grid.
-        chunk: runs per vmapped solve.
-        rtol, atol, max_steps: solver settings (Tsit5, PID controller).
-        progress: show a tqdm bar over chunks.
+        initial: initial-condition distribution (default :class:`InitialConditions`),
+            optionally with a graph per run (``graphs``).
+        options: :class:`formjax.EngineOptions` (horizon, tail, grid, metric settings,
+            step-choice targets) shared by both engines; default ``EngineOptions()``.
+        dt: the adaptive kernel's step (e.g. an earlier choice's); None chooses it on a
+            pilot. Either way every run checks its own step.
+        chunk: runs per compiled adaptive call (a multiple of 8).
+        progress: tqdm bars.
 
     Returns:
-        A :class:`ProtocolComparison`.
+        A :class:`ProtocolComparison`. Failed runs (non-finite, diverged, or an adaptive
+        run whose own step check failed) are counted, never averaged in.
     """
+    from .adaptive_engine import flatten_adaptive, run_adaptive_batch
+    from .engine import EngineOptions
+    from .montecarlo import study_columns
+
     systems = [systems] if isinstance(systems, FormationSystem) else list(systems)
     if not systems:
         raise ValueError("`systems` must hold at least one FormationSystem")
@@ -661,13 +702,19 @@ def compare_protocols(
                 f"the formation parameters of `{name}` give d(0) of shape {shape}, the systems "
                 f"need ({N}, {n}); build them with systems[0].make_params / adaptive_params"
             )
-    if int(runs_per_graph) < 1 or int(chunk) < 1:
-        raise ValueError("`runs_per_graph` and `chunk` must be positive integers")
-    grid = observation_grid(horizon, obs_dt)
+    if isinstance(runs_per_graph, bool) or int(runs_per_graph) < 1:
+        raise ValueError(f"`runs_per_graph` must be a positive integer, got {runs_per_graph!r}")
     initial = InitialConditions() if initial is None else initial
-    base = systems[0]
-    L1s = np.stack([np.asarray(s.L1) for s in systems])
-    L2s = np.stack([np.asarray(s.L2) for s in systems])
+    per_run = getattr(initial, "graphs", None) is not None
+    if per_run and len(systems) > 1:
+        raise ValueError("with `initial.graphs` (a graph per run) pass one system, not a list")
+    if per_run and any(isinstance(g, str) for g in static_gains):
+        raise ValueError(
+            "`static_gains` 'c_min' needs one graph per study; with `initial.graphs` every run "
+            "has its own graph: give numbers"
+        )
+    options = EngineOptions() if options is None else options
+    runs = int(runs_per_graph)
     names, cs = [], []
     for g in static_gains:
         if isinstance(g, str):
@@ -678,96 +725,81 @@ def compare_protocols(
         else:
             names.append(f"static, c = {float(g):g}")
             cs.append(np.full(len(systems), positive_scalar("static_gains", g)))
-    R = len(systems) * int(runs_per_graph)
-    sim_kw = dict(saveat=grid, rtol=rtol, atol=atol, max_steps=max_steps)
-    t1 = float(grid[-1])
-    dtype = jnp.result_type(float)
-    gains = params._replace(formation=None)
-    gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), gains)
-    params = gains._replace(formation=params.formation)
+    seeds = [_graph_seed(seed, g, len(systems)) for g in range(len(systems))]
+    graph_of_run = np.repeat(np.arange(len(systems)), runs)
+    metrics: dict[str, dict] = {}
+    for name, c in zip(names, cs, strict=True):
+        parts = []
+        for g, system in enumerate(systems):
+            cols = study_columns(
+                system,
+                params._replace(c=np.float64(c[g])),
+                runs=runs,
+                seed=seeds[g],
+                initial=initial,
+                options=options,
+                devices=1,
+            )
+            cols["gain_final"] = cols["gain_max"] = np.full(runs, c[g])
+            parts.append(cols)
+        metrics[name] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
-    adjs = jnp.asarray(np.stack([np.asarray(s.adjacency) for s in systems]))
-    L1s_j, L2s_j = jnp.asarray(L1s), jnp.asarray(L2s)
+    @jax.jit
+    def initial_states(key, c0):
+        def one(j):
+            y = sample_run(key, j, systems[0], initial)
+            amp = jnp.sqrt(jnp.max(jnp.sum(y.w**2, -1)))
+            if not per_run:
+                return flatten_adaptive(adaptive_state(y, c0)), amp, None, None
+            a, ok = initial.graphs.sample(graph_key(key, j))
+            return flatten_adaptive(adaptive_state(y, c0)), amp, a, ok
 
-    def initial_state(gi, r):
-        system = _with_graph(base, L1s_j[gi], L2s_j[gi], adjs[gi])
-        return system, sample_run(key, r, system, initial)
+        return jax.vmap(one)(jnp.arange(runs))
 
-    @eqx.filter_jit
-    def static_batch(gi, r, c):
-        def one(gi, r, c):
-            system, y0 = initial_state(gi, r)
-            tr = simulate(system, params._replace(c=c), y0, t1, **sim_kw)
-            return tr.formation_error, tr.observer_error, tr.control_input, tr.status
-
-        return jax.vmap(one)(gi, r, c)
-
-    @eqx.filter_jit
-    def adaptive_batch(gi, r, ap):
-        def one(gi, r):
-            system, y0 = initial_state(gi, r)
-            tr = simulate_adaptive(system, ap, y0, t1, **sim_kw)
-            return tr.formation_error, tr.observer_error, tr.control_input, tr.status, tr.ys.c
-
-        return jax.vmap(one)(gi, r)
-
-    metrics = {n: [] for n in [*names, *adaptive]}
-    finals = {n: [] for n in adaptive}
-    starts = range(0, R, int(chunk))
-    if progress:
-        from tqdm.auto import tqdm
-
-        starts = tqdm(starts, desc="compare_protocols", unit="chunk")
-    for start in starts:
-        idx = np.arange(start, start + int(chunk))
-        valid = idx < R
-        idx = np.where(valid, idx, R - 1)  # pad the last chunk: one compiled shape
-        gi = idx // int(runs_per_graph)
-        for name, c in zip(names, cs, strict=True):
-            out = jax.device_get(static_batch(jnp.asarray(gi), jnp.asarray(idx), c[gi]))
-            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, c[gi])
-        for name, ap in adaptive.items():
-            out = jax.device_get(adaptive_batch(jnp.asarray(gi), jnp.asarray(idx), ap))
-            metrics[name] += _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, out[4])
-            finals[name].append(np.asarray(out[4])[valid, -1, :])
-    columns = {n: _stack(rows) for n, rows in metrics.items()}
+    graphs, graph_ok = None, np.ones(len(graph_of_run), bool)
+    if len(systems) > 1:
+        graphs = np.stack([np.asarray(systems[g].adjacency, float) for g in graph_of_run])
+    finals, steps = {}, {}
+    for name, ap in adaptive.items():
+        Y0, amp, adj, ok = zip(
+            *(initial_states(jax.random.PRNGKey(s), jnp.asarray(ap.c0, float)) for s in seeds),
+            strict=True,
+        )
+        if per_run:
+            graphs, graph_ok = np.asarray(adj[0]), np.asarray(ok[0])
+        res = run_adaptive_batch(
+            systems[0],
+            ap,
+            np.concatenate(Y0),
+            graphs,
+            options=options,
+            dt=dt,
+            chunk=chunk,
+            progress=progress,
+        )
+        metrics[name] = {**res.metrics, "disturbance_amplitude": np.concatenate(amp)}
+        if per_run:
+            metrics[name]["graph_ok"] = graph_ok
+            metrics[name]["failed"] = metrics[name]["failed"] | ~graph_ok
+        finals[name], steps[name] = res.gains_final, res.step.to_dict()
+    for m in metrics.values():
+        m["graph"] = np.arange(runs) if per_run else graph_of_run
+        m["failed"] = np.asarray(m["failed"], bool)
     return ProtocolComparison(
-        protocols=tuple(columns),
-        metrics=columns,
-        gains_final={n: np.concatenate(v) for n, v in finals.items()},
+        graphs=graphs if per_run else None,
+        protocols=tuple(metrics),
+        metrics=metrics,
+        gains_final=finals,
         static_gains=dict(zip(names, cs, strict=True)),
         settings={
-            "n_graphs": len(systems),
-            "runs_per_graph": int(runs_per_graph),
-            "horizon": horizon,
-            "tail": tail,
-            "obs_dt": obs_dt,
-            "rtol": rtol,
-            "atol": atol,
-            "chunk": int(chunk),
-            "solver": "Tsit5 + PIDController",
+            "n_graphs": runs if per_run else len(systems),
+            "runs_per_graph": runs,
+            "seeds": seeds,
+            "horizon": options.horizon,
+            "tail": options.tail,
+            "obs_dt": options.obs_dt,
+            "static": "formjax.study_columns (the engine's own step choice)",
+            "adaptive": "formjax.adaptive_engine.run_adaptive_batch (checked RK4)",
+            "adaptive_steps": steps,
         },
     )
-
-
-def _chunk_metrics(out, valid, gi, grid, horizon, tail, obs_dt, gains):
-    e, w_til, u, status = (np.asarray(a) for a in out[:4])
-    gains = np.asarray(gains)
-    rows = []
-    for b in np.flatnonzero(valid):
-        m = metrics_from_samples(
-            grid, e[b], w_til[b], u[b], horizon=horizon, tail=tail, obs_dt=obs_dt
-        )
-        m["failed"] = bool(m["failed"] or status[b] != STATUS_OK)
-        if gains.ndim == 1:  # a static gain per run
-            m["gain_final"] = m["gain_max"] = float(gains[b])
-        else:  # (T, N) adaptive gains
-            m["gain_final"] = float(gains[b, -1].max())
-            m["gain_max"] = float(gains[b].max())
-        m["graph"] = int(gi[b])
-        rows.append(m)
-    return rows
-
-
-def _stack(rows):
-    return {k: np.asarray([r[k] for r in rows]) for k in rows[0]}

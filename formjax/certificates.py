@@ -11,19 +11,27 @@ from __future__ import annotations
 
 import dataclasses
 import types
+from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
+import scipy.special
 
 from . import _cvx
 from . import theorem1 as t1
 from ._checks import positive_scalar
 from .dynamics import error_system_matrix
+from .examples import ring_formation
+from .formations import _fixed_offsets, _Polygon
 from .graph import optimized_q  # noqa: F401  (formjax.certificates.optimized_q, kept)
 from .model import formation_sup_norm
+from .nonlinearities import _Normalised
 
 __all__ = [
     "GainsCertificate",
     "SteadyStateCertificate",
+    "bessel_majorant",
     "formation_input",
     "formation_period",
     "gain_blocks",
@@ -411,9 +419,23 @@ class SteadyStateCertificate:
         steady_sup: an upper bound of ``sup_t ||e_p(t)||``, the periodic response of the
             linear error system to the formation's input ``phi(d(t))`` (grid maximum
             plus the grid and truncation terms below).
-        grid_max: the maximum of ``||e_p||`` on the evaluation grid.
-        grid_term: the bound on the rise of ``||e_p||`` between grid points.
-        truncation_term: the bound on the neglected harmonics.
+        grid_max: the maximum of ``||e_p||`` on the evaluation grid (of the kept
+            harmonics, ``|k| < samples / 4``).
+        grid_term: the bound on the rise of that between grid points.
+        truncation_term: the term added for the neglected harmonics and the aliasing of
+            the kept ones: ``truncation_bound`` when ``rigorous``, else
+            ``truncation_estimate``.
+        rigorous: True when ``steady_sup`` is proven (up to floating-point round-off):
+            the nonlinearity is formjax's elementwise sin and every component of d(t)
+            is one harmonic of the period (the registered ``paper_ring``, ``polygon``
+            and ``offsets`` families), and the error system has a Lyapunov bound of its
+            transfer matrix. False: the truncation term is only an estimate, and so is
+            ``e_bound``.
+        truncation_bound: the proven bound (inf when ``rigorous`` is False).
+        truncation_estimate: the a-posteriori estimate, the norms of the computed
+            harmonics ``|k| >= samples / 4`` summed (not a proof).
+        transfer_bound: the proven ``sup ||E (i nu - Acl)^-1 G||`` used (inf if none).
+        not_rigorous_because: why the bound is not proven ("" when it is).
         residual: the :class:`GainsCertificate` of ``e - e_p`` (its ``eps0`` is
             ``steady_sup``).
         period: the formation's period; samples: points per period of ``phi(d(t))``.
@@ -426,10 +448,24 @@ class SteadyStateCertificate:
     grid_max: float
     grid_term: float
     truncation_term: float
+    rigorous: bool
+    truncation_bound: float
+    truncation_estimate: float
+    transfer_bound: float
+    not_rigorous_because: str
     residual: GainsCertificate
     period: float
     samples: int
     steady_e: np.ndarray
+
+    def summary(self) -> str:
+        """One line: the bound and whether it is proven."""
+        kind = "proven" if self.rigorous else f"estimated ({self.not_rigorous_because})"
+        return (
+            f"limsup ||e|| <= {self.e_bound:.6g} (sup ||e_p|| <= {self.steady_sup:.6g} + "
+            f"residual {self.residual.e_bound:.3g}); truncation {self.truncation_term:.3g}, "
+            f"{kind}"
+        )
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -488,16 +524,39 @@ def steady_response(system, c, K, observer_gain, *, gamma, period, samples=256, 
 def steady_sup(system, c, K, observer_gain, *, gamma, period, samples=256, refine=16, what=None):
     """An upper bound of ``sup_t ||e_p(t)||`` (see :func:`steady_state_certificate`).
 
-    Returns ``(bound, grid maximum, grid term, truncation term, ||e_p|| on the grid)``.
+    Returns ``(bound, grid maximum, grid term, truncation term, ||e_p|| on the grid)``;
+    the truncation term is the proven bound where :func:`steady_state_certificate` can
+    prove one (``rigorous``), else the estimate. ``what``: :func:`formation_input` of the
+    same system, gamma and period (computed when not given).
     """
+    parts = _steady_parts(system, c, K, observer_gain, gamma, period, samples, refine, what)
+    return parts.bound, parts.grid_max, parts.grid_term, parts.truncation, parts.norms
+
+
+class _SteadyParts(NamedTuple):
+    bound: float
+    grid_max: float
+    grid_term: float
+    truncation: float  # the term added: the proven one if rigorous, else the estimate
+    estimate: float
+    proven: float  # inf where nothing is proven
+    transfer_bound: float
+    reason: str  # why the truncation is not proven ("" when it is)
+    norms: np.ndarray
+
+
+def _steady_parts(system, c, K, observer_gain, gamma, period, samples, refine, what):
+    Acl, G, E = gain_blocks(system, c, K, observer_gain)
+    if what is None:
+        what = formation_input(system, gamma=gamma, period=period, samples=samples)
     coef, omega = steady_response(
-        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples, what=what
+        system, c, K, observer_gain, gamma=gamma, period=period, what=what
     )
     M = coef.shape[0]
     k = np.fft.fftfreq(M, d=1.0 / M)
-    keep = np.abs(k) < M / 4  # the highest quarter estimates the truncation error
-    trunc = float(np.sum(np.linalg.norm(coef[~keep], axis=1)))
-    # e_p on a refined grid: zero-padded inverse FFT of the kept harmonics
+    keep = np.abs(k) < M / 4
+    estimate = float(np.sum(np.linalg.norm(coef[~keep], axis=1)))
+    # e_kept, the trigonometric polynomial of the kept harmonics, on a refined grid
     R = M * int(refine)
     padded = np.zeros((R, coef.shape[1]), dtype=np.complex128)
     kk = k[keep].astype(int)
@@ -506,10 +565,152 @@ def steady_sup(system, c, K, observer_gain, *, gamma, period, samples=256, refin
     if np.max(np.abs(ep.imag)) > 1e-9 * max(np.max(np.abs(ep.real)), 1e-300):
         raise ValueError("the periodic response is not real: the formation input is complex")
     norms = np.linalg.norm(ep.real, axis=1)
+    # ||e_kept(t)|| rises at most h/2 sup||e_kept'|| away from the nearest grid point
     rate = float(np.sum(np.abs(kk) * omega * np.linalg.norm(coef[keep], axis=1)))
-    grid_term = 0.5 * (period / R) * rate
-    steady = float(norms.max() + grid_term + trunc)
-    return steady, float(norms.max()), float(grid_term), trunc, norms
+    grid_term = 0.5 * (float(period) / R) * rate
+    # sup ||e_p - e_kept|| <= sup_nu ||H(i nu)|| (input tail beyond the kept harmonics
+    # + the aliasing of the kept FFT coefficients); both proven or neither
+    proven, hinf, reason = np.inf, np.inf, ""
+    tails = _input_tails(system, gamma, period, M)
+    if isinstance(tails, str):
+        reason = tails
+    else:
+        hinf = _transfer_bound(Acl, G, E)
+        if np.isfinite(hinf):
+            proven = float(hinf * (tails[0] + tails[1]))
+        else:
+            reason = "no Lyapunov bound of the error system's transfer matrix (not Hurwitz)"
+    trunc = proven if np.isfinite(proven) else estimate
+    bound = float(norms.max() + grid_term + trunc)
+    return _SteadyParts(
+        bound, float(norms.max()), float(grid_term), trunc, estimate, proven, hinf, reason, norms
+    )
+
+
+# the input phi(d(t)) of the registered single-harmonic case: Jacobi-Anger / Bessel bounds
+
+
+def _harmonic_amplitudes(formation):
+    """``(A, omega)``: for the registered families each component of d(t) is
+    ``c_l + A_l cos(omega t + psi_l)`` (A: (N n,)); a string (the reason) otherwise."""
+    fn, par = formation.fn, formation.params
+    N, n = formation.n_followers, formation.n
+    if fn is _fixed_offsets:
+        return np.zeros(N * n), 0.0
+    if not (isinstance(par, dict) and {"radius", "omega"} <= set(par)):
+        return "the formation is not one of the registered families with one harmonic"
+    r, w = np.asarray(par["radius"], dtype=np.float64), np.asarray(par["omega"], np.float64)
+    if r.ndim or w.ndim:
+        return "the formation's `radius` and `omega` are not scalars"
+    r, w = abs(float(r)), float(w)
+    if fn is ring_formation:  # r (sin a - cos a) = sqrt(2) r sin(a - pi/4); 2 r sin a
+        amp = np.tile([np.sqrt(2.0) * r, 2.0 * r], N)
+    elif isinstance(fn, _Polygon):
+        amp = np.zeros((N, n))
+        amp[:, list(fn.position)] = r
+        if fn.velocity is not None:
+            amp[:, list(fn.velocity)] = r * abs(w)
+        amp = amp.ravel()
+    else:
+        return "the formation is not one of the registered families with one harmonic"
+    return amp * (1 + 1e-12), w  # inflated against the round-off of these products
+
+
+def _sin_scale(nonlinearity):
+    """``s`` with ``nonlinearity = s sin`` elementwise (formjax's registered sin), else None."""
+    if nonlinearity is jnp.sin:
+        return 1.0
+    if isinstance(nonlinearity, _Normalised) and nonlinearity.raw is jnp.sin:
+        return 1.0 / float(nonlinearity.lipschitz)
+    return None
+
+
+def bessel_majorant(order, x):
+    """``min(1, (|x|/2)^|n| / |n|!) >= |J_n(x)|`` for integer n and real x.
+
+    From Poisson's integral ``J_n(x) = (x/2)^n / (sqrt(pi) Gamma(n + 1/2))
+    int_0^pi cos(x cos t) sin^{2n} t dt`` (n >= 0) with ``|cos| <= 1`` and
+    ``int_0^pi sin^{2n} = sqrt(pi) Gamma(n + 1/2) / n!``; ``|J_n| <= 1`` from
+    ``J_n(x) = (1/pi) int_0^pi cos(n t - x sin t) dt``; ``J_-n = (-1)^n J_n``.
+    Evaluated in log space, floored at 1e-300 so that underflow never rounds it to 0.
+    """
+    m = np.abs(np.asarray(order, dtype=np.float64))
+    ax = np.abs(np.asarray(x, dtype=np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logb = m * np.log(ax / 2) - scipy.special.gammaln(m + 1)
+    logb = np.where(m == 0, 0.0, np.minimum(logb, 0.0))
+    return np.where((ax == 0) & (m > 0), 0.0, np.exp(np.maximum(logb, np.log(1e-300))))
+
+
+def _input_tails(system, gamma, period, M):
+    """Proven ``(sum_{|k| >= ceil(M/4)} ||w_k||, sum_{|k| > M - ceil(M/4)} ||w_k||)`` of
+    the exact Fourier coefficients w_k of ``w = gamma phi(d(t))`` (harmonics of
+    ``2 pi / period``), or the reason why none can be proven.
+
+    For ``nonlinearity = s sin`` and ``d_l = c_l + A_l cos(q theta + psi_l)``, theta =
+    ``2 pi t / period``, Jacobi-Anger gives ``|w_{l, m q}| <= gamma s |J_m(A_l)|`` and
+    ``w_{l, k} = 0`` for k not a multiple of q. The first sum is the neglected harmonics,
+    the second bounds the aliasing of the kept FFT coefficients: ``w_hat_k - w_k =
+    sum_{j != 0} w_{k + j M}`` and ``|k + j M| > M - ceil(M/4)`` for kept k.
+    """
+    s = _sin_scale(system.model.nonlinearity)
+    if s is None:
+        return "the nonlinearity is not formjax's elementwise sin (jax.numpy.sin)"
+    got = _harmonic_amplitudes(system.formation)
+    if isinstance(got, str):
+        return got
+    amp, w = got
+    K1 = -(-M // 4)  # the first neglected |k|
+    if w == 0 or not np.any(amp > 0):
+        return 0.0, 0.0  # d is constant: w has only its mean, which the FFT holds exactly
+    q = float(period) * abs(w) / (2 * np.pi)
+    if round(q) < 1 or abs(q - round(q)) > 1e-9 * q:
+        return f"`period` {float(period):g} is not a multiple of 2 pi / |omega| of the formation"
+    q, amax = round(q), float(amp.max())
+    scale = float(gamma) * abs(s)
+
+    def tail(k0):  # sum over |k| >= k0 of ||w_k||, with k = m q
+        m0 = -(-k0 // q)
+        # past m1 every term is < 1 and the ratio of consecutive terms is <= 1/2:
+        # sqrt(sum_l b_l(m+1)^2) <= amax / (2 (m + 1)) sqrt(sum_l b_l(m)^2)
+        m1 = max(m0 + 8, int(np.ceil(np.e * amax / 2)) + 1, int(np.ceil(amax)))
+        ms = np.arange(m0, m1 + 1)
+        b = np.linalg.norm(bessel_majorant(ms[:, None], amp[None, :]), axis=1)
+        return 2 * scale * float(np.sum(b[:-1]) + 2 * b[-1])  # +-m; the remainder
+
+    return tail(K1), tail(M - K1 + 1)
+
+
+def _transfer_bound(Acl, G, E, fractions=(0.25, 0.5, 0.75, 0.9)):
+    """A proven ``sup_{Re s >= 0} ||E (s I - Acl)^-1 G||`` (inf where none is found).
+
+    For P > 0 with ``Acl^T P + P Acl <= -2 alpha P`` (checked in NumPy) and
+    ``(s - Acl) x = G y``: ``Re <x, (s - Acl) x>_P >= alpha |x|_P^2``, so ``|x|_P <=
+    |G y|_P / alpha`` and ``||E x|| <= ||E P^-1/2|| ||P^1/2 G|| ||y|| / alpha``. P solves
+    the Lyapunov equation at alpha = each fraction of the decay margin; the smallest
+    bound is kept.
+    """
+    margin = -float(np.max(np.linalg.eigvals(Acl).real))
+    if not margin > 0:
+        return np.inf
+    I = np.eye(Acl.shape[0])
+    best = np.inf
+    for f in fractions:
+        alpha = f * margin
+        shifted = Acl + alpha * I
+        try:
+            P = scipy.linalg.solve_continuous_lyapunov(shifted.T, -I)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        P = (P + P.T) / 2
+        lyap = Acl.T @ P + P @ Acl + 2 * alpha * P
+        slack = 1e3 * np.finfo(float).eps * np.linalg.norm(Acl, 2) * np.linalg.norm(P, 2)
+        if np.linalg.eigvalsh(P)[0] <= 0 or np.linalg.eigvalsh((lyap + lyap.T) / 2)[-1] > -slack:
+            continue
+        out = np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1]
+        inp = np.linalg.eigvalsh(G.T @ P @ G)[-1]
+        best = min(best, float(np.sqrt(out * inp) / alpha))
+    return best
 
 
 def _rescaled(system, c, K, observer_gain, gamma, cert, eps0):
@@ -549,11 +750,21 @@ def steady_state_certificate(
     + e_p,i||``: the S-procedure certificate of :func:`gains_certificate` with ``e_p`` in
     the place of d. So ``limsup ||e|| <= sup ||e_p|| + sqrt(sigma ef / alpha) sup ||e_p||``.
 
-    ``sup ||e_p||`` is bounded from above: the maximum on a grid of ``samples * refine``
-    points, plus ``h/2 sum_k |k| omega ||coef_k||`` (the most ``||e_p||`` can rise
-    between grid points of spacing h), plus the sum of the highest quarter of the
-    harmonics' norms as the truncation term (the coefficients of the smooth ``phi(d)``
-    decay geometrically; the term is below 1e-15 for the paper's ring).
+    ``sup ||e_p||`` is bounded from above by three terms. ``e_kept``, the harmonics
+    ``|k| < samples / 4`` of the FFT solution, is maximised on a grid of ``samples *
+    refine`` points, plus ``h/2 sum_k |k| omega ||coef_k||`` (the most ``||e_kept||``
+    can rise between grid points of spacing h). Then ``sup ||e_p - e_kept||`` (the
+    neglected harmonics and the aliasing of the kept FFT coefficients):
+
+    - **proven** (``rigorous=True``) when ``nonlinearity`` is formjax's sin and each
+      component of d(t) is ``c + A cos(q 2 pi t / period + psi)`` (the registered
+      families): by Jacobi-Anger the exact coefficients obey ``|w_{l, m q}| <= gamma
+      |J_m(A_l)| <= gamma (A_l/2)^|m| / |m|!``, summed beyond the kept band and beyond
+      ``M - samples/4`` (aliasing), times a Lyapunov bound of ``sup ||E (i nu -
+      Acl)^-1 G||``;
+    - **estimated** (``rigorous=False``) otherwise: the norms of the computed
+      harmonics ``|k| >= samples / 4`` summed. The whole ``e_bound`` is then an
+      estimate, not a proof; ``not_rigorous_because`` says why.
 
     Args:
         system, c, K, observer_gain: the loop; gamma: Lipschitz constant (default the
@@ -578,9 +789,8 @@ def steady_state_certificate(
         raise ValueError(f"`samples` must be an integer >= 8, got {samples!r}")
     if not (isinstance(refine, int | np.integer) and refine >= 1):
         raise ValueError(f"`refine` must be an integer >= 1, got {refine!r}")
-    steady, grid_max, grid_term, trunc, norms = steady_sup(
-        system, c, K, observer_gain, gamma=gamma, period=period, samples=samples, refine=refine
-    )
+    parts = _steady_parts(system, c, K, observer_gain, gamma, period, samples, refine, None)
+    steady = parts.bound
     if residual_of is None:
         residual = gains_certificate(
             system, c, K, observer_gain, gamma=gamma, eps0=steady, **certificate_kw
@@ -592,11 +802,16 @@ def steady_state_certificate(
         ok=ok,
         e_bound=float(steady + residual.e_bound) if ok else np.inf,
         steady_sup=steady,
-        grid_max=grid_max,
-        grid_term=float(grid_term),
-        truncation_term=trunc,
+        grid_max=parts.grid_max,
+        grid_term=parts.grid_term,
+        truncation_term=parts.truncation,
+        rigorous=not parts.reason,
+        truncation_bound=parts.proven,
+        truncation_estimate=parts.estimate,
+        transfer_bound=parts.transfer_bound,
+        not_rigorous_because=parts.reason,
         residual=residual,
         period=float(period),
         samples=int(samples),
-        steady_e=norms,
+        steady_e=parts.norms,
     )

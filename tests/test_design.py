@@ -296,3 +296,142 @@ def test_largest_gamma_fixed_gains_is_the_lmi_edge(paper, published_certificate)
     alpha = -2 * np.linalg.eigvals(Acl).real.max() * 1e-3
     assert np.isfinite(_independent_sprocedure(Acl, lim.gamma_max, L1_PAPER, L, alpha))
     assert _independent_sprocedure(Acl, 1.2 * lim.gamma_max, L1_PAPER, L, alpha) == np.inf
+
+
+# --- the proven truncation term of the steady-state certificate (issue 14 item 1) --------
+
+
+def _ring_input(gamma, M, period=2 * np.pi):
+    """gamma sin(d(t)) of the paper's ring written out here: (M, 8) samples over a period."""
+    t = np.arange(M) * (period / M)
+    a = t[:, None] + np.arange(4) * np.pi / 2
+    d = np.stack([np.sin(a) - np.cos(a), 2 * np.sin(a)], -1).reshape(M, 8)
+    return gamma * np.sin(d)
+
+
+def _periodic_response(Acl, G, w_coef, omega, R):
+    """||e_p|| on R points of a period from FFT coefficients (FFT order) of the input:
+    one solve per harmonic, then a zero-padded inverse FFT."""
+    M = w_coef.shape[0]
+    k = np.fft.fftfreq(M, d=1.0 / M).astype(int)
+    lhs = 1j * omega * k[:, None, None] * np.eye(Acl.shape[0]) - Acl
+    z = np.linalg.solve(lhs, (w_coef @ G.T)[:, :, None])[:, :, 0]
+    padded = np.zeros((R, 8), complex)
+    padded[k % R] = z[:, :8]
+    return np.linalg.norm(np.fft.ifft(padded, axis=0).real * R, axis=1)
+
+
+def test_bessel_majorant_bounds_scipy_jv():
+    import scipy.special
+
+    from formjax.certificates import bessel_majorant
+
+    orders = np.arange(-30, 31)
+    for x in (0.0, 0.3, 1.0, 2.0, 2 * np.sqrt(2), 5.0, 12.0, 40.0):
+        jv = np.abs(scipy.special.jv(orders, x))
+        bound = bessel_majorant(orders, x)
+        assert np.all(jv <= bound * (1 + 1e-10) + 1e-300), x
+    # the bound is the leading term of the series: tight for small |x| / large n
+    assert bessel_majorant(7, 0.3) == pytest.approx(abs(scipy.special.jv(7, 0.3)), rel=2e-3)
+    assert bessel_majorant(0, 40.0) == 1.0 and bessel_majorant(3, 0.0) == 0.0
+
+
+def test_registered_formations_are_one_harmonic_with_the_amplitudes_assumed():
+    # the proof reads each family's harmonic content from its parameters; here the FFT of
+    # the sampled d(t) must show exactly one harmonic of that amplitude per component
+    from formjax.certificates import _harmonic_amplitudes
+    from formjax.formations import offsets, paper_ring, polygon
+
+    fams = [
+        paper_ring(4, 2, radius=1.3, omega=0.7),
+        polygon(3, 4, radius=0.8, omega=-1.5, phase0=0.2, position=(0, 2), velocity=(1, 3)),
+        polygon(5, 2, radius=2.0, omega=0.0),
+        offsets(2, 3, offsets=[[1.0, -2.0, 0.5], [0.0, 3.0, 1.0]]),
+    ]
+    for f in fams:
+        amp, w = _harmonic_amplitudes(f)
+        period = 2 * np.pi / abs(w) if w else 1.0
+        ts = np.arange(64) * (period / 64)
+        d = np.stack([np.asarray(f(t)) for t in ts]).reshape(64, -1)
+        spec = np.abs(np.fft.fft(d, axis=0)) / 64
+        scale = max(np.abs(d).max(), 1.0)
+        if w:  # the amplitude of harmonic 1 as assumed, nothing above it
+            np.testing.assert_allclose(2 * spec[1], amp, rtol=1e-9, atol=1e-12)
+            assert spec[2:-1].max() < 1e-12 * scale
+        else:  # omega = 0: constant (the amplitudes are then not used)
+            assert spec[1:].max() < 1e-12 * scale
+
+
+def test_input_tails_bound_the_exact_coefficients(paper):
+    # the proven sums beyond the kept band and the aliasing band, against the exact
+    # coefficients (a 4096-point FFT of the input written out here), also at period 4 pi
+    from formjax.certificates import _input_tails
+
+    g = 0.03
+    for period, q in ((2 * np.pi, 1), (4 * np.pi, 2)):
+        exact = np.linalg.norm(np.fft.fft(_ring_input(g, 4096, period), axis=0), axis=1) / 4096
+        k = np.abs(np.fft.fftfreq(4096, d=1 / 4096))
+        assert np.max(exact[(k % q) != 0], initial=0.0) < 1e-17
+        noise = 4096 * np.finfo(float).eps * g  # the reference FFT's round-off, summed
+        for M in (8, 16, 32, 64):
+            K1 = -(-M // 4)
+            trunc, alias = _input_tails(paper.system, g, period, M)
+            ref_t, ref_a = exact[k >= K1].sum(), exact[k > M - K1].sum()
+            assert ref_t <= trunc + noise and ref_a <= alias + noise
+            assert trunc <= 20 * ref_t + 1e-300  # and not vacuous
+
+
+def test_steady_certificate_is_proven_on_the_paper_example(paper, published_certificate):
+    from formjax.certificates import steady_response, steady_state_certificate, steady_sup
+
+    (c, K, L), cert = published_certificate
+    g = 0.03
+    st = steady_state_certificate(paper.system, c, K, L, gamma=g, residual_of=cert)
+    assert st.ok and st.rigorous and st.not_rigorous_because == ""
+    assert st.truncation_term == st.truncation_bound < 1e-60 and "proven" in st.summary()
+    # the bound of the previous version (the estimate: norms of the highest quarter of
+    # the computed harmonics) moves by less than 1e-9
+    coef, _ = steady_response(paper.system, c, K, L, gamma=g, period=2 * np.pi)
+    k = np.fft.fftfreq(256, d=1 / 256)
+    estimate = np.linalg.norm(coef[np.abs(k) >= 64], axis=1).sum()
+    assert st.truncation_estimate == pytest.approx(estimate, rel=1e-12)
+    old_sup = st.grid_max + st.grid_term + estimate
+    old_bound = old_sup * (1 + st.residual.e_bound / st.steady_sup)
+    assert abs(st.steady_sup - old_sup) <= 1e-9 * old_sup
+    assert abs(st.e_bound - old_bound) <= 1e-9 * old_bound
+    # the transfer-matrix bound is above ||H(i nu)|| (frequency grid, matrices built here)
+    Acl = _error_matrix(paper.system, c, K, L)
+    G = np.vstack([np.eye(8), np.kron(L1_PAPER, L)])
+    nus = np.concatenate([np.linspace(0, 5, 201), np.geomspace(5, 500, 60)])
+    hmax = max(np.linalg.norm(np.linalg.solve(1j * nu * np.eye(16) - Acl, G)[:8], 2) for nu in nus)
+    assert hmax <= st.transfer_bound
+    # coarse FFTs, where the neglected harmonics and the aliasing matter: the proven bound
+    # stays above the true sup ||e_p|| (8192 points of a 2048-harmonic solution here)
+    w_fine = np.fft.fft(_ring_input(g, 2048), axis=0) / 2048
+    truth = _periodic_response(Acl, G, w_fine, 1.0, 16384).max()
+    assert truth == pytest.approx(st.grid_max, rel=1e-6)
+    for M in (8, 16, 32):
+        bound = steady_sup(paper.system, c, K, L, gamma=g, period=2 * np.pi, samples=M)[0]
+        assert truth <= bound
+    assert bound <= 1.05 * truth  # 32 samples already give a useful proven bound
+
+
+def test_steady_certificate_not_proven_outside_the_sin_single_harmonic_class(
+    paper, published_certificate
+):
+    from formjax.certificates import steady_state_certificate
+
+    (c, K, L), cert = published_certificate
+    m = paper.system.model
+    tanh = fj.AgentModel(m.A, m.B, m.F, m.S, jnp.tanh, 0.03)
+    ring = paper.system.formation
+    custom = fj.Formation(lambda t, p: ring.fn(t, p), ring.params, 4, 2)  # not registered
+    cases = [
+        (fj.FormationSystem(tanh, paper.system.graph, ring), "sin"),
+        (fj.FormationSystem(m, paper.system.graph, custom), "registered families"),
+    ]
+    for system, why in cases:
+        st = steady_state_certificate(system, c, K, L, gamma=0.03, residual_of=cert)
+        assert st.ok and not st.rigorous and why in st.not_rigorous_because
+        assert st.truncation_bound == np.inf and st.truncation_term == st.truncation_estimate
+        assert "estimated" in st.summary() and np.isfinite(st.e_bound)

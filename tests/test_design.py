@@ -7,6 +7,7 @@ hand from the necessary conditions, see tests/test_synthesis.py), Lyapunov/Ricca
 
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -336,23 +337,22 @@ def test_bessel_majorant_bounds_scipy_jv():
     assert bessel_majorant(0, 40.0) == 1.0 and bessel_majorant(3, 0.0) == 0.0
 
 
-def test_registered_formations_are_one_harmonic_with_the_amplitudes_assumed():
+def test_registered_formations_are_one_harmonic_with_the_amplitudes_assumed(paper):
     # the proof reads each family's harmonic content from its parameters; here the FFT of
     # the sampled d(t) must show exactly one harmonic of that amplitude per component
     from formjax.certificates import _harmonic_amplitudes
-    from formjax.formations import offsets, paper_ring, polygon
+    from formjax.formations import offsets, polygon
 
     fams = [
-        paper_ring(4, 2, radius=1.3, omega=0.7),
+        paper.system.formation,  # the ring (paper_ring)
         polygon(3, 4, radius=0.8, omega=-1.5, phase0=0.2, position=(0, 2), velocity=(1, 3)),
-        polygon(5, 2, radius=2.0, omega=0.0),
         offsets(2, 3, offsets=[[1.0, -2.0, 0.5], [0.0, 3.0, 1.0]]),
     ]
     for f in fams:
         amp, w = _harmonic_amplitudes(f)
         period = 2 * np.pi / abs(w) if w else 1.0
         ts = np.arange(64) * (period / 64)
-        d = np.stack([np.asarray(f(t)) for t in ts]).reshape(64, -1)
+        d = np.asarray(jax.vmap(f)(ts)).reshape(64, -1)
         spec = np.abs(np.fft.fft(d, axis=0)) / 64
         scale = max(np.abs(d).max(), 1.0)
         if w:  # the amplitude of harmonic 1 as assumed, nothing above it

@@ -425,7 +425,8 @@ class SteadyStateCertificate:
         truncation_term: the term added for the neglected harmonics and the aliasing of
             the kept ones: ``truncation_bound`` when ``rigorous``, else
             ``truncation_estimate``.
-        rigorous: True when ``steady_sup`` is proven (up to floating-point round-off):
+        rigorous: True when ``steady_sup`` is proven (in exact arithmetic; the
+            round-off of the FFT, the solves and the grid evaluation is not bounded):
             the nonlinearity is formjax's elementwise sin and every component of d(t)
             is one harmonic of the period (the registered ``paper_ring``, ``polygon``
             and ``offsets`` families), and the error system has a Lyapunov bound of its

@@ -182,7 +182,11 @@ def test_diverging_scenario_all_failed(key):
     ex = formjax.paper_example(a_row2="one")  # unstable A; with c = 0 nothing stabilises it
     params = ex.params._replace(c=np.float64(0.0))
     res = run_study(
-        ex.system, params, runs=8, options=EngineOptions(horizon=40.0, tail=10.0), chunk=8
+        ex.system,
+        params,
+        runs=8,
+        options=EngineOptions(horizon=40.0, tail=10.0, dt=0.05, check_dt=False),
+        chunk=8,
     )
     assert res.summary["failures"] == 8 and res.summary["metrics"]["ultimate_bound"] is None
 

@@ -8,6 +8,8 @@ phase per oscillatory mode ``+-i omega`` and a level per zero eigenvalue.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -16,6 +18,7 @@ import numpy as np
 from .dynamics import FormationSystem, State
 
 __all__ = [
+    "GRAPH_MODELS",
     "InitialConditions",
     "RandomDigraph",
     "exosystem_modes",
@@ -147,44 +150,156 @@ def has_spanning_tree(adjacency):
     return jnp.all(reach[..., :, 0] > 0)
 
 
+#: the per-run digraph families of :class:`RandomDigraph`
+GRAPH_MODELS = ("erdos_renyi", "geometric", "knn")
+
+# the parameter each family takes; giving another family's is an error
+_MODEL_PARAMETER = {"erdos_renyi": "mean_in_degree", "geometric": "radius", "knn": "k"}
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
+def _is_integer(v) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
 class RandomDigraph(eqx.Module):
     """Random leader-follower digraphs on N followers, one per run (the graph as data).
 
-    Follower i hears each other node j (the leader included) independently with
-    probability ``mean_in_degree / N`` (weights 1). Assumption 4 (a spanning tree rooted
-    at the leader) is checked for every draw with :func:`has_spanning_tree`:
-    ``on_failure="resample"`` draws again (up to ``max_tries``; a run still without a tree
-    is flagged), ``"exclude"`` keeps the draw and flags the run. Flagged runs are counted
-    in a study's summary and excluded from its statistics.
+    Node 0 is the leader and hears nobody (row 0 is zero); row i lists whom follower i
+    hears; every edge has weight 1. Three families (``model``):
+
+    * ``"erdos_renyi"`` (default): follower i hears each other node j (the leader
+      included) independently with probability ``mean_in_degree / N``;
+    * ``"geometric"``: the N + 1 nodes get positions uniform in the box
+      ``[0, box[0]] x [0, box[1]] x ...`` (:meth:`positions`, the leader's first) and
+      follower i hears every other node j with ``||p_i - p_j|| <= radius``;
+    * ``"knn"``: the same positions; follower i hears its ``k`` nearest other nodes (at
+      equal distances the lower index first), so every in-degree is exactly k.
+
+    Assumption 4 (a spanning tree rooted at the leader) is checked for every draw with
+    :func:`has_spanning_tree`: ``on_failure="resample"`` draws again (draw t from
+    ``fold_in(key, t)``, up to ``max_tries``; a run still without a tree is flagged),
+    ``"exclude"`` keeps the draw from ``key`` itself and flags the run. Flagged runs are
+    counted in a study's summary and excluded from its statistics. Everything is traced:
+    fixed shapes, no Python loop over nodes, one compile for every run.
 
     Attributes:
         n_followers: N.
-        mean_in_degree: expected number of nodes each follower hears (> 0, <= N).
+        mean_in_degree: Erdős–Rényi only: the expected number of nodes each follower
+            hears, in (0, N] (default 3).
         on_failure: ``"resample"`` or ``"exclude"``.
         max_tries: draws per run in resample mode.
+        model: ``"erdos_renyi"``, ``"geometric"`` or ``"knn"``.
+        radius: geometric only (required): the hearing radius, in (0, the box's diagonal]
+            (``sqrt(2)`` for the unit square).
+        k: knn only (required): the number of nodes each follower hears, ``1 <= k <= N``.
+        box: geometric and knn: side lengths of the box of the positions (unit square).
+
+    Raises:
+        ValueError: one line naming the bad argument.
+
+    Example:
+        >>> g = RandomDigraph(6, model="knn", k=2, on_failure="exclude")
+        >>> a, ok = g.sample(jax.random.PRNGKey(0))
+        >>> a.shape, [int(d) for d in a.sum(axis=1)]
+        ((7, 7), [0, 2, 2, 2, 2, 2, 2])
     """
 
     n_followers: int = eqx.field(static=True)
-    mean_in_degree: float = eqx.field(static=True, default=3.0)
+    mean_in_degree: float | None = eqx.field(static=True, default=None)
     on_failure: str = eqx.field(static=True, default="resample")
     max_tries: int = eqx.field(static=True, default=64)
+    model: str = eqx.field(static=True, default="erdos_renyi")
+    radius: float | None = eqx.field(static=True, default=None)
+    k: int | None = eqx.field(static=True, default=None)
+    box: tuple[float, ...] = eqx.field(static=True, default=(1.0, 1.0))
 
-    def __check_init__(self):
-        if not (isinstance(self.n_followers, int | np.integer) and self.n_followers >= 1):
-            raise ValueError(f"`n_followers` must be an integer >= 1, got {self.n_followers!r}")
-        if not 0 < self.mean_in_degree <= self.n_followers:
-            raise ValueError(
-                f"`mean_in_degree` must lie in (0, n_followers = {self.n_followers}], got "
-                f"{self.mean_in_degree!r}"
-            )
+    def __post_init__(self):
+        N = self.n_followers
+        if not (_is_integer(N) and N >= 1):
+            raise ValueError(f"`n_followers` must be an integer >= 1, got {N!r}")
+        if self.model not in GRAPH_MODELS:
+            raise ValueError(f"`model` must be one of {GRAPH_MODELS}, got {self.model!r}")
+        for model, name in _MODEL_PARAMETER.items():
+            if model != self.model and getattr(self, name) is not None:
+                raise ValueError(
+                    f"`{name}` applies to model={model!r} only, got {name}="
+                    f"{getattr(self, name)!r} with model={self.model!r}"
+                )
+        box = self.box
+        if not (
+            isinstance(box, tuple | list)
+            and len(box) >= 1
+            and all(_is_real(b) and np.isfinite(b) and b > 0 for b in box)
+        ):
+            raise ValueError(f"`box` must be a non-empty tuple of side lengths > 0, got {box!r}")
+        object.__setattr__(self, "box", tuple(float(b) for b in box))
+        if self.model == "erdos_renyi":
+            deg = 3.0 if self.mean_in_degree is None else self.mean_in_degree
+            if not (_is_real(deg) and 0 < deg <= N):
+                raise ValueError(
+                    f"`mean_in_degree` must lie in (0, n_followers = {N}], got {deg!r}"
+                )
+            object.__setattr__(self, "mean_in_degree", float(deg))
+        elif self.model == "geometric":
+            diagonal = math.hypot(*self.box)
+            r = self.radius
+            if r is None:
+                raise ValueError("`radius` is required with model='geometric' (e.g. 0.4)")
+            if not (_is_real(r) and 0 < r <= diagonal):
+                raise ValueError(
+                    f"`radius` must lie in (0, {diagonal:.6g}] (the diagonal of box "
+                    f"{self.box}), got {r!r}"
+                )
+            object.__setattr__(self, "radius", float(r))
+        else:
+            if self.k is None:
+                raise ValueError("`k` is required with model='knn' (e.g. 3)")
+            if not (_is_integer(self.k) and 1 <= self.k <= N):
+                raise ValueError(
+                    f"`k` must be an integer with 1 <= k <= n_followers = {N}, got {self.k!r}"
+                )
+            object.__setattr__(self, "k", int(self.k))
         if self.on_failure not in ("resample", "exclude"):
             raise ValueError(
                 f"`on_failure` must be 'resample' or 'exclude', got {self.on_failure!r}"
             )
-        if not (isinstance(self.max_tries, int) and self.max_tries >= 1):
+        if not (_is_integer(self.max_tries) and self.max_tries >= 1):
             raise ValueError(f"`max_tries` must be an integer >= 1, got {self.max_tries!r}")
 
+    def positions(self, key):
+        """Node positions ``(N + 1, len(box))``, leader first: ``uniform(key) * box``."""
+        p = jax.random.uniform(key, (self.n_followers + 1, len(self.box)))
+        return p * jnp.asarray(self.box, p.dtype)[None, :]
+
+    def adjacency_from_positions(self, positions):
+        """The geometric or knn adjacency ``(N + 1, N + 1)`` of given node positions.
+
+        Row 0 (the leader) is zero and the diagonal is zero. Exact distance ties in the
+        knn family go to the lower node index.
+        """
+        if self.model == "erdos_renyi":
+            raise ValueError("`model` 'erdos_renyi' has no positions; use geometric or knn")
+        p = jnp.asarray(positions)
+        n = self.n_followers + 1
+        diff = p[:, None, :] - p[None, :, :]
+        dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+        self_loop = jnp.eye(n, dtype=bool)
+        f = jnp.result_type(float)
+        if self.model == "geometric":
+            a = ((dist <= self.radius) & ~self_loop).astype(f)
+        else:  # the k first of a stable sort, itself last (k <= N others exist)
+            order = jnp.argsort(jnp.where(self_loop, jnp.inf, dist), axis=1, stable=True)
+            rows = jnp.arange(n)[:, None]
+            a = jnp.zeros((n, n), f).at[rows, order[:, : self.k]].set(1.0)
+        return a.at[0].set(0.0)
+
     def _draw(self, key):
+        if self.model != "erdos_renyi":
+            return self.adjacency_from_positions(self.positions(key))
         n = self.n_followers + 1
         p = self.mean_in_degree / self.n_followers
         a = (jax.random.uniform(key, (n, n)) < p).astype(jnp.result_type(float))

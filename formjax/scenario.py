@@ -18,8 +18,10 @@ Tables (see :func:`scenario_template` for a commented file)::
                  q, kappa, p1, kappa1)
     [initial]    the fields of formjax.InitialConditions
     [engine]     the fields of formjax.EngineOptions
-    [uncertainty] the fields of formjax.Uncertainty, and random_topology (mean in-degree
-                 of a per-run formjax.RandomDigraph)
+    [uncertainty] the fields of formjax.Uncertainty, and random_topology (a per-run
+                 formjax.RandomDigraph: a mean in-degree, or a table: model =
+                 "erdos_renyi" | "geometric" | "knn", mean_in_degree, radius, k, box,
+                 on_failure, max_tries)
 
 Design methods are looked up in :data:`GAIN_METHODS` (name -> accepted keys and a builder),
 so a new method is one entry there.
@@ -421,10 +423,34 @@ def _uncertainty(t: dict, n_followers: int):
         unc = Uncertainty(**out)
     graphs = None
     if "random_topology" in t:
-        deg = float(_number(f"{p}.random_topology", t["random_topology"]))
-        with _at({"": f"{p}.random_topology"}):
-            graphs = RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+        graphs = _random_topology(f"{p}.random_topology", t["random_topology"], n_followers)
     return unc, graphs
+
+
+_TOPOLOGY_KEYS = {"model", "mean_in_degree", "radius", "k", "box", "on_failure", "max_tries"}
+
+
+def _random_topology(kp: str, v, n_followers: int) -> RandomDigraph:
+    """``random_topology``: a mean in-degree (Erdős–Rényi), or a table naming the family."""
+    if not isinstance(v, Mapping):
+        deg = float(_number(kp, v))
+        with _at({"": kp}):
+            return RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+    t = _table(kp, v)
+    _check_keys(kp, t, _TOPOLOGY_KEYS)
+    out: dict[str, Any] = {}
+    for k, x in t.items():
+        q = f"{kp}.{k}"
+        if k in ("model", "on_failure"):
+            out[k] = _string(q, x)
+        elif k in ("k", "max_tries"):
+            out[k] = int(_number(q, x, integer=True))
+        elif k == "box":
+            out[k] = tuple(float(b) for b in _vector(q, x))
+        else:
+            out[k] = float(_number(q, x))
+    with _at({"": kp, **{k: f"{kp}.{k}" for k in _TOPOLOGY_KEYS}}):
+        return RandomDigraph(n_followers=n_followers, **out)
 
 
 # --------------------------------------------------------------------------------------

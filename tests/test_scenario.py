@@ -265,6 +265,24 @@ BAD = [
         fj.ScenarioError,
     ),
     (
+        "topology unknown key",
+        _set("uncertainty.random_topology", {"model": "knn", "K": 2}),
+        "uncertainty.random_topology.K",
+        fj.ScenarioError,
+    ),
+    (
+        "topology radius",
+        _set("uncertainty.random_topology", {"model": "geometric", "radius": 2.0}),
+        "uncertainty.random_topology.radius",
+        fj.ScenarioError,
+    ),
+    (
+        "topology k",
+        _set("uncertainty.random_topology", {"model": "knn", "k": 4}),
+        "uncertainty.random_topology.k",
+        fj.ScenarioError,
+    ),
+    (
         "noise through saturation",
         lambda src: _set("uncertainty", {"u_max": 1.0, "measurement_noise": 0.1})(src),
         "uncertainty.measurement_noise",

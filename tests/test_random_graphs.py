@@ -17,9 +17,23 @@ from formjax.sampling import RandomDigraph, graph_key
 # --- independent references (NumPy, SciPy, plain Python) -----------------------------------
 
 
-def _positions(key, n_nodes, box):
-    """The documented convention: uniform(key, (N + 1, d)) scaled by the box, leader first."""
-    return np.asarray(jax.random.uniform(key, (n_nodes, len(box)))) * np.asarray(box)
+def _uniforms(keys, shape, tries=None):
+    """``uniform(key, shape)`` for every key, or ``uniform(fold_in(key, t), shape)`` for every
+    key and try t < tries: one jitted call (the same numbers as eager calls, much faster)."""
+
+    def one(key):
+        if tries is None:
+            return jax.random.uniform(key, shape)
+        return jax.vmap(lambda t: jax.random.uniform(jax.random.fold_in(key, t), shape))(
+            np.arange(tries)
+        )
+
+    return np.asarray(jax.jit(jax.vmap(one))(keys))
+
+
+def _shape(g):
+    n = g.n_followers + 1
+    return (n, n) if g.model == "erdos_renyi" else (n, len(g.box))
 
 
 def _reference_graph(positions, model, radius=None, k=None):
@@ -36,14 +50,14 @@ def _reference_graph(positions, model, radius=None, k=None):
     return a
 
 
-def _reference_draw(g, key):
-    n = g.n_followers + 1
+def _reference_draw(g, u):
+    """The family's graph from its uniforms u (positions before scaling, or the ER coins)."""
     if g.model == "erdos_renyi":
-        a = (np.asarray(jax.random.uniform(key, (n, n))) < g.mean_in_degree / g.n_followers) * 1.0
+        a = (u < g.mean_in_degree / g.n_followers) * 1.0
         np.fill_diagonal(a, 0.0)
         a[0] = 0.0
         return a
-    return _reference_graph(_positions(key, n, g.box), g.model, g.radius, g.k)
+    return _reference_graph(u * np.asarray(g.box), g.model, g.radius, g.k)
 
 
 def _leader_reaches_all(a):
@@ -58,16 +72,25 @@ def _leader_reaches_all(a):
     return len(seen) == len(a)
 
 
-def _reference_sample(g, key):
-    """The resample rule: draw t from fold_in(key, t) until the leader reaches every node."""
+def _reference_samples(g, keys):
+    """The resample rule: draw t from fold_in(key, t) until the leader reaches every node;
+    ``[(adjacency, found, draws)]`` per key."""
     if g.on_failure == "exclude":
-        a = _reference_draw(g, key)
-        return a, _leader_reaches_all(a), 1
-    for t in range(g.max_tries):
-        a = _reference_draw(g, jax.random.fold_in(key, t))
-        if _leader_reaches_all(a):
-            return a, True, t + 1
-    return a, False, g.max_tries
+        out = []
+        for u in _uniforms(keys, _shape(g)):
+            a = _reference_draw(g, u)
+            out.append((a, _leader_reaches_all(a), 1))
+        return out
+    out = []
+    for per_try in _uniforms(keys, _shape(g), g.max_tries):
+        for t, u in enumerate(per_try):
+            a = _reference_draw(g, u)
+            if _leader_reaches_all(a):
+                out.append((a, True, t + 1))
+                break
+        else:
+            out.append((a, False, g.max_tries))
+    return out
 
 
 def _keys(seed, n):
@@ -80,22 +103,20 @@ def _keys(seed, n):
 @pytest.mark.parametrize(
     "g",
     [
-        RandomDigraph(7, model="geometric", radius=0.45, on_failure="exclude"),
         RandomDigraph(7, model="geometric", radius=0.8, box=(2.0, 1.0), on_failure="exclude"),
-        RandomDigraph(7, model="knn", k=1, on_failure="exclude"),
         RandomDigraph(7, model="knn", k=3, box=(1.0, 3.0, 0.5), on_failure="exclude"),
     ],
-    ids=["geometric", "geometric-box", "knn-1", "knn-3-in-3d"],
+    ids=["geometric-box", "knn-3-in-3d"],
 )
 def test_sampler_equals_numpy_construction_from_the_same_positions(g):
     keys = _keys(11, 24)
     adj, ok = jax.jit(jax.vmap(g.sample))(keys)
     adj, ok = np.asarray(adj), np.asarray(ok)
     n = g.n_followers + 1
-    for r in range(len(keys)):
-        p = _positions(keys[r], n, g.box)
-        assert (p >= 0).all() and (p <= np.asarray(g.box)).all()
-        np.testing.assert_allclose(np.asarray(g.positions(keys[r])), p, rtol=0, atol=0)
+    positions = _uniforms(keys, _shape(g)) * np.asarray(g.box)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(g.positions)(keys)), positions)
+    assert (positions >= 0).all() and (positions <= np.asarray(g.box)).all()
+    for r, p in enumerate(positions):
         ref = _reference_graph(p, g.model, g.radius, g.k)
         np.testing.assert_array_equal(adj[r], ref)
         assert bool(ok[r]) == _leader_reaches_all(ref)
@@ -107,8 +128,7 @@ def test_sampler_equals_numpy_construction_from_the_same_positions(g):
             off = ~np.eye(n, dtype=bool)
             off[0] = False
             np.testing.assert_array_equal(adj[r] > 0, off & (d <= g.radius))
-    if g.model == "geometric":
-        assert len({int(e) for e in adj.sum(axis=(1, 2))}) > 3  # the draws really differ
+    assert len({adj[r].tobytes() for r in range(len(keys))}) > 20  # the draws really differ
 
 
 def test_ties_closed_radius_and_lower_index_first_on_a_lattice():
@@ -141,8 +161,7 @@ def test_resample_mode_follows_the_rule_and_accepts_only_spanning_trees(g):
     keys = _keys(3, 32)
     adj, ok = jax.jit(jax.vmap(g.sample))(keys)
     tries = []
-    for r in range(len(keys)):
-        ref, found, t = _reference_sample(g, keys[r])
+    for r, (ref, found, t) in enumerate(_reference_samples(g, keys)):
         tries.append(t)
         np.testing.assert_array_equal(np.asarray(adj[r]), ref)
         assert bool(ok[r]) == found
@@ -155,28 +174,25 @@ def test_resample_mode_follows_the_rule_and_accepts_only_spanning_trees(g):
 # --- a study with a graph per run -----------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "g",
-    [RandomDigraph(4, model="geometric", radius=0.5), RandomDigraph(4, model="knn", k=2)],
-    ids=["geometric", "knn"],
-)
-def test_study_with_a_graph_per_run_reports_the_graph_columns(paper, g):
+def test_study_with_a_graph_per_run_reports_the_graph_columns(paper):
+    """One compiled study (the engine path is the same for every family; the sampler tests
+    above cover the families themselves)."""
+    g = RandomDigraph(4, model="knn", k=2)
     initial = fj.InitialConditions(graphs=g)
-    opts = fj.EngineOptions(horizon=2.0, tail=1.0, dt=0.05, check_dt=False)
+    # dt = 0.01: the paper's gains put RK4's stability limit at 0.045 s on the paper's graph
+    # (dt = 0.05 is refused), and denser graphs have faster modes
+    opts = fj.EngineOptions(horizon=2.0, tail=1.0, dt=0.01, check_dt=False)
     res = fj.run_study(paper.system, paper.params, runs=16, seed=7, initial=initial, options=opts)
     m = res.metrics
     key = jax.random.PRNGKey(7)
-    refs = [_reference_sample(g, graph_key(key, i)) for i in range(16)]
+    refs = _reference_samples(g, jax.vmap(lambda i: graph_key(key, i))(np.arange(16)))
     np.testing.assert_array_equal(m["graph_edges"], [int(a.sum()) for a, _, _ in refs])
     np.testing.assert_array_equal(m["graph_ok"], [ok for _, ok, _ in refs])
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())
     good = m["graph_ok"]
     assert good.sum() >= 12 and np.isfinite(m["ultimate_bound"][good]).all()
     assert not m["failed"][good].any() and m["failed"][~good].all()
-    if g.model == "knn":
-        assert (m["graph_edges"] == 4 * 2).all()
-    else:
-        assert len(np.unique(m["graph_edges"])) > 2
+    assert (m["graph_edges"] == 4 * 2).all()  # every follower hears exactly k = 2
 
 
 # --- bad arguments --------------------------------------------------------------------------

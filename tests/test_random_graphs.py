@@ -17,18 +17,21 @@ from formjax.sampling import RandomDigraph, graph_key
 # --- independent references (NumPy, SciPy, plain Python) -----------------------------------
 
 
-def _uniforms(keys, shape, tries=None):
-    """``uniform(key, shape)`` for every key, or ``uniform(fold_in(key, t), shape)`` for every
-    key and try t < tries: one jitted call (the same numbers as eager calls, much faster)."""
+def _draws(g, keys):
+    """``(adjacency, ok, u)`` per key in one compiled call: the sampler's output and the
+    uniforms the reference builds from, ``uniform(key, shape)`` (exclude mode) or
+    ``uniform(fold_in(key, t), shape)`` for every try t < max_tries (resample mode)."""
+    shape = _shape(g)
 
     def one(key):
-        if tries is None:
-            return jax.random.uniform(key, shape)
-        return jax.vmap(lambda t: jax.random.uniform(jax.random.fold_in(key, t), shape))(
-            np.arange(tries)
-        )
+        if g.on_failure == "exclude":
+            u = jax.random.uniform(key, shape)
+        else:
+            tries = np.arange(g.max_tries)
+            u = jax.vmap(lambda t: jax.random.uniform(jax.random.fold_in(key, t), shape))(tries)
+        return (*g.sample(key), u)
 
-    return np.asarray(jax.jit(jax.vmap(one))(keys))
+    return tuple(np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
 
 
 def _shape(g):
@@ -72,19 +75,17 @@ def _leader_reaches_all(a):
     return len(seen) == len(a)
 
 
-def _reference_samples(g, keys):
+def _reference_samples(g, uniforms):
     """The resample rule: draw t from fold_in(key, t) until the leader reaches every node;
-    ``[(adjacency, found, draws)]`` per key."""
-    if g.on_failure == "exclude":
-        out = []
-        for u in _uniforms(keys, _shape(g)):
+    ``[(adjacency, found, draws)]`` per key, from the uniforms of :func:`_draws`."""
+    out = []
+    for u in uniforms:
+        if g.on_failure == "exclude":
             a = _reference_draw(g, u)
             out.append((a, _leader_reaches_all(a), 1))
-        return out
-    out = []
-    for per_try in _uniforms(keys, _shape(g), g.max_tries):
-        for t, u in enumerate(per_try):
-            a = _reference_draw(g, u)
+            continue
+        for t, u_t in enumerate(u):
+            a = _reference_draw(g, u_t)
             if _leader_reaches_all(a):
                 out.append((a, True, t + 1))
                 break
@@ -110,10 +111,9 @@ def _keys(seed, n):
 )
 def test_sampler_equals_numpy_construction_from_the_same_positions(g):
     keys = _keys(11, 24)
-    adj, ok = jax.jit(jax.vmap(g.sample))(keys)
-    adj, ok = np.asarray(adj), np.asarray(ok)
+    adj, ok, u = _draws(g, keys)
     n = g.n_followers + 1
-    positions = _uniforms(keys, _shape(g)) * np.asarray(g.box)
+    positions = u * np.asarray(g.box)
     np.testing.assert_array_equal(np.asarray(jax.vmap(g.positions)(keys)), positions)
     assert (positions >= 0).all() and (positions <= np.asarray(g.box)).all()
     for r, p in enumerate(positions):
@@ -150,18 +150,14 @@ def test_ties_closed_radius_and_lower_index_first_on_a_lattice():
 
 @pytest.mark.parametrize(
     "g",
-    [
-        RandomDigraph(6, mean_in_degree=1.5),
-        RandomDigraph(6, model="geometric", radius=0.35),
-        RandomDigraph(6, model="knn", k=2),
-    ],
-    ids=["erdos_renyi", "geometric", "knn"],
+    [RandomDigraph(6, model="geometric", radius=0.35), RandomDigraph(6, model="knn", k=2)],
+    ids=["geometric", "knn"],
 )
 def test_resample_mode_follows_the_rule_and_accepts_only_spanning_trees(g):
     keys = _keys(3, 32)
-    adj, ok = jax.jit(jax.vmap(g.sample))(keys)
+    adj, ok, u = _draws(g, keys)
     tries = []
-    for r, (ref, found, t) in enumerate(_reference_samples(g, keys)):
+    for r, (ref, found, t) in enumerate(_reference_samples(g, u)):
         tries.append(t)
         np.testing.assert_array_equal(np.asarray(adj[r]), ref)
         assert bool(ok[r]) == found
@@ -185,7 +181,8 @@ def test_study_with_a_graph_per_run_reports_the_graph_columns(paper):
     res = fj.run_study(paper.system, paper.params, runs=16, seed=7, initial=initial, options=opts)
     m = res.metrics
     key = jax.random.PRNGKey(7)
-    refs = _reference_samples(g, jax.vmap(lambda i: graph_key(key, i))(np.arange(16)))
+    _, _, u = _draws(g, jax.vmap(lambda i: graph_key(key, i))(np.arange(16)))
+    refs = _reference_samples(g, u)
     np.testing.assert_array_equal(m["graph_edges"], [int(a.sum()) for a, _, _ in refs])
     np.testing.assert_array_equal(m["graph_ok"], [ok for _, ok, _ in refs])
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())

@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-import scipy.signal
 
 from . import _cvx
 from . import theorem1 as t1
@@ -129,9 +128,12 @@ def place_gains(system, poles, observer_poles, *, c: float = 1.0):
             "`place` needs a real eigenvalue of L1 of smallest modulus, got "
             f"{complex(lam0):.4g}; use method='lqr' for this graph"
         )
-    K_std = scipy.signal.place_poles(A, B, np.asarray(poles)).gain_matrix
+    # scipy.signal takes a second to import: only pole placement pays for it
+    from scipy.signal import place_poles
+
+    K_std = place_poles(A, B, np.asarray(poles)).gain_matrix
     # L enters only through L B (s x m): place S - L_std F, then L = L_std B^+
-    L_std = scipy.signal.place_poles(S.T, F.T, np.asarray(observer_poles)).gain_matrix.T
+    L_std = place_poles(S.T, F.T, np.asarray(observer_poles)).gain_matrix.T
     L_std = L_std @ np.linalg.pinv(B)
     c = positive_scalar("c", c)
     return float(c), from_standard_gain(K_std / lam0.real, c), L_std / lam0.real

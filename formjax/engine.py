@@ -506,7 +506,11 @@ class EngineOptions:
         start-up phase too (a start-up step fixed at obs_dt for every dt >= 0.25 s made the
         two pilots identical whenever the bound was set in the start-up phase, and the
         estimated error exactly 0)."""
-        target = dt / self.warmup_factor
+        return self._valid_step_at_most(dt / self.warmup_factor)
+
+    def _valid_step_at_most(self, target) -> float:
+        """The largest valid step (``obs_dt / k``, or ``k obs_dt`` dividing ``envelope_dt``)
+        at most ``target``."""
         if target >= self.obs_dt * (1 - 1e-9):
             K = self.obs_per_block
             m = max(
@@ -688,20 +692,49 @@ def _bound_and_flag(raw):
     return raw.ultimate_bound, raw.finite
 
 
+_PILOT_FNS: dict = {}
+_PILOT_NEUTRAL = {
+    f.name: f.default
+    for f in dataclasses.fields(EngineOptions)
+    if f.name
+    in ("rtol", "pilot_runs", "max_steps", "check_dt", "step_fraction", "safety", "settle_rtol")
+}
+
+
+def _pilot_program(system, o: EngineOptions):
+    """The jitted pilot program of one (system, options, step), kept per process.
+
+    The gains, gamma and the graphs are arguments of the program, so a sweep, a tuner or a
+    notebook that tries many gains on one system compiles each pilot step once, not once
+    per gain. Only the bound and the flag leave the program: XLA drops the other metrics.
+    """
+    key = (id(system), o)
+    hit = _PILOT_FNS.get(key)
+    if hit is not None and hit[0] is system:
+        return hit[1]
+    eng = BatchEngine(system, o)
+    fn = jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
+    if len(_PILOT_FNS) > 64:
+        _PILOT_FNS.clear()
+    _PILOT_FNS[key] = (system, fn)
+    return fn
+
+
 def _pilot_bounds(system, params, o, dt, Y0, graphs):
-    eng = BatchEngine(
-        system,
-        dataclasses.replace(
-            o,
-            dt=dt,
-            accuracy=None,
-            soft_temperature=None,
-            record_error_norm=False,
-            checkpoint=False,
-        ),
+    # the fields that do not change the pilot's kernel are set to their defaults, so that
+    # the step choice and the check of an explicit dt share compiled programs
+    po = dataclasses.replace(
+        o,
+        dt=dt,
+        accuracy=None,
+        soft_temperature=None,
+        record_error_norm=False,
+        checkpoint=False,
+        **_PILOT_NEUTRAL,
     )
-    # only the bound and the flag leave the program: the other metrics are not computed
-    ub, ok = jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))(params, Y0, graphs)
+    # concrete, strongly typed leaves: a gain given as a Python float must not retrace
+    params = jax.tree_util.tree_map(np.asarray, params)
+    ub, ok = _pilot_program(system, po)(params, Y0, graphs)
     ub = np.asarray(ub, np.float64)
     ok = np.asarray(ok) & np.isfinite(ub)
     return ub, ok
@@ -833,8 +866,9 @@ def check_step(system, params, options: EngineOptions, *, initial=None, seed: in
     o = options
     Y0, graphs = _pilot(system, params, o, initial, seed)
     h = float(o.dt)
-    k_obs = o._step_layout(h, o.integrator)[1]
-    h2 = h / 2 if k_obs % 2 == 0 or k_obs == 1 else o.obs_dt
+    # the comparison step is the one the step choice would compare h with, so that both
+    # share compiled pilot programs
+    h2 = o._valid_step_at_most(h / 2)
     err = _rel_error(
         *_pilot_bounds(system, params, o, h, Y0, graphs),
         *_pilot_bounds(system, params, o, h2, Y0, graphs),

@@ -57,7 +57,7 @@ def differentiable_synthesis(
         >>> from formjax import paper_example
         >>> f = differentiable_synthesis(paper_example(gamma=0.005).system)
         >>> th = jnp.array([6.0, 0.03, 400.0, 0.005, 1e-4])
-        >>> jax.jacfwd(lambda t: f(t)["K"])(th).shape
+        >>> jax.jit(jax.jacfwd(lambda t: f(t)["K"]))(th).shape  # jit: one compile, not op by op
         (1, 2, 5)
     """
     pl = t1.plant(system)

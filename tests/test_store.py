@@ -233,7 +233,8 @@ def test_summary_json_is_strict_when_everything_fails(tmp_path):
         params,
         runs=8,
         chunk=8,
-        options=EngineOptions(horizon=40.0, tail=10.0),
+        # an explicit step: the step choice of a diverging loop is not the subject here
+        options=EngineOptions(horizon=40.0, tail=10.0, dt=0.25, check_dt=False),
         out=out,
         certified_bound=float("nan"),
     )

@@ -86,6 +86,8 @@ BAD = {
         (["--devices", "0"], "--devices"),
         (["--dt", "0"], "--dt"),
         (["--dt", "0.03"], "--dt"),
+        (["--dt", "0.15"], "--dt"),  # a multiple of 0.05 s that does not divide 0.5 s
+        (["--dt", "1.0"], "--dt"),
         (["--gamma", "nan"], "--gamma"),
         (["--seed", "-1"], "--seed"),
         (["--certify", "--certified-bound", "1"], "--certify"),
@@ -285,3 +287,13 @@ def test_bench_passes_out_only_when_given(argv, places, monkeypatch, capsys):
     assert main(["bench", *[a.format(**places) for a in argv]]) == 0
     (cmd,) = calls
     assert cmd[2:] == ["--quick"] if len(argv) == 1 else ["--quick", "--out", places["dir"]]
+
+
+@pytest.mark.parametrize("dt", [0.0125, 0.025, 0.05, 0.1, 0.25, 0.5])
+def test_long_exponential_steps_are_accepted(dt):
+    """--dt: obs_dt / k, or k obs_dt dividing the 0.5 s envelope block (ETDRK4's steps)."""
+    import types
+
+    from formjax.cli import _args
+
+    _args.check_window(types.SimpleNamespace(horizon=60.0, tail=20.0, dt=dt), grid=True)

@@ -301,8 +301,12 @@ def check_window(args, *, grid: bool) -> None:
     if grid:
         require_engine_grid(args.horizon, args.tail, horizon_opt="--horizon", tail_opt="--tail")
     if grid and getattr(args, "dt", None) is not None:
+        # obs_dt / k (any integrator) or k obs_dt dividing the envelope block (the
+        # exponential integrator's long steps: 0.1, 0.25, 0.5 s)
+        long_step = _on_grid(args.dt, OBS_DT) and _on_grid(ENVELOPE_DT, args.dt)
         require(
-            _on_grid(OBS_DT, args.dt),
+            _on_grid(OBS_DT, args.dt) or long_step,
             "--dt",
-            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125), got {args.dt:g}",
+            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125) or be a "
+            f"multiple of it dividing {ENVELOPE_DT:g} s (0.1, 0.25, 0.5), got {args.dt:g}",
         )

@@ -969,14 +969,19 @@ class ExpStep(NamedTuple):
     Q_T: Any  # (r, r): (h/2 phi_1(M h/2))[:r, :r]^T, the nonlinear part of a and b
     W_c: Any  # (2 r, r): c_r = (E U)_r + [N(U), N(b)] W_c
     W_new: Any  # (3 r, D): U_1 = E U + [N(U), N(a) + N(b), N(c)] W_new
-    W_dense: Any  # exact: (D + 3r, k q) outputs at the k grid points; hermite: (D + r, 2 q)
+    # outputs inside a step, as a pair (formation error e, the other outputs w_til and u):
+    # exact: (D + 3r, k ne), (D + 3r, k (q - ne)) at the k grid points; hermite: (D + r, 2 ne),
+    # (D + r, 2 (q - ne)), values and h times derivatives at the step end; None when k = 1.
+    # Two products, so that a program which reads only e-metrics (the ultimate bound: the
+    # step choice's pilots, the benchmarks) drops the second one.
+    W_dense: Any
 
 
 class ExpTables(NamedTuple):
     """What the exponential kernel needs, computed once per study from the params."""
 
     steps: tuple  # one ExpStep per phase (warm-up, main)
-    C_T: Any  # (D, q): the outputs' linear map, transposed
+    C_T: Any  # the outputs' linear map, transposed, as a pair: (D, ne) for e, (D, q - ne)
     yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
@@ -1168,7 +1173,9 @@ class BatchEngine:
         sl = slice(4 * n_fine, None)
         off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
         out_offset = _mm(yp[::m_obs], C.T) + off
-        return ExpTables(steps, C.T, yp[:, :r], out_offset, jnp.asarray(params.gamma, dtype))
+        ne = self.dims[0] * self.dims[1]
+        C_T = (C[:ne].T, C[ne:].T)
+        return ExpTables(steps, C_T, yp[:, :r], out_offset, jnp.asarray(params.gamma, dtype))
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1185,14 +1192,19 @@ class BatchEngine:
         G_T = _mm(E2[:r], Q[:, :r]).T
         W_c = jnp.concatenate([G_T - Q_T, 2 * Q_T], axis=0)
         W_new = jnp.concatenate([F1[:, :r].T, 2 * F2[:, :r].T, F3[:, :r].T], axis=0)
+        ne = self.dims[0] * self.dims[1]
         if k_obs == 1:
             W_dense = None
         elif phase.hermite:
             # value and h times the derivative of the deviation outputs z = C U at a step
             # end: z' = C M U + C_r N(U)
-            top = jnp.concatenate([C.T, h * _mm(C, M).T], axis=1)
-            bot = jnp.concatenate([jnp.zeros((r, C.shape[0]), C.dtype), h * C[:, :r].T], axis=1)
-            W_dense = jnp.concatenate([top, bot], axis=0)
+            def value_and_slope(Cp):
+                top = jnp.concatenate([Cp.T, h * _mm(Cp, M).T], axis=1)
+                zero = jnp.zeros((r, Cp.shape[0]), Cp.dtype)
+                bot = jnp.concatenate([zero, h * Cp[:, :r].T], axis=1)
+                return jnp.concatenate([top, bot], axis=0)
+
+            W_dense = (value_and_slope(C[:ne]), value_and_slope(C[ne:]))
         else:
             # exact dense output: the quadratic through the stage values of N integrated
             # exactly over [t, t + theta h] (theta = 1 is the step itself), one map per point
@@ -1206,13 +1218,17 @@ class BatchEngine:
                 b3 = th * (-theta * f2 + 4 * theta**2 * f3)
                 W = jnp.concatenate([f0.T, b1[:, :r].T, b2[:, :r].T, b3[:, :r].T], axis=0)
                 Ws.append(_mm(W, C.T))
-            W_dense = jnp.concatenate(Ws, axis=1)
+            W_dense = (
+                jnp.concatenate([W[:, :ne] for W in Ws], axis=1),
+                jnp.concatenate([W[:, ne:] for W in Ws], axis=1),
+            )
         return ExpStep(W_lin, Q_T, W_c, W_new, W_dense)
 
     def _hermite(self, V0, V1, ph):
-        """Deviation outputs ``(B, k, q)`` at the k grid points of a step from their values
-        and h times their derivatives at both ends (``V = [z, h z']``); exact at the end."""
-        q, k = self.q, ph.k_obs
+        """Deviation outputs ``(B, k, p)`` at the k grid points of a step from their values
+        and h times their derivatives at both ends (``V = [z, h z']``, ``(B, 2 p)``); exact
+        at the end."""
+        q, k = V0.shape[-1] // 2, ph.k_obs
         th = np.arange(1, k) / k
         cf = np.stack([2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th, 3 * th**2 - 2 * th**3])
         cf = np.concatenate([cf, (th**3 - th**2)[None]], axis=0)[:, None, :, None]
@@ -1405,19 +1421,24 @@ class BatchEngine:
 
         if self.integrator == "exp":
             tb = self.prepare(params, dtype) if tables is None else tables
-            q = self.q
             N, n, _m, s = self.dims
-            i_e, i_w = N * n, N * n + N * s
+            ne = N * n
 
             def norms_at(Zs, j_first):
-                # Zs (B, k, q) deviation outputs at grid points j_first .. j_first + k - 1
-                offs = jax.lax.dynamic_slice_in_dim(tb.out_offset, j_first, Zs.shape[1], 0)
-                full = Zs + offs[None]
-                return self._norms(full[..., :i_e], full[..., i_e:i_w], full[..., i_w:])
+                # Zs: deviation outputs (e (B, k, ne), the others (B, k, q - ne)) at the grid
+                # points j_first .. j_first + k - 1
+                Ze, Zo = Zs
+                offs = jax.lax.dynamic_slice_in_dim(tb.out_offset, j_first, Ze.shape[1], 0)
+                e, wu = Ze + offs[None, :, :ne], Zo + offs[None, :, ne:]
+                return self._norms(e, wu[..., : N * s], wu[..., N * s :])
+
+            def outputs(S, Ws, k=1):
+                # the two output groups of S (B, .) through the pair of maps Ws, (B, k, .)
+                return tuple(_mm(S, W).reshape(S.shape[0], k, -1) for W in Ws)
 
             U0 = X0
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
-            first = norms_at(_mm(U0, tb.C_T)[:, None, :], 0)
+            first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 
             def macro(pi, ph, state, mi):
@@ -1434,27 +1455,27 @@ class BatchEngine:
                     U1, N1, (Us, Ns) = step(mi, U, Nu)
                     j_next = ph.j0 + mi * ph.k_obs + 1
                     if ph.k_obs > 1 and ph.hermite:
-                        V1 = _mm(jnp.concatenate([U1, N1], axis=1), st.W_dense)
-                        return (U1, N1, V1), norms_at(self._hermite(state[2], V1, ph), j_next)
+                        V1 = tuple(_mm(jnp.concatenate([U1, N1], axis=1), W) for W in st.W_dense)
+                        V0 = state[2]
+                        Zs = tuple(self._hermite(V0[i], V1[i], ph) for i in range(2))
+                        return (U1, N1, V1), norms_at(Zs, j_next)
                     if ph.k_obs > 1:
                         S = jnp.concatenate([Us, Ns], axis=1)
-                        Zs = _mm(S, st.W_dense).reshape(U.shape[0], ph.k_obs, q)
-                        return (U1, N1), norms_at(Zs, j_next)
+                        return (U1, N1), norms_at(outputs(S, st.W_dense, ph.k_obs), j_next)
                 else:
 
                     def body(i, c):
                         return step(mi * ph.k_in + i, *c)[:2]
 
                     U1, N1 = jax.lax.fori_loop(0, ph.k_in, body, (U, Nu))
-                Zs = _mm(U1, tb.C_T)[:, None, :]
-                return (U1, N1), norms_at(Zs, ph.j0 + mi + 1)
+                return (U1, N1), norms_at(outputs(U1, tb.C_T), ph.j0 + mi + 1)
 
             def enter(pi, ph, state):
                 # a Hermite phase carries the outputs and their derivative at the step end
                 if ph.k_obs > 1 and ph.hermite:
                     U, Nu = state
-                    V = _mm(jnp.concatenate([U, Nu], axis=1), tb.steps[pi].W_dense)
-                    return (U, Nu, V)
+                    S = jnp.concatenate([U, Nu], axis=1)
+                    return (U, Nu, tuple(_mm(S, W) for W in tb.steps[pi].W_dense))
                 return state
 
             def leave(state):

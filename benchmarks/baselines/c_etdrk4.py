@@ -67,16 +67,9 @@ class CExpKernel:
             np.ascontiguousarray(a) for a in (st.W_lin, st.Q_T, st.W_c, st.W_new)
         )
         herm = ph.k_obs > 1 and ph.hermite
-        if herm:
-            Wd = np.asarray(st.W_dense)
-            self.W_e = np.ascontiguousarray(
-                np.concatenate([Wd[:, : self.ne], Wd[:, eng.q : eng.q + self.ne]], axis=1)
-            )
-        elif ph.k_obs > 1:
-            Wd = np.asarray(st.W_dense).reshape(st.W_dense.shape[0], ph.k_obs, eng.q)
-            self.W_e = np.ascontiguousarray(Wd[:, :, : self.ne].reshape(Wd.shape[0], -1))
-        else:
-            self.W_e = np.ascontiguousarray(np.asarray(tb.C_T)[:, : self.ne])
+        # the engine's maps of the formation error e (the first of each pair)
+        W_e = st.W_dense[0] if ph.k_obs > 1 else tb.C_T[0]
+        self.W_e = np.ascontiguousarray(W_e)
         self.yp = np.ascontiguousarray(tb.yp_rows)
         self.off = np.ascontiguousarray(np.asarray(tb.out_offset)[:, : self.ne])
         self.m_half = round(h / 2 / eng.fine_dt)

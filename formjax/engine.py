@@ -811,9 +811,10 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
         if err <= o.rtol:
             choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
             return dataclasses.replace(o, dt=h, accuracy=choice)
-        # jump to the largest candidate the fourth-order error model expects to pass
-        # (with a factor 1.5 of margin); each new candidate is one more compiled pilot
-        target = h * (o.rtol / (1.5 * err)) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        # jump to the largest candidate the fourth-order error model expects to pass; each
+        # new candidate is one more compiled pilot (no margin: with 1.5, 0.5 s at 1.3e-4 on
+        # the paper's example skipped 0.25 s, whose error is 6e-6, for 0.1 s)
+        target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))

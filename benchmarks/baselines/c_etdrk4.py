@@ -70,6 +70,10 @@ class CExpKernel:
         # the engine's maps of the formation error e (the first of each pair)
         W_e = st.W_dense[0] if ph.k_obs > 1 else tb.C_T[0]
         self.W_e = np.ascontiguousarray(W_e)
+        # Hermite: x' and the nonlinearity's time derivative (unused otherwise)
+        self.W_x = np.ascontiguousarray(st.W_xdot if herm else np.zeros(1))
+        self.W_n = np.ascontiguousarray(st.W_nt[0] if herm else np.zeros(1))
+        self.ypd = np.ascontiguousarray(tb.ypdot_rows)
         self.yp = np.ascontiguousarray(tb.yp_rows)
         self.off = np.ascontiguousarray(np.asarray(tb.out_offset)[:, : self.ne])
         self.m_half = round(h / 2 / eng.fine_dt)
@@ -92,6 +96,9 @@ class CExpKernel:
         self.lib.fj_etdrk4.restype = None
         self.lib.fj_etdrk4.argtypes = [
             L,
+            dp,
+            dp,
+            dp,
             dp,
             dp,
             dp,
@@ -131,7 +138,10 @@ class CExpKernel:
             dp(self.W_c),
             dp(self.W_new),
             dp(self.W_e),
+            dp(self.W_x),
+            dp(self.W_n),
             dp(self.yp),
+            dp(self.ypd),
             self.m_half,
             dp(self.off),
             self.n_steps,

@@ -63,9 +63,9 @@ def main(argv=None):
         f"C ETDRK4 {a.dt:g} {a.c_dense}": lambda: cex.bounds(y0s, threads=1),
     }
     ubs = {k: f() for k, f in entries.items()}  # warm-up call, and the bounds
-    ref = ubs["C RK4 0.025"]
-    for k, ub in ubs.items():
-        print(f"{k}: max rel. diff. to C RK4 {np.max(np.abs(ub / ref - 1)):.2e}")
+    fub = ubs["formjax exp"]
+    for k, ub in list(ubs.items())[1:]:
+        print(f"{k}: max rel. diff. to formjax {np.max(np.abs(ub / fub - 1)):.2e}")
     rates = {k: [] for k in entries}
     cpu = {k: [] for k in entries}
     for _ in range(a.reps):

@@ -957,6 +957,39 @@ _GL_X = tuple(float(x) for x in (np.polynomial.legendre.leggauss(4)[0] + 1) / 2)
 _LAGRANGE = np.linalg.inv(np.vander(np.asarray(_GL_X), 4, increasing=True)).T
 
 
+def _hermite_weights(k, nodes):
+    """Weights ``(2 len(nodes), k - 1)`` of ``[z, h z']`` at each node (in steps from the
+    step's start) giving the Hermite interpolant at ``theta = 1/k .. (k-1)/k``."""
+    deg = 2 * len(nodes)
+    rows = []
+    for s in nodes:
+        rows.append([s**j for j in range(deg)])
+        rows.append([j * s ** (j - 1) if j else 0.0 for j in range(deg)])
+    inv = np.linalg.inv(np.asarray(rows, float))  # monomial coefficients per datum
+    th = np.arange(1, k) / k
+    return (np.vander(th, deg, increasing=True) @ inv).T
+
+
+class _HermiteTable(dict):
+    """``k -> (6, k - 1)`` weights of ``[z, h z']`` at t - h, t, t + h, built on first use."""
+
+    def __init__(self, nodes):
+        super().__init__()
+        self.nodes = nodes
+
+    def __missing__(self, k):
+        w = _hermite_weights(k, self.nodes)
+        if len(self.nodes) == 2:
+            w = np.concatenate([np.zeros((2, k - 1)), w], axis=0)
+        self[k] = w
+        return w
+
+
+# quintic through the three step ends t - h, t, t + h; cubic through the last two
+_HERMITE_QUINTIC = _HermiteTable((-1.0, 0.0, 1.0))
+_HERMITE_CUBIC = _HermiteTable((0.0, 1.0))
+
+
 class ExpStep(NamedTuple):
     """ETDRK4 matrices of one step size (batch-first products ``Y @ W``; r nonlinear rows).
 
@@ -971,16 +1004,11 @@ class ExpStep(NamedTuple):
     W_c: Any  # (2 r, r): c_r = (E U)_r + [N(U), N(b)] W_c
     W_new: Any  # (3 r, D): U_1 = E U + [N(U), N(a) + N(b), N(c)] W_new
     # outputs inside a step, as a pair (formation error e, the other outputs w_til and u):
-    # exact: (D + 3r, k ne), (D + 3r, k (q - ne)) at the k grid points; hermite: (D + r, 3 ne),
-    # (D + r, 3 (q - ne)), the parts of [z, h z', h^2 z''] at a step end that are linear in
-    # [U, N(U)]; None when k = 1. Two products, so that a program which reads only
-    # e-metrics (the ultimate bound: the step choice's pilots, the benchmarks) drops the
-    # second one.
+    # exact: (D + 3r, k ne), (D + 3r, k (q - ne)) at the k grid points; hermite: (D + r, 2 ne),
+    # (D + r, 2 (q - ne)), values and h times derivatives at the step end; None when k = 1.
+    # Two products, so that a program which reads only e-metrics (the ultimate bound: the
+    # step choice's pilots, the benchmarks) drops the second one.
     W_dense: Any
-    # hermite only: (D + r, r), x' - y_p' = [U, N(U)] W_xdot on the nonlinear rows, and the
-    # pair (r, ne), (r, q - ne) taking d/dt N(U + y_p) to its part of h^2 z''
-    W_xdot: Any = None
-    W_nt: Any = None
 
 
 class ExpTables(NamedTuple):
@@ -989,7 +1017,6 @@ class ExpTables(NamedTuple):
     steps: tuple  # one ExpStep per phase (warm-up, main)
     C_T: Any  # the outputs' linear map, transposed, as a pair: (D, ne) for e, (D, q - ne)
     yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
-    ypdot_rows: Any  # (n_fine + 1, r): y_p' on the fine grid, nonlinear rows
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
 
@@ -1165,8 +1192,7 @@ class BatchEngine:
         ]
         base = jnp.arange(n_fine, dtype=dtype) * delta
         t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
-        t_fine = jnp.arange(n_fine + 1, dtype=dtype) * delta
-        t_all = jnp.concatenate([*(base + x * delta for x in _GL_X), t_obs, t_fine])
+        t_all = jnp.concatenate([*(base + x * delta for x in _GL_X), t_obs])
         g_all, ge, gw, gu = jax.vmap(lambda t: _offsets(sysm, params, t))(t_all)
         gs = g_all[: 4 * n_fine].astype(dtype).reshape(4, n_fine, D)
         G = sum(_mm(gs[i], P[i].T) for i in range(4))
@@ -1178,15 +1204,13 @@ class BatchEngine:
         _, yp = jax.lax.scan(prop, jnp.zeros((D,), dtype), G)
         yp = jnp.concatenate([jnp.zeros((1, D), dtype), yp], axis=0)  # (n_fine + 1, D)
         m_obs = round(o.obs_dt / delta)
-        sl = slice(4 * n_fine, 4 * n_fine + o.n_obs + 1)
+        sl = slice(4 * n_fine, None)
         off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
         out_offset = _mm(yp[::m_obs], C.T) + off
-        # y_p' = M y_p + g(t) on the fine grid (the quintic Hermite output's second derivative)
-        ypdot = (_mm(yp, M[:r].T) + g_all[4 * n_fine + o.n_obs + 1 :, :r]).astype(dtype)
         ne = self.dims[0] * self.dims[1]
         C_T = (C[:ne].T, C[ne:].T)
         gam = jnp.asarray(params.gamma, dtype)
-        return ExpTables(steps, C_T, yp[:, :r], ypdot, out_offset, gam)
+        return ExpTables(steps, C_T, yp[:, :r], out_offset, gam)
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1207,20 +1231,15 @@ class BatchEngine:
         if k_obs == 1:
             W_dense = None
         elif phase.hermite:
-            # value, h times the first and h^2 times the second derivative of the deviation
-            # outputs z = C U at a step end: U' = M U + N, z' = C M U + C_r N, z'' = C M^2 U
-            # + (C M)_r N + C_r N_t with N_t = d/dt N(U + y_p(t)) (added by W_nt)
-            def value_and_slopes(Cp):
-                CM = _mm(Cp, M)
-                top = jnp.concatenate([Cp.T, h * CM.T, h * h * _mm(CM, M).T], axis=1)
+            # value and h times the derivative of the deviation outputs z = C U at a step
+            # end: z' = C M U + C_r N(U)
+            def value_and_slope(Cp):
+                top = jnp.concatenate([Cp.T, h * _mm(Cp, M).T], axis=1)
                 zero = jnp.zeros((r, Cp.shape[0]), Cp.dtype)
-                bot = jnp.concatenate([zero, h * Cp[:, :r].T, h * h * CM[:, :r].T], axis=1)
+                bot = jnp.concatenate([zero, h * Cp[:, :r].T], axis=1)
                 return jnp.concatenate([top, bot], axis=0)
 
-            W_dense = (value_and_slopes(C[:ne]), value_and_slopes(C[ne:]))
-            W_xdot = jnp.concatenate([M[:r].T, jnp.eye(r, dtype=M.dtype)], axis=0)
-            W_nt = (h * h * C[:ne, :r].T, h * h * C[ne:, :r].T)
-            return ExpStep(W_lin, Q_T, W_c, W_new, W_dense, W_xdot, W_nt)
+            W_dense = (value_and_slope(C[:ne]), value_and_slope(C[ne:]))
         else:
             # exact dense output: the quadratic through the stage values of N integrated
             # exactly over [t, t + theta h] (theta = 1 is the step itself), one map per point
@@ -1240,44 +1259,25 @@ class BatchEngine:
             )
         return ExpStep(W_lin, Q_T, W_c, W_new, W_dense)
 
-    def _hermite_ends(self, tb, st, U, Nu, i_end):
-        """``[z, h z', h^2 z'']`` ``(B, 3 p)`` of both output groups at a step end (fine
-        grid index i_end): the part linear in ``[U, N(U)]`` and the nonlinearity's time
-        derivative ``N_t = N'(x) x'`` (a jvp of the nonlinearity: for the sine, a cosine)."""
+    def _hermite_ends(self, st, U, Nu):
+        """``[z, h z']`` ``(B, 2 p)`` of both output groups at a step end."""
         S = jnp.concatenate([U, Nu], axis=1)
-        x = U[:, : self.r] + tb.yp_rows[i_end][None, :]
-        xdot = _mm(S, st.W_xdot) + tb.ypdot_rows[i_end][None, :]
-        _, Nt = jax.jvp(lambda X: self._phi_rows(X, tb.gamma), (x,), (xdot,))
-        out = []
-        for W, Wn in zip(st.W_dense, st.W_nt, strict=True):
-            V = _mm(S, W)
-            p = Wn.shape[1]
-            out.append(jnp.concatenate([V[:, : 2 * p], V[:, 2 * p :] + _mm(Nt, Wn)], axis=1))
-        return tuple(out)
+        return tuple(_mm(S, W) for W in st.W_dense)
 
-    def _hermite(self, V0, V1, ph):
-        """Deviation outputs ``(B, k, p)`` at the k grid points of a step by quintic Hermite
-        interpolation of their values and h, h^2 times their first and second derivatives
-        at both ends (``V = [z, h z', h^2 z'']``, ``(B, 3 p)``); exact at the end."""
-        p, k = V0.shape[-1] // 3, ph.k_obs
-        t = np.arange(1, k) / k
-        t3, t4, t5 = t**3, t**4, t**5
-        cf = np.stack(
-            [
-                1 - 10 * t3 + 15 * t4 - 6 * t5,  # z0
-                t - 6 * t3 + 8 * t4 - 3 * t5,  # h z0'
-                (t**2 - 3 * t3 + 3 * t4 - t5) / 2,  # h^2 z0''
-                10 * t3 - 15 * t4 + 6 * t5,  # z1
-                -4 * t3 + 7 * t4 - 3 * t5,  # h z1'
-                (t3 - 2 * t4 + t5) / 2,  # h^2 z1''
-            ]
-        )[:, None, :, None]
-        cf = jnp.asarray(cf, V0.dtype)
-        parts = [V[:, None, i * p : (i + 1) * p] for V in (V0, V1) for i in range(3)]
+    def _hermite(self, Vs, V1, ph, first):
+        """Deviation outputs ``(B, k, p)`` at the k grid points of a step (exact at its end)
+        by Hermite interpolation of the values z and h z' at the step ends ``t - h``, t and
+        t + h: the quintic through the three ends (``Vs = (V(t - h), V(t))``, ``V = [z, h
+        z']`` of shape ``(B, 2 p)``), or on a phase's first step (``first``, traced) the
+        cubic through the last two."""
+        p = V1.shape[-1] // 2
+        cf = jnp.where(first, _HERMITE_CUBIC[ph.k_obs], _HERMITE_QUINTIC[ph.k_obs])
+        cf = cf.astype(V1.dtype)[:, None, :, None]  # (6, 1, k - 1, 1)
+        parts = [V[:, None, i * p : (i + 1) * p] for V in (*Vs, V1) for i in range(2)]
         inner = cf[0] * parts[0]
         for c, v in zip(cf[1:], parts[1:], strict=True):
             inner = inner + c * v
-        return jnp.concatenate([inner, parts[3]], axis=1)
+        return jnp.concatenate([inner, parts[4]], axis=1)
 
     def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
         """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
@@ -1497,11 +1497,12 @@ class BatchEngine:
                     U1, N1, (Us, Ns) = step(mi, U, Nu)
                     j_next = ph.j0 + mi * ph.k_obs + 1
                     if ph.k_obs > 1 and ph.hermite:
-                        i_end = f_start + 2 * m_half * (mi + 1)
-                        V1 = self._hermite_ends(tb, st, U1, N1, i_end)
-                        V0 = state[2]
-                        Zs = tuple(self._hermite(V0[i], V1[i], ph) for i in range(2))
-                        return (U1, N1, V1), norms_at(Zs, j_next)
+                        V1 = self._hermite_ends(st, U1, N1)
+                        Vm, V0 = state[2]
+                        Zs = tuple(
+                            self._hermite((Vm[i], V0[i]), V1[i], ph, mi == 0) for i in range(2)
+                        )
+                        return (U1, N1, (V0, V1)), norms_at(Zs, j_next)
                     if ph.k_obs > 1:
                         S = jnp.concatenate([Us, Ns], axis=1)
                         return (U1, N1), norms_at(outputs(S, st.W_dense, ph.k_obs), j_next)
@@ -1517,8 +1518,8 @@ class BatchEngine:
                 # a Hermite phase carries the outputs and their derivative at the step end
                 if ph.k_obs > 1 and ph.hermite:
                     U, Nu = state
-                    i0 = round(ph.t0 / self.fine_dt)
-                    return (U, Nu, self._hermite_ends(tb, tb.steps[pi], U, Nu, i0))
+                    V = self._hermite_ends(tb.steps[pi], U, Nu)
+                    return (U, Nu, (V, V))  # V(t - h) is not known: unused on the first step
                 return state
 
             def leave(state):

@@ -70,10 +70,11 @@ class CExpKernel:
         # the engine's maps of the formation error e (the first of each pair)
         W_e = st.W_dense[0] if ph.k_obs > 1 else tb.C_T[0]
         self.W_e = np.ascontiguousarray(W_e)
-        # Hermite: x' and the nonlinearity's time derivative (unused otherwise)
-        self.W_x = np.ascontiguousarray(st.W_xdot if herm else np.zeros(1))
-        self.W_n = np.ascontiguousarray(st.W_nt[0] if herm else np.zeros(1))
-        self.ypd = np.ascontiguousarray(tb.ypdot_rows)
+        # Hermite weights: the engine's first-step (cubic) and later (quintic) tables
+        from formjax.engine import _HERMITE_CUBIC, _HERMITE_QUINTIC
+
+        k = max(ph.k_obs, 2)
+        self.H = np.ascontiguousarray(np.stack([_HERMITE_CUBIC[k], _HERMITE_QUINTIC[k]]))
         self.yp = np.ascontiguousarray(tb.yp_rows)
         self.off = np.ascontiguousarray(np.asarray(tb.out_offset)[:, : self.ne])
         self.m_half = round(h / 2 / eng.fine_dt)
@@ -96,8 +97,6 @@ class CExpKernel:
         self.lib.fj_etdrk4.restype = None
         self.lib.fj_etdrk4.argtypes = [
             L,
-            dp,
-            dp,
             dp,
             dp,
             dp,
@@ -138,10 +137,8 @@ class CExpKernel:
             dp(self.W_c),
             dp(self.W_new),
             dp(self.W_e),
-            dp(self.W_x),
-            dp(self.W_n),
+            dp(self.H),
             dp(self.yp),
-            dp(self.ypd),
             self.m_half,
             dp(self.off),
             self.n_steps,

@@ -6,9 +6,9 @@
  * formjax once per study and passed in (so both integrate exactly the same discrete
  * system), the same nonlinear rows, the same stages formed on the nonlinear rows only, the
  * same output of e(t) at the grid points inside a step (exact dense output, or with HERM=1
- * quintic Hermite interpolation from e, h e' and h^2 e'' at the step ends, e'' through the
- * cosine of the nonlinear rows). Only the ultimate bound is computed (the C RK4 kernel
- * does the same).
+ * Hermite interpolation of e and h e' at the step ends: the quintic through t - h, t,
+ * t + h, the cubic through t, t + h on the first step). Only the ultimate bound is
+ * computed (the C RK4 kernel does the same).
  *
  * Layout: runs in blocks of BL, structure of arrays (every state component a vector of BL
  * doubles, the innermost loops across runs vectorise); the products Y @ W are loops over
@@ -47,8 +47,7 @@
 
 #define KN (DIM + 3 * NR)
 
-/* sin(x + shift pi/2) (shift 0: sine, 1: cosine), formjax's fast_sin */
-static inline double fj_sinq(double x, int shift) {
+static inline double fj_sin(double x) {
     const double two_over_pi = 0.6366197723675814;
     const double p1 = 1.5707963267341256, p2 = 6.077100628276286e-11,
                  p3 = 2.0222662487959506e-21;
@@ -60,7 +59,7 @@ static inline double fj_sinq(double x, int shift) {
     double co = 1.0 + r2 * (-0.5 + r2 * (1.0 / 24 + r2 * (-1.0 / 720 + r2 * (1.0 / 40320
                 + r2 * (-1.0 / 3628800 + r2 * (1.0 / 479001600.0 + r2 * (-1.0 / 87178291200.0
                 + r2 * (1.0 / 20922789888000.0))))))));
-    long long n = ((long long)q + shift) & 3;
+    long long n = (long long)q & 3;
     double v = (n & 1) ? co : s;
     return (n & 2) ? -v : v;
 }
@@ -86,22 +85,7 @@ static inline void nonlin(double gamma, const double *restrict yp, double z[][BL
                           double out[][BL]) {
     for (int i = 0; i < NR; i++)
 #pragma omp simd
-        for (int r = 0; r < BL; r++) out[i][r] = gamma * fj_sinq(z[i][r] + yp[i], 0);
-}
-
-/* V = [e, h e', h^2 e''] at a step end from S = [U, N(U)] (yp, ypd: y_p and y_p' there) */
-static inline void hermite_ends(double gamma, const double *restrict W_e,
-                                const double *restrict W_x, const double *restrict W_n,
-                                const double *restrict yp, const double *restrict ypd,
-                                double S[][BL], double V[][BL]) {
-    double X[NR][BL], Nt[NR][BL];
-    gemm(DIM + NR, 3 * NE, W_e, S, NULL, V);
-    gemm(DIM + NR, NR, W_x, S, NULL, X);
-    for (int i = 0; i < NR; i++)
-#pragma omp simd
-        for (int r = 0; r < BL; r++)
-            Nt[i][r] = gamma * fj_sinq(S[i][r] + yp[i], 1) * (X[i][r] + ypd[i]);
-    gemm(NR, NE, W_n, Nt, V + 2 * NE, V + 2 * NE);
+        for (int r = 0; r < BL; r++) out[i][r] = gamma * fj_sin(z[i][r] + yp[i]);
 }
 
 static inline void bound(const double *restrict o, double e[][BL], double *ub) {
@@ -122,22 +106,21 @@ void fj_set_threads(int n) { omp_set_num_threads(n); }
 
 /*
  * y0 (R, DIM) row-major; W_lin (DIM, DIM + NR); Q_T (NR, NR); W_c (2 NR, NR);
- * W_new (3 NR, DIM); W_e: exact output (KN, KO*NE), Hermite (DIM + NR, 3 NE) (the part of
- * [e, h e', h^2 e''] linear in [U, N]), KO == 1: C_e^T (DIM, NE); Hermite only: W_x
- * (DIM + NR, NR) and W_n (NR, NE) (x' and the time derivative of N into h^2 e''), ypd
- * (n_fine + 1, NR) y_p'; yp (n_fine + 1, NR) with the half-step of index k at k * m_half;
- * off (n_obs + 1, NE) the e-offsets; out (R,).
+ * W_new (3 NR, DIM); W_e: exact output (KN, KO*NE), Hermite (DIM + NR, 2 NE) = [e, h e'],
+ * KO == 1: C_e^T (DIM, NE); H: Hermite only, the weights (2, 6, KO - 1) of [e, h e'] at
+ * t - h, t, t + h for the first step (cubic) and the others (quintic); yp (n_fine + 1, NR)
+ * with the half-step of index k at k * m_half; off (n_obs + 1, NE) the e-offsets; out (R,).
  */
 void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
-               const double *W_c, const double *W_new, const double *W_e, const double *W_x,
-               const double *W_n, const double *yp, const double *ypd, long m_half,
-               const double *off, long n_steps, long j_tail, double gamma, double *out) {
+               const double *W_c, const double *W_new, const double *W_e, const double *H,
+               const double *yp, long m_half, const double *off, long n_steps, long j_tail,
+               double gamma, double *out) {
     long n_blocks = (R + BL - 1) / BL;
 #pragma omp parallel for schedule(dynamic, 4)
     for (long blk = 0; blk < n_blocks; blk++) {
         /* S = [U, N(U), N(a) + N(b), N(c)]; P = [E U, (E2 U)_r] */
         double S[KN][BL], P[DIM + NR][BL], X[NR][BL], Na[NR][BL], NB[2 * NR][BL];
-        double E[KO * NE][BL], V[2][3 * NE][BL];
+        double E[KO * NE][BL], V[3][2 * NE][BL];
         double ub[BL];
         long base = blk * BL;
         for (int i = 0; i < DIM; i++)
@@ -147,7 +130,7 @@ void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
             }
         for (int r = 0; r < BL; r++) ub[r] = -INFINITY;
         nonlin(gamma, yp, S, S + DIM); /* N(U0) */
-        if (HERM) hermite_ends(gamma, W_e, W_x, W_n, yp, ypd, S, V[0]);
+        if (HERM) gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[0]);
         for (long k = 0; k < n_steps; k++) {
             const double *ym = yp + (2 * k + 1) * m_half * NR;
             const double *ye = yp + (2 * k + 2) * m_half * NR;
@@ -169,26 +152,25 @@ void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
             nonlin(gamma, ye, S, S + DIM);
             if (KO == 1) gemm(DIM, NE, W_e, S, NULL, E);
             if (HERM && KO > 1) {
-                int c = (k + 1) & 1;
-                long ie = (2 * k + 2) * m_half * NR;
-                hermite_ends(gamma, W_e, W_x, W_n, yp + ie, ypd + ie, S, V[c]);
+                /* V[k % 3] is the end t_k of this step's start; ring of the last three */
+                int c0 = (int)(k % 3), c1 = (int)((k + 1) % 3), cm = (int)((k + 2) % 3);
+                if (k == 0) cm = c0; /* t - h unknown: its weights are 0 on the first step */
+                gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[c1]);
+                const double *w = H + (k == 0 ? 0 : 6 * (KO - 1));
+                const int src[6] = {cm, cm, c0, c0, c1, c1};
                 for (int q = 1; q < KO; q++) {
-                    double t = (double)q / KO, t2 = t * t, t3 = t2 * t, t4 = t3 * t, t5 = t4 * t;
-                    double a[6] = {1 - 10 * t3 + 15 * t4 - 6 * t5, t - 6 * t3 + 8 * t4 - 3 * t5,
-                                   (t2 - 3 * t3 + 3 * t4 - t5) / 2, 10 * t3 - 15 * t4 + 6 * t5,
-                                   -4 * t3 + 7 * t4 - 3 * t5, (t3 - 2 * t4 + t5) / 2};
                     for (int i = 0; i < NE; i++)
 #pragma omp simd
                         for (int r = 0; r < BL; r++) {
-                            double v = a[0] * V[1 - c][i][r];
+                            double v = w[q - 1] * V[src[0]][i][r];
                             for (int j = 1; j < 6; j++)
-                                v += a[j] * V[j < 3 ? 1 - c : c][(j % 3) * NE + i][r];
+                                v += w[j * (KO - 1) + q - 1] * V[src[j]][(j & 1) * NE + i][r];
                             E[(q - 1) * NE + i][r] = v;
                         }
                 }
                 for (int i = 0; i < NE; i++)
 #pragma omp simd
-                    for (int r = 0; r < BL; r++) E[(KO - 1) * NE + i][r] = V[c][i][r];
+                    for (int r = 0; r < BL; r++) E[(KO - 1) * NE + i][r] = V[c1][i][r];
             }
             for (int q = 0; q < KO; q++) {
                 long j = k * KO + q + 1;

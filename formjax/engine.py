@@ -343,9 +343,8 @@ class EngineOptions:
             outputs from their values and derivatives at the step ends (a (D + r) x 2q
             product per step): the quintic through the ends t - h, t, t + h (sixth order
             where the solution is smooth on the step's scale; the cubic through t, t + h,
-            fourth order, on a phase's first step). The cubic alone left 3.4e-5 on the
-            paper example's ultimate bound at dt = 0.25 s, four times the error at the step
-            ends. ``"auto"`` (default): exact in a phase that starts at t = 0, Hermite
+            fourth order, on a phase's first step, where t - h is not a step end).
+            ``"auto"`` (default): exact in a phase that starts at t = 0, Hermite
             after the start-up phase (whose small steps cover the transient). The step
             choice measures the result either way.
         check_dt: check an explicit dt on the pilot batch (:func:`check_step`) when the
@@ -815,8 +814,8 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
             choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
             return dataclasses.replace(o, dt=h, accuracy=choice)
         # jump to the largest candidate the fourth-order error model expects to pass; each
-        # new candidate is one more compiled pilot (no margin: with 1.5, 0.5 s at 1.3e-4 on
-        # the paper's example skipped 0.25 s, whose error is 6e-6, for 0.1 s)
+        # new candidate is one more compiled pilot (no safety margin: a margin skips
+        # candidates that would pass when the error model is slightly pessimistic)
         target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1

@@ -112,6 +112,12 @@ _COS_C = tuple((-1) ** k / math.factorial(2 * k) for k in range(1, 9))
 
 def _sin_quadrant(x, shift):
     """sin(x + shift * pi/2) by range reduction to [-pi/4, pi/4] and polynomials."""
+    return _sin_quadrants(x, (shift,))[0]
+
+
+def _sin_quadrants(x, shifts):
+    """``sin(x + k pi/2)`` for each k in ``shifts``, sharing one range reduction and one
+    evaluation of both polynomials (the sine and its derivative in one pass)."""
     q = jnp.round(x * _TWO_OVER_PI)
     r = ((x - q * _P1) - q * _P2) - q * _P3
     r2 = r * r
@@ -123,10 +129,13 @@ def _sin_quadrant(x, shift):
     for c in _COS_C[-2::-1]:
         pc = pc * r2 + c
     co = 1.0 + r2 * pc
-    n = q + shift
-    n = n - 4.0 * jnp.floor(n * 0.25)  # n mod 4 in {0, 1, 2, 3}
-    val = jnp.where((n == 1.0) | (n == 3.0), co, s)
-    return jnp.where(n >= 2.0, -val, val)
+    out = []
+    for shift in shifts:
+        n = q + shift
+        n = n - 4.0 * jnp.floor(n * 0.25)  # n mod 4 in {0, 1, 2, 3}
+        val = jnp.where((n == 1.0) | (n == 3.0), co, s)
+        out.append(jnp.where(n >= 2.0, -val, val))
+    return out
 
 
 @jax.custom_jvp
@@ -144,7 +153,8 @@ def fast_sin(x):
 @fast_sin.defjvp
 def _fast_sin_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    return _sin_quadrant(x, 0.0), _sin_quadrant(x, 1.0) * dx
+    sin, cos = _sin_quadrants(x, (0.0, 1.0))
+    return sin, cos * dx
 
 
 # element-wise nonlinearities with a faster in-loop replacement

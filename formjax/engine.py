@@ -28,7 +28,7 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     ``W @ Y`` is not), so a run's result is bitwise independent of the batch. The stages
     are formed on the nonlinear rows only (:class:`ExpStep`). Outputs on the observation
     grid between step ends: the scheme's exact dense output in a phase starting at t = 0,
-    cubic Hermite interpolation from the step ends after the start-up phase
+    Hermite interpolation from the last three step ends after the start-up phase
     (``EngineOptions.dense_output``).
 ``"rk4"`` (explicit)
     Classical RK4. Up to ``EXP_MAX_STATE`` states and one graph for all runs: on the dense
@@ -112,6 +112,12 @@ _COS_C = tuple((-1) ** k / math.factorial(2 * k) for k in range(1, 9))
 
 def _sin_quadrant(x, shift):
     """sin(x + shift * pi/2) by range reduction to [-pi/4, pi/4] and polynomials."""
+    return _sin_quadrants(x, (shift,))[0]
+
+
+def _sin_quadrants(x, shifts):
+    """``sin(x + k pi/2)`` for each k in ``shifts``, sharing one range reduction and one
+    evaluation of both polynomials (the sine and its derivative in one pass)."""
     q = jnp.round(x * _TWO_OVER_PI)
     r = ((x - q * _P1) - q * _P2) - q * _P3
     r2 = r * r
@@ -123,10 +129,13 @@ def _sin_quadrant(x, shift):
     for c in _COS_C[-2::-1]:
         pc = pc * r2 + c
     co = 1.0 + r2 * pc
-    n = q + shift
-    n = n - 4.0 * jnp.floor(n * 0.25)  # n mod 4 in {0, 1, 2, 3}
-    val = jnp.where((n == 1.0) | (n == 3.0), co, s)
-    return jnp.where(n >= 2.0, -val, val)
+    out = []
+    for shift in shifts:
+        n = q + shift
+        n = n - 4.0 * jnp.floor(n * 0.25)  # n mod 4 in {0, 1, 2, 3}
+        val = jnp.where((n == 1.0) | (n == 3.0), co, s)
+        out.append(jnp.where(n >= 2.0, -val, val))
+    return out
 
 
 @jax.custom_jvp
@@ -144,7 +153,8 @@ def fast_sin(x):
 @fast_sin.defjvp
 def _fast_sin_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    return _sin_quadrant(x, 0.0), _sin_quadrant(x, 1.0) * dx
+    sin, cos = _sin_quadrants(x, (0.0, 1.0))
+    return sin, cos * dx
 
 
 # element-wise nonlinearities with a faster in-loop replacement
@@ -339,10 +349,12 @@ class EngineOptions:
             the grid points inside a step are computed. ``"exact"``: the scheme's own
             continuous extension (the stage values of the nonlinearity integrated exactly;
             a (D + 3r) x (k q) product per step, right in the initial transient whose fast
-            modes change inside a step); ``"hermite"``: cubic Hermite interpolation of the
+            modes change inside a step); ``"hermite"``: Hermite interpolation of the
             outputs from their values and derivatives at the step ends (a (D + r) x 2q
-            product per step, fourth order where the solution is smooth on the step's
-            scale); ``"auto"`` (default): exact in a phase that starts at t = 0, Hermite
+            product per step): the quintic through the ends t - h, t, t + h (sixth order
+            where the solution is smooth on the step's scale; the cubic through t, t + h,
+            fourth order, on a phase's first step, where t - h is not a step end).
+            ``"auto"`` (default): exact in a phase that starts at t = 0, Hermite
             after the start-up phase (whose small steps cover the transient). The step
             choice measures the result either way.
         check_dt: check an explicit dt on the pilot batch (:func:`check_step`) when the
@@ -844,9 +856,10 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
         if err <= o.rtol:
             choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
             return dataclasses.replace(o, dt=h, accuracy=choice)
-        # jump to the largest candidate the fourth-order error model expects to pass
-        # (with a factor 1.5 of margin); each new candidate is one more compiled pilot
-        target = h * (o.rtol / (1.5 * err)) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        # jump to the largest candidate the fourth-order error model expects to pass; each
+        # new candidate is one more compiled pilot (no safety margin: a margin skips
+        # candidates that would pass when the error model is slightly pessimistic)
+        target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))
@@ -990,6 +1003,39 @@ _GL_X = tuple(float(x) for x in (np.polynomial.legendre.leggauss(4)[0] + 1) / 2)
 _LAGRANGE = np.linalg.inv(np.vander(np.asarray(_GL_X), 4, increasing=True)).T
 
 
+def _hermite_weights(k, nodes):
+    """Weights ``(2 len(nodes), k - 1)`` of ``[z, h z']`` at each node (in steps from the
+    step's start) giving the Hermite interpolant at ``theta = 1/k .. (k-1)/k``."""
+    deg = 2 * len(nodes)
+    rows = []
+    for s in nodes:
+        rows.append([s**j for j in range(deg)])
+        rows.append([j * s ** (j - 1) if j else 0.0 for j in range(deg)])
+    inv = np.linalg.inv(np.asarray(rows, float))  # monomial coefficients per datum
+    th = np.arange(1, k) / k
+    return (np.vander(th, deg, increasing=True) @ inv).T
+
+
+class _HermiteTable(dict):
+    """``k -> (6, k - 1)`` weights of ``[z, h z']`` at t - h, t, t + h, built on first use."""
+
+    def __init__(self, nodes):
+        super().__init__()
+        self.nodes = nodes
+
+    def __missing__(self, k):
+        w = _hermite_weights(k, self.nodes)
+        if len(self.nodes) == 2:
+            w = np.concatenate([np.zeros((2, k - 1)), w], axis=0)
+        self[k] = w
+        return w
+
+
+# quintic through the three step ends t - h, t, t + h; cubic through the last two
+_HERMITE_QUINTIC = _HermiteTable((-1.0, 0.0, 1.0))
+_HERMITE_CUBIC = _HermiteTable((0.0, 1.0))
+
+
 class ExpStep(NamedTuple):
     """ETDRK4 matrices of one step size (batch-first products ``Y @ W``; r nonlinear rows).
 
@@ -1003,14 +1049,19 @@ class ExpStep(NamedTuple):
     Q_T: Any  # (r, r): (h/2 phi_1(M h/2))[:r, :r]^T, the nonlinear part of a and b
     W_c: Any  # (2 r, r): c_r = (E U)_r + [N(U), N(b)] W_c
     W_new: Any  # (3 r, D): U_1 = E U + [N(U), N(a) + N(b), N(c)] W_new
-    W_dense: Any  # exact: (D + 3r, k q) outputs at the k grid points; hermite: (D + r, 2 q)
+    # outputs inside a step, as a pair (formation error e, the other outputs w_til and u):
+    # exact: (D + 3r, k ne), (D + 3r, k (q - ne)) at the k grid points; hermite: (D + r, 2 ne),
+    # (D + r, 2 (q - ne)), values and h times derivatives at the step end; None when k = 1.
+    # Two products, so that a program which reads only e-metrics (the ultimate bound: the
+    # step choice's pilots, the benchmarks) drops the second one.
+    W_dense: Any
 
 
 class ExpTables(NamedTuple):
     """What the exponential kernel needs, computed once per study from the params."""
 
     steps: tuple  # one ExpStep per phase (warm-up, main)
-    C_T: Any  # (D, q): the outputs' linear map, transposed
+    C_T: Any  # the outputs' linear map, transposed, as a pair: (D, ne) for e, (D, q - ne)
     yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
@@ -1035,7 +1086,7 @@ class _Phase(NamedTuple):
     k_obs: int  # grid points per macro interval
     j0: int  # grid index at the phase's start
     t0: float  # time at the phase's start
-    hermite: bool = False  # outputs inside a step by cubic Hermite interpolation
+    hermite: bool = False  # outputs inside a step by quintic Hermite interpolation
 
 
 class BatchEngine:
@@ -1202,7 +1253,10 @@ class BatchEngine:
         sl = slice(4 * n_fine, None)
         off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
         out_offset = _mm(yp[::m_obs], C.T) + off
-        return ExpTables(steps, C.T, yp[:, :r], out_offset, jnp.asarray(params.gamma, dtype))
+        ne = self.dims[0] * self.dims[1]
+        C_T = (C[:ne].T, C[ne:].T)
+        gam = jnp.asarray(params.gamma, dtype)
+        return ExpTables(steps, C_T, yp[:, :r], out_offset, gam)
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1219,14 +1273,19 @@ class BatchEngine:
         G_T = _mm(E2[:r], Q[:, :r]).T
         W_c = jnp.concatenate([G_T - Q_T, 2 * Q_T], axis=0)
         W_new = jnp.concatenate([F1[:, :r].T, 2 * F2[:, :r].T, F3[:, :r].T], axis=0)
+        ne = self.dims[0] * self.dims[1]
         if k_obs == 1:
             W_dense = None
         elif phase.hermite:
             # value and h times the derivative of the deviation outputs z = C U at a step
             # end: z' = C M U + C_r N(U)
-            top = jnp.concatenate([C.T, h * _mm(C, M).T], axis=1)
-            bot = jnp.concatenate([jnp.zeros((r, C.shape[0]), C.dtype), h * C[:, :r].T], axis=1)
-            W_dense = jnp.concatenate([top, bot], axis=0)
+            def value_and_slope(Cp):
+                top = jnp.concatenate([Cp.T, h * _mm(Cp, M).T], axis=1)
+                zero = jnp.zeros((r, Cp.shape[0]), Cp.dtype)
+                bot = jnp.concatenate([zero, h * Cp[:, :r].T], axis=1)
+                return jnp.concatenate([top, bot], axis=0)
+
+            W_dense = (value_and_slope(C[:ne]), value_and_slope(C[ne:]))
         else:
             # exact dense output: the quadratic through the stage values of N integrated
             # exactly over [t, t + theta h] (theta = 1 is the step itself), one map per point
@@ -1240,20 +1299,31 @@ class BatchEngine:
                 b3 = th * (-theta * f2 + 4 * theta**2 * f3)
                 W = jnp.concatenate([f0.T, b1[:, :r].T, b2[:, :r].T, b3[:, :r].T], axis=0)
                 Ws.append(_mm(W, C.T))
-            W_dense = jnp.concatenate(Ws, axis=1)
+            W_dense = (
+                jnp.concatenate([W[:, :ne] for W in Ws], axis=1),
+                jnp.concatenate([W[:, ne:] for W in Ws], axis=1),
+            )
         return ExpStep(W_lin, Q_T, W_c, W_new, W_dense)
 
-    def _hermite(self, V0, V1, ph):
-        """Deviation outputs ``(B, k, q)`` at the k grid points of a step from their values
-        and h times their derivatives at both ends (``V = [z, h z']``); exact at the end."""
-        q, k = self.q, ph.k_obs
-        th = np.arange(1, k) / k
-        cf = np.stack([2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th, 3 * th**2 - 2 * th**3])
-        cf = np.concatenate([cf, (th**3 - th**2)[None]], axis=0)[:, None, :, None]
-        cf = jnp.asarray(cf, V0.dtype)
-        z0, d0, z1, d1 = V0[:, None, :q], V0[:, None, q:], V1[:, None, :q], V1[:, None, q:]
-        inner = ((cf[0] * z0 + cf[1] * d0) + cf[2] * z1) + cf[3] * d1
-        return jnp.concatenate([inner, z1], axis=1)
+    def _hermite_ends(self, st, U, Nu):
+        """``[z, h z']`` ``(B, 2 p)`` of both output groups at a step end."""
+        S = jnp.concatenate([U, Nu], axis=1)
+        return tuple(_mm(S, W) for W in st.W_dense)
+
+    def _hermite(self, Vs, V1, ph, first):
+        """Deviation outputs ``(B, k, p)`` at the k grid points of a step (exact at its end)
+        by Hermite interpolation of the values z and h z' at the step ends ``t - h``, t and
+        t + h: the quintic through the three ends (``Vs = (V(t - h), V(t))``, ``V = [z, h
+        z']`` of shape ``(B, 2 p)``), or on a phase's first step (``first``, traced) the
+        cubic through the last two."""
+        p = V1.shape[-1] // 2
+        cf = jnp.where(first, _HERMITE_CUBIC[ph.k_obs], _HERMITE_QUINTIC[ph.k_obs])
+        cf = cf.astype(V1.dtype)[:, None, :, None]  # (6, 1, k - 1, 1)
+        parts = [V[:, None, i * p : (i + 1) * p] for V in (*Vs, V1) for i in range(2)]
+        inner = cf[0] * parts[0]
+        for c, v in zip(cf[1:], parts[1:], strict=True):
+            inner = inner + c * v
+        return jnp.concatenate([inner, parts[4]], axis=1)
 
     def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
         """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
@@ -1439,19 +1509,24 @@ class BatchEngine:
 
         if self.integrator == "exp":
             tb = self.prepare(params, dtype) if tables is None else tables
-            q = self.q
             N, n, _m, s = self.dims
-            i_e, i_w = N * n, N * n + N * s
+            ne = N * n
 
             def norms_at(Zs, j_first):
-                # Zs (B, k, q) deviation outputs at grid points j_first .. j_first + k - 1
-                offs = jax.lax.dynamic_slice_in_dim(tb.out_offset, j_first, Zs.shape[1], 0)
-                full = Zs + offs[None]
-                return self._norms(full[..., :i_e], full[..., i_e:i_w], full[..., i_w:])
+                # Zs: deviation outputs (e (B, k, ne), the others (B, k, q - ne)) at the grid
+                # points j_first .. j_first + k - 1
+                Ze, Zo = Zs
+                offs = jax.lax.dynamic_slice_in_dim(tb.out_offset, j_first, Ze.shape[1], 0)
+                e, wu = Ze + offs[None, :, :ne], Zo + offs[None, :, ne:]
+                return self._norms(e, wu[..., : N * s], wu[..., N * s :])
+
+            def outputs(S, Ws, k=1):
+                # the two output groups of S (B, .) through the pair of maps Ws, (B, k, .)
+                return tuple(_mm(S, W).reshape(S.shape[0], k, -1) for W in Ws)
 
             U0 = X0
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
-            first = norms_at(_mm(U0, tb.C_T)[:, None, :], 0)
+            first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 
             def macro(pi, ph, state, mi):
@@ -1468,27 +1543,30 @@ class BatchEngine:
                     U1, N1, (Us, Ns) = step(mi, U, Nu)
                     j_next = ph.j0 + mi * ph.k_obs + 1
                     if ph.k_obs > 1 and ph.hermite:
-                        V1 = _mm(jnp.concatenate([U1, N1], axis=1), st.W_dense)
-                        return (U1, N1, V1), norms_at(self._hermite(state[2], V1, ph), j_next)
+                        V1 = self._hermite_ends(st, U1, N1)
+                        Vm, V0 = state[2]
+                        Zs = tuple(
+                            self._hermite((Vm[i], V0[i]), V1[i], ph, mi == 0) for i in range(2)
+                        )
+                        return (U1, N1, (V0, V1)), norms_at(Zs, j_next)
                     if ph.k_obs > 1:
                         S = jnp.concatenate([Us, Ns], axis=1)
-                        Zs = _mm(S, st.W_dense).reshape(U.shape[0], ph.k_obs, q)
-                        return (U1, N1), norms_at(Zs, j_next)
+                        return (U1, N1), norms_at(outputs(S, st.W_dense, ph.k_obs), j_next)
                 else:
 
                     def body(i, c):
                         return step(mi * ph.k_in + i, *c)[:2]
 
                     U1, N1 = jax.lax.fori_loop(0, ph.k_in, body, (U, Nu))
-                Zs = _mm(U1, tb.C_T)[:, None, :]
-                return (U1, N1), norms_at(Zs, ph.j0 + mi + 1)
+                return (U1, N1), norms_at(outputs(U1, tb.C_T), ph.j0 + mi + 1)
 
             def enter(pi, ph, state):
-                # a Hermite phase carries the outputs and their derivative at the step end
+                # a Hermite phase carries the outputs and their derivative at the last two
+                # step ends
                 if ph.k_obs > 1 and ph.hermite:
                     U, Nu = state
-                    V = _mm(jnp.concatenate([U, Nu], axis=1), tb.steps[pi].W_dense)
-                    return (U, Nu, V)
+                    V = self._hermite_ends(tb.steps[pi], U, Nu)
+                    return (U, Nu, (V, V))  # V(t - h) is not known: unused on the first step
                 return state
 
             def leave(state):

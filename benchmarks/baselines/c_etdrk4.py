@@ -67,16 +67,14 @@ class CExpKernel:
             np.ascontiguousarray(a) for a in (st.W_lin, st.Q_T, st.W_c, st.W_new)
         )
         herm = ph.k_obs > 1 and ph.hermite
-        if herm:
-            Wd = np.asarray(st.W_dense)
-            self.W_e = np.ascontiguousarray(
-                np.concatenate([Wd[:, : self.ne], Wd[:, eng.q : eng.q + self.ne]], axis=1)
-            )
-        elif ph.k_obs > 1:
-            Wd = np.asarray(st.W_dense).reshape(st.W_dense.shape[0], ph.k_obs, eng.q)
-            self.W_e = np.ascontiguousarray(Wd[:, :, : self.ne].reshape(Wd.shape[0], -1))
-        else:
-            self.W_e = np.ascontiguousarray(np.asarray(tb.C_T)[:, : self.ne])
+        # the engine's maps of the formation error e (the first of each pair)
+        W_e = st.W_dense[0] if ph.k_obs > 1 else tb.C_T[0]
+        self.W_e = np.ascontiguousarray(W_e)
+        # Hermite weights: the engine's first-step (cubic) and later (quintic) tables
+        from formjax.engine import _HERMITE_CUBIC, _HERMITE_QUINTIC
+
+        k = max(ph.k_obs, 2)
+        self.H = np.ascontiguousarray(np.stack([_HERMITE_CUBIC[k], _HERMITE_QUINTIC[k]]))
         self.yp = np.ascontiguousarray(tb.yp_rows)
         self.off = np.ascontiguousarray(np.asarray(tb.out_offset)[:, : self.ne])
         self.m_half = round(h / 2 / eng.fine_dt)
@@ -99,6 +97,7 @@ class CExpKernel:
         self.lib.fj_etdrk4.restype = None
         self.lib.fj_etdrk4.argtypes = [
             L,
+            dp,
             dp,
             dp,
             dp,
@@ -138,6 +137,7 @@ class CExpKernel:
             dp(self.W_c),
             dp(self.W_new),
             dp(self.W_e),
+            dp(self.H),
             dp(self.yp),
             self.m_half,
             dp(self.off),

@@ -6,8 +6,9 @@
  * formjax once per study and passed in (so both integrate exactly the same discrete
  * system), the same nonlinear rows, the same stages formed on the nonlinear rows only, the
  * same output of e(t) at the grid points inside a step (exact dense output, or with HERM=1
- * cubic Hermite interpolation from the step ends). Only the ultimate bound is computed (the
- * C RK4 kernel does the same).
+ * Hermite interpolation of e and h e' at the step ends: the quintic through t - h, t,
+ * t + h, the cubic through t, t + h on the first step). Only the ultimate bound is
+ * computed (the C RK4 kernel does the same).
  *
  * Layout: runs in blocks of BL, structure of arrays (every state component a vector of BL
  * doubles, the innermost loops across runs vectorise); the products Y @ W are loops over
@@ -106,19 +107,20 @@ void fj_set_threads(int n) { omp_set_num_threads(n); }
 /*
  * y0 (R, DIM) row-major; W_lin (DIM, DIM + NR); Q_T (NR, NR); W_c (2 NR, NR);
  * W_new (3 NR, DIM); W_e: exact output (KN, KO*NE), Hermite (DIM + NR, 2 NE) = [e, h e'],
- * KO == 1: C_e^T (DIM, NE); yp (n_fine + 1, NR) with the half-step of index k at
- * k * m_half; off (n_obs + 1, NE) the e-offsets; out (R,).
+ * KO == 1: C_e^T (DIM, NE); H: Hermite only, the weights (2, 6, KO - 1) of [e, h e'] at
+ * t - h, t, t + h for the first step (cubic) and the others (quintic); yp (n_fine + 1, NR)
+ * with the half-step of index k at k * m_half; off (n_obs + 1, NE) the e-offsets; out (R,).
  */
 void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
-               const double *W_c, const double *W_new, const double *W_e, const double *yp,
-               long m_half, const double *off, long n_steps, long j_tail, double gamma,
-               double *out) {
+               const double *W_c, const double *W_new, const double *W_e, const double *H,
+               const double *yp, long m_half, const double *off, long n_steps, long j_tail,
+               double gamma, double *out) {
     long n_blocks = (R + BL - 1) / BL;
 #pragma omp parallel for schedule(dynamic, 4)
     for (long blk = 0; blk < n_blocks; blk++) {
         /* S = [U, N(U), N(a) + N(b), N(c)]; P = [E U, (E2 U)_r] */
         double S[KN][BL], P[DIM + NR][BL], X[NR][BL], Na[NR][BL], NB[2 * NR][BL];
-        double E[KO * NE][BL], V[2][2 * NE][BL];
+        double E[KO * NE][BL], V[3][2 * NE][BL];
         double ub[BL];
         long base = blk * BL;
         for (int i = 0; i < DIM; i++)
@@ -150,22 +152,25 @@ void fj_etdrk4(long R, const double *y0, const double *W_lin, const double *Q_T,
             nonlin(gamma, ye, S, S + DIM);
             if (KO == 1) gemm(DIM, NE, W_e, S, NULL, E);
             if (HERM && KO > 1) {
-                int c = (k + 1) & 1;
-                gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[c]);
+                /* V[k % 3] is the end t_k of this step's start; ring of the last three */
+                int c0 = (int)(k % 3), c1 = (int)((k + 1) % 3), cm = (int)((k + 2) % 3);
+                if (k == 0) cm = c0; /* t - h unknown: its weights are 0 on the first step */
+                gemm(DIM + NR, 2 * NE, W_e, S, NULL, V[c1]);
+                const double *w = H + (k == 0 ? 0 : 6 * (KO - 1));
+                const int src[6] = {cm, cm, c0, c0, c1, c1};
                 for (int q = 1; q < KO; q++) {
-                    double th = (double)q / KO, t2 = th * th, t3 = t2 * th;
-                    double a0 = 2 * t3 - 3 * t2 + 1, a1 = t3 - 2 * t2 + th, a2 = 3 * t2 - 2 * t3,
-                           a3 = t3 - t2;
                     for (int i = 0; i < NE; i++)
 #pragma omp simd
-                        for (int r = 0; r < BL; r++)
-                            E[(q - 1) * NE + i][r] = a0 * V[1 - c][i][r] +
-                                                     a1 * V[1 - c][NE + i][r] +
-                                                     a2 * V[c][i][r] + a3 * V[c][NE + i][r];
+                        for (int r = 0; r < BL; r++) {
+                            double v = w[q - 1] * V[src[0]][i][r];
+                            for (int j = 1; j < 6; j++)
+                                v += w[j * (KO - 1) + q - 1] * V[src[j]][(j & 1) * NE + i][r];
+                            E[(q - 1) * NE + i][r] = v;
+                        }
                 }
                 for (int i = 0; i < NE; i++)
 #pragma omp simd
-                    for (int r = 0; r < BL; r++) E[(KO - 1) * NE + i][r] = V[c][i][r];
+                    for (int r = 0; r < BL; r++) E[(KO - 1) * NE + i][r] = V[c1][i][r];
             }
             for (int q = 0; q < KO; q++) {
                 long j = k * KO + q + 1;

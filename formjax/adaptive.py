@@ -640,6 +640,8 @@ def compare_protocols(
     options=None,
     dt: float | None = None,
     chunk: int = 256,
+    method: str = "dop853",
+    devices=None,
     progress: bool = False,
 ) -> ProtocolComparison:
     """Monte Carlo comparison of the static protocol with the adaptive one, batched.
@@ -675,13 +677,16 @@ def compare_protocols(
         dt: the adaptive kernel's step (e.g. an earlier choice's); None chooses it on a
             pilot. Either way every run checks its own step.
         chunk: runs per compiled adaptive call (a multiple of 8).
+        method: the adaptive kernel's integrator, ``"dop853"`` or ``"rk4"``.
+        devices: None (one device), ``"all"`` or a count: local devices for both
+            engines (e.g. the CPU devices of ``jax_num_cpu_devices``).
         progress: tqdm bars.
 
     Returns:
         A :class:`ProtocolComparison`. Failed runs (non-finite, diverged, or an adaptive
         run whose own step check failed) are counted, never averaged in.
     """
-    from .adaptive_engine import flatten_adaptive, run_adaptive_batch
+    from .adaptive_engine import _devices, flatten_adaptive, run_adaptive_batch
     from .engine import EngineOptions
     from .montecarlo import study_columns
 
@@ -714,6 +719,11 @@ def compare_protocols(
             "has its own graph: give numbers"
         )
     options = EngineOptions() if options is None else options
+    if devices is None:
+        n_devices = 1
+    else:
+        n_devices = jax.local_device_count() if devices == "all" else devices
+        _devices(n_devices)  # the one-line error on a bad count
     runs = int(runs_per_graph)
     names, cs = [], []
     for g in static_gains:
@@ -738,7 +748,7 @@ def compare_protocols(
                 seed=seeds[g],
                 initial=initial,
                 options=options,
-                devices=1,
+                devices=n_devices,
             )
             cols["gain_final"] = cols["gain_max"] = np.full(runs, c[g])
             parts.append(cols)
@@ -775,6 +785,8 @@ def compare_protocols(
             options=options,
             dt=dt,
             chunk=chunk,
+            method=method,
+            devices=n_devices,
             progress=progress,
         )
         metrics[name] = {**res.metrics, "disturbance_amplitude": np.concatenate(amp)}
@@ -799,7 +811,7 @@ def compare_protocols(
             "tail": options.tail,
             "obs_dt": options.obs_dt,
             "static": "formjax.study_columns (the engine's own step choice)",
-            "adaptive": "formjax.adaptive_engine.run_adaptive_batch (checked RK4)",
+            "adaptive": f"formjax.adaptive_engine.run_adaptive_batch (checked {method})",
             "adaptive_steps": steps,
         },
     )

@@ -7,18 +7,24 @@ is ``(B, D + N)``. Each run may carry its own graph as traced data (a dense adja
 The right-hand side is :func:`formjax.adaptive_vector_field` itself, vmapped over the runs
 (no second copy of the loop).
 
-Integrator: classical RK4 at a fixed step ``dt = obs_dt / k`` (k even), and every run
-checks its own step. Over each observation interval the state is advanced twice from the
-same start: k steps of dt (the result) and k/2 steps of 2 dt; for a fourth-order method
-the difference divided by 2^4 - 1 estimates the error of the result (Richardson), in the
-scaled max norm ``|diff| / (atol + rtol |y|)``. A run whose estimate exceeds 1 in any
-interval is flagged ``inaccurate``. Before integrating, the RK4 stability limit of the
-vector field's Jacobian at each run's initial state (eigenvalues with negative real part)
-is computed; a run whose limit is below dt is ``refused`` (the rho law of Li et al. 2015
-from large initial errors has eigenvalues near -2e4). The step itself is chosen by
+Integrator: a fixed step ``dt = obs_dt / k`` (k even) of an explicit Runge-Kutta method,
+by default the eighth-order formula of Dormand and Prince's DOP853 (12 stages; classical
+RK4 with ``method="rk4"``), and every run checks its own step. Over each observation
+interval the state is advanced twice from the same start: k steps of dt (the result) and
+k/2 steps of 2 dt; for a method of order p the difference divided by 2^p - 1 estimates
+the error of the result (Richardson), in the scaled max norm
+``|diff| / (atol + rtol |y|)``. A run whose estimate exceeds 1 in any interval is
+integrated again at dt / 2 (at most ``refine`` times, in small padded blocks) and flagged
+``inaccurate`` if it still fails. Before integrating, the stability limit of the method
+for the vector field's Jacobian at each run's initial state (eigenvalues with negative
+real part) is computed; a run whose limit is below its step is refined the same way, and
+``refused`` when no refinement reaches its limit (the rho law of Li et al. 2015 from
+large initial errors has eigenvalues near -2e4). The step itself is chosen by
 :func:`choose_adaptive_step`: stable for the pilot runs, then step doubling on the pilot
-(dt against dt / 2 over the whole horizon) until the metrics agree to ``rtol`` and every
-pilot run passes its own check.
+(dt against dt / 2 over the whole horizon) until the metrics agree to ``rtol`` and the
+pilot runs pass their own check (all but a quarter, which refinement takes care of).
+With several devices (``devices=``) the blocks of runs are dealt out to them and run
+concurrently.
 
 Metrics are those of :mod:`formjax.metrics`, computed by
 :func:`formjax.metrics_from_samples` on the observation grid: every metric depends on the
@@ -29,6 +35,8 @@ norms and nothing larger.
 
 from __future__ import annotations
 
+import collections
+import copy
 import math
 from typing import Any, NamedTuple
 
@@ -39,7 +47,7 @@ import numpy as np
 
 from .adaptive import AdaptiveParams, AdaptiveState, adaptive_outputs, adaptive_vector_field
 from .dynamics import FormationSystem
-from .engine import EngineOptions, StepSizeError
+from .engine import EngineOptions, StepSizeError, fast_sin
 from .metrics import metrics_from_samples, observation_grid
 
 __all__ = [
@@ -55,8 +63,9 @@ __all__ = [
 #: batches are padded to a multiple of this many runs (one compiled shape per size class)
 PAD = 8
 
-#: Richardson factor of a fourth-order method: err(dt) ~ (y_dt - y_2dt) / (2^4 - 1)
-_RICHARDSON = 15.0
+#: the smallest padded block (the default pilot's size): the pilot and small refinement
+#: blocks compile once between them
+SMALL_BLOCK = 16
 
 
 def flatten_adaptive(y: AdaptiveState):
@@ -119,10 +128,61 @@ class _Raw(NamedTuple):
     step_error: Any  # (B,) max over the intervals of the Richardson estimate
 
 
+class _Tableau(NamedTuple):
+    """Explicit Runge-Kutta method: nodes ``c``, matrix ``A`` (strictly lower), weights ``b``."""
+
+    name: str
+    order: int
+    A: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+
+    def stability_coefficients(self) -> np.ndarray:
+        """``R(z) = sum_k r_k z^k`` with ``r_0 = 1``, ``r_k = b^T A^(k-1) 1`` (A is nilpotent)."""
+        r, v = [1.0], np.ones(self.b.size)
+        for _ in range(self.b.size):
+            r.append(float(self.b @ v))
+            v = self.A @ v
+        return np.asarray(r)
+
+
+def _tableau(method: str) -> _Tableau:
+    if method == "rk4":
+        b = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+        return _Tableau("RK4", 4, np.diag([0.5, 0.5, 1.0], -1), b, np.array([0, 0.5, 0.5, 1]))
+    # the eighth-order solution of Dormand and Prince's DOP853 (Hairer, Norsett and Wanner,
+    # Solving ODEs I, Sec. II.10), its 12 stages without the embedded error estimators;
+    # the coefficients are scipy's, read at run time
+    from scipy.integrate._ivp import dop853_coefficients as co
+
+    s = co.N_STAGES
+    return _Tableau("DOP853", 8, co.A[:s, :s], co.B[:s], co.C[:s])
+
+
+#: the integrators of :func:`run_adaptive_batch`
+METHODS = ("dop853", "rk4")
+
+
+def _in_loop_system(system: FormationSystem) -> FormationSystem:
+    """``system`` with the element-wise sine replaced by :func:`formjax.engine.fast_sin`.
+
+    XLA:CPU's float64 sine is several times slower than the polynomial one (the engine's
+    inner loop makes the same swap; they agree to a few ulp). Other nonlinearities stay.
+    """
+    if system.model.nonlinearity not in (jnp.sin, np.sin):
+        return system
+    model = copy.copy(system.model)
+    object.__setattr__(model, "nonlinearity", fast_sin)
+    fast = copy.copy(system)
+    object.__setattr__(fast, "model", model)
+    return fast
+
+
 @eqx.filter_jit
-def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol):
-    F = _batched_field(system, params, graphs)
+def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol, method):
+    F = _batched_field(_in_loop_system(system), params, graphs)
     norms = _batched_norms(system, params, graphs)
+    tab = _tableau(method)
 
     def rk4(t, Y, h):
         k1 = F(t, Y)
@@ -131,17 +191,42 @@ def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol):
         k4 = F(t + h, Y + h * k3)
         return Y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    def advance(t0, Y, h, steps):
-        return jax.lax.fori_loop(0, steps, lambda i, Z: rk4(t0 + i * h, Z, h), Y)
+    def explicit_rk(t, Y, h):
+        stages = []
+        for i in range(tab.b.size):
+            Yi = Y
+            for j in np.flatnonzero(tab.A[i, :i]):
+                Yi = Yi + (h * tab.A[i, j]) * stages[j]
+            stages.append(F(t + tab.c[i] * h, Yi))
+        return Y + h * sum(tab.b[i] * stages[i] for i in np.flatnonzero(tab.b))
+
+    step = rk4 if method == "rk4" else explicit_rk
+    richardson = 2.0**tab.order - 1.0  # err(dt) ~ (y_dt - y_2dt) / (2^p - 1)
+
+    def both(t0, Y, dt, k):
+        """k steps of dt, then k / 2 steps of 2 dt from the same start: one loop, one
+        copy of the step in the program (the compile time of a 12-stage step is long)."""
+        h2 = 2.0 * dt
+
+        def body(i, carry):
+            Z, Y1 = carry
+            restart = i == k  # Y1 is done: keep it and begin the 2 dt pass at Y
+            Y1 = jnp.where(restart, Z, Y1)
+            Z = jnp.where(restart, Y, Z)
+            first = i < k
+            t = jnp.where(first, t0 + i * dt, t0 + (i - k) * h2)
+            return step(t, Z, jnp.where(first, dt, h2)), Y1
+
+        Y2, Y1 = jax.lax.fori_loop(0, k + k // 2, body, (Y, Y))
+        return Y1, Y2
 
     def interval(carry, jk):
         (Y, err, gmax, cmax, ctail), (j, k) = carry, jk
         t0 = j * obs_dt
         dt = obs_dt / k
-        Y1 = advance(t0, Y, dt, k)
-        Y2 = advance(t0, Y, 2.0 * dt, k // 2)
+        Y1, Y2 = both(t0, Y, dt, k)
         scale = atol + rtol * jnp.maximum(jnp.abs(Y), jnp.abs(Y1))
-        est = jnp.max(jnp.abs(Y1 - Y2) / scale, axis=1) / _RICHARDSON
+        est = jnp.max(jnp.abs(Y1 - Y2) / scale, axis=1) / richardson
         ne, nw, nu, g, c = norms(t0 + obs_dt, Y1)
         # jnp.maximum propagates NaN: a run that turns non-finite keeps it (and is failed)
         ctail = jnp.where(j + 1 == j0, Y1[:, -N:], ctail)
@@ -181,29 +266,40 @@ def _jacobians(system, params, Y0, graphs):
     return jax.vmap(one)(Y0, graphs)
 
 
-def _rk4_limits(lam):
-    """Per row of eigenvalues ``lam (B, M)``: largest h with ``|R(h lam)| <= 1`` on Re < 0."""
+def _stability_limits(lam, tab: _Tableau):
+    """Per row of eigenvalues ``lam (B, M)``: the largest h with ``|R(h lam)| <= 1`` on [0, h].
+
+    Only eigenvalues with Re < 0 count. Along the ray h lam the first exit from the
+    stability region is found on a grid over [0, 2 s / |lambda|_max] (an explicit s-stage
+    method is unstable beyond |z| = 2 s), then refined by bisection inside that cell.
+    """
+    r = tab.stability_coefficients()[::-1]
     decaying = lam.real < -1e-12
     radius = np.where(decaying, np.abs(lam), 0.0).max(axis=1)
+    finite = radius > 0
+    top = np.where(finite, 2.0 * tab.b.size / np.where(finite, radius, 1.0), 0.0)
 
     def stable(h):
         z = h[:, None] * lam
-        r = np.abs(1 + z * (1 + z / 2 * (1 + z / 3 * (1 + z / 4))))
-        return np.all(~decaying | (r <= 1 + 1e-12), axis=1)
+        return np.all(~decaying | (np.abs(np.polyval(r, z)) <= 1 + 1e-12), axis=1)
 
-    lo = np.zeros(lam.shape[0])
-    hi = np.where(radius > 0, 3.0 / np.where(radius > 0, radius, 1.0), np.inf)
-    finite = np.isfinite(hi)
-    for _ in range(60):  # bisection on [0, 3 / |lambda|_max] (RK4 is unstable beyond 2.79)
-        mid = np.where(finite, 0.5 * (lo + hi), 0.0)
+    lo, hi, out = np.zeros_like(top), top.copy(), np.zeros(top.shape, bool)
+    for f in np.linspace(0.0, 1.0, 129)[1:]:
+        bad = ~out & ~stable(f * top)
+        hi = np.where(bad, f * top, hi)
+        out |= bad
+        lo = np.where(out, lo, f * top)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
         ok = stable(mid)
-        lo = np.where(ok, mid, lo)
-        hi = np.where(ok, hi, mid)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
     return np.where(finite, lo, np.inf)
 
 
-def initial_stability_limit(system, params: AdaptiveParams, Y0, graphs=None) -> np.ndarray:
-    """Per run, the largest RK4 step stable for the Jacobian of the loop at its initial state.
+def initial_stability_limit(
+    system, params: AdaptiveParams, Y0, graphs=None, *, method: str = "dop853"
+) -> np.ndarray:
+    """Per run, the largest step of ``method`` stable for the loop's Jacobian at its initial state.
 
     The Jacobian of :func:`formjax.adaptive_vector_field` (state and gains) at ``t = 0``;
     its eigenvalues with negative real part bound the step, those on or right of the
@@ -215,14 +311,26 @@ def initial_stability_limit(system, params: AdaptiveParams, Y0, graphs=None) -> 
         params: the adaptive parameters.
         Y0: ``(B, D + N)`` initial states (:func:`flatten_adaptive`).
         graphs: ``(B, N + 1, N + 1)`` adjacency per run, or None.
+        method: ``"dop853"`` or ``"rk4"`` (whose stability polynomial is used).
 
     Returns:
-        ``(B,)`` step limits (inf where no mode decays).
+        ``(B,)`` step limits (inf where no mode decays, 0 where the Jacobian is not finite).
     """
-    J = np.asarray(jax.device_get(_jacobians(system, params, jnp.asarray(Y0), graphs)))
+    tab = _tableau(_check_method(method))
+    B = np.shape(Y0)[0]
+    size = _padded_size(B, B)  # padded like the kernel's blocks: few compilations
+    G = None if graphs is None else jnp.asarray(_pad(graphs, size))
+    J = np.asarray(jax.device_get(_jacobians(system, params, jnp.asarray(_pad(Y0, size)), G)))
+    J = J[:B]
     finite = np.all(np.isfinite(J), axis=(1, 2))
     lam = np.linalg.eigvals(np.where(finite[:, None, None], J, 0.0))
-    return np.where(finite, _rk4_limits(lam), 0.0)
+    return np.where(finite, _stability_limits(lam, tab), 0.0)
+
+
+def _check_method(method):
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
+    return method
 
 
 class AdaptiveStepChoice(NamedTuple):
@@ -230,11 +338,13 @@ class AdaptiveStepChoice(NamedTuple):
 
     Attributes:
         dt: the step, ``obs_dt / k``.
-        stability_limit: the smallest initial RK4 limit over the pilot runs.
+        stability_limit: the smallest initial stability limit over the pilot runs.
         pilot_error: relative difference of the pilot's metrics at dt and dt / 2.
-        pilot_step_error: largest per-run Richardson estimate on the pilot at dt.
+        pilot_step_error: the pilot's Richardson estimate at dt: the largest over its runs
+            but the ``PILOT_FAIL_FRACTION`` share it may leave to refinement.
         pilot_runs: the run indices of the pilot.
         tried: every dt tried, largest first.
+        method: the integrator (``"dop853"`` or ``"rk4"``).
     """
 
     dt: float
@@ -243,11 +353,13 @@ class AdaptiveStepChoice(NamedTuple):
     pilot_step_error: float
     pilot_runs: tuple[int, ...]
     tried: tuple[float, ...]
+    method: str = "dop853"
 
     def to_dict(self) -> dict:
         """Plain types (for JSON)."""
         return {
-            k: (list(v) if isinstance(v, tuple) else float(v)) for k, v in self._asdict().items()
+            k: (list(v) if isinstance(v, tuple) else v if isinstance(v, str) else float(v))
+            for k, v in self._asdict().items()
         }
 
 
@@ -267,7 +379,7 @@ def warmup_intervals(options) -> int:
 
 
 def _steps_per_interval(options, dt) -> np.ndarray:
-    """RK4 steps in each observation interval: ``warmup_factor`` times more in the start-up."""
+    """Steps in each observation interval: ``warmup_factor`` times more in the start-up."""
     n_obs = round(options.horizon / options.obs_dt)
     k = round(options.obs_dt / dt)
     ks = np.full(n_obs, k)
@@ -275,24 +387,48 @@ def _steps_per_interval(options, dt) -> np.ndarray:
     return ks
 
 
-def _simulate(system, params, Y0, graphs, dt, options, rtol, atol):
-    """The kernel on a padded batch; NumPy outputs of the real runs only."""
-    B = Y0.shape[0]
-    size = -(-B // PAD) * PAD
-    raw = _kernel(
+def _padded_size(B: int, chunk: int) -> int:
+    """Runs per compiled call for a block of ``B <= chunk`` runs.
+
+    The smallest SMALL_BLOCK * 2^j >= B (few shapes, so few compilations: the pilot and
+    small refinement blocks share one), or B rounded up to PAD where that would exceed
+    ``chunk``.
+    """
+    size = SMALL_BLOCK
+    while size < B:
+        size *= 2
+    return size if size <= chunk else -(-B // PAD) * PAD
+
+
+def _launch(system, params, Y0, graphs, dt, options, rtol, atol, method, size, device):
+    """Start the kernel on one padded block (asynchronous); returns its device arrays."""
+    put = (lambda a: a) if device is None else (lambda a: jax.device_put(a, device))
+    return _kernel(
         system,
         params,
-        jnp.asarray(_pad(Y0, size)),
-        None if graphs is None else jnp.asarray(_pad(graphs, size)),
-        jnp.asarray(_steps_per_interval(options, dt), jnp.int32),
-        jnp.asarray(round((options.horizon - options.tail) / options.obs_dt), jnp.int32),
-        jnp.asarray(options.obs_dt),
-        jnp.asarray(rtol),
-        jnp.asarray(atol),
+        put(jnp.asarray(_pad(Y0, size))),
+        None if graphs is None else put(jnp.asarray(_pad(graphs, size))),
+        put(jnp.asarray(_steps_per_interval(options, dt), jnp.int32)),
+        put(jnp.asarray(round((options.horizon - options.tail) / options.obs_dt), jnp.int32)),
+        put(jnp.asarray(options.obs_dt)),
+        put(jnp.asarray(rtol)),
+        put(jnp.asarray(atol)),
+        method,
     )
+
+
+def _collect(raw, B) -> _Raw:
+    """NumPy outputs of the first B (real) runs of a block."""
     raw = _Raw(*(np.asarray(a) for a in jax.device_get(raw)))
     over_time = {"e_follower", "observer", "input_norm"}  # (n_obs + 1, B, ...)
     return _Raw(**{f: a[:, :B] if f in over_time else a[:B] for f, a in raw._asdict().items()})
+
+
+def _simulate(system, params, Y0, graphs, dt, options, rtol, atol, method="dop853", chunk=256):
+    """The kernel on one padded block (one device); NumPy outputs of the real runs only."""
+    size = _padded_size(Y0.shape[0], max(int(chunk), Y0.shape[0]))
+    raw = _launch(system, params, Y0, graphs, dt, options, rtol, atol, method, size, None)
+    return _collect(raw, Y0.shape[0])
 
 
 def _metrics(raw: _Raw, options) -> dict[str, np.ndarray]:
@@ -317,11 +453,19 @@ def _metrics(raw: _Raw, options) -> dict[str, np.ndarray]:
     return {key: np.asarray([r[key] for r in rows]) for key in rows[0]}
 
 
-def _pilot_error(a: dict, b: dict, ra: _Raw, rb: _Raw) -> tuple[float, float]:
-    """(metrics' relative difference at dt and dt / 2, largest Richardson estimate at dt).
+#: the pilot accepts a step that at most this fraction of its runs fail their own check
+#: (those runs, in the full batch, are integrated again at half the step)
+PILOT_FAIL_FRACTION = 0.25
 
-    Runs that fail at both steps (a diverging loop, not a step problem) are left out; a
-    run that fails at one step only makes the step unacceptable (inf).
+
+def _pilot_error(a: dict, b: dict, ra: _Raw, rb: _Raw) -> tuple[float, float]:
+    """(metrics' relative difference at dt and dt / 2, Richardson estimate at dt).
+
+    The estimate returned is the pilot's ``1 - PILOT_FAIL_FRACTION`` quantile over the
+    runs (the largest one when the pilot is small), so a step that suits nearly every run
+    is kept and the few runs it does not suit are refined. Runs that fail at both steps (a
+    diverging loop, not a step problem) are left out; a run that fails at one step only
+    makes the step unacceptable (inf).
     """
     fa, fb = a["failed"], b["failed"]
     ok = ~fa & ~fb
@@ -333,7 +477,9 @@ def _pilot_error(a: dict, b: dict, ra: _Raw, rb: _Raw) -> tuple[float, float]:
         (ra.gain_max, rb.gain_max),
     ]
     errs = [np.max((np.abs(x - y) / np.maximum(np.abs(y), 1e-300))[ok]) for x, y in pairs]
-    return float(np.max(errs)), float(np.max(ra.step_error[ok]))
+    est = np.sort(np.where(np.isnan(ra.step_error[ok]), np.inf, ra.step_error[ok]))
+    allowed = int(PILOT_FAIL_FRACTION * est.size)  # runs the step may leave to refinement
+    return float(np.max(errs)), float(est[est.size - 1 - allowed])
 
 
 def choose_adaptive_step(
@@ -346,52 +492,73 @@ def choose_adaptive_step(
     pilot_runs=None,
     step_rtol=1e-5,
     step_atol=1e-5,
+    method: str = "dop853",
+    limits=None,
 ) -> AdaptiveStepChoice:
     """The largest ``dt = obs_dt / k`` (k even) that is stable and accurate on a pilot batch.
 
-    ``system, params, Y0, graphs, options, step_rtol, step_atol`` are those of
+    ``system, params, Y0, graphs, options, step_rtol, step_atol, method`` are those of
     :func:`run_adaptive_batch` (a :class:`~formjax.FormationSystem`, the
     :class:`~formjax.AdaptiveParams`, ``(B, D + N)`` states, optional per-run graphs, the
-    :class:`~formjax.EngineOptions`).
+    :class:`~formjax.EngineOptions`, the integrator).
 
     The pilot is ``pilot_runs`` runs spread evenly over the batch (default
-    ``options.pilot_runs``). Start from the largest dt below the smallest initial RK4
+    ``options.pilot_runs``). Start from the largest dt below the smallest initial
     stability limit of the pilot (:func:`initial_stability_limit`, times
     ``options.safety``); halve it until the pilot's ultimate bounds, final gains and
-    largest gains at dt and dt / 2 agree to ``options.rtol`` and every pilot run's own
-    Richardson estimate is at most 1 (pilot runs that fail at both steps, a diverging loop,
-    are left out; one that fails at one step only rejects the step).
+    largest gains at dt and dt / 2 agree to ``options.rtol`` and the pilot runs' own
+    Richardson estimates are at most 1, all but a share ``PILOT_FAIL_FRACTION`` of them
+    (the runs a step does not suit are integrated again at dt / 2 by
+    :func:`run_adaptive_batch`; pilot runs that fail at both steps, a diverging loop, are
+    left out; one that fails at one step only rejects the step). A rejected dt's
+    dt / 2 run is the next try's dt run (integrated once).
+
+    ``limits``: the batch's ``(B,)`` initial stability limits when already computed.
 
     Raises:
         StepSizeError: when the step would need more than ``options.max_steps`` steps.
     """
     options = EngineOptions() if options is None else options
+    _check_method(method)
     Y0 = np.asarray(Y0)
     B = Y0.shape[0]
     P = min(B, options.pilot_runs if pilot_runs is None else int(pilot_runs))
     idx = np.unique(np.linspace(0, B - 1, P).round().astype(int))
     Yp = Y0[idx]
     Gp = None if graphs is None else np.asarray(graphs)[idx]
-    limit = float(initial_stability_limit(system, params, Yp, Gp).min())
+    if limits is None:
+        limits = initial_stability_limit(system, params, Yp, Gp, method=method)
+    else:
+        limits = np.asarray(limits)[idx]
+    limit = float(limits.min())
     k_max = options.max_steps * options.obs_dt / options.horizon
     k = 2
     while options.obs_dt / k > options.safety * limit:
         k *= 2
-    tried = []
+    tried, runs = [], {}
+
+    def pilot(h):
+        if h not in runs:
+            raw = _simulate(system, params, Yp, Gp, h, options, step_rtol, step_atol, method)
+            runs[h] = (raw, _metrics(raw, options))
+        return runs[h]
+
     while k <= k_max:
         dt = options.obs_dt / k
         tried.append(dt)
-        ra = _simulate(system, params, Yp, Gp, dt, options, step_rtol, step_atol)
-        rb = _simulate(system, params, Yp, Gp, dt / 2, options, step_rtol, step_atol)
-        err, step_err = _pilot_error(_metrics(ra, options), _metrics(rb, options), ra, rb)
+        (ra, ma), (rb, mb) = pilot(dt), pilot(dt / 2)
+        err, step_err = _pilot_error(ma, mb, ra, rb)
         if err <= options.rtol and step_err <= 1.0:
-            return AdaptiveStepChoice(dt, limit, err, step_err, tuple(idx.tolist()), tuple(tried))
+            return AdaptiveStepChoice(
+                dt, limit, err, step_err, tuple(idx.tolist()), tuple(tried), method
+            )
         k *= 2
     raise StepSizeError(
-        f"no RK4 step obs_dt / k within `options.max_steps` = {options.max_steps} steps meets "
-        f"rtol = {options.rtol} on the pilot runs {idx.tolist()} (initial stability limit "
-        f"{limit:.3g} s, steps tried {[f'{t:.3g}' for t in tried]}); the loop is too stiff for a "
-        "fixed step: integrate these runs with formjax.simulate_adaptive (adaptive steps)"
+        f"no {_tableau(method).name} step obs_dt / k within `options.max_steps` = "
+        f"{options.max_steps} steps meets rtol = {options.rtol} on the pilot runs "
+        f"{idx.tolist()} (initial stability limit {limit:.3g} s, steps tried "
+        f"{[f'{t:.3g}' for t in tried]}); the loop is too stiff for a fixed step: integrate "
+        "these runs with formjax.simulate_adaptive (adaptive steps)"
     )
 
 
@@ -403,7 +570,7 @@ class AdaptiveBatchResult(NamedTuple):
             ``gain_final`` (max_i c_i(T)), ``gain_max`` (max over the grid and i of c_i),
             ``feedback_max`` (the same for g_i = c_i + rho_i), ``gain_tail_change``
             (max_i |c_i(T) - c_i(T - tail)|), ``step_error`` (the
-            largest Richardson estimate), ``stability_limit`` (initial RK4 limit),
+            largest Richardson estimate), ``stability_limit`` (initial stability limit),
             ``dt`` (the step the run ended with, see ``refine``), ``refused`` and
             ``inaccurate``; ``failed`` includes both flags.
         gains_final: ``(B, N)`` c_i(T).
@@ -413,6 +580,20 @@ class AdaptiveBatchResult(NamedTuple):
     metrics: dict
     gains_final: np.ndarray
     step: AdaptiveStepChoice
+
+
+def _devices(devices):
+    if devices is None:
+        return [None]
+    if isinstance(devices, str) and devices == "all":
+        return list(jax.local_devices())
+    if isinstance(devices, bool) or int(devices) < 1 or int(devices) > jax.local_device_count():
+        raise ValueError(
+            f"`devices` must be None, 'all' or 1..{jax.local_device_count()} (jax.devices() has "
+            f"{jax.local_device_count()}; more CPU devices: jax.config.update("
+            f"'jax_num_cpu_devices', n) before JAX starts), got {devices!r}"
+        )
+    return list(jax.local_devices())[: int(devices)]
 
 
 def run_adaptive_batch(
@@ -428,9 +609,11 @@ def run_adaptive_batch(
     step_atol: float = 1e-5,
     stiff_runs: str = "flag",
     refine: int = 2,
+    method: str = "dop853",
+    devices=None,
     progress: bool = False,
 ) -> AdaptiveBatchResult:
-    """Integrate a batch of adaptive runs at one checked RK4 step and compute their metrics.
+    """Integrate a batch of adaptive runs at one checked fixed step and compute their metrics.
 
     Args:
         system: the network (dimensions and formation; its graph where ``graphs`` is None).
@@ -442,17 +625,28 @@ def run_adaptive_batch(
             choice's rtol / pilot_runs / max_steps / safety (:class:`formjax.EngineOptions`).
         dt: a step ``obs_dt / k`` (k even) to use instead of :func:`choose_adaptive_step`
             (still checked per run by the Richardson estimate and the stability limit).
-        chunk: runs per compiled call (a multiple of 8).
+        chunk: the most runs per compiled call (a multiple of 8); the batch is cut into
+            equal blocks of at most ``chunk`` runs, so one shape serves them all.
         step_rtol, step_atol: tolerances of each run's Richardson estimate.
-        stiff_runs: ``"flag"`` (a run whose initial stability limit is below dt is
-            integrated, flagged ``refused`` and counted as failed) or ``"raise"``.
-        refine: how many times a run that fails its own Richardson check is integrated
-            again at half the step (its ``dt`` column says which step it ended with); a
-            run still failing is flagged ``inaccurate``.
-        progress: a tqdm bar over chunks.
+        stiff_runs: ``"flag"`` (a run whose initial stability limit is below the step it
+            ends with is flagged ``refused`` and counted as failed) or ``"raise"`` (when a
+            run's limit is below every step that ``refine`` may reach).
+        refine: how many times the runs that fail their own Richardson check, or whose
+            initial stability limit is below their step, are integrated again at half the
+            step (in small padded blocks; the ``dt`` column says which step each run ended
+            with); a run still failing is flagged ``inaccurate`` (or ``refused``).
+        method: ``"dop853"`` (the eighth-order Dormand-Prince formula, 12 stages; the
+            default: about three times fewer evaluations than RK4 at the same accuracy on
+            these loops) or ``"rk4"`` (classical, 4 stages). The Richardson estimate uses
+            the method's order p: ``(y_dt - y_2dt) / (2^p - 1)``.
+        devices: None (the default device), ``"all"`` (every local device, e.g. the CPU
+            devices of ``jax_num_cpu_devices``), or a count: the blocks are dealt out to
+            the devices round-robin and run concurrently. Each run's numbers do not depend
+            on the device or the block it lands in.
+        progress: a tqdm bar over blocks.
 
     Raises:
-        ValueError: on a bad dt, chunk, stiff_runs or shapes.
+        ValueError: on a bad dt, chunk, stiff_runs, method, devices or shapes.
         StepSizeError: no step meets the accuracy target, or (``stiff_runs="raise"``) a
             run needs a smaller step than the one chosen.
     """
@@ -473,62 +667,90 @@ def run_adaptive_batch(
         raise ValueError(f"`stiff_runs` must be 'flag' or 'raise', got {stiff_runs!r}")
     if int(chunk) < 1 or int(chunk) % PAD:
         raise ValueError(f"`chunk` must be a positive multiple of {PAD}, got {chunk}")
-    if dt is None:
-        step = choose_adaptive_step(
-            system, params, Y0, graphs, options=options, step_rtol=step_rtol, step_atol=step_atol
-        )
-    else:
+    _check_method(method)
+    devs = _devices(devices)
+    if dt is not None:
         k = options.obs_dt / float(dt)
         if not (float(dt) > 0 and abs(k - round(k)) < 1e-9 * k and round(k) % 2 == 0):
             raise ValueError(
                 f"`dt` must be obs_dt / k with k even (obs_dt = {options.obs_dt}), got {dt}"
             )
-        step = AdaptiveStepChoice(float(dt), math.nan, math.nan, math.nan, (), (float(dt),))
-    limits = initial_stability_limit(system, params, Y0, graphs)
-    refused = limits < step.dt
-    if stiff_runs == "raise" and refused.any():
+    limits = initial_stability_limit(system, params, Y0, graphs, method=method)
+    if dt is None:
+        step = choose_adaptive_step(
+            system, params, Y0, graphs, options=options, step_rtol=step_rtol,
+            step_atol=step_atol, method=method, limits=limits,
+        )  # fmt: skip
+    else:
+        nan = math.nan
+        step = AdaptiveStepChoice(float(dt), nan, nan, nan, (), (float(dt),), method)
+    # a run whose initial stability limit is below every step that refinement may reach
+    refine = max(int(refine), 0)
+    if stiff_runs == "raise" and np.any(limits < step.dt / 2**refine):
+        bad = limits < step.dt / 2**refine
         raise StepSizeError(
-            f"{int(refused.sum())} of {refused.size} runs need an RK4 step below "
-            f"{limits.min():.3g} s at t = 0 (dt = {step.dt:.3g}); integrate them with "
-            "formjax.simulate_adaptive, or use stiff_runs='flag'"
+            f"{int(bad.sum())} of {bad.size} runs need a {_tableau(method).name} step below "
+            f"{limits.min():.3g} s at t = 0 (dt = {step.dt:.3g}, refined at most to "
+            f"{step.dt / 2**refine:.3g}); integrate them with formjax.simulate_adaptive, or "
+            "use stiff_runs='flag'"
         )
 
     def integrate(idx, h, bar):
-        parts = []
-        starts = range(0, idx.size, int(chunk))
+        n_blocks = -(-idx.size // int(chunk))
+        per = -(-idx.size // n_blocks)  # equal blocks: one padded shape for all of them
+        size = _padded_size(per, int(chunk))
+        blocks = list(enumerate(range(0, idx.size, per)))
         if bar:
             from tqdm.auto import tqdm
 
-            starts = tqdm(starts, desc="adaptive batch", unit="chunk")
-        for a in starts:
-            sel = idx[a : a + int(chunk)]
+            blocks = tqdm(blocks, desc="adaptive batch", unit="block")
+        pending, parts = collections.deque(), []
+        for i, a in blocks:  # dispatch ahead (asynchronous): the devices run concurrently
+            sel = idx[a : a + per]
             G = None if graphs is None else graphs[sel]
-            raw = _simulate(system, params, Y0[sel], G, h, options, step_rtol, step_atol)
-            cols = _metrics(raw, options)
-            cols.update(
-                gain_final=raw.gains_final.max(axis=1),
-                gain_max=raw.gain_max,
-                feedback_max=raw.feedback_max,
-                gain_tail_change=np.abs(raw.gains_final - raw.gains_tail).max(axis=1),
-                step_error=raw.step_error,
-                gains=raw.gains_final,
-            )
-            parts.append(cols)
+            raw = _launch(
+                system, params, Y0[sel], G, h, options, step_rtol, step_atol, method, size,
+                devs[i % len(devs)],
+            )  # fmt: skip
+            pending.append((sel, raw))
+            if len(pending) >= 2 * len(devs):
+                parts.append(finish(*pending.popleft()))
+        parts.extend(finish(*p) for p in pending)
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+    def finish(sel, raw):
+        raw = _collect(raw, sel.size)
+        cols = _metrics(raw, options)
+        cols.update(
+            gain_final=raw.gains_final.max(axis=1),
+            gain_max=raw.gain_max,
+            feedback_max=raw.feedback_max,
+            gain_tail_change=np.abs(raw.gains_final - raw.gains_tail).max(axis=1),
+            step_error=raw.step_error,
+            gains=raw.gains_final,
+        )
+        return cols
 
     metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress)
     metrics["dt"] = np.full(Y0.shape[0], step.dt)
+
+    def unfit():  # fails its own Richardson check, or its step is beyond its stability limit
+        return ~(metrics["step_error"] <= 1.0) | (limits < metrics["dt"])
+
     h = step.dt
-    for _ in range(int(refine)):  # runs that fail their own check: again at half the step
-        redo = np.flatnonzero(~(metrics["step_error"] <= 1.0) & ~refused)
-        if redo.size == 0 or options.horizon / (h / 2) > options.max_steps:
-            break
+    for _ in range(refine):  # those runs again at half the step, where that can help
         h = h / 2
+        redo = np.flatnonzero(unfit() & (limits >= h))
+        if options.horizon / h > options.max_steps:
+            break
+        if redo.size == 0:
+            continue
         again = integrate(redo, h, False)
         for key, v in again.items():
             metrics[key][redo] = v
         metrics["dt"][redo] = h
     gains = metrics.pop("gains")
+    refused = limits < metrics["dt"]
     inaccurate = ~(metrics["step_error"] <= 1.0)
     metrics.update(
         stability_limit=limits,

@@ -324,6 +324,67 @@ def test_batched_kernel_matches_diffrax_single_runs(batch):
         np.testing.assert_allclose(res.metrics["gain_max"][b], c.max(), rtol=1e-4)
 
 
+def _textbook_run(system, p, y0, graph, dt, method):
+    """One run, one interval at a time: k steps of dt and k / 2 of 2 dt from the same start,
+    the stage sums in NumPy (RK4 by hand; DOP853 from scipy's tableau), the vector field
+    jitted per evaluation with XLA's own sine. Returns c(T) and the largest Richardson
+    estimate (1e-5 tolerances)."""
+    from scipy.integrate._ivp import dop853_coefficients as co
+
+    pg = p._replace(graph=jnp.asarray(graph))
+    f = jax.jit(
+        lambda t, v: ae.flatten_adaptive(
+            ad.adaptive_vector_field(t, ae.unflatten_adaptive(system, v), (system, pg))
+        )
+    )
+    field = lambda t, v: np.asarray(f(t, v))  # noqa: E731
+    if method == "rk4":
+        A, b, c, order = (
+            np.diag([0.5, 0.5, 1.0], -1),
+            np.array([1, 2, 2, 1]) / 6,
+            [0, 0.5, 0.5, 1],
+            4,
+        )
+    else:
+        A, b, c, order = co.A[:12, :12], co.B, co.C[:12], 8
+
+    def step(t, y, h):
+        ks = []
+        for i in range(len(b)):
+            ks.append(field(t + c[i] * h, y + h * sum(A[i, j] * ks[j] for j in range(i))))
+        return y + h * sum(b[i] * ks[i] for i in range(len(b)))
+
+    obs, y, worst = _OPTS.obs_dt, np.asarray(y0, float), 0.0
+    n_warm = round(_OPTS.warmup / obs)
+    for j in range(round(_OPTS.horizon / obs)):
+        k = round(obs / dt) * (_OPTS.warmup_factor if j < n_warm else 1)
+        h, y1, y2 = obs / k, y.copy(), y.copy()
+        for i in range(k):
+            y1 = step(j * obs + i * h, y1, h)
+        for i in range(k // 2):
+            y2 = step(j * obs + i * 2 * h, y2, 2 * h)
+        scale = 1e-5 + 1e-5 * np.maximum(np.abs(y), np.abs(y1))
+        worst = max(worst, float(np.max(np.abs(y1 - y2) / scale)) / (2.0**order - 1))
+        y = y1
+    return y[-system.n_followers :], worst
+
+
+@pytest.mark.parametrize("method", ["dop853", "rk4"])
+def test_kernel_steps_are_the_textbook_formulas(batch, paper, method):
+    """The kernel's one-loop step doubling, stage sums and in-loop sine against a plain
+    interval-by-interval integration: c(T) to 1e-12, the Richardson estimate (a difference of
+    nearly equal states) to 1e-6. RK4 is the previous kernel's method."""
+    b, dt = 6, (_OPTS.obs_dt / 2 if method == "dop853" else _OPTS.obs_dt / 8)
+    res = ae.run_adaptive_batch(
+        paper.system, batch["p"], batch["Y0"][b : b + 1], batch["A"][b : b + 1], options=_OPTS,
+        dt=dt, method=method, refine=0,
+    )  # fmt: skip
+    c_T, worst = _textbook_run(paper.system, batch["p"], batch["Y0"][b], batch["A"][b], dt, method)
+    np.testing.assert_allclose(res.gains_final[0], c_T, rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["step_error"][0], worst, rtol=1e-6)  # a difference
+    assert res.step.method == method
+
+
 def test_batch_is_bitwise_a_loop_of_single_runs(batch):
     res = batch["res"]
     for b in (0, 5):
@@ -370,7 +431,7 @@ def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
     rho = _params(paper.system, paper, sigma=0.05, c0=1.0, P=P_PAPER, rho_weight=1.0)
     lim = ae.initial_stability_limit(paper.system, rho, batch["Y0"], batch["A"])
     assert np.any(lim < res.step.dt)
-    with pytest.raises(fj.StepSizeError, match="runs need an RK4 step below"):
+    with pytest.raises(fj.StepSizeError, match="runs need a DOP853 step below"):
         ae.run_adaptive_batch(
             paper.system, rho, batch["Y0"], batch["A"], options=_OPTS, dt=res.step.dt,
             stiff_runs="raise",
@@ -379,15 +440,35 @@ def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
         paper.system, rho, batch["Y0"], batch["A"], options=_OPTS, dt=res.step.dt
     )
     m = flagged.metrics
-    np.testing.assert_array_equal(m["refused"], lim < res.step.dt)
-    assert np.all(m["failed"][m["refused"]])
-    # a step 4x too coarse for its own Richardson check, at tight tolerances: flagged
+    # refused: the limit is below every step the refinement reached; the others refined
+    np.testing.assert_array_equal(m["refused"], lim < res.step.dt / 4)
+    np.testing.assert_array_equal(m["refused"], lim < m["dt"])
+    assert np.all(m["failed"][m["refused"]]) and np.any(m["refused"])
+    # a step too coarse for its own Richardson check at tight tolerances: flagged
+    tight = dict(options=_OPTS, step_rtol=1e-9, step_atol=1e-9)
     coarse = ae.run_adaptive_batch(
-        paper.system, batch["p"], batch["Y0"], batch["A"], options=_OPTS, dt=_OPTS.obs_dt / 2,
-        step_rtol=1e-9, step_atol=1e-9, refine=0,
-    )  # fmt: skip
+        paper.system, batch["p"], batch["Y0"], batch["A"], dt=_OPTS.obs_dt / 2, refine=0, **tight
+    )
     assert np.all(coarse.metrics["inaccurate"]) and np.all(coarse.metrics["failed"])
     assert not np.any(coarse.metrics["refused"])
+    # with refinement every run is integrated again at dt / 2, then dt / 4 where needed;
+    # each ends passing its check or flagged at the finest step, and a refined run's
+    # numbers are those of the run integrated at its final step directly (bitwise)
+    refined = ae.run_adaptive_batch(
+        paper.system, batch["p"], batch["Y0"], batch["A"], dt=_OPTS.obs_dt / 2, refine=2, **tight
+    )
+    m = refined.metrics
+    assert np.all(m["dt"] < _OPTS.obs_dt / 2) and not np.any(m["refused"])
+    np.testing.assert_array_equal(m["inaccurate"], ~(m["step_error"] <= 1.0))
+    assert np.all(m["dt"][m["inaccurate"]] == _OPTS.obs_dt / 8)
+    assert np.any(~m["inaccurate"])
+    b = int(np.flatnonzero(~m["inaccurate"])[0])
+    alone = ae.run_adaptive_batch(
+        paper.system, batch["p"], batch["Y0"][b : b + 1], batch["A"][b : b + 1],
+        dt=float(m["dt"][b]), refine=0, **tight,
+    )  # fmt: skip
+    np.testing.assert_array_equal(alone.gains_final[0], refined.gains_final[b])
+    np.testing.assert_array_equal(alone.metrics["step_error"][0], m["step_error"][b])
 
 
 # --- batched comparison ---------------------------------------------------------------------

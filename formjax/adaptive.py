@@ -68,6 +68,7 @@ against the static protocol on the batched engine (:func:`formjax.study_columns`
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -738,6 +739,7 @@ def compare_protocols(
     seeds = [_graph_seed(seed, g, len(systems)) for g in range(len(systems))]
     graph_of_run = np.repeat(np.arange(len(systems)), runs)
     metrics: dict[str, dict] = {}
+    wall = {"static": time.perf_counter()}
     for name, c in zip(names, cs, strict=True):
         parts = []
         for g, system in enumerate(systems):
@@ -766,6 +768,8 @@ def compare_protocols(
 
         return jax.vmap(one)(jnp.arange(runs))
 
+    wall["static"] = time.perf_counter() - wall["static"]
+    wall["adaptive"] = time.perf_counter()
     graphs, graph_ok = None, np.ones(len(graph_of_run), bool)
     if len(systems) > 1:
         graphs = np.stack([np.asarray(systems[g].adjacency, float) for g in graph_of_run])
@@ -794,6 +798,7 @@ def compare_protocols(
             metrics[name]["graph_ok"] = graph_ok
             metrics[name]["failed"] = metrics[name]["failed"] | ~graph_ok
         finals[name], steps[name] = res.gains_final, res.step.to_dict()
+    wall["adaptive"] = time.perf_counter() - wall["adaptive"]
     for m in metrics.values():
         m["graph"] = np.arange(runs) if per_run else graph_of_run
         m["failed"] = np.asarray(m["failed"], bool)
@@ -813,5 +818,6 @@ def compare_protocols(
             "static": "formjax.study_columns (the engine's own step choice)",
             "adaptive": f"formjax.adaptive_engine.run_adaptive_batch (checked {method})",
             "adaptive_steps": steps,
+            "wall_s": wall,
         },
     )

@@ -32,8 +32,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # float64 everywhere (formjax never sets it)
 
+import json
 import os
 import time
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -50,7 +52,7 @@ GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
 # shared by both batched engines; small sizes use fixed steps (a smoke test: the step choice
 # on a pilot batch is what the default sizes run)
 OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=0.025 if SMALL else None)
-ADAPTIVE_DT = 0.0125 if SMALL else None  # still checked on every run (Richardson estimate)
+ADAPTIVE_DT = 0.025 if SMALL else None  # still checked on every run (Richardson estimate)
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print("small sizes" if SMALL else "default sizes", f"({RUNS} runs, {HORIZON:g} s)")
@@ -128,11 +130,13 @@ print(f"upper bound at T: {np.round(upper[-1], 4)}, gains at T: {np.round(c[-1],
 # batched kernels: the static protocol on the engine (`fj.study_columns`, with its own
 # step choice), the adaptive one on `formjax.adaptive_engine.run_adaptive_batch`, where
 # the gains are part of the batched state and every run may carry its own graph as
-# traced data. That kernel is fixed-step RK4 with the step checked twice: chosen on a
-# pilot batch (stable at every pilot run's initial state, and the metrics at dt and dt / 2
-# agree), then checked on every run (a Richardson estimate per observation interval;
-# a run that fails it, or whose initial state needs a smaller step, is flagged and counted
-# as failed). Both compute the metrics of `formjax.metrics` (ultimate bound = max ||e||
+# traced data. That kernel takes fixed steps of the eighth-order Dormand-Prince formula
+# (DOP853's; classical RK4 with `method="rk4"`), checked twice: the step is chosen on a
+# pilot batch (stable at the pilot runs' initial states, and the metrics at dt and dt / 2
+# agree), then every run checks its own (a Richardson estimate per observation
+# interval). A run that fails its check, or whose initial state needs a smaller step, is
+# integrated again at half the step, twice at most, and flagged and counted as failed if
+# that does not help. Both compute the metrics of `formjax.metrics` (ultimate bound = max ||e||
 # over the tail window, settling time into a 10 % tube around it). The static protocol
 # uses the paper's c = 6 and the smallest certified gain c_min = 2 q_max / p0 (global
 # information); the adaptive one uses none.
@@ -158,7 +162,7 @@ print("adaptive step:", paper_cmp.settings["adaptive_steps"]["sigma = 0.05"]["dt
 # %% [markdown]
 # The rho law is not in the batched comparison: from these initial errors its gains
 # g_i = c_i + z_i^T P z_i start in the thousands, and the Jacobian of the loop has
-# eigenvalues near -2e4, so a fixed RK4 step would have to be tiny. The kernel computes
+# eigenvalues near -2e4, so a fixed explicit step would have to be tiny. The kernel computes
 # that limit for every run before integrating and refuses the runs it cannot take (or
 # the whole study, when no step within `max_steps` is stable). Section 1 integrates
 # the rho law with adaptive steps instead.
@@ -177,7 +181,7 @@ Y0 = np.stack(
 limit = ae.initial_stability_limit(system, variants["sigma = 0.05, + rho (Li 2015)"], Y0)
 step = paper_cmp.settings["adaptive_steps"]["sigma = 0.05"]["dt"]
 print(
-    f"rho law: RK4 stable at t = 0 only below {limit.min():.2g} s on the worst run "
+    f"rho law: DOP853 stable at t = 0 only below {limit.min():.2g} s on the worst run "
     f"(median {np.median(limit):.2g} s); {np.sum(limit < step)} of {RUNS} runs would be "
     f"refused at the step {step:g} s"
 )
@@ -208,6 +212,37 @@ print(
     f"c_min over the graphs: {c_min.min():.2f} .. {c_min.max():.2f}; "
     f"c = 6 is below it on {np.mean(c_min > 6):.0%} of them"
 )
+
+# %% [markdown]
+# ### The full-size study (the benchmark's output, not computed here)
+#
+# The cell above runs the comparison at this notebook's sizes. The study over thousands
+# of random digraphs takes minutes, so it is a benchmark: the next cell only reads and
+# shows what `benchmarks/adaptive_comparison.py --parts random` wrote to
+# `benchmarks/results/adaptive_comparison.json` (the command and the machine's load are
+# in the file).
+
+# %%
+BENCH = Path(fj.__file__).resolve().parents[1] / "benchmarks/results/adaptive_comparison.json"
+bench = json.loads(BENCH.read_text()).get("random") if BENCH.exists() else None
+if bench is None or "markdown" not in bench:
+    print(f"no random-digraph study in {BENCH} yet: run the benchmark first")
+else:
+    print(f"benchmark output ({bench['command']}, {bench['wall_s']:.0f} s):\n")
+    print(bench["markdown"])
+    print(
+        f"c = 6 is below the graph's Lemma 1 bound c_min on {bench['runs_c6_below_c_min']} "
+        f"of the runs ({bench['fraction_c6_below_c_min']:.0%}); c_min median "
+        f"{bench['c_min']['median']:.3g}, max {bench['c_min']['max']:.3g}"
+    )
+    for group, row in bench["by_lemma1"].items():
+        cells = [
+            f"{proto}: median {v['ultimate_bound_median']:.4g}, p95 {v['ultimate_bound_p95']:.4g}"
+            for proto, v in row.items()
+            if proto != "runs"
+        ]
+        print(f"{group} ({row['runs']} runs): " + "; ".join(cells))
+    print("flags (adaptive kernel):", bench.get("flags"))
 
 # %%
 fig, axes = plt.subplots(2, 2, figsize=(14, 8), layout="constrained")

@@ -255,11 +255,16 @@ adplot.plot_protocol_settling(graph_cmp, ax=axes[1, 1])
 plt.show()
 
 # %% [markdown]
-# What the table says (the numbers of a few-thousand-run study are in the README):
+# What the tables say (the 2,000-run benchmark above, also in the README):
 #
-# * The adaptive gains end far below the paper's c = 6 and below each graph's c_min,
-#   yet the ultimate bound is only a few per cent larger: the bound is set by the
-#   Lipschitz term and the observer, not by the coupling gain.
+# * On the paper's graph, and on the random digraphs where c = 6 satisfies Lemma 1, the
+#   adaptive gains end near c0 = 1, far below c = 6 and below c_min, for the same median
+#   ultimate bound: the bound is set by the Lipschitz term and the observer, not by the
+#   coupling gain.
+# * On the poorly connected digraphs (c_min above 6, most of this family) neither
+#   protocol failed, but the adaptive one is clearly worse in the tail of the
+#   distribution: gains relaxing to c0 = 1 couple too weakly there, and its worst runs
+#   are still far from the formation in the tail window.
 # * The price is speed: with leakage the gains relax towards c0 = 1, so the formation
 #   settles more slowly than with c = 6.
 # * The transient drives the gains up to several times c0 in some runs (max_t c_i(t)).

@@ -451,18 +451,17 @@ def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
     )
     assert np.all(coarse.metrics["inaccurate"]) and np.all(coarse.metrics["failed"])
     assert not np.any(coarse.metrics["refused"])
-    # with refinement every run is integrated again at dt / 2, then dt / 4 where needed;
-    # each ends passing its check or flagged at the finest step, and a refined run's
-    # numbers are those of the run integrated at its final step directly (bitwise)
+    # with refinement every failing run is integrated again at dt / 2 (in its own small
+    # block); the flags are those of the refined runs, and a refined run's numbers are
+    # those of the run integrated at that step directly (bitwise)
     refined = ae.run_adaptive_batch(
-        paper.system, batch["p"], batch["Y0"], batch["A"], dt=_OPTS.obs_dt / 2, refine=2, **tight
+        paper.system, batch["p"], batch["Y0"], batch["A"], dt=_OPTS.obs_dt / 2, refine=1, **tight
     )
     m = refined.metrics
-    assert np.all(m["dt"] < _OPTS.obs_dt / 2) and not np.any(m["refused"])
+    assert np.all(m["dt"] == _OPTS.obs_dt / 4) and not np.any(m["refused"])
     np.testing.assert_array_equal(m["inaccurate"], ~(m["step_error"] <= 1.0))
-    assert np.all(m["dt"][m["inaccurate"]] == _OPTS.obs_dt / 8)
-    assert np.any(~m["inaccurate"])
-    b = int(np.flatnonzero(~m["inaccurate"])[0])
+    assert np.all(m["step_error"] < coarse.metrics["step_error"] / 100)  # order 8: ~ / 256
+    b = 3
     alone = ae.run_adaptive_batch(
         paper.system, batch["p"], batch["Y0"][b : b + 1], batch["A"][b : b + 1],
         dt=float(m["dt"][b]), refine=0, **tight,

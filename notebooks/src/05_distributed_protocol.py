@@ -52,7 +52,10 @@ GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
 # shared by both batched engines; small sizes use fixed steps (a smoke test: the step choice
 # on a pilot batch is what the default sizes run)
 OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=0.025 if SMALL else None)
-ADAPTIVE_DT = 0.025 if SMALL else None  # still checked on every run (Richardson estimate)
+ADAPTIVE_DT = 0.0125 if SMALL else None  # still checked on every run (Richardson estimate)
+# the adaptive kernel's integrator: DOP853 (fewer steps) at default sizes; RK4 at small
+# sizes, where compiling the 12-stage step would cost more than the integration
+METHOD = "rk4" if SMALL else "dop853"
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
 print("small sizes" if SMALL else "default sizes", f"({RUNS} runs, {HORIZON:g} s)")
@@ -154,6 +157,7 @@ paper_cmp = ad.compare_protocols(
     q_choice="paper",
     options=OPTIONS,
     dt=ADAPTIVE_DT,
+    method=METHOD,
 )
 print(f"paper's graph, {RUNS} runs per protocol, {time.perf_counter() - t0:.0f} s")
 print(paper_cmp.markdown())
@@ -178,10 +182,11 @@ Y0 = np.stack(
         for j in range(RUNS)
     ]
 )
-limit = ae.initial_stability_limit(system, variants["sigma = 0.05, + rho (Li 2015)"], Y0)
+rho = variants["sigma = 0.05, + rho (Li 2015)"]
+limit = ae.initial_stability_limit(system, rho, Y0, method=METHOD)
 step = paper_cmp.settings["adaptive_steps"]["sigma = 0.05"]["dt"]
 print(
-    f"rho law: DOP853 stable at t = 0 only below {limit.min():.2g} s on the worst run "
+    f"rho law: {METHOD} stable at t = 0 only below {limit.min():.2g} s on the worst run "
     f"(median {np.median(limit):.2g} s); {np.sum(limit < step)} of {RUNS} runs would be "
     f"refused at the step {step:g} s"
 )
@@ -201,6 +206,7 @@ graph_cmp = ad.compare_protocols(
     initial=initial,
     options=OPTIONS,
     dt=ADAPTIVE_DT,
+    method=METHOD,
 )
 print(
     f"random digraphs (N = 6), a graph per run, {GRAPH_RUNS} runs, {time.perf_counter() - t0:.0f} s"

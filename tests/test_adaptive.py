@@ -374,7 +374,7 @@ def test_kernel_steps_are_the_textbook_formulas(batch, paper, method):
     """The kernel's one-loop step doubling, stage sums and in-loop sine against a plain
     interval-by-interval integration: c(T) to 1e-12, the Richardson estimate (a difference of
     nearly equal states) to 1e-6. RK4 is the previous kernel's method."""
-    b, dt = 6, (_OPTS.obs_dt / 2 if method == "dop853" else _OPTS.obs_dt / 8)
+    b, dt = 6, (_OPTS.obs_dt / 2 if method == "dop853" else _OPTS.obs_dt / 4)
     res = ae.run_adaptive_batch(
         paper.system, batch["p"], batch["Y0"][b : b + 1], batch["A"][b : b + 1], options=_OPTS,
         dt=dt, method=method, refine=0,

@@ -68,6 +68,7 @@ against the static protocol on the batched engine (:func:`formjax.study_columns`
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -640,6 +641,8 @@ def compare_protocols(
     options=None,
     dt: float | None = None,
     chunk: int = 256,
+    method: str = "dop853",
+    devices=None,
     progress: bool = False,
 ) -> ProtocolComparison:
     """Monte Carlo comparison of the static protocol with the adaptive one, batched.
@@ -675,13 +678,16 @@ def compare_protocols(
         dt: the adaptive kernel's step (e.g. an earlier choice's); None chooses it on a
             pilot. Either way every run checks its own step.
         chunk: runs per compiled adaptive call (a multiple of 8).
+        method: the adaptive kernel's integrator, ``"dop853"`` or ``"rk4"``.
+        devices: None (one device), ``"all"`` or a count: local devices for both
+            engines (e.g. the CPU devices of ``jax_num_cpu_devices``).
         progress: tqdm bars.
 
     Returns:
         A :class:`ProtocolComparison`. Failed runs (non-finite, diverged, or an adaptive
         run whose own step check failed) are counted, never averaged in.
     """
-    from .adaptive_engine import flatten_adaptive, run_adaptive_batch
+    from .adaptive_engine import _devices, flatten_adaptive, run_adaptive_batch
     from .engine import EngineOptions
     from .montecarlo import study_columns
 
@@ -714,6 +720,11 @@ def compare_protocols(
             "has its own graph: give numbers"
         )
     options = EngineOptions() if options is None else options
+    if devices is None:
+        n_devices = 1
+    else:
+        n_devices = jax.local_device_count() if devices == "all" else devices
+        _devices(n_devices)  # the one-line error on a bad count
     runs = int(runs_per_graph)
     names, cs = [], []
     for g in static_gains:
@@ -728,6 +739,7 @@ def compare_protocols(
     seeds = [_graph_seed(seed, g, len(systems)) for g in range(len(systems))]
     graph_of_run = np.repeat(np.arange(len(systems)), runs)
     metrics: dict[str, dict] = {}
+    wall = {"static": time.perf_counter()}
     for name, c in zip(names, cs, strict=True):
         parts = []
         for g, system in enumerate(systems):
@@ -738,7 +750,7 @@ def compare_protocols(
                 seed=seeds[g],
                 initial=initial,
                 options=options,
-                devices=1,
+                devices=n_devices,
             )
             cols["gain_final"] = cols["gain_max"] = np.full(runs, c[g])
             parts.append(cols)
@@ -756,6 +768,8 @@ def compare_protocols(
 
         return jax.vmap(one)(jnp.arange(runs))
 
+    wall["static"] = time.perf_counter() - wall["static"]
+    wall["adaptive"] = time.perf_counter()
     graphs, graph_ok = None, np.ones(len(graph_of_run), bool)
     if len(systems) > 1:
         graphs = np.stack([np.asarray(systems[g].adjacency, float) for g in graph_of_run])
@@ -775,6 +789,8 @@ def compare_protocols(
             options=options,
             dt=dt,
             chunk=chunk,
+            method=method,
+            devices=n_devices,
             progress=progress,
         )
         metrics[name] = {**res.metrics, "disturbance_amplitude": np.concatenate(amp)}
@@ -782,6 +798,7 @@ def compare_protocols(
             metrics[name]["graph_ok"] = graph_ok
             metrics[name]["failed"] = metrics[name]["failed"] | ~graph_ok
         finals[name], steps[name] = res.gains_final, res.step.to_dict()
+    wall["adaptive"] = time.perf_counter() - wall["adaptive"]
     for m in metrics.values():
         m["graph"] = np.arange(runs) if per_run else graph_of_run
         m["failed"] = np.asarray(m["failed"], bool)
@@ -799,7 +816,8 @@ def compare_protocols(
             "tail": options.tail,
             "obs_dt": options.obs_dt,
             "static": "formjax.study_columns (the engine's own step choice)",
-            "adaptive": "formjax.adaptive_engine.run_adaptive_batch (checked RK4)",
+            "adaptive": f"formjax.adaptive_engine.run_adaptive_batch (checked {method})",
             "adaptive_steps": steps,
+            "wall_s": wall,
         },
     )

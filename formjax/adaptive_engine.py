@@ -191,14 +191,17 @@ def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol, method):
         k4 = F(t + h, Y + h * k3)
         return Y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
+    A_, b_, c_ = (jnp.asarray(a, Y0.dtype) for a in (tab.A, tab.b, tab.c))
+
     def explicit_rk(t, Y, h):
-        stages = []
-        for i in range(tab.b.size):
-            Yi = Y
-            for j in np.flatnonzero(tab.A[i, :i]):
-                Yi = Yi + (h * tab.A[i, j]) * stages[j]
-            stages.append(F(t + tab.c[i] * h, Yi))
-        return Y + h * sum(tab.b[i] * stages[i] for i in np.flatnonzero(tab.b))
+        # the stages in a loop over a (s, B, D) buffer: one copy of the vector field in the
+        # program instead of s (the unrolled 12 stages took most of the compile time)
+        def stage(i, Ks):
+            Yi = Y + h * jnp.tensordot(A_[i], Ks, axes=1)
+            return Ks.at[i].set(F(t + c_[i] * h, Yi))
+
+        Ks = jax.lax.fori_loop(0, b_.size, stage, jnp.zeros((b_.size, *Y.shape), Y.dtype))
+        return Y + h * jnp.tensordot(b_, Ks, axes=1)
 
     step = rk4 if method == "rk4" else explicit_rk
     richardson = 2.0**tab.order - 1.0  # err(dt) ~ (y_dt - y_2dt) / (2^p - 1)

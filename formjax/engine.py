@@ -31,13 +31,12 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     cubic Hermite interpolation from the step ends after the start-up phase
     (``EngineOptions.dense_output``).
 ``"rk4"`` (explicit)
-    Classical RK4. Up to ``EXP_MAX_STATE`` states and one graph for all runs: on the dense
-    linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the exponential
-    kernel). Otherwise (large networks, where dense matrices do not fit, and studies where
-    every run has its own graph, ``Params.graph`` batched) the structured kernel: the
-    system's vector field vmapped over the runs on the agents' arrays, the Laplacian a
-    dense contraction or an edge list with ``segment_sum`` (``laplacian="auto"`` picks
-    sparse above 64 followers).
+    Classical RK4. Up to ``RK4_DENSE_MAX_STATE`` states and one graph for all runs: on the
+    dense linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the
+    exponential kernel). Otherwise (large networks, and studies where every run has its
+    own graph) the network kernel of :mod:`formjax.network_kernel`: per-agent blocks
+    derived from the vector field, agents' arrays with the runs last, the Laplacian an
+    edge list with ``segment_sum``; its cost per run is linear in the number of edges.
 
 The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch of the
 study's own first runs, the largest step whose estimated relative error of the ultimate
@@ -59,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import EdgeWeights, FormationSystem, Params, State
+from .dynamics import FormationSystem, Params, State
 from .sampling import InitialConditions, graph_key
 
 __all__ = [
@@ -82,11 +81,18 @@ __all__ = [
 #: runs per block are padded to a multiple of this (see BatchEngine.run)
 SIMD_PAD = 8
 
-#: the "auto" integrator uses the exponential kernel up to this stacked state size D
-EXP_MAX_STATE = 512
+#: the "auto" integrator uses the exponential kernel up to this stacked state size D; its
+#: per-study matrix functions cost O(D^3) (a 4D x 4D exponential), which outweighs its
+#: cheaper runs above about this size for studies of a few thousand runs (measured)
+EXP_MAX_STATE = 256
 
-#: "auto" Laplacian: an edge list above this many followers
-SPARSE_MIN_FOLLOWERS = 64
+#: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
+#: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)
+RK4_DENSE_MAX_STATE = 400
+
+#: "auto" Laplacian of the RK4 network kernel: the system's edge list above this many
+#: followers, else the dense contraction (the edge list was faster at every N measured)
+SPARSE_MIN_FOLLOWERS = 0
 
 # RK4's stability interval on the negative real axis: |R(z)| <= 1 for z in [-2.7853, 0].
 RK4_REAL_LIMIT = 2.785293563405282
@@ -362,9 +368,9 @@ class EngineOptions:
             (temperature-weighted log-mean-exp of ||e|| over the tail) for gradients.
         fast_sin: use :func:`fast_sin` for ``jnp.sin``; ``None`` (default) does on the CPU
             backend only (XLA:CPU's float64 sin is slow; GPUs have a fast one).
-        laplacian: ``"auto"``, ``"dense"`` or ``"sparse"`` (edge list + ``segment_sum``)
-            for the RK4 kernel's Laplacian; auto is sparse above
-            :data:`SPARSE_MIN_FOLLOWERS` followers.
+        laplacian: ``"auto"``, ``"dense"`` (contraction with the adjacency rows) or
+            ``"sparse"`` (edge list + ``segment_sum``) for the RK4 network kernel's
+            Laplacian; auto is sparse above :data:`SPARSE_MIN_FOLLOWERS` followers.
         linear: kept for compatibility (``"sparse"`` or ``"dense"``); no effect.
         checkpoint: wrap each envelope block in ``jax.checkpoint`` (reverse mode memory).
         record_error_norm: also return ||e(t_j)|| on the whole observation grid (keep the
@@ -982,18 +988,6 @@ class ExpTables(NamedTuple):
     gamma: Any
 
 
-def _with_nonlinearity(system: FormationSystem, fn) -> FormationSystem:
-    """A shallow copy of ``system`` whose model uses ``fn`` (the in-loop fast sine): the
-    vector field stays the system's own, only the element-wise sine is replaced."""
-    import copy
-
-    model = copy.copy(system.model)
-    object.__setattr__(model, "nonlinearity", fn)
-    out = copy.copy(system)
-    object.__setattr__(out, "model", model)
-    return out
-
-
 class _Phase(NamedTuple):
     dt: float
     n_blocks: int
@@ -1244,64 +1238,43 @@ class BatchEngine:
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
-    def _rk4_params(self, params):
-        if params.graph is None and self.laplacian == "sparse":
-            adj = np.asarray(self.system.adjacency)
-            rec, snd = np.nonzero(adj)
-            params = params._replace(
-                graph=EdgeWeights(
-                    receivers=rec.astype(np.int32),
-                    senders=snd.astype(np.int32),
-                    weights=jnp.asarray(adj[rec, snd]),
-                )
-            )
-        return params
+    def _rk4_fns(self, params, graphs, dtype):
+        """The network kernel's ``(field, outputs, pack, unpack)`` (:mod:`.network_kernel`)."""
+        from .network_kernel import NetworkRK4
 
-    def _rk4_fns(self, params, graphs):
-        sysm = self.system
-        if self._elementwise is fast_sin:
-            sysm = _with_nonlinearity(sysm, fast_sin)
-        if graphs is None:
+        n = self.dims[1]
+        gam = params.gamma
 
-            def one(fun):
-                return jax.vmap(lambda t, y: fun(t, y, params), in_axes=(None, 0))
+        def phi_rows(X):  # (R, n, B): the leader's and the followers' x, runs last
+            if self._elementwise is not None:
+                return gam * self._elementwise(X)
+            R, _, B = X.shape
+            rows = jnp.moveaxis(X, 1, -1).reshape(-1, n)
+            out = jax.vmap(self._nonlinearity)(rows).reshape(R, B, n)
+            return gam * jnp.moveaxis(out, -1, 1)
 
-        else:
+        net = NetworkRK4(self.system, params, graphs, self.laplacian, phi_rows, dtype)
+        return net, net.outputs, net.pack, net.unpack
 
-            def one(fun):
-                return jax.vmap(
-                    lambda t, y, g: fun(t, y, params._replace(graph=g)), in_axes=(None, 0, 0)
-                )
+    def _rk4_step(self, field, h, Y):
+        """One classical RK4 step; ``field(j, Y)`` at the step's start (j = 0), middle (1)
+        and end (2). The four stages are one loop over a single traced copy of the field
+        (the program does not repeat the field four times); the sum is formed in the
+        order ``((k1 + 2 k2) + 2 k3) + k4``."""
+        tm = jax.tree_util.tree_map
+        dt = jax.tree_util.tree_leaves(Y)[0].dtype
+        shift = jnp.asarray([0.0, 0.5, 0.5, 1.0], dt) * h
+        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0], dt)
+        where = jnp.asarray([0, 1, 1, 2])
 
-        f = one(sysm.vector_field)
-        fe, fw, fu = (one(sysm.formation_error), one(sysm.observer_error), one(sysm.control_input))
+        def stage(j, carry):
+            acc, k = carry
+            k = field(where[j], tm(lambda y, z: y + shift[j] * z, Y, k))
+            return tm(lambda a, z: a + weight[j] * z, acc, k), k
 
-        def field(t, Y):
-            return f(t, Y) if graphs is None else f(t, Y, graphs)
-
-        def outputs(t, Y):
-            args = (t, Y) if graphs is None else (t, Y, graphs)
-            B = Y.x.shape[0]
-            return (
-                fe(*args).reshape(B, 1, -1),
-                fw(*args).reshape(B, 1, -1),
-                fu(*args).reshape(B, 1, -1),
-            )
-
-        return field, outputs
-
-    def _rk4_step(self, field, h, t, Y):
-
-        def axpy(a, X, Z):
-            return jax.tree_util.tree_map(lambda x, z: x + a * z, X, Z)
-
-        k1 = field(t, Y)
-        k2 = field(t + 0.5 * h, axpy(0.5 * h, Y, k1))
-        k3 = field(t + 0.5 * h, axpy(0.5 * h, Y, k2))
-        k4 = field(t + h, axpy(h, Y, k3))
-        return jax.tree_util.tree_map(
-            lambda y, a, b, c, d: y + (h / 6.0) * (((a + 2 * b) + 2 * c) + d), Y, k1, k2, k3, k4
-        )
+        zero = tm(jnp.zeros_like, Y)
+        acc, _ = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+        return tm(lambda y, a: y + (h / 6.0) * a, Y, acc)
 
     # --- metrics -------------------------------------------------------------------------------
 
@@ -1463,7 +1436,7 @@ class BatchEngine:
             def final_state(state):
                 return state[0]
 
-        elif graphs is None and self.D <= EXP_MAX_STATE:
+        elif graphs is None and self.D <= RK4_DENSE_MAX_STATE:
             # RK4 on the dense linear form: one batch-first GEMM per stage (bitwise
             # independent of the batch, like the exponential kernel)
             sysm = self.system
@@ -1519,23 +1492,28 @@ class BatchEngine:
                 return Y
 
         else:
-            params = self._rk4_params(params)
-            field, outputs = self._rk4_fns(params, graphs)
-            Y = jax.vmap(lambda v: unflatten_state(self.system, v))(X0)
+            net, outputs, pack, unpack = self._rk4_fns(params, graphs, dtype)
+            Y = pack(X0)
             first = self._norms(*outputs(jnp.zeros((), dtype), Y))
             state0 = Y
 
             def macro(pi, ph, Y, mi):
+                # the forcing at every stage time of the macro interval, computed once
+                j = (2 * mi * ph.k_in + jnp.arange(2 * ph.k_in + 1)).astype(dtype)
+                tab = net.forcing(ph.t0 + j * (ph.dt / 2))
+
                 def body(i, Y):
-                    t = ph.t0 + (mi * ph.k_in + i).astype(dtype) * ph.dt
-                    return self._rk4_step(field, ph.dt, t, Y)
+                    def field(k, Y):
+                        return net.field(jax.tree_util.tree_map(lambda a: a[2 * i + k], tab), Y)
+
+                    return self._rk4_step(field, ph.dt, Y)
 
                 Y = jax.lax.fori_loop(0, ph.k_in, body, Y) if ph.k_in > 1 else body(0, Y)
                 t = ph.t0 + ((mi + 1) * ph.k_in).astype(dtype) * ph.dt
                 return Y, self._norms(*outputs(t, Y))
 
             def final_state(Y):
-                return jax.vmap(lambda y: flatten_state(self.system, y))(Y)
+                return unpack(Y)
 
             def enter(pi, ph, Y):
                 return Y

@@ -97,7 +97,9 @@ def agent_maps(system: FormationSystem, params: Params, fn, dtype, coupled=True)
 
 def _apply(M, X):
     """``M (k, c)`` applied to ``X (..., c, B)`` along the component axis: (..., k, B)."""
-    return jnp.sum(M[:, :, None] * X[..., None, :, :], axis=-2)
+    k, c = M.shape
+    lead = (1,) * (X.ndim - 2)
+    return jnp.sum(M.reshape(*lead, k, c, 1) * X[..., None, :, :], axis=-2)
 
 
 class NetworkRK4:

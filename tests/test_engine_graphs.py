@@ -7,7 +7,7 @@ import pytest
 
 import formjax
 from formjax.dynamics import EdgeWeights, FormationSystem
-from formjax.engine import EngineOptions, flatten_state
+from formjax.engine import EngineOptions, flatten_state, unflatten_state
 from formjax.examples import paper_formation, paper_model
 from formjax.graph import random_spanning_digraph
 from formjax.metrics import metrics_from_samples, observation_grid
@@ -52,6 +52,55 @@ def test_graph_as_data_gives_the_nominal_vector_field(key):
     for g in (jnp.asarray(adj), EdgeWeights(rec, snd, jnp.asarray(adj[rec, snd]))):
         got = flatten_state(system, system.vector_field(0.3, y, p._replace(graph=g)))
         np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-11)
+
+
+def test_network_kernel_blocks_reproduce_the_vector_field(key):
+    """The RK4 network kernel's per-agent blocks (derivatives of the vector field) and its
+    runs-last layout give the system's own field and outputs, for an edge list as data and
+    for per-run graphs (every ordered pair, per-run weights)."""
+    from formjax.network_kernel import NetworkRK4
+
+    system = _system(9, seed=2)
+    p = _params(system)._replace(gamma=jnp.asarray(7.0))
+    X = jnp.stack([flatten_state(system, formjax.sample_run(key, i, system)) for i in range(3)])
+    adj = np.asarray(system.adjacency)
+    rng = np.random.default_rng(0)
+    per_run = adj * (rng.random((3, *adj.shape)) < 0.8)
+    rec, snd = np.nonzero(adj)
+    edges = p._replace(graph=EdgeWeights(rec, snd, jnp.asarray(adj[rec, snd])))
+    cases = {
+        "edges as data": (edges, None, "sparse"),
+        "per-run graphs": (p, jnp.asarray(per_run), "sparse"),
+    }
+    t = 0.37
+
+    def kernel(pk, graphs, lap):
+        net = NetworkRK4(system, pk, graphs, lap, lambda v: pk.gamma * jnp.sin(v), X.dtype)
+        S = net.pack(X)
+        gd = jax.tree_util.tree_map(lambda a: a[0], net.forcing(jnp.asarray([t])))
+        return net.unpack(S), net.unpack(net.field(gd, S)), net.outputs(t, S)
+
+    def reference(graph, x):  # the system's own functions, one run
+        pr = p._replace(graph=graph)
+        y = unflatten_state(system, x)
+        fns = (system.formation_error, system.observer_error, system.control_input)
+        outs = tuple(jnp.ravel(f(t, y, pr)) for f in fns)
+        return flatten_state(system, system.vector_field(t, y, pr)), outs
+
+    # one compile for the kernels and one for the reference (the nominal graph given to
+    # the reference as a dense adjacency per run)
+    kernels = jax.jit(lambda: {k: kernel(*v) for k, v in cases.items()})()
+    nominal = jnp.broadcast_to(jnp.asarray(adj), per_run.shape)
+    refs = {
+        g: jax.jit(jax.vmap(reference))(graphs, X)
+        for g, graphs in (("nominal", nominal), ("per-run", jnp.asarray(per_run)))
+    }
+    for name, (back, field, outs) in kernels.items():
+        np.testing.assert_array_equal(back, X)
+        ref, ref_outs = refs["per-run" if name == "per-run graphs" else "nominal"]
+        np.testing.assert_allclose(field, ref, rtol=1e-12, atol=1e-9, err_msg=name)
+        for o, r in zip(outs, ref_outs, strict=True):
+            np.testing.assert_allclose(o[:, 0], r, rtol=1e-12, atol=1e-10, err_msg=name)
 
 
 def test_every_run_its_own_digraph_matches_diffrax():

@@ -110,10 +110,10 @@ def test_every_run_its_own_digraph_matches_diffrax():
     params = _params(system)
     initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
     opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.01, check_dt=False)
-    n_cache = len(_RUNNER_CACHE)
     res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
-    assert len(_RUNNER_CACHE) == n_cache + 1  # four chunks, one compiled program
+    # four chunks, one compiled program (the cache may have been emptied by other tests)
+    assert sum(v[0] is system for v in _RUNNER_CACHE.values()) == 1
     m = res.metrics
     assert len(np.unique(m["graph_edges"])) > 10  # the runs really have different graphs
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())

@@ -11,7 +11,7 @@ from formjax.engine import EngineOptions, flatten_state, unflatten_state
 from formjax.examples import paper_formation, paper_model
 from formjax.graph import random_spanning_digraph
 from formjax.metrics import metrics_from_samples, observation_grid
-from formjax.montecarlo import _RUNNER_CACHE, run_study
+from formjax.montecarlo import run_study
 from formjax.sampling import InitialConditions, RandomDigraph, graph_key, has_spanning_tree
 
 
@@ -103,17 +103,26 @@ def test_network_kernel_blocks_reproduce_the_vector_field(key):
             np.testing.assert_allclose(o[:, 0], r, rtol=1e-12, atol=1e-10, err_msg=name)
 
 
-def test_every_run_its_own_digraph_matches_diffrax():
+def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
     """2,000 runs, each with its own random digraph on N = 16 followers: one compiled chunk
     program for every chunk, and runs match a diffrax solve of the same graph and state."""
+    from formjax import montecarlo
+
     system = _system(16)
     params = _params(system)
     initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
     opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.01, check_dt=False)
+    built = []
+    runner = montecarlo.chunk_runner
+
+    def counted(*args, **kwargs):
+        built.append(args[3])  # the chunk size of each program built
+        return runner(*args, **kwargs)
+
+    monkeypatch.setattr(montecarlo, "chunk_runner", counted)
     res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
-    # four chunks, one compiled program (the cache may have been emptied by other tests)
-    assert sum(v[0] is system for v in _RUNNER_CACHE.values()) == 1
+    assert built == [512]  # four chunks, one program built and compiled
     m = res.metrics
     assert len(np.unique(m["graph_edges"])) > 10  # the runs really have different graphs
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())

@@ -284,7 +284,7 @@ _RUNNER_CACHE: dict = {}
 class _BlockRelay:
     """The progress hook compiled into in-process chunk programs: forwards the engine's
     ``(blocks_done, blocks_total)`` to whatever ``target`` the running study set (none: the
-    call does nothing), so one compiled program serves studies with and without a bar."""
+    call does nothing), so one compiled program serves every study that shows progress."""
 
     def __init__(self):
         self.target: Callable[[float], None] | None = None
@@ -298,10 +298,13 @@ class _BlockRelay:
 _RELAY = _BlockRelay()
 
 
-def _compiled_runner(system, options, initial, chunk, devices, params):
-    """The chunk program compiled once per (system, options, initial, chunk, devices).
+def _compiled_runner(system, options, initial, chunk, devices, params, relay=False):
+    """The chunk program compiled once per (system, options, initial, chunk, devices, relay).
 
-    Returns ``(compiled, compile_seconds)``; the seconds are 0 on a cache hit.
+    ``relay``: the program reports each envelope block to :data:`_RELAY` (a host callback;
+    only studies with a progress callback ask for it, because JAX's persistent compilation
+    cache does not serve programs with host callbacks). Returns ``(compiled,
+    compile_seconds)``; the seconds are 0 on a cache hit.
     """
     key = (
         id(system),
@@ -309,12 +312,13 @@ def _compiled_runner(system, options, initial, chunk, devices, params):
         tuple(dataclasses.astuple(initial)),
         chunk,
         tuple(d.id for d in devices),
+        bool(relay),
     )
     hit = _RUNNER_CACHE.get(key)
     if hit is not None and hit[0] is system:
         return hit[1], 0.0
     t0 = time.perf_counter()
-    fn = chunk_runner(system, options, initial, chunk, devices, on_block=_RELAY)
+    fn = chunk_runner(system, options, initial, chunk, devices, on_block=_RELAY if relay else None)
     compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
     dt = time.perf_counter() - t0
     if len(_RUNNER_CACHE) > 8:
@@ -474,14 +478,17 @@ class _Spec:
     seed: int
     uncertainty: Any = None
 
-    def compute(self, first: int, n: int, devices: Sequence[Any]) -> tuple[dict, float]:
-        """Columns of runs ``first .. first + n - 1`` and the compile seconds it took."""
+    def compute(
+        self, first: int, n: int, devices: Sequence[Any], relay: bool = False
+    ) -> tuple[dict, float]:
+        """Columns of runs ``first .. first + n - 1`` and the compile seconds it took;
+        ``relay``: the program reports its blocks to the progress relay."""
         if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
             spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
             return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
         run_chunk, compile_s = _compiled_runner(
-            self.system, self.options, self.initial, self.chunk, devices, params
+            self.system, self.options, self.initial, self.chunk, devices, params, relay
         )
         key = jax.random.PRNGKey(self.seed)
         raw, extra = run_chunk(params, key, _start(first))
@@ -510,7 +517,8 @@ def _execute(
     compile_s = 0.0
     computed = 0
     if cluster is None:
-        results: Iterable = (spec.compute(first, n, devices) for first, n in tasks)
+        relay = progress is not None
+        results: Iterable = (spec.compute(first, n, devices, relay) for first, n in tasks)
         if progress is not None:  # within a chunk: the engine reports each envelope block
             sizes = iter([n for _, n in tasks])
             results = _within_chunks(results, sizes, progress, lambda: done + computed, total, t0)

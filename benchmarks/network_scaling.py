@@ -60,32 +60,9 @@ def _system(N, family):
 
 def _problem(system, params, horizon, tail):
     """The baselines' :class:`~benchmarks.problem.Problem` for this system."""
-    from benchmarks.problem import Problem
+    from benchmarks.problem import problem_from
 
-    fp = params.formation
-    f64 = lambda a: np.array(a, dtype=np.float64)  # noqa: E731
-    return Problem(
-        A=f64(system.A),
-        B=f64(system.B),
-        F=f64(system.F),
-        S=f64(system.S),
-        S_true=f64(params.S_true),
-        L1=f64(system.L1),
-        L2=f64(system.L2),
-        Bbar=f64(system.Bbar),
-        c=float(params.c),
-        K=f64(params.K),
-        Lo=f64(params.observer_gain),
-        gamma=float(params.gamma),
-        phases=f64(fp["phases"]),
-        radius=float(fp["radius"]),
-        omega=float(fp["omega"]),
-        horizon=float(horizon),
-        tail=float(tail),
-        obs_dt=0.05,
-        system=system,
-        params=params,
-    )
+    return problem_from(system, params, horizon, tail)
 
 
 @contextlib.contextmanager

@@ -201,6 +201,11 @@ def make_problem(
             formjax.paper_model(), graph, formjax.paper_formation(n_followers)
         )
         params = system.make_params(ex.params.c, ex.params.K, ex.params.observer_gain)
+    return problem_from(system, params, horizon, tail, obs_dt)
+
+
+def problem_from(system, params, horizon: float, tail: float, obs_dt: float = 0.05) -> Problem:
+    """The :class:`Problem` (float64 NumPy copies of the matrices) of any paper-type system."""
     fp = params.formation
     f64 = lambda a: np.array(a, dtype=np.float64)  # noqa: E731
     return Problem(

@@ -726,16 +726,12 @@ def _pilot_program(system, o: EngineOptions):
     notebook that tries many gains on one system compiles each pilot step once, not once
     per gain. Only the bound and the flag leave the program: XLA drops the other metrics.
     """
-    key = (id(system), o)
-    hit = _PILOT_FNS.get(key)
-    if hit is not None and hit[0] is system:
-        return hit[1]
-    eng = BatchEngine(system, o)
-    fn = jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
-    if len(_PILOT_FNS) > 64:
-        _PILOT_FNS.clear()
-    _PILOT_FNS[key] = (system, fn)
-    return fn
+
+    def build():
+        eng = BatchEngine(system, o)
+        return jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
+
+    return _memo(_PILOT_FNS, system, (id(system), o), build)
 
 
 def _pilot_bounds(system, params, o, dt, Y0, graphs):
@@ -786,20 +782,31 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
+def _memo(store: dict, system, key, build, limit: int = 64):
+    """``store[key]``, built by ``build()`` on a miss. Keys start with ``id(system)``; the
+    system itself is kept beside the value, so an id reused by a new object is a miss. The
+    store is emptied past ``limit`` entries."""
+    hit = store.get(key)
+    if hit is not None and hit[0] is system:
+        return hit[1]
+    out = build()
+    if len(store) > limit:
+        store.clear()
+    store[key] = (system, out)
+    return out
+
+
 def _cached(fn):
     """Memoise a step choice per (system, options, params, initial, seed) in the process:
     sweeps, resumed studies and repeated studies of one scenario pay for one pilot."""
 
     def wrapper(system, params, options, *, initial=None, seed=0):
         key = (id(system), options, _digest(params), repr(initial), int(seed))
-        hit = _STEP_CACHE.get(key)
-        if hit is not None and hit[0] is system:
-            return hit[1]
-        out = fn(system, params, options, initial=initial, seed=seed)
-        if len(_STEP_CACHE) > 64:
-            _STEP_CACHE.clear()
-        _STEP_CACHE[key] = (system, out)
-        return out
+
+        def build():
+            return fn(system, params, options, initial=initial, seed=seed)
+
+        return _memo(_STEP_CACHE, system, key, build)
 
     wrapper.__doc__, wrapper.__name__ = fn.__doc__, fn.__name__
     return wrapper

@@ -1097,6 +1097,9 @@ class BatchEngine:
         system: the static problem data (closed over: a constant of the compiled program).
         options: :class:`EngineOptions` with ``dt`` resolved (see ``EngineOptions.resolve``).
         params: unused; kept for compatibility.
+        on_block: progress hook, ``on_block(blocks_done, blocks_total)`` on the host.
+        max_reports: call ``on_block`` at most this often per :meth:`run` (evenly spaced,
+            always after the last block); None: after every envelope block.
 
     :meth:`run` integrates a ``(D, B)`` block, :meth:`run_single` one ``(D,)`` run; both are
     pure functions of ``params`` (a traced pytree: new c, K, observer gain, gamma, S_true or
@@ -1110,6 +1113,7 @@ class BatchEngine:
         params=None,
         *,
         on_block: Callable[[int, int], None] | None = None,
+        max_reports: int | None = None,
     ):
         if options.dt is None:
             raise ValueError("`options.dt` is None; call options.resolve(system, params) first")
@@ -1118,6 +1122,9 @@ class BatchEngine:
         # envelope block of a run() (once per device when sharded); it reads no result, so
         # the numbers are those of an engine without it
         self.on_block = on_block
+        # at most this many on_block calls per run() (None: after every block); each host
+        # callback is a round trip through Python on the device's thread
+        self.max_reports = max_reports
         integ = options.integrator
         if integ == "auto":
             integ = options.integrator_for(system)
@@ -1644,6 +1651,11 @@ class BatchEngine:
         carry = (state0, self._init_metrics(ne0, nf0, nw0, uu0))
         envs, yss = [], []
         total_blocks = sum(ph.n_blocks for ph in self.phases)
+        stride = max(1, -(-total_blocks // (self.max_reports or total_blocks)))
+
+        def report(done, marker):
+            jax.debug.callback(self._report_block, done, total_blocks, marker)
+
         first_block = 0
         for pi, ph in enumerate(self.phases):
             mpb = K // ph.k_obs
@@ -1661,7 +1673,9 @@ class BatchEngine:
                 nes = jnp.moveaxis(nes, 0, 1).reshape(nes.shape[1], -1)  # (B, K)
                 if self.on_block is not None:
                     # the block's output as an operand orders the call after the block
-                    jax.debug.callback(self._report_block, first + b, total_blocks, nes[0, 0])
+                    done = first + b + 1
+                    due = (done % stride == 0) | (done == total_blocks)
+                    jax.lax.cond(due, report, lambda _d, _m: None, done, nes[0, 0])
                 return carry, (jnp.max(nes, axis=1), nes if o.record_error_norm else None)
 
             if o.checkpoint:
@@ -1708,8 +1722,8 @@ class BatchEngine:
             error_norm=err_norm,
         )
 
-    def _report_block(self, index, total, _marker) -> None:
-        self.on_block(int(index) + 1, int(total))
+    def _report_block(self, done, total, _marker) -> None:
+        self.on_block(int(done), int(total))
 
     def run_single(self, params: Params, y0, graph=None, *, tables=None) -> RawMetrics:
         """One run (``y0`` of shape (D,)): :meth:`run` on a block of one, batch axis dropped."""

@@ -72,6 +72,9 @@ __all__ = [
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 DEFAULT_CHUNK = 2048
+# progress reports per chunk and device inside a chunk program (each is a host callback:
+# one per envelope block cost 40-60 % of a 10,000-run study's time on two devices)
+REPORTS_PER_CHUNK = 16
 FORMAT = "formjax-montecarlo-2"
 
 
@@ -203,10 +206,12 @@ def chunk_runner(
     devices: Sequence[Any] | None = None,
     *,
     on_block: Callable[[int, int], None] | None = None,
+    max_reports: int | None = None,
 ) -> Callable:
     """A jitted ``f(params, key, start) -> (RawMetrics, extra)`` for runs ``start ..
     start + chunk - 1``; ``start`` is the first run id as a ``(hi, lo)`` uint32 pair
-    (:func:`_start`). ``on_block`` is the engine's progress hook (:class:`BatchEngine`).
+    (:func:`_start`). ``on_block`` and ``max_reports`` are the engine's progress hook
+    (:class:`BatchEngine`).
 
     Sampling happens inside the program (:func:`run_key` per run; with ``initial.graphs``
     every run also draws its own digraph from the key stream ``GRAPH_STREAM`` and
@@ -216,7 +221,7 @@ def chunk_runner(
     sampled columns: ``disturbance_amplitude`` (max_i ||w_i(0)||) and, with per-run graphs,
     ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
     """
-    engine = BatchEngine(system, options, on_block=on_block)
+    engine = BatchEngine(system, options, on_block=on_block, max_reports=max_reports)
     devices = list(devices) if devices is not None else [jax.local_devices()[0]]
     nd = len(devices)
     if chunk % (nd * SIMD_PAD):
@@ -318,7 +323,8 @@ def _compiled_runner(system, options, initial, chunk, devices, params, relay=Fal
     if hit is not None and hit[0] is system:
         return hit[1], 0.0
     t0 = time.perf_counter()
-    fn = chunk_runner(system, options, initial, chunk, devices, on_block=_RELAY if relay else None)
+    hook = dict(on_block=_RELAY, max_reports=REPORTS_PER_CHUNK) if relay else {}
+    fn = chunk_runner(system, options, initial, chunk, devices, **hook)
     compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
     dt = time.perf_counter() - t0
     if len(_RUNNER_CACHE) > 8:

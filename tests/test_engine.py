@@ -140,6 +140,16 @@ def test_progress_hook_reports_every_block_and_changes_no_number(paper, short_en
     for name in batch._fields:
         if getattr(batch, name) is not None:
             np.testing.assert_array_equal(getattr(batch, name), getattr(out, name), err_msg=name)
+    # at most max_reports calls, evenly spaced, the last after the last block
+    few = []
+    eng3 = BatchEngine(
+        paper.system, short_engine.options, on_block=lambda d, t: few.append(d), max_reports=3
+    )
+    out3 = jax.jit(eng3.run)(paper.params, Y0)
+    jax.effects_barrier()
+    stride = -(-total // 3)
+    assert sorted(few) == sorted({*range(stride, total + 1, stride), total}), few
+    np.testing.assert_array_equal(out3.ultimate_bound, batch.ultimate_bound)
 
 
 def test_rk4_kernel_layouts_agree_and_are_bitwise_in_the_batch(paper, block5):

@@ -12,12 +12,21 @@ digraph up to N = 64. For each N:
   probe of 16 runs, while a probe finishes within ``--cap`` seconds.
 
 Reported: the compile time of one chunk program, the exponential kernel's per-study setup
-(its matrix functions, computed once per study and excluded from runs/s), runs/s, and ns
-per run per follower per simulated second; for the bounded-degree family a least-squares
-fit ``cost = a N^p`` of the per-run cost (p <= 1: at most linear). The step is fixed per
-integrator (ETDRK4 0.25 s; RK4 0.6 x its stability bound from a power-iteration estimate
-of M's spectral radius, the same for the C and numba kernels), so the table measures the
-kernels, not the step choice. formjax runs on one XLA device; C and numba on all cores.
+(its matrix functions, computed once per study and excluded from runs/s), runs/s, ns per
+run per follower per simulated second and ns per step per follower; the largest modulus
+of an eigenvalue of L1 and the largest in-degree (the RK4 stability step is inversely
+proportional to the first); for the bounded-degree family least-squares fits
+``cost = a N^p`` of the cost per run and of the cost per step (p <= 1: at most linear).
+The step is fixed per integrator (ETDRK4 0.25 s; RK4 0.6 x its stability bound from a
+power-iteration estimate of M's spectral radius, the same for the C and numba kernels), so
+the table measures the kernels, not the step choice. formjax runs on one XLA device; C and
+numba on all cores.
+
+Time caps: an entry's runs are cut (powers of two, at least 16) so that it integrates at
+most ``--work`` follower-steps, and so that its projected time (from the cost per
+follower-step of the last entry of the same kind) stays under ``--entry-cap``; an entry
+whose 16-run projection is over the cap is not run and is listed as such. A call that
+takes more than 2 s is timed once (no warm-up call), shorter ones twice (the best is kept).
 
 Run: ``PYTHONPATH=. python benchmarks/network_scaling.py [--quick] [--out DIR]``
 (--quick stops at N = 64).
@@ -85,7 +94,39 @@ def _rk4_dt(system, params, obs_dt):
     return obs_dt / max(1, math.ceil(obs_dt / h))
 
 
-def measure(N, family, kernel="auto", horizon=10.0, tail=5.0, runs=None):
+def _kind(integ, D, kernel):
+    """Which kernel runs: "exp", "dense" (RK4 on the dense linear form) or "network"."""
+    if integ == "exp":
+        return "exp"
+    return "dense" if D <= _dense_max() and kernel != "network" else "network"
+
+
+def _projected_s(hint, runs, N, steps, size):
+    """Seconds of one call from ``hint = (ns per follower-step, size)`` of an earlier entry
+    of the same kind; ``size``: D for the dense kernels (their cost per follower-step grows
+    like D), edges / N for the network kernel (like the in-degree)."""
+    ns, size0 = hint
+    return 1e-9 * ns * max(1.0, size / size0) * runs * N * steps
+
+
+def _timed(comp, *args):
+    """Seconds of one call (two calls, the best kept, when the first takes under 2 s) and
+    the output of the last call."""
+    t = time.perf_counter()
+    out = jax.block_until_ready(comp(*args))
+    wall = time.perf_counter() - t
+    if wall < 2.0:
+        t = time.perf_counter()
+        out = jax.block_until_ready(comp(*args))
+        wall = min(wall, time.perf_counter() - t)
+    return wall, out
+
+
+def measure(
+    N, family, kernel="auto", horizon=10.0, tail=5.0, runs=None, work=6e7, cap=120.0, hints=None
+):
+    """One formjax entry. ``hints``: kind -> (ns per follower-step, size) of the last entry
+    of that kind, for the time cap (:func:`_projected_s`; updated with this entry's)."""
     import formjax
     from formjax.engine import BatchEngine, EngineOptions, flatten_state, state_size
 
@@ -95,12 +136,47 @@ def measure(N, family, kernel="auto", horizon=10.0, tail=5.0, runs=None):
     base = EngineOptions(horizon=horizon, tail=tail)
     integ = "rk4" if kernel == "network" else base.integrator_for(system)
     dt = 0.25 if integ == "exp" else _rk4_dt(system, params, base.obs_dt)
-    opts = EngineOptions(horizon=horizon, tail=tail, dt=dt, integrator=integ)
+    steps = round(horizon / dt)
+    D = state_size(system)
+    adj = np.asarray(system.adjacency)
+    edges = int(np.count_nonzero(adj))
+    kind = _kind(integ, D, kernel)
+    size = edges / N if kind == "network" else D
     runs = runs or int(max(64, min(4096, 65536 // N)))
+    while runs > 16 and runs * N * steps > work:
+        runs //= 2
+    hints = {} if hints is None else hints
+    proj = None
+    if kind in hints:
+        proj = _projected_s(hints[kind], runs, N, steps, size)
+        while runs > 16 and proj > cap:
+            runs //= 2
+            proj = _projected_s(hints[kind], runs, N, steps, size)
+    lam = float(np.max(np.abs(np.linalg.eigvals(np.asarray(system.L1, np.float64)))))
+    row = dict(
+        N=N,
+        family=family,
+        kernel=kernel,
+        D=D,
+        edges=edges,
+        max_in_degree=int(np.max(np.count_nonzero(adj[1:], axis=1))),
+        lambda_max_L1=lam,
+        integrator=integ,
+        laplacian=kind,
+        dt=dt,
+        steps=steps,
+        runs=runs,
+        projected_s=proj,
+    )
+    rk4_dt = dt if integ == "rk4" else _rk4_dt(system, params, base.obs_dt)
+    if proj is not None and proj > cap:
+        row["skipped"] = f"projected {proj:.0f} s for {runs} runs > --entry-cap {cap:g} s"
+        return row, None
     key = jax.random.PRNGKey(0)
     Y0 = jax.vmap(lambda i: flatten_state(system, formjax.sample_run(key, i, system)))(
         jax.numpy.arange(runs)
     ).T
+    opts = EngineOptions(horizon=horizon, tail=tail, dt=dt, integrator=integ)
     ctx = _network_kernel() if kernel == "network" else contextlib.nullcontext()
     with ctx:
         eng = BatchEngine(system, opts)
@@ -113,36 +189,24 @@ def measure(N, family, kernel="auto", horizon=10.0, tail=5.0, runs=None):
         t = time.perf_counter()
         comp = f.lower(params, Y0, tables).compile()
         compile_s = time.perf_counter() - t
-    jax.block_until_ready(comp(params, Y0, tables))
-    t = time.perf_counter()
-    ub = jax.block_until_ready(comp(params, Y0, tables))
-    wall = time.perf_counter() - t
-    edges = int(np.count_nonzero(system.adjacency))
-    if integ == "exp":
-        lap = "dense (matrix functions)"
-    elif state_size(system) <= _dense_max() and kernel != "network":
-        lap = "dense linear form"
+    wall, ub = _timed(comp, params, Y0, tables)
+    if kind == "network":
+        kind_txt = f"network, {eng.laplacian}"
     else:
-        lap = f"network, {eng.laplacian}"
-    row = dict(
-        N=N,
-        family=family,
-        kernel=kernel,
-        D=state_size(system),
-        edges=edges,
-        integrator=integ,
-        laplacian=lap,
-        dt=dt,
-        runs=runs,
+        kind_txt = {"exp": "dense (matrix functions)", "dense": "dense linear form"}[kind]
+    row.update(
+        laplacian=kind_txt,
         compile_s=compile_s,
         setup_s=setup_s,
         wall_s=wall,
         runs_per_s=runs / wall,
         ns_per_run_follower_s=1e9 * wall / (runs * N * horizon),
+        ns_per_step_follower=1e9 * wall / (runs * N * steps),
         us_per_run=1e6 * wall / runs,
+        us_per_step_run=1e6 * wall / (runs * steps),
         finite=bool(np.all(np.isfinite(np.asarray(ub)))),
     )
-    rk4_dt = dt if integ == "rk4" else _rk4_dt(system, params, base.obs_dt)
+    hints[kind] = (row["ns_per_step_follower"], size)
     return row, (system, params, Y0, rk4_dt, np.asarray(ub))
 
 
@@ -174,13 +238,17 @@ def measure_baseline(name, system, params, Y0, dt, ub, horizon=10.0, tail=5.0, p
     out = np.asarray(run())
     wall = time.perf_counter() - t
     N = system.n_followers
+    steps = round(horizon / dt)
     return dict(
         N=N,
         kernel=name,
         runs=len(y0s),
+        dt=dt,
+        steps=steps,
         wall_s=wall,
         runs_per_s=len(y0s) / wall,
         ns_per_run_follower_s=1e9 * wall / (len(y0s) * N * horizon),
+        ns_per_step_follower=1e9 * wall / (len(y0s) * N * steps),
         us_per_run=1e6 * wall / len(y0s),
         max_rel_diff_vs_formjax=float(
             np.max(np.abs(out - ub[: len(y0s)]) / np.abs(ub[: len(y0s)]))
@@ -188,11 +256,74 @@ def measure_baseline(name, system, params, Y0, dt, ub, horizon=10.0, tail=5.0, p
     )
 
 
-def _fit(rows):
+def _fit(rows, key="us_per_run"):
     x = np.log([r["N"] for r in rows])
-    y = np.log([r["us_per_run"] for r in rows])
+    y = np.log([r[key] for r in rows])
     p, _ = np.polyfit(x, y, 1)
-    return dict(exponent=float(p), points=[r["N"] for r in rows])
+    return dict(exponent=float(p), points=[r["N"] for r in rows], of=key)
+
+
+def _fits(rows):
+    """Fits ``a N^p`` of the cost per run, per step, of the steps and of lambda_max(L1)."""
+    rnd = [r for r in rows if r["family"] == "random" and "skipped" not in r]
+    groups = {}
+    net = [r for r in rnd if r["laplacian"].startswith("network")]
+    groups["network RK4"] = net
+    groups["network RK4, N >= 16"] = [r for r in net if r["N"] >= 16]
+    groups["auto"] = [r for r in rnd if r["kernel"] == "auto"]
+    fit = {}
+    for name, g in groups.items():
+        if len(g) < 3:
+            continue
+        for key, label in (
+            ("us_per_run", "per run"),
+            ("us_per_step_run", "per step"),
+            ("steps", "steps"),
+            ("lambda_max_L1", "lambda_max(L1)"),
+        ):
+            fit[f"{name}: {label}"] = _fit(g, key)
+    return fit
+
+
+def _base_projection(prev, N, steps):
+    """Projected seconds of a baseline probe from its last probe ``(N, steps, wall)``: the
+    C and numba kernels loop over the dense Laplacian, ~N^2 per step."""
+    N0, steps0, wall0 = prev
+    return wall0 * (N / N0) ** 2 * (steps / steps0)
+
+
+def _table(rows, base_rows, fit):
+    lines = [
+        "| family | N | D | edges | max in-deg | lambda_max(L1) | kernel | dt | runs | compile s "
+        "| setup s | runs/s | ns/run/follower/s | ns/step/follower |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        head = (
+            f"| {r['family']} | {r['N']} | {r['D']} | {r['edges']} | {r['max_in_degree']} | "
+            f"{r['lambda_max_L1']:.1f} | {r['kernel']}: {r['integrator']} ({r['laplacian']}) | "
+            f"{r['dt']:.4g} | {r['runs']} |"
+        )
+        if "skipped" in r:
+            lines.append(head + f" not run: {r['skipped']} | | | | |")
+            continue
+        lines.append(
+            head + f" {r['compile_s']:.1f} | {r['setup_s']:.1f} | {r['runs_per_s']:.3g} | "
+            f"{r['ns_per_run_follower_s']:,.0f} | {r['ns_per_step_follower']:.0f} |"
+        )
+    for b in base_rows:
+        head = f"| {b['family']} | {b['N']} | | | | | {b['kernel']} RK4 (all cores) |"
+        if "skipped" in b:
+            lines.append(head + f" {b['dt']:.4g} | | not run: {b['skipped']} | | | | |")
+            continue
+        lines.append(
+            head + f" {b['dt']:.4g} | {b['runs']} | | | {b['runs_per_s']:.3g} | "
+            f"{b['ns_per_run_follower_s']:,.0f} | {b['ns_per_step_follower']:.0f} |"
+        )
+    lines.append("")
+    for k, v in fit.items():
+        lines.append(f"fit {k} ~ N^{v['exponent']:.2f} (N = {v['points']})")
+    return lines
 
 
 def main(argv=None):
@@ -201,78 +332,60 @@ def main(argv=None):
     ap.add_argument(
         "--cap", type=float, default=60.0, help="largest projected seconds of a baseline probe"
     )
+    ap.add_argument(
+        "--entry-cap", type=float, default=120.0, help="largest projected seconds of a call"
+    )
+    ap.add_argument(
+        "--work", type=float, default=6e7, help="largest follower-steps of a formjax entry"
+    )
     ap.add_argument("--no-baselines", action="store_true")
-    ap.add_argument("--sizes", default=None, help="comma-separated N (random family only)")
+    ap.add_argument("--sizes", default=None, help="comma-separated N (random family)")
+    ap.add_argument("--complete", default=None, help="comma-separated N (complete digraph)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "local" / "network_scaling"))
     args = ap.parse_args(argv)
     sizes = [4, 16, 64] if args.quick else [4, 16, 64, 256, 1024]
     complete = [4, 16, 64]
-    if args.sizes:
-        sizes, complete = [int(x) for x in args.sizes.split(",")], []
+    if args.sizes is not None or args.complete is not None:
+        sizes = [int(x) for x in (args.sizes or "").split(",") if x]
+        complete = [int(x) for x in (args.complete or "").split(",") if x]
     rows, base_rows = [], []
-    alive = {"numba": not args.no_baselines, "c": not args.no_baselines}
-    last = {}
+    hints = {}
     for fam, Ns in (("random", sizes), ("complete", complete)):
+        last = {}
         for N in Ns:
-            r, ctx = measure(N, fam)
+            kw = dict(work=args.work, cap=args.entry_cap, hints=hints)
+            r, ctx = measure(N, fam, **kw)
             rows.append(r)
             print(json.dumps(r), flush=True)
             if fam == "random" and not r["laplacian"].startswith("network"):
-                r2, _ = measure(N, fam, kernel="network")
+                r2, _ = measure(N, fam, kernel="network", **kw)
                 rows.append(r2)
                 print(json.dumps(r2), flush=True)
-            for name in ("numba", "c"):
+            for name in () if args.no_baselines else ("numba", "c"):
+                if ctx is None:
+                    break
+                dt = ctx[3]
+                steps = round(10.0 / dt)
                 prev = last.get(name)
-                # the baselines loop over the dense Laplacian: cost ~ N^2 per run
-                if prev is not None and prev[1] * (N / prev[0]) ** 2 > args.cap:
-                    alive[name] = False
-                if not alive[name]:
-                    continue
-                b = measure_baseline(name, *ctx[:4], ctx[4])
-                if b is None:
-                    alive[name] = False
-                    continue
+                proj = None if prev is None else _base_projection(prev, N, steps)
+                if proj is not None and proj > args.cap:
+                    b = dict(N=N, kernel=name, dt=dt, steps=steps, projected_s=proj)
+                    b["skipped"] = f"projected {proj:.0f} s > --cap {args.cap:g} s"
+                else:
+                    b = measure_baseline(name, *ctx[:4], ctx[4])
+                    if b is None:
+                        continue
+                    last[name] = (N, steps, b["wall_s"])
                 b["family"] = fam
                 base_rows.append(b)
-                last[name] = (N, b["wall_s"])
                 print(json.dumps(b), flush=True)
-        alive = {"numba": not args.no_baselines, "c": not args.no_baselines}
-        last = {}
-    rnd = [r for r in rows if r["family"] == "random"]
-    fit = {}
-    net = [r for r in rnd if r["laplacian"].startswith("network")]
-    if len(net) >= 3:
-        fit["network RK4"] = _fit(net)
-        big = [r for r in net if r["N"] >= 16]
-        if len(big) >= 3:
-            fit["network RK4, N >= 16"] = _fit(big)
-    auto = [r for r in rnd if r["kernel"] == "auto"]
-    if len(auto) >= 3:
-        fit["auto"] = _fit(auto)
+    fit = _fits(rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "network_scaling.json").write_text(
-        json.dumps(dict(rows=rows, baselines=base_rows, fit=fit), indent=1)
+        json.dumps(dict(rows=rows, baselines=base_rows, fit=fit, load=os.getloadavg()), indent=1)
     )
-    lines = [
-        "| family | N | D | edges | kernel | dt | compile s | setup s | runs/s "
-        "| ns/run/follower/s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['family']} | {r['N']} | {r['D']} | {r['edges']} | {r['kernel']}: "
-            f"{r['integrator']} ({r['laplacian']}) | {r['dt']:.4g} | {r['compile_s']:.1f} | "
-            f"{r['setup_s']:.1f} | {r['runs_per_s']:.1f} | {r['ns_per_run_follower_s']:.1f} |"
-        )
-    for b in base_rows:
-        lines.append(
-            f"| {b['family']} | {b['N']} | | | {b['kernel']} RK4 ({b['runs']} runs) | | | | "
-            f"{b['runs_per_s']:.1f} | {b['ns_per_run_follower_s']:.1f} |"
-        )
-    lines.append("")
-    for k, v in fit.items():
-        lines.append(f"fit cost per run ~ N^{v['exponent']:.2f} ({k}, N = {v['points']})")
+    lines = _table(rows, base_rows, fit)
     (out / "network_scaling.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

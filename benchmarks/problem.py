@@ -41,6 +41,8 @@ class Problem:
         c, K (m, n), Lo (s, n), gamma: gains and Lipschitz scale.
         phases (N,), radius, omega: the ring formation
             ``d_i = r [sin(w t + th_i) - cos(w t + th_i); 2 sin(w t + th_i)]``.
+        formation_fn: None (the ring) or any other formation, ``t (..., 1) -> (d, d')``
+            each ``(..., N, n)``, written in NumPy (see ``benchmarks/generic_forcing.py``).
         horizon, tail, obs_dt: integrate on [0, horizon]; observe ||e|| on the grid
             ``horizon - tail + k obs_dt``.
     """
@@ -63,6 +65,7 @@ class Problem:
     horizon: float = 60.0
     tail: float = 20.0
     obs_dt: float = 0.05
+    formation_fn: object = dataclasses.field(default=None, repr=False, compare=False)
     system: object = dataclasses.field(default=None, repr=False, compare=False)
     params: object = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -106,7 +109,10 @@ class Problem:
     # --- formation -------------------------------------------------------------------
 
     def formation(self, t):
-        """(d, d') at time t, each (N, n); the ring of Section 5 (n = 2)."""
+        """(d, d') at time t, each (N, n); the ring of Section 5 (n = 2) unless
+        ``formation_fn`` is given (t broadcasts on leading axes, with a trailing axis 1)."""
+        if self.formation_fn is not None:
+            return self.formation_fn(t)
         ang = self.omega * t + self.phases
         sa, ca = np.sin(ang), np.cos(ang)
         d = self.radius * np.stack([sa - ca, 2.0 * sa], axis=-1)
@@ -204,10 +210,17 @@ def make_problem(
     return problem_from(system, params, horizon, tail, obs_dt)
 
 
-def problem_from(system, params, horizon: float, tail: float, obs_dt: float = 0.05) -> Problem:
-    """The :class:`Problem` (float64 NumPy copies of the matrices) of any paper-type system."""
-    fp = params.formation
+def problem_from(
+    system, params, horizon: float, tail: float, obs_dt: float = 0.05, formation_fn=None
+) -> Problem:
+    """The :class:`Problem` (float64 NumPy copies of the matrices) of any paper-type system;
+    ``formation_fn``: the NumPy form of a formation other than the ring (then the ring's
+    phases, radius and omega are NaN)."""
     f64 = lambda a: np.array(a, dtype=np.float64)  # noqa: E731
+    if formation_fn is None:
+        fp = params.formation
+    else:
+        fp = dict(phases=np.full(system.n_followers, np.nan), radius=np.nan, omega=np.nan)
     return Problem(
         A=f64(system.A),
         B=f64(system.B),
@@ -227,6 +240,7 @@ def problem_from(system, params, horizon: float, tail: float, obs_dt: float = 0.
         horizon=float(horizon),
         tail=float(tail),
         obs_dt=float(obs_dt),
+        formation_fn=formation_fn,
         system=system,
         params=params,
     )

@@ -68,10 +68,7 @@ def reference_bounds(problem, y0s, rtol: float = 1e-11, atol: float = 1e-11) -> 
 
     def rhs(t, yflat):
         Y = yflat.reshape(R, dim)
-        ang = p.omega * t + p.phases
-        sa, ca = np.sin(ang), np.cos(ang)
-        d = p.radius * np.stack([sa - ca, 2.0 * sa], axis=1)
-        dd = p.radius * p.omega * np.stack([ca + sa, 2.0 * ca], axis=1)
+        d, dd = p.formation(t)  # (N, n) each
         v = (dd - d @ p.A.T) @ p.Bbar.T
         out = Y @ M.T + (Dz @ d.ravel() + Dv @ v.ravel())[None, :]
         out[:, sin_rows] += p.gamma * np.sin(Y[:, sin_rows])

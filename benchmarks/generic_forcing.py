@@ -101,8 +101,9 @@ def ramp_problem(horizon=60.0, tail=20.0, **ramp):
     )
 
 
-def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, log=print):
-    """Interleaved timings and the accuracy gate (see the module docstring); a dict."""
+def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, ring_ref=None, log=print):
+    """Interleaved timings and the accuracy gate (see the module docstring); a dict.
+    ``ring_ref``: DOP853 bounds of the ring on the first ``check`` runs, if known."""
     import os
 
     import jax
@@ -118,7 +119,8 @@ def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, log=print)
         return {"skipped": why}
     probs = {"ramp": ramp_problem(), "ring": make_problem()}
     y0s = probs["ring"].initial_states(runs)  # the same runs for every entry
-    out = dict(runs=runs, reps=reps, dt=dt, rk4_dt=rk4_dt, ramp=RAMP, load_start=os.getloadavg())
+    out = dict(runs=runs, reps=reps, check_runs=check, dt=dt, rk4_dt=rk4_dt, ramp=RAMP)
+    out["load_start"] = os.getloadavg()
     entries, compile_s = {}, {}
     for name, p in probs.items():
         fj = FormjaxEntry(
@@ -133,7 +135,10 @@ def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, log=print)
         entries[f"C RK4 {name}"] = lambda ck=ck, tab=tab: ck.bounds(y0s, rk4_dt, tab, threads=1)
     out["formjax_compile_s"] = compile_s
     t = time.perf_counter()
-    refs = {k: reference_bounds(p, y0s[:check]) for k, p in probs.items()}
+    refs = {"ramp": reference_bounds(probs["ramp"], y0s[:check])}
+    if ring_ref is None:
+        ring_ref = reference_bounds(probs["ring"], y0s[:check])
+    refs["ring"] = np.asarray(ring_ref)[:check]
     out["reference_s"] = time.perf_counter() - t
     err = {}
     for k, f in entries.items():  # warm-up call, and the accuracy gate

@@ -8,6 +8,8 @@ digraph up to N = 64. For each N:
   most ``EXP_MAX_STATE`` entries; RK4 on the dense linear form up to
   ``RK4_DENSE_MAX_STATE``; the RK4 network kernel, linear in the edges, above);
 * ``network``: the RK4 network kernel at every N (random family), for the fit;
+* ``exp`` (``--exp-too``): the exponential kernel on the complete digraphs where auto
+  picks RK4 (a stiff problem: the RK4 step is ~1/lambda_max(L1), ETDRK4's is not);
 * the numba and C RK4 kernels of ``benchmarks/baselines`` (dense Laplacian loops) on a
   probe of 16 runs, while a probe finishes within ``--cap`` seconds.
 
@@ -134,7 +136,7 @@ def measure(
     ex = formjax.paper_example()
     params = system.make_params(ex.params.c, ex.params.K, ex.params.observer_gain)
     base = EngineOptions(horizon=horizon, tail=tail)
-    integ = "rk4" if kernel == "network" else base.integrator_for(system)
+    integ = {"network": "rk4", "exp": "exp"}.get(kernel) or base.integrator_for(system)
     dt = 0.25 if integ == "exp" else _rk4_dt(system, params, base.obs_dt)
     steps = round(horizon / dt)
     D = state_size(system)
@@ -275,12 +277,10 @@ def _fits(rows):
     for name, g in groups.items():
         if len(g) < 3:
             continue
-        for key, label in (
-            ("us_per_run", "per run"),
-            ("us_per_step_run", "per step"),
-            ("steps", "steps"),
-            ("lambda_max_L1", "lambda_max(L1)"),
-        ):
+        keys = [("us_per_run", "per run"), ("us_per_step_run", "per step")]
+        if name.startswith("network"):  # one integrator: its step follows lambda_max(L1)
+            keys += [("steps", "steps"), ("lambda_max_L1", "lambda_max(L1)")]
+        for key, label in keys:
             fit[f"{name}: {label}"] = _fit(g, key)
     return fit
 
@@ -339,6 +339,12 @@ def main(argv=None):
         "--work", type=float, default=6e7, help="largest follower-steps of a formjax entry"
     )
     ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument(
+        "--exp-too",
+        action="store_true",
+        help="also the exponential kernel on complete digraphs where auto picks RK4 (its "
+        "per-study setup is O(D^3): minutes at D = 386)",
+    )
     ap.add_argument("--sizes", default=None, help="comma-separated N (random family)")
     ap.add_argument("--complete", default=None, help="comma-separated N (complete digraph)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "local" / "network_scaling"))
@@ -357,8 +363,13 @@ def main(argv=None):
             r, ctx = measure(N, fam, **kw)
             rows.append(r)
             print(json.dumps(r), flush=True)
+            extra = []
             if fam == "random" and not r["laplacian"].startswith("network"):
-                r2, _ = measure(N, fam, kernel="network", **kw)
+                extra.append("network")
+            if args.exp_too and fam == "complete" and r["integrator"] != "exp":
+                extra.append("exp")
+            for kernel in extra:
+                r2, _ = measure(N, fam, kernel=kernel, **kw)
                 rows.append(r2)
                 print(json.dumps(r2), flush=True)
             for name in () if args.no_baselines else ("numba", "c"):

@@ -558,7 +558,7 @@ def parse(argv=None):
         "--only",
         nargs="*",
         default=None,
-        help="sections: formjax scipy numpy numba c diffrax expint scaling gradient limit",
+        help="sections: formjax scipy numpy numba c diffrax expint scaling gradient limit generic",
     )
     return ap.parse_args(argv)
 
@@ -581,8 +581,9 @@ def main(argv=None) -> int:
         "scaling",
         "gradient",
         "limit",
+        "generic",
     ]
-    quick = ["formjax", "numpy", "c", "expint", "gradient"]
+    quick = ["formjax", "numpy", "c", "expint", "gradient", "generic"]
     sections = set(args.only or (quick if args.quick else full))
     runs = args.runs or (1000 if args.quick else 10_000)
     info = machine_info()
@@ -649,6 +650,13 @@ def main(argv=None) -> int:
         from benchmarks.gradient import gradient_report
 
         extra["gradient"] = gradient_report(p, quick=args.quick)
+    if "generic" in sections:
+        from benchmarks.generic_forcing import generic_report
+
+        # the first runs of the main table; the ring's reference is the one above
+        extra["generic_forcing"] = generic_report(
+            runs=min(runs, 2048), check=8, ring_ref=ref[:8], log=log
+        )
     if "scaling" in sections:
         from benchmarks.scaling import scaling_report
 
@@ -742,6 +750,19 @@ def report_md(res, table):
             f"reverse {g['reverse']['compile_s']:.1f} s, forward mode "
             f"{g['forward_mode']['compile_s']:.1f} s.",
         ]
+    gf = res.get("generic_forcing")
+    if gf and "skipped" not in gf:
+        err = ", ".join(f"{k} {v:.1e}" for k, v in gf["max_rel_err_vs_dop853"].items())
+        L += [
+            "",
+            f"Generic forcing (`benchmarks/generic_forcing.py`: the ring's radius ramps 1 -> 2 "
+            f"with a tanh profile, {gf['runs']} runs, {gf['reps']} interleaved repetitions, 1 "
+            f"thread each): formjax ETDRK4 / C RK4 = {gf['formjax_over_c_rk4_ramp_wall']:.2f} "
+            f"(wall), {gf['formjax_over_c_rk4_ramp_cpu']:.2f} (CPU); on the ring "
+            f"{gf['formjax_over_c_rk4_ring_wall']:.2f} / {gf['formjax_over_c_rk4_ring_cpu']:.2f}; "
+            f"formjax ramp / ring {gf['formjax_ramp_over_ring_wall']:.2f}. Max relative error "
+            f"vs DOP853 on {gf['check_runs']} runs: {err}.",
+        ]
     if "scaling" in res:
         sc = res["scaling"]
         L += ["", f"Single run (formjax engine, jitted, 1 run): {sc['single_run_ms']:.2f} ms.", ""]
@@ -813,6 +834,12 @@ def goals(entries, extra):
     out["compile (< 10 s)"] = dict(
         seconds=fj.get("compile_s"), met=fj.get("compile_s") is not None and fj["compile_s"] < 10
     )
+    gf = extra.get("generic_forcing", {})
+    if "formjax_over_c_rk4_ramp_wall" in gf:
+        r = gf["formjax_over_c_rk4_ramp_wall"]
+        out["generic forcing vs C RK4 1 thread (>= 1.5x)"] = dict(
+            ratio=r, cpu_ratio=gf["formjax_over_c_rk4_ramp_cpu"], met=gf["accurate"] and r >= 1.5
+        )
     sc = extra.get("scaling", {})
     if "single_run_ms" in sc:
         out["single run (< 2 ms)"] = dict(ms=sc["single_run_ms"], met=sc["single_run_ms"] < 2)

@@ -40,12 +40,24 @@ def numpy_ref(short):
 
 
 def test_rhs_forms_match_formjax(short):
-    p, y0 = short
+    _check_rhs_forms(*short, np.random.default_rng(0).uniform(0, 10, 3))
+
+
+def test_generic_formation_rhs_forms_match_formjax():
+    # the tanh-ramped ring of benchmarks/generic_forcing.py: its NumPy closed form (the
+    # C kernel's tables and the DOP853 reference) against formjax's autodiff rate
+    from benchmarks.generic_forcing import ramp_problem
+
+    p = ramp_problem(horizon=2.0, tail=1.0)
+    _check_rhs_forms(p, np.zeros((3, p.dim)), [0.7, 44.2, 46.1])
+
+
+def _check_rhs_forms(p, y0, times):
     rng = np.random.default_rng(0)
     M, Dz, Dv, sin_idx = linear_form(p)
-    for k in range(3):
+    for k, t in enumerate(times):
         y = y0[k] + rng.normal(size=p.dim)
-        t = float(rng.uniform(0, 10))
+        t = float(t)
         st = formjax.State(*(np.asarray(a) for a in p.split(y)))
         want = np.concatenate(
             [np.ravel(a) for a in formjax.vector_field(t, st, (p.system, p.params))]

@@ -2,7 +2,8 @@
 
 Families: random digraphs with a spanning tree rooted at the leader and mean in-degree
 about 3 (``random_spanning_digraph`` with extra-edge probability 2 / N), and the complete
-digraph up to N = 64. For each N:
+digraph up to N = 64; with ``--indeg3``, random digraphs in which every follower hears
+exactly 3 nodes (bounded in-degree, so a bounded RK4 stability step). For each N:
 
 * ``auto``: the kernel ``integrator="auto"`` picks (ETDRK4 while the stacked state has at
   most ``EXP_MAX_STATE`` entries; RK4 on the dense linear form up to
@@ -64,9 +65,26 @@ def _system(N, family):
         np.fill_diagonal(adj, 0.0)
         adj[0] = 0.0
         graph = Graph(adj)
+    elif family == "indeg3":
+        graph = Graph(_in_degree_3(N, seed=N))
     else:
         graph = random_spanning_digraph(N, extra_edge_prob=min(1.0, 2.0 / N), seed=N)
     return FormationSystem(paper_model(), graph, paper_formation(N))
+
+
+def _in_degree_3(N, seed):
+    """Adjacency of a random digraph in which every follower hears exactly min(3, N) nodes:
+    its parent in a random spanning tree rooted at the leader, and distinct random others
+    (a bounded-degree family: |lambda(L1)| <= 6 by Gershgorin's theorem)."""
+    rng = np.random.default_rng(seed)
+    adj = np.zeros((N + 1, N + 1))
+    order = rng.permutation(np.arange(1, N + 1))
+    for k, i in enumerate(order):
+        adj[i, rng.choice(np.concatenate([[0], order[:k]]))] = 1.0  # the tree edge
+    for i in range(1, N + 1):
+        others = np.setdiff1d(np.arange(N + 1), [i, *np.nonzero(adj[i])[0]])
+        adj[i, rng.choice(others, size=min(2, len(others)), replace=False)] = 1.0
+    return adj
 
 
 def _problem(system, params, horizon, tail):
@@ -267,18 +285,19 @@ def _fit(rows, key="us_per_run"):
 
 def _fits(rows):
     """Fits ``a N^p`` of the cost per run, per step, of the steps and of lambda_max(L1)."""
-    rnd = [r for r in rows if r["family"] == "random" and "skipped" not in r]
     groups = {}
-    net = [r for r in rnd if r["laplacian"].startswith("network")]
-    groups["network RK4"] = net
-    groups["network RK4, N >= 16"] = [r for r in net if r["N"] >= 16]
-    groups["auto"] = [r for r in rnd if r["kernel"] == "auto"]
+    for fam in ("random", "indeg3"):
+        rnd = [r for r in rows if r["family"] == fam and "skipped" not in r]
+        net = [r for r in rnd if r["laplacian"].startswith("network")]
+        groups[f"{fam}, network RK4"] = net
+        groups[f"{fam}, network RK4, N >= 16"] = [r for r in net if r["N"] >= 16]
+        groups[f"{fam}, auto"] = [r for r in rnd if r["kernel"] == "auto"]
     fit = {}
     for name, g in groups.items():
         if len(g) < 3:
             continue
         keys = [("us_per_run", "per run"), ("us_per_step_run", "per step")]
-        if name.startswith("network"):  # one integrator: its step follows lambda_max(L1)
+        if "network" in name:  # one integrator: its step follows lambda_max(L1)
             keys += [("steps", "steps"), ("lambda_max_L1", "lambda_max(L1)")]
         for key, label in keys:
             fit[f"{name}: {label}"] = _fit(g, key)
@@ -347,6 +366,9 @@ def main(argv=None):
     )
     ap.add_argument("--sizes", default=None, help="comma-separated N (random family)")
     ap.add_argument("--complete", default=None, help="comma-separated N (complete digraph)")
+    ap.add_argument(
+        "--indeg3", default="", help="comma-separated N (every follower hears exactly 3 nodes)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "local" / "network_scaling"))
     args = ap.parse_args(argv)
     sizes = [4, 16, 64] if args.quick else [4, 16, 64, 256, 1024]
@@ -356,7 +378,8 @@ def main(argv=None):
         complete = [int(x) for x in (args.complete or "").split(",") if x]
     rows, base_rows = [], []
     hints = {}
-    for fam, Ns in (("random", sizes), ("complete", complete)):
+    indeg3 = [int(x) for x in args.indeg3.split(",") if x]
+    for fam, Ns in (("random", sizes), ("complete", complete), ("indeg3", indeg3)):
         last = {}
         for N in Ns:
             kw = dict(work=args.work, cap=args.entry_cap, hints=hints)
@@ -364,7 +387,7 @@ def main(argv=None):
             rows.append(r)
             print(json.dumps(r), flush=True)
             extra = []
-            if fam == "random" and not r["laplacian"].startswith("network"):
+            if fam != "complete" and not r["laplacian"].startswith("network"):
                 extra.append("network")
             if args.exp_too and fam == "complete" and r["integrator"] != "exp":
                 extra.append("exp")

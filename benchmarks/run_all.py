@@ -797,8 +797,14 @@ def goals(entries, extra):
 
     fj = best(lambda e: e["family"] == "formjax")
     out = {}
+    gf = extra.get("generic_forcing", {})
+    if "formjax_over_c_rk4_ramp_wall" in gf:
+        r = gf["formjax_over_c_rk4_ramp_wall"]
+        out["generic forcing vs C RK4 1 thread (>= 1.5x)"] = dict(
+            ratio=r, cpu_ratio=gf["formjax_over_c_rk4_ramp_cpu"], met=gf["accurate"] and r >= 1.5
+        )
     if fj is None:
-        return {"error": "no accurate formjax entry"}
+        return {"error": "no accurate formjax entry", **out}
     for key, pred, target in (
         ("vs scipy loop (>= 1000x)", lambda e: e["family"] == "scipy", 1000),
         ("vs NumPy batch (>= 10x)", lambda e: e["family"] == "numpy", 10),
@@ -834,12 +840,6 @@ def goals(entries, extra):
     out["compile (< 10 s)"] = dict(
         seconds=fj.get("compile_s"), met=fj.get("compile_s") is not None and fj["compile_s"] < 10
     )
-    gf = extra.get("generic_forcing", {})
-    if "formjax_over_c_rk4_ramp_wall" in gf:
-        r = gf["formjax_over_c_rk4_ramp_wall"]
-        out["generic forcing vs C RK4 1 thread (>= 1.5x)"] = dict(
-            ratio=r, cpu_ratio=gf["formjax_over_c_rk4_ramp_cpu"], met=gf["accurate"] and r >= 1.5
-        )
     sc = extra.get("scaling", {})
     if "single_run_ms" in sc:
         out["single run (< 2 ms)"] = dict(ms=sc["single_run_ms"], met=sc["single_run_ms"] < 2)

@@ -345,6 +345,43 @@ def _table(rows, base_rows, fit):
     return lines
 
 
+def interleaved_steps(family, sizes, reps=5, horizon=1.0, work=4e6):
+    """Load-robust cost per step of the network kernel: one short program per N, all
+    compiled first, then called in turn ``reps`` times; the best call per N is kept.
+    Returns rows ``(N, steps per simulated second, runs, best ns per step per follower)``."""
+    import formjax
+    from formjax.engine import BatchEngine, EngineOptions, flatten_state
+
+    ex = formjax.paper_example()
+    key = jax.random.PRNGKey(0)
+    progs = []
+    for N in sizes:
+        system = _system(N, family)
+        params = system.make_params(ex.params.c, ex.params.K, ex.params.observer_gain)
+        dt = _rk4_dt(system, params, 0.05)
+        steps = round(horizon / dt)
+        runs = max(16, 2 ** int(math.log2(max(1.0, work / (N * steps)))))
+        Y0 = jax.vmap(lambda i, s=system: flatten_state(s, formjax.sample_run(key, i, s)))(
+            jax.numpy.arange(runs)
+        ).T
+        with _network_kernel():
+            eng = BatchEngine(
+                system,
+                EngineOptions(horizon=horizon, tail=horizon / 2, dt=dt, integrator="rk4"),
+            )
+            f = jax.jit(lambda p, Y, e=eng: e.run(p, Y).ultimate_bound)
+            comp = f.lower(params, Y0).compile()
+        jax.block_until_ready(comp(params, Y0))
+        progs.append((N, steps, runs, comp, params, Y0))
+    best = {N: math.inf for N in sizes}
+    for _ in range(reps):
+        for N, steps, runs, comp, params, Y0 in progs:
+            t = time.perf_counter()
+            jax.block_until_ready(comp(params, Y0))
+            best[N] = min(best[N], 1e9 * (time.perf_counter() - t) / (runs * N * steps))
+    return [(N, steps / horizon, runs, best[N]) for N, steps, runs, *_ in progs]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -369,8 +406,31 @@ def main(argv=None):
     ap.add_argument(
         "--indeg3", default="", help="comma-separated N (every follower hears exactly 3 nodes)"
     )
+    ap.add_argument(
+        "--interleaved",
+        default=None,
+        metavar="FAMILY",
+        help="only the load-robust per-step figures of the network kernel for FAMILY "
+        "(random, indeg3) at --sizes, interleaved in one process, and their fits",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "local" / "network_scaling"))
     args = ap.parse_args(argv)
+    if args.interleaved:
+        Ns = [int(x) for x in (args.sizes or "4,16,64,256,1024").split(",") if x]
+        res = interleaved_steps(args.interleaved, Ns)
+        for N, sps, runs, ns in res:
+            per_run = ns * N * sps * 10.0 / 1e3
+            print(
+                f"{args.interleaved} N = {N}: {sps:.0f} steps/s, {runs} runs, best "
+                f"{ns:.0f} ns/step/follower, {per_run:,.0f} us per 10 s run"
+            )
+        x = np.log([r[0] for r in res])
+        for label, y in (
+            ("per step", [r[3] * r[0] for r in res]),
+            ("per run", [r[3] * r[0] * r[1] for r in res]),
+        ):
+            print(f"fit {label} ~ N^{np.polyfit(x, np.log(y), 1)[0]:.2f} (N = {Ns})")
+        return 0
     sizes = [4, 16, 64] if args.quick else [4, 16, 64, 256, 1024]
     complete = [4, 16, 64]
     if args.sizes is not None or args.complete is not None:

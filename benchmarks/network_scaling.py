@@ -33,6 +33,8 @@ takes more than 2 s is timed once (no warm-up call), shorter ones twice (the bes
 
 Run: ``PYTHONPATH=. python benchmarks/network_scaling.py [--quick] [--out DIR]``
 (--quick stops at N = 64).
+``--interleaved FAMILY``: only the network kernel's cost per step at ``--sizes``, one
+short program per N called in turn (best of 5), which is less sensitive to other load.
 """
 
 from __future__ import annotations

@@ -949,11 +949,43 @@ def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+#: row sums over at most this many columns are element-wise adds (see _row_sum)
+_ROW_SUM_ADDS = 8
+
+
 def _row_sum(x):
-    """Sum over the last axis as a product with ones: XLA:CPU's matrix-vector product gives
-    each row the same operations whatever the number of rows, its reduce does not (rows
-    differ by an ulp from about 512 rows on; measured)."""
-    return _mm(x, jnp.ones(x.shape[-1], x.dtype))
+    """Sum over the last axis of non-negative terms (squares, exponentials), the same
+    operations for every row whatever the number of rows (XLA:CPU's reduce rounds rows
+    differently from about 512 rows on; measured).
+
+    Up to :data:`_ROW_SUM_ADDS` columns: element-wise adds of the columns, in the order of
+    XLA:CPU's matrix-vector product with ones (four lanes ``l`` summing the columns ``4 j + l``,
+    then ``(l0 + l2) + (l1 + l3)``, then the remaining columns; fewer than four columns in
+    sequence), so the sums are bitwise those of the product, which wider rows still use. The
+    adds fuse with their neighbours, where a product with a vector of 1 to 8 ones is a slow
+    kernel of its own. ``max(x, 0)``, which is x for these terms, keeps the multiply that
+    formed a term from being contracted with the add into a multiply-add."""
+    K = x.shape[-1]
+    if K > _ROW_SUM_ADDS:
+        return _mm(x, jnp.ones(K, x.dtype))
+    x = jnp.maximum(x, jnp.zeros((), x.dtype))
+    cols = [x[..., i] for i in range(K)]
+    if K < 4:
+        total = cols[0]
+        for c in cols[1:]:
+            total = total + c
+        return total
+    lanes = cols[:4]
+    for j in range(4, K - K % 4, 4):
+        lanes = [a + c for a, c in zip(lanes, cols[j : j + 4], strict=True)]
+    total = (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
+    rest = cols[K - K % 4 :]
+    if rest:
+        tail = rest[0]
+        for c in rest[1:]:
+            tail = tail + c
+        total = total + tail
+    return total
 
 
 _EXPM_DEGREE = 14

@@ -63,14 +63,22 @@ def _runs_child(sizes, single=True):
 
 def _single_run_ms(p):
     """One jitted run of the example (60 s): ETDRK4 at dt = 0.25 s with its per-study tables
-    computed once (:meth:`BatchEngine.prepare`) and passed in, best of 5."""
+    computed once (:meth:`BatchEngine.prepare`) and passed in, best of 5. The output between
+    step ends is the Hermite interpolant, as in ``ratio.py`` and the C ETDRK4 kernel (at this
+    step it is the more accurate of the two outputs, and the cheaper one)."""
     import jax
     import jax.numpy as jnp
 
     from formjax.engine import BatchEngine, EngineOptions
 
     opts = EngineOptions(
-        horizon=p.horizon, tail=p.tail, obs_dt=p.obs_dt, dt=0.25, integrator="exp", warmup=0.0
+        horizon=p.horizon,
+        tail=p.tail,
+        obs_dt=p.obs_dt,
+        dt=0.25,
+        integrator="exp",
+        warmup=0.0,
+        dense_output="hermite",
     )
     eng = BatchEngine(p.system, opts)
     tables = jax.jit(eng.prepare)(p.params)

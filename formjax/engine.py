@@ -1013,7 +1013,7 @@ def expm(A):
     P = jax.lax.fori_loop(0, _EXPM_DEGREE, horner, eye)
 
     def square(i, P):
-        return jnp.where(i < s, _mm(P, P), P)
+        return jax.lax.cond(i < s, lambda P: _mm(P, P), lambda P: P, P)
 
     return jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, P)
 
@@ -1252,8 +1252,8 @@ class BatchEngine:
             taus.append(ph.dt / 2)
             if ph.k_obs > 1 and not ph.hermite:
                 taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)]
-        phis = jax.vmap(lambda tau: jnp.stack(_phi_functions(M * tau, k=4)))(
-            jnp.asarray(taus, dtype)
+        phis = jax.lax.map(
+            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
         )
         steps, i = [], 1
         for ph in self.phases:

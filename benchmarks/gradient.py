@@ -6,7 +6,9 @@ Loss: the mean over a batch of runs of the engine's smooth surrogate of the ulti
 differentiable path the tuning code uses. Parameters: the coupling gain c and gamma (kappa of
 Theorem 1 is not a simulation parameter: it only enters the certificate, so the
 simulation's gradient is with respect to c and gamma). Reverse mode with
-``checkpoint=True`` (envelope blocks recomputed), forward mode with ``jax.jacfwd``.
+``checkpoint=True`` (envelope blocks recomputed), forward mode with ``jax.jacfwd``. ETDRK4 at
+dt = 0.25 s with the Hermite output between step ends, as in ``ratio.py`` and the single run
+of ``scaling.py``.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def gradient_report(p, quick=False):
         dt=0.25,
         integrator="exp",
         warmup=0.0,
+        dense_output="hermite",
     ).resolve(p.system, p.params, check=False)
     eng = BatchEngine(p.system, opts)
     Y0 = jnp.asarray(p.initial_states(runs).T)

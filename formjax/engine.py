@@ -949,11 +949,43 @@ def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+#: row sums over at most this many columns are element-wise adds (see _row_sum)
+_ROW_SUM_ADDS = 8
+
+
 def _row_sum(x):
-    """Sum over the last axis as a product with ones: XLA:CPU's matrix-vector product gives
-    each row the same operations whatever the number of rows, its reduce does not (rows
-    differ by an ulp from about 512 rows on; measured)."""
-    return _mm(x, jnp.ones(x.shape[-1], x.dtype))
+    """Sum over the last axis of non-negative terms (squares, exponentials), the same
+    operations for every row whatever the number of rows (XLA:CPU's reduce rounds rows
+    differently from about 512 rows on; measured).
+
+    Up to :data:`_ROW_SUM_ADDS` columns: element-wise adds of the columns, in the order of
+    XLA:CPU's matrix-vector product with ones (four lanes ``l`` summing the columns ``4 j + l``,
+    then ``(l0 + l2) + (l1 + l3)``, then the remaining columns; fewer than four columns in
+    sequence), so the sums are bitwise those of the product, which wider rows still use. The
+    adds fuse with their neighbours, where a product with a vector of 1 to 8 ones is a slow
+    kernel of its own. ``max(x, 0)``, which is x for these terms, keeps the multiply that
+    formed a term from being contracted with the add into a multiply-add."""
+    K = x.shape[-1]
+    if K > _ROW_SUM_ADDS:
+        return _mm(x, jnp.ones(K, x.dtype))
+    x = jnp.maximum(x, jnp.zeros((), x.dtype))
+    cols = [x[..., i] for i in range(K)]
+    if K < 4:
+        total = cols[0]
+        for c in cols[1:]:
+            total = total + c
+        return total
+    lanes = cols[:4]
+    for j in range(4, K - K % 4, 4):
+        lanes = [a + c for a, c in zip(lanes, cols[j : j + 4], strict=True)]
+    total = (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
+    rest = cols[K - K % 4 :]
+    if rest:
+        tail = rest[0]
+        for c in rest[1:]:
+            tail = tail + c
+        total = total + tail
+    return total
 
 
 _EXPM_DEGREE = 14
@@ -981,7 +1013,7 @@ def expm(A):
     P = jax.lax.fori_loop(0, _EXPM_DEGREE, horner, eye)
 
     def square(i, P):
-        return jnp.where(i < s, _mm(P, P), P)
+        return jax.lax.cond(i < s, lambda P: _mm(P, P), lambda P: P, P)
 
     return jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, P)
 
@@ -1227,8 +1259,8 @@ class BatchEngine:
             taus.append(ph.dt / 2)
             if ph.k_obs > 1 and not ph.hermite:
                 taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)]
-        phis = jax.vmap(lambda tau: jnp.stack(_phi_functions(M * tau, k=4)))(
-            jnp.asarray(taus, dtype)
+        phis = jax.lax.map(
+            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
         )
         steps, i = [], 1
         for ph in self.phases:

@@ -37,6 +37,51 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+# --- scheduling on the two xdist workers (pyproject: ``-n 2 --dist loadgroup``) ----------
+# Each test file is one group, so that its module-scoped fixtures compile once, except that
+# each notebook (a fresh kernel compiling its own programs) is a group of its own. Groups are
+# handed out in collection order (xdist's reordering by test count is switched off), and the
+# collection puts the longest groups first, so the two workers end together. The order is
+# from measured durations (slowest first); a file not listed runs after these.
+_SLOW_FIRST = (
+    "test_notebook_runs_at_small_sizes[05_distributed_protocol]",
+    "tests/test_engine.py",
+    "test_notebook_runs_at_small_sizes[04_own_system_robustness]",
+    "tests/test_engine_graphs.py",
+    "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",
+    "tests/test_cluster.py",
+    "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
+    "tests/test_montecarlo.py",
+    "test_notebook_runs_at_small_sizes[01_paper_example]",
+    "tests/test_scenario.py",
+    "tests/test_adaptive.py",
+    "tests/test_tuning.py",
+    "tests/test_uncertainty.py",
+    "tests/test_design.py",
+    "tests/test_store.py",
+    "tests/test_synthesis.py",
+)
+
+
+def _group(item) -> str:
+    if getattr(item, "originalname", None) == "test_notebook_runs_at_small_sizes":
+        return item.name
+    return item.nodeid.split("::")[0]
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist >= 3.6 sorts by test count
+        config.option.loadscopereorder = False
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    rank = {g: i for i, g in enumerate(_SLOW_FIRST)}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    items.sort(key=lambda item: rank.get(_group(item), len(rank)))  # stable: file order kept
+
+
 @pytest.fixture
 def key():
     """A fixed PRNG key."""

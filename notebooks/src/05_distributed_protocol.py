@@ -49,9 +49,11 @@ SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
 HORIZON, TAIL = (10.0, 5.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
 RUNS = 8 if SMALL else 1024  # runs on the paper's graph
 GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
-# shared by both batched engines; small sizes use fixed steps (a smoke test: the step choice
-# on a pilot batch is what the default sizes run)
-OPTIONS = fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=0.025 if SMALL else None)
+# shared by both batched engines; small sizes use fixed, unchecked steps (a smoke test: the
+# step choice on a pilot batch is what the default sizes run)
+OPTIONS = fj.EngineOptions(
+    horizon=HORIZON, tail=TAIL, dt=0.025 if SMALL else None, check_dt=not SMALL
+)
 ADAPTIVE_DT = 0.0125 if SMALL else None  # still checked on every run (Richardson estimate)
 # the adaptive kernel's integrator: DOP853 (fewer steps) at default sizes; RK4 at small
 # sizes, where compiling the 12-stage step would cost more than the integration

@@ -52,7 +52,9 @@ _SLOW_FIRST = (
     "tests/test_cluster.py",
     "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
     "tests/test_montecarlo.py",
+    "tests/test_statistics.py",
     "test_notebook_runs_at_small_sizes[01_paper_example]",
+    "tests/test_theorem1.py",
     "tests/test_scenario.py",
     "tests/test_adaptive.py",
     "tests/test_tuning.py",
@@ -60,6 +62,8 @@ _SLOW_FIRST = (
     "tests/test_design.py",
     "tests/test_store.py",
     "tests/test_synthesis.py",
+    "tests/test_simulate.py",
+    "tests/test_x64.py",
 )
 
 

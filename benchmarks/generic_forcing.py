@@ -113,6 +113,7 @@ def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, ring_ref=N
     from benchmarks.baselines.reference import reference_bounds
     from benchmarks.formjax_entry import FormjaxEntry
     from benchmarks.problem import make_problem
+    from benchmarks.ratio import interleaved_rates
 
     why = available()
     if why is not None:
@@ -149,14 +150,7 @@ def generic_report(runs=2048, reps=3, check=8, dt=0.25, rk4_dt=0.025, ring_ref=N
             err[k] = float("inf")
     out["max_rel_err_vs_dop853"] = err
     out["ramp_vs_ring_bound_change"] = float(np.max(np.abs(refs["ramp"] / refs["ring"] - 1)))
-    wall = {k: [] for k in entries}
-    cpu = {k: [] for k in entries}
-    for _ in range(reps):
-        for k, f in entries.items():
-            t, c = time.perf_counter(), time.process_time()
-            f()
-            wall[k].append(runs / (time.perf_counter() - t))
-            cpu[k].append(runs / (time.process_time() - c))
+    wall, cpu = interleaved_rates(entries, runs, reps)
     out["runs_per_s_wall"], out["runs_per_cpu_s"] = wall, cpu
     for label, tab in (("wall", wall), ("cpu", cpu)):
         for name in probs:

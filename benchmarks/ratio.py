@@ -26,6 +26,21 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 
+def interleaved_rates(entries, runs, reps):
+    """Time each of ``entries`` (name -> call computing ``runs`` runs) in turn, ``reps``
+    times: ``(wall, cpu)``, each name -> runs/s per repetition, by wall time and per
+    CPU-second of this process."""
+    wall = {k: [] for k in entries}
+    cpu = {k: [] for k in entries}
+    for _ in range(reps):
+        for k, f in entries.items():
+            t, c = time.perf_counter(), time.process_time()
+            f()
+            wall[k].append(runs / (time.perf_counter() - t))
+            cpu[k].append(runs / (time.process_time() - c))
+    return wall, cpu
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=2048)
@@ -66,14 +81,7 @@ def main(argv=None):
     fub = ubs["formjax exp"]
     for k, ub in list(ubs.items())[1:]:
         print(f"{k}: max rel. diff. to formjax {np.max(np.abs(ub / fub - 1)):.2e}")
-    rates = {k: [] for k in entries}
-    cpu = {k: [] for k in entries}
-    for _ in range(a.reps):
-        for k, f in entries.items():
-            t, c = time.perf_counter(), time.process_time()
-            f()
-            rates[k].append(a.runs / (time.perf_counter() - t))
-            cpu[k].append(a.runs / (time.process_time() - c))
+    rates, cpu = interleaved_rates(entries, a.runs, a.reps)
     for k in entries:
         print(
             f"{k:16s} runs/s wall "

@@ -81,10 +81,11 @@ __all__ = [
 #: runs per block are padded to a multiple of this (see BatchEngine.run)
 SIMD_PAD = 8
 
-#: the "auto" integrator uses the exponential kernel up to this stacked state size D; its
-#: per-study matrix functions cost O(D^3) (a 4D x 4D exponential), which outweighs its
-#: cheaper runs above about this size for studies of a few thousand runs (measured)
-EXP_MAX_STATE = 256
+#: the "auto" integrator uses the exponential kernel up to this stacked state size D. Its
+#: per-study matrix functions cost O(D^3) (:func:`_phi_functions`: 2-3 s at D = 386, where
+#: it ran 15x (random digraph, N = 64) to 127x (complete digraph) as many runs/s as RK4;
+#: 16 s at D = 1,538 (N = 256), for 5x, and the step choice prepares three step sizes)
+EXP_MAX_STATE = 512
 
 #: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
 #: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)
@@ -1019,15 +1020,57 @@ def expm(A):
 
 
 def _phi_functions(Mh, k=3):
-    """``[exp(Mh), phi_1(Mh), .., phi_k(Mh)]`` from one exponential of a block matrix."""
-    D = Mh.shape[0]
-    n = (k + 1) * D
-    big = jnp.zeros((n, n), Mh.dtype).at[:D, :D].set(Mh)
-    eye = jnp.eye(D, dtype=Mh.dtype)
-    for j in range(k):
-        big = big.at[j * D : (j + 1) * D, (j + 1) * D : (j + 2) * D].set(eye)
-    E = expm(big)
-    return [E[:D, j * D : (j + 1) * D] for j in range(k + 1)]
+    """``[exp(Mh), phi_1(Mh), .., phi_k(Mh)]`` by scaling and squaring of the phi functions
+    themselves, on D x D matrices (traceable, differentiable like :func:`expm`).
+
+    With ``s`` chosen as in :func:`expm` (``||Mh / 2^s||_1 <= 0.5``), the Taylor series
+    ``phi_j(z) = sum_i z^i / (i + j)!`` to degree 14 (truncation below 3e-17) from one set of
+    powers of z, then s doublings ``phi_j(2 z) = 2^-j [phi_0(z) phi_j(z) + sum_{l=1..j}
+    phi_l(z) / (j - l)!]``, each one product ``phi_0 [phi_0 | .. | phi_k]``. About 14 + s
+    products of D x D matrices, where the exponential of the ((k + 1) D)-square block matrix
+    that holds the same functions costs (k + 1)^3 = 125 times more per product (k = 4):
+    this is what makes the exponential kernel's per-study setup affordable at D in the
+    hundreds."""
+    D = Mh.shape[-1]
+    dt = Mh.dtype
+    norm = jnp.max(jnp.sum(jnp.abs(Mh), axis=-2))
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS)
+    X = Mh / jnp.exp2(s)
+    eye = jnp.eye(D, dtype=dt)
+
+    def power(P, _):
+        P = _mm(X, P)
+        return P, P
+
+    _, Ps = jax.lax.scan(power, eye, None, length=_EXPM_DEGREE)
+    Ps = jnp.concatenate([eye[None], Ps], axis=0)  # X^0 .. X^14
+    coef = np.array(
+        [[1.0 / math.factorial(i + j) for i in range(_EXPM_DEGREE + 1)] for j in range(k + 1)]
+    )
+    # highest powers first: the small terms are summed before the large ones
+    phis = jnp.einsum(
+        "ji,iab->jab",
+        jnp.asarray(coef[:, ::-1], dt),
+        Ps[::-1],
+        precision=jax.lax.Precision.HIGHEST,
+    )
+    inv_fact = [1.0 / math.factorial(i) for i in range(k + 1)]
+
+    def double(ps):
+        prods = _mm(ps[0], jnp.concatenate(list(ps), axis=1))  # (D, (k + 1) D)
+        out = [prods[:, :D]]
+        for j in range(1, k + 1):
+            acc = prods[:, j * D : (j + 1) * D]
+            for l in range(1, j + 1):
+                acc = acc + inv_fact[j - l] * ps[l]
+            out.append(acc * (0.5**j))
+        return jnp.stack(out)
+
+    def square(i, ps):
+        return jax.lax.cond(i < s, double, lambda ps: ps, ps)
+
+    phis = jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, phis)
+    return [phis[j] for j in range(k + 1)]
 
 
 def _double_phis(p):

@@ -56,6 +56,40 @@ def test_expm_matches_scipy():
         np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14 * max(1.0, np.abs(ref).max()))
 
 
+def _phis_scipy(A, k):
+    """phi_0..k(A) from scipy's expm of the block matrix [[A, I, 0..], [0, 0, I ..], ..]."""
+    D = A.shape[0]
+    big = np.zeros(((k + 1) * D, (k + 1) * D))
+    big[:D, :D] = A
+    for j in range(k):
+        big[j * D : (j + 1) * D, (j + 1) * D : (j + 2) * D] = np.eye(D)
+    E = scipy.linalg.expm(big)
+    return [E[:D, j * D : (j + 1) * D] for j in range(k + 1)]
+
+
+def test_phi_functions_match_scipy_and_their_derivative_finite_differences(paper):
+    """The phi functions by their own scaling and squaring, against scipy's exponential of
+    the block matrix: the example's M h (1-norm 12 to 1,228), a stiff random matrix, zero."""
+    from formjax.engine import _phi_functions
+
+    M = np.asarray(linear_form(paper.system, paper.params).M)
+    rng = np.random.default_rng(5)
+    cases = [M * h for h in (0.01, 0.125, 0.25, 1.0)]
+    cases += [(rng.normal(size=(30, 30)) - 30 * np.eye(30)) * 0.5, np.zeros((4, 4))]
+    f = jax.jit(lambda A: jnp.stack(_phi_functions(A, k=4)))
+    for A in cases:
+        got = np.asarray(f(jnp.asarray(A)))
+        for g, r in zip(got, _phis_scipy(A, 4), strict=True):
+            assert np.max(np.abs(g - r)) <= 1e-12 * max(1.0, np.abs(r).max())
+    # forward-mode derivative in a direction, against a central difference
+    A, dA = M * 0.25, rng.normal(size=M.shape) * 0.1
+    _, tan = jax.jvp(f, (jnp.asarray(A),), (jnp.asarray(dA),))
+    eps = 1e-6
+    fd = (np.asarray(f(jnp.asarray(A + eps * dA))) - np.asarray(f(jnp.asarray(A - eps * dA))))
+    fd /= 2 * eps
+    assert np.max(np.abs(np.asarray(tan) - fd)) <= 1e-6 * np.abs(fd).max()
+
+
 # --- fast sine -------------------------------------------------------------------------
 
 

@@ -272,6 +272,7 @@ def test_engine_help_states_the_engine_defaults():
 
     o = EngineOptions()
     assert (_args.OBS_DT, _args.ENVELOPE_DT) == (o.obs_dt, o.envelope_dt)
+    assert _args.EXP_MAX_STATE == EXP_MAX_STATE
     helps = {a.dest: a.help for a in dict(_subparsers())["montecarlo"]._actions}
     rtol = f"{o.rtol:.0e}".replace("e-0", "e-")  # 1e-5
     for fact in (f"{o.obs_dt:g} s", f"{o.envelope_dt:g} s", rtol, f"first {o.pilot_runs} runs"):

@@ -197,6 +197,7 @@ def require(ok: bool, option: str, message: str) -> None:
 
 OBS_DT = 0.05  # the engine's observation step (EngineOptions.obs_dt)
 ENVELOPE_DT = 0.5  # the engine's envelope block (EngineOptions.envelope_dt): divides the horizon
+EXP_MAX_STATE = 512  # the engine's EXP_MAX_STATE: "auto" picks ETDRK4 up to this state size
 
 VALIDATORS = {
     f.__name__: f
@@ -248,7 +249,9 @@ def _help(spec: dict, engine: bool) -> str:
         parts.append(spec["engine_help"])
     if "more" in spec:
         parts.append(spec["more"])
-    text = "; ".join(parts).format(obs_dt=f"{OBS_DT:g}", envelope_dt=f"{ENVELOPE_DT:g}")
+    text = "; ".join(parts).format(
+        obs_dt=f"{OBS_DT:g}", envelope_dt=f"{ENVELOPE_DT:g}", exp_max_state=EXP_MAX_STATE
+    )
     return text.replace("%", "%%")  # argparse formats help strings with %
 
 

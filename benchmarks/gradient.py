@@ -81,12 +81,29 @@ def gradient_report(p, quick=False):
     out["forward_mode"] = dict(
         seconds=tm, compile_s=cm, ratio_to_forward=tm / tf, grad=[float(g) for g in g_fwd]
     )
+    # forward mode one direction at a time: gamma does not enter the matrix functions, so
+    # its jvp skips their tangents (jacfwd's batched tangents carry c's and gamma's together)
+
+    def per_direction(c, gamma):
+        _, dc = jax.jvp(lambda x: loss(x, gamma), (c,), (jnp.ones_like(c),))
+        _, dg = jax.jvp(lambda x: loss(c, x), (gamma,), (jnp.ones_like(gamma),))
+        return dc, dg
+
+    cs, ts, g_sep = _timed(jax.jit(per_direction), c0, g0)
+    out["forward_mode_per_direction"] = dict(
+        seconds=ts, compile_s=cs, ratio_to_forward=ts / tf, grad=[float(g) for g in g_sep]
+    )
+    ref = np.array(out["forward_mode"]["grad"])
     out["modes_agree_rel"] = float(
-        np.max(np.abs(np.array(out["reverse"]["grad"]) / np.array(out["forward_mode"]["grad"]) - 1))
+        max(
+            np.max(np.abs(np.array(out[m]["grad"]) / ref - 1))
+            for m in ("reverse", "forward_mode_per_direction")
+        )
     )
     print(
         f"gradient: forward {tf:.2f} s, reverse {tr:.2f} s (x{tr / tf:.2f}), forward mode "
-        f"{tm:.2f} s (x{tm / tf:.2f}), {runs} runs",
+        f"{tm:.2f} s (x{tm / tf:.2f}), one jvp per parameter {ts:.2f} s (x{ts / tf:.2f}), "
+        f"{runs} runs",
         flush=True,
     )
     return out

@@ -745,7 +745,9 @@ def report_md(res, table):
             f"reverse mode {g['reverse']['seconds']:.3f} s "
             f"(x{g['reverse']['ratio_to_forward']:.2f}); "
             f"forward mode {g['forward_mode']['seconds']:.3f} s "
-            f"(x{g['forward_mode']['ratio_to_forward']:.2f}); modes agree to "
+            f"(x{g['forward_mode']['ratio_to_forward']:.2f}); one jvp per parameter "
+            f"{g['forward_mode_per_direction']['seconds']:.3f} s "
+            f"(x{g['forward_mode_per_direction']['ratio_to_forward']:.2f}); modes agree to "
             f"{g['modes_agree_rel']:.1e}. Compile: forward {g['forward']['compile_s']:.1f} s, "
             f"reverse {g['reverse']['compile_s']:.1f} s, forward mode "
             f"{g['forward_mode']['compile_s']:.1f} s.",

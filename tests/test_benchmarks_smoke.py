@@ -114,3 +114,25 @@ def test_bench_command_reports_missing_checkout(tmp_path, monkeypatch):
     assert _cmd_bench.find_script() == ROOT / "benchmarks" / "run_all.py"
     with pytest.raises(FileNotFoundError, match=r"has no benchmarks/run_all\.py"):
         _cmd_bench.find_script(tmp_path)
+
+
+def test_profile_step_sums_the_per_step_thunks(tmp_path, capsys):
+    from benchmarks.profile_step import main
+
+    out = main(
+        [
+            "--runs",
+            "8",
+            "--metrics",
+            "bound",
+            "--horizon",
+            "3",
+            "--top",
+            "3",
+            "--trace-dir",
+            str(tmp_path),
+        ]
+    )
+    assert out["thunks"] >= 3 and 0 < out["traced_s"]
+    assert Path(out["trace"]).is_file() and str(tmp_path) in out["trace"]
+    assert "thunks run once per step" in capsys.readouterr().out

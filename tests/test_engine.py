@@ -85,7 +85,7 @@ def test_phi_functions_match_scipy_and_their_derivative_finite_differences(paper
     A, dA = M * 0.25, rng.normal(size=M.shape) * 0.1
     _, tan = jax.jvp(f, (jnp.asarray(A),), (jnp.asarray(dA),))
     eps = 1e-6
-    fd = (np.asarray(f(jnp.asarray(A + eps * dA))) - np.asarray(f(jnp.asarray(A - eps * dA))))
+    fd = np.asarray(f(jnp.asarray(A + eps * dA))) - np.asarray(f(jnp.asarray(A - eps * dA)))
     fd /= 2 * eps
     assert np.max(np.abs(np.asarray(tan) - fd)) <= 1e-6 * np.abs(fd).max()
 

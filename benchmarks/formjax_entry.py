@@ -19,7 +19,25 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FormjaxEntry", "balanced_chunk", "run_child"]
+__all__ = ["FormjaxEntry", "balanced_chunk", "exp_options", "run_child"]
+
+
+def exp_options(p, **extra):
+    """:class:`EngineOptions` of the exponential kernel as ``ratio.py`` and the C ETDRK4
+    kernel run it on problem ``p``: dt = 0.25 s, no start-up phase, Hermite output between
+    step ends (``extra``: further fields, e.g. ``soft_temperature``)."""
+    from formjax.engine import EngineOptions
+
+    return EngineOptions(
+        horizon=p.horizon,
+        tail=p.tail,
+        obs_dt=p.obs_dt,
+        dt=0.25,
+        integrator="exp",
+        warmup=0.0,
+        dense_output="hermite",
+        **extra,
+    )
 
 
 def balanced_chunk(runs, devices=1, max_chunk=2048, pad=8):

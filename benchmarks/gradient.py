@@ -43,20 +43,13 @@ def gradient_report(p, quick=False):
     import jax
     import jax.numpy as jnp
 
-    from formjax.engine import BatchEngine, EngineOptions
+    from benchmarks.formjax_entry import exp_options
+    from formjax.engine import BatchEngine
 
     runs = 64 if quick else 256
-    opts = EngineOptions(
-        horizon=p.horizon,
-        tail=p.tail,
-        obs_dt=p.obs_dt,
-        soft_temperature=0.05,
-        checkpoint=True,
-        dt=0.25,
-        integrator="exp",
-        warmup=0.0,
-        dense_output="hermite",
-    ).resolve(p.system, p.params, check=False)
+    opts = exp_options(p, soft_temperature=0.05, checkpoint=True).resolve(
+        p.system, p.params, check=False
+    )
     eng = BatchEngine(p.system, opts)
     Y0 = jnp.asarray(p.initial_states(runs).T)
 

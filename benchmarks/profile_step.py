@@ -39,21 +39,14 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from benchmarks.formjax_entry import exp_options
     from benchmarks.problem import make_problem
-    from formjax.engine import BatchEngine, EngineOptions
+    from formjax.engine import BatchEngine
 
     p = make_problem()
     if a.horizon != p.horizon:
         p = p.with_(horizon=a.horizon, tail=a.horizon / 3)
-    opts = EngineOptions(
-        horizon=p.horizon,
-        tail=p.tail,
-        obs_dt=p.obs_dt,
-        dt=0.25,
-        integrator="exp",
-        warmup=0.0,
-        dense_output="hermite",
-    ).resolve(p.system, p.params, check=False)
+    opts = exp_options(p).resolve(p.system, p.params, check=False)
     eng = BatchEngine(p.system, opts)
     steps = round(p.horizon / opts.dt)
     tables = jax.jit(eng.prepare)(p.params)

@@ -69,17 +69,10 @@ def _single_run_ms(p):
     import jax
     import jax.numpy as jnp
 
-    from formjax.engine import BatchEngine, EngineOptions
+    from benchmarks.formjax_entry import exp_options
+    from formjax.engine import BatchEngine
 
-    opts = EngineOptions(
-        horizon=p.horizon,
-        tail=p.tail,
-        obs_dt=p.obs_dt,
-        dt=0.25,
-        integrator="exp",
-        warmup=0.0,
-        dense_output="hermite",
-    )
+    opts = exp_options(p)
     eng = BatchEngine(p.system, opts)
     tables = jax.jit(eng.prepare)(p.params)
     f = jax.jit(lambda prm, y, tb: eng.run_single(prm, y, tables=tb).ultimate_bound)

@@ -449,6 +449,7 @@ def _metrics(raw: _Raw, options) -> dict[str, np.ndarray]:
                 obs_dt=options.obs_dt,
                 envelope_dt=options.envelope_dt,
                 settle_rtol=options.settle_rtol,
+                growth_factor=options.growth_factor,
                 tube=options.tube,
                 divergence_bound=options.divergence_bound,
             )

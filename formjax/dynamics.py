@@ -21,7 +21,13 @@ import numpy as np
 from ._checks import as_matrix, positive_scalar, warn_if_no_x64
 from ._errors import ShapeError
 from .graph import Graph
-from .model import AgentModel, Formation, check_formation_feasibility, input_decomposition
+from .model import (
+    AgentModel,
+    Formation,
+    check_formation_feasibility,
+    check_true_exosystem,
+    input_decomposition,
+)
 from .stability import check_error_system
 
 __all__ = [
@@ -180,6 +186,7 @@ class FormationSystem(eqx.Module):
             S_true=as_matrix("S_true", self.S if S_true is None else S_true, (s, s)),
             formation=self.formation.params if formation is None else formation,
         )
+        check_true_exosystem(params.S_true)
         check_error_system(self, params)
         return params
 

@@ -316,9 +316,18 @@ class StepChoice(NamedTuple):
     tried: tuple = ()
     note: str = ""
 
+    @property
+    def met(self) -> bool | None:
+        """The accuracy verdict: the estimated error is at most ``rtol`` (None: the error
+        was not estimated, e.g. the stability rule or an unchecked explicit dt)."""
+        if math.isnan(self.estimated_error):
+            return None
+        return bool(self.estimated_error <= self.rtol)
+
     def to_dict(self) -> dict:
         d = self._asdict()
         d["tried"] = [list(t) for t in self.tried]
+        d["met"] = self.met
         return d
 
 
@@ -372,7 +381,14 @@ class EngineOptions:
         envelope_dt: block length of the stored envelope (max of ||e|| per block),
             which gives the settling time; a multiple of ``obs_dt`` dividing the horizon.
         settle_rtol: a run is *settled* when the maximum of ||e|| over the window before
-            the tail is at most ``(1 + settle_rtol)`` times the ultimate bound.
+            the tail and the ultimate bound (the tail's maximum) agree within a factor
+            ``1 + settle_rtol`` either way (neither still shrinking nor rising).
+        growth_factor: a run is *growing* (flagged, and kept out of the statistics) when
+            its ultimate bound exceeds ``growth_factor`` times the maximum over the window
+            before the tail and, within the tail, the maximum over its second half exceeds
+            ``sqrt(growth_factor)`` times that over its first half: the two growth ratios
+            of an error that grows exponentially at the rate ``ln(growth_factor) / tail``
+            (see :mod:`formjax.metrics`).
         tube: settling tube factor: the settling time is when ||e|| enters and stays in
             ``tube * ultimate_bound`` (resolution envelope_dt).
         divergence_bound: a run whose ||e|| or ||w_til|| exceeds it (or turns non-finite)
@@ -409,6 +425,7 @@ class EngineOptions:
     safety: float = 0.95
     envelope_dt: float = 0.5
     settle_rtol: float = 0.05
+    growth_factor: float = 2.0
     tube: float = 1.1
     divergence_bound: float = 1e6
     soft_temperature: float | None = None
@@ -437,10 +454,11 @@ class EngineOptions:
             isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0
         ):
             raise ValueError(f"`dt` must be a finite number > 0, got {self.dt!r}")
-        if self.tail > self.horizon:
+        if self.tail >= self.horizon:
             raise ValueError(
-                f"`tail` = {self.tail} s must not exceed `horizon` = {self.horizon} s "
-                "(the tail window is [horizon - tail, horizon])"
+                f"`tail` = {self.tail} s must be < `horizon` = {self.horizon} s (the tail "
+                "window [horizon - tail, horizon] must start after t = 0, or the ultimate "
+                "bound is the transient's peak)"
             )
         for name, allowed in (
             ("integrator", ("auto", "exp", "rk4")),
@@ -464,6 +482,10 @@ class EngineOptions:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
         if self.soft_temperature is not None and not self.soft_temperature > 0:
             raise ValueError(f"`soft_temperature` must be > 0, got {self.soft_temperature!r}")
+        if not (isinstance(self.growth_factor, int | float) and 1 < self.growth_factor < math.inf):
+            raise ValueError(
+                f"`growth_factor` must be a finite number > 1, got {self.growth_factor!r}"
+            )
         if self.settle_rtol < 0 or self.tube < 1:
             raise ValueError(
                 f"`settle_rtol` must be >= 0 and `tube` >= 1, got {self.settle_rtol}, {self.tube}"
@@ -477,6 +499,26 @@ class EngineOptions:
             )
         if self.dt is not None:
             self._step_layout(self.dt, self.integrator)
+        # an explicit dt is held to max_steps when the options are resolved
+        # (check_max_steps): internal copies at other steps (pilots) are not refused here
+        largest = self._largest_step()
+        if self.dt is None and round(self.horizon / largest) > self.max_steps:
+            raise ValueError(
+                f"`max_steps` = {self.max_steps} allows no step over `horizon` = "
+                f"{self.horizon} s: even the largest step the step choice may take, "
+                f"{largest:g} s, takes {round(self.horizon / largest)} steps; raise "
+                "`max_steps` or shorten the horizon"
+            )
+
+    def _largest_step(self) -> float:
+        """The largest step the step choice may take (:func:`_candidates`): for the
+        exponential integrator a multiple of obs_dt dividing ``envelope_dt``, at most 0.5 s;
+        obs_dt for RK4."""
+        if self.integrator == "rk4" or self.step == "stability":
+            return self.obs_dt
+        K = self.obs_per_block
+        steps = [m * self.obs_dt for m in range(1, K + 1) if K % m == 0]
+        return max([h for h in steps if h <= 0.5] or [self.obs_dt])
 
     # --- grid ---------------------------------------------------------------------------
 
@@ -595,6 +637,7 @@ class EngineOptions:
             return o._resolve_stability(system, params, check)
         if self.dt is None:
             return choose_step(system, params, o, initial=initial, seed=seed)
+        check_max_steps(o, self.dt)
         if integ == "rk4" and rk4_guard and state_size(system) <= 2048:
             h_max = rk4_stability_limit(system, params)
             if self.dt > self.safety * h_max:
@@ -633,6 +676,7 @@ class EngineOptions:
                     f"{h_max:.4g} s of these params (fastest decaying mode of M); use a "
                     "smaller dt (obs_dt / k) or dt=None to choose it automatically"
                 )
+        check_max_steps(self, dt)
         choice = StepChoice(
             "rk4",
             float(dt),
@@ -645,6 +689,18 @@ class EngineOptions:
         return dataclasses.replace(self, dt=dt, integrator="rk4", accuracy=choice)
 
 
+def check_max_steps(options: EngineOptions, dt: float) -> None:
+    """:class:`StepSizeError` when step ``dt`` needs more than ``options.max_steps`` steps
+    per run over the horizon (an explicit dt is held to the same budget as a chosen one)."""
+    steps = round(options.horizon / float(dt))
+    if steps > options.max_steps:
+        raise StepSizeError(
+            f"`dt` = {float(dt):.4g} s needs {steps} steps per run over `horizon` = "
+            f"{options.horizon} s, more than `max_steps` = {options.max_steps}; raise "
+            "`max_steps`, use a larger dt or shorten the horizon"
+        )
+
+
 def _candidates(o: EngineOptions, system, params) -> list[float]:
     """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
     that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
@@ -652,7 +708,11 @@ def _candidates(o: EngineOptions, system, params) -> list[float]:
     K = o.obs_per_block
     out = []
     if o.integrator == "exp":
-        out += [m * o.obs_dt for m in range(K, 1, -1) if K % m == 0 and m * o.obs_dt <= 0.5]
+        out += [
+            m * o.obs_dt
+            for m in range(K, 1, -1)
+            if K % m == 0 and m * o.obs_dt <= 0.5 and m * o.obs_dt * o.max_steps >= o.horizon
+        ]
         k0 = 1
     else:
         h_max = rk4_stability_limit(system, params) if state_size(system) <= 2048 else None
@@ -716,7 +776,16 @@ _PILOT_NEUTRAL = {
     f.name: f.default
     for f in dataclasses.fields(EngineOptions)
     if f.name
-    in ("rtol", "pilot_runs", "max_steps", "check_dt", "step_fraction", "safety", "settle_rtol")
+    in (
+        "rtol",
+        "pilot_runs",
+        "max_steps",
+        "check_dt",
+        "step_fraction",
+        "safety",
+        "settle_rtol",
+        "growth_factor",
+    )
 }
 
 
@@ -835,8 +904,16 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
     o = options
     integ = o.integrator_for(system, getattr(initial, "graphs", None) is not None)
     o = dataclasses.replace(o, integrator=integ)
-    Y0, graphs = _pilot(system, params, o, initial, seed)
     cands = _candidates(o, system, params)
+    if len(cands) < 2:
+        raise StepSizeError(
+            f"`max_steps` = {o.max_steps} allows no step for `horizon` = {o.horizon} s with "
+            f"the {integ} integrator (a step of at least {o.horizon / o.max_steps:.3g} s; the "
+            "step choice needs two candidate steps, the largest "
+            f"{o.obs_per_block * o.obs_dt if integ == 'exp' else o.obs_dt:g} s); raise "
+            "`max_steps` or shorten the horizon"
+        )
+    Y0, graphs = _pilot(system, params, o, initial, seed)
     tried = []
     cache = {}
 

@@ -17,9 +17,24 @@ ultimate_bound_<i>
 previous_window_max
     ``max ||e(t_j)||`` over the window of the same length before the tail,
     ``max(0, j0 - (n_obs - j0)) <= j < j0``.
+tail_growth
+    ``max ||e||`` over the second half of the tail window divided by that over its first
+    half, both from the envelope blocks that lie inside the tail (block b covers
+    ``b K < j <= (b + 1) K``, see settling_time; with an odd count the middle block is in
+    neither half); NaN when the tail holds fewer than two blocks or the run failed.
+growing
+    the run did not fail and its error grows over the tail: ``ultimate_bound >
+    growth_factor * previous_window_max`` and ``tail_growth > sqrt(growth_factor)``. These
+    are two estimates of one exponential growth (over a window length and over half of
+    one), so an error that grows steadily at a rate above ``ln(growth_factor) / tail``
+    trips both, while a burst or noise that raises only one of them does not. A growing
+    run's tail maximum is no ultimate bound (the error has not reached one): growing runs
+    are counted and, like failed runs, excluded from every statistic.
 settled
-    ``previous_window_max <= (1 + settle_rtol) * ultimate_bound`` (the tail maximum is no
-    longer shrinking), and the run did not fail.
+    the run neither failed nor grows, and the tail maximum and the maximum over the window
+    before it agree within a factor ``1 + settle_rtol`` either way:
+    ``previous_window_max <= (1 + settle_rtol) * ultimate_bound`` (no longer shrinking) and
+    ``ultimate_bound <= (1 + settle_rtol) * previous_window_max`` (not rising).
 settling_time
     the end of the last envelope block (length ``envelope_dt``) in which ``||e(t_j)||``
     exceeds ``tube * ultimate_bound``; 0 if none. The envelope of block b is the max of
@@ -43,6 +58,8 @@ NumPy; it is the reference other integrators are compared with.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import numpy as np
@@ -83,17 +100,44 @@ def tail_mask(horizon: float, tail: float, obs_dt: float = 0.05) -> np.ndarray:
     return np.arange(n_obs + 1) >= j0
 
 
+def _tail_blocks(n_obs: int, tail_start: int, obs_per_block: int, n_blocks: int) -> range:
+    """Indices of the envelope blocks that lie inside the tail window (``j >= j0``)."""
+    b0 = -(-(tail_start - 1) // obs_per_block) if tail_start > 0 else 0
+    return range(min(b0, n_blocks), n_blocks)
+
+
+def _growth_flags(env, ub, prev, failed, options):
+    """``(tail_growth, growing, settled)`` per run from the envelope ``(n_blocks, B)`` and
+    the tail and previous-window maxima (the definitions in the module docstring)."""
+    env = np.asarray(env, float)
+    blocks = _tail_blocks(options.n_obs, options.tail_start, options.obs_per_block, env.shape[0])
+    half = len(blocks) // 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if half >= 1:
+            first = env[blocks[0] : blocks[0] + half].max(axis=0)
+            last = env[blocks[-1] - half + 1 : blocks[-1] + 1].max(axis=0)
+            growth = np.where(failed, np.nan, last / first)
+        else:
+            growth = np.full(ub.shape, np.nan)
+        g = float(options.growth_factor)
+        growing = ~failed & (ub > g * prev) & (growth > math.sqrt(g))
+        r = 1.0 + float(options.settle_rtol)
+        settled = ~failed & ~growing & (prev <= r * ub) & (ub <= r * prev)
+    return growth, growing, settled
+
+
 def finalize(raw, options) -> dict[str, np.ndarray]:
     """Per-run NumPy metrics (columns) from the engine's :class:`~formjax.engine.RawMetrics`.
 
-    Adds ``failed``, ``settled`` and ``settling_time`` (from the envelope) to the running
-    values; the per-follower bounds become columns ``ultimate_bound_1..N``.
+    Adds ``failed``, ``settled``, ``growing``, ``tail_growth`` and ``settling_time`` (from
+    the envelope) to the running values; the per-follower bounds become columns
+    ``ultimate_bound_1..N``.
     """
     ub = np.asarray(raw.ultimate_bound)
     failed = ~np.asarray(raw.finite) | ~np.isfinite(ub)
     prev = np.asarray(raw.previous_window_max)
-    settled = ~failed & (prev <= (1.0 + options.settle_rtol) * ub)
     env = np.asarray(raw.envelope)  # (n_blocks, B)
+    growth, growing, settled = _growth_flags(env, ub, prev, failed, options)
     with np.errstate(invalid="ignore"):
         above = env > options.tube * ub[None, :]
     n_blocks = env.shape[0]
@@ -103,6 +147,7 @@ def finalize(raw, options) -> dict[str, np.ndarray]:
     out = {
         "failed": failed,
         "settled": settled,
+        "growing": growing,
         "ultimate_bound": ub,
         "previous_window_max": prev,
         "settling_time": settling,
@@ -112,6 +157,7 @@ def finalize(raw, options) -> dict[str, np.ndarray]:
         "final_observer_error": np.asarray(raw.final_observer_error),
         "control_energy": np.asarray(raw.control_energy),
     }
+    out["tail_growth"] = growth
     for i, row in enumerate(np.asarray(raw.ultimate_bound_follower)):
         out[f"ultimate_bound_{i + 1}"] = row
     if raw.soft_bound is not None:
@@ -130,6 +176,7 @@ def metrics_from_samples(
     obs_dt: float = 0.05,
     envelope_dt: float = 0.5,
     settle_rtol: float = 0.05,
+    growth_factor: float = 2.0,
     tube: float = 1.1,
     divergence_bound: float = 1e6,
 ) -> dict[str, float]:
@@ -164,9 +211,19 @@ def metrics_from_samples(
     env = ne[1:].reshape(-1, K).max(axis=1)
     env[0] = max(env[0], ne[0])
     above = np.flatnonzero(env > tube * ub)
+    first_tail = -(-(j0 - 1) // K) if j0 > 0 else 0  # envelope blocks inside the tail
+    tail_env = env[first_tail:]
+    half = tail_env.size // 2
+    growth = np.nan
+    if half and not failed:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            growth = float(np.float64(tail_env[-half:].max()) / tail_env[:half].max())
+    growing = bool(not failed and ub > growth_factor * prev and growth > math.sqrt(growth_factor))
+    r = 1 + settle_rtol
     out = {
         "failed": bool(failed),
-        "settled": bool(not failed and prev <= (1 + settle_rtol) * ub),
+        "settled": bool(not failed and not growing and prev <= r * ub and ub <= r * prev),
+        "growing": growing,
         "ultimate_bound": float(ub),
         "previous_window_max": float(prev),
         "settling_time": float((above[-1] + 1) * envelope_dt if above.size else 0.0),
@@ -175,6 +232,7 @@ def metrics_from_samples(
         "peak_observer_error": float(nw.max()),
         "final_observer_error": float(nw[-1]),
         "control_energy": float(np.sum(0.5 * obs_dt * (uu[1:] + uu[:-1]))),
+        "tail_growth": float(growth),
     }
     for i in range(nf.shape[1]):
         out[f"ultimate_bound_{i + 1}"] = float(nf[j0:, i].max())

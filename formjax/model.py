@@ -36,6 +36,7 @@ __all__ = [
     "FeasibilityReport",
     "Formation",
     "check_formation_feasibility",
+    "check_true_exosystem",
     "estimate_lipschitz",
     "formation_sup_norm",
     "input_decomposition",
@@ -65,6 +66,32 @@ def estimate_lipschitz(fn: Callable, n: int, *, samples: int = 512, scale: float
     diff = jax.vmap(fn)(pts + step) - jax.vmap(fn)(pts)
     quot = float(jnp.max(jnp.linalg.norm(diff, axis=1) / jnp.linalg.norm(step, axis=1)))
     return max(jac_norm, quot)
+
+
+def check_true_exosystem(S_true, name: str = "S_true") -> None:
+    """Refuse an exosystem that generates an unbounded disturbance.
+
+    The paper's analysis needs a bounded disturbance w (Assumption 1: the eigenvalues of
+    the exosystem on the imaginary axis). A true exosystem ``S_true`` that differs from the
+    model's S (a mismatch study) may move its eigenvalues into the open left half-plane
+    (a decaying w, still bounded), never into the right one (a w that grows without bound,
+    so that no ultimate bound exists).
+
+    Raises:
+        ExosystemAssumptionError: naming ``name``, Assumption 1 and the eigenvalues.
+    """
+    S_true = np.asarray(S_true, float)
+    eig = np.linalg.eigvals(S_true)
+    scale = max(1.0, float(np.max(np.abs(eig), initial=0.0)))
+    growing = eig.real > 1e-9 * scale
+    if np.any(growing):
+        raise ExosystemAssumptionError(
+            f"Assumption 1 fails for `{name}`: its eigenvalues "
+            f"{np.round(eig, 6).tolist()} include real parts "
+            f"{np.round(eig.real[growing], 6).tolist()} > 0, so the disturbance w it "
+            "generates grows without bound; the true exosystem must have its eigenvalues "
+            "on the imaginary axis (or decaying, in the open left half-plane)"
+        )
 
 
 class AgentModel(eqx.Module):
@@ -107,6 +134,9 @@ class AgentModel(eqx.Module):
     S: np.ndarray
     gamma: float
     nonlinearity: Callable = eqx.field(static=True)
+    #: sampled Lipschitz constant of ``nonlinearity`` (:func:`estimate_lipschitz`; the
+    #: declared one is 1), or None when ``check_lipschitz`` was False
+    lipschitz_estimate: float | None = eqx.field(static=True)
 
     def __init__(self, A, B, F, S, nonlinearity, gamma, *, check_lipschitz: bool = True):
         A = as_matrix("A", A, (None, None))
@@ -168,8 +198,10 @@ class AgentModel(eqx.Module):
             raise NonlinearityError(
                 f"phi(0) = 0 is required (Section 2), got nonlinearity(0) = {np.asarray(out0)}"
             )
+        self.lipschitz_estimate = None
         if check_lipschitz:
             est = estimate_lipschitz(nonlinearity, n)
+            self.lipschitz_estimate = float(est)
             if est < _UNDER_NORMALISED and self.gamma > 0:
                 warnings.warn(
                     f"`nonlinearity` has a sampled Lipschitz constant of only {est:.3g} while "

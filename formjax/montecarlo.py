@@ -19,8 +19,10 @@ unique and complete before ``summary.json`` is written. Before anything is alloc
 study estimates its memory, disk and time (:func:`estimate_resources`) and refuses what
 cannot fit unless ``allow_large=True``.
 
-Statistics (:func:`summarize`) exclude failed runs (counted separately) and report
-unsettled runs (included, counted). The JSON conventions are those of :mod:`formjax._io`.
+Statistics (:func:`summarize`) exclude failed runs, growing runs and runs that lost the
+leader for the whole tail (each counted separately) and report unsettled runs (included,
+counted); the summary's ``validity`` block carries the checks the numbers rest on
+(:mod:`formjax.validity`). The JSON conventions are those of :mod:`formjax._io`.
 """
 
 from __future__ import annotations
@@ -48,10 +50,12 @@ from .cluster import connect, map_chunks
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
 from .metrics import chunk_columns
+from .model import check_true_exosystem
 from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon
 from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
 from .uncertainty import check_uncertainty, resolve_options, uncertain_columns
+from .validity import study_validity
 
 __all__ = [
     "PERCENTILES",
@@ -62,6 +66,7 @@ __all__ = [
     "SweepResult",
     "chunk_runner",
     "estimate_resources",
+    "included_runs",
     "load_study",
     "run_key",
     "run_study",
@@ -91,8 +96,27 @@ class IntegrityWarning(UserWarning):
 # --------------------------------------------------------------------------------------
 
 
+#: per-run flags that keep a run out of the statistics besides ``failed`` (counted each):
+#: ``growing`` (:mod:`formjax.metrics`) and ``leader_lost`` (:mod:`formjax.uncertainty`)
+_EXCLUDING_FLAGS = ("growing", "leader_lost")
+
+
+def included_runs(metrics: dict[str, np.ndarray]) -> np.ndarray:
+    """Mask of the runs the statistics use: not failed, not growing, leader not lost."""
+    ok = ~np.asarray(metrics["failed"], bool)
+    for flag in _EXCLUDING_FLAGS:
+        if flag in metrics:
+            ok &= ~np.asarray(metrics[flag], bool)
+    return ok
+
+
 def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = None) -> dict:
     """Statistics of a study: failed runs are counted and excluded, never averaged in.
+
+    Growing runs (their tail maximum is no ultimate bound) and, with link failures, runs
+    that did not hear the leader over the whole tail are excluded the same way and
+    counted under their own keys (``growing``, ``leader_lost``); ``excluded`` counts
+    every run left out.
 
     Args:
         metrics: per-run columns (as returned by :func:`run_study`): at least ``failed``,
@@ -107,16 +131,25 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         that does not exist (every run failed) is None with a ``note`` saying why.
     """
     failed = np.asarray(metrics["failed"], bool)
-    ok = ~failed
+    ok = included_runs(metrics)
     out: dict[str, Any] = {
         "count": int(failed.size),
         "failures": int(failed.sum()),
         "unsettled": int((ok & ~np.asarray(metrics["settled"], bool)).sum()),
         "metrics": {},
     }
-    if not ok.any():
+    for flag in _EXCLUDING_FLAGS:
+        if flag in metrics:
+            out[flag] = int((~failed & np.asarray(metrics[flag], bool)).sum())
+    out["excluded"] = int((~ok).sum())
+    if not failed.all() and not ok.any():
+        out["note"] = (
+            "every run failed or was excluded (growing, or the leader lost): no statistic "
+            "over included runs exists"
+        )
+    elif not ok.any():
         out["note"] = "every run failed: no statistic over successful runs exists"
-    names = [k for k in metrics if k not in ("run", "failed", "settled")]
+    names = [k for k in metrics if k not in ("run", "failed", "settled", *_EXCLUDING_FLAGS)]
     for name in names:
         v = np.asarray(metrics[name], float)[ok]
         v = v[np.isfinite(v)]  # e.g. a settling time that never came
@@ -432,7 +465,7 @@ def estimate_resources(
     if options.record_error_norm:
         per_run += options.n_obs + 1
     chunk_bytes = 8 * per_run * int(chunk)
-    n_cols = 12 + N + (options.soft_temperature is not None)
+    n_cols = 14 + N + (options.soft_temperature is not None)
     table_bytes = 3 * 8 * n_cols * int(runs)
     disk_bytes, disk_limit = 0, None
     if out is not None:
@@ -696,8 +729,8 @@ class StudyResult:
 
     @property
     def ok(self) -> np.ndarray:
-        """Mask of the successful runs."""
-        return ~np.asarray(self.metrics["failed"], bool)
+        """Mask of the runs the statistics use (not failed, not growing, leader not lost)."""
+        return included_runs(self.metrics)
 
     @property
     def ultimate_bound(self) -> np.ndarray:
@@ -797,6 +830,7 @@ def run_study(
     )
     _guard(est, allow_large)
     check_horizon(system, params, options.horizon)
+    check_true_exosystem(params.S_true, "params.S_true")
     if uncertainty is None:
         options = options.resolve(system, params, initial=initial, seed=seed)
     else:
@@ -932,6 +966,9 @@ def _finish(spec, metrics, certified_bound, n_traces, timing, est):
     summary["dt"] = spec.options.dt
     if spec.options.accuracy is not None:
         summary["accuracy"] = spec.options.accuracy.to_dict()
+    summary["validity"] = study_validity(
+        spec.system, spec.params, spec.options, summary.get("certified_bound")
+    )
     if "graph_ok" in metrics:
         summary["graphs_excluded"] = int(np.sum(~np.asarray(metrics["graph_ok"], bool)))
     traces = None
@@ -987,7 +1024,8 @@ class SweepResult:
         names: the grid's axis names.
         values: their value arrays (one per axis).
         stats: ``p5, p50, p95, max, mean`` of the ultimate bound (NaN where every run
-            failed) and ``failures`` on the grid.
+            failed) and ``failures`` on the grid; ``excluded`` counts every run left out
+            of the statistics (failed, growing, leader lost).
         runs: runs per grid point (the same runs at every point).
     """
 
@@ -1114,6 +1152,7 @@ def sweep(
         base = dataclasses.replace(base, dt=min(base.resolve(system, p).dt for p in pts.values()))
     stats = {k: np.full(shape, np.nan) for k in ("p5", "p50", "p95", "max", "mean")}
     stats["failures"] = np.zeros(shape, int)
+    stats["excluded"] = np.zeros(shape, int)
     for ix, p in pts.items():
         cols = study_columns(
             system,
@@ -1126,7 +1165,9 @@ def sweep(
         )
         ub, fail = cols["ultimate_bound"], cols["failed"]
         stats["failures"][ix] = int(fail.sum())
-        good = ub[~fail]
+        keep = included_runs(cols)
+        stats["excluded"][ix] = int((~keep).sum())
+        good = ub[keep]
         if good.size:
             stats["p5"][ix], stats["p50"][ix], stats["p95"][ix] = np.percentile(good, [5, 50, 95])
             stats["max"][ix], stats["mean"][ix] = good.max(), good.mean()

@@ -33,7 +33,7 @@ import numpy as np
 from ._checks import warn_if_no_x64
 from ._errors import FormationFeasibilityError, ShapeError
 from .dynamics import FormationSystem, Params, State, vector_field
-from .model import check_formation_feasibility
+from .model import check_formation_feasibility, check_true_exosystem
 
 __all__ = [
     "DEFAULT_ATOL",
@@ -180,6 +180,8 @@ def check_params(system: FormationSystem, params: Params) -> Params:
                 f"`params.{name}` must have shape {label} = {want}, got {got}; build params "
                 "with system.make_params(c, K, observer_gain)"
             )
+    if _is_concrete(params.S_true):
+        check_true_exosystem(params.S_true, "params.S_true")
     return params
 
 

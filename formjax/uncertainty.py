@@ -27,6 +27,15 @@ What is sampled, per run:
   (which then enters u, the observer and the z shared with neighbours);
 - **saturation**: the plant receives ``clip(u_i, -u_max, u_max)`` componentwise.
 
+Besides the metrics, each run reports ``link_down_fraction`` (the mean fraction of its
+links down), ``leader_unheard_tail`` (the fraction of the tail's switching intervals in
+which no follower hears the leader) and ``leader_lost`` (no follower hears the leader on
+any interval of the tail: the switched graph has no spanning tree rooted at the leader,
+Assumption 4, over the whole window the ultimate bound is measured on). A run that lost
+the leader is counted and excluded from the statistics like a failed one
+(:func:`formjax.montecarlo.summarize`): its tail measures the drift of leaderless
+followers, not an ultimate bound.
+
 The closed loop is the one :meth:`FormationSystem.vector_field`; the perturbed plant adds
 ``x_i dA_i^T + (sat(u_i) + F w_i) B_i^T - (u_i + F w_i) B^T`` to it, and measurement noise
 enters by the derivative of that field with respect to an offset of z (exact: the field
@@ -409,7 +418,9 @@ def _increments(real: Realisation, st: _Static, j, shape):
 
 
 def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
-    """Norms on the observation grid: ``(||e||, ||w_til||, |u|^2, ||e_i||)`` and the end state.
+    """Norms on the observation grid: ``(||e||, ||w_til||, |u|^2, ||e_i||)``, the end state,
+    the mean fraction of links down and, per interval ``[t_j, t_{j+1})``, whether some
+    follower hears the leader.
 
     ``increments``: ``(n_obs, k, 2, N, n)`` Brownian increments to use instead of the
     run's own (a reference's path).
@@ -439,14 +450,15 @@ def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
         y = jax.lax.fori_loop(0, st.k, step, y)
         out = norms((j + 1) * st.k * st.h, y, loop)
         down = jnp.sum((real.adjacency > 0) & ~up) / jnp.maximum(jnp.sum(real.adjacency > 0), 1)
-        return (y, up), (out, down)
+        heard = jnp.any((real.adjacency[1:, 0] > 0) & up[1:, 0])  # a follower hears the leader
+        return (y, up), (out, down, heard)
 
     loop0 = _Loop(system, params, real, real.adjacency)
     first = norms(0.0, y0, loop0)
     up0 = jnp.ones(real.adjacency.shape, bool)
-    (yT, _), (rest, down) = jax.lax.scan(interval, (y0, up0), jnp.arange(st.n_obs))
+    (yT, _), (rest, down, heard) = jax.lax.scan(interval, (y0, up0), jnp.arange(st.n_obs))
     series = tuple(jnp.concatenate([a[None], b]) for a, b in zip(first, rest, strict=True))
-    return series, yT, jnp.mean(down)
+    return series, yT, jnp.mean(down), heard
 
 
 def _raw(series, yT, options: EngineOptions) -> RawMetrics:
@@ -500,7 +512,7 @@ def simulate_run(
         options.obs_dt / options.steps_per_obs(),
         bool(noisy),
     )
-    return _trajectory(system, params, real, y0, values, st, increments)
+    return _trajectory(system, params, real, y0, values, st, increments)[:3]
 
 
 # --------------------------------------------------------------------------------------
@@ -532,13 +544,16 @@ def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: 
 
     def one(params, values, key, rid):
         y0, real, ok, adj = run_inputs(system, initial, values, key, rid, options.obs_dt)
-        series, yT, down = _trajectory(system, params, real, y0, values, st)
+        series, yT, down, heard = _trajectory(system, params, real, y0, values, st)
         raw = _raw(series, yT, options)
         raw = raw._replace(finite=raw.finite & ok)
         w = y0.w
+        unheard = jnp.mean(~heard[options.tail_start :])  # intervals j >= j0: the tail
         extra = {
             "disturbance_amplitude": jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1))),
             "link_down_fraction": down,
+            "leader_unheard_tail": unheard,
+            "leader_lost": unheard >= 1.0,
             "gamma": real.gamma,
             "frequency_scale": jnp.sum(real.S_true * system.S) / max(s_norm2, 1e-300),
         }
@@ -608,19 +623,41 @@ def uncertain_columns(system, params, options, initial, unc, chunk, seed, first,
 
 
 def _pilot_error(system, params, options, initial, unc, seed, dt):
-    """``max_r |ub_r(dt) - ub_r(dt/2)| / ub_r(dt/2)`` on the pilot runs, same paths."""
+    """``(max_r |ub_r(dt) - ub_r(dt/2)| / ub_r(dt/2), "")`` on the pilot runs, same paths;
+    ``(nan, why)`` when no pilot run can be compared (every graph excluded, or every run
+    failed at both steps)."""
     n = -(-options.pilot_runs // 8) * 8
     o1 = dataclasses.replace(options, dt=dt, integrator="rk4", accuracy=None)
     o2 = dataclasses.replace(options, dt=dt / 2, integrator="rk4", accuracy=None)
-    c1 = finalize(jax.device_get(run_chunk(system, params, o1, initial, unc, n, seed, 0, 2)[0]), o1)
+    raw1, extra, _ = run_chunk(system, params, o1, initial, unc, n, seed, 0, 2)
+    c1 = finalize(jax.device_get(raw1), o1)
     c2 = finalize(jax.device_get(run_chunk(system, params, o2, initial, unc, n, seed, 0, 1)[0]), o2)
+    if "graph_ok" in extra and not np.any(np.asarray(extra["graph_ok"])):
+        return math.nan, (
+            f"none of the {n} pilot runs' graphs has a directed spanning tree rooted at the "
+            "leader (Assumption 4), so every pilot run is excluded and the step's accuracy "
+            "cannot be estimated; the random topology almost never meets Assumption 4 "
+            "(raise its mean in-degree or leader links)"
+        )
     if np.any(c1["failed"] & ~c2["failed"]):  # failed at dt only: unstable, not the model
-        return math.inf
+        return math.inf, ""
     ok = ~c1["failed"] & ~c2["failed"]
     if not ok.any():
-        return math.inf
+        return math.nan, (
+            f"every one of the {n} pilot runs fails at dt and at dt / 2 (the loop diverges), "
+            "so the step's accuracy cannot be estimated"
+        )
     ub1, ub2 = c1["ultimate_bound"][ok], c2["ultimate_bound"][ok]
-    return float(np.max(np.abs(ub1 - ub2) / np.maximum(np.abs(ub2), 1e-300)))
+    return float(np.max(np.abs(ub1 - ub2) / np.maximum(np.abs(ub2), 1e-300))), ""
+
+
+def _check_steps(options: EngineOptions, dt: float) -> None:
+    if round(options.horizon / dt) > options.max_steps:
+        raise StepSizeError(
+            f"the uncertain kernel's step dt = {dt:.3g} s needs {round(options.horizon / dt)} "
+            f"steps per run over `horizon` = {options.horizon} s, more than `max_steps` = "
+            f"{options.max_steps}; raise `max_steps` or shorten the horizon"
+        )
 
 
 def resolve_options(
@@ -639,12 +676,14 @@ def resolve_options(
     stability limit of the nominal loop, and, with per-run graphs or weights above 1, of
     the loop on the complete digraph at the largest weight (an explicit ``dt`` must stay
     below ``safety`` times it). A pilot run that fails at dt but not at dt/2 counts as an
-    infinite error. With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
+    infinite error; when no pilot run can be compared (every graph fails Assumption 4, or
+    every run fails at both steps) the error is not estimated (NaN) and the reason is the
+    warning and the note. With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
     their own graph sequences and Brownian paths) is run at dt and dt/2, the coarse run
     summing the fine run's Brownian increments in pairs; the difference of the ultimate
     bounds estimates the error at dt (for strong order 1 about the error itself). An
-    automatic dt is halved until it meets ``unc.rtol`` (at most ``max_halvings`` times);
-    a step that does not meet it warns (:class:`AccuracyWarning`) and is recorded as
+    automatic dt is halved until it meets ``unc.rtol`` (at most ``max_halvings`` times;
+    the step used is always the last one checked); a step that does not meet it warns (:class:`AccuracyWarning`) and is recorded as
     NOT met in ``options.accuracy``.
 
     Raises:
@@ -673,20 +712,20 @@ def resolve_options(
             )
     tried = []
     note = f"RK4 stability limit {h_max:.4g} s (nominal loop)"
+    _check_steps(options, dt)
     if options.check_dt:
-        for _ in range(max_halvings + 1):
-            if round(options.horizon / dt) > options.max_steps:
-                raise StepSizeError(
-                    f"the uncertain kernel needs dt <= {dt:.3g} s, more than `max_steps` = "
-                    f"{options.max_steps} steps"
-                )
-            err = _pilot_error(system, params, options, initial, unc, seed, dt)
+        for i in range(max_halvings + 1):
+            _check_steps(options, dt)
+            err, why = _pilot_error(system, params, options, initial, unc, seed, dt)
             tried.append((dt, err))
-            if err <= unc.rtol or not auto:
+            # the step used is the step checked last: no halving after the last check
+            if why or err <= unc.rtol or not auto or i == max_halvings:
                 break
             dt = dt / 2
-        err = tried[-1][1]
-        if err > unc.rtol:
+        if why:
+            note += f"; accuracy not estimated: {why}"
+            warnings.warn(f"uncertain kernel: {why}", AccuracyWarning, stacklevel=3)
+        elif err > unc.rtol:
             note += f"; tolerance NOT met: estimated error {err:.3g} > rtol {unc.rtol:g}"
             warnings.warn(
                 f"uncertain kernel: the step {dt:.4g} s misses rtol = {unc.rtol:g} on the pilot "

@@ -13,8 +13,8 @@ Two kinds of validators:
   ``--horizon``); each command's ``check(args)`` raises it and :func:`formjax.cli.main`
   reports it the same way.
 
-Everything here is pure Python (no NumPy, no JAX), so a bad value is answered in
-milliseconds, before any computation, and nothing is written: the output-path checks
+The checks are pure Python (the engine's option checks included: constructing
+:class:`formjax.EngineOptions` computes nothing), so a bad value is answered in milliseconds, before any computation, and nothing is written: the output-path checks
 probe writability with a temporary file that is removed at once.
 """
 
@@ -49,6 +49,7 @@ __all__ = [
     "readable_file",
     "require",
     "require_engine_grid",
+    "require_engine_options",
     "writable_dir",
     "writable_file",
 ]
@@ -278,23 +279,32 @@ def add_options(parser: argparse.ArgumentParser, command: str) -> None:
             parser.add_argument(spec.get("flag", f"--{name}"), **kw)
 
 
-def _on_grid(value: float, step: float) -> bool:
-    k = round(value / step)
-    return k >= 1 and abs(value - k * step) <= 1e-9 * max(1.0, value)
+def require_engine_options(flags: dict[str, str], **values) -> None:
+    """The engine's own validator on the command's values: ``EngineOptions(**values)``,
+    the check a scenario's ``[engine]`` table goes through, so that the same options are
+    legal from a file and from the command line. Its error becomes an :class:`ArgError`
+    naming the flag of the field it names (``flags``: field -> flag; the first flag for a
+    field not listed, e.g. ``envelope_dt``, which must divide the horizon)."""
+    from ..engine import EngineOptions
+
+    try:
+        EngineOptions(**values)
+    except ValueError as err:
+        msg = str(err)
+        field = msg.split("`")[1] if msg.count("`") >= 2 else ""
+        raise ArgError(flags.get(field, next(iter(flags.values()))), msg) from None
 
 
 def require_engine_grid(horizon: float, tail: float, *, horizon_opt: str, tail_opt: str) -> None:
-    """The engine's grid: the horizon a multiple of :data:`ENVELOPE_DT`, the tail of
-    :data:`OBS_DT` (``*_opt`` name the options)."""
-    for opt, val, step, what in (
-        (horizon_opt, horizon, ENVELOPE_DT, "the engine's envelope block"),
-        (tail_opt, tail, OBS_DT, "the observation step"),
-    ):
-        require(_on_grid(val, step), opt, f"must be a multiple of {what} {step:g} s, got {val:g}")
+    """The engine's grid (:func:`require_engine_options`): the tail below the horizon, the
+    horizon a multiple of the envelope block :data:`ENVELOPE_DT`, the tail of :data:`OBS_DT`
+    (``*_opt`` name the options)."""
+    require_engine_options({"horizon": horizon_opt, "tail": tail_opt}, horizon=horizon, tail=tail)
 
 
 def check_window(args, *, grid: bool) -> None:
-    """``--tail`` below ``--horizon`` and, with ``grid``, both on the engine's grid."""
+    """``--tail`` below ``--horizon`` and, with ``grid``, the engine's own validator on
+    --horizon, --tail and --dt (:func:`require_engine_options`)."""
     require(
         args.tail < args.horizon,
         "--tail",
@@ -302,14 +312,6 @@ def check_window(args, *, grid: bool) -> None:
         f"t = 0), got {args.tail:g}",
     )
     if grid:
-        require_engine_grid(args.horizon, args.tail, horizon_opt="--horizon", tail_opt="--tail")
-    if grid and getattr(args, "dt", None) is not None:
-        # obs_dt / k (any integrator) or k obs_dt dividing the envelope block (the
-        # exponential integrator's long steps: 0.1, 0.25, 0.5 s)
-        long_step = _on_grid(args.dt, OBS_DT) and _on_grid(ENVELOPE_DT, args.dt)
-        require(
-            _on_grid(OBS_DT, args.dt) or long_step,
-            "--dt",
-            f"must divide the observation step {OBS_DT:g} s (e.g. 0.01, 0.0125) or be a "
-            f"multiple of it dividing {ENVELOPE_DT:g} s (0.1, 0.25, 0.5), got {args.dt:g}",
-        )
+        flags = {"horizon": "--horizon", "tail": "--tail", "dt": "--dt"}
+        dt = getattr(args, "dt", None)
+        require_engine_options(flags, horizon=args.horizon, tail=args.tail, dt=dt)

@@ -40,6 +40,10 @@ def check(args) -> None:
         )
 
 
+def _num(x) -> str:
+    return "n/a (no included run)" if x is None else f"{x:.5g}"
+
+
 def _fmt(a) -> str:
     return np.array2string(np.asarray(a), precision=5, suppress_small=False, separator=", ")
 
@@ -82,6 +86,7 @@ def run(args) -> int:
     from ..certificates import gains_certificate
     from ..design import design
     from ..graph import lemma1, optimized_q
+    from ..validity import annotate_report
     from ..synthesis import (
         best_design,
         feasibility_map,
@@ -125,6 +130,7 @@ def run(args) -> int:
             f"  c_min = 2 q_max/p0 = {v.c_min:.4f}"
         )
     status = 0
+    des = None  # the design whose certificate the report carries, if any
 
     if args.method != "theorem1":
         start = (float(ex.params.c), ex.params.K, ex.params.observer_gain)
@@ -253,6 +259,9 @@ def run(args) -> int:
             result["published_certificate"]["simulation"] = _simulate(
                 ex, None, args, out, bound=cert.e_bound
             )
+    # the checks behind each certificate travel with it (formjax.validity)
+    for line in annotate_report(result, system, des, None if args.no_published else ex.params):
+        out(f"NOT CERTIFIED: {line}")
     if args.json:
         write_json(args.json, result)
         print(f"\nJSON written to {args.json}")
@@ -262,7 +271,7 @@ def run(args) -> int:
 def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
     """Monte Carlo check: N runs through the one Monte Carlo loop (formjax.study_columns)."""
     from ..engine import EngineOptions
-    from ..montecarlo import study_columns
+    from ..montecarlo import included_runs, study_columns
 
     system = ex.system
     if params is None:
@@ -277,13 +286,14 @@ def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
         initial=ex.initial,
         options=EngineOptions(horizon=args.horizon, tail=args.window),
     )
-    ok = ~cols["failed"]
+    ok = included_runs(cols)  # not failed, not growing
     en = cols["peak_error"][ok]  # max of ||e|| over the whole run, per run
     tail = cols["ultimate_bound"][ok]  # max over the last `window` seconds
     wall = time.perf_counter() - t0
     res = {
         "runs": int(args.simulate),
-        "failed_runs": int(np.sum(~ok)),
+        "failed_runs": int(np.sum(cols["failed"])),
+        "excluded_runs": int(np.sum(~ok)),  # failed or growing
         "horizon": args.horizon,
         "window": args.window,
         "tail_max_e": float(np.max(tail)) if ok.any() else None,
@@ -293,13 +303,21 @@ def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
         "inside_bound_tail": bool(ok.all() and np.all(tail <= bound)),
         "wall_s": wall,
     }
+    if not np.isfinite(bound):  # no certificate: nothing to be inside of
+        res["inside_bound_whole_run"] = res["inside_bound_tail"] = None
+        res["note"] = "no certified bound (no certificate): no run is claimed inside it"
     who = "published gains" if des is None else "design"
     out(
         f"  simulation of the {who}, {args.simulate} runs x {args.horizon:g} s "
-        f"({wall:.1f} s wall): failed runs {res['failed_runs']}; max ||e|| over "
-        f"[{args.horizon - args.window:g}, {args.horizon:g}] s = {res['tail_max_e']:.5g}, "
-        f"over the whole run {res['max_e_whole_run']:.5g}; certified bound {bound:.5g}: "
-        f"tail inside: {res['inside_bound_tail']}, whole run inside: "
-        f"{res['inside_bound_whole_run']}"
+        f"({wall:.1f} s wall): failed runs {res['failed_runs']}, excluded (failed or "
+        f"growing) {res['excluded_runs']}; max ||e|| over "
+        f"[{args.horizon - args.window:g}, {args.horizon:g}] s = {_num(res['tail_max_e'])}, "
+        f"over the whole run {_num(res['max_e_whole_run'])}; certified bound {bound:.5g}: "
+        + (
+            f"tail inside: {res['inside_bound_tail']}, whole run inside: "
+            f"{res['inside_bound_whole_run']}"
+            if np.isfinite(bound)
+            else "no certificate, so no run is claimed inside a bound"
+        )
     )
     return res

@@ -65,8 +65,10 @@ import jax
 import numpy as np
 
 __all__ = [
+    "EXCLUDING_FLAGS",
     "METRIC_COLUMNS",
     "finalize",
+    "included_runs",
     "metrics_from_samples",
     "observation_grid",
     "tail_mask",
@@ -83,6 +85,20 @@ METRIC_COLUMNS = (
     "final_observer_error",
     "control_energy",
 )
+
+
+#: per-run flags that keep a run out of every statistic besides ``failed`` (each counted):
+#: ``growing`` (above) and ``leader_lost`` (:mod:`formjax.uncertainty`)
+EXCLUDING_FLAGS = ("growing", "leader_lost")
+
+
+def included_runs(metrics) -> np.ndarray:
+    """Mask of the runs the statistics use: not failed, not growing, leader not lost."""
+    ok = ~np.asarray(metrics["failed"], bool)
+    for flag in EXCLUDING_FLAGS:
+        if flag in metrics:
+            ok &= ~np.asarray(metrics[flag], bool)
+    return ok
 
 
 def observation_grid(horizon: float, obs_dt: float = 0.05) -> np.ndarray:
@@ -246,4 +262,6 @@ def chunk_columns(raw, extra, options, start, n_valid) -> dict[str, np.ndarray]:
     cols = {k: np.asarray(v)[:n_valid] for k, v in cols.items()}
     for name, v in extra.items():  # sampled columns (disturbance_amplitude, graph_ok, ...)
         cols[name] = np.asarray(v)[:n_valid]
+    if "leader_lost" in cols:  # no follower heard the leader over the tail: not settled
+        cols["settled"] = cols["settled"] & ~np.asarray(cols["leader_lost"], bool)
     return {"run": np.arange(start, start + n_valid, dtype=np.int64), **cols}

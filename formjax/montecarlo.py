@@ -49,7 +49,7 @@ from ._version import __version__
 from .cluster import connect, map_chunks
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
-from .metrics import chunk_columns
+from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
 from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon
@@ -96,20 +96,6 @@ class IntegrityWarning(UserWarning):
 # --------------------------------------------------------------------------------------
 
 
-#: per-run flags that keep a run out of the statistics besides ``failed`` (counted each):
-#: ``growing`` (:mod:`formjax.metrics`) and ``leader_lost`` (:mod:`formjax.uncertainty`)
-_EXCLUDING_FLAGS = ("growing", "leader_lost")
-
-
-def included_runs(metrics: dict[str, np.ndarray]) -> np.ndarray:
-    """Mask of the runs the statistics use: not failed, not growing, leader not lost."""
-    ok = ~np.asarray(metrics["failed"], bool)
-    for flag in _EXCLUDING_FLAGS:
-        if flag in metrics:
-            ok &= ~np.asarray(metrics[flag], bool)
-    return ok
-
-
 def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = None) -> dict:
     """Statistics of a study: failed runs are counted and excluded, never averaged in.
 
@@ -138,7 +124,7 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         "unsettled": int((ok & ~np.asarray(metrics["settled"], bool)).sum()),
         "metrics": {},
     }
-    for flag in _EXCLUDING_FLAGS:
+    for flag in EXCLUDING_FLAGS:
         if flag in metrics:
             out[flag] = int((~failed & np.asarray(metrics[flag], bool)).sum())
     out["excluded"] = int((~ok).sum())
@@ -149,7 +135,7 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         )
     elif not ok.any():
         out["note"] = "every run failed: no statistic over successful runs exists"
-    names = [k for k in metrics if k not in ("run", "failed", "settled", *_EXCLUDING_FLAGS)]
+    names = [k for k in metrics if k not in ("run", "failed", "settled", *EXCLUDING_FLAGS)]
     for name in names:
         v = np.asarray(metrics[name], float)[ok]
         v = v[np.isfinite(v)]  # e.g. a settling time that never came

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .metrics import included_runs
 from .montecarlo import run_study
 from .scenario import Scenario, load_scenario
 
@@ -135,7 +136,7 @@ def exceedance(
     for col in ("failed", metric):
         if col not in m:
             raise ValueError(f"`{col}` is not a per-run column; have {sorted(m)}")
-    bad = np.asarray(m["failed"], bool)
+    bad = ~included_runs(m)  # failed, growing or leaderless
     vals = np.asarray(m[metric], np.float64)
     ok = ~bad & np.isfinite(vals)
     above = ok & (vals > threshold)
@@ -299,7 +300,7 @@ def _same_structure(a, b) -> bool:
 
 
 def _row(label, v, m, metric, quantiles, threshold, n_boot, confidence) -> dict:
-    bad = np.asarray(m["failed"], bool)
+    bad = ~included_runs(m)  # failed, growing or leaderless
     vals = np.asarray(m[metric], np.float64)[~bad]
     row: dict[str, Any] = {
         "field": label,

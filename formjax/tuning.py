@@ -85,6 +85,7 @@ from .design import SProcedureDesign, sprocedure_design
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
+from .metrics import included_runs
 from .model import formation_sup_norm
 from .montecarlo import study_columns
 from .sampling import InitialConditions, sample_run
@@ -956,7 +957,7 @@ class _Evaluator:
             initial=self.initial,
             options=dataclasses.replace(o, dt=self.dt),
         )
-        ub, failed = cols["ultimate_bound"], cols["failed"]
+        ub, failed = cols["ultimate_bound"], ~included_runs(cols)  # failed or growing
         return float(np.mean(ub)) if not failed.any() else float("nan")
 
 

@@ -678,12 +678,13 @@ def resolve_options(
     below ``safety`` times it). A pilot run that fails at dt but not at dt/2 counts as an
     infinite error; when no pilot run can be compared (every graph fails Assumption 4, or
     every run fails at both steps) the error is not estimated (NaN) and the reason is the
-    warning and the note. With ``options.check_dt`` the pilot (the study's first ``pilot_runs`` runs,
-    their own graph sequences and Brownian paths) is run at dt and dt/2, the coarse run
-    summing the fine run's Brownian increments in pairs; the difference of the ultimate
-    bounds estimates the error at dt (for strong order 1 about the error itself). An
-    automatic dt is halved until it meets ``unc.rtol`` (at most ``max_halvings`` times;
-    the step used is always the last one checked); a step that does not meet it warns (:class:`AccuracyWarning`) and is recorded as
+    warning and the note. With ``options.check_dt`` the pilot (the study's first
+    ``pilot_runs`` runs, their own graph sequences and Brownian paths) is run at dt and
+    dt/2, the coarse run summing the fine run's Brownian increments in pairs; the
+    difference of the ultimate bounds estimates the error at dt (for strong order 1 about
+    the error itself). An automatic dt is halved until it meets ``unc.rtol`` (at most
+    ``max_halvings`` times; the step used is always the last one checked); a step that
+    does not meet it warns (:class:`AccuracyWarning`) and is recorded as
     NOT met in ``options.accuracy``.
 
     Raises:

@@ -14,7 +14,8 @@ Two kinds of validators:
   reports it the same way.
 
 The checks are pure Python (the engine's option checks included: constructing
-:class:`formjax.EngineOptions` computes nothing), so a bad value is answered in milliseconds, before any computation, and nothing is written: the output-path checks
+:class:`formjax.EngineOptions` computes nothing), so a bad value is answered in
+milliseconds, before any computation, and nothing is written: the output-path checks
 probe writability with a temporary file that is removed at once.
 """
 

@@ -86,7 +86,6 @@ def run(args) -> int:
     from ..certificates import gains_certificate
     from ..design import design
     from ..graph import lemma1, optimized_q
-    from ..validity import annotate_report
     from ..synthesis import (
         best_design,
         feasibility_map,
@@ -96,6 +95,7 @@ def run(args) -> int:
         synthesize,
         theorem1_scalars,
     )
+    from ..validity import annotate_report
 
     ex = system_from_args(args)
     system = ex.system
@@ -271,7 +271,8 @@ def run(args) -> int:
 def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
     """Monte Carlo check: N runs through the one Monte Carlo loop (formjax.study_columns)."""
     from ..engine import EngineOptions
-    from ..montecarlo import included_runs, study_columns
+    from ..metrics import included_runs
+    from ..montecarlo import study_columns
 
     system = ex.system
     if params is None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..metrics import included_runs
+
 __all__ = [
     "plot_bound_distribution",
     "plot_bound_vs_amplitude",
@@ -22,7 +24,7 @@ def _axes(ax, ncols=1, figsize=(6, 4)):
 
 
 def _good(metrics, name):
-    ok = ~np.asarray(metrics["failed"], bool)
+    ok = included_runs(metrics)
     return np.asarray(metrics[name], float)[ok]
 
 
@@ -97,7 +99,7 @@ def plot_error_band(t, error_norm, *, ax=None):
 def plot_bound_vs_amplitude(metrics, *, ax=None):
     """Ultimate bound against the largest disturbance amplitude max_i ||w_i(0)|| of each run."""
     fig, ax = _axes(ax)
-    ok = ~np.asarray(metrics["failed"], bool)
+    ok = included_runs(metrics)
     ax.scatter(
         np.asarray(metrics["disturbance_amplitude"])[ok],
         np.asarray(metrics["ultimate_bound"])[ok],

@@ -469,7 +469,7 @@ def test_stability_guard_and_automatic_dt(paper):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        (dict(tail=80.0), "`tail` = 80.0 s must not exceed `horizon`"),
+        (dict(tail=80.0), "`tail` = 80.0 s must be < `horizon`"),
         (dict(dt=0.0), "`dt` must be a finite number > 0"),
         (dict(dt=-0.01), "`dt` must be a finite number > 0"),
         (dict(dt=0.03), r"`dt` = 0\.03 must be obs_dt / k or k obs_dt"),

@@ -228,7 +228,7 @@ def test_bad_arguments(paper, kwargs, match):
 
 
 def test_tail_longer_than_horizon_and_unknown_option(paper):
-    with pytest.raises(ValueError, match=r"`tail` = 30\.0 s must not exceed `horizon` = 20\.0 s"):
+    with pytest.raises(ValueError, match=r"`tail` = 30\.0 s must be < `horizon` = 20\.0 s"):
         EngineOptions(horizon=20.0, tail=30.0)
     with pytest.raises(TypeError, match="unexpected keyword argument 'horizn'"):
         EngineOptions(horizn=20.0)

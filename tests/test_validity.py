@@ -74,7 +74,7 @@ def test_exponential_growth_is_measured_and_flagged_above_the_threshold(rate):
 
 
 def test_two_sided_settled_test():
-    horizon, tail = 20.0, 10.0
+    horizon, tail = 40.0, 10.0  # the window before the tail is [20, 30) s
     steady = _samples(lambda t: 1.0 + 0.5 * np.exp(-t) + 0.1 * np.sin(3 * t) ** 2, horizon, tail)
     assert steady["settled"] and not steady["growing"]
     # rising 10 % from the window before the tail to the tail: neither settled nor growing
@@ -85,7 +85,7 @@ def test_two_sided_settled_test():
     shrinking = _samples(lambda t: np.exp(-0.1 * t), horizon, tail)
     assert not shrinking["settled"] and not shrinking["growing"]
     # a burst: the tail's maximum is far above the window before, but not growing within it
-    burst = _samples(lambda t: 1.0 + 10.0 * np.exp(-((t - 10.5) ** 2)), horizon, tail)
+    burst = _samples(lambda t: 1.0 + 10.0 * np.exp(-((t - 31.5) ** 2)), horizon, tail)
     assert burst["ultimate_bound"] > 2 * burst["previous_window_max"]
     assert burst["tail_growth"] < 1 and not burst["growing"] and not burst["settled"]
 

@@ -110,6 +110,13 @@ def run(args: argparse.Namespace) -> int:
         f"compile {tm['compile_s']:.2f} s, wall {tm['wall_s']:.2f} s, "
         f"{tm['runs_per_s']:,.0f} runs/s"
     )
+    if s["excluded"] > s["failures"]:
+        print(
+            f"{s['excluded'] - s['failures']} more runs excluded: {s.get('growing', 0)} growing "
+            f"over the tail, {s.get('leader_lost', 0)} without the leader over the tail"
+        )
+    for line in s["validity"]["problems"]:  # the checks behind the numbers (summary.json)
+        print(f"warning: {line}", file=sys.stderr)
     print(_table(s))
     if args.certified_bound is not None:
         print(

@@ -79,8 +79,11 @@ def check_true_exosystem(S_true, name: str = "S_true") -> None:
 
     Raises:
         ExosystemAssumptionError: naming ``name``, Assumption 1 and the eigenvalues.
+        NonFiniteError: ``S_true`` holds NaN or infinity.
     """
     S_true = np.asarray(S_true, float)
+    if not np.all(np.isfinite(S_true)):
+        raise NonFiniteError(f"`{name}` must be finite, got {S_true.tolist()}")
     eig = np.linalg.eigvals(S_true)
     scale = max(1.0, float(np.max(np.abs(eig), initial=0.0)))
     growing = eig.real > 1e-9 * scale

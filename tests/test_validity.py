@@ -265,7 +265,7 @@ def test_growing_true_exosystem_is_refused(tmp_path, capsys, paper):
 
 def test_leader_lost_for_good_is_flagged_and_excluded(paper):
     unc = fj.Uncertainty(failure_rate=1000.0, recovery_rate=1e-6)
-    opts = fj.EngineOptions(horizon=4.0, tail=2.0, dt=0.05, check_dt=False)
+    opts = fj.EngineOptions(horizon=4.0, tail=2.0, check_dt=False)  # the stability rule
     res = fj.run_study(paper.system, paper.params, runs=8, options=opts, uncertainty=unc)
     m, s = res.metrics, res.summary
     assert m["leader_lost"].all() and (m["leader_unheard_tail"] == 1.0).all()

@@ -1,9 +1,9 @@
-"""formjax: differentiable, batched simulation of leader-follower formation control
-with disturbance observers for Lipschitz nonlinear multi-agent systems
-(Wang, Zuo, Gong et al., Sci China Inf Sci 2017, 60(7):070202).
+"""The public namespace of formjax, imported on first use by ``formjax/__init__.py``.
 
-The library never changes JAX's global configuration; enable float64 yourself with
-``jax.config.update("jax_enable_x64", True)`` (the CLI, tests and benchmarks do).
+``import formjax`` itself is cheap (no JAX): the package's ``__getattr__`` imports this
+module the first time a public name is looked up, so ``formjax --help`` and the CLI's
+argument errors answer before JAX, equinox, diffrax or cvxpy are imported. Add a public
+name here.
 """
 
 from ._errors import (
@@ -20,7 +20,6 @@ from ._errors import (
     SpanningTreeError,
     UnstableLoopWarning,
 )
-from ._version import __version__
 
 # fully distributed variant: adaptive coupling gains (issue 14, Remark 4); the names are
 # each module's __all__

@@ -40,7 +40,7 @@ def build_parser() -> CliParser:
             "All computations run in float64."
         ),
     )
-    from .. import __version__
+    from .._version import __version__  # not formjax/__init__'s namespace: no JAX
 
     parser.add_argument("--version", action="version", version=f"formjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -91,12 +91,25 @@ def loads_json_strict(text: str) -> Any:
     return json.loads(text, parse_constant=_reject_constant)
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and restoring it at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace)."""
+    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace).
+
+    The file ends with the permissions of an ordinary new file, ``0o666 & ~umask`` (the
+    temporary file is created private, mode 0600, and widened before it is moved).
+    """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
     try:
+        if hasattr(os, "fchmod"):  # POSIX; elsewhere the mode bits mean little
+            os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

@@ -34,7 +34,7 @@ import platform
 import shutil
 import time
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -735,6 +735,7 @@ def run_study(
     cluster=None,
     allow_large: bool = False,
     uncertainty=None,
+    settings: Mapping[str, Any] | None = None,
 ) -> StudyResult:
     """Monte Carlo study of one scenario: ``runs`` closed loops, metrics and statistics.
 
@@ -766,6 +767,9 @@ def run_study(
             parameters, edge weights and saturation sampled per run; the runs use the
             fixed-step kernel of :mod:`formjax.uncertainty` (one device) and its step
             check. Part of the manifest fingerprint.
+        settings: JSON-ready facts about how the study was set up, recorded as
+            ``"settings"`` in the manifest and the summary and not part of the fingerprint
+            (the CLI records each option's value and origin: flag, scenario file or default).
 
     Raises:
         ValueError: on bad arguments, or a manifest in ``out`` that does not match.
@@ -803,6 +807,9 @@ def run_study(
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
 
     manifest = _manifest(system, params, options, initial, seed, runs, uncertainty)
+    settings = None if settings is None else _io.to_jsonable(dict(settings))
+    if settings is not None:
+        manifest["settings"] = settings
     spec = _Spec(system, params, options, initial, chunk, seed, uncertainty)
     client, close_cluster = _open_cluster(cluster)
     where = {"devices": len(dev_list), "chunk": chunk, "cluster": _cluster_name(client)}
@@ -829,6 +836,7 @@ def run_study(
             summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
             summary["timing"].update(where)
             summary["integrity"] = integrity
+            summary["settings"] = settings
         else:
             os.makedirs(out, exist_ok=True)
             with StudyLock(out):
@@ -838,6 +846,7 @@ def run_study(
                 summary, traces = _finish(spec, metrics, certified_bound, n_traces, timing, est)
                 summary["timing"].update(where)
                 summary["integrity"] = integrity
+                summary["settings"] = settings
                 _io.write_json(os.path.join(out, "summary.json"), summary)
                 if traces is not None:
                     buf = io.BytesIO()

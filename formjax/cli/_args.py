@@ -33,12 +33,14 @@ __all__ = [
     "OBS_DT",
     "ArgError",
     "CliParser",
+    "Default",
     "HelpFormatter",
     "add_options",
     "check_window",
     "existing_dir",
     "finite_float",
     "fraction",
+    "given",
     "nonneg_float",
     "nonneg_int",
     "option_spec",
@@ -62,12 +64,66 @@ class ArgError(ValueError):
         self.option = option
 
 
+class Default:
+    """An option's default as the parser holds it: the value, marked as not typed.
+
+    Every option of :func:`add_options` has such a default; after parsing,
+    :class:`CliParser` replaces each one by its value and records the options that were
+    given on the command line in ``args._given``, so "given" never means "differs from the
+    default" (``--seed 0`` is given even though 0 is the default). It prints and compares
+    as its value, for the help text.
+    """
+
+    __slots__ = ("value",)
+
+    def __init__(self, value):
+        self.value = value
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+    def __repr__(self) -> str:
+        return repr(self.value)
+
+    def __eq__(self, other) -> bool:
+        return self.value == (other.value if isinstance(other, Default) else other)
+
+    def __hash__(self) -> int:
+        return hash(self.value)
+
+
 class CliParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (no usage block) with exit status 2."""
+    """An ArgumentParser whose errors are one line (no usage block) with exit status 2, and
+    which records the options given on the command line (``args._given``, a frozenset of
+    dests; see :class:`Default` and :func:`given`)."""
 
     def error(self, message: str):
         one_line = " ".join(str(message).split())
         self.exit(2, f"{self.prog}: error: {one_line} (see {self.prog} --help)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, extras = super().parse_known_args(args, namespace)
+        typed = set(getattr(ns, "_given", ()))
+        for action in self._actions:
+            dest = action.dest
+            if dest in (argparse.SUPPRESS, "help") or not hasattr(ns, dest):
+                continue
+            value = getattr(ns, dest)
+            if isinstance(value, Default):
+                value = value.value
+                if isinstance(value, str) and action.type is not None:
+                    # argparse's rule for string defaults: checked like a typed value
+                    value = self._get_value(action, value)
+                setattr(ns, dest, value)
+            elif not isinstance(action, argparse._SubParsersAction):
+                typed.add(dest)
+        ns._given = frozenset(typed)
+        return ns, extras
+
+
+def given(args, dest: str) -> bool:
+    """True when option ``dest`` was typed on the command line (whatever its value)."""
+    return dest in getattr(args, "_given", ())
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -78,7 +134,8 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False:
+        default = action.default.value if isinstance(action.default, Default) else action.default
+        if default is None or default is False:
             return action.help
         return super()._get_help_string(action)
 
@@ -263,8 +320,9 @@ def add_options(parser: argparse.ArgumentParser, command: str) -> None:
         kw: dict = {"help": _help(spec, cmd.get("engine", False))}
         if spec.get("action"):
             kw["action"] = spec["action"]
+            kw["default"] = Default(spec["action"] == "store_false")
         else:
-            kw["default"] = spec.get("default")
+            kw["default"] = Default(spec.get("default"))
             if "type" in spec:
                 kw["type"] = VALIDATORS[spec["type"]]
             if "choices" in spec:

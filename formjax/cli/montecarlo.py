@@ -9,7 +9,7 @@ import sys
 from . import _args
 from ._files import save_figure
 from ._progress import StudyProgress, announce_compile
-from ._scenario import engine_options, system_from_args
+from ._scenario import engine_options, header, settings, system_from_args
 
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
@@ -39,6 +39,19 @@ def check(args: argparse.Namespace) -> None:
     )
 
 
+# the options named, with their origin, in the header line
+HEADER = ("runs", "seed", "gamma", "horizon", "tail", "dt")
+
+
+def resolve(args: argparse.Namespace):
+    """``(setup, engine options)`` of the study: the scenario (or the paper's example) with
+    the typed options applied; ``args`` then holds every value that runs (see
+    :func:`formjax.cli._scenario.settings` for their origin)."""
+    ex = system_from_args(args)
+    options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+    return ex, options
+
+
 def _table(summary: dict) -> str:
     cols = ("mean", "std", "min", "p1", "p5", "p25", "p50", "p75", "p95", "p99", "max")
     names = [k for k, v in summary["metrics"].items() if v is not None]
@@ -66,9 +79,9 @@ def run(args: argparse.Namespace) -> int:
     from ..store import StudyLockedError
 
     try:
-        ex = system_from_args(args)
+        ex, options = resolve(args)
         unc = getattr(ex.scenario, "uncertainty", None)  # [uncertainty] of a scenario file
-        options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+        print(header("montecarlo", args, ex, HEADER), flush=True)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
 
@@ -96,9 +109,12 @@ def run(args: argparse.Namespace) -> int:
             n_traces=0 if args.no_plots or unc is not None else args.traces,
             progress=progress,
             uncertainty=unc,
+            settings=settings(args),
             **_args.pick(args, "runs", "seed", "chunk", "devices", "out", "resume"),
             **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )
+    except _args.ArgError:
+        raise  # formjax.cli.main reports it as the option's error
     except (ValueError, FileExistsError, StudyLockedError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ import os
 import time
 
 from . import _args
-from ._scenario import system_from_args
+from ._scenario import note_ignored_tables, settings, system_from_args
 
 HELP = "reproduce Section 5 of the paper: Figs. 2-6 as PNGs and summary.json"
 DESCRIPTION = (
@@ -74,15 +74,20 @@ def run(args) -> int:
     from .._io import write_json
     from ..examples import reproduce_section5
 
+    # with a scenario its gains (a typed --c replaces gains.c), gamma and seed
     setup = system_from_args(args) if args.scenario else None
-    if setup is not None:  # the file's gains; --c applies to the paper's example
-        args.c = float(setup.params.c)
+    if setup is not None:
+        note_ignored_tables("paper", setup)
     res = reproduce_section5(
         **_args.pick(args, *SECTION5_OPTIONS),
         solver=_solver(args.solver),
         setup=setup,
     )
     summary = {"options": {k: v for k, v in vars(args).items() if not k.startswith("_")}}
+    summary["settings"] = settings(args)
+    summary["scenario"] = (
+        None if setup is None else {"name": setup.scenario.name, "file": args.scenario}
+    )
     summary.update(res.summary())
     os.makedirs(args.out, exist_ok=True)
     summary["figures"] = [] if args.no_figures else _save_figures(res, args)
@@ -115,8 +120,11 @@ def _print_summary(s: dict, out: str) -> None:
         f"{r:.4g}" if abs(i) < 1e-12 else f"{r:.4g}{i:+.4g}j"
         for r, i in zip(s["eig_L1"]["real"], s["eig_L1"]["imag"], strict=True)
     )
+    sc = s["scenario"]
     lines = [
-        "formjax paper: Section 5 of " + s["paper"],
+        "formjax paper: Section 5 of " + s["paper"]
+        if sc is None
+        else f"formjax paper: scenario {sc['name']!r} ({sc['file']})",
         f"  options: A row 2 = {s['options']['a_row2']}, gamma = {s['options']['gamma']:g}, "
         f"Q choice = {lem['choice']}, c = {s['c']:g}, seed = {s['options']['seed']}",
         f"  Lemma 1 ({lem['choice']}, Q = {lem['Q_construction']}): Q = diag("

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from . import _args
-from ._scenario import system_from_args
+from ._scenario import note_ignored_tables, system_from_args
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
@@ -93,6 +93,7 @@ def run(args) -> int:
     )
 
     ex = system_from_args(args)
+    note_ignored_tables("synthesize", ex)
     system = ex.system
     lems = {
         "paper": lemma1(system.L1, "paper"),

@@ -91,21 +91,34 @@ class IntegrityWarning(UserWarning):
 # --------------------------------------------------------------------------------------
 
 
-def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = None) -> dict:
+def summarize(
+    metrics: dict[str, np.ndarray],
+    certified_bound: float | None = None,
+    numerical_error: float | None = None,
+) -> dict:
     """Statistics of a study: failed runs are counted and excluded, never averaged in.
 
     Args:
         metrics: per-run columns (as returned by :func:`run_study`): at least ``failed``,
             ``settled`` and the metric columns.
         certified_bound: a certified ultimate bound (e.g. Theorem 1's) to compare with.
+        numerical_error: the engine's estimated relative error of the metrics (the step
+            choice's ``estimated_error``); a result metric whose spread over the runs is
+            within it is reported as one value (:func:`formjax.statistics.spread_report`).
 
     Returns:
         ``{"count", "failures", "unsettled", "metrics": {name: {mean, std, min, p1, ...,
-        p99, max}}}`` plus, with a certified bound, ``fraction_above_certified`` (runs whose
-        ultimate bound exceeds it) and ``certified_over_observed`` (certified bound divided
-        by the largest observed ultimate bound) and ``certified_over_median``. A statistic
-        that does not exist (every run failed) is None with a ``note`` saying why.
+        p99, max, n}}, "spread"}`` plus, with a certified bound, ``fraction_above_certified``
+        (runs whose ultimate bound exceeds it) and ``certified_over_observed`` (certified
+        bound divided by the largest observed ultimate bound) and ``certified_over_median``.
+        Each result metric's entry has ``relative_spread``, ``one_value`` and ``error`` (the
+        half-width to quote with the value when it is one value); ``spread`` has the
+        ``tolerance``, the ``one_value`` metrics and a ``note`` in words (None when every
+        metric has a distribution). A statistic that does not exist (every run failed) is
+        None with a ``note`` saying why.
     """
+    from .statistics import spread_report
+
     failed = np.asarray(metrics["failed"], bool)
     ok = ~failed
     out: dict[str, Any] = {
@@ -129,6 +142,13 @@ def summarize(metrics: dict[str, np.ndarray], certified_bound: float | None = No
         stats["max"] = float(v.max())
         stats["n"] = int(v.size)
         out["metrics"][name] = stats
+    report = spread_report(metrics, numerical_error)
+    for name, sp in report.pop("metrics").items():
+        if out["metrics"].get(name) is not None:
+            out["metrics"][name].update(
+                relative_spread=sp["relative_spread"], one_value=sp["one_value"], error=sp["error"]
+            )
+    out["spread"] = report
     if certified_bound is not None:
         cb = float(certified_bound)
         ub = np.asarray(metrics["ultimate_bound"], float)[ok]
@@ -927,7 +947,8 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
 
 
 def _finish(spec, metrics, certified_bound, n_traces, timing, est):
-    summary = summarize(metrics, certified_bound)
+    acc = spec.options.accuracy
+    summary = summarize(metrics, certified_bound, None if acc is None else acc.estimated_error)
     wall = timing["wall_s"]
     compute = wall - timing["compile_s"]
     summary["timing"] = {

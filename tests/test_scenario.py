@@ -499,6 +499,7 @@ def test_cli_double_integrator_tune_writes_a_scenario_read_back(tmp_path, capsys
 
 def test_cli_flags_and_file_defaults_merge():
     from formjax.cli import build_parser
+    from formjax.cli._args import ArgError
     from formjax.cli._scenario import engine_options, system_from_args
 
     di = fj.scenario_path("double_integrator")
@@ -512,7 +513,7 @@ def test_cli_flags_and_file_defaults_merge():
     args = parser.parse_args(["montecarlo", "--scenario", di, "--runs", "7"])
     system_from_args(args)
     assert args.runs == 7 and args.gamma == 0.005
-    with pytest.raises(SystemExit, match="--a-row2 is for the paper's example"):
+    with pytest.raises(ArgError, match="argument --a-row2: is for the paper's example"):
         system_from_args(parser.parse_args(["montecarlo", "--scenario", di, "--a-row2", "one"]))
     # without a scenario: the paper's example, every flag applies as before
     args = parser.parse_args(["montecarlo", "--gamma", "0.05", "--horizon", "30"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 
 from . import _args
 from ._files import save_figure
@@ -53,13 +54,24 @@ def resolve(args: argparse.Namespace):
 
 
 def _table(summary: dict) -> str:
+    """The quantile table; a metric that is one value (its spread over the runs within the
+    numerical error) gets its value with the error instead of eleven equal numbers."""
     cols = ("mean", "std", "min", "p1", "p5", "p25", "p50", "p75", "p95", "p99", "max")
     names = [k for k, v in summary["metrics"].items() if v is not None]
     w = max(len(n) for n in names) if names else 10
     lines = [f"{'metric':<{w}} " + " ".join(f"{c:>10}" for c in cols)]
     for n in names:
         st = summary["metrics"][n]
+        if st.get("one_value"):
+            lines.append(
+                f"{n:<{w}} {st['p50']:>10.4g} +- {st['error']:.2g}: one value in all "
+                f"{st['n']} runs (relative spread {st['relative_spread']:.2g}, see the note)"
+            )
+            continue
         lines.append(f"{n:<{w}} " + " ".join(f"{st[c]:>10.4g}" for c in cols))
+    note = (summary.get("spread") or {}).get("note")
+    if note:
+        lines += textwrap.wrap("note: " + note, width=100, subsequent_indent="  ")
     return "\n".join(lines)
 
 
@@ -152,7 +164,9 @@ def _plots(res, args) -> None:
 
     figs = {
         "bound_distribution.png": plot_bound_distribution(
-            res.metrics, certified_bound=args.certified_bound
+            res.metrics,
+            certified_bound=args.certified_bound,
+            numerical_error=res.summary["spread"]["numerical_error"],
         ),
         "bound_vs_amplitude.png": plot_bound_vs_amplitude(res.metrics),
     }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import numpy as np
 
 __all__ = [
@@ -26,8 +28,15 @@ def _good(metrics, name):
     return np.asarray(metrics[name], float)[ok]
 
 
-def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
+def plot_bound_distribution(
+    metrics, *, certified_bound=None, numerical_error=None, ax=None, bins=60
+):
     """Histogram and ECDF of the ultimate bound over the successful runs.
+
+    When every run's bound is the same to within the numerical error
+    (:func:`formjax.statistics.spread`), there is no distribution to draw: the histogram is
+    replaced by the single value with its error bar, and the second panel says in words
+    what that means (the runs have forgotten their initial states within the tail).
 
     Args:
         metrics: per-run columns (``failed`` and ``ultimate_bound`` at least).
@@ -35,26 +44,63 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
             bound far beyond the data (more than 1.5 times the largest run) is not drawn to
             scale, which would squeeze the data into a sliver: the axes keep the data's
             range and an arrow at the right edge gives the bound's value.
+        numerical_error: the study's estimated relative error
+            (``summary["spread"]["numerical_error"]``); None: the spread floor only.
         ax: a pair of axes ``(hist, ecdf)``; new ones when None.
     """
+    from ..statistics import spread
+
     fig, axes = _axes(ax, ncols=2, figsize=(10, 4))
     h, e = axes
     ub = _good(metrics, "ultimate_bound")
-    h.hist(ub, bins=bins, color="C0", alpha=0.8)
-    h.set_xlabel("ultimate bound  max ||e(t)||, t in tail window")
-    h.set_ylabel("runs")
-    xs = np.sort(ub)
-    e.step(xs, np.arange(1, xs.size + 1) / max(xs.size, 1), where="post")
-    e.set_xlabel("ultimate bound")
-    e.set_ylabel("ECDF")
+    ub = ub[np.isfinite(ub)]
     n_fail = int(np.sum(metrics["failed"]))
-    h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
+    sp = spread(ub, numerical_error) if ub.size else None
+    xs = np.sort(ub)
+    if sp is not None and sp.one_value:
+        h.errorbar([sp.value], [ub.size], xerr=[sp.error], fmt="o", color="C0", capsize=6)
+        h.set_ylim(0, 1.25 * ub.size)
+        h.set_xlim(sp.value - 4 * sp.error, sp.value + 4 * sp.error)
+        h.set_xlabel("ultimate bound  max ||e(t)||, t in tail window")
+        h.set_ylabel("runs")
+        h.set_title(f"one value: {sp.value:.6g} +- {sp.error:.2g} in all {ub.size} runs")
+        e.set_axis_off()
+        e.text(
+            0.0,
+            0.5,
+            "\n".join(
+                textwrap.wrap(
+                    f"Every run ends on the same periodic orbit: the {ub.size} bounds agree to "
+                    f"a relative spread of {sp.relative_spread:.2g}, within the numerical "
+                    f"error {sp.tolerance:.2g} ({n_fail} failed runs excluded). The initial "
+                    "states and disturbance phases are forgotten within the tail, so there "
+                    "is no distribution to plot; robustness has to come from the "
+                    "uncertainty models (--scenario with an [uncertainty] table).",
+                    width=52,
+                )
+            ),
+            transform=e.transAxes,
+            va="center",
+            fontsize=9,
+        )
+        panels = (h,)
+    else:
+        h.hist(ub, bins=bins, color="C0", alpha=0.8)
+        h.set_xlabel("ultimate bound  max ||e(t)||, t in tail window")
+        h.set_ylabel("runs")
+        e.step(xs, np.arange(1, xs.size + 1) / max(xs.size, 1), where="post")
+        e.set_xlabel("ultimate bound")
+        e.set_ylabel("ECDF")
+        h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
+        panels = (h, e)
     if certified_bound is not None and np.isfinite(certified_bound):
         top = float(xs[-1]) if xs.size else 0.0
         label = f"certified {certified_bound:.3g}"
-        for a in (h, e):
+        for a in panels:
             if xs.size == 0 or certified_bound <= 1.5 * top:
                 a.axvline(certified_bound, color="C3", ls="--", label=label)
+                if len(panels) == 1:
+                    a.set_xlim(right=max(a.get_xlim()[1], certified_bound * 1.02))
                 continue
             a.set_xlim(right=top * 1.05 + 1e-300)
             a.annotate(
@@ -69,8 +115,9 @@ def plot_bound_distribution(metrics, *, certified_bound=None, ax=None, bins=60):
                 fontsize=8,
                 arrowprops={"arrowstyle": "->", "color": "C3"},
             )
-        if e.get_legend_handles_labels()[0]:
-            e.legend(loc="lower right")
+        legend_ax = panels[-1]
+        if legend_ax.get_legend_handles_labels()[0]:
+            legend_ax.legend(loc="lower right")
     return fig
 
 

@@ -1,0 +1,116 @@
+"""A metric whose spread over the runs is within its numerical error is one value, and the
+summary, the table and the plot say so in words (no histogram of a single bar)."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+
+from formjax.cli.montecarlo import _table
+from formjax.montecarlo import summarize
+from formjax.plotting.montecarlo import plot_bound_distribution
+from formjax.statistics import SPREAD_FLOOR, metric_kind, spread, spread_report
+
+
+def _study(n=64, seed=0, tail_same=True):
+    """Columns shaped like a study's: the tail metrics equal to round-off when
+    ``tail_same`` (as on a periodic orbit), the transient ones spread out."""
+    rng = np.random.default_rng(seed)
+    ub = 0.0305 * (1 + (1e-15 if tail_same else 0.05) * rng.standard_normal(n))
+    cols = {
+        "run": np.arange(n),
+        "failed": np.zeros(n, bool),
+        "settled": np.ones(n, bool),
+        "ultimate_bound": ub,
+        "previous_window_max": ub * (1 + 1e-16),
+        "final_error": 0.02 * (1 + (1e-15 if tail_same else 0.1) * rng.standard_normal(n)),
+        "settling_time": rng.choice([6.0, 7.5, 9.0, 12.5], n),
+        "peak_error": rng.uniform(19, 39, n),
+        "control_energy": rng.uniform(7e3, 9e4, n),
+        "ultimate_bound_1": ub * 0.8,
+        # a follower whose bound still has a spread
+        "ultimate_bound_2": 0.02 * (1 + 0.01 * rng.standard_normal(n)),
+        "disturbance_amplitude": np.full(n, 1.0),  # a sampled input, never judged
+    }
+    cols["failed"][3] = True
+    cols["ultimate_bound"][3] = np.nan
+    return cols
+
+
+def test_kinds():
+    assert metric_kind("ultimate_bound") == metric_kind("ultimate_bound_12") == "tail"
+    assert metric_kind("final_observer_error") == "tail"
+    assert metric_kind("peak_error") == metric_kind("settling_time") == "transient"
+    assert metric_kind("disturbance_amplitude") is None
+    assert metric_kind("ultimate_bound_x") is None
+
+
+def test_spread_against_the_numerical_error():
+    v = 0.03 * (1 + np.array([0.0, 2e-7, -3e-7]))
+    assert not spread(v).one_value  # 5e-7 relative is far above the floor
+    sp = spread(v, numerical_error=5e-6)  # but within the engine's estimated error
+    assert sp.one_value and sp.tolerance == 5e-6
+    assert sp.relative_spread == pytest.approx(5e-7, rel=1e-6)
+    assert sp.error == pytest.approx(5e-6 * sp.value)
+    assert spread(v, numerical_error=float("nan")).tolerance == SPREAD_FLOOR
+    assert not spread([0.03]).one_value  # one run says nothing about a spread
+    assert spread([0.0, 0.0]).one_value and spread([0.0, 0.0]).relative_spread == 0.0
+    with pytest.raises(ValueError, match="no finite entry"):
+        spread([np.nan, np.inf])
+
+
+def test_report_names_the_tail_metrics_only():
+    rep = spread_report(_study(), numerical_error=5e-6)
+    assert set(rep["one_value"]) == {
+        "ultimate_bound",
+        "previous_window_max",
+        "final_error",
+        "ultimate_bound_1",
+    }
+    note = rep["note"]
+    assert note.startswith("every run ends on the same periodic orbit")
+    assert "uncertainty models" in note and "[uncertainty]" in note
+    for name in ("peak_error", "settling_time", "control_energy", "ultimate_bound_2"):
+        assert name not in note and not rep["metrics"][name]["one_value"]
+    assert "disturbance_amplitude" not in rep["metrics"]
+    assert spread_report(_study(tail_same=False))["note"] is None
+
+
+def test_summary_and_table_say_so():
+    s = summarize(_study(), numerical_error=5e-6)
+    assert s["spread"]["note"].startswith("every run ends on the same periodic orbit")
+    ub = s["metrics"]["ultimate_bound"]
+    assert ub["one_value"] and ub["n"] == 63 and ub["relative_spread"] < 1e-12
+    assert not s["metrics"]["peak_error"]["one_value"]
+    lines = _table(s).splitlines()
+    row = {ln.split()[0]: ln for ln in lines[1:] if ln and not ln.startswith(("note", " "))}
+    assert "one value in all 63 runs" in row["ultimate_bound"]
+    assert "one value" not in row["peak_error"] and "one value" not in row["settling_time"]
+    assert "one value" not in row["ultimate_bound_2"]
+    assert any(ln.startswith("note: every run ends on the same periodic orbit") for ln in lines)
+    plain = _table(summarize(_study(tail_same=False)))
+    assert "one value" not in plain and "note:" not in plain
+
+
+def test_one_value_plot_has_no_histogram_and_says_why():
+    cols = _study()
+    cols["ultimate_bound"] = np.full(64, 0.030471)
+    cols["ultimate_bound"][::2] += 5e-17  # every run's bound agrees to 5e-17
+    with pytest.raises(ValueError, match="Too many bins"):  # what a histogram does with it
+        np.histogram(cols["ultimate_bound"], bins=60)
+    fig = plot_bound_distribution(cols, certified_bound=0.031, numerical_error=5e-6)
+    try:
+        h, e = fig.axes[:2]
+        assert not h.patches  # no bars
+        assert "one value" in h.get_title()
+        assert any("same periodic orbit" in t.get_text() for t in e.texts)
+        assert any(np.allclose(ln.get_xdata(), 0.031) for ln in h.lines)  # the certificate
+    finally:
+        plt.close(fig)
+    fig = plot_bound_distribution(_study(tail_same=False))
+    try:
+        assert fig.axes[0].patches and not fig.axes[1].texts
+    finally:
+        plt.close(fig)

@@ -164,17 +164,43 @@ def test_a_row2_with_a_scenario_is_refused_even_at_its_default(command, scenario
     assert "argument --a-row2: is for the paper's example" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("command", ["paper", "synthesize", "tune"])
-def test_commands_that_ignore_uncertainty_say_so(command, tmp_path, capsys):
+# what each command calls right after reading the scenario: stopped there
+NEXT_STEP = {
+    "paper": ("formjax.examples", "reproduce_section5"),
+    "synthesize": ("formjax.graph", "lemma1"),
+    "tune": ("formjax.synthesis", "synthesize"),
+}
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("command", sorted(NEXT_STEP))
+def test_commands_that_ignore_uncertainty_say_so(command, tmp_path, capsys, monkeypatch):
+    import importlib
+
+    from formjax.cli import main
+
+    def stop(*a, **k):
+        raise _Stop
+
+    module, name = NEXT_STEP[command]
+    monkeypatch.setattr(importlib.import_module(module), name, stop)
+    monkeypatch.chdir(tmp_path)
     path = tmp_path / "unc.toml"
-    path.write_text(_scenario_text(uncertainty=True), encoding="utf-8")
-    args = build_parser().parse_args([command, "--scenario", str(path)])
-    ex = system_from_args(args)
-    text = note_ignored_tables(command, ex, later="x" if command == "tune" else "")
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == [text]
-    assert text.startswith(f"note: formjax {command} ignores the scenario's [uncertainty] table")
-    nominal = build_parser().parse_args([command, "--scenario", str(tmp_path / "unc.toml")])
-    path.write_text(_scenario_text(), encoding="utf-8")
-    assert note_ignored_tables(command, system_from_args(nominal)) is None
-    assert capsys.readouterr().err == ""
+    for uncertain in (True, False):
+        path.write_text(_scenario_text(uncertainty=uncertain), encoding="utf-8")
+        with pytest.raises(_Stop):
+            main([command, "--scenario", str(path), "--horizon", "60"])
+        err = capsys.readouterr().err.strip().splitlines()
+        if not uncertain:
+            assert err == []
+            continue
+        assert len(err) == 1, err
+        assert err[0].startswith(
+            f"note: formjax {command} ignores the scenario's [uncertainty] table"
+        )
+        assert ("later release" in err[0]) == (command == "tune")
+    ex = system_from_args(build_parser().parse_args([command, "--scenario", str(path)]))
+    assert note_ignored_tables(command, ex) is None

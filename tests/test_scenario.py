@@ -446,8 +446,10 @@ def test_cli_double_integrator_synthesize_montecarlo_from_file(tmp_path, capsys)
     mc = tmp_path / "mc"
     argv = ["montecarlo", "--scenario", di, "--runs", "16", "--chunk", "16", "--horizon", "4"]
     assert _cli([*argv, "--tail", "2", "--no-plots", "--quiet", "--out", str(mc)]) == 0
-    out = capsys.readouterr().out
-    assert out.startswith("16 runs, 0 failed")
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"formjax montecarlo: scenario 'double_integrator' ({di})")
+    assert "seed 0 (file)" in out[0] and "horizon 4 (flag)" in out[0]
+    assert out[1].startswith("16 runs, 0 failed")
     # --horizon / --tail replaced the file's [engine] values, the file's seed was kept
     from formjax._io import loads_json_strict
 

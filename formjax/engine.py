@@ -48,7 +48,6 @@ when requested.
 from __future__ import annotations
 
 import dataclasses
-import fractions
 import math
 import warnings
 from collections.abc import Callable
@@ -58,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
 from .sampling import InitialConditions, graph_key
 
@@ -276,18 +276,7 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
 # --------------------------------------------------------------------------------------
 
 
-def _ratio(value, unit):
-    """``value / unit`` as a Fraction with a small denominator (both floats in seconds)."""
-    return fractions.Fraction(value / unit).limit_denominator(4096)
-
-
-def _multiple(name, value, unit, unit_name):
-    k = value / unit
-    if abs(k - round(k)) > 1e-9 * max(1.0, k) or round(k) < 1:
-        raise ValueError(
-            f"`{name}` = {value} must be a positive integer multiple of {unit_name} = {unit}"
-        )
-    return round(k)
+_ratio = ratio
 
 
 class StepChoice(NamedTuple):
@@ -410,7 +399,7 @@ class EngineOptions:
 
     horizon: float = 60.0
     tail: float = 20.0
-    obs_dt: float = 0.05
+    obs_dt: float = OBS_DT
     dt: float | None = None
     integrator: str = "auto"
     rtol: float = 1e-5
@@ -423,7 +412,7 @@ class EngineOptions:
     check_dt: bool = True
     step_fraction: float = 0.6
     safety: float = 0.95
-    envelope_dt: float = 0.5
+    envelope_dt: float = ENVELOPE_DT
     settle_rtol: float = 0.05
     growth_factor: float = 2.0
     tube: float = 1.1
@@ -454,12 +443,6 @@ class EngineOptions:
             isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0
         ):
             raise ValueError(f"`dt` must be a finite number > 0, got {self.dt!r}")
-        if self.tail >= self.horizon:
-            raise ValueError(
-                f"`tail` = {self.tail} s must be < `horizon` = {self.horizon} s (the tail "
-                "window [horizon - tail, horizon] must start after t = 0, or the ultimate "
-                "bound is the transient's peak)"
-            )
         for name, allowed in (
             ("integrator", ("auto", "exp", "rk4")),
             ("step", ("accuracy", "stability")),
@@ -490,35 +473,20 @@ class EngineOptions:
             raise ValueError(
                 f"`settle_rtol` must be >= 0 and `tube` >= 1, got {self.settle_rtol}, {self.tube}"
             )
-        _multiple("horizon", self.horizon, self.obs_dt, "obs_dt")
-        _multiple("tail", self.tail, self.obs_dt, "obs_dt")
-        k = _multiple("envelope_dt", self.envelope_dt, self.obs_dt, "obs_dt")
-        if self.n_obs % k:
-            raise ValueError(
-                f"`envelope_dt` = {self.envelope_dt} must divide `horizon` = {self.horizon}"
-            )
-        if self.dt is not None:
-            self._step_layout(self.dt, self.integrator)
-        # an explicit dt is held to max_steps when the options are resolved
-        # (check_max_steps): internal copies at other steps (pilots) are not refused here
-        largest = self._largest_step()
-        if self.dt is None and round(self.horizon / largest) > self.max_steps:
-            raise ValueError(
-                f"`max_steps` = {self.max_steps} allows no step over `horizon` = "
-                f"{self.horizon} s: even the largest step the step choice may take, "
-                f"{largest:g} s, takes {round(self.horizon / largest)} steps; raise "
-                "`max_steps` or shorten the horizon"
-            )
-
-    def _largest_step(self) -> float:
-        """The largest step the step choice may take (:func:`_candidates`): for the
-        exponential integrator a multiple of obs_dt dividing ``envelope_dt``, at most 0.5 s;
-        obs_dt for RK4."""
-        if self.integrator == "rk4" or self.step == "stability":
-            return self.obs_dt
-        K = self.obs_per_block
-        steps = [m * self.obs_dt for m in range(1, K + 1) if K % m == 0]
-        return max([h for h in steps if h <= 0.5] or [self.obs_dt])
+        # the grid (tail window, multiples of obs_dt, dt's layout, max_steps): the one
+        # validator the CLI runs on its flags too; an explicit dt is held to max_steps
+        # when the options are resolved (check_max_steps), so that internal copies at
+        # other steps (the pilots) are not refused here
+        check_grid(
+            horizon=self.horizon,
+            tail=self.tail,
+            obs_dt=self.obs_dt,
+            envelope_dt=self.envelope_dt,
+            dt=self.dt,
+            integrator=self.integrator,
+            step=self.step,
+            max_steps=self.max_steps,
+        )
 
     # --- grid ---------------------------------------------------------------------------
 
@@ -539,26 +507,7 @@ class EngineOptions:
 
     def _step_layout(self, dt, integrator):
         """``(steps per macro interval, grid points per macro interval)`` for step dt."""
-        r = _ratio(dt, self.obs_dt)
-        if abs(float(r) - dt / self.obs_dt) > 1e-9 * max(1.0, dt / self.obs_dt):
-            raise ValueError(
-                f"`dt` = {dt} must be obs_dt / k or k obs_dt for an integer k (obs_dt = "
-                f"{self.obs_dt})"
-            )
-        if r.numerator == 1:
-            return r.denominator, 1
-        if r.denominator != 1:
-            raise ValueError(
-                f"`dt` = {dt} must be obs_dt / k or k obs_dt for an integer k (obs_dt = "
-                f"{self.obs_dt}), got {r.numerator}/{r.denominator} obs_dt"
-            )
-        if integrator == "rk4":
-            raise ValueError(f"RK4 needs `dt` <= `obs_dt` = {self.obs_dt}, got {dt}")
-        if self.obs_per_block % r.numerator:
-            raise ValueError(
-                f"`dt` = {dt} must divide `envelope_dt` = {self.envelope_dt} when it exceeds obs_dt"
-            )
-        return 1, r.numerator
+        return step_layout(dt, self.obs_dt, self.envelope_dt, integrator)
 
     def _warmup_step(self, dt) -> float:
         """The start-up step for main step dt: the largest valid step (``obs_dt / k``, or

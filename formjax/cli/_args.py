@@ -29,6 +29,8 @@ import tempfile
 import tomllib
 from importlib import resources
 
+from .._grid import ENVELOPE_DT, OBS_DT  # EngineOptions' defaults (pure Python)
+
 __all__ = [
     "ENVELOPE_DT",
     "OBS_DT",
@@ -254,8 +256,6 @@ def require(ok: bool, option: str, message: str) -> None:
 
 # --- the options of every command, from options.toml ----------------------------------------
 
-OBS_DT = 0.05  # the engine's observation step (EngineOptions.obs_dt)
-ENVELOPE_DT = 0.5  # the engine's envelope block (EngineOptions.envelope_dt): divides the horizon
 EXP_MAX_STATE = 512  # the engine's EXP_MAX_STATE: "auto" picks ETDRK4 up to this state size
 
 VALIDATORS = {
@@ -339,15 +339,16 @@ def add_options(parser: argparse.ArgumentParser, command: str) -> None:
 
 
 def require_engine_options(flags: dict[str, str], **values) -> None:
-    """The engine's own validator on the command's values: ``EngineOptions(**values)``,
-    the check a scenario's ``[engine]`` table goes through, so that the same options are
-    legal from a file and from the command line. Its error becomes an :class:`ArgError`
-    naming the flag of the field it names (``flags``: field -> flag; the first flag for a
-    field not listed, e.g. ``envelope_dt``, which must divide the horizon)."""
-    from ..engine import EngineOptions
+    """The engine's own grid validator (:func:`formjax._grid.check_grid`, which
+    :class:`formjax.EngineOptions` and so a scenario's ``[engine]`` table run too) on the
+    command's values, so that the same options are legal from a file and from the command
+    line. Its error becomes an :class:`ArgError` naming the flag of the field it names
+    (``flags``: field -> flag; the first flag for a field not listed, e.g. ``envelope_dt``,
+    which must divide the horizon)."""
+    from .._grid import check_grid
 
     try:
-        EngineOptions(**values)
+        check_grid(**values)
     except ValueError as err:
         msg = str(err)
         field = msg.split("`")[1] if msg.count("`") >= 2 else ""

@@ -16,6 +16,7 @@ import formjax as fj
 from formjax import scenario as fsc
 from formjax.engine import StepSizeError
 from formjax.metrics import metrics_from_samples, observation_grid
+from formjax.simulate import simulate
 from formjax.uncertainty import resolve_options
 
 # a short study with an explicit, unchecked step: about the flags, not the accuracy
@@ -254,7 +255,7 @@ def test_growing_true_exosystem_is_refused(tmp_path, capsys, paper):
     with pytest.raises(fj.ExosystemAssumptionError, match=r"`params.S_true`.* grows"):
         fj.run_study(paper.system, bad, runs=8, options=fj.EngineOptions(horizon=2.0, tail=1.0))
     with pytest.raises(fj.ExosystemAssumptionError, match=r"`params.S_true`"):
-        fj.simulate(paper.system, bad, fj.sample_run(jax.random.PRNGKey(0), 0, paper.system), 1.0)
+        simulate(paper.system, bad, fj.sample_run(jax.random.PRNGKey(0), 0, paper.system), 1.0)
     path = _scenario_file(tmp_path, S_true=growing)
     assert _cli(["scenario", "check", str(path)]) == 2
     _one_line_error(capsys, "model.S_true", "Assumption 1")
@@ -300,3 +301,17 @@ def test_pilot_without_spanning_trees_names_the_cause(paper):
     acc = got.accuracy
     assert math.isnan(acc.estimated_error) and acc.met is None
     assert "Assumption 4" in acc.note and len(acc.tried) == 1
+
+
+def test_growing_runs_of_the_uncertain_kernel_are_flagged():
+    """The same flags on the uncertain kernel's path (a plant perturbation that makes the
+    loop unstable is the usual case; here the unstable loop itself, so every run grows)."""
+    ex, params = _unstable_loop()
+    opts = fj.EngineOptions(horizon=10.0, tail=2.0, check_dt=False)
+    res = fj.run_study(ex.system, params, runs=8, options=opts, uncertainty=fj.Uncertainty())
+    m, s = res.metrics, res.summary
+    assert not m["failed"].any() and m["growing"].all() and not m["settled"].any()
+    lam = (1 + math.sqrt(5)) / 2 - 1
+    np.testing.assert_allclose(m["tail_growth"], math.exp(lam * 1.0), rtol=1e-3)
+    assert s["growing"] == 8 and s["excluded"] == 8 and s["leader_lost"] == 0
+    assert s["validity"]["error_system"]["stable"] is False

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import NonFiniteError, PrecisionWarning, ShapeError
+from ._errors import NonFiniteError, OutOfRangeError, PrecisionError, PrecisionWarning, ShapeError
 
 _x64_warned: set[str] = set()
 
@@ -42,6 +42,67 @@ def positive_scalar(name: str, value, *, allow_zero: bool = False) -> float:
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"`{name}` must be finite and {bound}, got {v}")
+    return v
+
+
+SEED_MIN, SEED_MAX = -(2**63), 2**63 - 1
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """Return ``seed`` as an int, checking it is an integer that fits a 64-bit PRNG seed.
+
+    Raises:
+        OutOfRangeError: if ``seed`` is not an integer (a bool or a float is refused) or
+            lies outside ``-2^63 .. 2^63 - 1`` (``jax.random.PRNGKey`` would overflow).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise OutOfRangeError(f"`{name}` must be an integer, got {type(seed).__name__} {seed!r}")
+    if not SEED_MIN <= int(seed) <= SEED_MAX:
+        raise OutOfRangeError(
+            f"`{name}` = {seed} is out of range: it must be in -2^63 .. 2^63 - 1"
+        )
+    return int(seed)
+
+
+def finite_scalar(name: str, value) -> float:
+    """Return ``value`` as a float, checking it is a finite real number.
+
+    Raises:
+        TypeError: if it is not a real number.
+        NonFiniteError: if it is NaN or infinite.
+    """
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"`{name}` must be a real number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise NonFiniteError(f"`{name}` must be finite, got {v}")
+    return v
+
+
+def check_tolerance(name: str, value, dtype=None, *, ulps: float = 8.0) -> float:
+    """Return ``value`` as a float, checking the dtype JAX computes in can resolve it.
+
+    A relative tolerance below ``ulps`` units of round-off (float32: about 1e-6) cannot be
+    met: an adaptive solver then shrinks its step until it stalls.
+
+    Raises:
+        PrecisionError: naming the tolerance, the dtype and the way out (float64).
+    """
+    v = positive_scalar(name, value)
+    dt = np.dtype(float_dtype() if dtype is None else dtype)
+    floor = ulps * float(np.finfo(dt).eps)
+    if v < floor:
+        hint = (
+            "enable float64 with jax.config.update('jax_enable_x64', True) before any JAX "
+            "work, or "
+            if dt != np.float64
+            else ""
+        )
+        raise PrecisionError(
+            f"`{name}` = {v:g} is below what {dt.name} resolves ({ulps:g} x eps = {floor:.3g}); "
+            f"{hint}pass `{name}` >= {floor:.2g}"
+        )
     return v
 
 

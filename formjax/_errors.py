@@ -17,6 +17,8 @@ __all__ = [
     "NonFiniteError",
     "NonlinearityError",
     "ObservabilityError",
+    "OutOfRangeError",
+    "PrecisionError",
     "PrecisionWarning",
     "ShapeError",
     "SpanningTreeError",
@@ -29,6 +31,16 @@ class ShapeError(ValueError):
 
 class NonFiniteError(ValueError):
     """An argument holds NaN or infinity where finite values are required."""
+
+
+class OutOfRangeError(ValueError):
+    """A scalar argument is not among the values it may take: of the wrong kind or outside
+    its range (a seed beyond 64 bits, a learning rate that overflows the design scalars)."""
+
+
+class PrecisionError(ValueError):
+    """A tolerance is below what the floating dtype JAX computes in can resolve (float32
+    when x64 is off): loosen it or enable float64."""
 
 
 class AssumptionError(ValueError):

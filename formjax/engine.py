@@ -277,8 +277,15 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
 
 
 def _ratio(value, unit):
-    """``value / unit`` as a Fraction with a small denominator (both floats in seconds)."""
-    return fractions.Fraction(value / unit).limit_denominator(4096)
+    """``value / unit`` as a Fraction (both floats in seconds): exactly ``1/k`` or ``k`` when
+    it is one to round-off, for any integer k (the step choice halves its candidates and
+    divides them again for the start-up phase, so k is not bounded), else the nearest
+    fraction with a small denominator."""
+    x = value / unit
+    k = round(1 / x) if 0 < x < 1 else round(x)
+    if k >= 1 and abs((x * k if x < 1 else x / k) - 1) <= 1e-9:
+        return fractions.Fraction(1, k) if x < 1 else fractions.Fraction(k)
+    return fractions.Fraction(x).limit_denominator(4096)
 
 
 def _multiple(name, value, unit, unit_name):

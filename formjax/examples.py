@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_seed
 from .dynamics import FormationSystem, Params, State, error_system_matrix
 from .graph import Graph, Lemma1, lemma1
 from .model import AgentModel, Formation
@@ -305,7 +306,11 @@ def reproduce_section5(
 
     Returns:
         A :class:`Section5Run` (``.summary()`` gives the reported numbers).
+
+    Raises:
+        OutOfRangeError: if ``seed`` is not an integer in ``-2^63 .. 2^63 - 1``.
     """
+    seed = check_seed(seed)
     if setup is None:
         ex = paper_example(a_row2=a_row2, gamma=gamma, q_choice=q_choice)
         params = ex.system.make_params(c, PAPER_K, PAPER_OBSERVER_GAIN)

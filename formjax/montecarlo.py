@@ -42,14 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
-from ._checks import warn_if_no_x64
+from ._checks import check_seed, warn_if_no_x64
 from ._version import __version__
 from .cluster import connect, map_chunks
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
 from .metrics import chunk_columns
 from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
-from .simulate import check_horizon
+from .simulate import check_horizon, check_params
 from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
 from .uncertainty import check_uncertainty, resolve_options, uncertain_columns
 
@@ -188,14 +188,6 @@ def _check_positive_int(name, v, maximum: int | None = None):
     if maximum is not None and v > maximum:
         raise ValueError(f"`{name}` = {v} is out of range: it must be in 1 .. {maximum}")
     return int(v)
-
-
-def _check_seed(seed) -> int:
-    if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
-        raise ValueError(f"`seed` must be an integer, got {seed!r}")
-    if not -(2**63) <= int(seed) <= 2**63 - 1:
-        raise ValueError(f"`seed` = {seed} is out of range: it must be in -2^63 .. 2^63 - 1")
-    return int(seed)
 
 
 def chunk_runner(
@@ -768,6 +760,9 @@ def run_study(
             check. Part of the manifest fingerprint.
 
     Raises:
+        ShapeError: if a field of ``params`` does not match the system (as in
+            :func:`~formjax.simulate`: "`params.K` must have shape (m, n) = ...").
+        OutOfRangeError: a ``seed`` that is not a 64-bit integer.
         ValueError: on bad arguments, or a manifest in ``out`` that does not match.
         ResourceError: a study that does not fit the memory or disk (with the estimate).
         FileExistsError: if ``out`` holds a study (or chunk data) and ``resume`` is False.
@@ -776,7 +771,8 @@ def run_study(
     runs = _check_positive_int("runs", runs, MAX_RUN_ID)
     if chunk is not None:
         chunk = _check_positive_int("chunk", chunk)
-    seed = _check_seed(seed)
+    seed = check_seed(seed)
+    check_params(system, params)
     n_traces = int(n_traces)
     if n_traces < 0:
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")

@@ -372,12 +372,27 @@ def _gains(t: dict, system: FormationSystem) -> Params:
 # --- sampling and engine ------------------------------------------------------------------
 
 
-def _dataclass_table(path: str, t: dict, cls, fields):
-    """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
+_SCALAR_TYPES = ("bool", "int", "float", "str")
+
+
+def _dataclass_table(path: str, t: dict, cls, fields, hints: Mapping[str, str] | None = None):
+    """Keys of ``t`` checked against the dataclass/Module fields (type from the default).
+
+    A field whose default is None takes its kind from the annotation (``bool | None``); one
+    that holds an object (``RandomDigraph | None``) cannot be written in TOML and is refused
+    with ``hints[name]`` (where the file sets it instead)."""
     defaults = {f.name: f.default for f in fields}
-    # a field whose default is None takes its kind from the annotation (`bool | None`)
-    flags = {f.name for f in fields if str(f.type).split("|")[0].strip() == "bool"}
+    kinds = {f.name: str(f.type).split("|")[0].strip() for f in fields}
+    flags = {k for k, kind in kinds.items() if kind == "bool"}
     _check_keys(path, t, set(defaults))
+    for k in t:
+        if defaults[k] is None and kinds[k] not in _SCALAR_TYPES:
+            where = (hints or {}).get(k, "")
+            raise ScenarioError(
+                f"{path}.{k}",
+                f"takes a {kinds[k]} object, which a scenario file cannot hold, got "
+                f"{type(t[k]).__name__} {t[k]!r}" + (f"; {where}" if where else ""),
+            )
     out = {}
     for k, v in t.items():
         d, kp = defaults[k], f"{path}.{k}"
@@ -397,7 +412,8 @@ def _dataclass_table(path: str, t: dict, cls, fields):
 
 def _initial(t: dict) -> InitialConditions:
     fields = dataclasses.fields(InitialConditions)
-    return _dataclass_table("initial", t, InitialConditions, fields)
+    hints = {"graphs": "draw a graph per run with `uncertainty.random_topology` instead"}
+    return _dataclass_table("initial", t, InitialConditions, fields, hints)
 
 
 def _engine(t: dict) -> EngineOptions:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import warn_if_no_x64
+from ._checks import check_tolerance, dtype_rtol, finite_scalar, warn_if_no_x64
 from ._errors import FormationFeasibilityError, ShapeError
 from .dynamics import FormationSystem, Params, State, vector_field
 from .model import check_formation_feasibility
@@ -48,6 +48,7 @@ __all__ = [
     "check_horizon",
     "check_params",
     "default_solver",
+    "default_tolerances",
     "simulate",
 ]
 
@@ -68,6 +69,14 @@ STATUS_MESSAGES = {
     "finite",
     STATUS_SOLVER_FAILED: "the solver failed (step size underflow or another diffrax error)",
 }
+
+
+def default_tolerances(dtype=None) -> tuple[float, float]:
+    """``(rtol, atol)`` of the default step-size controller for ``dtype`` (default: the
+    floating dtype JAX computes in): :data:`DEFAULT_RTOL`, :data:`DEFAULT_ATOL` raised to 64
+    units of round-off, so float64 keeps 1e-8 and float32 gets about 7.6e-6 (1e-8 is below
+    float32's resolution, and the controller would shrink the step until ``max_steps``)."""
+    return dtype_rtol(DEFAULT_RTOL, dtype), dtype_rtol(DEFAULT_ATOL, dtype)
 
 
 def default_solver() -> diffrax.AbstractSolver:
@@ -285,8 +294,8 @@ def simulate(
     n_save: int = 1001,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
+    rtol: float | None = None,
+    atol: float | None = None,
     dt0=None,
     max_steps: int = DEFAULT_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
@@ -314,7 +323,10 @@ def simulate(
         stepsize_controller: default ``PIDController(rtol=rtol, atol=atol)``; when
             given, ``rtol``/``atol`` are not used. With ``diffrax.ConstantStepSize()``
             pass ``dt0``.
-        rtol, atol: tolerances of the default controller (1e-8 each).
+        rtol, atol: tolerances of the default controller; None gives
+            :data:`DEFAULT_RTOL` and :data:`DEFAULT_ATOL` (1e-8) in float64 and 64 units of
+            round-off in float32 (x64 off), where 1e-8 cannot be met (see
+            :func:`default_tolerances`).
         dt0: initial step; None lets the controller choose.
         max_steps: step budget; reaching it gives ``status == STATUS_MAX_STEPS``.
         adjoint: diffrax adjoint for gradients. The default
@@ -331,6 +343,9 @@ def simulate(
         ShapeError: if ``y0`` or ``params`` do not match the system's dimensions.
         FormationFeasibilityError: if Remark 3 fails within ``[t0, t1]`` beyond the grid
             checked at construction (see :func:`check_horizon`).
+        NonFiniteError: if ``t0`` or ``t1`` is NaN or infinite.
+        PrecisionError: if ``rtol`` or ``atol`` is below what the dtype resolves (float32
+            when x64 is off: enable float64 or loosen them).
         ValueError: on a bad ``n_save``, ``max_steps`` or ``saveat`` (checked outside
             jit where the values are concrete).
 
@@ -349,6 +364,13 @@ def simulate(
     if int(max_steps) < 1:
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps}")
     dtype = jnp.result_type(float)
+    for name, t in (("t0", t0), ("t1", t1)):
+        if not isinstance(t, jax.core.Tracer):
+            finite_scalar(name, t)
+    default_rtol, default_atol = default_tolerances(dtype)
+    if stepsize_controller is None:
+        rtol = default_rtol if rtol is None else check_tolerance("rtol", rtol, dtype)
+        atol = default_atol if atol is None else check_tolerance("atol", atol, dtype)
     y0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), y0)
     warn_if_no_x64("formjax.simulate")
     # arrays, not Python scalars, so eqx.filter_jit traces them instead of specialising;

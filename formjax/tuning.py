@@ -80,13 +80,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import positive_scalar
-from ._errors import InfeasibleLMIError
+from ._errors import InfeasibleLMIError, OutOfRangeError
 from .design import SProcedureDesign, sprocedure_design
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
 from .graph import Lemma1
 from .model import formation_sup_norm
 from .montecarlo import study_columns
+from .simulate import check_params
 from .sampling import InitialConditions, sample_run
 from .synthesis import Theorem1Design, _lemma, necessary_conditions, synthesize
 from .synthesis_autodiff import differentiable_synthesis
@@ -108,6 +109,8 @@ __all__ = [
 
 #: the design scalars, in the order of the physical vector ``x``
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
+#: the largest Adam learning rate :func:`tune` accepts (a factor e^10 per step at most)
+MAX_LEARNING_RATE = 10.0
 _MODES = ("forward", "reverse")
 
 
@@ -690,6 +693,7 @@ def tune(
 
     Raises:
         InfeasibleLMIError: if x0 is not certified at the design gamma.
+        OutOfRangeError: a ``learning_rate`` above :data:`MAX_LEARNING_RATE`.
         ValueError: on bad arguments (naming them).
     """
     import optax
@@ -710,6 +714,12 @@ def tune(
     tuned = _check_tuned(tuned)
     tuned_idx = tuple(sorted(DESIGN_NAMES.index(t) for t in tuned))
     learning_rate = positive_scalar("learning_rate", learning_rate)
+    if learning_rate > MAX_LEARNING_RATE:
+        raise OutOfRangeError(
+            f"`learning_rate` = {learning_rate:g} is too large: a step moves each tuned scalar's "
+            f"logarithm by about the learning rate, so it multiplies the scalar by up to "
+            f"e^{learning_rate:g}; use at most {MAX_LEARNING_RATE:g} (0.1 is about 10 % per step)"
+        )
     min_lmi_margin = positive_scalar("min_lmi_margin", min_lmi_margin, allow_zero=True)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
     c_min = objective.c_min
@@ -853,9 +863,17 @@ def tune(
                 scale, projected = trust, True
             for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
                 cand_z = z + scale * updates
-                cand = _from_z(cand_z, point, c_min, tuned)
-                res, why = attempt(cand)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    overflow = not np.all(np.isfinite(np.exp(cand_z)))
+                if overflow:  # a custom optimizer's step beyond the floating-point range
+                    res, why = None, (
+                        f"the step overflows the design scalars (z = {np.round(cand_z, 3)}, "
+                        "the log of each scalar): the optimizer's steps are far too large"
+                    )
+                else:
+                    res, why = attempt(_from_z(cand_z, point, c_min, tuned))
                 if res is not None:
+                    cand = _from_z(cand_z, point, c_min, tuned)
                     break
                 reasons.append(why)
                 boundary["infeasible_candidates"] += int(why.startswith("LMI"))
@@ -1033,6 +1051,8 @@ def evaluate_designs(
         raise ValueError("`designs` must name at least one design")
     if not (isinstance(runs, int | np.integer) and runs >= 1):
         raise ValueError(f"`runs` must be an integer >= 1, got {runs!r}")
+    for p in designs.values():
+        check_params(system, p)
     gammas = {float(np.asarray(p.gamma)) for p in designs.values()}
     if len(gammas) != 1:
         raise ValueError(f"all designs must be simulated at the same gamma, got {sorted(gammas)}")

@@ -86,13 +86,39 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def _is_user_error(err: Exception) -> bool:
-    """The package's typed errors, scenario errors, missing files and solver failures: one
-    line, no traceback."""
-    from .._errors import AssumptionError, InfeasibleLMIError, ShapeError
+#: (module, name) of typed user errors in modules that import JAX
+_LAZY_USER_ERRORS = (
+    ("formjax.engine", "StepSizeError"),
+    ("formjax.montecarlo", "ResourceError"),
+    ("formjax.store", "StudyLockedError"),
+)
 
-    if isinstance(err, AssumptionError | InfeasibleLMIError | ShapeError | FileNotFoundError):
+
+def _is_user_error(err: Exception) -> bool:
+    """True for a mistake in what the user gave, reported as one line without a traceback:
+    the package's typed errors (bad shapes, non-finite or out-of-range values, a paper
+    assumption that fails, an infeasible LMI, a step no budget meets, a study that does not
+    fit), scenario errors (they carry a ``key``), a file that is missing, a directory, or
+    unreadable, and solver failures. Anything else is a bug and keeps its traceback."""
+    from .._errors import (
+        AssumptionError,
+        InfeasibleLMIError,
+        NonFiniteError,
+        OutOfRangeError,
+        PrecisionError,
+        ShapeError,
+    )
+
+    typed = (AssumptionError, InfeasibleLMIError, NonFiniteError, OutOfRangeError)
+    typed += (PrecisionError, ShapeError, FileNotFoundError, IsADirectoryError)
+    typed += (NotADirectoryError, PermissionError, UnicodeDecodeError)
+    if isinstance(err, typed):
         return True
+    # typed errors of modules loaded lazily: an error of a module not loaded cannot occur
+    for modname, name in _LAZY_USER_ERRORS:
+        mod = sys.modules.get(modname)
+        if mod is not None and isinstance(err, getattr(mod, name)):
+            return True
     return hasattr(err, "key") or type(err).__module__.startswith("cvxpy")
 
 

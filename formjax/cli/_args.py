@@ -49,6 +49,7 @@ __all__ = [
     "readable_file",
     "require",
     "require_engine_grid",
+    "seed",
     "writable_dir",
     "writable_file",
 ]
@@ -122,6 +123,14 @@ def positive_int(text: str) -> int:
 def nonneg_int(text: str) -> int:
     """An integer >= 0."""
     return _number(text, int, "an integer >= 0", lambda v: v >= 0)
+
+
+SEED_MAX = 2**63 - 1  # formjax._checks.check_seed's bound (a 64-bit PRNG seed)
+
+
+def seed(text: str) -> int:
+    """A PRNG seed: an integer in 0 .. 2^63 - 1."""
+    return _number(text, int, "an integer in 0 .. 2^63 - 1", lambda v: 0 <= v <= SEED_MAX)
 
 
 def _probe(folder: str) -> None:
@@ -208,6 +217,7 @@ VALIDATORS = {
         fraction,
         positive_int,
         nonneg_int,
+        seed,
         writable_dir,
         existing_dir,
         readable_file,

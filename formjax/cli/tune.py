@@ -27,6 +27,7 @@ DESCRIPTION = (
 
 
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
+MAX_LR = 10.0  # formjax.tuning.MAX_LEARNING_RATE (this module imports no JAX before run)
 
 
 def check(args) -> None:
@@ -38,6 +39,12 @@ def check(args) -> None:
         f"must list distinct names from {', '.join(DESIGN_NAMES)}, got {args.tune!r}",
     )
     _args.check_window(args, grid=True)
+    _args.require(
+        args.lr <= MAX_LR,
+        "--lr",
+        f"must be in (0, {MAX_LR:g}], got {args.lr:g} (a step moves the log of each tuned "
+        f"scalar by about --lr, a factor up to e^{args.lr:g}; 0.1 is about 10 % per step)",
+    )
 
 
 def _record_line(t0):

@@ -652,6 +652,24 @@ class EngineOptions:
         return dataclasses.replace(self, dt=dt, integrator="rk4", accuracy=choice)
 
 
+def step_rtol(rtol: float) -> tuple[float, str]:
+    """The tolerance the step choice can honour in JAX's float, and a note when it differs.
+
+    The accuracy estimate is the difference of two long integrations (at h and h / 2),
+    which keeps about half of the dtype's digits: below ``sqrt(eps)`` (float32: 3.5e-4;
+    float64: 1.5e-8, under any rtol in use) round-off, not the step, sets it, and no step
+    would pass. ``rtol`` is raised to that floor (x64 off), with a note for the record.
+    """
+    dtype = np.dtype(jnp.result_type(float))
+    floor = math.sqrt(float(np.finfo(dtype).eps))
+    if float(rtol) >= floor:
+        return float(rtol), ""
+    return floor, (
+        f"rtol {float(rtol):g} raised to {floor:.2g} = sqrt(eps) of {dtype.name}, the "
+        "round-off floor of the step-doubling estimate (enable x64 for the float64 tolerance)"
+    )
+
+
 def _candidates(o: EngineOptions, system, params) -> list[float]:
     """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
     that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
@@ -842,6 +860,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
     o = options
     integ = o.integrator_for(system, getattr(initial, "graphs", None) is not None)
     o = dataclasses.replace(o, integrator=integ)
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     cands = _candidates(o, system, params)
     tried = []
@@ -864,7 +883,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                     integ,
                     cands[0],
                     "accuracy",
-                    o.rtol,
+                    rtol,
                     math.nan,
                     Y0.shape[1],
                     tuple(tried),
@@ -874,19 +893,21 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                 return dataclasses.replace(o, dt=cands[0], accuracy=choice)
             i += 1
             continue
-        if err <= o.rtol:
-            choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
+        if err <= rtol:
+            choice = StepChoice(
+                integ, h, "accuracy", rtol, err, Y0.shape[1], tuple(tried), floor_note
+            )
             return dataclasses.replace(o, dt=h, accuracy=choice)
         # jump to the largest candidate the fourth-order error model expects to pass; each
         # new candidate is one more compiled pilot (no safety margin: a margin skips
         # candidates that would pass when the error model is slightly pessimistic)
-        target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        target = h * (rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))
     raise StepSizeError(
         f"no step down to {cands[-1]:.3g} s ({o.max_steps} steps per run, `max_steps`) meets "
-        f"`rtol` = {o.rtol:g} on the ultimate bound with the {integ} integrator; estimated "
+        f"`rtol` = {rtol:g} on the ultimate bound with the {integ} integrator; estimated "
         f"errors {[(float(f'{h:.4g}'), float(f'{e:.2g}')) for h, e in tried]}. The loop is "
         f"too stiff for this budget (gamma = {gam:g} scales the Lipschitz term, which every "
         "integrator treats explicitly); raise `max_steps`, loosen `rtol`, or shorten the "
@@ -898,6 +919,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
     o = options
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     h = float(o.dt)
     # the comparison step is the one the step choice would compare h with, so that both
@@ -908,15 +930,15 @@ def check_step(system, params, options: EngineOptions, *, initial=None, seed: in
         *_pilot_bounds(system, params, o, h2, Y0, graphs),
         h2 / h,
     )
-    note = ""
-    if not err <= o.rtol:
+    note = floor_note
+    if not err <= rtol:
         note = (
-            f"explicit dt = {h} misses rtol = {o.rtol:g}: estimated relative error of the "
+            f"explicit dt = {h} misses rtol = {rtol:g}: estimated relative error of the "
             f"ultimate bound {err:.2g} (pilot of {Y0.shape[1]} runs); use dt=None to choose "
             "the step by accuracy"
         )
         warnings.warn(note, stacklevel=3)
-    choice = StepChoice(o.integrator, h, "explicit", o.rtol, err, Y0.shape[1], ((h, err),), note)
+    choice = StepChoice(o.integrator, h, "explicit", rtol, err, Y0.shape[1], ((h, err),), note)
     return dataclasses.replace(o, accuracy=choice)
 
 

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import SEED_MAX
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
 from .dynamics import FormationSystem, Params, error_system_matrix
 from .engine import EngineOptions
@@ -641,6 +642,9 @@ def load_scenario(
     runs = None if runs is None else int(_number("runs", runs, integer=True, minimum=1))
     seed = source.get("seed")
     seed = None if seed is None else int(_number("seed", seed, integer=True, minimum=0))
+    for key, v in (("runs", runs), ("seed", seed)):
+        if v is not None and v > SEED_MAX:  # both index a 64-bit run key
+            raise ScenarioError(key, f"must be at most 2^63 - 1, got {v}")
     tables = {k: _table(k, source[k]) for k in ("model", "graph", "formation", "gains")}
     initial = _initial(_table("initial", source.get("initial", {})))
     options = _engine(_table("engine", source["engine"])) if "engine" in source else None

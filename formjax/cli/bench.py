@@ -62,7 +62,7 @@ def run(args) -> int:
     try:
         script = find_script(args.repo)
     except FileNotFoundError as err:
-        print(f"formjax bench: {err}", file=sys.stderr)
+        print(f"formjax bench: error: {err}", file=sys.stderr)
         return 2
     cmd = [sys.executable, str(script)]
     if args.quick:

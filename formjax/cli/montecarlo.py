@@ -58,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
             jax.config.update("jax_num_cpu_devices", args.devices)
         except Exception as err:
             print(
-                f"error: cannot split the host into {args.devices} devices: {err}", file=sys.stderr
+                f"formjax montecarlo: error: argument --devices: cannot split the host into "
+                f"{args.devices} devices: {err}",
+                file=sys.stderr,
             )
             return 2
 
@@ -100,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
             **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )
     except (ValueError, FileExistsError, StudyLockedError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        msg = " ".join(str(err).split())
+        print(f"formjax montecarlo: error: {type(err).__name__}: {msg}", file=sys.stderr)
         return 2
     s = res.summary
     tm = s["timing"]

@@ -58,9 +58,7 @@ def check_seed(seed, name: str = "seed") -> int:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise OutOfRangeError(f"`{name}` must be an integer, got {type(seed).__name__} {seed!r}")
     if not SEED_MIN <= int(seed) <= SEED_MAX:
-        raise OutOfRangeError(
-            f"`{name}` = {seed} is out of range: it must be in -2^63 .. 2^63 - 1"
-        )
+        raise OutOfRangeError(f"`{name}` = {seed} is out of range: it must be in -2^63 .. 2^63 - 1")
     return int(seed)
 
 
@@ -94,8 +92,7 @@ def check_tolerance(name: str, value, dtype=None, *, ulps: float = 8.0) -> float
     floor = ulps * float(np.finfo(dt).eps)
     if v < floor:
         hint = (
-            "enable float64 with jax.config.update('jax_enable_x64', True) before any JAX "
-            "work, or "
+            "enable float64 with jax.config.update('jax_enable_x64', True) before any JAX work, or "
             if dt != np.float64
             else ""
         )

@@ -655,14 +655,16 @@ class EngineOptions:
 def step_rtol(rtol: float) -> tuple[float, str]:
     """The tolerance the step choice can honour in JAX's float, and a note when it differs.
 
-    The accuracy estimate is the difference of two long integrations (at h and h / 2),
-    which keeps about half of the dtype's digits: below ``sqrt(eps)`` (float32: 3.5e-4;
-    float64: 1.5e-8, under any rtol in use) round-off, not the step, sets it, and no step
-    would pass. ``rtol`` is raised to that floor (x64 off), with a note for the record.
+    The accuracy estimate is the difference of two long integrations (at h and h / 2). In
+    float32 (x64 off) their accumulated round-off is of the order of ``sqrt(eps)`` (3.5e-4)
+    relative to the ultimate bound, and grows as the step shrinks, so below that floor
+    round-off, not the step, sets the estimate and no step would pass: ``rtol`` is raised to
+    it, with a note for the record. In float64 the same round-off is far below any rtol the
+    step budget can meet, and ``rtol`` is kept.
     """
     dtype = np.dtype(jnp.result_type(float))
     floor = math.sqrt(float(np.finfo(dtype).eps))
-    if float(rtol) >= floor:
+    if dtype == np.float64 or float(rtol) >= floor:
         return float(rtol), ""
     return floor, (
         f"rtol {float(rtol):g} raised to {floor:.2g} = sqrt(eps) of {dtype.name}, the "

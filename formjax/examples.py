@@ -26,7 +26,7 @@ from .dynamics import FormationSystem, Params, State, error_system_matrix
 from .graph import Graph, Lemma1, lemma1
 from .model import AgentModel, Formation
 from .sampling import InitialConditions, sample_run
-from .simulate import DEFAULT_MAX_STEPS, Trajectory, simulate
+from .simulate import DEFAULT_MAX_STEPS, Trajectory, default_tolerances, simulate
 
 __all__ = [
     "PAPER_ADJACENCY",
@@ -281,8 +281,8 @@ def reproduce_section5(
     tail: float = 20.0,
     save_dt: float = 0.01,
     solver=None,
-    rtol: float = 1e-8,
-    atol: float = 1e-8,
+    rtol: float | None = None,
+    atol: float | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     setup=None,
 ) -> Section5Run:
@@ -299,7 +299,8 @@ def reproduce_section5(
         horizon: simulated time (s).
         tail: length of the final window of the empirical ultimate bound (s).
         save_dt: spacing of the saved time grid (s).
-        solver: a diffrax solver (default Tsit5); rtol, atol, max_steps: its controller.
+        solver: a diffrax solver (default Tsit5); rtol, atol, max_steps: its controller
+            (rtol, atol default: :func:`formjax.simulate`'s, 1e-8 in float64).
         setup: another problem instead of the paper's example: any object with
             ``system``, ``params`` and ``initial`` (e.g. a :class:`formjax.Scenario`); its
             gains are simulated and ``a_row2``, ``gamma`` and ``c`` are not used.
@@ -311,6 +312,9 @@ def reproduce_section5(
         OutOfRangeError: if ``seed`` is not an integer in ``-2^63 .. 2^63 - 1``.
     """
     seed = check_seed(seed)
+    default_rtol, default_atol = default_tolerances()
+    rtol = default_rtol if rtol is None else rtol
+    atol = default_atol if atol is None else atol
     if setup is None:
         ex = paper_example(a_row2=a_row2, gamma=gamma, q_choice=q_choice)
         params = ex.system.make_params(c, PAPER_K, PAPER_OBSERVER_GAIN)

@@ -87,8 +87,8 @@ from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_lim
 from .graph import Lemma1
 from .model import formation_sup_norm
 from .montecarlo import study_columns
-from .simulate import check_params
 from .sampling import InitialConditions, sample_run
+from .simulate import check_params
 from .synthesis import Theorem1Design, _lemma, necessary_conditions, synthesize
 from .synthesis_autodiff import differentiable_synthesis
 from .theorem1 import theorem1_scalars
@@ -866,9 +866,12 @@ def tune(
                 with np.errstate(over="ignore", invalid="ignore"):
                     overflow = not np.all(np.isfinite(np.exp(cand_z)))
                 if overflow:  # a custom optimizer's step beyond the floating-point range
-                    res, why = None, (
-                        f"the step overflows the design scalars (z = {np.round(cand_z, 3)}, "
-                        "the log of each scalar): the optimizer's steps are far too large"
+                    res, why = (
+                        None,
+                        (
+                            f"the step overflows the design scalars (z = {np.round(cand_z, 3)}, "
+                            "the log of each scalar): the optimizer's steps are far too large"
+                        ),
                     )
                 else:
                     res, why = attempt(_from_z(cand_z, point, c_min, tuned))

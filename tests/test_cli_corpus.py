@@ -146,6 +146,8 @@ FLAG_CASES = [
     ("paper --dpi 0", r"--dpi"),
     (f"paper --dpi {HUGE}", r"--dpi"),
     ("paper --max-steps 0", r"--max-steps"),
+    ("paper --rtol 1e-300", r"--rtol: must be >= 1\.8e-15"),
+    ("paper --atol 0", r"--atol"),
     ("paper --out {file}", r"--out: .* exists and is not a directory"),
     ("paper --scenario {missing}", r"--scenario: must be an existing, readable file"),
     ("paper --scenario {dir}", r"--scenario: must be an existing, readable file"),
@@ -220,6 +222,18 @@ def test_bad_scenario_file_is_one_line(name, files, capsys):
             argv += ["--out", os.path.join(files["out"], cmd)]
         assert_one_error_line(argv, capsys, match)
     assert not os.path.exists(files["out"]), "a refused command wrote its output directory"
+
+
+def test_an_internal_error_keeps_its_traceback(monkeypatch, capsys):
+    """A bug inside a command is not turned into a one-line error: it propagates."""
+    import formjax.cli.scenario as scenario_cli
+
+    def broken(args):
+        raise KeyError("an internal bug")
+
+    monkeypatch.setattr(scenario_cli, "run", broken)
+    with pytest.raises(KeyError, match="an internal bug"):
+        main(["scenario", "init"])
 
 
 def test_bugs_keep_their_traceback():

@@ -88,9 +88,7 @@ def test_tune_rejects_an_overflowing_step_instead_of_crashing(paper):
 
     objective = fj.CertifiedObjective(paper.system, gamma=0.005)
     x0 = fj.DesignPoint(6.0, 0.03, 400.0, 1e-2)
-    res = fj.tune(
-        objective, x0, steps=1, optimizer=optax.sgd(1e6), max_backtracks=1, max_stalls=1
-    )
+    res = fj.tune(objective, x0, steps=1, optimizer=optax.sgd(1e6), max_backtracks=1, max_stalls=1)
     assert res.history[-1]["accepted"] is False
     assert "the step overflows the design scalars" in res.stopped
     assert res.best == x0
@@ -123,3 +121,11 @@ def test_scenario_refuses_an_object_field_given_a_number():
     for key in ("seed", "runs"):
         with pytest.raises(fj.ScenarioError, match=rf"`{key}`: must be at most 2\^63 - 1"):
             fj.load_scenario({**src, "initial": {}, key: 2**64})
+
+
+def test_step_choice_keeps_a_float64_tolerance():
+    """The round-off floor of the step choice applies to float32 only (tests/test_x64.py)."""
+    from formjax.engine import step_rtol
+
+    assert step_rtol(1e-12) == (1e-12, "")
+    assert step_rtol(1e-5) == (1e-5, "")

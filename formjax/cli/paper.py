@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 from . import _args
@@ -50,6 +51,13 @@ def check(args: argparse.Namespace) -> None:
         f"must be <= --tail = {args.tail:g} (the tail window needs saved points), "
         f"got {args.save_dt:g}",
     )
+    for opt in ("rtol", "atol"):  # formjax._checks.check_tolerance's floor in float64
+        floor = 8 * sys.float_info.epsilon
+        _args.require(
+            getattr(args, opt) >= floor,
+            f"--{opt}",
+            f"must be >= {floor:.2g} (8 units of float64 round-off), got {getattr(args, opt):g}",
+        )
     _args.require(
         args.horizon / args.save_dt <= 10_000_000,
         "--save-dt",

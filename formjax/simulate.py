@@ -11,7 +11,8 @@ Default solver and why. The error system of the paper's example spans time scale
 about 1/60 s to about 12 s (its eigenvalues, ``docs/theory.md``): mildly stiff, so an
 explicit method's step is partly limited by stability, but not enough for an implicit
 method (Kvaerno5) to pay for its linear solves. The default is therefore Tsit5 with a PID
-(here: integral) controller at rtol = atol = 1e-8; the README quotes the measured accuracy
+(here: integral) controller at rtol = atol = 1e-8 in float64 (in float32, x64 off,
+64 units of round-off: 1e-8 is below its resolution); the README quotes the measured accuracy
 against scipy's DOP853 and the cost of the alternatives. Every choice can be overridden.
 
 Before integrating, :func:`simulate` checks what a jit-compiled solve could only report as

@@ -12,7 +12,7 @@ import formjax as fj
 from formjax import NonFiniteError, OutOfRangeError, PrecisionError, ShapeError
 from formjax.engine import EngineOptions, _candidates, _ratio
 from formjax.examples import reproduce_section5
-from formjax.simulate import default_tolerances
+from formjax.simulate import default_tolerances, simulate
 
 
 @pytest.fixture(scope="module")
@@ -28,16 +28,16 @@ def y0(paper):
 @pytest.mark.parametrize("t1", [math.inf, -math.inf, math.nan])
 def test_simulate_refuses_a_non_finite_horizon(paper, y0, t1):
     with pytest.raises(NonFiniteError, match=r"`t1` must be finite, got (inf|-inf|nan)"):
-        fj.simulate(paper.system, paper.params, y0, t1)
+        simulate(paper.system, paper.params, y0, t1)
     with pytest.raises(NonFiniteError, match=r"`t0` must be finite"):
-        fj.simulate(paper.system, paper.params, y0, 10.0, t0=t1)
+        simulate(paper.system, paper.params, y0, 10.0, t0=t1)
 
 
 def test_simulate_refuses_a_tolerance_the_dtype_cannot_meet(paper, y0):
     with pytest.raises(PrecisionError, match=r"`rtol` = 1e-20 is below what float64 resolves"):
-        fj.simulate(paper.system, paper.params, y0, 10.0, rtol=1e-20)
+        simulate(paper.system, paper.params, y0, 10.0, rtol=1e-20)
     with pytest.raises(PrecisionError, match=r"`atol` = 1e-17"):
-        fj.simulate(paper.system, paper.params, y0, 10.0, atol=1e-17)
+        simulate(paper.system, paper.params, y0, 10.0, atol=1e-17)
 
 
 def test_default_tolerances_follow_the_dtype():
@@ -51,7 +51,7 @@ def test_K_of_the_wrong_shape_is_named_by_simulate_and_run_study(paper, y0):
     bad = paper.params._replace(K=np.asarray(paper.params.K).T)
     match = r"`params\.K` must have shape \(m, n\) = \(1, 2\), got \(2, 1\)"
     with pytest.raises(ShapeError, match=match):
-        fj.simulate(paper.system, bad, y0, 10.0)
+        simulate(paper.system, bad, y0, 10.0)
     with pytest.raises(ShapeError, match=match):
         fj.run_study(paper.system, bad, runs=8)
 

@@ -59,11 +59,12 @@ SCRIPT = textwrap.dedent(
     from formjax._errors import PrecisionError
     warnings.simplefilter("ignore", PrecisionWarning)
     y0 = fj.sample_run(jax.random.PRNGKey(0), 0, ex.system, ex.initial)
-    traj = fj.simulate(ex.system, ex.params, y0, HORIZON, n_save=401)
+    from formjax.simulate import simulate
+    traj = simulate(ex.system, ex.params, y0, HORIZON, n_save=401)
     assert traj.error_norm.dtype.name == "float32"
     assert int(traj.status) == 0, traj.message
     try:
-        fj.simulate(ex.system, ex.params, y0, HORIZON, rtol=1e-8)
+        simulate(ex.system, ex.params, y0, HORIZON, rtol=1e-8)
     except PrecisionError as err:
         assert "below what float32 resolves" in str(err) and "jax_enable_x64" in str(err), err
     else:
@@ -101,12 +102,13 @@ def test_paper_example_and_run_study_without_x64():
     import json
 
     import formjax as fj
+    from formjax.simulate import simulate
 
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
     got = json.loads(line[len("RESULT ") :])
     ex = fj.paper_example()
     y0 = fj.State(*(np.asarray(a) for a in got["y0"]))
-    ref = fj.simulate(ex.system, ex.params, y0, HORIZON, n_save=401, rtol=1e-10, atol=1e-10)
+    ref = simulate(ex.system, ex.params, y0, HORIZON, n_save=401, rtol=1e-10, atol=1e-10)
     assert bool(ref.ok)
     # float32's accuracy, not float64's: ||e|| is a difference of states some 30 times
     # larger, so its round-off is about 1e-4 relative after a few thousand steps

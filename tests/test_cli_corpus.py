@@ -104,6 +104,8 @@ def files(tmp_path_factory):
     (root / "plain.txt").write_text("not a directory\n", encoding="utf-8")
     paths["file"] = str(root / "plain.txt")
     paths["missing"] = str(root / "no_such_file.toml")
+    (root / "ok.toml").write_text(PAPER_TOML, encoding="utf-8")
+    paths["ok"] = str(root / "ok.toml")
     paths["out"] = str(root / "out")
     return paths
 
@@ -153,6 +155,7 @@ FLAG_CASES = [
     ("paper --scenario {dir}", r"--scenario: must be an existing, readable file"),
     ("paper --solver rk45", r"--solver: invalid choice"),
     ("paper --no-such-flag", r"unrecognized arguments"),
+    ("paper --scenario {ok} --a-row2 zero", r"--a-row2: is for the paper's example"),
     # synthesize
     ("synthesize --gamma nan", r"--gamma"),
     ("synthesize --kappa -1", r"--kappa"),
@@ -171,6 +174,7 @@ FLAG_CASES = [
     ("montecarlo --devices 0", r"--devices"),
     ("montecarlo --out {file}", r"--out"),
     ("montecarlo --scenario {missing}", r"--scenario"),
+    ("montecarlo --scenario {ok} --a-row2 one", r"--a-row2: is for the paper's example"),
     # tune
     ("tune --lr 1e6", r"--lr: must be in \(0, 10\]"),
     ("tune --lr 0", r"--lr"),

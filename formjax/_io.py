@@ -8,15 +8,20 @@ was replaced, the enclosing object gets a ``"<key>_nonfinite"`` entry naming wha
 ``json.loads(text, parse_constant=<raise>)`` and nothing is silently lost.
 
 Every file is written to a temporary name in the same directory and moved into place with
-``os.replace``, so a reader never sees a half-written file.
+``os.replace``, so a reader never sees a half-written file. A write that fails (a full
+disk, no permission) removes its temporary file and raises :class:`FileWriteError`, one
+line naming the path, the reason and, for a full disk, the space needed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Mapping
 from typing import Any
@@ -24,6 +29,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "FileWriteError",
     "atomic_write_bytes",
     "atomic_write_text",
     "dumps_json",
@@ -91,20 +97,61 @@ def loads_json_strict(text: str) -> Any:
     return json.loads(text, parse_constant=_reject_constant)
 
 
+class FileWriteError(OSError):
+    """A file could not be written; the message is one line naming the path and why.
+
+    Attributes:
+        path: the file. needed: the bytes it needed (None if unknown).
+    """
+
+    def __init__(self, path: str, err: OSError, needed: int | None = None):
+        super().__init__(err.errno, err.strerror or str(err))
+        self.filename = self.path = path
+        self.needed = needed
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            free = _free_bytes(os.path.dirname(os.path.abspath(path)))
+            need = "" if needed is None else f"{needed:,} bytes needed, "
+            have = "free space unknown" if free is None else f"{free:,} bytes free"
+            why = f"no space left on the device ({need}{have}); free some space and run again"
+        else:
+            why = err.strerror or str(err)
+        self.message = f"cannot write {path}: {why}"
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _free_bytes(folder: str) -> int | None:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace)."""
+    """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace).
+
+    Raises:
+        FileWriteError: the write failed (nothing is left behind: not the temporary file,
+            and ``path`` keeps its previous content).
+    """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    except OSError as err:
+        raise FileWriteError(path, err, len(data)) from err
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as err:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(err, OSError) and not isinstance(err, FileWriteError):
+            raise FileWriteError(path, err, len(data)) from err
         raise
 
 

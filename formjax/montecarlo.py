@@ -43,6 +43,7 @@ import numpy as np
 
 from . import _io
 from ._checks import warn_if_no_x64
+from ._fingerprint import describe, formation_probe, nonlinearity_probe
 from ._version import __version__
 from .cluster import connect, map_chunks
 from .dynamics import FormationSystem, Params
@@ -50,7 +51,14 @@ from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, 
 from .metrics import chunk_columns
 from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon
-from .store import MAX_RUN_ID, StudyLock, StudyStore, check_run_ids, missing_ranges
+from .store import (
+    MAX_RUN_ID,
+    StudyLock,
+    StudyStore,
+    check_run_ids,
+    missing_ranges,
+    read_manifest,
+)
 from .uncertainty import check_uncertainty, resolve_options, uncertain_columns
 
 __all__ = [
@@ -75,7 +83,7 @@ DEFAULT_CHUNK = 2048
 # progress reports per chunk and device inside a chunk program (each is a host callback:
 # one per envelope block cost 40-60 % of a 10,000-run study's time on two devices)
 REPORTS_PER_CHUNK = 16
-FORMAT = "formjax-montecarlo-2"
+FORMAT = "formjax-montecarlo-3"
 
 
 class ResourceError(ValueError):
@@ -605,19 +613,37 @@ def study_columns(system: FormationSystem, params: Params, *, runs: int, **study
 
 
 def _scenario(system: FormationSystem, params: Params) -> dict:
+    """The system by behaviour (:mod:`formjax._fingerprint`): every field of the system,
+    its model and formation, user functions by source and module hash, and the values of
+    the nonlinearity and the formation on fixed probes."""
     return {
-        "A": system.A,
-        "B": system.B,
-        "F": system.F,
-        "S": system.S,
-        "L1": system.L1,
-        "L2": system.L2,
-        "nonlinearity": getattr(
-            system.model.nonlinearity, "__name__", repr(system.model.nonlinearity)
-        ),
-        "formation": getattr(system.formation.fn, "__name__", "formation"),
-        "params": params._asdict(),
+        "system": describe(system),
+        "probes": {
+            "nonlinearity": nonlinearity_probe(system.model.nonlinearity, system.model.n),
+            "formation": formation_probe(system.formation.fn, params.formation),
+        },
+        "params": describe(params._asdict()),
     }
+
+
+def _first_difference(old: dict, new: dict) -> str:
+    """Where two manifests first differ, as a dotted path (``fields`` levels left out)."""
+
+    def walk(a, b, path):
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                if k in ("fingerprint", "runs", "versions") and not path:
+                    continue
+                if a.get(k, ...) != b.get(k, ...):
+                    return walk(a.get(k), b.get(k), path if k == "fields" else [*path, k])
+        elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                if x != y:
+                    return walk(x, y, [*path, str(i)])
+        return ".".join(path)
+
+    where = walk(old, _io.to_jsonable(new), [])
+    return f"`{where}` differs" if where else "the manifests differ"
 
 
 def _versions() -> dict:
@@ -633,31 +659,21 @@ def _versions() -> dict:
 
 
 def _manifest(system, params, options, initial, seed, runs, uncertainty=None) -> dict:
-    """The manifest; its fingerprint covers everything that determines a run but `runs`."""
+    """The manifest; its fingerprint covers everything that determines a run but `runs`
+    (computed from the arguments alone: nothing is simulated)."""
     body = {
         "format": FORMAT,
         "seed": int(seed),
-        "options": dataclasses.asdict(options),
-        "initial": dataclasses.asdict(initial),
+        "options": describe(dataclasses.asdict(options)),
+        "initial": describe(dataclasses.asdict(initial)),
         "scenario": _scenario(system, params),
         "dtype": str(jnp.asarray(params.c).dtype),
     }
-    if uncertainty is not None:  # absent for nominal studies: their fingerprints are kept
-        body["uncertainty"] = uncertainty.to_dict()
+    if uncertainty is not None:  # absent for nominal studies
+        body["uncertainty"] = describe(uncertainty.to_dict())
     body = _io.to_jsonable(body)
     fingerprint = hashlib.sha256(_io.dumps_json(body, sort_keys=True).encode()).hexdigest()
     return {**body, "fingerprint": fingerprint, "runs": int(runs), "versions": _versions()}
-
-
-def _read_manifest(path: str) -> dict | None:
-    if not os.path.exists(path):
-        return None
-    with open(path, encoding="utf-8") as fh:
-        text = fh.read()
-    try:
-        return _io.loads_json_strict(text)
-    except ValueError as err:
-        raise ValueError(f"{path!r} is not a readable manifest ({err}); move it away") from None
 
 
 # --------------------------------------------------------------------------------------
@@ -865,7 +881,7 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
     """Resume or start the study in ``out`` (lock held): verify, plan, compute, load."""
     store = StudyStore(out)
     mpath = os.path.join(out, "manifest.json")
-    old = _read_manifest(mpath)
+    old = read_manifest(out, FORMAT)
     fp, runs = manifest["fingerprint"], manifest["runs"]
     if old is not None:
         if not resume:
@@ -873,12 +889,13 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
                 f"`out` = {out!r} already holds a study; pass resume=True (--resume) to "
                 "continue it or choose another directory"
             )
-        if old.get("fingerprint") != fp:
+        if old["fingerprint"] != fp:
             raise ValueError(
                 f"cannot resume: the study in {out!r} has a different scenario, options or "
-                "seed (manifest fingerprint differs)"
+                "seed (manifest fingerprint differs): "
+                + _first_difference(old, manifest)
             )
-        if int(old["runs"]) > runs:
+        if old["runs"] > runs:
             raise ValueError(
                 f"`runs` = {runs} is below the {old['runs']} runs of the study in {out!r}: a "
                 "study can grow, not shrink (read a subset with load_study)"
@@ -948,7 +965,9 @@ def load_study(out: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
     checked complete; a study that does not verify raises (resume it to repair it).
     """
     out = os.fspath(out)
-    manifest = _read_manifest(os.path.join(out, "manifest.json"))
+    if not os.path.isdir(out):
+        raise FileNotFoundError(f"no study directory {out!r}")
+    manifest = read_manifest(out, FORMAT)
     if manifest is None:
         raise FileNotFoundError(f"no manifest.json in {out!r}")
     store = StudyStore(out)

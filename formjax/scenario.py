@@ -29,6 +29,7 @@ so a new method is one entry there.
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import copy
 import dataclasses
@@ -607,11 +608,11 @@ def load_scenario(
         source = copy.deepcopy(dict(path_or_dict))
     else:
         path = os.fspath(path_or_dict)
-        with open(path, "rb") as fh:
-            try:
-                source = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as err:
-                raise ScenarioError("(file)", f"{path} is not valid TOML: {err}") from None
+        text = read_scenario_text(path)
+        try:
+            source = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ScenarioError("(file)", f"{path} is not valid TOML: {err}") from None
     _check_keys("", source, _TOP, ("model", "graph", "formation", "gains"))
     nm = name or source.get("name")
     nm = (
@@ -648,6 +649,50 @@ def load_scenario(
             initial = dataclasses.replace(initial, graphs=graphs)
     src = copy.deepcopy(source)
     return Scenario(nm, system, params, initial, options, runs, seed, src, path, unc)
+
+
+_BOMS = (
+    (codecs.BOM_UTF32_LE, "UTF-32"),
+    (codecs.BOM_UTF32_BE, "UTF-32"),
+    (codecs.BOM_UTF16_LE, "UTF-16"),
+    (codecs.BOM_UTF16_BE, "UTF-16"),
+)
+
+
+def read_scenario_text(path: str) -> str:
+    """The text of a scenario file: UTF-8, with or without a byte-order mark.
+
+    Raises:
+        ScenarioError: (key ``(file)``) naming the file and the encoding problem: a UTF-16
+            or UTF-32 file, or bytes that are not UTF-8 (Latin-1, Windows-1252), with the
+            line and the byte; or a path that is not a readable file.
+        FileNotFoundError: if the file does not exist.
+    """
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        why = err.strerror or type(err).__name__
+        raise ScenarioError("(file)", f"cannot read {path}: {why}") from None
+    save = "save it as UTF-8 (TOML files are UTF-8)"
+    for bom, name in _BOMS:  # UTF-32 LE first: its mark begins with UTF-16 LE's
+        if data.startswith(bom):
+            raise ScenarioError("(file)", f"{path} is {name} text (byte-order mark); {save}")
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    if data.count(0) > len(data) // 4:  # every other byte zero: UTF-16 without a mark
+        raise ScenarioError("(file)", f"{path} looks like UTF-16 text (no byte-order mark); {save}")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise ScenarioError(
+            "(file)",
+            f"{path} is not UTF-8: byte 0x{data[err.start]:02X} on line {line} (offset "
+            f"{err.start}; Latin-1 or Windows-1252?); {save}",
+        ) from None
 
 
 def scenario_path(name: str) -> str:

@@ -13,17 +13,26 @@ A study directory holds
   line exists, names this study's fingerprint, its bytes hash to the recorded value and its
   ``run`` column is exactly the recorded range; anything else is recomputed.
 - ``lock``: an advisory lock (``fcntl.flock``) held by the one process writing the
-  directory, with its pid and host written inside so that a refused writer can name the
-  holder. The kernel releases the lock when the holder dies, so a stale lock file (a dead
-  pid) is simply taken over.
+  directory. The file holds a small JSON record marked ``"formjax": "study lock"`` with the
+  holder's pid and host (so that a refused writer can name it), or a released record. The
+  kernel releases the lock when the holder dies, so a stale lock file (a dead pid) is
+  simply taken over. A file named ``lock`` without that mark is someone else's: it is
+  never opened for writing, and the study is refused.
+
+Anything in the directory that formjax would read but did not write (a manifest or index
+line that does not parse as what formjax writes, a foreign ``lock``) raises
+:class:`StudyDirectoryError`, one line: ``this is not a formjax study directory: <path>:
+<what is wrong>``.
 
 Run ids are 64-bit (``int64`` in the tables, file names padded to 19 digits).
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
+import re
 import socket
 import time
 import warnings
@@ -36,6 +45,7 @@ from . import _io
 
 __all__ = [
     "ChunkRecord",
+    "StudyDirectoryError",
     "StudyLock",
     "StudyLockedError",
     "StudyStore",
@@ -48,6 +58,76 @@ MAX_RUN_ID = 2**63 - 1
 
 class StudyLockedError(RuntimeError):
     """Another live process holds the study directory's lock."""
+
+
+class StudyDirectoryError(ValueError):
+    """The directory holds files formjax would read or write that formjax did not write.
+
+    Attributes:
+        path: the directory (or file) concerned.
+    """
+
+    def __init__(self, path: str, what: str):
+        super().__init__(f"this is not a formjax study directory: {path}: {what}")
+        self.path = path
+
+
+LOCK_MARK = "study lock"
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def read_manifest(folder: str, expected_format: str) -> dict | None:
+    """``folder/manifest.json`` checked to be a formjax manifest, or None if absent.
+
+    A manifest must be a JSON object with ``format`` = ``expected_format``, a 64-digit hex
+    ``fingerprint``, an integer ``runs`` in 1 .. 2^63 - 1 and an integer ``seed``.
+
+    Raises:
+        StudyDirectoryError: naming the file and the first thing wrong with it.
+    """
+    path = os.path.join(folder, "manifest.json")
+    if not os.path.lexists(path):
+        return None
+
+    def bad(what: str):
+        return StudyDirectoryError(folder, f"manifest.json {what}")
+
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as err:
+        raise bad(f"cannot be read ({err.strerror or type(err).__name__})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise bad(f"is not UTF-8 text (byte {err.start})") from None
+    try:
+        d = _io.loads_json_strict(text)
+    except ValueError as err:
+        raise bad(f"is not valid JSON ({err})") from None
+    if not isinstance(d, dict):
+        raise bad(f"holds a JSON {type(d).__name__}, not an object")
+    fmt = d.get("format")
+    if fmt != expected_format:
+        if not isinstance(fmt, str) or not fmt.startswith("formjax-"):
+            raise bad(f"has no formjax `format` (expected {expected_format!r}, got {fmt!r})")
+        raise bad(
+            f"has format {fmt!r}, this formjax reads {expected_format!r} (use the formjax "
+            "that wrote it, or another directory)"
+        )
+    fp = d.get("fingerprint")
+    if not isinstance(fp, str) or not _HEX64.fullmatch(fp):
+        raise bad(f"`fingerprint` must be 64 hex digits, got {fp!r}")
+    runs = d.get("runs")
+    if not _is_int(runs) or not 1 <= runs <= MAX_RUN_ID:
+        raise bad(f"`runs` must be an integer in 1 .. 2^63 - 1, got {runs!r}")
+    if not _is_int(d.get("seed")):
+        raise bad(f"`seed` must be an integer, got {d.get('seed')!r}")
+    return d
 
 
 @dataclass(frozen=True)
@@ -83,78 +163,177 @@ def _pid_alive(pid: int) -> bool:
 class StudyLock:
     """Advisory lock on a study directory (context manager).
 
+    The lock file is created with its record already inside (written to a temporary
+    file, then hard-linked into place), so a ``lock`` file that is empty or holds
+    anything but a formjax lock record was not written by formjax and is left alone.
+
     Raises:
         StudyLockedError: when another process holds it; the message names its pid and
             host and when it started.
+        StudyDirectoryError: when ``folder/lock`` is not a formjax lock file (it is not
+            touched).
     """
 
     def __init__(self, folder: str):
+        self.folder = folder
         self.path = os.path.join(folder, "lock")
         self._fd: int | None = None
         self.took_over: dict | None = None
 
-    def acquire(self) -> StudyLock:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            owner = self._read(fd)
-            os.close(fd)
-            who = (
-                f"pid {owner.get('pid')} on host {owner.get('host')!r} (since {owner.get('since')})"
-                if owner
-                else "another process"
-            )
-            raise StudyLockedError(
-                f"the study directory {os.path.dirname(self.path)!r} is being written by "
-                f"{who}; wait for it to finish or stop it (a second writer would mix chunks)"
-            ) from None
-        previous = self._read(fd)
-        if previous:
-            # the lock was free, so its recorded holder is gone: a stale lock, taken over
-            self.took_over = previous
-            alive = previous.get("host") == socket.gethostname() and _pid_alive(
-                int(previous.get("pid", -1))
-            )
-            warnings.warn(
-                f"took over a stale lock of {os.path.dirname(self.path)!r} left by pid "
-                f"{previous.get('pid')} on host {previous.get('host')!r} "
-                f"({'alive but not holding it' if alive else 'no longer running'})",
-                stacklevel=3,
-            )
-        owner = {
+    def _owner(self) -> dict:
+        return {
+            "formjax": LOCK_MARK,
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, _io.dumps_json(owner, indent=None).encode(), 0)
-        os.fsync(fd)
+
+    def _create(self) -> bool:
+        """Create the lock file holding this process's record; False if it exists."""
+        data = _io.dumps_json(self._owner(), indent=None).encode()
+        tmp = os.path.join(self.folder, f".lock-{os.getpid()}-{time.monotonic_ns()}")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            try:
+                os.write(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                return False
+            except OSError:  # a file system without hard links: create, then write
+                try:
+                    fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                except FileExistsError:
+                    return False
+                try:
+                    os.write(fd, data)
+                finally:
+                    os.close(fd)
+            return True
+        finally:
+            os.unlink(tmp)
+
+    def acquire(self) -> StudyLock:
+        created = self._create()
+        if not os.path.isfile(self.path) or os.path.islink(self.path):
+            raise StudyDirectoryError(
+                self.folder, "`lock` is not a regular file; formjax leaves it alone (move it away)"
+            )
+        # read-only first: a file that is not a formjax lock is never opened for writing
+        with open(self.path, "rb") as fh:
+            head = fh.read(4097)
+        record = None if created else _lock_record(head)
+        if not created and record is None:
+            size = os.path.getsize(self.path)
+            what = "an empty file" if size == 0 else f"{size} bytes"
+            raise StudyDirectoryError(
+                self.folder,
+                f"`lock` ({what}) is not a formjax lock file, and formjax does not touch "
+                "files it did not write: move it away or choose another directory",
+            )
+        fd = os.open(self.path, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = _lock_record(os.pread(fd, 4097, 0)) or {}
+            os.close(fd)
+            who = (
+                f"pid {owner.get('pid')} on host {owner.get('host')!r} (since {owner.get('since')})"
+                if "pid" in owner
+                else "another process"
+            )
+            raise StudyLockedError(
+                f"the study directory {self.folder!r} is being written by "
+                f"{who}; wait for it to finish or stop it (a second writer would mix chunks)"
+            ) from None
+        previous = _lock_record(os.pread(fd, 4097, 0))
+        if previous is None:  # replaced between the check and the open: not ours after all
+            os.close(fd)
+            raise StudyDirectoryError(
+                self.folder, "`lock` changed while it was being opened and is not a formjax lock"
+            )
+        mine = previous.get("pid") == os.getpid() and previous.get("host") == socket.gethostname()
+        if "pid" in previous and not (created and mine):
+            # the lock was free, so its recorded holder is gone: a stale lock, taken over
+            self.took_over = previous
+            pid = previous.get("pid")
+            alive = (
+                previous.get("host") == socket.gethostname()
+                and _is_int(pid)
+                and _pid_alive(pid)
+            )
+            warnings.warn(
+                f"took over a stale lock of {self.folder!r} left by pid "
+                f"{pid} on host {previous.get('host')!r} "
+                f"({'alive but not holding it' if alive else 'no longer running'})",
+                stacklevel=3,
+            )
+        self._write(fd, self._owner())
         self._fd = fd
         return self
 
     @staticmethod
-    def _read(fd: int) -> dict | None:
-        text = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
-        if not text:
-            return None
-        try:
-            return _io.loads_json_strict(text)
-        except ValueError:
-            return {"pid": "?", "host": "?", "since": "?"}
+    def _write(fd: int, record: dict) -> None:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, _io.dumps_json(record, indent=None).encode(), 0)
+        os.fsync(fd)
 
     def release(self) -> None:
         if self._fd is not None:
-            os.ftruncate(self._fd, 0)  # an empty file: released cleanly
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
+            released = {
+                "formjax": LOCK_MARK,
+                "released": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            }
+            try:
+                # released cleanly; on a full disk the holder's record stays (a later
+                # writer takes it over as stale), and the error that got us here is kept
+                with contextlib.suppress(OSError):
+                    self._write(self._fd, released)
+            finally:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+                os.close(self._fd)
+                self._fd = None
 
     def __enter__(self) -> StudyLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def _lock_record(data: bytes) -> dict | None:
+    """The formjax lock record in ``data`` (held: pid, host, since; or released), or None."""
+    if len(data) > 4096:
+        return None
+    try:
+        d = _io.loads_json_strict(data.decode("utf-8"))
+    except ValueError:
+        return None
+    if not isinstance(d, dict) or d.get("formjax") != LOCK_MARK:
+        return None
+    return d
+
+
+def _record(d) -> ChunkRecord | str:
+    """The index line ``d`` as a record, or what is wrong with it."""
+    keys = ("file", "first", "n", "sha256", "fingerprint")
+    if not isinstance(d, dict) or set(d) != set(keys):
+        got = sorted(d) if isinstance(d, dict) else type(d).__name__
+        return f"expected an object with keys {list(keys)}, got {got}"
+    first, n = d["first"], d["n"]
+    if not _is_int(first) or not 0 <= first <= MAX_RUN_ID:
+        return f"`first` must be a run id (an integer >= 0), got {first!r}"
+    if not _is_int(n) or not 1 <= n <= MAX_RUN_ID - first + 1:
+        return f"`n` must be a run count >= 1, got {n!r}"
+    if d["file"] != chunk_name(first):
+        return f"`file` must be {chunk_name(first)!r} for first = {first}, got {d['file']!r}"
+    for k in ("sha256", "fingerprint"):
+        if not isinstance(d[k], str) or not _HEX64.fullmatch(d[k]):
+            return f"`{k}` must be 64 hex digits, got {d[k]!r}"
+    return ChunkRecord(d["file"], first, n, d["sha256"], d["fingerprint"])
 
 
 def missing_ranges(runs: int, kept: Iterable[ChunkRecord], chunk: int) -> list[tuple[int, int]]:
@@ -188,30 +367,45 @@ class StudyStore:
     def __init__(self, folder: str):
         self.folder = folder
         self.chunks = os.path.join(folder, "chunks")
+        if os.path.lexists(self.chunks) and not os.path.isdir(self.chunks):
+            raise StudyDirectoryError(folder, "`chunks` exists but is not a directory")
         os.makedirs(self.chunks, exist_ok=True)
         self.index_path = os.path.join(self.chunks, INDEX)
 
     # -- index -----------------------------------------------------------------------
 
     def records(self) -> list[ChunkRecord]:
-        """The index's records, the last line per file winning; unreadable lines skipped."""
-        if not os.path.exists(self.index_path):
+        """The index's records, the last line per file winning.
+
+        A line that does not parse as JSON is one torn by a crash: skipped (its chunk is
+        recomputed). A line that parses but is not a record formjax writes was edited.
+
+        Raises:
+            StudyDirectoryError: on an edited line (naming its number) or an index that
+                is not a readable file.
+        """
+        if not os.path.lexists(self.index_path):
             return []
+        where = os.path.join("chunks", INDEX)
+        try:
+            with open(self.index_path, "rb") as fh:
+                lines = fh.read().split(b"\n")
+        except OSError as err:
+            raise StudyDirectoryError(
+                self.folder, f"{where} cannot be read ({err.strerror or type(err).__name__})"
+            ) from None
         out: dict[str, ChunkRecord] = {}
-        with open(self.index_path, encoding="utf-8", errors="replace") as fh:
-            for line in fh:
-                try:
-                    d = _io.loads_json_strict(line)
-                    rec = ChunkRecord(
-                        str(d["file"]),
-                        int(d["first"]),
-                        int(d["n"]),
-                        str(d["sha256"]),
-                        str(d["fingerprint"]),
-                    )
-                except (ValueError, KeyError, TypeError):
-                    continue  # a line cut short by a crash: its chunk is recomputed
-                out[rec.file] = rec
+        for number, raw in enumerate(lines, start=1):
+            if not raw.strip():
+                continue
+            try:
+                d = _io.loads_json_strict(raw.decode("utf-8"))
+            except ValueError:  # UnicodeDecodeError included: a line cut short by a crash
+                continue
+            rec = _record(d)
+            if isinstance(rec, str):
+                raise StudyDirectoryError(self.folder, f"{where} line {number}: {rec}")
+            out[rec.file] = rec
         return list(out.values())
 
     def write_chunk(self, columns: dict[str, np.ndarray], fingerprint: str) -> ChunkRecord:
@@ -224,15 +418,25 @@ class StudyStore:
         digest = _io.write_parquet(os.path.join(self.chunks, name), columns)
         rec = ChunkRecord(name, first, n, digest, fingerprint)
         line = _io.dumps_json(rec.__dict__, indent=None)
-        with open(self.index_path, "a+b") as fh:
-            fh.seek(0, os.SEEK_END)
-            if fh.tell():  # after a line torn by a crash, start a new line
-                fh.seek(-1, os.SEEK_END)
-                if fh.read(1) != b"\n":
-                    line = "\n" + line
-            fh.write(line.encode("utf-8"))
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(self.index_path, "a+b", buffering=0) as fh:
+                fh.seek(0, os.SEEK_END)
+                size = fh.tell()
+                if size:  # after a line torn by a crash, start a new line
+                    fh.seek(-1, os.SEEK_END)
+                    if fh.read(1) != b"\n":
+                        line = "\n" + line
+                try:
+                    fh.write(line.encode("utf-8"))
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                except OSError:
+                    fh.truncate(size)  # no partial line left behind
+                    raise
+        except OSError as err:
+            with contextlib.suppress(OSError):  # a chunk without its index line is never used
+                os.unlink(os.path.join(self.chunks, name))
+            raise _io.FileWriteError(self.index_path, err, len(line)) from err
         return rec
 
     # -- verification ----------------------------------------------------------------

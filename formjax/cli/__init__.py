@@ -90,8 +90,11 @@ def _is_user_error(err: Exception) -> bool:
     """The package's typed errors, scenario errors, missing files and solver failures: one
     line, no traceback."""
     from .._errors import AssumptionError, InfeasibleLMIError, ShapeError
+    from .._io import FileWriteError
+    from ..store import StudyDirectoryError
 
-    if isinstance(err, AssumptionError | InfeasibleLMIError | ShapeError | FileNotFoundError):
+    typed = AssumptionError | InfeasibleLMIError | ShapeError | FileNotFoundError
+    if isinstance(err, typed | FileWriteError | StudyDirectoryError):
         return True
     return hasattr(err, "key") or type(err).__module__.startswith("cvxpy")
 

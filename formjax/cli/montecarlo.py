@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
+    from .._io import FileWriteError
     from ..montecarlo import run_study
     from ..store import StudyLockedError
 
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
             **_args.pick(args, "runs", "seed", "chunk", "devices", "out", "resume"),
             **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )
-    except (ValueError, FileExistsError, StudyLockedError) as err:
+    except (ValueError, FileExistsError, StudyLockedError, FileWriteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     s = res.summary

@@ -260,14 +260,16 @@ def _in_float64(fn):
 
 
 def nonlinearity_probe(nonlinearity, n: int) -> dict:
-    """Digest of ``nonlinearity`` on :func:`probe_states` (one state at a time, float64);
-    a function that cannot be evaluated there is recorded as such (``error``: its type)."""
+    """Digest of ``nonlinearity`` on :func:`probe_states` (vmapped over the states, as
+    the engine maps it over agents; float64); a function that cannot be evaluated there
+    is recorded as such (``error``: its type)."""
+    import jax
     import jax.numpy as jnp
 
     pts = probe_states(n)
 
     def run():
-        return np.stack([np.asarray(nonlinearity(jnp.asarray(x))) for x in pts])
+        return np.asarray(jax.vmap(nonlinearity)(jnp.asarray(pts)))
 
     try:
         values = _in_float64(run)
@@ -283,7 +285,7 @@ def formation_probe(fn, params) -> dict:
 
     def run():
         p = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x, np.float64)), params)
-        return np.stack([np.asarray(fn(jnp.asarray(t), p)) for t in PROBE_TIMES])
+        return np.asarray(jax.vmap(lambda t: fn(t, p))(jnp.asarray(PROBE_TIMES)))
 
     try:
         values = _in_float64(run)

@@ -55,6 +55,7 @@ from .store import (
     MAX_RUN_ID,
     StudyLock,
     StudyStore,
+    check_directory,
     check_run_ids,
     missing_ranges,
     read_manifest,
@@ -807,6 +808,7 @@ def run_study(
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):
             raise ValueError(f"`out` = {out!r} must be a directory path")
+        check_directory(out, FORMAT)  # what is there must be formjax's, before any work
     # the guard first: it needs sizes only, not even the stability limit behind dt
     est = estimate_resources(
         system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out

@@ -218,22 +218,8 @@ class StudyLock:
 
     def acquire(self) -> StudyLock:
         created = self._create()
-        if not os.path.isfile(self.path) or os.path.islink(self.path):
-            raise StudyDirectoryError(
-                self.folder, "`lock` is not a regular file; formjax leaves it alone (move it away)"
-            )
-        # read-only first: a file that is not a formjax lock is never opened for writing
-        with open(self.path, "rb") as fh:
-            head = fh.read(4097)
-        record = None if created else _lock_record(head)
-        if not created and record is None:
-            size = os.path.getsize(self.path)
-            what = "an empty file" if size == 0 else f"{size} bytes"
-            raise StudyDirectoryError(
-                self.folder,
-                f"`lock` ({what}) is not a formjax lock file, and formjax does not touch "
-                "files it did not write: move it away or choose another directory",
-            )
+        if not created:  # read-only first: a foreign file is never opened for writing
+            check_lock_file(self.folder)
         fd = os.open(self.path, os.O_RDWR)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -304,6 +290,54 @@ class StudyLock:
         self.release()
 
 
+def check_lock_file(folder: str) -> None:
+    """Raise unless ``folder/lock`` is absent or a formjax lock file (read-only check).
+
+    Raises:
+        StudyDirectoryError: naming the file, which is left as it is.
+    """
+    path = os.path.join(folder, "lock")
+    if not os.path.lexists(path):
+        return
+    if os.path.islink(path) or not os.path.isfile(path):
+        raise StudyDirectoryError(
+            folder, "`lock` is not a regular file; formjax leaves it alone (move it away)"
+        )
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4097)
+    except OSError as err:
+        raise StudyDirectoryError(
+            folder, f"`lock` cannot be read ({err.strerror or type(err).__name__})"
+        ) from None
+    if _lock_record(head) is None:
+        size = os.path.getsize(path)
+        raise StudyDirectoryError(
+            folder,
+            f"`lock` ({'an empty file' if size == 0 else f'{size} bytes'}) is not a formjax "
+            "lock file, and formjax does not touch files it did not write: move it away or "
+            "choose another directory",
+        )
+
+
+def check_directory(folder: str, expected_format: str) -> dict | None:
+    """Read-only checks of a study directory before any computation: its manifest
+    (:func:`read_manifest`, returned), its lock file and its chunk index. Nothing is
+    created; an absent directory passes (None).
+
+    Raises:
+        StudyDirectoryError: the first thing that formjax did not write.
+    """
+    if not os.path.lexists(folder):
+        return None
+    if not os.path.isdir(folder):
+        raise StudyDirectoryError(folder, "not a directory")
+    manifest = read_manifest(folder, expected_format)
+    check_lock_file(folder)
+    read_index(folder)
+    return manifest
+
+
 def _lock_record(data: bytes) -> dict | None:
     """The formjax lock record in ``data`` (held: pid, host, since; or released), or None."""
     if len(data) > 4096:
@@ -315,6 +349,41 @@ def _lock_record(data: bytes) -> dict | None:
     if not isinstance(d, dict) or d.get("formjax") != LOCK_MARK:
         return None
     return d
+
+
+def read_index(folder: str) -> list[ChunkRecord]:
+    """The records of ``folder/chunks/index.jsonl``, the last line per file winning.
+
+    A line that does not parse as JSON is one torn by a crash: skipped (its chunk is
+    recomputed). A line that parses but is not a record formjax writes was edited.
+
+    Raises:
+        StudyDirectoryError: on an edited line (naming its number) or an index that is
+            not a readable file.
+    """
+    path = os.path.join(folder, "chunks", INDEX)
+    if not os.path.lexists(path):
+        return []
+    where = os.path.join("chunks", INDEX)
+    try:
+        with open(path, "rb") as fh:
+            lines = fh.read().split(b"\n")
+    except OSError as err:
+        why = err.strerror or type(err).__name__
+        raise StudyDirectoryError(folder, f"{where} cannot be read ({why})") from None
+    out: dict[str, ChunkRecord] = {}
+    for number, raw in enumerate(lines, start=1):
+        if not raw.strip():
+            continue
+        try:
+            d = _io.loads_json_strict(raw.decode("utf-8"))
+        except ValueError:  # UnicodeDecodeError included: a line cut short by a crash
+            continue
+        rec = _record(d)
+        if isinstance(rec, str):
+            raise StudyDirectoryError(folder, f"{where} line {number}: {rec}")
+        out[rec.file] = rec
+    return list(out.values())
 
 
 def _record(d) -> ChunkRecord | str:
@@ -375,38 +444,8 @@ class StudyStore:
     # -- index -----------------------------------------------------------------------
 
     def records(self) -> list[ChunkRecord]:
-        """The index's records, the last line per file winning.
-
-        A line that does not parse as JSON is one torn by a crash: skipped (its chunk is
-        recomputed). A line that parses but is not a record formjax writes was edited.
-
-        Raises:
-            StudyDirectoryError: on an edited line (naming its number) or an index that
-                is not a readable file.
-        """
-        if not os.path.lexists(self.index_path):
-            return []
-        where = os.path.join("chunks", INDEX)
-        try:
-            with open(self.index_path, "rb") as fh:
-                lines = fh.read().split(b"\n")
-        except OSError as err:
-            raise StudyDirectoryError(
-                self.folder, f"{where} cannot be read ({err.strerror or type(err).__name__})"
-            ) from None
-        out: dict[str, ChunkRecord] = {}
-        for number, raw in enumerate(lines, start=1):
-            if not raw.strip():
-                continue
-            try:
-                d = _io.loads_json_strict(raw.decode("utf-8"))
-            except ValueError:  # UnicodeDecodeError included: a line cut short by a crash
-                continue
-            rec = _record(d)
-            if isinstance(rec, str):
-                raise StudyDirectoryError(self.folder, f"{where} line {number}: {rec}")
-            out[rec.file] = rec
-        return list(out.values())
+        """The index's records (:func:`read_index`)."""
+        return read_index(self.folder)
 
     def write_chunk(self, columns: dict[str, np.ndarray], fingerprint: str) -> ChunkRecord:
         """Write one chunk atomically, then append its index line (fsynced)."""

@@ -894,8 +894,7 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
         if old["fingerprint"] != fp:
             raise ValueError(
                 f"cannot resume: the study in {out!r} has a different scenario, options or "
-                "seed (manifest fingerprint differs): "
-                + _first_difference(old, manifest)
+                "seed (manifest fingerprint differs): " + _first_difference(old, manifest)
             )
         if old["runs"] > runs:
             raise ValueError(

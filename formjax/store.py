@@ -247,9 +247,7 @@ class StudyLock:
             self.took_over = previous
             pid = previous.get("pid")
             alive = (
-                previous.get("host") == socket.gethostname()
-                and _is_int(pid)
-                and _pid_alive(pid)
+                previous.get("host") == socket.gethostname() and _is_int(pid) and _pid_alive(pid)
             )
             warnings.warn(
                 f"took over a stale lock of {self.folder!r} left by pid "

@@ -7,6 +7,7 @@ schema is covered here, or this test fails naming it.
 
 import ast
 import copy
+import errno
 import importlib
 import json
 import math
@@ -215,12 +216,12 @@ def ring(t, params):
     return params["radius"] * jnp.stack([jnp.sin(a) - jnp.cos(a), 2.0 * jnp.sin(a)], axis=-1)
 '''
 
-HELPER = '''import jax.numpy as jnp
+HELPER = """import jax.numpy as jnp
 
 
 def squash(x):
     return jnp.sin(x)
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -257,9 +258,7 @@ def _fingerprint(source: dict) -> str:
     sc = load_scenario(source)
     opts = sc.options if sc.options is not None else EngineOptions()
     seed = sc.seed if sc.seed is not None else 0
-    return _manifest(sc.system, sc.params, opts, sc.initial, seed, 8, sc.uncertainty)[
-        "fingerprint"
-    ]
+    return _manifest(sc.system, sc.params, opts, sc.initial, seed, 8, sc.uncertainty)["fingerprint"]
 
 
 # --------------------------------------------------------------------------------------
@@ -455,29 +454,54 @@ def user_study(user, tmp_path_factory):
 
 def _resume(toml, out, **kw):
     sc = load_scenario(toml)
-    return run_study(sc.system, sc.params, runs=8, chunk=8, out=out, resume=True, **kw, **{
-        k: v for k, v in sc.study_kwargs().items() if k != "runs"
-    })
+    return run_study(
+        sc.system,
+        sc.params,
+        runs=8,
+        chunk=8,
+        out=out,
+        resume=True,
+        **kw,
+        **{k: v for k, v in sc.study_kwargs().items() if k != "runs"},
+    )
 
 
 EDITS = {
-    # the issue's case: phi = sin resumed after the module was changed to tanh
-    "helper sin -> tanh (only the probe sees it)": ("helper", "jnp.sin(x)", "jnp.tanh(x)"),
-    "nonlinearity source": ("user", "SCALE * helper.squash(x)", "SCALE * jnp.tanh(x)"),
-    "formation source": ("user", 'return params["radius"] *', 'return 1.5 * params["radius"] *'),
-    "a comment elsewhere in the module": ("user", "# Lipschitz constant 2", "# Lipschitz 2"),
+    # the issue's case: phi = sin resumed after the module was changed to tanh; phi's own
+    # source and module are unchanged, only the probe sees it
+    "helper sin -> tanh": ("helper", "jnp.sin(x)", "jnp.tanh(x)", r"probes\.nonlinearity"),
+    "nonlinearity source": (
+        "user",
+        "SCALE * helper.squash(x)",
+        "SCALE * jnp.tanh(x)",
+        r"probes\.nonlinearity",
+    ),
+    "formation source": (
+        "user",
+        'return params["radius"] *',
+        'return 1.5 * params["radius"] *',
+        r"probes\.formation",
+    ),
+    "a comment elsewhere in the module": (
+        "user",
+        "# Lipschitz constant 2",
+        "# Lipschitz 2",
+        r"system\.(formation|model)\..*module_sha256",
+    ),
 }
 
 
 @pytest.mark.parametrize("edit", list(EDITS))
 def test_edited_user_function_refuses_the_resume(user, user_study, edit):
-    which, old, new = EDITS[edit]
+    which, old, new, where = EDITS[edit]
     path = user["files"][which]
     before = os.path.getmtime(user_study["out"] / "manifest.json")
     try:
         path.write_text(user["texts"][which].replace(old, new))
         _reload(user)
-        with pytest.raises(ValueError, match=r"cannot resume: .*fingerprint differs.*`scenario\."):
+        with pytest.raises(
+            ValueError, match=rf"cannot resume: .*fingerprint differs.*`scenario\.{where}"
+        ):
             _resume(user_study["toml"], user_study["out"])
     finally:
         path.write_text(user["texts"][which])
@@ -534,3 +558,30 @@ def test_a_new_process_resumes_the_unchanged_study(user, user_study):
     np.testing.assert_array_equal(np.asarray(got["ub"]), ub)
     assert all(math.isfinite(x) for x in got["ub"])
 
+
+def test_full_disk_at_summary_is_one_line_exit_2(user, user_study, monkeypatch, capsys):
+    from formjax.cli import main
+
+    _reload(user)
+    out = user_study["out"]
+    before = (out / "summary.json").read_bytes()
+    real = os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith("summary.json"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    argv = ["montecarlo", "--scenario", str(user_study["toml"]), "--out", str(out), "--resume"]
+    rc = main([*argv, "--runs", "8", "--chunk", "8", "--no-plots", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    path = re.escape(str(out / "summary.json"))
+    assert re.fullmatch(
+        rf"error: cannot write {path}: no space left on the device \([\d,]+ bytes needed, "
+        r"[\d,]+ bytes free\); free some space and run again",
+        err,
+    ), err
+    assert (out / "summary.json").read_bytes() == before
+    assert not [f for f in os.listdir(out) if f.startswith(".tmp-")]

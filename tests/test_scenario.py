@@ -577,3 +577,35 @@ def test_error_system_modes_and_check_flags_an_unstable_loop(di_source, tmp_path
     assert _cli(["scenario", "check", str(bad)]) == 1
     out = capsys.readouterr()
     assert "NOT stable: eigenvalue" in out.out and "UNSTABLE" in out.err
+
+
+def test_scenario_files_are_utf8_with_or_without_bom(tmp_path):
+    text = open(fj.paper_scenario_path(), encoding="utf-8").read()
+    text = text.replace('name = "paper"', 'name = "Wäng"')  # one non-ASCII character
+    plain = tmp_path / "plain.toml"
+    plain.write_bytes(text.encode("utf-8"))
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    a, b = fj.load_scenario(plain), fj.load_scenario(bom)
+    assert a.name == b.name == "Wäng" and a.source == b.source
+
+
+@pytest.mark.parametrize(
+    "encoding, match",
+    [
+        ("utf-16", r"is UTF-16 text \(byte-order mark\); save it as UTF-8"),
+        ("utf-16-le", r"looks like UTF-16 text \(no byte-order mark\); save it as UTF-8"),
+        ("utf-32", r"is UTF-32 text \(byte-order mark\); save it as UTF-8"),
+        ("latin-1", r"is not UTF-8: byte 0xE4 on line 1 .*Latin-1.*; save it as UTF-8"),
+    ],
+)
+def test_other_encodings_are_named_in_one_line(tmp_path, capsys, encoding, match):
+    text = "# Wäng et al.\n" + open(fj.paper_scenario_path(), encoding="utf-8").read()
+    path = tmp_path / f"s-{encoding}.toml"
+    path.write_bytes(text.encode(encoding))
+    with pytest.raises(fsc.ScenarioError, match=re.escape(str(path)) + " " + match):
+        fj.load_scenario(path)
+    assert _cli(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert str(path) in err and "UTF-8" in err

@@ -1,7 +1,9 @@
 """Study directories that cannot lose or mix data: hashes, locks, growth, guards, 64-bit ids."""
 
+import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -26,7 +28,7 @@ from formjax.montecarlo import (
     run_key,
     run_study,
 )
-from formjax.store import StudyLock, StudyLockedError
+from formjax.store import INDEX, StudyDirectoryError, StudyLock, StudyLockedError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # an explicit, unchecked step: these tests are about the loop and the store, not accuracy
@@ -243,3 +245,189 @@ def test_summary_json_is_strict_when_everything_fails(tmp_path):
     assert s["metrics"]["ultimate_bound"] is None and "every run failed" in s["note"]
     assert s["certified_bound"] is None and s["certified_bound_nonfinite"] == "nan"
     assert s["fraction_above_certified"] is None and s["certified_note"] == "no successful run"
+
+
+# --- what formjax did not write: refused in one line, never touched --------------------
+
+
+def _valid_manifest(paper, folder):
+    from formjax.montecarlo import _manifest
+    from formjax.sampling import InitialConditions
+
+    m = _manifest(paper.system, paper.params, SHORT, InitialConditions(), 0, 8)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "manifest.json").write_text(json.dumps(m))
+    return m
+
+
+def _cli_err(argv, capsys):
+    from formjax.cli import main
+
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    return rc, err.strip()
+
+
+MANIFEST_DAMAGE = {
+    "not JSON": (b'{"format": ', r"manifest.json is not valid JSON"),
+    "a list": (b"[]", r"manifest.json holds a JSON list, not an object"),
+    "empty object": (b"{}", r"manifest.json has no formjax `format`"),
+    "not UTF-8": (b'{"format": "\xff"}', r"manifest.json is not UTF-8 text \(byte 12\)"),
+    "older format": (None, r"manifest.json has format 'formjax-montecarlo-1', this formjax"),
+    "no fingerprint": (None, r"manifest.json `fingerprint` must be 64 hex digits, got None"),
+    "runs a string": (
+        None,
+        r"manifest.json `runs` must be an integer in 1 \.\. 2\^63 - 1, got 'ten'",
+    ),
+    "seed missing": (None, r"manifest.json `seed` must be an integer, got None"),
+}
+
+
+def test_damaged_manifest_is_one_line_exit_2(paper, tmp_path_factory, capsys):
+    tmp_path = tmp_path_factory.mktemp("damaged")  # outside tmp_path's strict-JSON check
+    for name, (data, match) in MANIFEST_DAMAGE.items():
+        folder = tmp_path / name.replace(" ", "_")
+        m = _valid_manifest(paper, folder)
+        if data is None:
+            edit = {
+                "older format": {"format": "formjax-montecarlo-1"},
+                "no fingerprint": {"fingerprint": None},
+                "runs a string": {"runs": "ten"},
+                "seed missing": {"seed": None},
+            }[name]
+            data = json.dumps({**m, **edit}).encode()
+        (folder / "manifest.json").write_bytes(data)
+        line = rf"this is not a formjax study directory: {re.escape(str(folder))}: {match}"
+        with pytest.raises(StudyDirectoryError, match=line):
+            load_study(folder)
+        with pytest.raises(StudyDirectoryError, match=line):
+            _study(paper, folder, resume=True)
+        argv = ["montecarlo", "--out", str(folder), "--resume", "--runs", "8", "--dt", "0.25"]
+        rc, err = _cli_err([*argv, "--no-plots", "--quiet"], capsys)
+        assert rc == 2 and re.search(line, err), (name, err)
+        assert not (folder / "chunks").exists()  # refused before anything was written
+    # a directory where the manifest should be
+    folder = tmp_path / "dir"
+    (folder / "manifest.json").mkdir(parents=True)
+    with pytest.raises(StudyDirectoryError, match=r"manifest.json cannot be read"):
+        load_study(folder)
+
+
+INDEX_DAMAGE = {
+    "keys": ('{"file": "x"}', r"line 2: expected an object with keys \['file', 'first'"),
+    "file name": (
+        '{"file": "../../etc/x", "first": 0, "n": 8, "sha256": "%s", "fingerprint": "%s"}',
+        r"line 2: `file` must be 'chunk_0000000000000000000.parquet' for first = 0",
+    ),
+    "run count": (
+        '{"file": "chunk_0000000000000000000.parquet", "first": 0, "n": -8, '
+        '"sha256": "%s", "fingerprint": "%s"}',
+        r"line 2: `n` must be a run count >= 1, got -8",
+    ),
+    "a list": ("[1, 2]", r"line 2: expected an object with keys .* got list"),
+}
+
+
+@pytest.mark.parametrize("damage", list(INDEX_DAMAGE))
+def test_hand_edited_index_line_is_one_line_exit_2(paper, tmp_path, capsys, damage):
+    folder = tmp_path / "s"
+    m = _valid_manifest(paper, folder)
+    (folder / "chunks").mkdir()
+    line, match = INDEX_DAMAGE[damage]
+    if "%s" in line:
+        line = line % ("0" * 64, m["fingerprint"])
+    # a torn first line (a crash) is skipped; the edited second line is refused
+    (folder / "chunks" / "index.jsonl").write_text('{"file": "chu\n' + line + "\n")
+    where = rf"this is not a formjax study directory: {re.escape(str(folder))}: chunks/index.jsonl "
+    with pytest.raises(StudyDirectoryError, match=where + match):
+        load_study(folder)
+    argv = ["montecarlo", "--out", str(folder), "--resume", "--runs", "8", "--dt", "0.25"]
+    rc, err = _cli_err([*argv, "--no-plots", "--quiet"], capsys)
+    assert rc == 2 and re.search(where + match, err), err
+
+
+@pytest.mark.parametrize("content", [b"my notes: do not delete\n", b"", b'{"pid": 12}'])
+def test_a_users_lock_file_is_never_touched(paper, tmp_path, capsys, content):
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    lock = folder / "lock"
+    lock.write_bytes(content)
+    os.utime(lock, (1_000_000_000, 1_000_000_000))
+    size = "an empty file" if not content else f"{len(content)} bytes"
+    match = (
+        rf"this is not a formjax study directory: {re.escape(str(folder))}: `lock` \({size}\) "
+        "is not a formjax lock file, and formjax does not touch files it did not write"
+    )
+    with pytest.raises(StudyDirectoryError, match=match):
+        _study(paper, folder)
+    with pytest.raises(StudyDirectoryError, match=match):
+        StudyLock(str(folder)).acquire()  # the lock itself checks too
+    rc, err = _cli_err(["montecarlo", "--out", str(folder), "--no-plots", "--quiet"], capsys)
+    assert rc == 2 and re.search(match, err), err
+    assert lock.read_bytes() == content and os.stat(lock).st_mtime == 1_000_000_000
+    assert sorted(os.listdir(folder)) == ["lock"]  # nothing written beside it
+
+
+def test_lock_records_are_formjax_records(tmp_path):
+    with StudyLock(str(tmp_path)):
+        held = json.loads((tmp_path / "lock").read_text())
+        assert held["formjax"] == "study lock" and held["pid"] == os.getpid()
+    released = json.loads((tmp_path / "lock").read_text())
+    assert released["formjax"] == "study lock" and "pid" not in released
+    with StudyLock(str(tmp_path)):  # a released lock is taken without a warning
+        pass
+    assert [f for f in os.listdir(tmp_path) if f != "lock"] == []  # no temporary left
+
+
+def _no_space(real, failing):
+    def fake(*args):
+        if failing(*args):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(*args)
+
+    return fake
+
+
+def test_full_disk_is_one_line_and_leaves_nothing_partial(paper, reference, tmp_path, monkeypatch):
+    from formjax._io import FileWriteError, write_json
+
+    # any atomic write: the reason, the bytes needed, the old content kept, no temporary
+    path = tmp_path / "summary.json"
+    path.write_text('{"old": true}\n')
+    with monkeypatch.context() as mp:
+        mp.setattr(os, "fsync", _no_space(os.fsync, lambda fd: True))
+        need = len(_io.dumps_json({"x": list(range(100))}).encode())
+        with pytest.raises(
+            FileWriteError,
+            match=rf"^cannot write {re.escape(str(path))}: no space left on the device "
+            rf"\({need:,} bytes needed, [\d,]+ bytes free\); free some space and run again$",
+        ):
+            write_json(path, {"x": list(range(100))})
+    assert path.read_text() == '{"old": true}\n' and os.listdir(tmp_path) == ["summary.json"]
+    # a chunk's index line: the index keeps its size, the chunk without a line is removed
+    from formjax.store import StudyStore
+
+    store = StudyStore(str(tmp_path / "st"))
+    cols = {"run": np.arange(8, dtype=np.int64), "x": np.zeros(8)}
+    store.write_chunk(cols, "0" * 64)
+    size = os.path.getsize(store.index_path)
+    calls = []
+    with monkeypatch.context() as mp:  # the chunk's own fsync passes, the index's fails
+        mp.setattr(os, "fsync", _no_space(os.fsync, lambda fd: calls.append(fd) or len(calls) > 1))
+        with pytest.raises(FileWriteError, match=r"cannot write .*index\.jsonl: no space left"):
+            store.write_chunk({**cols, "run": np.arange(8, 16, dtype=np.int64)}, "0" * 64)
+    assert os.path.getsize(store.index_path) == size
+    assert sorted(os.listdir(store.chunks)) == ["chunk_0000000000000000000.parquet", INDEX]
+    # a study whose summary.json hits a full disk: the chunks stay, resume works
+    out = tmp_path / "s"
+    _study(paper, out)
+    with monkeypatch.context() as mp:
+        real = os.replace
+        mp.setattr(os, "replace", _no_space(real, lambda a, b: str(b).endswith("summary.json")))
+        with pytest.raises(FileWriteError, match=r"cannot write .*summary\.json: no space left"):
+            _study(paper, out, resume=True)
+    assert not [f for f in os.listdir(out) if f.startswith(".tmp-")]
+    res = _study(paper, out, resume=True)
+    assert res.summary["integrity"]["computed_chunks"] == 0
+    _same(reference.metrics, res.metrics)

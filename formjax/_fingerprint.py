@@ -70,7 +70,7 @@ def _array(x) -> Any:
         return [describe(v) for v in a.tolist()]
     if a.size <= LIST_MAX:
         return a.tolist()
-    data = np.ascontiguousarray(a.astype(np.float64) if a.dtype.kind in "biuf" else a)
+    data = np.ascontiguousarray(a, dtype=np.float64 if a.dtype.kind in "biuf" else None)
     return {"shape": list(a.shape), "dtype": str(a.dtype), "sha256": _sha256(data.tobytes())}
 
 

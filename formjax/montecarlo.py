@@ -808,7 +808,10 @@ def run_study(
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):
             raise ValueError(f"`out` = {out!r} must be a directory path")
-        check_directory(out, FORMAT)  # what is there must be formjax's, before any work
+        # what is there must be formjax's, and a study is only continued on request,
+        # both before any work
+        if check_directory(out, FORMAT) is not None and not resume:
+            raise FileExistsError(_HOLDS_STUDY.format(out=out))
     # the guard first: it needs sizes only, not even the stability limit behind dt
     est = estimate_resources(
         system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
@@ -867,6 +870,12 @@ def run_study(
     return StudyResult(metrics=metrics, summary=summary, options=options, traces=traces, out=out)
 
 
+_HOLDS_STUDY = (
+    "`out` = {out!r} already holds a study; pass resume=True (--resume) to continue it or "
+    "choose another directory"
+)
+
+
 def _open_cluster(cluster):
     if cluster is None:
         return None, None
@@ -887,10 +896,7 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
     fp, runs = manifest["fingerprint"], manifest["runs"]
     if old is not None:
         if not resume:
-            raise FileExistsError(
-                f"`out` = {out!r} already holds a study; pass resume=True (--resume) to "
-                "continue it or choose another directory"
-            )
+            raise FileExistsError(_HOLDS_STUDY.format(out=out))
         if old["fingerprint"] != fp:
             raise ValueError(
                 f"cannot resume: the study in {out!r} has a different scenario, options or "

@@ -128,8 +128,18 @@ def _free_bytes(folder: str) -> int | None:
         return None
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and restoring it at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same folder + os.replace).
+
+    The file ends with the permissions of an ordinary new file, ``0o666 & ~umask`` (the
+    temporary file is created private, mode 0600, and widened before it is moved).
 
     Raises:
         FileWriteError: the write failed (nothing is left behind: not the temporary file,
@@ -142,6 +152,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     except OSError as err:
         raise FileWriteError(path, err, len(data)) from err
     try:
+        if hasattr(os, "fchmod"):  # POSIX; elsewhere the mode bits mean little
+            os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

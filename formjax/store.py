@@ -217,7 +217,10 @@ class StudyLock:
             os.unlink(tmp)
 
     def acquire(self) -> StudyLock:
-        created = self._create()
+        try:
+            created = self._create()
+        except OSError as err:  # a full disk, a read-only folder: one line naming the file
+            raise _io.FileWriteError(self.path, err) from err
         if not created:  # read-only first: a foreign file is never opened for writing
             check_lock_file(self.folder)
         fd = os.open(self.path, os.O_RDWR)
@@ -255,7 +258,12 @@ class StudyLock:
                 f"({'alive but not holding it' if alive else 'no longer running'})",
                 stacklevel=3,
             )
-        self._write(fd, self._owner())
+        try:
+            self._write(fd, self._owner())
+        except OSError as err:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            raise _io.FileWriteError(self.path, err) from err
         self._fd = fd
         return self
 

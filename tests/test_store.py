@@ -431,3 +431,12 @@ def test_full_disk_is_one_line_and_leaves_nothing_partial(paper, reference, tmp_
     res = _study(paper, out, resume=True)
     assert res.summary["integrity"]["computed_chunks"] == 0
     _same(reference.metrics, res.metrics)
+
+
+def test_full_disk_when_taking_the_lock(tmp_path, monkeypatch):
+    from formjax._io import FileWriteError
+
+    monkeypatch.setattr(os, "fsync", _no_space(os.fsync, lambda fd: True))
+    with pytest.raises(FileWriteError, match=r"^cannot write .*/lock: no space left on the device"):
+        StudyLock(str(tmp_path)).acquire()
+    assert os.listdir(tmp_path) == []  # neither the lock nor its temporary file

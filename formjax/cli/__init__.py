@@ -91,6 +91,7 @@ _LAZY_USER_ERRORS = (
     ("formjax.engine", "StepSizeError"),
     ("formjax.montecarlo", "ResourceError"),
     ("formjax.store", "StudyLockedError"),
+    ("formjax.store", "StudyDirectoryError"),
 )
 
 
@@ -108,10 +109,11 @@ def _is_user_error(err: Exception) -> bool:
         PrecisionError,
         ShapeError,
     )
+    from .._io import FileWriteError
 
     typed = (AssumptionError, InfeasibleLMIError, NonFiniteError, OutOfRangeError)
     typed += (PrecisionError, ShapeError, FileNotFoundError, IsADirectoryError)
-    typed += (NotADirectoryError, PermissionError, UnicodeDecodeError)
+    typed += (NotADirectoryError, PermissionError, UnicodeDecodeError, FileWriteError)
     if isinstance(err, typed):
         return True
     # typed errors of modules loaded lazily: an error of a module not loaded cannot occur

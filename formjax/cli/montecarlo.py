@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
+    from .._io import FileWriteError
     from ..montecarlo import run_study
     from ..store import StudyLockedError
 
@@ -129,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except _args.ArgError:
         raise  # formjax.cli.main reports it as the option's error
-    except (ValueError, FileExistsError, StudyLockedError) as err:
+    except (ValueError, FileExistsError, StudyLockedError, FileWriteError) as err:
         msg = " ".join(str(err).split())
         print(f"formjax montecarlo: error: {type(err).__name__}: {msg}", file=sys.stderr)
         return 2

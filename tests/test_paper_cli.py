@@ -74,6 +74,10 @@ def test_paper_options_reach_the_summary(tmp_path):
     assert s["A"] == [[-1.0, 1.0], [1.0, 0.0]]
     assert s["options"]["gamma"] == 0.05
     assert s["figures"] == []
+    # where each value came from: typed, or the command's default (no scenario file)
+    assert s["settings"]["gamma"] == {"value": 0.05, "source": "flag"}
+    assert s["settings"]["seed"] == {"value": 0, "source": "default"}
+    assert s["scenario"] is None
 
 
 def test_paper_plots_take_axes_and_close(paper):

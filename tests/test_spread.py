@@ -1,6 +1,8 @@
 """A metric whose spread over the runs is within its numerical error is one value, and the
 summary, the table and the plot say so in words (no histogram of a single bar)."""
 
+import pathlib
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -114,3 +116,61 @@ def test_one_value_plot_has_no_histogram_and_says_why():
         assert fig.axes[0].patches and not fig.axes[1].texts
     finally:
         plt.close(fig)
+
+
+# --- the command line, end to end ---------------------------------------------------------
+
+PAPER_TOML = (
+    pathlib.Path(__file__).resolve().parents[1] / "formjax" / "scenarios" / "paper.toml"
+).read_text(encoding="utf-8")
+# the paper's example with fast gains (an S-procedure design of formjax.design, rounded):
+# its error settles within seconds, so the tail forgets the initial states
+FAST_GAINS = "c = 1.0\nK = [[-8.496, -14.26]]\nobserver_gain = [[0.0005, 16.60], [0.0285, -11.76]]"
+LINK_FAILURES = "\n[uncertainty]\nfailure_rate = 0.2\nrecovery_rate = 1.0\n"
+
+
+def _paper_fast(tmp_path, extra=""):
+    text = PAPER_TOML.replace(
+        "c = 6.0\nK = [[0.0333, -0.6113]]\nobserver_gain = [[0.0, 21.6926], [0.0, 1.6114]]",
+        FAST_GAINS,
+    )
+    assert FAST_GAINS in text
+    path = tmp_path / "paper_fast.toml"
+    path.write_text(text + extra, encoding="utf-8")
+    return str(path)
+
+
+def _montecarlo(scenario, out, capsys, horizon="40", tail="10"):
+    from formjax._io import loads_json_strict
+    from formjax.cli import main
+
+    argv = ["montecarlo", "--scenario", scenario, "--runs", "8", "--horizon", horizon]
+    argv += ["--tail", tail, "--quiet", "--traces", "0", "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    summary = loads_json_strict((out / "summary.json").read_text(encoding="utf-8"))
+    rows = {ln.split()[0]: ln for ln in printed.splitlines() if ln and ln[0] != " "}
+    return printed, summary, rows
+
+
+@pytest.mark.slow
+def test_cli_paper_example_notes_the_one_value_tail(tmp_path, capsys):
+    printed, s, rows = _montecarlo(_paper_fast(tmp_path), tmp_path / "mc", capsys)
+    assert "note: every run ends on the same periodic orbit" in printed
+    assert "one value in all 8 runs" in rows["ultimate_bound"]
+    for name in ("peak_error", "settling_time", "control_energy"):
+        assert "one value" not in rows[name], rows[name]
+        assert not s["metrics"][name]["one_value"]
+    assert s["metrics"]["ultimate_bound"]["one_value"]
+    assert "ultimate_bound" in s["spread"]["one_value"]
+    assert s["spread"]["note"].startswith("every run ends on the same periodic orbit")
+    assert (tmp_path / "mc" / "bound_distribution.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_cli_link_failures_keep_their_distribution(tmp_path, capsys):
+    scenario = _paper_fast(tmp_path, LINK_FAILURES)
+    printed, s, _ = _montecarlo(scenario, tmp_path / "mc", capsys, horizon="20", tail="5")
+    assert "note:" not in printed and "one value" not in printed
+    assert s["spread"]["note"] is None and s["spread"]["one_value"] == []
+    assert s["metrics"]["ultimate_bound"]["relative_spread"] > 1e-3

@@ -22,9 +22,17 @@ if TYPE_CHECKING:  # what type checkers and editors see: the eager namespace
     from ._api import *  # noqa: F403
 
 
+# public names that are also submodule names: formjax.simulate is the function, as
+# formjax.design is (tests/test_cli_startup.py keeps this list complete)
+_SHADOWED = frozenset({"design", "simulate"})
+
+
 def _namespace():
     # (not named _api: importing formjax._api binds that name in this module)
-    return importlib.import_module("._api", __name__)
+    api = importlib.import_module("._api", __name__)
+    for name in _SHADOWED:  # importing the submodule bound its name here
+        globals()[name] = getattr(api, name)
+    return api
 
 
 def __getattr__(name: str):
@@ -32,7 +40,7 @@ def __getattr__(name: str):
     # probing the module) must not import JAX
     if name.startswith("_") and name != "__all__":
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    if importlib.util.find_spec(f"{__name__}.{name}") is not None:
+    if name not in _SHADOWED and importlib.util.find_spec(f"{__name__}.{name}") is not None:
         # a submodule (formjax.engine, `from . import theorem1`): itself, not the namespace,
         # so that submodules may import each other while the namespace is being built
         return importlib.import_module(f".{name}", __name__)

@@ -99,3 +99,21 @@ def test_import_formjax_is_lazy_and_complete():
     )
     assert done.stdout.split()[:2] == ["False", "True"], done.stdout
     assert done.stdout.split()[3:] == ["True", "formjax.engine"], done.stdout
+
+
+def test_public_names_shadow_submodules_of_the_same_name():
+    code = (
+        "import pkgutil, formjax\n"
+        "from formjax import simulate, design\n"
+        "subs = {m.name for m in pkgutil.iter_modules(formjax.__path__)}\n"
+        "both = sorted(subs & set(formjax.__all__))\n"
+        "print(callable(simulate), callable(design), callable(formjax.simulate), both,\n"
+        "      sorted(formjax._SHADOWED))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    flags, both, shadowed = done.stdout.strip().split(" [")
+    assert flags == "True True True"
+    assert both == shadowed, done.stdout  # every collision is listed in formjax._SHADOWED

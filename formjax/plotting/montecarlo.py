@@ -61,6 +61,8 @@ def plot_bound_distribution(
         h.errorbar([sp.value], [ub.size], xerr=[sp.error], fmt="o", color="C0", capsize=6)
         h.set_ylim(0, 1.25 * ub.size)
         h.set_xlim(sp.value - 4 * sp.error, sp.value + 4 * sp.error)
+        h.ticklabel_format(axis="x", useOffset=False)  # the value itself, not an offset
+        h.locator_params(axis="x", nbins=4)
         h.set_xlabel("ultimate bound  max ||e(t)||, t in tail window")
         h.set_ylabel("runs")
         h.set_title(f"one value: {sp.value:.6g} +- {sp.error:.2g} in all {ub.size} runs")
@@ -115,6 +117,9 @@ def plot_bound_distribution(
                 fontsize=8,
                 arrowprops={"arrowstyle": "->", "color": "C3"},
             )
+        if len(panels) == 1:  # the single value: keep it clear of the left edge
+            lo, hi = h.get_xlim()
+            h.set_xlim(min(lo, sp.value - 0.15 * (hi - lo)), hi)
         legend_ax = panels[-1]
         if legend_ax.get_legend_handles_labels()[0]:
             legend_ax.legend(loc="lower right")

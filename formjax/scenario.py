@@ -29,6 +29,7 @@ so a new method is one entry there.
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import copy
 import dataclasses
@@ -42,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import SEED_MAX
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
 from .dynamics import FormationSystem, Params, error_system_matrix
 from .engine import EngineOptions
@@ -372,12 +374,27 @@ def _gains(t: dict, system: FormationSystem) -> Params:
 # --- sampling and engine ------------------------------------------------------------------
 
 
-def _dataclass_table(path: str, t: dict, cls, fields):
-    """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
+_SCALAR_TYPES = ("bool", "int", "float", "str")
+
+
+def _dataclass_table(path: str, t: dict, cls, fields, hints: Mapping[str, str] | None = None):
+    """Keys of ``t`` checked against the dataclass/Module fields (type from the default).
+
+    A field whose default is None takes its kind from the annotation (``bool | None``); one
+    that holds an object (``RandomDigraph | None``) cannot be written in TOML and is refused
+    with ``hints[name]`` (where the file sets it instead)."""
     defaults = {f.name: f.default for f in fields}
-    # a field whose default is None takes its kind from the annotation (`bool | None`)
-    flags = {f.name for f in fields if str(f.type).split("|")[0].strip() == "bool"}
+    kinds = {f.name: str(f.type).split("|")[0].strip() for f in fields}
+    flags = {k for k, kind in kinds.items() if kind == "bool"}
     _check_keys(path, t, set(defaults))
+    for k in t:
+        if defaults[k] is None and kinds[k] not in _SCALAR_TYPES:
+            where = (hints or {}).get(k, "")
+            raise ScenarioError(
+                f"{path}.{k}",
+                f"takes a {kinds[k]} object, which a scenario file cannot hold, got "
+                f"{type(t[k]).__name__} {t[k]!r}" + (f"; {where}" if where else ""),
+            )
     out = {}
     for k, v in t.items():
         d, kp = defaults[k], f"{path}.{k}"
@@ -397,7 +414,8 @@ def _dataclass_table(path: str, t: dict, cls, fields):
 
 def _initial(t: dict) -> InitialConditions:
     fields = dataclasses.fields(InitialConditions)
-    return _dataclass_table("initial", t, InitialConditions, fields)
+    hints = {"graphs": "draw a graph per run with `uncertainty.random_topology` instead"}
+    return _dataclass_table("initial", t, InitialConditions, fields, hints)
 
 
 def _engine(t: dict) -> EngineOptions:
@@ -607,11 +625,11 @@ def load_scenario(
         source = copy.deepcopy(dict(path_or_dict))
     else:
         path = os.fspath(path_or_dict)
-        with open(path, "rb") as fh:
-            try:
-                source = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as err:
-                raise ScenarioError("(file)", f"{path} is not valid TOML: {err}") from None
+        text = read_scenario_text(path)
+        try:
+            source = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ScenarioError("(file)", f"{path} is not valid TOML: {err}") from None
     _check_keys("", source, _TOP, ("model", "graph", "formation", "gains"))
     nm = name or source.get("name")
     nm = (
@@ -625,6 +643,9 @@ def load_scenario(
     runs = None if runs is None else int(_number("runs", runs, integer=True, minimum=1))
     seed = source.get("seed")
     seed = None if seed is None else int(_number("seed", seed, integer=True, minimum=0))
+    for key, v in (("runs", runs), ("seed", seed)):
+        if v is not None and v > SEED_MAX:  # both index a 64-bit run key
+            raise ScenarioError(key, f"must be at most 2^63 - 1, got {v}")
     tables = {k: _table(k, source[k]) for k in ("model", "graph", "formation", "gains")}
     initial = _initial(_table("initial", source.get("initial", {})))
     options = _engine(_table("engine", source["engine"])) if "engine" in source else None
@@ -648,6 +669,50 @@ def load_scenario(
             initial = dataclasses.replace(initial, graphs=graphs)
     src = copy.deepcopy(source)
     return Scenario(nm, system, params, initial, options, runs, seed, src, path, unc)
+
+
+_BOMS = (
+    (codecs.BOM_UTF32_LE, "UTF-32"),
+    (codecs.BOM_UTF32_BE, "UTF-32"),
+    (codecs.BOM_UTF16_LE, "UTF-16"),
+    (codecs.BOM_UTF16_BE, "UTF-16"),
+)
+
+
+def read_scenario_text(path: str) -> str:
+    """The text of a scenario file: UTF-8, with or without a byte-order mark.
+
+    Raises:
+        ScenarioError: (key ``(file)``) naming the file and the encoding problem: a UTF-16
+            or UTF-32 file, or bytes that are not UTF-8 (Latin-1, Windows-1252), with the
+            line and the byte; or a path that is not a readable file.
+        FileNotFoundError: if the file does not exist.
+    """
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        why = err.strerror or type(err).__name__
+        raise ScenarioError("(file)", f"cannot read {path}: {why}") from None
+    save = "save it as UTF-8 (TOML files are UTF-8)"
+    for bom, name in _BOMS:  # UTF-32 LE first: its mark begins with UTF-16 LE's
+        if data.startswith(bom):
+            raise ScenarioError("(file)", f"{path} is {name} text (byte-order mark); {save}")
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    if data.count(0) > len(data) // 4:  # every other byte zero: UTF-16 without a mark
+        raise ScenarioError("(file)", f"{path} looks like UTF-16 text (no byte-order mark); {save}")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise ScenarioError(
+            "(file)",
+            f"{path} is not UTF-8: byte 0x{data[err.start]:02X} on line {line} (offset "
+            f"{err.start}; Latin-1 or Windows-1252?); {save}",
+        ) from None
 
 
 def scenario_path(name: str) -> str:

@@ -35,7 +35,7 @@ from collections.abc import Iterator, Sequence
 
 from ._version import __version__
 
-__all__ = ["connect", "dumps", "map_chunks"]
+__all__ = ["check_cluster", "connect", "dumps", "map_chunks"]
 
 _WORKER_SPECS: dict[str, object] = {}
 
@@ -94,6 +94,96 @@ def dumps(obj) -> bytes:
     return buf.getvalue()
 
 
+#: seconds a scheduler address may take to accept a TCP connection in :func:`check_cluster`
+REACH_TIMEOUT = 2.0
+
+_SCHEMES = ("tcp", "tls", "ws", "wss")
+
+
+def _local_workers(cluster: str) -> int:
+    text = cluster[len("local:") :].strip()
+    n = int(text) if text.isdigit() else 0
+    if n < 1:
+        raise ValueError(f"`cluster` = {cluster!r}: expected 'local:N' with N >= 1 workers")
+    return n
+
+
+def _host_port(cluster: str) -> tuple[str, int]:
+    """``(host, port)`` of a scheduler address ``[scheme://]host:port``."""
+    usage = "expected a scheduler address such as 'tcp://host:8786' or 'local:N'"
+    scheme, sep, rest = cluster.partition("://")
+    if not sep:
+        scheme, rest = "tcp", cluster
+    if scheme not in _SCHEMES:
+        raise ValueError(
+            f"`cluster` = {cluster!r}: unknown protocol {scheme!r} (one of {_SCHEMES}); {usage}"
+        )
+    rest = rest.rstrip("/")
+    host, colon, port = rest.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host  # [::1]
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"`cluster` = {cluster!r}: no host:port (port 1 .. 65535); {usage}")
+    return host, int(port)
+
+
+def check_cluster(cluster, *, timeout: float = REACH_TIMEOUT) -> None:
+    """Validate ``cluster`` before any computation: Dask is installed, the address is well
+    formed (``local:N`` with N >= 1, or ``[tcp|tls|ws|wss://]host:port``), and a scheduler
+    address accepts a TCP connection within ``timeout`` seconds.
+
+    Raises:
+        ValueError: one line naming the address and what is wrong with it.
+        ImportError: Dask distributed is not installed.
+    """
+    if cluster is None:
+        return
+    distributed = _require()
+    if isinstance(cluster, distributed.Client):
+        return
+    if not isinstance(cluster, str) or not cluster:
+        raise ValueError(
+            f"`cluster` must be a dask Client, a scheduler address (tcp://host:8786) or "
+            f"'local:N', got {cluster!r}"
+        )
+    if cluster.startswith("local:"):
+        _local_workers(cluster)
+        return
+    import socket
+
+    host, port = _host_port(cluster)
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except OSError as err:
+        why = "timed out" if isinstance(err, TimeoutError) else (err.strerror or str(err))
+        raise ValueError(
+            f"`cluster` = {cluster!r}: no scheduler answers at {host}:{port} within "
+            f"{timeout:g} s ({why}); start one (dask scheduler) or use 'local:N'"
+        ) from None
+    with sock:
+        if cluster.partition("://")[0] in ("tcp", cluster):  # plain TCP: read the greeting
+            _expect_handshake(sock, cluster, timeout)
+
+
+def _expect_handshake(sock, cluster: str, timeout: float) -> None:
+    """A Dask scheduler greets a new TCP connection at once with a framed message whose
+    first 8 bytes are a small little-endian length; anything else is not a scheduler."""
+    head = b""
+    try:
+        while len(head) < 8:
+            part = sock.recv(8 - len(head))
+            if not part:
+                break
+            head += part
+    except OSError:
+        pass
+    size = int.from_bytes(head, "little") if len(head) == 8 else 0
+    if not 0 < size < 2**24:
+        raise ValueError(
+            f"`cluster` = {cluster!r}: something accepts connections there but did not greet "
+            f"like a Dask scheduler within {timeout:g} s; check the address and port"
+        )
+
+
 def connect(cluster):
     """``(client, close)`` for a Client, a scheduler address or ``"local:N"``.
 
@@ -108,12 +198,7 @@ def connect(cluster):
             f"'local:N', got {cluster!r}"
         )
     if cluster.startswith("local:"):
-        try:
-            n = int(cluster[len("local:") :])
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"`cluster` = {cluster!r}: expected 'local:N' with N >= 1 workers")
+        n = _local_workers(cluster)
         lc = distributed.LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
         )
@@ -124,7 +209,14 @@ def connect(cluster):
             lc.close()
 
         return client, close
-    client = distributed.Client(cluster)
+    _host_port(cluster)
+    try:
+        client = distributed.Client(cluster, timeout=f"{10 * REACH_TIMEOUT:g}s")
+    except Exception as err:  # refused, timed out, or not a scheduler: one line, no traceback
+        raise ValueError(
+            f"`cluster` = {cluster!r}: cannot connect to a Dask scheduler ({type(err).__name__}: "
+            f"{' '.join(str(err).split())[:200]})"
+        ) from None
     return client, client.close
 
 

@@ -44,7 +44,7 @@ import numpy as np
 from . import _io
 from ._checks import warn_if_no_x64
 from ._version import __version__
-from .cluster import connect, map_chunks
+from .cluster import check_cluster, connect, map_chunks
 from .dynamics import FormationSystem, Params
 from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
 from .metrics import chunk_columns
@@ -572,11 +572,13 @@ def _device_list(devices) -> list:
 
 
 def _round_chunk(chunk: int | None, n_devices: int, runs: int) -> int:
-    """``chunk`` rounded up to 8 x devices; None: sized from the runs (:func:`_chunk_size`)."""
+    """``chunk`` rounded up to 8 x devices and never above the runs so rounded (a 16-run
+    study does not integrate a 2,048-run chunk); None: sized from the runs
+    (:func:`_chunk_size`)."""
     unit = SIMD_PAD * n_devices
     if chunk is None:
         return _chunk_size(runs, unit)
-    return -(-chunk // unit) * unit
+    return -(-min(int(chunk), int(runs)) // unit) * unit
 
 
 def study_columns(system: FormationSystem, params: Params, *, runs: int, **study) -> dict:
@@ -783,6 +785,7 @@ def run_study(
     warn_if_no_x64("formjax.run_study")
     if uncertainty is not None:
         check_uncertainty(uncertainty, n_traces)
+    check_cluster(cluster)  # syntax and reachability, before any computation
     initial = InitialConditions() if initial is None else initial
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)

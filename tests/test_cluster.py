@@ -63,8 +63,9 @@ def test_worker_refuses_other_software():
 
 # one separate process with two CPU devices, started when the first test needs it and run
 # while the cluster works: the study stored by one process (chunks of 264 runs, one
-# device, M = 264 rows in every product), and the same runs in one chunk of 2056 runs per
-# device on two devices (from 512 rows on, XLA:CPU's reduce rounded rows differently)
+# device, M = 264 rows in every product), and the same runs in one chunk on two devices, 1032
+# rows per device (from 512 rows on, XLA:CPU's reduce rounded rows differently); a chunk
+# asked above the runs is lowered to them (rounded up to 8 x devices)
 ONE_PROCESS = """
 import sys
 import jax
@@ -80,7 +81,7 @@ assert len(jax.local_devices()) == 2
 kw = dict(runs=int(sys.argv[2]), seed=5, options=SHORT)
 run_study(ex.system, ex.params, out=sys.argv[1] + "/one", chunk=264, devices=1, **kw)
 r = run_study(ex.system, ex.params, chunk=2 * kw["runs"], devices=2, **kw)
-assert r.summary["timing"]["chunk"] == 2 * kw["runs"]
+assert r.summary["timing"]["chunk"] == -(-kw["runs"] // 16) * 16
 np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)
 """
 RUNS, CHUNK = 2056, 264
@@ -159,10 +160,100 @@ def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path, o
 
 
 def test_bitwise_across_chunk_sizes_and_devices_at_study_sizes(one_process):
-    """2056 runs in one chunk of 2056 runs per device on two devices equal the chunks of
+    """2056 runs in one chunk of 1032 runs per device on two devices equal the chunks of
     264 runs on one device (the last one partly padding), bit for bit in every column."""
     ref = one_process()
     _, one = load_study(ref / "one")
     two = dict(np.load(ref / "two_devices.npz"))
     assert two["run"].tolist() == list(range(RUNS))
     _same_columns(two, one)
+
+
+# --- the address is checked before any computation ------------------------------------
+
+
+def _listener(greeting: bytes | None):
+    """A local TCP server on a free port that sends ``greeting`` to each connection (None:
+    accepts and stays silent); returns ``(address, close)``."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen()
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            if greeting is not None:
+                conn.sendall(greeting)
+            stop.wait(1.0)
+            conn.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join()
+        srv.close()
+
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", close
+
+
+@pytest.mark.parametrize(
+    ("address", "match"),
+    [
+        ("local:abc", r"'local:abc': expected 'local:N' with N >= 1"),
+        ("local:0", r"expected 'local:N' with N >= 1"),
+        ("foo://host:1", r"unknown protocol 'foo'"),
+        ("tcp://host", r"'tcp://host': no host:port"),
+        ("tcp://host:99999", r"no host:port \(port 1 \.\. 65535\)"),
+        ("tcp://127.0.0.1:1", r"no scheduler answers at 127\.0\.0\.1:1 within 0\.5 s"),
+        ("", r"`cluster` must be a dask Client"),
+    ],
+)
+def test_cluster_address_refused_up_front(address, match):
+    from formjax.cluster import check_cluster
+
+    with pytest.raises(ValueError, match=match):
+        check_cluster(address, timeout=0.5)
+
+
+def test_cluster_address_that_does_not_greet_like_dask_is_refused():
+    from formjax.cluster import check_cluster
+
+    silent, close = _listener(None)
+    try:
+        with pytest.raises(ValueError, match="did not greet like a Dask scheduler within 0.3 s"):
+            check_cluster(silent, timeout=0.3)
+    finally:
+        close()
+    greets, close = _listener((58).to_bytes(8, "little"))  # a framed message's length
+    try:
+        check_cluster(greets, timeout=2.0)
+    finally:
+        close()
+
+
+def test_cli_cluster_refused_before_the_pilot(tmp_path, capsys, monkeypatch):
+    """`--cluster` is checked in the command's check(), before anything is computed."""
+    import formjax.engine
+    from formjax.cli import main
+
+    def no_pilot(*a, **k):
+        raise AssertionError("the step pilot ran")
+
+    monkeypatch.setattr(formjax.engine, "choose_step", no_pilot)
+    for address, match in (("local:abc", "expected 'local:N'"), ("tcp://127.0.0.1:1", "no sched")):
+        with pytest.raises(SystemExit) as exc:
+            main(["montecarlo", "--runs", "16", "--cluster", address, "--out", str(tmp_path / "m")])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and "argument --cluster" in err and match in err
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "m").exists()

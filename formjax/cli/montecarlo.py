@@ -30,6 +30,13 @@ def check(args: argparse.Namespace) -> None:
         "--certify",
         "give --certify or --certified-bound, not both",
     )
+    if args.cluster is not None:  # syntax and reachability (2 s), before the step pilot
+        from ..cluster import check_cluster
+
+        try:
+            check_cluster(args.cluster)
+        except (ValueError, ImportError) as err:
+            raise _args.ArgError("--cluster", str(err)) from None
     manifest = os.path.join(args.out, "manifest.json")
     _args.require(
         args.resume or not os.path.exists(manifest),

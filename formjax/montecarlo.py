@@ -787,6 +787,8 @@ def run_study(
         check_uncertainty(uncertainty, n_traces)
     check_cluster(cluster)  # syntax and reachability, before any computation
     initial = InitialConditions() if initial is None else initial
+    if getattr(initial, "graphs", None) is not None:  # a family without spanning trees
+        initial.graphs.check_feasible()
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
     chunk = _round_chunk(chunk, len(dev_list), runs)

@@ -8,6 +8,7 @@ phase per oscillatory mode ``+-i omega`` and a level per zero eigenvalue.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -150,6 +151,58 @@ def has_spanning_tree(adjacency):
     return jnp.all(reach[..., :, 0] > 0)
 
 
+#: the largest ``max_tries`` of :class:`RandomDigraph`: redraws of one run's graph inside the
+#: compiled program (a batch waits for its slowest run)
+MAX_GRAPH_TRIES = 1024
+#: draws of the up-front estimate of a family's spanning-tree probability
+ESTIMATE_DRAWS = 256
+
+
+@functools.lru_cache(maxsize=64)
+def _tree_probability(family: tuple, draws: int, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    return float(np.mean([_np_has_tree(family, rng) for _ in range(draws)]))
+
+
+def _np_has_tree(family: tuple, rng) -> bool:
+    """One draw of a family in NumPy (sparse) and whether the leader reaches every node."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    model, N, mean_in_degree, radius, k, box = family
+    n = N + 1
+    if model == "erdos_renyi":
+        p = mean_in_degree / N
+        if n * n <= 1 << 16:
+            hear = rng.random((n, n)) < p
+            np.fill_diagonal(hear, False)
+            hear[0] = False
+            rows, cols = np.nonzero(hear)
+        else:  # edge count, then endpoints (a duplicate is rare at large N)
+            m = rng.binomial(N * N, p)
+            rows = rng.integers(1, n, m)
+            cols = rng.integers(0, N, m)
+            cols = cols + (cols >= rows)  # never itself
+    else:
+        from scipy.spatial import cKDTree
+
+        pos = rng.random((n, len(box))) * np.asarray(box)
+        tree = cKDTree(pos)
+        if model == "geometric":
+            pairs = tree.query_pairs(radius, output_type="ndarray")
+            rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+            cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        else:
+            _, nb = tree.query(pos[1:], k + 1)
+            rows = np.repeat(np.arange(1, n), k)
+            cols = nb[:, 1:].reshape(-1)
+        keep = rows != 0
+        rows, cols = rows[keep], cols[keep]
+    # information flows j -> i when i hears j: edge (cols, rows)
+    flow = coo_matrix((np.ones(rows.size), (cols, rows)), shape=(n, n)).tocsr()
+    return breadth_first_order(flow, 0, directed=True, return_predecessors=False).size == n
+
+
 #: the per-run digraph families of :class:`RandomDigraph`
 GRAPH_MODELS = ("erdos_renyi", "geometric", "knn")
 
@@ -267,8 +320,56 @@ class RandomDigraph(eqx.Module):
             raise ValueError(
                 f"`on_failure` must be 'resample' or 'exclude', got {self.on_failure!r}"
             )
-        if not (_is_integer(self.max_tries) and self.max_tries >= 1):
-            raise ValueError(f"`max_tries` must be an integer >= 1, got {self.max_tries!r}")
+        if not (_is_integer(self.max_tries) and 1 <= self.max_tries <= MAX_GRAPH_TRIES):
+            raise ValueError(
+                f"`max_tries` must be an integer in 1 .. {MAX_GRAPH_TRIES} (redraws per run "
+                f"inside the compiled program), got {self.max_tries!r}"
+            )
+        object.__setattr__(self, "max_tries", int(self.max_tries))
+
+    def describe(self) -> str:
+        """The family in one phrase, e.g. ``erdos_renyi (N = 8, mean_in_degree = 0.1)``."""
+        name = _MODEL_PARAMETER[self.model]
+        return f"{self.model} (N = {self.n_followers}, {name} = {getattr(self, name):g})"
+
+    def spanning_tree_probability(self, draws: int = ESTIMATE_DRAWS, seed: int = 0) -> float:
+        """Fraction of ``draws`` independent draws of this family (in NumPy and SciPy, sparse:
+        nothing compiled, cost about linear in the edges) that satisfy Assumption 4."""
+        fam = (self.model, self.n_followers, self.mean_in_degree, self.radius, self.k, self.box)
+        return _tree_probability(fam, int(draws), int(seed))
+
+    def check_feasible(self, draws: int = ESTIMATE_DRAWS) -> float:
+        """The estimated per-draw probability of a spanning tree (:meth:`spanning_tree_
+        probability`), checked before anything is compiled.
+
+        Raises:
+            SpanningTreeError: no draw of ``draws`` has a spanning tree rooted at the leader:
+                every run would use up its ``max_tries`` redraws (or, with ``"exclude"``, be
+                excluded) and the study would have no valid run.
+        """
+        from ._errors import SpanningTreeError
+
+        p = self.spanning_tree_probability(draws)
+        tries = self.max_tries if self.on_failure == "resample" else 1
+        if p == 0.0:
+            raise SpanningTreeError(
+                f"random topology {self.describe()}: none of {draws} draws has a spanning tree "
+                f"rooted at the leader (Assumption 4; estimated probability < {3 / draws:.2g} "
+                f"per draw), so with on_failure = {self.on_failure!r} and {tries} draw(s) per "
+                f"run nearly every run would be flagged; make the graphs denser (raise "
+                f"`{_MODEL_PARAMETER[self.model]}`)"
+            )
+        flagged = (1.0 - p) ** tries
+        if flagged > 0.5:
+            import warnings
+
+            warnings.warn(
+                f"random topology {self.describe()}: estimated probability of a spanning tree "
+                f"{p:.3g} per draw, so about {flagged:.0%} of the runs will have none after "
+                f"{tries} draw(s) and be flagged (excluded from the statistics)",
+                stacklevel=2,
+            )
+        return p
 
     def positions(self, key):
         """Node positions ``(N + 1, len(box))``, leader first: ``uniform(key) * box``."""

@@ -435,7 +435,10 @@ def _random_topology(kp: str, v, n_followers: int) -> RandomDigraph:
     if not isinstance(v, Mapping):
         deg = float(_number(kp, v))
         with _at({"": kp}):
-            return RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+            graphs = RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+        with _at(kp):
+            graphs.check_feasible()  # a family without spanning trees: refused up front
+        return graphs
     t = _table(kp, v)
     _check_keys(kp, t, _TOPOLOGY_KEYS)
     out: dict[str, Any] = {}
@@ -450,7 +453,10 @@ def _random_topology(kp: str, v, n_followers: int) -> RandomDigraph:
         else:
             out[k] = float(_number(q, x))
     with _at({"": kp, **{k: f"{kp}.{k}" for k in _TOPOLOGY_KEYS}}):
-        return RandomDigraph(n_followers=n_followers, **out)
+        graphs = RandomDigraph(n_followers=n_followers, **out)
+    with _at(kp):
+        graphs.check_feasible()  # a family without spanning trees: refused up front
+    return graphs
 
 
 # --------------------------------------------------------------------------------------

@@ -262,3 +262,54 @@ def test_scenario_random_topology_families_parse_and_round_trip(di_source, table
     assert sc.initial.graphs == want
     again = fj.load_scenario(tomllib.loads(fsc.scenario_to_toml(src)))
     assert again.initial.graphs == want
+
+
+# --- bounded redraws ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("tries", [0, 3_000_000_000, 2.0])
+def test_max_tries_out_of_range_is_refused(tries):
+    """3e9 used to wrap to a negative int32 counter in the program and never redraw."""
+    with pytest.raises(ValueError, match=r"^`max_tries` must be an integer in 1 \.\. 1024"):
+        RandomDigraph(4, max_tries=tries)
+
+
+@pytest.mark.parametrize(
+    "g",
+    [
+        RandomDigraph(6, mean_in_degree=1.0, on_failure="exclude"),
+        RandomDigraph(7, model="geometric", radius=0.4, on_failure="exclude"),
+        RandomDigraph(7, model="knn", k=2, on_failure="exclude"),
+    ],
+    ids=["erdos_renyi", "geometric", "knn"],
+)
+def test_up_front_estimate_matches_the_traced_sampler(g):
+    """The NumPy estimate of the spanning-tree probability and the rate of the compiled
+    sampler's own draws agree within sampling error (512 draws each)."""
+    _, ok = jax.vmap(g.sample)(_keys(11, 512))
+    rate = float(np.mean(np.asarray(ok)))
+    est = g.spanning_tree_probability(draws=512)
+    sd = np.sqrt(max(rate * (1 - rate), 0.01) * 2 / 512)
+    assert 0 < rate < 1 and abs(est - rate) < 4 * sd, (est, rate)
+
+
+def test_hopeless_family_is_refused_before_compiling(monkeypatch):
+    """Mean in-degree 0.1 with many redraws: one line naming the family and the estimate,
+    from run_study before anything is compiled, and from a scenario file."""
+    g = RandomDigraph(8, mean_in_degree=0.1, max_tries=1000)
+    with pytest.raises(fj.SpanningTreeError, match=r"erdos_renyi \(N = 8, mean_in_degree = 0.1\)"):
+        g.check_feasible()
+    import formjax.montecarlo as mc
+
+    monkeypatch.setattr(mc, "estimate_resources", lambda *a, **k: pytest.fail("went on"))
+    ex = fj.paper_example()
+    g4 = RandomDigraph(ex.system.n_followers, mean_in_degree=0.1, max_tries=1000)
+    with pytest.raises(fj.SpanningTreeError, match=r"estimated probability < 0.012 per draw"):
+        fj.run_study(ex.system, ex.params, runs=8, initial=fj.InitialConditions(graphs=g4))
+
+
+def test_hopeless_family_in_a_scenario_names_the_key(di_source):
+    src = copy.deepcopy(di_source)
+    fsc.set_key(src, "uncertainty.random_topology", {"mean_in_degree": 0.05, "max_tries": 500})
+    with pytest.raises(fj.SpanningTreeError, match=r"`uncertainty.random_topology`.*none of 256"):
+        fj.load_scenario(src)

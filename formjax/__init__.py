@@ -15,6 +15,7 @@ from ._errors import (
     LipschitzWarning,
     NonlinearityError,
     ObservabilityError,
+    ProblemSizeError,
     ShapeError,
     SolverFailedError,
     SpanningTreeError,

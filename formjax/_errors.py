@@ -18,6 +18,7 @@ __all__ = [
     "NonlinearityError",
     "ObservabilityError",
     "PrecisionWarning",
+    "ProblemSizeError",
     "ShapeError",
     "SpanningTreeError",
 ]
@@ -25,6 +26,10 @@ __all__ = [
 
 class ShapeError(ValueError):
     """An array argument has the wrong shape."""
+
+
+class ProblemSizeError(ShapeError):
+    """A problem too large for a dense step (see :mod:`formjax._size`)."""
 
 
 class NonFiniteError(ValueError):

@@ -344,6 +344,10 @@ def gains_certificate(
     """
     if multiplier not in ("per-agent", "stacked"):
         raise ValueError(f"`multiplier` must be 'per-agent' or 'stacked', got {multiplier!r}")
+    from ._size import MAX_LMI_STATE, check_size
+
+    N_, n_, _, s_ = system.dims
+    check_size("the S-procedure certificate (an LMI)", "N (n + s)", N_ * (n_ + s_), MAX_LMI_STATE)
     gamma = (
         float(system.model.gamma)
         if gamma is None

@@ -306,8 +306,15 @@ def error_system_matrix(system: FormationSystem, params: Params) -> np.ndarray:
                         + [I; L1 (x) L] eps
 
     Agent-major ordering (e_1, ..., e_N, w_til_1, ..., w_til_N). Built in NumPy.
+
+    Raises:
+        ProblemSizeError: above :data:`formjax._size.MAX_DENSE_STATE` rows (its modes come
+            from :func:`formjax.stability.error_system_modes` without forming it).
     """
+    from ._size import MAX_DENSE_STATE, check_size
+
     N, n, _, s = system.dims
+    check_size("the dense error system (14)/(16)", "N (n + s)", N * (n + s), MAX_DENSE_STATE)
     A, B, F, S = (np.asarray(a) for a in (system.A, system.B, system.F, system.S))
     L1 = np.asarray(system.L1)
     K, Lo, c = np.asarray(params.K), np.asarray(params.observer_gain), float(params.c)

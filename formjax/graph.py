@@ -17,6 +17,7 @@ import numpy as np
 
 from ._checks import as_matrix
 from ._errors import AssumptionError, ShapeError, SpanningTreeError
+from ._size import MAX_FOLLOWERS, check_size
 
 __all__ = ["Graph", "Lemma1", "QChoice", "lemma1", "optimized_q", "random_spanning_digraph"]
 
@@ -50,6 +51,7 @@ class Graph:
         adj = as_matrix("adjacency", self.adjacency, (None, None))
         if adj.shape[0] != adj.shape[1] or adj.shape[0] < 2:
             raise _shape_error(adj.shape)
+        check_size("`adjacency`", "N", adj.shape[0] - 1, MAX_FOLLOWERS)
         if np.any(adj < 0):
             raise ValueError("`adjacency` weights must be non-negative")
         if np.any(np.diag(adj) != 0):
@@ -298,6 +300,7 @@ def random_spanning_digraph(
     """
     if n_followers < 1:
         raise ValueError(f"`n_followers` must be >= 1, got {n_followers}")
+    check_size("`n_followers`", "N", n_followers, MAX_FOLLOWERS)
     if not 0 <= extra_edge_prob <= 1:
         raise ValueError(f"`extra_edge_prob` must be in [0, 1], got {extra_edge_prob}")
     rng = np.random.default_rng(seed)

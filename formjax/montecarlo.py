@@ -606,14 +606,28 @@ def study_columns(system: FormationSystem, params: Params, *, runs: int, **study
 # --------------------------------------------------------------------------------------
 
 
+#: above this many followers the manifest records the graph as an edge list, not dense L1
+DENSE_GRAPH_RECORD = 64
+
+
+def _graph_record(system: FormationSystem) -> dict:
+    """The graph for the manifest: dense ``L1``, ``L2`` for small networks (the fingerprints
+    of earlier studies), else its edges ``[[i, j, a_ij], ...]``, linear in the edges."""
+    if system.n_followers <= DENSE_GRAPH_RECORD:
+        return {"L1": system.L1, "L2": system.L2}
+    adj = np.asarray(system.adjacency)
+    rows, cols = np.nonzero(adj)
+    edges = np.stack([rows, cols, adj[rows, cols]], axis=1)
+    return {"n_followers": system.n_followers, "edges": edges}
+
+
 def _scenario(system: FormationSystem, params: Params) -> dict:
     return {
         "A": system.A,
         "B": system.B,
         "F": system.F,
         "S": system.S,
-        "L1": system.L1,
-        "L2": system.L2,
+        **_graph_record(system),
         "nonlinearity": getattr(
             system.model.nonlinearity, "__name__", repr(system.model.nonlinearity)
         ),

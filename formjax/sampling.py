@@ -274,6 +274,9 @@ class RandomDigraph(eqx.Module):
         N = self.n_followers
         if not (_is_integer(N) and N >= 1):
             raise ValueError(f"`n_followers` must be an integer >= 1, got {N!r}")
+        from ._size import MAX_FOLLOWERS, check_size
+
+        check_size("`n_followers` of a random topology", "N", N, MAX_FOLLOWERS)
         if self.model not in GRAPH_MODELS:
             raise ValueError(f"`model` must be one of {GRAPH_MODELS}, got {self.model!r}")
         for model, name in _MODEL_PARAMETER.items():

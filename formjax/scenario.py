@@ -43,11 +43,13 @@ from typing import Any
 import numpy as np
 
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
-from .dynamics import FormationSystem, Params, error_system_matrix
+from .dynamics import FormationSystem, Params
 from .engine import EngineOptions
 from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
 from .formations import FORMATIONS, builder_keys, entry_point_formation
+from ._size import MAX_FOLLOWERS, check_size
 from .graph import Graph, lemma1, random_spanning_digraph
+from .stability import l1_eigenvalues
 from .model import AgentModel
 from .nonlinearities import resolve_nonlinearity
 from .sampling import InitialConditions, RandomDigraph
@@ -252,6 +254,8 @@ def _graph(t: dict) -> Graph:
     q = f"{p}.random"
     _check_keys(q, r, {"followers", "extra_edge_prob", "leader_links", "seed"}, ("followers",))
     n = int(_number(f"{q}.followers", r["followers"], integer=True, minimum=1))
+    with _at(f"{q}.followers"):
+        check_size("the random graph", "N", n, MAX_FOLLOWERS)  # before anything is built
     prob = _number(f"{q}.extra_edge_prob", r.get("extra_edge_prob", 0.2), minimum=0.0)
     if prob > 1:
         raise ScenarioError(f"{q}.extra_edge_prob", f"must be in [0, 1], got {prob!r}")
@@ -507,9 +511,19 @@ class Scenario:
         return kw
 
     def error_system_eigenvalues(self) -> np.ndarray:
-        """Eigenvalues of the linear part of the error system (14)/(16) with these gains."""
+        """Eigenvalues of the linear part of the error system (14)/(16) with these gains.
 
-        return np.linalg.eigvals(np.asarray(error_system_matrix(self.system, self.params)))
+        After a Schur transformation of L1 the stacked matrix is block triangular, so its
+        spectrum is that of the blocks ``A + c lam B K`` and ``S - lam L B F`` over the
+        eigenvalues lam of L1 (:mod:`formjax.stability`): one ``N x N`` eigenvalue problem
+        and 2N small ones, never the dense ``N (n + s)`` matrix."""
+        sysm, p = self.system, self.params
+        A, B, F, S, L1 = (np.asarray(a, float) for a in (sysm.A, sysm.B, sysm.F, sysm.S, sysm.L1))
+        K, Lo, c = np.asarray(p.K, float), np.asarray(p.observer_gain, float), float(p.c)
+        lam = l1_eigenvalues(L1)[:, None, None]
+        formation = np.linalg.eigvals(A[None] + c * lam * (B @ K)[None])
+        observer = np.linalg.eigvals(S[None] - lam * (Lo @ B @ F)[None])
+        return np.concatenate([formation.ravel(), observer.ravel()])
 
     def error_system_abscissa(self) -> float:
         """Largest real part of :meth:`error_system_eigenvalues` (< 0: a stable loop)."""

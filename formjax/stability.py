@@ -48,13 +48,34 @@ class ModeStability:
         )
 
 
+_EIG_CACHE: dict[str, np.ndarray] = {}
+
+
+def l1_eigenvalues(L1) -> np.ndarray:
+    """``eig(L1)``, kept per process for the last few graphs: the N x N eigenvalue problem
+    is the one O(N^3) step of the modes, and loading a scenario, checking its gains and
+    describing it ask for the same graph's."""
+    import hashlib
+
+    L1 = np.ascontiguousarray(L1, dtype=np.float64)
+    key = hashlib.sha256(str(L1.shape).encode() + L1.tobytes()).hexdigest()
+    hit = _EIG_CACHE.get(key)
+    if hit is None:
+        hit = np.linalg.eigvals(L1)
+        hit.setflags(write=False)
+        if len(_EIG_CACHE) >= 8:
+            _EIG_CACHE.clear()
+        _EIG_CACHE[key] = hit
+    return hit
+
+
 def error_system_modes(A, B, F, S, L1, c, K, observer_gain) -> ModeStability:
     """Largest real parts of ``A + c lam B K`` and ``S - lam L B F`` over ``lam in eig(L1)``."""
     A, B, F, S, L1, K, Lo = (
         np.asarray(a, dtype=np.float64) for a in (A, B, F, S, L1, K, observer_gain)
     )
     rows = []
-    for lam in np.linalg.eigvals(L1):
+    for lam in l1_eigenvalues(L1):
         rows.append(("formation", lam, float(np.max(np.linalg.eigvals(A + c * lam * B @ K).real))))
         rows.append(("observer", lam, float(np.max(np.linalg.eigvals(S - lam * Lo @ B @ F).real))))
     block, lam, worst = max(rows, key=lambda r: r[2])

@@ -70,6 +70,7 @@ __all__ = [
     "StepChoice",
     "StepSizeError",
     "choose_step",
+    "exp_table_bytes",
     "fast_sin",
     "flatten_state",
     "linear_form",
@@ -645,6 +646,58 @@ class EngineOptions:
         return dataclasses.replace(self, dt=dt, integrator="rk4", accuracy=choice)
 
 
+def exp_table_bytes(system: FormationSystem, options: EngineOptions) -> int:
+    """Memory of the exponential kernel's per-study tables for ``options.dt``, with the
+    temporaries that build them (0 for RK4 or an unresolved dt).
+
+    :meth:`BatchEngine.prepare` tabulates the particular solution on a fine grid that
+    divides every half step and the observation step (sub-steps of at most 0.05 s): the
+    forcing at 4 quadrature nodes per sub-step (``g``, the output offsets, their slices),
+    its propagated sum and ``y_p`` itself, about ``12 D + 4 q + 2 r`` values per sub-step
+    (D states, q outputs, r nonlinear rows), plus the matrix functions (a few ``D x D`` per
+    tabulated step) and the outputs on the observation grid. The fine grid follows the
+    smallest half step, the start-up phase's included, so it grows as ``horizon / dt``.
+    """
+    if options.dt is None:
+        return 0
+    integ = options.integrator
+    if integ == "auto":
+        integ = options.integrator_for(system)
+    if integ != "exp":
+        return 0
+    eng = BatchEngine(system, dataclasses.replace(options, integrator=integ))
+    n_fine = round(options.horizon / eng.fine_dt)
+    D, r, q = eng.D, eng.r, eng.q
+    n_taus = 1 + sum(1 + (ph.k_obs if ph.k_obs > 1 and not ph.hermite else 0) for ph in eng.phases)
+    per_fine = 12 * D + 4 * q + 2 * r
+    return 8 * (n_fine * per_fine + (options.n_obs + 1) * (D + 2 * q) + n_taus * 6 * D * D)
+
+
+def _check_table_memory(system, o: EngineOptions, h: float, tried) -> None:
+    """Refuse a pilot step whose exponential-kernel tables cannot fit, before compiling."""
+    from ._size import COMPILE_BYTES, ResourceError, memory_budget
+
+    need = exp_table_bytes(system, dataclasses.replace(o, dt=h)) + COMPILE_BYTES
+    avail = memory_budget()
+    if need > avail:
+        gib = 2.0**30
+        why = (
+            "; estimated errors so far "
+            + ", ".join(f"{float(f'{a:.4g}')} s: {float(f'{e:.2g}')}" for a, e in tried)
+            if tried
+            else ""
+        )
+        raise ResourceError(
+            f"the step choice needs a step of {h:.4g} s or less with the exponential "
+            f"integrator{why}; its per-study tables (the particular solution on a fine grid of "
+            f"{o.horizon:g} s / {BatchEngine(system, dataclasses.replace(o, dt=h)).fine_dt:.3g}"
+            f" s) would take about {need / gib:,.2f} GiB but {avail / gib:,.1f} GiB are "
+            "available (half the memory free now); shorten the horizon, lower gamma, loosen "
+            "`rtol`, or use integrator = 'rk4' (no tables; [engine] integrator in a scenario "
+            "file)"
+        )
+
+
 def _candidates(o: EngineOptions, system, params) -> list[float]:
     """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
     that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
@@ -842,6 +895,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 
     def bounds(h):
         if h not in cache:
+            _check_table_memory(system, o, h, tried)
             cache[h] = _pilot_bounds(system, params, o, h, Y0, graphs)
         return cache[h]
 
@@ -896,6 +950,8 @@ def check_step(system, params, options: EngineOptions, *, initial=None, seed: in
     # the comparison step is the one the step choice would compare h with, so that both
     # share compiled pilot programs
     h2 = o._valid_step_at_most(h / 2)
+    if o.integrator == "exp":
+        _check_table_memory(system, o, h2, ())
     err = _rel_error(
         *_pilot_bounds(system, params, o, h, Y0, graphs),
         *_pilot_bounds(system, params, o, h2, Y0, graphs),

@@ -43,10 +43,19 @@ import numpy as np
 
 from . import _io
 from ._checks import warn_if_no_x64
+from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
 from ._version import __version__
 from .cluster import check_cluster, connect, map_chunks
 from .dynamics import FormationSystem, Params
-from .engine import SIMD_PAD, BatchEngine, EngineOptions, RawMetrics, _row_sum, flatten_state
+from .engine import (
+    SIMD_PAD,
+    BatchEngine,
+    EngineOptions,
+    RawMetrics,
+    _row_sum,
+    exp_table_bytes,
+    flatten_state,
+)
 from .metrics import chunk_columns
 from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon
@@ -76,10 +85,6 @@ DEFAULT_CHUNK = 2048
 # one per envelope block cost 40-60 % of a 10,000-run study's time on two devices)
 REPORTS_PER_CHUNK = 16
 FORMAT = "formjax-montecarlo-2"
-
-
-class ResourceError(ValueError):
-    """A study that cannot fit the machine's memory or disk (see :func:`estimate_resources`)."""
 
 
 class IntegrityWarning(UserWarning):
@@ -367,8 +372,13 @@ class ResourceEstimate:
         chunk_bytes: working memory of one compiled chunk (states, RK4 stages, outputs).
         table_bytes: memory to hold, concatenate and summarise the per-run table.
         disk_bytes: size of the Parquet chunks (``out`` only; 0 otherwise).
-        memory_limit: memory available now; disk_limit: free space under ``out`` or None.
+        memory_limit: memory a study may use (:func:`formjax._size.memory_budget`, half
+            the memory available now); disk_limit: free space under ``out`` or None.
         seconds_per_chunk, seconds_total: rough times from a cost model (not refused on).
+        integrator_bytes: the exponential kernel's per-study tables and their temporaries
+            (:func:`formjax.engine.exp_table_bytes`; 0 for RK4 or while dt is automatic)
+            plus the compiler's working memory.
+        process_bytes: what this process holds already (resident now).
     """
 
     chunk_bytes: int
@@ -378,17 +388,26 @@ class ResourceEstimate:
     disk_limit: int | None
     seconds_per_chunk: float
     seconds_total: float
+    integrator_bytes: int = 0
+    process_bytes: int = 0
+
+    @property
+    def peak_bytes(self) -> int:
+        """The estimated peak resident memory of the process running the study."""
+        return self.process_bytes + self.chunk_bytes + self.table_bytes + self.integrator_bytes
 
     def problems(self) -> list[str]:
         """One line per estimate that exceeds its limit."""
         out = []
         gib = 2.0**30
-        need = self.chunk_bytes + self.table_bytes
+        need = self.chunk_bytes + self.table_bytes + self.integrator_bytes
         if need > self.memory_limit:
             out.append(
-                f"needs about {need / gib:,.1f} GiB of memory (chunk working set "
+                f"needs about {need / gib:,.2f} GiB of memory (chunk working set "
                 f"{self.chunk_bytes / gib:,.2f} GiB + per-run table {self.table_bytes / gib:,.2f}"
-                f" GiB) but {self.memory_limit / gib:,.1f} GiB are available"
+                f" GiB + integrator tables and compiler {self.integrator_bytes / gib:,.2f} GiB)"
+                f" but {self.memory_limit / gib:,.1f} GiB are available (half the memory free "
+                "now)"
             )
         if self.disk_limit is not None and self.disk_bytes > self.disk_limit:
             out.append(
@@ -398,15 +417,7 @@ class ResourceEstimate:
         return out
 
 
-def _memory_available() -> int:
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+_memory_available = memory_budget
 
 
 def estimate_resources(
@@ -423,7 +434,10 @@ def estimate_resources(
     The chunk's working set counts the stacked state ``D = n + N n + 2 N s`` per run about
     24 times (RK4 stages, the linear form's temporaries, the running metrics) plus the
     envelope blocks and the optional ``||e||`` record; the table counts one 8-byte value
-    per column and run, three times (read, concatenated, sorted for the percentiles).
+    per column and run, three times (read, concatenated, sorted for the percentiles). With
+    a resolved dt and the exponential integrator, its per-study tables, which grow with
+    ``horizon / dt`` (:func:`formjax.engine.exp_table_bytes`), and the compiler's working
+    memory are counted too; with dt automatic the step choice checks them per candidate.
     """
     N, n, _, s = system.dims
     D = n + N * n + 2 * N * s
@@ -445,6 +459,7 @@ def estimate_resources(
     steps = options.horizon / (options.obs_dt if options.dt is None else options.dt)
     per_chunk = steps * D * int(chunk) * _SECONDS_PER_ELEMENT_STEP / max(1, int(devices))
     n_chunks = -(-int(runs) // int(chunk))
+    integ = exp_table_bytes(system, options) if options.dt is not None else 0
     return ResourceEstimate(
         chunk_bytes=chunk_bytes,
         table_bytes=table_bytes,
@@ -453,6 +468,8 @@ def estimate_resources(
         disk_limit=disk_limit,
         seconds_per_chunk=per_chunk,
         seconds_total=per_chunk * n_chunks,
+        integrator_bytes=integ + COMPILE_BYTES,
+        process_bytes=process_rss(),
     )
 
 
@@ -818,6 +835,11 @@ def run_study(
     check_horizon(system, params, options.horizon)
     if uncertainty is None:
         options = options.resolve(system, params, initial=initial, seed=seed)
+        # the step is known now: the exponential kernel's tables, before compiling the chunk
+        est = estimate_resources(
+            system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
+        )
+        _guard(est, allow_large)
     else:
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
 

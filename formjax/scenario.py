@@ -43,16 +43,16 @@ from typing import Any
 import numpy as np
 
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
+from ._size import MAX_FOLLOWERS, check_size
 from .dynamics import FormationSystem, Params
 from .engine import EngineOptions
 from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
 from .formations import FORMATIONS, builder_keys, entry_point_formation
-from ._size import MAX_FOLLOWERS, check_size
 from .graph import Graph, lemma1, random_spanning_digraph
-from .stability import l1_eigenvalues
 from .model import AgentModel
 from .nonlinearities import resolve_nonlinearity
 from .sampling import InitialConditions, RandomDigraph
+from .stability import l1_eigenvalues
 from .synthesis import best_design, synthesize
 from .uncertainty import Uncertainty
 

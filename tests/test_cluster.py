@@ -230,7 +230,7 @@ def test_cluster_address_that_does_not_greet_like_dask_is_refused():
 
     silent, close = _listener(None)
     try:
-        with pytest.raises(ValueError, match="did not greet like a Dask scheduler within 0.3 s"):
+        with pytest.raises(ValueError, match=r"did not greet like a Dask scheduler within 0\.3 s"):
             check_cluster(silent, timeout=0.3)
     finally:
         close()

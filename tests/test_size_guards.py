@@ -92,3 +92,55 @@ def test_large_graph_is_an_edge_list_in_the_manifest():
     rebuilt[e[:, 0].astype(int), e[:, 1].astype(int)] = e[:, 2]
     np.testing.assert_array_equal(rebuilt, g.adjacency)
     assert set(_graph_record(sc.system)) == {"L1", "L2"}  # small: as before
+
+
+# --- the memory guard counts the exponential kernel's tables --------------------------------
+
+
+def test_exp_tables_grow_with_horizon_over_step(paper):
+    from formjax.engine import EngineOptions, exp_table_bytes
+
+    def size(h, dt):
+        return exp_table_bytes(paper.system, EngineOptions(horizon=h, tail=1.0, dt=dt))
+
+    assert 1.9 < size(40.0, 0.05 / 8) / size(20.0, 0.05 / 8) < 2.01
+    assert 1.9 < size(20.0, 0.05 / 16) / size(20.0, 0.05 / 8) < 2.01
+    rk4 = EngineOptions(horizon=20.0, tail=1.0, dt=0.05 / 8, integrator="rk4")
+    assert exp_table_bytes(paper.system, rk4) == 0
+
+
+def test_study_whose_tables_do_not_fit_is_refused_before_compiling(paper, monkeypatch):
+    import formjax.montecarlo as mc
+    from formjax.engine import EngineOptions
+
+    monkeypatch.setattr(mc, "_memory_available", lambda: 300 * 2**20)
+    monkeypatch.setattr(mc, "chunk_runner", lambda *a, **k: pytest.fail("compiled"))
+    opts = EngineOptions(horizon=60.0, tail=20.0, dt=0.05 / 64, check_dt=False)
+    with pytest.raises(fj.ResourceError, match=r"integrator tables and compiler \d+\.\d\d GiB"):
+        fj.run_study(paper.system, paper.params, runs=16, options=opts)
+
+
+def test_step_choice_refuses_a_candidate_whose_tables_do_not_fit(paper, monkeypatch):
+    """With dt automatic the pilot of each candidate step is checked before it compiles."""
+    import formjax.engine as eng
+    from formjax.engine import EngineOptions
+
+    monkeypatch.setattr(_size, "memory_budget", lambda: 2**20)
+    monkeypatch.setattr(eng, "_pilot_bounds", lambda *a, **k: pytest.fail("compiled"))
+    opts = EngineOptions(horizon=10.0, tail=2.0, rtol=1.5e-5)  # a key of its own (cache)
+    with pytest.raises(fj.ResourceError, match=r"step choice needs a step of 0\.5 s or less"):
+        eng.choose_step(paper.system, paper.params, opts)
+
+
+# --- the chunk never exceeds the runs -------------------------------------------------------
+
+
+def test_chunk_is_lowered_to_the_runs(paper):
+    from formjax.engine import EngineOptions
+    from formjax.montecarlo import _round_chunk
+
+    assert _round_chunk(2048, 1, 16) == 16 and _round_chunk(2048, 2, 20) == 32
+    assert _round_chunk(24, 1, 40) == 24 and _round_chunk(None, 1, 500) == 504
+    opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
+    res = fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts)
+    assert res.summary["timing"]["chunk"] == 16 and res.runs == 16

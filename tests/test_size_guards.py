@@ -135,12 +135,24 @@ def test_step_choice_refuses_a_candidate_whose_tables_do_not_fit(paper, monkeypa
 # --- the chunk never exceeds the runs -------------------------------------------------------
 
 
-def test_chunk_is_lowered_to_the_runs(paper):
+def test_chunk_is_lowered_to_the_runs(paper, monkeypatch):
+    """`--runs 16` used to integrate a 2,048-run chunk (the CLI's default --chunk)."""
+    import formjax.montecarlo as mc
     from formjax.engine import EngineOptions
-    from formjax.montecarlo import _round_chunk
 
-    assert _round_chunk(2048, 1, 16) == 16 and _round_chunk(2048, 2, 20) == 32
-    assert _round_chunk(24, 1, 40) == 24 and _round_chunk(None, 1, 500) == 504
+    assert mc._round_chunk(2048, 1, 16) == 16 and mc._round_chunk(2048, 2, 20) == 32
+    assert mc._round_chunk(24, 1, 40) == 24 and mc._round_chunk(None, 1, 500) == 504
+    built = []
+
+    class Stop(Exception):
+        pass
+
+    def record(system, options, initial, chunk, *a, **k):
+        built.append(chunk)
+        raise Stop
+
+    monkeypatch.setattr(mc, "_compiled_runner", record)
     opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
-    res = fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts)
-    assert res.summary["timing"]["chunk"] == 16 and res.runs == 16
+    with pytest.raises(Stop):
+        fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts, devices=1)
+    assert built == [16]

@@ -56,6 +56,9 @@ from .stability import l1_eigenvalues
 from .synthesis import best_design, synthesize
 from .uncertainty import Uncertainty
 
+#: bytes of a scenario file read at most (a larger one is a matrix beyond the size guard)
+MAX_SCENARIO_BYTES = 32 * 2**20
+
 __all__ = [
     "GAIN_METHODS",
     "Scenario",
@@ -627,6 +630,13 @@ def load_scenario(
         source = copy.deepcopy(dict(path_or_dict))
     else:
         path = os.fspath(path_or_dict)
+        if os.path.isfile(path) and os.path.getsize(path) > MAX_SCENARIO_BYTES:
+            raise ScenarioError(
+                "(file)",
+                f"{path} has {os.path.getsize(path):,} bytes, more than the limit "
+                f"{MAX_SCENARIO_BYTES:,} of a scenario file (a dense adjacency of a network "
+                f"above {MAX_FOLLOWERS:,} followers is refused anyway; use [graph.random])",
+            )
         with open(path, "rb") as fh:
             try:
                 source = tomllib.load(fh)

@@ -156,3 +156,9 @@ def test_chunk_is_lowered_to_the_runs(paper, monkeypatch):
     with pytest.raises(Stop):
         fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts, devices=1)
     assert built == [16]
+
+
+def test_oversized_scenario_file_is_refused_before_parsing(monkeypatch):
+    monkeypatch.setattr(fsc, "MAX_SCENARIO_BYTES", 100)
+    with pytest.raises(fsc.ScenarioError, match=r"bytes, more than the limit 100 of a scenario"):
+        fj.load_scenario(fsc.scenario_path("double_integrator"))

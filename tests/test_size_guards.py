@@ -12,7 +12,6 @@ import formjax as fj
 from formjax import _size
 from formjax import scenario as fsc
 from formjax.graph import random_spanning_digraph
-from formjax.montecarlo import DENSE_GRAPH_RECORD, _graph_record
 from formjax.sampling import RandomDigraph
 
 TOO_MANY = _size.MAX_FOLLOWERS + 1
@@ -77,21 +76,20 @@ def test_dense_error_system_and_lmi_guards(monkeypatch, paper):
         fj.gains_certificate(paper.system, p.c, p.K, p.observer_gain)
 
 
-def test_large_graph_is_an_edge_list_in_the_manifest():
-    n = DENSE_GRAPH_RECORD + 6
+def test_large_graph_is_compact_in_the_manifest():
+    """The manifest names a large graph's arrays by hash (not 25 million numbers)."""
+    from formjax import _io
+    from formjax.montecarlo import _scenario
+
+    n = 70
     g = random_spanning_digraph(n, extra_edge_prob=0.05, seed=2)
     sc = fj.load_scenario(fsc.scenario_path("double_integrator"))
     src = copy.deepcopy(sc.source)
     src["graph"] = {"adjacency": g.adjacency.tolist()}
     src["formation"] = {"family": "offsets", "offsets": [[-i, 0.0] for i in range(n)]}
     big = fj.load_scenario(src)
-    rec = _graph_record(big.system)
-    assert set(rec) == {"n_followers", "edges"} and rec["n_followers"] == n
-    rebuilt = np.zeros((n + 1, n + 1))
-    e = rec["edges"]
-    rebuilt[e[:, 0].astype(int), e[:, 1].astype(int)] = e[:, 2]
-    np.testing.assert_array_equal(rebuilt, g.adjacency)
-    assert set(_graph_record(sc.system)) == {"L1", "L2"}  # small: as before
+    text = _io.dumps_json(_io.to_jsonable(_scenario(big.system, big.params)))
+    assert '"sha256"' in text and len(text) < 4 * n * n, len(text)  # not the N^2 numbers
 
 
 # --- the memory guard counts the exponential kernel's tables --------------------------------

@@ -195,7 +195,12 @@ def reference_initial():
 
 @pytest.mark.parametrize(
     "argv",
-    [["--runs", "1000000000000"], ["--runs", "3000000000"], ["--chunk", "100000000"]],
+    # a chunk is never above the runs, so a huge --chunk is refused with as many runs
+    [
+        ["--runs", "1000000000000"],
+        ["--runs", "3000000000"],
+        ["--runs", "100000000", "--chunk", "100000000"],
+    ],
 )
 def test_guards_refuse_oversize_quickly(tmp_path, capsys, argv):
     from formjax.cli import main

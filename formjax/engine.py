@@ -278,8 +278,15 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
 
 
 def _ratio(value, unit):
-    """``value / unit`` as a Fraction with a small denominator (both floats in seconds)."""
-    return fractions.Fraction(value / unit).limit_denominator(4096)
+    """``value / unit`` as a Fraction (both floats in seconds): exactly ``1/k`` or ``k`` when
+    it is one to round-off, for any integer k (the step choice halves its candidates and
+    divides them again for the start-up phase, so k is not bounded), else the nearest
+    fraction with a small denominator."""
+    x = value / unit
+    k = round(1 / x) if 0 < x < 1 else round(x)
+    if k >= 1 and abs((x * k if x < 1 else x / k) - 1) <= 1e-9:
+        return fractions.Fraction(1, k) if x < 1 else fractions.Fraction(k)
+    return fractions.Fraction(x).limit_denominator(4096)
 
 
 def _multiple(name, value, unit, unit_name):
@@ -698,6 +705,26 @@ def _check_table_memory(system, o: EngineOptions, h: float, tried) -> None:
         )
 
 
+def step_rtol(rtol: float) -> tuple[float, str]:
+    """The tolerance the step choice can honour in JAX's float, and a note when it differs.
+
+    The accuracy estimate is the difference of two long integrations (at h and h / 2). In
+    float32 (x64 off) their accumulated round-off is of the order of ``sqrt(eps)`` (3.5e-4)
+    relative to the ultimate bound, and grows as the step shrinks, so below that floor
+    round-off, not the step, sets the estimate and no step would pass: ``rtol`` is raised to
+    it, with a note for the record. In float64 the same round-off is far below any rtol the
+    step budget can meet, and ``rtol`` is kept.
+    """
+    dtype = np.dtype(jnp.result_type(float))
+    floor = math.sqrt(float(np.finfo(dtype).eps))
+    if dtype == np.float64 or float(rtol) >= floor:
+        return float(rtol), ""
+    return floor, (
+        f"rtol {float(rtol):g} raised to {floor:.2g} = sqrt(eps) of {dtype.name}, the "
+        "round-off floor of the step-doubling estimate (enable x64 for the float64 tolerance)"
+    )
+
+
 def _candidates(o: EngineOptions, system, params) -> list[float]:
     """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
     that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
@@ -888,6 +915,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
     o = options
     integ = o.integrator_for(system, getattr(initial, "graphs", None) is not None)
     o = dataclasses.replace(o, integrator=integ)
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     cands = _candidates(o, system, params)
     tried = []
@@ -911,7 +939,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                     integ,
                     cands[0],
                     "accuracy",
-                    o.rtol,
+                    rtol,
                     math.nan,
                     Y0.shape[1],
                     tuple(tried),
@@ -921,19 +949,21 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                 return dataclasses.replace(o, dt=cands[0], accuracy=choice)
             i += 1
             continue
-        if err <= o.rtol:
-            choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
+        if err <= rtol:
+            choice = StepChoice(
+                integ, h, "accuracy", rtol, err, Y0.shape[1], tuple(tried), floor_note
+            )
             return dataclasses.replace(o, dt=h, accuracy=choice)
         # jump to the largest candidate the fourth-order error model expects to pass; each
         # new candidate is one more compiled pilot (no safety margin: a margin skips
         # candidates that would pass when the error model is slightly pessimistic)
-        target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        target = h * (rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))
     raise StepSizeError(
         f"no step down to {cands[-1]:.3g} s ({o.max_steps} steps per run, `max_steps`) meets "
-        f"`rtol` = {o.rtol:g} on the ultimate bound with the {integ} integrator; estimated "
+        f"`rtol` = {rtol:g} on the ultimate bound with the {integ} integrator; estimated "
         f"errors {[(float(f'{h:.4g}'), float(f'{e:.2g}')) for h, e in tried]}. The loop is "
         f"too stiff for this budget (gamma = {gam:g} scales the Lipschitz term, which every "
         "integrator treats explicitly); raise `max_steps`, loosen `rtol`, or shorten the "
@@ -945,6 +975,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
     o = options
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     h = float(o.dt)
     # the comparison step is the one the step choice would compare h with, so that both
@@ -957,15 +988,15 @@ def check_step(system, params, options: EngineOptions, *, initial=None, seed: in
         *_pilot_bounds(system, params, o, h2, Y0, graphs),
         h2 / h,
     )
-    note = ""
-    if not err <= o.rtol:
+    note = floor_note
+    if not err <= rtol:
         note = (
-            f"explicit dt = {h} misses rtol = {o.rtol:g}: estimated relative error of the "
+            f"explicit dt = {h} misses rtol = {rtol:g}: estimated relative error of the "
             f"ultimate bound {err:.2g} (pilot of {Y0.shape[1]} runs); use dt=None to choose "
             "the step by accuracy"
         )
         warnings.warn(note, stacklevel=3)
-    choice = StepChoice(o.integrator, h, "explicit", o.rtol, err, Y0.shape[1], ((h, err),), note)
+    choice = StepChoice(o.integrator, h, "explicit", rtol, err, Y0.shape[1], ((h, err),), note)
     return dataclasses.replace(o, accuracy=choice)
 
 

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import SEED_MAX
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
 from ._size import MAX_FOLLOWERS, check_size
 from .dynamics import FormationSystem, Params
@@ -380,12 +381,27 @@ def _gains(t: dict, system: FormationSystem) -> Params:
 # --- sampling and engine ------------------------------------------------------------------
 
 
-def _dataclass_table(path: str, t: dict, cls, fields):
-    """Keys of ``t`` checked against the dataclass/Module fields (type from the default)."""
+_SCALAR_TYPES = ("bool", "int", "float", "str")
+
+
+def _dataclass_table(path: str, t: dict, cls, fields, hints: Mapping[str, str] | None = None):
+    """Keys of ``t`` checked against the dataclass/Module fields (type from the default).
+
+    A field whose default is None takes its kind from the annotation (``bool | None``); one
+    that holds an object (``RandomDigraph | None``) cannot be written in TOML and is refused
+    with ``hints[name]`` (where the file sets it instead)."""
     defaults = {f.name: f.default for f in fields}
-    # a field whose default is None takes its kind from the annotation (`bool | None`)
-    flags = {f.name for f in fields if str(f.type).split("|")[0].strip() == "bool"}
+    kinds = {f.name: str(f.type).split("|")[0].strip() for f in fields}
+    flags = {k for k, kind in kinds.items() if kind == "bool"}
     _check_keys(path, t, set(defaults))
+    for k in t:
+        if defaults[k] is None and kinds[k] not in _SCALAR_TYPES:
+            where = (hints or {}).get(k, "")
+            raise ScenarioError(
+                f"{path}.{k}",
+                f"takes a {kinds[k]} object, which a scenario file cannot hold, got "
+                f"{type(t[k]).__name__} {t[k]!r}" + (f"; {where}" if where else ""),
+            )
     out = {}
     for k, v in t.items():
         d, kp = defaults[k], f"{path}.{k}"
@@ -405,7 +421,8 @@ def _dataclass_table(path: str, t: dict, cls, fields):
 
 def _initial(t: dict) -> InitialConditions:
     fields = dataclasses.fields(InitialConditions)
-    return _dataclass_table("initial", t, InitialConditions, fields)
+    hints = {"graphs": "draw a graph per run with `uncertainty.random_topology` instead"}
+    return _dataclass_table("initial", t, InitialConditions, fields, hints)
 
 
 def _engine(t: dict) -> EngineOptions:
@@ -656,6 +673,9 @@ def load_scenario(
     runs = None if runs is None else int(_number("runs", runs, integer=True, minimum=1))
     seed = source.get("seed")
     seed = None if seed is None else int(_number("seed", seed, integer=True, minimum=0))
+    for key, v in (("runs", runs), ("seed", seed)):
+        if v is not None and v > SEED_MAX:  # both index a 64-bit run key
+            raise ScenarioError(key, f"must be at most 2^63 - 1, got {v}")
     tables = {k: _table(k, source[k]) for k in ("model", "graph", "formation", "gains")}
     initial = _initial(_table("initial", source.get("initial", {})))
     options = _engine(_table("engine", source["engine"])) if "engine" in source else None

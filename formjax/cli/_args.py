@@ -51,6 +51,7 @@ __all__ = [
     "readable_file",
     "require",
     "require_engine_grid",
+    "seed",
     "writable_dir",
     "writable_file",
 ]
@@ -181,6 +182,14 @@ def nonneg_int(text: str) -> int:
     return _number(text, int, "an integer >= 0", lambda v: v >= 0)
 
 
+SEED_MAX = 2**63 - 1  # formjax._checks.check_seed's bound (a 64-bit PRNG seed)
+
+
+def seed(text: str) -> int:
+    """A PRNG seed: an integer in 0 .. 2^63 - 1."""
+    return _number(text, int, "an integer in 0 .. 2^63 - 1", lambda v: 0 <= v <= SEED_MAX)
+
+
 def _probe(folder: str) -> None:
     """Raise ArgumentTypeError unless a file can be created in the existing ``folder``."""
     try:
@@ -265,6 +274,7 @@ VALIDATORS = {
         fraction,
         positive_int,
         nonneg_int,
+        seed,
         writable_dir,
         existing_dir,
         readable_file,

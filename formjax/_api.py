@@ -19,6 +19,7 @@ from ._errors import (
     OutOfRangeError,
     PrecisionError,
     PrecisionWarning,
+    ProblemSizeError,
     ShapeError,
     SolverFailedError,
     SpanningTreeError,

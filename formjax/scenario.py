@@ -45,7 +45,8 @@ import numpy as np
 
 from ._checks import SEED_MAX
 from ._errors import ControllabilityError, ExosystemAssumptionError, ObservabilityError
-from .dynamics import FormationSystem, Params, error_system_matrix
+from ._size import MAX_FOLLOWERS, check_size
+from .dynamics import FormationSystem, Params
 from .engine import EngineOptions
 from .examples import PAPER_C, PAPER_K, PAPER_OBSERVER_GAIN
 from .formations import FORMATIONS, builder_keys, entry_point_formation
@@ -53,8 +54,12 @@ from .graph import Graph, lemma1, random_spanning_digraph
 from .model import AgentModel
 from .nonlinearities import resolve_nonlinearity
 from .sampling import InitialConditions, RandomDigraph
+from .stability import l1_eigenvalues
 from .synthesis import best_design, synthesize
 from .uncertainty import Uncertainty
+
+#: bytes of a scenario file read at most (a larger one is a matrix beyond the size guard)
+MAX_SCENARIO_BYTES = 32 * 2**20
 
 __all__ = [
     "GAIN_METHODS",
@@ -254,6 +259,8 @@ def _graph(t: dict) -> Graph:
     q = f"{p}.random"
     _check_keys(q, r, {"followers", "extra_edge_prob", "leader_links", "seed"}, ("followers",))
     n = int(_number(f"{q}.followers", r["followers"], integer=True, minimum=1))
+    with _at(f"{q}.followers"):
+        check_size("the random graph", "N", n, MAX_FOLLOWERS)  # before anything is built
     prob = _number(f"{q}.extra_edge_prob", r.get("extra_edge_prob", 0.2), minimum=0.0)
     if prob > 1:
         raise ScenarioError(f"{q}.extra_edge_prob", f"must be in [0, 1], got {prob!r}")
@@ -453,7 +460,10 @@ def _random_topology(kp: str, v, n_followers: int) -> RandomDigraph:
     if not isinstance(v, Mapping):
         deg = float(_number(kp, v))
         with _at({"": kp}):
-            return RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+            graphs = RandomDigraph(n_followers=n_followers, mean_in_degree=deg)
+        with _at(kp):
+            graphs.check_feasible()  # a family without spanning trees: refused up front
+        return graphs
     t = _table(kp, v)
     _check_keys(kp, t, _TOPOLOGY_KEYS)
     out: dict[str, Any] = {}
@@ -468,7 +478,10 @@ def _random_topology(kp: str, v, n_followers: int) -> RandomDigraph:
         else:
             out[k] = float(_number(q, x))
     with _at({"": kp, **{k: f"{kp}.{k}" for k in _TOPOLOGY_KEYS}}):
-        return RandomDigraph(n_followers=n_followers, **out)
+        graphs = RandomDigraph(n_followers=n_followers, **out)
+    with _at(kp):
+        graphs.check_feasible()  # a family without spanning trees: refused up front
+    return graphs
 
 
 # --------------------------------------------------------------------------------------
@@ -519,9 +532,19 @@ class Scenario:
         return kw
 
     def error_system_eigenvalues(self) -> np.ndarray:
-        """Eigenvalues of the linear part of the error system (14)/(16) with these gains."""
+        """Eigenvalues of the linear part of the error system (14)/(16) with these gains.
 
-        return np.linalg.eigvals(np.asarray(error_system_matrix(self.system, self.params)))
+        After a Schur transformation of L1 the stacked matrix is block triangular, so its
+        spectrum is that of the blocks ``A + c lam B K`` and ``S - lam L B F`` over the
+        eigenvalues lam of L1 (:mod:`formjax.stability`): one ``N x N`` eigenvalue problem
+        and 2N small ones, never the dense ``N (n + s)`` matrix."""
+        sysm, p = self.system, self.params
+        A, B, F, S, L1 = (np.asarray(a, float) for a in (sysm.A, sysm.B, sysm.F, sysm.S, sysm.L1))
+        K, Lo, c = np.asarray(p.K, float), np.asarray(p.observer_gain, float), float(p.c)
+        lam = l1_eigenvalues(L1)[:, None, None]
+        formation = np.linalg.eigvals(A[None] + c * lam * (B @ K)[None])
+        observer = np.linalg.eigvals(S[None] - lam * (Lo @ B @ F)[None])
+        return np.concatenate([formation.ravel(), observer.ravel()])
 
     def error_system_abscissa(self) -> float:
         """Largest real part of :meth:`error_system_eigenvalues` (< 0: a stable loop)."""
@@ -625,6 +648,13 @@ def load_scenario(
         source = copy.deepcopy(dict(path_or_dict))
     else:
         path = os.fspath(path_or_dict)
+        if os.path.isfile(path) and os.path.getsize(path) > MAX_SCENARIO_BYTES:
+            raise ScenarioError(
+                "(file)",
+                f"{path} has {os.path.getsize(path):,} bytes, more than the limit "
+                f"{MAX_SCENARIO_BYTES:,} of a scenario file (a dense adjacency of a network "
+                f"above {MAX_FOLLOWERS:,} followers is refused anyway; use [graph.random])",
+            )
         text = read_scenario_text(path)
         try:
             source = tomllib.loads(text)

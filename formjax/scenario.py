@@ -669,10 +669,13 @@ def paper_scenario_path() -> str:
 
 
 def scenario_template(preset: str = "paper") -> str:
-    """A commented TOML scenario: ``"paper"`` (Section 5) or ``"blank"`` (every key explained,
-    a small double integrator to edit)."""
-    if preset not in ("paper", "blank"):
-        raise ValueError(f"`preset` must be 'paper' or 'blank', got {preset!r}")
+    """The text of a scenario shipped in ``formjax/scenarios``, to copy and edit:
+    ``"paper"`` (Section 5), ``"blank"`` (every key explained, a small double integrator)
+    or any other shipped name (e.g. ``"double_integrator"``).
+
+    Raises:
+        ValueError: no shipped scenario has this name (the message lists them).
+    """
     with open(scenario_path(preset), encoding="utf-8") as fh:
         return fh.read()
 

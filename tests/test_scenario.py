@@ -46,12 +46,14 @@ def test_paper_scenario_equals_paper_example():
 
 def test_template_paper_is_the_packaged_file_and_blank_loads():
     assert fj.scenario_template("paper") == open(fj.paper_scenario_path()).read()
+    di = fj.scenario_path("double_integrator")
+    assert fj.scenario_template("double_integrator") == open(di).read()
     blank = fj.load_scenario(tomllib.loads(fj.scenario_template("blank")))
     assert blank.system.dims == (2, 4, 2, 2)
     # its polygon keeps the followers at the radius, rotating
     d = np.asarray(blank.system.formation(jnp.asarray(1.0)))
     np.testing.assert_allclose(np.hypot(d[:, 0], d[:, 1]), 2.0, rtol=1e-14)
-    with pytest.raises(ValueError, match="`preset` must be 'paper' or 'blank'"):
+    with pytest.raises(ValueError, match="no packaged scenario 'mine'; shipped: \\["):
         fj.scenario_template("mine")
 
 

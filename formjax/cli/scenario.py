@@ -12,7 +12,8 @@ HELP = "scenario files: `init` writes a commented template, `check FILE` validat
 DESCRIPTION = (
     "A scenario TOML file describes a whole study (agents, nonlinearity, graph, formation, "
     "gains, initial conditions, engine options); every command takes it with --scenario FILE. "
-    "`formjax scenario init [--preset paper|blank] [--out FILE]` writes a commented template "
+    "`formjax scenario init [--preset NAME] [--out FILE]` writes a commented template of a "
+    "shipped scenario (paper, blank, double_integrator, ...) "
     "(to stdout without --out); `formjax scenario check FILE` validates it, naming any wrong "
     "key, and prints a summary (dimensions, graph, Lemma 1, the error system's slowest mode)."
 )

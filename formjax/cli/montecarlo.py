@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 
 from . import _args
 from ._files import save_figure
 from ._progress import StudyProgress, announce_compile
-from ._scenario import engine_options, system_from_args
+from ._scenario import engine_options, header, settings, system_from_args
 
 HELP = "Monte Carlo study of the ultimate bound of the paper's example (batched, chunked)"
 DESCRIPTION = (
@@ -39,14 +40,38 @@ def check(args: argparse.Namespace) -> None:
     )
 
 
+# the options named, with their origin, in the header line
+HEADER = ("runs", "seed", "gamma", "horizon", "tail", "dt")
+
+
+def resolve(args: argparse.Namespace):
+    """``(setup, engine options)`` of the study: the scenario (or the paper's example) with
+    the typed options applied; ``args`` then holds every value that runs (see
+    :func:`formjax.cli._scenario.settings` for their origin)."""
+    ex = system_from_args(args)
+    options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+    return ex, options
+
+
 def _table(summary: dict) -> str:
+    """The quantile table; a metric that is one value (its spread over the runs within the
+    numerical error) gets its value with the error instead of eleven equal numbers."""
     cols = ("mean", "std", "min", "p1", "p5", "p25", "p50", "p75", "p95", "p99", "max")
     names = [k for k, v in summary["metrics"].items() if v is not None]
     w = max(len(n) for n in names) if names else 10
     lines = [f"{'metric':<{w}} " + " ".join(f"{c:>10}" for c in cols)]
     for n in names:
         st = summary["metrics"][n]
+        if st.get("one_value"):
+            lines.append(
+                f"{n:<{w}} {st['p50']:>10.4g} +- {st['error']:.2g}: one value in all "
+                f"{st['n']} runs (relative spread {st['relative_spread']:.2g}, see the note)"
+            )
+            continue
         lines.append(f"{n:<{w}} " + " ".join(f"{st[c]:>10.4g}" for c in cols))
+    note = (summary.get("spread") or {}).get("note")
+    if note:
+        lines += textwrap.wrap("note: " + note, width=100, subsequent_indent="  ")
     return "\n".join(lines)
 
 
@@ -66,9 +91,9 @@ def run(args: argparse.Namespace) -> int:
     from ..store import StudyLockedError
 
     try:
-        ex = system_from_args(args)
+        ex, options = resolve(args)
         unc = getattr(ex.scenario, "uncertainty", None)  # [uncertainty] of a scenario file
-        options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+        print(header("montecarlo", args, ex, HEADER), flush=True)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
 
@@ -96,9 +121,12 @@ def run(args: argparse.Namespace) -> int:
             n_traces=0 if args.no_plots or unc is not None else args.traces,
             progress=progress,
             uncertainty=unc,
+            settings=settings(args),
             **_args.pick(args, "runs", "seed", "chunk", "devices", "out", "resume"),
             **_args.pick(args, "certified_bound", "cluster", "allow_large"),
         )
+    except _args.ArgError:
+        raise  # formjax.cli.main reports it as the option's error
     except (ValueError, FileExistsError, StudyLockedError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -136,7 +164,9 @@ def _plots(res, args) -> None:
 
     figs = {
         "bound_distribution.png": plot_bound_distribution(
-            res.metrics, certified_bound=args.certified_bound
+            res.metrics,
+            certified_bound=args.certified_bound,
+            numerical_error=res.summary["spread"]["numerical_error"],
         ),
         "bound_vs_amplitude.png": plot_bound_vs_amplitude(res.metrics),
     }

@@ -39,7 +39,8 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # --- scheduling on the two xdist workers (pyproject: ``-n 2 --dist loadgroup``) ----------
 # Each test file is one group, so that its module-scoped fixtures compile once, except that
-# each notebook (a fresh kernel compiling its own programs) is a group of its own. Groups are
+# each notebook (a fresh kernel compiling its own programs) and each system the README's
+# "Your own system" block runs on is a group of its own. Groups are
 # handed out in collection order (xdist's reordering by test count is switched off), and the
 # collection puts the longest groups first, so the two workers end together. The order is
 # from measured durations (slowest first); a file not listed runs after these.
@@ -48,6 +49,9 @@ _SLOW_FIRST = (
     "tests/test_engine.py",
     "test_notebook_runs_at_small_sizes[04_own_system_robustness]",
     "tests/test_engine_graphs.py",
+    "test_readme_own_system_block_runs_verbatim[flexible_joint]",
+    "test_readme_own_system_block_runs_verbatim[double_integrator]",
+    "tests/test_docs.py",
     "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",
     "tests/test_cluster.py",
     "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
@@ -68,7 +72,10 @@ _SLOW_FIRST = (
 
 
 def _group(item) -> str:
-    if getattr(item, "originalname", None) == "test_notebook_runs_at_small_sizes":
+    if getattr(item, "originalname", None) in (
+        "test_notebook_runs_at_small_sizes",
+        "test_readme_own_system_block_runs_verbatim",
+    ):
         return item.name
     return item.nodeid.split("::")[0]
 

@@ -3,9 +3,10 @@
 - ``python`` blocks: the blocks of one page, in order, as one script in a fresh process
   (they may configure JAX's devices, which only a fresh process allows), in a temporary
   folder; it must exit 0 without a traceback.
-- ``bash`` blocks: line by line in a temporary folder, each line a ``formjax`` command run
-  through ``formjax.cli.main`` in this process; each must return 0. The README's "Your own
-  system" block runs on every shipped system it names, with its plots.
+- ``bash`` blocks: the README's "Your own system" block, line by line in a temporary
+  folder, each line a ``formjax`` command run through ``formjax.cli.main`` in this process
+  (each must return 0, with no traceback), on every shipped system it is meant for, with
+  its plots. Other pages show commands inline, not as blocks.
 - ``toml`` blocks parse, and a block with a ``[model]`` table loads as a scenario.
 
 The Quickstart's two commands are the exception: ``tests/test_packaging.py`` checks that
@@ -85,12 +86,6 @@ def _run_formjax(words, cwd: Path, capsys):
 
 
 PYTHON_PAGES = [p for p in PAGES if any(lang == "python" for _, lang, _ in _blocks(p))]
-BASH_BLOCKS = [
-    pytest.param(page, i, code, id=f"{_rel(page)}-{i}")
-    for page in PAGES
-    for i, (section, lang, code) in enumerate(_blocks(page))
-    if lang == "bash" and section not in ("Quickstart", OWN_SYSTEM)
-]
 TOML_BLOCKS = [
     pytest.param(code, id=f"{_rel(page)}-{i}")
     for page in PAGES
@@ -102,7 +97,11 @@ TOML_BLOCKS = [
 def test_every_block_is_of_a_kind_the_suite_runs():
     for page in PAGES:
         for section, lang, _ in _blocks(page):
-            assert lang in ("python", "bash", "toml"), f"{_rel(page)} [{section}]: ```{lang}"
+            where = f"{_rel(page)} [{section}]: ```{lang}"
+            assert lang in ("python", "bash", "toml"), where
+            if lang == "bash":  # the two kinds of command block this file runs
+                assert page.name == "README.md", where
+                assert section in ("Quickstart", OWN_SYSTEM), where
 
 
 def test_readme_is_a_guide_and_its_links_resolve():
@@ -124,12 +123,6 @@ def test_python_blocks_run(page, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
-
-
-@pytest.mark.parametrize(("page", "i", "code"), BASH_BLOCKS)
-def test_bash_blocks_run(page, i, code, tmp_path, capsys):
-    for words in _commands(code):
-        _run_formjax(words, tmp_path, capsys)
 
 
 @pytest.mark.parametrize("code", TOML_BLOCKS)

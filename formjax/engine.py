@@ -70,6 +70,7 @@ __all__ = [
     "StepChoice",
     "StepSizeError",
     "choose_step",
+    "exp_table_bytes",
     "fast_sin",
     "flatten_state",
     "linear_form",
@@ -277,8 +278,15 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
 
 
 def _ratio(value, unit):
-    """``value / unit`` as a Fraction with a small denominator (both floats in seconds)."""
-    return fractions.Fraction(value / unit).limit_denominator(4096)
+    """``value / unit`` as a Fraction (both floats in seconds): exactly ``1/k`` or ``k`` when
+    it is one to round-off, for any integer k (the step choice halves its candidates and
+    divides them again for the start-up phase, so k is not bounded), else the nearest
+    fraction with a small denominator."""
+    x = value / unit
+    k = round(1 / x) if 0 < x < 1 else round(x)
+    if k >= 1 and abs((x * k if x < 1 else x / k) - 1) <= 1e-9:
+        return fractions.Fraction(1, k) if x < 1 else fractions.Fraction(k)
+    return fractions.Fraction(x).limit_denominator(4096)
 
 
 def _multiple(name, value, unit, unit_name):
@@ -645,6 +653,78 @@ class EngineOptions:
         return dataclasses.replace(self, dt=dt, integrator="rk4", accuracy=choice)
 
 
+def exp_table_bytes(system: FormationSystem, options: EngineOptions) -> int:
+    """Memory of the exponential kernel's per-study tables for ``options.dt``, with the
+    temporaries that build them (0 for RK4 or an unresolved dt).
+
+    :meth:`BatchEngine.prepare` tabulates the particular solution on a fine grid that
+    divides every half step and the observation step (sub-steps of at most 0.05 s): the
+    forcing at 4 quadrature nodes per sub-step (``g``, the output offsets, their slices),
+    its propagated sum and ``y_p`` itself, about ``12 D + 4 q + 2 r`` values per sub-step
+    (D states, q outputs, r nonlinear rows), plus the matrix functions (a few ``D x D`` per
+    tabulated step) and the outputs on the observation grid. The fine grid follows the
+    smallest half step, the start-up phase's included, so it grows as ``horizon / dt``.
+    """
+    if options.dt is None:
+        return 0
+    integ = options.integrator
+    if integ == "auto":
+        integ = options.integrator_for(system)
+    if integ != "exp":
+        return 0
+    eng = BatchEngine(system, dataclasses.replace(options, integrator=integ))
+    n_fine = round(options.horizon / eng.fine_dt)
+    D, r, q = eng.D, eng.r, eng.q
+    n_taus = 1 + sum(1 + (ph.k_obs if ph.k_obs > 1 and not ph.hermite else 0) for ph in eng.phases)
+    per_fine = 12 * D + 4 * q + 2 * r
+    return 8 * (n_fine * per_fine + (options.n_obs + 1) * (D + 2 * q) + n_taus * 6 * D * D)
+
+
+def _check_table_memory(system, o: EngineOptions, h: float, tried) -> None:
+    """Refuse a pilot step whose exponential-kernel tables cannot fit, before compiling."""
+    from ._size import COMPILE_BYTES, ResourceError, memory_budget
+
+    need = exp_table_bytes(system, dataclasses.replace(o, dt=h)) + COMPILE_BYTES
+    avail = memory_budget()
+    if need > avail:
+        gib = 2.0**30
+        why = (
+            "; estimated errors so far "
+            + ", ".join(f"{float(f'{a:.4g}')} s: {float(f'{e:.2g}')}" for a, e in tried)
+            if tried
+            else ""
+        )
+        raise ResourceError(
+            f"the step choice needs a step of {h:.4g} s or less with the exponential "
+            f"integrator{why}; its per-study tables (the particular solution on a fine grid of "
+            f"{o.horizon:g} s / {BatchEngine(system, dataclasses.replace(o, dt=h)).fine_dt:.3g}"
+            f" s) would take about {need / gib:,.2f} GiB but {avail / gib:,.1f} GiB are "
+            "available (half the memory free now); shorten the horizon, lower gamma, loosen "
+            "`rtol`, or use integrator = 'rk4' (no tables; [engine] integrator in a scenario "
+            "file)"
+        )
+
+
+def step_rtol(rtol: float) -> tuple[float, str]:
+    """The tolerance the step choice can honour in JAX's float, and a note when it differs.
+
+    The accuracy estimate is the difference of two long integrations (at h and h / 2). In
+    float32 (x64 off) their accumulated round-off is of the order of ``sqrt(eps)`` (3.5e-4)
+    relative to the ultimate bound, and grows as the step shrinks, so below that floor
+    round-off, not the step, sets the estimate and no step would pass: ``rtol`` is raised to
+    it, with a note for the record. In float64 the same round-off is far below any rtol the
+    step budget can meet, and ``rtol`` is kept.
+    """
+    dtype = np.dtype(jnp.result_type(float))
+    floor = math.sqrt(float(np.finfo(dtype).eps))
+    if dtype == np.float64 or float(rtol) >= floor:
+        return float(rtol), ""
+    return floor, (
+        f"rtol {float(rtol):g} raised to {floor:.2g} = sqrt(eps) of {dtype.name}, the "
+        "round-off floor of the step-doubling estimate (enable x64 for the float64 tolerance)"
+    )
+
+
 def _candidates(o: EngineOptions, system, params) -> list[float]:
     """Steps to try, largest first (all valid for ``o``): the divisors of ``envelope_dt``
     that are multiples of obs_dt (exponential integrator, at most 0.5 s), then
@@ -835,6 +915,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
     o = options
     integ = o.integrator_for(system, getattr(initial, "graphs", None) is not None)
     o = dataclasses.replace(o, integrator=integ)
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     cands = _candidates(o, system, params)
     tried = []
@@ -842,6 +923,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 
     def bounds(h):
         if h not in cache:
+            _check_table_memory(system, o, h, tried)
             cache[h] = _pilot_bounds(system, params, o, h, Y0, graphs)
         return cache[h]
 
@@ -857,7 +939,7 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                     integ,
                     cands[0],
                     "accuracy",
-                    o.rtol,
+                    rtol,
                     math.nan,
                     Y0.shape[1],
                     tuple(tried),
@@ -867,19 +949,21 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
                 return dataclasses.replace(o, dt=cands[0], accuracy=choice)
             i += 1
             continue
-        if err <= o.rtol:
-            choice = StepChoice(integ, h, "accuracy", o.rtol, err, Y0.shape[1], tuple(tried))
+        if err <= rtol:
+            choice = StepChoice(
+                integ, h, "accuracy", rtol, err, Y0.shape[1], tuple(tried), floor_note
+            )
             return dataclasses.replace(o, dt=h, accuracy=choice)
         # jump to the largest candidate the fourth-order error model expects to pass; each
         # new candidate is one more compiled pilot (no safety margin: a margin skips
         # candidates that would pass when the error model is slightly pessimistic)
-        target = h * (o.rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
+        target = h * (rtol / err) ** 0.25 if math.isfinite(err) and err > 0 else h2
         j = next((k for k in range(i + 1, len(cands)) if cands[k] <= target), len(cands) - 1)
         i = max(i + 1, min(j, len(cands) - 2)) if j > i + 1 else i + 1
     gam = float(np.asarray(params.gamma))
     raise StepSizeError(
         f"no step down to {cands[-1]:.3g} s ({o.max_steps} steps per run, `max_steps`) meets "
-        f"`rtol` = {o.rtol:g} on the ultimate bound with the {integ} integrator; estimated "
+        f"`rtol` = {rtol:g} on the ultimate bound with the {integ} integrator; estimated "
         f"errors {[(float(f'{h:.4g}'), float(f'{e:.2g}')) for h, e in tried]}. The loop is "
         f"too stiff for this budget (gamma = {gam:g} scales the Lipschitz term, which every "
         "integrator treats explicitly); raise `max_steps`, loosen `rtol`, or shorten the "
@@ -891,25 +975,28 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
     o = options
+    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     h = float(o.dt)
     # the comparison step is the one the step choice would compare h with, so that both
     # share compiled pilot programs
     h2 = o._valid_step_at_most(h / 2)
+    if o.integrator == "exp":
+        _check_table_memory(system, o, h2, ())
     err = _rel_error(
         *_pilot_bounds(system, params, o, h, Y0, graphs),
         *_pilot_bounds(system, params, o, h2, Y0, graphs),
         h2 / h,
     )
-    note = ""
-    if not err <= o.rtol:
+    note = floor_note
+    if not err <= rtol:
         note = (
-            f"explicit dt = {h} misses rtol = {o.rtol:g}: estimated relative error of the "
+            f"explicit dt = {h} misses rtol = {rtol:g}: estimated relative error of the "
             f"ultimate bound {err:.2g} (pilot of {Y0.shape[1]} runs); use dt=None to choose "
             "the step by accuracy"
         )
         warnings.warn(note, stacklevel=3)
-    choice = StepChoice(o.integrator, h, "explicit", o.rtol, err, Y0.shape[1], ((h, err),), note)
+    choice = StepChoice(o.integrator, h, "explicit", rtol, err, Y0.shape[1], ((h, err),), note)
     return dataclasses.replace(o, accuracy=choice)
 
 

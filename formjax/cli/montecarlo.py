@@ -31,6 +31,13 @@ def check(args: argparse.Namespace) -> None:
         "--certify",
         "give --certify or --certified-bound, not both",
     )
+    if args.cluster is not None:  # syntax and reachability (2 s), before the step pilot
+        from ..cluster import check_cluster
+
+        try:
+            check_cluster(args.cluster)
+        except (ValueError, ImportError) as err:
+            raise _args.ArgError("--cluster", str(err)) from None
     manifest = os.path.join(args.out, "manifest.json")
     _args.require(
         args.resume or not os.path.exists(manifest),
@@ -83,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
             jax.config.update("jax_num_cpu_devices", args.devices)
         except Exception as err:
             print(
-                f"error: cannot split the host into {args.devices} devices: {err}", file=sys.stderr
+                f"formjax montecarlo: error: argument --devices: cannot split the host into "
+                f"{args.devices} devices: {err}",
+                file=sys.stderr,
             )
             return 2
 
@@ -129,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
     except _args.ArgError:
         raise  # formjax.cli.main reports it as the option's error
     except (ValueError, FileExistsError, StudyLockedError, FileWriteError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        msg = " ".join(str(err).split())
+        print(f"formjax montecarlo: error: {type(err).__name__}: {msg}", file=sys.stderr)
         return 2
     s = res.summary
     tm = s["timing"]

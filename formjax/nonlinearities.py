@@ -16,7 +16,13 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
-__all__ = ["NONLINEARITIES", "Nonlinearity", "load_entry_point", "resolve_nonlinearity"]
+__all__ = [
+    "NONLINEARITIES",
+    "Nonlinearity",
+    "flexible_joint_gravity",
+    "load_entry_point",
+    "resolve_nonlinearity",
+]
 
 
 def _saturation(x):
@@ -29,6 +35,27 @@ def _softsign(x):
 
 def _zero(x):
     return jnp.zeros_like(x)
+
+
+def flexible_joint_gravity(x):
+    """The gravity term of a flexible-joint arm, ``[0, 0, 0, -sin(x_3)]`` (Lipschitz 1).
+
+    The state is ``x = [motor angle, motor rate, link angle, link rate]``; gravity acts
+    on the link's acceleration through the sine of the link angle. Not elementwise: use
+    it as the entry point ``"formjax.nonlinearities:flexible_joint_gravity"`` with
+    ``lipschitz = 1`` and the arm's ``m g l / J`` as ``gamma``.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> flexible_joint_gravity(jnp.array([0.0, 0.0, jnp.pi / 2, 0.0])).tolist()
+        [0.0, 0.0, 0.0, -1.0]
+    """
+    if x.shape[-1] != 4:
+        raise ValueError(
+            f"`flexible_joint_gravity` is for n = 4 states (motor angle and rate, link angle "
+            f"and rate), got a state of shape {tuple(x.shape)}"
+        )
+    return jnp.zeros_like(x).at[..., 3].set(-jnp.sin(x[..., 2]))
 
 
 # name -> (function with Lipschitz constant 1 and f(0) = 0, one-line description).

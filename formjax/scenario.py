@@ -584,7 +584,8 @@ def load_scenario(
     """Read and validate a scenario file (or an already parsed dict).
 
     Args:
-        path_or_dict: a TOML file, or a dict with the same structure.
+        path_or_dict: a TOML file, the name of a packaged scenario (``"flexible_joint"``,
+            when no file of that name exists here), or a dict with the same structure.
         name: overrides the scenario's ``name``.
 
     Returns:
@@ -606,7 +607,7 @@ def load_scenario(
     if isinstance(path_or_dict, Mapping):
         source = copy.deepcopy(dict(path_or_dict))
     else:
-        path = os.fspath(path_or_dict)
+        path = _packaged_or_path(os.fspath(path_or_dict))
         with open(path, "rb") as fh:
             try:
                 source = tomllib.load(fh)
@@ -648,6 +649,15 @@ def load_scenario(
             initial = dataclasses.replace(initial, graphs=graphs)
     src = copy.deepcopy(source)
     return Scenario(nm, system, params, initial, options, runs, seed, src, path, unc)
+
+
+def _packaged_or_path(path: str) -> str:
+    """``path`` itself, or the packaged scenario of that name when ``path`` is a bare name
+    (no directory, no extension) that is not a file here."""
+    if os.path.exists(path) or os.path.dirname(path) or os.path.splitext(path)[1]:
+        return path
+    res = importlib.resources.files("formjax") / "scenarios" / f"{path}.toml"
+    return os.fspath(res) if res.is_file() else path
 
 
 def scenario_path(name: str) -> str:

@@ -435,3 +435,35 @@ def test_steady_certificate_not_proven_outside_the_sin_single_harmonic_class(
         assert st.ok and not st.rigorous and why in st.not_rigorous_because
         assert st.truncation_bound == np.inf and st.truncation_term == st.truncation_estimate
         assert "estimated" in st.summary() and np.isfinite(st.e_bound)
+
+
+def test_flexible_joint_scenario_by_name_stable_and_its_gravity_term(capsys):
+    from formjax._errors import FormationFeasibilityError
+    from formjax.cli import main
+    from formjax.nonlinearities import flexible_joint_gravity
+
+    sc = fj.load_scenario("flexible_joint")  # a bare name resolves to the packaged file
+    assert sc.path == fj.scenario_path("flexible_joint")
+    assert sc.system.dims == (5, 4, 1, 2) and float(sc.params.gamma) == 3.33
+    # phi(x) = [0, 0, 0, -3.33 sin x_3] written out here, against the model's gamma * fn
+    x = np.array([0.3, -1.2, 2.0, 0.7])
+    phi = float(sc.params.gamma) * np.asarray(sc.system.model.nonlinearity(jnp.asarray(x)))
+    np.testing.assert_allclose(phi, [0.0, 0.0, 0.0, -3.33 * np.sin(2.0)], rtol=1e-14)
+    # the loop of the file's gains is stable: eigenvalues of (14)/(16) assembled here
+    p = sc.params
+    M = _error_matrix(sc.system, float(p.c), np.asarray(p.K), np.asarray(p.observer_gain))
+    assert np.max(np.linalg.eigvals(M).real) < -0.5
+    assert main(["scenario", "check", "flexible_joint"]) == 0
+    assert "scenario 'flexible_joint'" in capsys.readouterr().out
+    # Remark 3: a constant offset with motor angle != link angle strains the spring
+    bad = dict(sc.source)
+    bad["formation"] = {"family": "offsets", "offsets": [[0.2, 0.0, 0.0, 0.0]] * 5}
+    with pytest.raises(FormationFeasibilityError, match="scenario key `formation`: Remark 3"):
+        fj.load_scenario(bad)
+    with pytest.raises(ValueError, match="`flexible_joint_gravity` is for n = 4 states"):
+        flexible_joint_gravity(jnp.zeros(2))
+    with pytest.raises(SystemExit) as exc:
+        main(["scenario", "check", "no_such_scenario"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "or a packaged scenario" in err and "'flexible_joint'" in err

@@ -49,6 +49,7 @@ __all__ = [
     "readable_file",
     "require",
     "require_engine_grid",
+    "scenario_file",
     "writable_dir",
     "writable_file",
 ]
@@ -166,6 +167,21 @@ def readable_file(text: str) -> str:
     return text
 
 
+def scenario_file(text: str) -> str:
+    """A readable scenario file, or the name of one shipped in ``formjax/scenarios``
+    (``flexible_joint``); the packaged file's path is returned."""
+    if os.path.isfile(text) or os.path.dirname(text) or os.path.splitext(text)[1]:
+        return readable_file(text)
+    here = os.path.join(os.path.dirname(os.path.dirname(__file__)), "scenarios")
+    packaged = os.path.join(here, f"{text}.toml")
+    if text.strip() and os.path.isfile(packaged):
+        return packaged
+    shipped = sorted(f[:-5] for f in os.listdir(here) if f.endswith(".toml"))
+    raise argparse.ArgumentTypeError(
+        f"must be an existing, readable file or a packaged scenario {shipped}, got {text!r}"
+    )
+
+
 def writable_file(text: str) -> str:
     """A file path whose folder exists and is writable; the file itself may exist."""
     if not text.strip():
@@ -211,6 +227,7 @@ VALIDATORS = {
         writable_dir,
         existing_dir,
         readable_file,
+        scenario_file,
         writable_file,
     )
 }

@@ -35,8 +35,10 @@ from .certificates import (
     steady_state_certificate,
 )
 from .design import (
+    Continuation,
     Design,
     SProcedureDesign,
+    continuation_design,
     design,
     from_standard_gain,
     largest_sprocedure_gamma,

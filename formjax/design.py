@@ -54,9 +54,11 @@ from .synthesis import best_design, synthesize
 
 __all__ = [
     "METHODS",
+    "Continuation",
     "Design",
     "SProcedureDesign",
     "SProcedureLimit",
+    "continuation_design",
     "design",
     "from_standard_gain",
     "largest_sprocedure_gamma",
@@ -716,6 +718,386 @@ def largest_sprocedure_gamma(
 
 
 # --------------------------------------------------------------------------------------
+# design by continuation in gamma
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Continuation:
+    """The walk of :func:`continuation_design` from a small gamma towards the target.
+
+    Attributes:
+        target_gamma: the gamma asked for.
+        gamma: the largest gamma certified on the way (``== target_gamma`` when reached).
+        reached: whether the target itself is certified.
+        design: the :class:`SProcedureDesign` at ``gamma`` (its certificate recomputed
+            from scratch).
+        stages: one dict per attempted stage: ``gamma``, ``accepted``, ``how`` (``"gains
+            redesigned"``, ``"gains kept"`` or ``"failed"``), ``e_bound`` (the certified
+            bound of the accepted gains at that gamma, inf when none), ``step`` (the
+            relative step tried).
+        start_gamma: the gamma the start gains certify, where the walk began.
+        reason: why the walk stopped ("" when the target was reached).
+        shortfall: for a stop below the target, the smallest largest eigenvalue of the
+            S-procedure matrix (:func:`formjax.certificates.sprocedure_matrix`) over
+            (P, tau, sigma) for the last gains at the first gamma that failed (> 0:
+            infeasible by that much, with ``||e||^2 <= V``); None when reached.
+        gamma_rtol: the relative tolerance of the bisection on the step.
+        wall_time: seconds.
+    """
+
+    target_gamma: float
+    gamma: float
+    reached: bool
+    design: SProcedureDesign
+    stages: list[dict]
+    start_gamma: float
+    reason: str
+    shortfall: float | None
+    gamma_rtol: float
+    wall_time: float
+
+    @property
+    def path(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(gamma, certified bound)`` of the accepted stages, in order."""
+        acc = [s for s in self.stages if s["accepted"]]
+        return np.array([s["gamma"] for s in acc]), np.array([s["e_bound"] for s in acc])
+
+    @property
+    def e_bound(self) -> float:
+        return self.design.e_bound
+
+    def summary(self) -> str:
+        """One line: what was certified, and why the walk stopped."""
+        n = sum(s["accepted"] for s in self.stages)
+        head = (
+            f"continuation from gamma = {self.start_gamma:.4g} in {n} certified stages: "
+            f"gamma = {self.gamma:.5g} certified, limsup ||e|| <= {self.e_bound:.5g}"
+        )
+        if self.reached:
+            return head + f" (the target {self.target_gamma:g} reached)"
+        return head + f"; the target {self.target_gamma:g} NOT reached: {self.reason}"
+
+    def to_dict(self) -> dict:
+        return {
+            "target_gamma": self.target_gamma,
+            "gamma": self.gamma,
+            "reached": self.reached,
+            "start_gamma": self.start_gamma,
+            "reason": self.reason,
+            "shortfall": self.shortfall,
+            "gamma_rtol": self.gamma_rtol,
+            "stages": [
+                {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                 for k, v in s.items()}
+                for s in self.stages
+            ],
+            "design": self.design.to_dict(),
+            "wall_time_s": self.wall_time,
+        }  # fmt: skip
+
+    def plot(self, ax=None):
+        """The certified bound against gamma along the walk
+        (:func:`formjax.plotting.plot_continuation`)."""
+        from .plotting.synthesis import plot_continuation
+
+        return plot_continuation(self, ax=ax)
+
+
+class _Margin:
+    """The S-procedure LMI's margin ``t`` (``M <= t I``, (z, eps) block: sigma -> inf)
+    minimised over the gains with P fixed, or over P with the gains fixed (trace P
+    fixed: M is homogeneous in (P, tau)). Both steps lower the same t, so alternating
+    them re-designs the gains at one gamma; t < 0 means feasible."""
+
+    def __init__(self, system, multiplier, solver, gain_radius):
+        self.system, self.multiplier, self.solver = system, multiplier, solver
+        self.radius = gain_radius
+        self.n = system.dims[1]
+        self._gain = None
+
+    def _small(self, Acl, G, E, P, tau, gamma):
+        big = sprocedure_matrix(
+            Acl, G, E, P, tau, 0.0, 0.0, gamma, self.n, self.multiplier, xp=t1.cvxpy_backend()
+        )
+        k = Acl.shape[0] + G.shape[1]
+        return (big[:k, :k] + big[:k, :k].T) / 2, k
+
+    def p_step(self, Kc, L, gamma):
+        """``(t, P)`` for fixed gains, or None when the solver fails."""
+        import cvxpy as cp
+
+        Acl, G, E = gain_blocks(self.system, 1.0, Kc, L)
+        nz, ne = Acl.shape[0], E.shape[0]
+        P = cp.Variable((nz, nz), symmetric=True)
+        tau = cp.Variable(ne // self.n if self.multiplier == "per-agent" else 1, nonneg=True)
+        t = cp.Variable()
+        mat, k = self._small(Acl, G, E, P, tau, gamma)
+        cons = [mat << t * np.eye(k), P >> 0, cp.trace(P) == nz, t >= -1e3]
+        prob = cp.Problem(cp.Minimize(t), cons)
+        if _cvx.solve(prob, self.solver) not in _cvx.SOLVED or P.value is None:
+            return None
+        return float(t.value), (P.value + P.value.T) / 2
+
+    def gains_step(self, P, Kc0, L0, gamma):
+        """``(t, c K, L)`` for fixed P within the trust region, or None."""
+        import cvxpy as cp
+
+        if self._gain is None:  # the affine maps of (c K, L), built once
+            self._gain = _GainStep(self.system, 0.0, self.multiplier, 0.0, self.solver, None)
+        st = self._gain
+        ne = st.E.shape[0]
+        tau = cp.Variable(ne // self.n if self.multiplier == "per-agent" else 1, nonneg=True)
+        t = cp.Variable()
+        mat, k = self._small(st.Acl, st.G, st.E, P, tau, gamma)
+        cons = [mat << t * np.eye(k), t >= -1e3]
+        if self.radius is not None:
+            cons += [
+                cp.norm(st.Kc - Kc0, "fro") <= self.radius * max(np.linalg.norm(Kc0), 1.0),
+                cp.norm(st.L - L0, "fro") <= self.radius * max(np.linalg.norm(L0), 1.0),
+            ]
+        prob = cp.Problem(cp.Minimize(t), cons)
+        if _cvx.solve(prob, self.solver) not in _cvx.SOLVED or st.Kc.value is None:
+            return None
+        return float(t.value), np.array(st.Kc.value), np.array(st.L.value)
+
+
+def _walk_certificate(system, Kc, L, found, gamma, eps0, multiplier, lmi_margin):
+    """A GainsCertificate from a feasibility certificate ``(P, tau, sigma, alpha)`` of the
+    walk, re-checked in NumPy (used where the alpha search of gains_certificate, at the
+    very edge of feasibility, finds none)."""
+    P, tau, sigma, alpha = found
+    Acl, G, E = gain_blocks(system, 1.0, Kc, L)
+    n, ne = system.dims[1], E.shape[0]
+    ok, lmi_eig, ef, tau, P = verify_sprocedure(
+        Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier
+    )
+    nrm = float(np.linalg.eigvalsh(np.block([[P, E.T], [E, np.eye(ne)]]))[0])
+    return GainsCertificate(
+        ok=bool(ok), decay_rate=float(alpha), alpha=float(alpha),
+        e_bound=float(np.sqrt(sigma * ef / alpha) * eps0) if ok else np.inf,
+        sigma=float(sigma), tau=tau, P=P, lmi_max_eig=lmi_eig, normalisation_min_eig=nrm,
+        eps0=float(eps0), gamma=float(gamma),
+        linear_abscissa=float(np.max(np.linalg.eigvals(Acl).real)), lmi_margin=lmi_margin,
+        multiplier=multiplier,
+    )  # fmt: skip
+
+
+def _lmi_shortfall(system, Kc, L, gamma, alpha, multiplier, solver):
+    """min t with the S-procedure matrix <= t I, ``||e||^2 <= V``, for fixed gains:
+    how far (> 0) the LMI is from feasible at ``gamma`` (NumPy-recomputed eigenvalue)."""
+    import cvxpy as cp
+
+    Acl, G, E = gain_blocks(system, 1.0, Kc, L)
+    n, nz, ne = system.dims[1], Acl.shape[0], E.shape[0]
+    P = cp.Variable((nz, nz), symmetric=True)
+    tau = cp.Variable(ne // n if multiplier == "per-agent" else 1, nonneg=True)
+    sigma, t = cp.Variable(nonneg=True), cp.Variable()
+    big = sprocedure_matrix(
+        Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier, xp=t1.cvxpy_backend()
+    )
+    norm = cp.bmat([[P, E.T], [E, np.eye(ne)]])
+    cons = [(big + big.T) / 2 << t * np.eye(big.shape[0]), (norm + norm.T) / 2 >> 0, t >= -1.0]
+    prob = cp.Problem(cp.Minimize(t), cons)
+    if _cvx.solve(prob, solver) not in _cvx.SOLVED or P.value is None:
+        return None
+    mat = sprocedure_matrix(
+        Acl, G, E, (P.value + P.value.T) / 2, np.maximum(tau.value, 0.0), float(sigma.value),
+        alpha, gamma, n, multiplier,
+    )  # fmt: skip
+    return float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
+
+
+def continuation_design(
+    system,
+    gamma: float,
+    start,
+    *,
+    gamma_rtol: float = 0.01,
+    max_stages: int = 40,
+    gain_radius: float = 1.0,
+    rounds: int = 3,
+    multiplier: str = "per-agent",
+    lmi_margin: float = 1e-7,
+    alpha_frac: float = 1e-3,
+    solver: str | None = None,
+    **design_options,
+) -> Continuation:
+    """Walk gamma up from where the start gains certify, re-designing the gains each stage.
+
+    The S-procedure LMI (:func:`formjax.certificates.sprocedure_matrix`) is bilinear in
+    the Lyapunov matrix P and the gains (c K, L). From gains certified at gamma_k, a stage
+    to gamma_{k+1} = gamma_k (1 + h):
+
+    1. certifies the current gains at gamma_{k+1} (P free), else
+    2. re-designs them: up to ``rounds`` alternations of two convex steps that lower the
+       same margin t of the LMI (``M <= t I``, trace P fixed): gains (c K, L) with P
+       fixed, within a trust region of relative radius ``gain_radius``, then P with the
+       gains fixed; as soon as t < 0 the gains are certified from scratch (P free,
+       re-checked in NumPy).
+
+    After an accepted stage P is re-centred (the P step at the new gamma).
+
+    An accepted stage doubles the step h (up to 4); a failed one halves it, so the last
+    certified gamma is the largest one this walk reaches to a relative tolerance
+    ``gamma_rtol`` (a bisection on the step). The walk starts at the largest gamma
+    (bisected to ``gamma_rtol``, below ``gamma``) the start gains certify with P free;
+    a stable linear loop always certifies some gamma > 0. The result is re-designed at
+    the last certified gamma by :func:`sprocedure_design` (``design_options``), whose
+    certificate is recomputed from scratch.
+
+    Args:
+        system: the FormationSystem.
+        gamma: the target Lipschitz constant.
+        start: ``(c, K, L)`` of a stable loop (e.g. :func:`lqr_gains`).
+        gamma_rtol: relative tolerance on the largest certified gamma.
+        max_stages: at most this many stages (accepted or not).
+        gain_radius: the trust region of step 2, relative to the gains' norm.
+        rounds: alternations per stage.
+        multiplier, lmi_margin, solver: as in :func:`formjax.gains_certificate`.
+        alpha_frac: the decay rate alpha of the feasibility tests, as a fraction of the
+            linear decay rate (small: feasibility is easiest for small alpha).
+        design_options: passed to :func:`sprocedure_design` for the final design.
+
+    Returns:
+        A :class:`Continuation`; its ``reason`` names the LMI that failed and by how much.
+
+    Raises:
+        InfeasibleLMIError: if the start's linear loop is not stable, or it certifies no
+            gamma down to 1e-8 times the target.
+    """
+    t0 = time.perf_counter()
+    gamma = positive_scalar("gamma", gamma)
+    gamma_rtol = positive_scalar("gamma_rtol", gamma_rtol)
+    if not (isinstance(max_stages, int | np.integer) and max_stages >= 1):
+        raise ValueError(f"`max_stages` must be an integer >= 1, got {max_stages!r}")
+    c0, K0, L0 = start
+    c0 = positive_scalar("c", c0)
+    Kc = c0 * np.atleast_2d(np.asarray(K0, dtype=np.float64))
+    L = np.asarray(L0, dtype=np.float64)
+    abscissa = float(np.max(np.linalg.eigvals(gain_blocks(system, 1.0, Kc, L)[0]).real))
+    if not abscissa < 0:
+        raise InfeasibleLMIError(
+            f"the start gains' linear loop (14)/(16) is not stable (abscissa {abscissa:.4g}); "
+            "continuation needs a stable start (e.g. formjax.design(system, 'lqr'))"
+        )
+    feas = _Feasibility(system, multiplier, lmi_margin, solver, alpha_frac, gain_radius)
+    eps0 = formation_sup_norm(system.formation)
+
+    def path_bound(kc, lo, g, found):
+        """The certified bound at g: the better of the feasibility certificate's and one
+        at alpha = a fifth of the linear decay rate (both re-checked in NumPy)."""
+        P, _, sigma, alpha = found
+        E = gain_blocks(system, 1.0, kc, lo)[2]
+        ef = float(np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1])
+        b = float(np.sqrt(sigma * ef / alpha) * eps0)
+        hi = -2.0 * float(np.max(np.linalg.eigvals(gain_blocks(system, 1.0, kc, lo)[0]).real))
+        got = _best_alpha(system, kc, lo, hi, g, eps0, multiplier, lmi_margin, solver, (0.2,))
+        return b if got is None else min(b, got[0])
+
+    # the start: the largest gamma below the target that the start gains certify
+    g_fail, cert, g = gamma, None, gamma
+    for k in range(9):
+        g = gamma * 10.0**-k
+        cert = feas.gains_fixed(Kc, L, g)
+        if cert is not None:
+            break
+        g_fail = g
+    if cert is None:
+        raise InfeasibleLMIError(
+            f"the start gains certify no gamma down to {g:.3g} (the S-procedure LMI of "
+            "gains_certificate is infeasible); start from other gains"
+        )
+    if g < gamma:
+        g, found = _bisect(functools.partial(feas.gains_fixed, Kc, L), g, g_fail, gamma_rtol)
+        cert = found or cert
+    g = start_gamma = float(g)
+    margin = _Margin(system, multiplier, solver, gain_radius)
+    centred = margin.p_step(Kc, L, g)
+    Pc = cert[0] / np.trace(cert[0]) * cert[0].shape[0] if centred is None else centred[1]
+    stages = [
+        {"gamma": g, "accepted": True, "how": "start", "step": 0.0,
+         "e_bound": path_bound(Kc, L, g, cert)}
+    ]  # fmt: skip
+    h, fail_at = 1.0, None
+    while g < gamma and len(stages) < max_stages:
+        g1 = float(min(gamma, g * (1.0 + h)))
+        # re-design at g1: alternate the margin's gain step (P fixed) and P step
+        how, Kc1, L1, P1, cert1 = "gains kept", Kc, L, Pc, feas.gains_fixed(Kc, L, g1)
+        for _ in range(int(rounds) if cert1 is None else 0):
+            got = margin.gains_step(P1, Kc1, L1, g1)
+            if got is None:
+                break
+            how, Kc1, L1 = "gains redesigned", got[1], got[2]
+            if got[0] < 0 and (cert1 := feas.gains_fixed(Kc1, L1, g1)) is not None:
+                break
+            got = margin.p_step(Kc1, L1, g1)
+            if got is None:
+                break
+            P1 = got[1]
+        ok = cert1 is not None
+        stages.append(
+            {"gamma": g1, "accepted": ok, "how": how if ok else "failed", "step": g1 / g - 1.0,
+             "e_bound": path_bound(Kc1, L1, g1, cert1) if ok else np.inf}
+        )  # fmt: skip
+        if ok:
+            g, Kc, L, cert, fail_at = g1, Kc1, L1, cert1, None
+            centred = margin.p_step(Kc, L, g)  # the most interior P, for the next stage
+            Pc = Pc if centred is None else centred[1]
+            h = min(4.0, 2.0 * h)
+        else:
+            fail_at = g1
+            h = (g1 / g - 1.0) / 2.0
+            if h < gamma_rtol:
+                break
+    reached = g >= gamma
+    reason, shortfall = "", None
+    if not reached:
+        if fail_at is None:  # out of stages while still climbing
+            reason = f"stopped after max_stages = {max_stages} stages, still climbing"
+        else:
+            a = (
+                alpha_frac
+                * -2.0
+                * float(np.max(np.linalg.eigvals(gain_blocks(system, 1.0, Kc, L)[0]).real))
+            )
+            shortfall = _lmi_shortfall(system, Kc, L, fail_at, a, multiplier, solver)
+            by = (
+                ""
+                if shortfall is None
+                else f" (its largest eigenvalue at best {shortfall:+.3g}, must be < 0)"
+            )
+            reason = (
+                f"at gamma = {fail_at:.5g} (+{fail_at / g - 1:.2%}, below the tolerance "
+                f"{gamma_rtol:.0%}) the S-procedure LMI (gains_certificate's) is infeasible"
+                f" for the gains reached{by}, and {rounds} rounds of re-designing the gains "
+                f"(trust region of relative radius {gain_radius:g}) and P did not make it "
+                "feasible"
+            )
+    design_options.setdefault("gain_radius", min(gain_radius, 0.5))
+    try:
+        final = sprocedure_design(
+            system, c0, Kc / c0, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
+            solver=solver, **design_options,
+        )  # fmt: skip
+    except InfeasibleLMIError:
+        # at the edge the alpha search can miss the walk's own (NumPy-checked) certificate
+        gc = _walk_certificate(system, Kc, L, cert, g, eps0, multiplier, lmi_margin)
+        if not gc.ok:
+            raise
+        final = SProcedureDesign(
+            float(c0), Kc / c0, L, gc, [], float(gc.e_bound), float(g), float(eps0),
+            time.perf_counter() - t0,
+        )  # fmt: skip
+    if reached:
+        stages[-1]["e_bound"] = min(stages[-1]["e_bound"], final.e_bound)
+    return Continuation(
+        float(gamma), float(g), bool(reached), final, stages, float(start_gamma), reason,
+        shortfall, float(gamma_rtol), time.perf_counter() - t0,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------
 # the entry point
 # --------------------------------------------------------------------------------------
 
@@ -796,10 +1178,18 @@ def design(
         solver: cvxpy solver (default Clarabel, SCS tried when it fails).
         certify: for lqr / place, also compute the S-procedure certificate.
         start: for ``"s-procedure"``: ``(c, K, L)`` to start from (default the lqr
-            baseline); or a :class:`Design`.
+            baseline); or a :class:`Design`. Its loop must be stable.
         options: passed to the method: Theorem 1 ``kappa, p1, kappa1, q, eps0``; lqr
             ``Q, R, Q_obs``; place ``poles, observer_poles``; S-procedure the options of
-            :func:`sprocedure_design`.
+            :func:`sprocedure_design`, and ``continuation`` (default True) with the
+            options of :func:`continuation_design` (``gamma_rtol``, ``max_stages``, ...).
+
+    With ``"s-procedure"`` and ``continuation`` the design walks gamma up from where the
+    start certifies (:func:`continuation_design`): the result's ``gamma`` is the target
+    when it was reached, else the largest gamma certified on the way; ``details`` is the
+    :class:`Continuation` (its ``reason`` says why it stopped, ``plot()`` draws the
+    certified bound against gamma). Without ``continuation`` the start must certify at
+    gamma (:func:`sprocedure_design`).
 
     Raises:
         ValueError: on an unknown method (naming the choices).
@@ -829,9 +1219,14 @@ def design(
         c0, K0, L0 = start
         if c is not None:
             K0, c0 = np.asarray(K0) * c0 / c, c
-        det = sprocedure_design(system, c0, K0, L0, gamma=gamma, solver=solver, **options)
-        cert, bound, certified = det.certificate, det.e_bound, det.certificate.ok
-        cc, K, L = det.c, det.K, det.observer_gain
+        walk = options.pop("continuation", True)
+        if walk and gamma > 0:
+            det = continuation_design(system, gamma, (c0, K0, L0), solver=solver, **options)
+            gamma, sp = det.gamma, det.design
+        else:
+            det = sp = sprocedure_design(system, c0, K0, L0, gamma=gamma, solver=solver, **options)
+        cert, bound, certified = sp.certificate, sp.e_bound, sp.certificate.ok
+        cc, K, L = sp.c, sp.K, sp.observer_gain
     else:
         if method == "lqr":
             cc, K, L = lqr_gains(system, c=c, **options)

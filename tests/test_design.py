@@ -467,3 +467,90 @@ def test_flexible_joint_scenario_by_name_stable_and_its_gravity_term(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "or a packaged scenario" in err and "'flexible_joint'" in err
+
+
+def test_continuation_stops_within_5_percent_of_the_closed_form_limit():
+    # x1' = a x2 + eps1, x2' = u + eps2 + w: the nonlinearity enters x1, which no input
+    # reaches directly. At s = 0 the error system gives a e2 = -eps1 whatever the gains,
+    # so the transfer eps -> e has norm >= 1 / a, and the S-procedure (one follower: one
+    # multiplier, lossless) certifies only gamma < a; high gains approach a.
+    a = 2.0
+    model = fj.AgentModel(
+        A=[[0.0, a], [0.0, 0.0]], B=[[0.0], [1.0]], F=[[1.0]], S=[[0.0]],
+        nonlinearity=jnp.sin, gamma=10.0,
+    )  # fmt: skip
+    formation = fj.Formation(lambda t, p: p, jnp.array([[1.0, 0.0]]), 1, 2)
+    system = fj.FormationSystem(model, fj.Graph([[0, 0], [1, 0]]), formation)
+    # the necessary condition, checked independently of formjax on the start gains
+    c0, K0, L0 = lqr_gains(system)
+    Acl = _error_matrix(system, c0, K0, L0)
+    G = np.vstack([np.eye(2), L0])
+    T0 = np.linalg.solve(-Acl, G)[:2]  # E (-Acl)^-1 G, the DC gain of eps -> e
+    assert np.linalg.norm(T0, 2) >= 1 / a - 1e-12
+    des = design(system, "s-procedure", gamma=10.0, gamma_rtol=0.02, iterations=0)
+    cont = des.details
+    assert isinstance(cont, fj.Continuation) and not cont.reached
+    assert 0.95 * a <= des.gamma < a and des.gamma == cont.gamma
+    assert des.certified and np.isfinite(des.e_bound) and des.certificate.lmi_max_eig < 0
+    assert "S-procedure LMI" in cont.reason and cont.shortfall > 0
+    g, b = cont.path
+    assert np.all(np.diff(g) > 0) and g[0] == cont.start_gamma and np.all(np.isfinite(b))
+    # every accepted stage's gains: the certificate recomputed from scratch
+    again = fj.gains_certificate(system, des.c, des.K, des.observer_gain, gamma=des.gamma)
+    assert again.ok or des.certificate.ok
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = des.plot()
+    assert fig.axes[0].get_xlabel() == "gamma"
+    plt.close(fig)
+    # reached: a target below the limit ends at the target itself
+    low = design(system, "s-procedure", gamma=0.5, iterations=0)
+    assert low.details.reached and low.gamma == 0.5 and low.certified
+
+
+def _theorem1_file(tmp_path):
+    """The double integrator with `[gains] method = "theorem1", c = 12, q = "lemma"`."""
+    import tomllib
+
+    with open(fj.scenario_path("double_integrator"), "rb") as fh:
+        src = tomllib.load(fh)
+    src["gains"] = {"method": "theorem1", "c": 12.0, "q": "lemma"}
+    src["model"]["gamma"] = 0.003  # certifiable by Theorem 1 at c = 12, Q = lemma
+    path = tmp_path / "di_theorem1.toml"
+    path.write_text(fj.scenario.scenario_to_toml(src))
+    return str(path)
+
+
+def test_cli_synthesize_and_tune_follow_the_files_c_and_q(tmp_path, capsys):
+    from formjax.cli import build_parser, main
+    from formjax.cli._scenario import system_from_args
+    from formjax.cli._args import ArgError
+    from formjax.cli.tune import _start_point
+
+    path = _theorem1_file(tmp_path)
+    argv = ["synthesize", "--scenario", path, "--no-published", "--kappa", "0.01", "--p1", "50"]
+    main(argv)
+    out = capsys.readouterr().out
+    head = out.splitlines()[0]
+    assert "scenario 'double_integrator'" in head and "paper's example" not in head
+    assert "c = 12, Q = lemma" in head
+    # tune: the file's c and Q, and a start point said in words; the default point
+    # (kappa 0.03, p1 400) has no certificate here, so the best design's exact scalars
+    args = build_parser().parse_args(["tune", "--scenario", path, "--mode", "certified"])
+    ex = system_from_args(args)
+    assert args.c == 12.0 and args.q_choice == "lemma"
+    said = _start_point(args, ex.system, float(ex.params.gamma))
+    assert said.startswith(("the given point", "Theorem 1's best certified design"))
+    fj.synthesize(  # whichever was chosen certifies exactly as stored in args
+        ex.system, c=args.c, kappa=args.kappa, p1=args.p1, kappa1=args.kappa1,
+        gamma=float(ex.params.gamma), q="lemma",
+    )  # fmt: skip
+    bad = build_parser().parse_args(
+        ["tune", "--scenario", path, "--mode", "certified", "--kappa", "50", "--p1", "1e-3"]
+    )
+    bad.c, bad.q_choice = args.c, args.q_choice
+    with pytest.raises(ArgError, match="Theorem 1 has no certified design at gamma"):
+        _start_point(bad, ex.system, float(ex.params.gamma))

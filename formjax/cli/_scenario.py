@@ -2,7 +2,8 @@
 
 Without ``--scenario`` a command runs the paper's example exactly as before (its --gamma
 and --a-row2 apply). With it, the system, gains, initial-condition distribution and engine
-options come from the file; a command's --gamma, when given, replaces ``model.gamma``
+options come from the file (and so do c, Q, kappa, p1, kappa1 of ``[gains]`` for the
+commands that take them, unless given); a command's --gamma, when given, replaces ``model.gamma``
 (``--a-row2`` is then an error), and --horizon / --tail / --dt, when they differ from their
 defaults, replace the file's ``[engine]`` values.
 """
@@ -63,7 +64,19 @@ def system_from_args(args, **paper_kw) -> ScenarioSetup:
     for name in ("runs", "seed"):  # the file's study defaults, unless given on the command line
         if getattr(sc, name) is not None and hasattr(args, name) and not _given(args, name):
             setattr(args, name, getattr(sc, name))
+    _file_gains(args, sc)
     return ScenarioSetup(sc.system, sc.params, sc.initial, sc.options, sc)
+
+
+def _file_gains(args, sc) -> None:
+    """The file's design values where the command has the flag and it was not given: c
+    (of the loaded gains, whatever the method), and ``[gains]`` q, kappa, p1, kappa1."""
+    table = sc.source.get("gains", {})
+    values = {"c": float(sc.params.c), "q_choice": table.get("q")}
+    values.update({k: table.get(k) for k in ("kappa", "p1", "kappa1")})
+    for name, value in values.items():
+        if value is not None and hasattr(args, name) and not _given(args, name):
+            setattr(args, name, value)
 
 
 def engine_options(args, base, *, always: dict | None = None, **cli):

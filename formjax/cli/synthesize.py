@@ -1,4 +1,4 @@
-"""``formjax synthesize``: Theorem 1 for the paper's example, with its proof."""
+"""``formjax synthesize``: Theorem 1 (or another design method) with its proof."""
 
 from __future__ import annotations
 
@@ -91,7 +91,9 @@ def run(args) -> int:
         synthesize,
         theorem1_scalars,
     )
+    from ._scenario import _given
 
+    args._png_given = _given(args, "png")
     ex = system_from_args(args)
     system = ex.system
     lems = {
@@ -113,8 +115,13 @@ def run(args) -> int:
         lines.append(s)
         print(s)
 
+    what = (
+        f"the paper's example (A row 2 = {args.a_row2}, "
+        if ex.scenario is None
+        else f"scenario {ex.scenario.name!r} ("
+    )
     out(
-        f"Theorem 1 synthesis for the paper's example (A row 2 = {args.a_row2}, "
+        f"{'Theorem 1' if args.method == 'theorem1' else args.method} synthesis for {what}"
         f"gamma = {args.gamma:g}, c = {args.c:g}, Q = {args.q_choice})"
     )
     out("lambda_max(L1) is read as the spectral norm ||L1||_2 (directed graph).")
@@ -135,11 +142,24 @@ def run(args) -> int:
             result["design"] = {"infeasible": str(exc)}
             status = 1
         else:
-            out(f"\n{args.method} design at gamma = {args.gamma:g}:")
+            cont = des.details if args.method == "s-procedure" else None
+            if cont is not None:
+                _continuation_report(cont, args, out)
+            out(f"\n{args.method} design at gamma = {des.gamma:g}:")
             out(f"  c = {des.c:g}, K = {_fmt(des.K)}, L = {_fmt(des.observer_gain)}")
             out(f"  {des.stability.describe()}")
             verdict = "CERTIFIED" if des.certified else "not certified"
-            out(f"  S-procedure certificate: {verdict}, limsup ||e|| <= {des.e_bound:.5g}")
+            out(
+                f"  S-procedure certificate: {verdict} at gamma = {des.gamma:g}, limsup ||e|| "
+                f"<= {des.e_bound:.5g}; recomputed LMI max eig "
+                f"{getattr(des.certificate, 'lmi_max_eig', float('nan')):.2e}"
+            )
+            if cont is not None and not cont.reached:
+                out(
+                    f"  NOT certified at the asked gamma = {args.gamma:g}: the largest gamma "
+                    f"found is {cont.gamma:.5g}"
+                )
+                status = 1
             result["design"] = des.to_dict()
             if args.simulate and des.certified:
                 result["design"]["simulation"] = _simulate(
@@ -257,6 +277,24 @@ def run(args) -> int:
         write_json(args.json, result)
         print(f"\nJSON written to {args.json}")
     return status
+
+
+def _continuation_report(cont, args, out) -> None:
+    """The walk of the S-procedure design by continuation in gamma, and its figure."""
+    out(f"\nS-procedure design by continuation to gamma = {cont.target_gamma:g}:")
+    out(f"  start: the start gains certify gamma = {cont.start_gamma:.5g}")
+    for st in cont.stages[1:]:
+        bound = f"limsup ||e|| <= {st['e_bound']:.5g}" if st["accepted"] else "not certified"
+        out(f"  stage gamma = {st['gamma']:.5g} (+{st['step']:.2%}): {st['how']}, {bound}")
+    out("  " + cont.summary())
+    if getattr(args, "_png_given", False):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from ._files import save_figure
+
+        save_figure(cont.plot(), args.png, dpi=120)
+        out(f"  certified bound vs gamma written to {args.png}")
 
 
 def _simulate(ex, des, args, out, bound=None, params=None) -> dict:

@@ -54,9 +54,7 @@ def _record_line(t0):
 
 def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
-    from .._errors import InfeasibleLMIError
     from .._io import write_json, write_parquet
-    from ..synthesis import synthesize
     from ..tuning import (
         CertifiedObjective,
         DesignPoint,
@@ -75,15 +73,7 @@ def run(args) -> int:
         args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
     )
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
-    try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
-        synthesize(system, gamma=design_gamma, q=args.q_choice, **_args.pick(args, *DESIGN_NAMES))
-    except InfeasibleLMIError as err:
-        raise _args.ArgError(
-            "--design-gamma" if args.mode == "empirical" else "--gamma",
-            f"Theorem 1 has no certified design at gamma = {design_gamma:g} and the "
-            f"initial point c = {args.c:g}, kappa = {args.kappa:g}, p1 = {args.p1:g}, "
-            f"kappa1 = {args.kappa1:g}: {str(err).splitlines()[0]}",
-        ) from None
+    start = _start_point(args, system, design_gamma)
     t0 = time.perf_counter()
     if args.mode == "empirical":
         obj = EmpiricalObjective(
@@ -105,6 +95,7 @@ def run(args) -> int:
         f"{obj.design_gamma:g}, tuning {args.tune}, {args.steps} steps, grad {args.grad}",
         flush=True,
     )
+    print(f"start: {start}", flush=True)
     settings = {"tuned": args.tune, "learning_rate": args.lr, "grad_mode": args.grad}
     settings.update(_args.pick(args, "steps", "min_lmi_margin"))
     settings["eval_runs"] = args.eval_runs if args.mode == "certified" else 0
@@ -218,19 +209,79 @@ def run(args) -> int:
     return 0
 
 
+def _start_point(args, system, design_gamma) -> str:
+    """The initial (c, kappa, p1, kappa1): the given point when Theorem 1 certifies it,
+    else (unless kappa/p1/kappa1 were set) the best certified design at c (its exact
+    scalars, in ``args``). Returns which, in words; raises ArgError when neither exists."""
+    from .._errors import InfeasibleLMIError
+    from ..synthesis import best_design, synthesize
+    from ._scenario import _given
+
+    def point():
+        return (
+            f"c = {args.c:g}, kappa = {args.kappa:.6g}, p1 = {args.p1:.6g}, "
+            f"kappa1 = {args.kappa1:.6g}"
+        )
+
+    opt = "--design-gamma" if args.mode == "empirical" else "--gamma"
+    try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
+        synthesize(system, gamma=design_gamma, q=args.q_choice, **_args.pick(args, *DESIGN_NAMES))
+        return f"the given point {point()} (certified by Theorem 1 at gamma {design_gamma:g})"
+    except InfeasibleLMIError as err:
+        first = str(err).splitlines()[0]
+        fixed = [n for n in ("kappa", "p1", "kappa1") if _given(args, n)]
+        if fixed:
+            raise _args.ArgError(
+                f"--{fixed[0]}",
+                f"Theorem 1 has no certified design at gamma = {design_gamma:g} and the "
+                f"initial point {point()}: {first}",
+            ) from None
+    try:
+        best = best_design(system, c=args.c, gamma=design_gamma, q=args.q_choice)
+    except InfeasibleLMIError as err:
+        raise _args.ArgError(
+            opt,
+            f"Theorem 1 has no certified design at gamma = {design_gamma:g}, c = {args.c:g} "
+            f"(neither at the initial point nor at its best design): "
+            f"{str(err).splitlines()[0]}",
+        ) from None
+    sc = best.scalars
+    args.kappa, args.p1, args.kappa1 = float(sc.kappa), float(sc.p1), float(sc.kappa1)
+    return (
+        f"Theorem 1's best certified design at gamma {design_gamma:g} (the default point "
+        f"has none), {point()}, certified bound {best.bound.e_bound:.6g}"
+    )
+
+
 def _run_sprocedure(args, ex, gamma) -> int:
     """``tune --mode certified --certificate s-procedure``: the S-procedure design."""
     from .._io import write_json
+    from ..certificates import gains_certificate
+    from ..design import design
     from ..engine import EngineOptions
     from ..tuning import evaluate_designs, tune_sprocedure
 
-    res = tune_sprocedure(ex.system, ex.params, gamma=gamma, iterations=args.steps)
+    start, which = ex.params, "the scenario's gains" if ex.scenario else "the published gains"
+    if not gains_certificate(ex.system, start.c, start.K, start.observer_gain, gamma=gamma).ok:
+        walk = design(ex.system, "s-procedure", gamma=gamma, start=(
+            float(start.c), start.K, start.observer_gain), iterations=0)  # fmt: skip
+        print(walk.details.summary())
+        if not walk.details.reached:
+            raise _args.ArgError(
+                "--gamma",
+                f"no S-procedure certificate at gamma = {gamma:g} from {which}: the largest "
+                f"gamma certified by continuation is {walk.gamma:.5g}",
+            )
+        start = walk.params(ex.system)
+        which = f"the design by continuation from {which} (certified at gamma {gamma:g})"
+    print(f"start: {which}")
+    res = tune_sprocedure(ex.system, start, gamma=gamma, iterations=args.steps)
     for h in res.history:
         bound = "n/a" if h["e_bound"] is None else f"{h['e_bound']:.6g}"
         print(f"iteration {h['iteration']:3d}  certified bound {bound}  accepted {h['accepted']}")
     print(
         f"S-procedure design at gamma {gamma:g}: certified limsup ||e|| "
-        f"{res.initial_bound:.6g} (published gains) -> {res.e_bound:.6g}"
+        f"{res.initial_bound:.6g} (start) -> {res.e_bound:.6g}"
     )
     designs = {"published (paper)": ex.params, "s-procedure": res.params(ex.system, gamma=gamma)}
     held = evaluate_designs(

@@ -17,5 +17,5 @@ from .paper import (
     plot_snapshots,
     plot_trajectories,
 )
-from .synthesis import plot_feasibility_map, plot_gamma_profile
+from .synthesis import plot_continuation, plot_feasibility_map, plot_gamma_profile
 from .tuning import plot_bound_comparison, plot_tuning_history

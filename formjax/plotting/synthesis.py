@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_feasibility_map", "plot_gamma_profile"]
+__all__ = ["plot_continuation", "plot_feasibility_map", "plot_gamma_profile"]
 
 
 def _signed_log(m: np.ndarray) -> np.ndarray:
@@ -94,5 +94,38 @@ def plot_gamma_profile(limit, *, ax=None):
     ax.set_xlabel("kappa")
     ax.set_ylabel("largest certifiable gamma")
     ax.set_title(f"c = {limit.c:g}, Q = {limit.q_choice}: gamma_max = {limit.gamma_max:.4g}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_continuation(result, *, ax=None):
+    """The certified bound against gamma along a design by continuation.
+
+    Certified stages as a line (log-log), failed stages as crosses on the top axis edge,
+    the target gamma dashed and the largest certified gamma dotted.
+
+    Args:
+        result: a :class:`formjax.design.Continuation` (``design(...).details``).
+        ax: optional axes.
+
+    Returns:
+        The matplotlib figure.
+    """
+    fig, ax = figure_and_axes(ax, (5.5, 3.6))
+    g, b = result.path
+    fin = np.isfinite(b)
+    ax.loglog(g[fin], b[fin], "o-", ms=4, label="certified stage")
+    failed = [s["gamma"] for s in result.stages if not s["accepted"]]
+    if failed:
+        top = float(np.max(b[fin])) if fin.any() else 1.0
+        ax.plot(failed, [top] * len(failed), "rx", label="stage failed")
+    ax.axvline(result.target_gamma, color="k", ls="--", lw=1, label="target gamma")
+    if not result.reached:
+        ax.axvline(result.gamma, color="C1", ls=":", lw=1.5, label="largest certified")
+    ax.set_xlabel("gamma")
+    ax.set_ylabel("certified limsup ||e||")
+    verdict = "reached" if result.reached else f"stopped at {result.gamma:.4g}"
+    ax.set_title(f"S-procedure continuation to gamma = {result.target_gamma:g}: {verdict}")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     return fig

@@ -526,8 +526,8 @@ def _theorem1_file(tmp_path):
 
 def test_cli_synthesize_and_tune_follow_the_files_c_and_q(tmp_path, capsys):
     from formjax.cli import build_parser, main
-    from formjax.cli._scenario import system_from_args
     from formjax.cli._args import ArgError
+    from formjax.cli._scenario import system_from_args
     from formjax.cli.tune import _start_point
 
     path = _theorem1_file(tmp_path)

@@ -487,7 +487,7 @@ def test_continuation_stops_within_5_percent_of_the_closed_form_limit():
     G = np.vstack([np.eye(2), L0])
     T0 = np.linalg.solve(-Acl, G)[:2]  # E (-Acl)^-1 G, the DC gain of eps -> e
     assert np.linalg.norm(T0, 2) >= 1 / a - 1e-12
-    des = design(system, "s-procedure", gamma=10.0, gamma_rtol=0.02, iterations=0)
+    des = design(system, "s-procedure", gamma=10.0, gamma_rtol=0.01, iterations=0)
     cont = des.details
     assert isinstance(cont, fj.Continuation) and not cont.reached
     assert 0.95 * a <= des.gamma < a and des.gamma == cont.gamma

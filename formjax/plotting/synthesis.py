@@ -101,7 +101,7 @@ def plot_gamma_profile(limit, *, ax=None):
 def plot_continuation(result, *, ax=None):
     """The certified bound against gamma along a design by continuation.
 
-    Certified stages as a line (log-log), failed stages as crosses on the top axis edge,
+    Certified stages as a line (bound on a log axis), failed stages as crosses on the top axis edge,
     the target gamma dashed and the largest certified gamma dotted.
 
     Args:
@@ -114,7 +114,10 @@ def plot_continuation(result, *, ax=None):
     fig, ax = figure_and_axes(ax, (5.5, 3.6))
     g, b = result.path
     fin = np.isfinite(b)
-    ax.loglog(g[fin], b[fin], "o-", ms=4, label="certified stage")
+    ax.semilogy(g[fin], b[fin], "o-", ms=4, label="certified stage")
+    span = [*g, result.target_gamma]
+    if max(span) / min(span) > 10:  # a log axis only where gamma spans decades
+        ax.set_xscale("log")
     failed = [s["gamma"] for s in result.stages if not s["accepted"]]
     if failed:
         top = float(np.max(b[fin])) if fin.any() else 1.0

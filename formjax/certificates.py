@@ -196,7 +196,7 @@ def _alpha_search(prog, verify, hi, n_alpha, extra_alphas=(), rtol=1e-3):
     # the rate usually sits close to its bound hi (= -2 x the linear abscissa): probe
     # downwards first, then bisect between the last failure and the first success
     lo = None
-    for frac in (1 - rtol, 0.99, 0.9, 0.5, 0.1, 1e-2, 1e-4, 1e-6):
+    for frac in (1 - rtol, 0.99, 0.9, 0.5, 0.1, 1e-2, 1e-3, 1e-4, 1e-6):
         if certified(hi * frac) is not None:
             lo = hi * frac
             break

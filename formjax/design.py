@@ -921,6 +921,7 @@ def continuation_design(
     lmi_margin: float = 1e-7,
     alpha_frac: float = 1e-3,
     solver: str | None = None,
+    polish: bool = True,
     **design_options,
 ) -> Continuation:
     """Walk gamma up from where the start gains certify, re-designing the gains each stage.
@@ -941,7 +942,7 @@ def continuation_design(
     An accepted stage doubles the step h (up to 4); a failed one halves it, so the last
     certified gamma is the largest one this walk reaches to a relative tolerance
     ``gamma_rtol`` (a bisection on the step). The walk starts at the largest gamma
-    (bisected to ``gamma_rtol``, below ``gamma``) the start gains certify with P free;
+    (bisected to 10 %, below ``gamma``) the start gains certify with P free;
     a stable linear loop always certifies some gamma > 0. The result is re-designed at
     the last certified gamma by :func:`sprocedure_design` (``design_options``), whose
     certificate is recomputed from scratch.
@@ -957,6 +958,8 @@ def continuation_design(
         multiplier, lmi_margin, solver: as in :func:`formjax.gains_certificate`.
         alpha_frac: the decay rate alpha of the feasibility tests, as a fraction of the
             linear decay rate (small: feasibility is easiest for small alpha).
+        polish: re-design at the last certified gamma with :func:`sprocedure_design`
+            (``design_options``); False keeps the walk's last gains and certificate.
         design_options: passed to :func:`sprocedure_design` for the final design.
 
     Returns:
@@ -1008,8 +1011,9 @@ def continuation_design(
             f"the start gains certify no gamma down to {g:.3g} (the S-procedure LMI of "
             "gains_certificate is infeasible); start from other gains"
         )
-    if g < gamma:
-        g, found = _bisect(functools.partial(feas.gains_fixed, Kc, L), g, g_fail, gamma_rtol)
+    if g < gamma:  # the walk refines from here: a coarse start is enough
+        tol = max(gamma_rtol, 0.1)
+        g, found = _bisect(functools.partial(feas.gains_fixed, Kc, L), g, g_fail, tol)
         cert = found or cert
     g = start_gamma = float(g)
     margin = _Margin(system, multiplier, solver, gain_radius)
@@ -1053,8 +1057,11 @@ def continuation_design(
     reached = g >= gamma
     reason, shortfall = "", None
     if not reached:
-        if fail_at is None:  # out of stages while still climbing
-            reason = f"stopped after max_stages = {max_stages} stages, still climbing"
+        if fail_at is None or h >= gamma_rtol:  # out of stages before the step was resolved
+            reason = (
+                f"stopped after max_stages = {max_stages} stages, before the step was "
+                f"resolved to {gamma_rtol:.0%}"
+            )
         else:
             a = (
                 alpha_frac
@@ -1075,16 +1082,22 @@ def continuation_design(
                 "feasible"
             )
     design_options.setdefault("gain_radius", min(gain_radius, 0.5))
-    try:
-        final = sprocedure_design(
-            system, c0, Kc / c0, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
-            solver=solver, **design_options,
-        )  # fmt: skip
-    except InfeasibleLMIError:
-        # at the edge the alpha search can miss the walk's own (NumPy-checked) certificate
+    final = None
+    if polish:
+        try:
+            final = sprocedure_design(
+                system, c0, Kc / c0, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
+                solver=solver, **design_options,
+            )  # fmt: skip
+        except InfeasibleLMIError:
+            pass  # at the edge the alpha search can miss the walk's own certificate
+    if final is None:  # the walk's last gains with their certificate, checked in NumPy
         gc = _walk_certificate(system, Kc, L, cert, g, eps0, multiplier, lmi_margin)
         if not gc.ok:
-            raise
+            raise InfeasibleLMIError(
+                f"the certificate of the walk's last gains at gamma = {g:.5g} fails its "
+                f"NumPy re-check (largest eigenvalue {gc.lmi_max_eig:.3g})"
+            )
         final = SProcedureDesign(
             float(c0), Kc / c0, L, gc, [], float(gc.e_bound), float(g), float(eps0),
             time.perf_counter() - t0,
@@ -1150,7 +1163,8 @@ class Design:
         }
 
     def plot(self, **kw):
-        """The method's figure when it has one (the S-procedure's iteration history)."""
+        """The method's figure when it has one (the S-procedure's: the certified bound
+        against gamma of its continuation, or its iteration history)."""
         if not hasattr(self.details, "plot"):
             raise NotImplementedError(f"method {self.method!r} has no figure")
         return self.details.plot(**kw)

@@ -11,13 +11,17 @@ from ._scenario import system_from_args
 
 HELP = "Theorem 1 gain synthesis (LMIs (12)-(13), Clarabel) with certificates and bounds"
 DESCRIPTION = (
-    "Solve the LMIs (12)-(13) of Theorem 1 for the paper's Section 5 example and report the "
+    "Solve the LMIs (12)-(13) of Theorem 1 for the paper's Section 5 example (or --scenario) "
+    "and report the "
     "gains with an independent certificate and the certified ultimate bound. Without "
     "--kappa/--p1 it reports Lemma 1 for the three Q choices, the largest gamma Theorem 1 "
     "can certify, the best certified design at --gamma when one exists (else why none "
     "does), and the sharper S-procedure certificate of the published gains. With --scan it "
-    "maps the LMI margins over a (kappa, p1) grid and draws them. Exit status 1 when "
-    "explicit --kappa/--p1 give no certified design."
+    "maps the LMI margins over a (kappa, p1) grid and draws them. With --method s-procedure "
+    "it walks gamma up from the start gains (the scenario's, or the published) by "
+    "continuation and reports the certified bound along the way, the design at --gamma or "
+    "at the largest gamma it certifies, and why it stopped. Exit status 1 when explicit "
+    "--kappa/--p1, or the continuation, give no certified design at --gamma."
 )
 
 

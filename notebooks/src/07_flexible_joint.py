@@ -60,8 +60,6 @@ if SMALL:  # two followers on the ring: the same arm, a smaller LMI
 system, gamma = sc.system, float(sc.params.gamma)
 print("\n".join(sc.describe()))
 start = (float(sc.params.c), sc.params.K, sc.params.observer_gain)
-lqr_cert = fj.gains_certificate(system, *start, gamma=gamma)
-print(f"S-procedure certificate of the file's gains at gamma = {gamma:g}: {lqr_cert.ok}")
 
 # %% [markdown]
 # ## 2. Design by continuation
@@ -78,7 +76,7 @@ print(f"S-procedure certificate of the file's gains at gamma = {gamma:g}: {lqr_c
 t0 = time.perf_counter()
 des = fj.design(
     system, "s-procedure", gamma=gamma, start=start, gamma_rtol=0.1 if SMALL else 0.02,
-    max_stages=4 if SMALL else 40, iterations=0 if SMALL else 4,
+    max_stages=2 if SMALL else 40, polish=not SMALL, iterations=4,
 )  # fmt: skip
 walk = des.details
 print(walk.summary())

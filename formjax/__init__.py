@@ -4,147 +4,46 @@ with disturbance observers for Lipschitz nonlinear multi-agent systems
 
 The library never changes JAX's global configuration; enable float64 yourself with
 ``jax.config.update("jax_enable_x64", True)`` (the CLI, tests and benchmarks do).
+
+The public names (``formjax.simulate``, ``formjax.run_study``, ...) are defined in
+:mod:`formjax._api` and imported on first use, so that ``import formjax.cli`` (the
+``formjax`` command's help and argument errors) does not import JAX.
 """
 
-from ._errors import (
-    AssumptionError,
-    ControllabilityError,
-    ExosystemAssumptionError,
-    FormationFeasibilityError,
-    InfeasibleLMIError,
-    LipschitzWarning,
-    NonlinearityError,
-    ObservabilityError,
-    ShapeError,
-    SolverFailedError,
-    SpanningTreeError,
-    UnstableLoopWarning,
-)
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from typing import TYPE_CHECKING
+
 from ._version import __version__
 
-# fully distributed variant: adaptive coupling gains (issue 14, Remark 4); the names are
-# each module's __all__
-from .adaptive import *  # noqa: F403
-from .adaptive_engine import *  # noqa: F403
+if TYPE_CHECKING:  # what type checkers and editors see: the eager namespace
+    from ._api import *  # noqa: F403
 
-# Theorem 1 synthesis and certificates (issue 3)
-from .certificates import (
-    GainsCertificate,
-    SteadyStateCertificate,
-    gains_certificate,
-    steady_state_certificate,
-)
-from .design import (
-    Continuation,
-    Design,
-    SProcedureDesign,
-    continuation_design,
-    design,
-    from_standard_gain,
-    largest_sprocedure_gamma,
-    lqr_gains,
-    place_gains,
-    sprocedure_design,
-)
-from .dynamics import (
-    EdgeWeights,
-    FormationSystem,
-    Params,
-    State,
-    error_system_matrix,
-    vector_field,
-)
 
-# batched Monte Carlo engine and studies (issue 4)
-from .engine import (
-    BatchEngine,
-    EngineOptions,
-    RawMetrics,
-    StepChoice,
-    StepSizeError,
-    fast_sin,
-    rk4_stability_limit,
-)
-from .examples import PaperExample, paper_example, paper_formation, paper_graph, paper_model
-from .graph import Graph, Lemma1, lemma1, optimized_q, random_spanning_digraph
-from .metrics import metrics_from_samples, observation_grid
-from .model import (
-    AgentModel,
-    FeasibilityReport,
-    Formation,
-    check_formation_feasibility,
-    estimate_lipschitz,
-    formation_sup_norm,
-    input_decomposition,
-)
-from .montecarlo import (
-    ResourceError,
-    StudyResult,
-    SweepResult,
-    estimate_resources,
-    load_study,
-    run_study,
-    study_columns,
-    summarize,
-    sweep,
-)
-from .sampling import (
-    InitialConditions,
-    RandomDigraph,
-    exosystem_modes,
-    has_spanning_tree,
-    sample_run,
-)
+def _namespace():
+    # (not named _api: importing formjax._api binds that name in this module)
+    return importlib.import_module("._api", __name__)
 
-# scenario files, named nonlinearities and formations (issue 11)
-from .scenario import (
-    GAIN_METHODS,
-    Scenario,
-    ScenarioError,
-    load_scenario,
-    paper_scenario_path,
-    scenario_path,
-    scenario_template,
-)
 
-# single-run simulation (issue 2)
-from .simulate import *  # noqa: F403
-from .stability import ModeStability, check_error_system, error_system_modes
-from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
-from .synthesis import (
-    Certificate,
-    FeasibilityMap,
-    GammaLimit,
-    Theorem1Design,
-    Theorem1Scalars,
-    UltimateBound,
-    best_design,
-    check_certificate,
-    feasibility_map,
-    largest_certifiable_gamma,
-    necessary_conditions,
-    synthesize,
-    theorem1_scalars,
-    ultimate_bound,
-)
-from .synthesis_autodiff import differentiable_synthesis
+def __getattr__(name: str):
+    # only public names and __all__; a private or dunder lookup (copy, pickle, inspect
+    # probing the module) must not import JAX
+    if name.startswith("_") and name != "__all__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        # a submodule (formjax.engine, `from . import theorem1`): itself, not the namespace,
+        # so that submodules may import each other while the namespace is being built
+        return importlib.import_module(f".{name}", __name__)
+    api = _namespace()
+    try:
+        value = getattr(api, name)
+    except AttributeError:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
 
-# gradient-based tuning of (c, kappa, p1) (issue 5)
-from .tuning import (
-    CertifiedObjective,
-    DesignPoint,
-    EmpiricalObjective,
-    HeldOutResult,
-    TuningResult,
-    evaluate_designs,
-    tune,
-    tune_sprocedure,
-)
 
-# uncertainty models sampled per run: link failures, noise, plant parameters (issue 11)
-from .uncertainty import AccuracyWarning, Realisation, Uncertainty
-
-# the public names: everything imported above except the submodules themselves
-__all__ = sorted(
-    k for k, v in dict(globals()).items() if not k.startswith("_") and type(v).__name__ != "module"
-)
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_namespace().__all__))

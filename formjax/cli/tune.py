@@ -10,7 +10,7 @@ import numpy as np
 from . import _args
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
-from ._scenario import engine_options, system_from_args, write_tuned_scenario
+from ._scenario import engine_options, note_ignored_tables, system_from_args, write_tuned_scenario
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -66,6 +66,7 @@ def run(args) -> int:
 
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
     ex = system_from_args(args, gamma=gamma)
+    note_ignored_tables("tune", ex, later="robust tuning will use it in a later release")
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
@@ -215,7 +216,6 @@ def _start_point(args, system, design_gamma) -> str:
     scalars, in ``args``). Returns which, in words; raises ArgError when neither exists."""
     from .._errors import InfeasibleLMIError
     from ..synthesis import best_design, synthesize
-    from ._scenario import _given
 
     def point():
         return (
@@ -229,7 +229,7 @@ def _start_point(args, system, design_gamma) -> str:
         return f"the given point {point()} (certified by Theorem 1 at gamma {design_gamma:g})"
     except InfeasibleLMIError as err:
         first = str(err).splitlines()[0]
-        fixed = [n for n in ("kappa", "p1", "kappa1") if _given(args, n)]
+        fixed = [n for n in ("kappa", "p1", "kappa1") if _args.given(args, n)]
         if fixed:
             raise _args.ArgError(
                 f"--{fixed[0]}",

@@ -22,9 +22,17 @@ if TYPE_CHECKING:  # what type checkers and editors see: the eager namespace
     from ._api import *  # noqa: F403
 
 
+# public functions that share their name with a submodule: the function is the public
+# name (``formjax.design(...)``, ``formjax.simulate(...)``), as in an eager namespace
+_FUNCTIONS_OVER_MODULES = ("design", "simulate")
+
+
 def _namespace():
     # (not named _api: importing formjax._api binds that name in this module)
-    return importlib.import_module("._api", __name__)
+    api = importlib.import_module("._api", __name__)
+    for name in _FUNCTIONS_OVER_MODULES:  # importing the submodules bound them here
+        globals()[name] = getattr(api, name)
+    return api
 
 
 def __getattr__(name: str):
@@ -32,7 +40,10 @@ def __getattr__(name: str):
     # probing the module) must not import JAX
     if name.startswith("_") and name != "__all__":
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    if importlib.util.find_spec(f"{__name__}.{name}") is not None:
+    if (
+        name not in _FUNCTIONS_OVER_MODULES
+        and importlib.util.find_spec(f"{__name__}.{name}") is not None
+    ):
         # a submodule (formjax.engine, `from . import theorem1`): itself, not the namespace,
         # so that submodules may import each other while the namespace is being built
         return importlib.import_module(f".{name}", __name__)

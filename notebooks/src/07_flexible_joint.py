@@ -28,7 +28,7 @@ import numpy as np
 import formjax as fj
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
-RUNS = 8 if SMALL else 500  # runs per study
+RUNS = 4 if SMALL else 500  # runs per study
 HORIZON, TAIL = (2.0, 1.0) if SMALL else (30.0, 10.0)  # simulated time, tail window (s)
 T_START = time.perf_counter()
 print(f"formjax {fj.__version__}, jax {jax.__version__}, float64: {jax.config.jax_enable_x64}")
@@ -93,13 +93,20 @@ fig = walk.plot()
 # the largest gamma certified). It is a Lyapunov function `V = z^T P z` with
 # `V' <= -alpha V + sigma ||d||^2` along every trajectory whose nonlinearity has
 # Lipschitz constant at most `des.gamma`, hence `limsup ||e|| <= sqrt(sigma / alpha) sup||d||`.
-# Recomputed here from the gains alone:
+# Its S-procedure matrix is rebuilt here from the gains and (P, tau, sigma, alpha) and
+# its eigenvalues recomputed in NumPy. (At the very edge of certifiability a fresh
+# `fj.gains_certificate` search may miss it: the feasible alphas shrink to zero there.)
 
 # %%
-again = fj.gains_certificate(system, des.c, des.K, des.observer_gain, gamma=des.gamma)
-print(f"certified at gamma = {des.gamma:.4g}: {again.ok}; decay rate {again.decay_rate:.3g} /s")
-print(f"limsup ||e|| <= {again.e_bound:.4g} (sup ||d|| = {again.eps0:.3g})")
-print(f"largest eigenvalue of the S-procedure matrix, recomputed in NumPy: {again.lmi_max_eig:.2e}")
+from formjax.certificates import gain_blocks, verify_sprocedure
+
+cert = des.certificate
+blocks = gain_blocks(system, des.c, des.K, des.observer_gain)
+ok, lmi_eig, e_factor, _, _ = verify_sprocedure(
+    *blocks, cert.P, cert.tau, cert.sigma, cert.alpha, des.gamma, system.dims[1]
+)
+print(f"certified at gamma = {des.gamma:.4g}: {ok} (LMI largest eigenvalue {lmi_eig:.2e} < 0)")
+print(f"decay rate alpha = {cert.alpha:.3g} /s, limsup ||e|| <= {des.e_bound:.4g}")
 print("c K =", np.round(des.c * des.K, 3), "  L^T =", np.round(des.observer_gain.T, 3))
 
 # %% [markdown]

@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
 
+    from .._io import FileWriteError
     from ..montecarlo import run_study
     from ..store import StudyLockedError
 
@@ -127,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except _args.ArgError:
         raise  # formjax.cli.main reports it as the option's error
-    except (ValueError, FileExistsError, StudyLockedError) as err:
+    except (ValueError, FileExistsError, StudyLockedError, FileWriteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     s = res.summary

@@ -9,7 +9,10 @@ Methods:
   error system (14)/(16), the Lipschitz term handled by per-follower S-procedure
   multipliers as in :func:`formjax.gains_certificate` (:func:`sprocedure_design`); for a
   periodic formation the bound is the steady-state certificate
-  (:func:`formjax.certificates.steady_state_certificate`).
+  (:func:`formjax.certificates.steady_state_certificate`). When the start does not
+  certify at the target gamma, :func:`continuation_design` walks gamma up from where it
+  does, re-designing the gains at each stage, to the target or the largest gamma it
+  certifies (with the reason it stopped).
 * ``"lqr"`` and ``"place"``: linear baselines (Riccati or pole placement), with the
   S-procedure certificate when one exists.
 

@@ -52,6 +52,7 @@ __all__ = [
     "require",
     "require_engine_grid",
     "scenario_file",
+    "seed",
     "writable_dir",
     "writable_file",
 ]
@@ -182,6 +183,14 @@ def nonneg_int(text: str) -> int:
     return _number(text, int, "an integer >= 0", lambda v: v >= 0)
 
 
+SEED_MAX = 2**63 - 1  # formjax._checks.check_seed's bound (a 64-bit PRNG seed)
+
+
+def seed(text: str) -> int:
+    """A PRNG seed: an integer in 0 .. 2^63 - 1."""
+    return _number(text, int, "an integer in 0 .. 2^63 - 1", lambda v: 0 <= v <= SEED_MAX)
+
+
 def _probe(folder: str) -> None:
     """Raise ArgumentTypeError unless a file can be created in the existing ``folder``."""
     try:
@@ -281,6 +290,7 @@ VALIDATORS = {
         fraction,
         positive_int,
         nonneg_int,
+        seed,
         writable_dir,
         existing_dir,
         readable_file,

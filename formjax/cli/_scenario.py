@@ -24,6 +24,8 @@ from ._args import ArgError, given
 # option dest -> the scenario key a typed value replaces (and which supplies it otherwise)
 FILE_KEYS = {"gamma": "model.gamma", "c": "gains.c"}
 STUDY_KEYS = ("runs", "seed")  # the file's top-level study defaults
+# option dest -> the ``[gains]`` key that supplies it when not typed (Theorem 1's design)
+GAIN_KEYS = {"q_choice": "q", "kappa": "kappa", "p1": "p1", "kappa1": "kappa1"}
 
 
 class ScenarioSetup(NamedTuple):
@@ -47,7 +49,8 @@ def system_from_args(args, **paper_kw) -> ScenarioSetup:
 
     With a scenario, each option of :data:`FILE_KEYS` and :data:`STUDY_KEYS` that the
     command has is the typed value when given (replacing the file's) and the file's value
-    otherwise (``args`` is updated, so it holds what runs).
+    otherwise (``args`` is updated, so it holds what runs); those of :data:`GAIN_KEYS`
+    (Q, kappa, p1, kappa1) take ``[gains]``'s value when the file has it and none is typed.
 
     Raises:
         ArgError: ``--a-row2`` together with a scenario.
@@ -82,6 +85,10 @@ def system_from_args(args, **paper_kw) -> ScenarioSetup:
     for dest in STUDY_KEYS:
         if getattr(sc, dest) is not None and hasattr(args, dest) and not given(args, dest):
             _from_file(args, dest, getattr(sc, dest))
+    table = sc.source.get("gains", {})
+    for dest, key in GAIN_KEYS.items():
+        if key in table and hasattr(args, dest) and not given(args, dest):
+            _from_file(args, dest, table[key])
     return ScenarioSetup(sc.system, sc.params, sc.initial, sc.options, sc)
 
 

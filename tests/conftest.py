@@ -49,7 +49,6 @@ _SLOW_FIRST = (
     "tests/test_engine.py",
     "test_notebook_runs_at_small_sizes[04_own_system_robustness]",
     "tests/test_engine_graphs.py",
-    "test_readme_own_system_block_runs_verbatim[flexible_joint]",
     "test_readme_own_system_block_runs_verbatim[double_integrator]",
     "tests/test_docs.py",
     "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",

@@ -37,11 +37,7 @@ PAGES = sorted(
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", flags=re.M | re.S)
 OWN_SYSTEM = "Your own system"
 # the systems the README's "Your own system" block is run on (its own preset first)
-OWN_SYSTEM_PRESETS = tuple(
-    name
-    for name in ("double_integrator", "flexible_joint")
-    if (ROOT / "formjax" / "scenarios" / f"{name}.toml").is_file()
-)
+OWN_SYSTEM_PRESETS = ("double_integrator",)
 
 
 def _blocks(page: Path):

@@ -625,7 +625,8 @@ def load_scenario(
     """Read and validate a scenario file (or an already parsed dict).
 
     Args:
-        path_or_dict: a TOML file, or a dict with the same structure.
+        path_or_dict: a TOML file, the name of a packaged scenario (``"flexible_joint"``,
+            when no file of that name exists here), or a dict with the same structure.
         name: overrides the scenario's ``name``.
 
     Returns:
@@ -647,7 +648,7 @@ def load_scenario(
     if isinstance(path_or_dict, Mapping):
         source = copy.deepcopy(dict(path_or_dict))
     else:
-        path = os.fspath(path_or_dict)
+        path = _packaged_or_path(os.fspath(path_or_dict))
         if os.path.isfile(path) and os.path.getsize(path) > MAX_SCENARIO_BYTES:
             raise ScenarioError(
                 "(file)",
@@ -699,6 +700,15 @@ def load_scenario(
             initial = dataclasses.replace(initial, graphs=graphs)
     src = copy.deepcopy(source)
     return Scenario(nm, system, params, initial, options, runs, seed, src, path, unc)
+
+
+def _packaged_or_path(path: str) -> str:
+    """``path`` itself, or the packaged scenario of that name when ``path`` is a bare name
+    (no directory, no extension) that is not a file here."""
+    if os.path.exists(path) or os.path.dirname(path) or os.path.splitext(path)[1]:
+        return path
+    res = importlib.resources.files("formjax") / "scenarios" / f"{path}.toml"
+    return os.fspath(res) if res.is_file() else path
 
 
 _BOMS = (
@@ -764,10 +774,13 @@ def paper_scenario_path() -> str:
 
 
 def scenario_template(preset: str = "paper") -> str:
-    """A commented TOML scenario: ``"paper"`` (Section 5) or ``"blank"`` (every key explained,
-    a small double integrator to edit)."""
-    if preset not in ("paper", "blank"):
-        raise ValueError(f"`preset` must be 'paper' or 'blank', got {preset!r}")
+    """The text of a scenario shipped in ``formjax/scenarios``, to copy and edit:
+    ``"paper"`` (Section 5), ``"blank"`` (every key explained, a small double integrator)
+    or any other shipped name (e.g. ``"double_integrator"``).
+
+    Raises:
+        ValueError: no shipped scenario has this name (the message lists them).
+    """
     with open(scenario_path(preset), encoding="utf-8") as fh:
         return fh.read()
 

@@ -20,6 +20,7 @@ __all__ = [
     "OutOfRangeError",
     "PrecisionError",
     "PrecisionWarning",
+    "ProblemSizeError",
     "ShapeError",
     "SpanningTreeError",
 ]
@@ -27,6 +28,10 @@ __all__ = [
 
 class ShapeError(ValueError):
     """An array argument has the wrong shape."""
+
+
+class ProblemSizeError(ShapeError):
+    """A problem too large for a dense step (see :mod:`formjax._size`)."""
 
 
 class NonFiniteError(ValueError):

@@ -25,8 +25,10 @@ from .scenario import Scenario, load_scenario
 
 __all__ = [
     "Exceedance",
+    "bootstrap_cvar",
     "bootstrap_quantiles",
     "clopper_pearson",
+    "cvar",
     "exceedance",
     "sweep_scenario",
 ]
@@ -156,6 +158,64 @@ def exceedance(
         confidence=float(confidence),
         failed=failed,
     )
+
+
+def cvar(values, alpha: float) -> float:
+    """Empirical CVaR_alpha: the mean of the worst ``ceil((1 - alpha) n)`` values.
+
+    Raises:
+        ValueError: on an empty or non-finite sample, or alpha outside (0, 1).
+
+    Example:
+        >>> cvar([1.0, 2.0, 3.0, 4.0], 0.5)
+        3.5
+    """
+    x = _finite_sample(values)
+    if not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"`alpha` must lie in (0, 1), got {alpha!r}")
+    k = max(1, int(np.ceil((1.0 - float(alpha)) * x.size - 1e-9)))
+    return float(np.mean(np.sort(x)[-k:]))
+
+
+def _finite_sample(values) -> np.ndarray:
+    x = np.asarray(values, np.float64).reshape(-1)
+    if x.size == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(
+            "`values` must be a non-empty finite sample (drop failed runs first), got "
+            f"{x.size} values, {int(np.sum(~np.isfinite(x)))} non-finite"
+        )
+    return x
+
+
+def bootstrap_cvar(
+    values,
+    alpha: float,
+    *,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    block: int = 256,
+) -> tuple[float, float, float]:
+    """Percentile-bootstrap interval of the empirical CVaR_alpha: ``(estimate, lo, hi)``.
+
+    Resamples with replacement ``n_boot`` times (``default_rng(seed)``, ``block`` at a
+    time; each resample's CVaR is the mean of its top ``ceil((1 - alpha) n)`` values).
+    """
+    x = _finite_sample(values)
+    est = cvar(x, alpha)
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
+    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
+    k = max(1, int(np.ceil((1.0 - float(alpha)) * x.size - 1e-9)))
+    rng = np.random.default_rng(seed)
+    stats = np.empty(n_boot)
+    for start in range(0, n_boot, block):
+        b = min(block, n_boot - start)
+        sample = x[rng.integers(0, x.size, size=(b, x.size))]
+        stats[start : start + b] = np.mean(np.partition(sample, x.size - k, axis=1)[:, -k:], axis=1)
+    a = (1 - confidence) / 2 * 100
+    lo, hi = np.percentile(stats, [a, 100 - a])
+    return est, float(lo), float(hi)
 
 
 def bootstrap_quantiles(

@@ -87,28 +87,35 @@ from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_lim
 from .graph import Lemma1
 from .model import formation_sup_norm
 from .montecarlo import study_columns
-from .sampling import InitialConditions, sample_run
+from .sampling import GRAPH_STREAM, InitialConditions, _start, run_key, sample_run
 from .synthesis import Theorem1Design, _lemma, necessary_conditions, synthesize
 from .synthesis_autodiff import differentiable_synthesis
 from .theorem1 import theorem1_scalars
+from .uncertainty import Uncertainty, _chunk_fn, resolve_options
 
 __all__ = [
     "DESIGN_NAMES",
+    "RISK_STATISTICS",
     "CertifiedObjective",
     "DesignPoint",
     "EmpiricalObjective",
+    "GainScaleObjective",
     "HeldOutResult",
     "TuningResult",
     "evaluate_designs",
     "finite_difference_gradient",
+    "risk_statistic",
     "surrogate_check",
     "tune",
+    "tune_gains",
     "tune_sprocedure",
 ]
 
 #: the design scalars, in the order of the physical vector ``x``
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
 _MODES = ("forward", "reverse")
+#: the risk statistics over runs of :class:`EmpiricalObjective` (see :func:`risk_statistic`)
+RISK_STATISTICS = ("mean", "cvar", "exceedance")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,81 +251,204 @@ class CertifiedObjective(_Chain):
         return _value_and_grad(self, x, mode, None, indices)
 
 
-class EmpiricalObjective(_Chain):
-    """A smooth statistic of the simulated ultimate bound over fixed runs.
+def _smooth_cvar(b, alpha: float, T: float):
+    """Rockafellar-Uryasev CVaR with the hinge smoothed by a softplus at temperature T.
 
-    For R runs with initial states drawn once from ``fold_in(PRNGKey(seed), i)`` (common
-    random numbers: the same runs at every design), the loss is
+    ``min_t t + mean_r T softplus((b_r - t) / T) / (1 - alpha)``; the minimiser solves
+    ``mean_r sigmoid((b_r - t) / T) = 1 - alpha`` (monotone in t, bisection on the
+    stopped values). By the envelope theorem the derivative at the minimiser is the
+    partial one, so t carries no gradient.
+    """
+    bs = jax.lax.stop_gradient(b)
+    target = 1.0 - alpha
 
-        stat_r soft_T(||e_r||, tail window)  +  energy_weight * mean_r E_r,
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        above = jnp.mean(jax.nn.sigmoid((bs - mid) / T)) > target
+        return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
 
-    stat = mean or CVaR_alpha, ``E_r`` the control energy of run r (metrics of
-    :mod:`formjax.metrics`), with (c, K, L) from Theorem 1 at ``design_gamma`` and the
-    plant simulated at ``plant_gamma``.
+    span = 50.0 * T
+    lo, hi = jax.lax.fori_loop(0, 200, body, (jnp.min(bs) - span, jnp.max(bs) + span))
+    t = jax.lax.stop_gradient(0.5 * (lo + hi))
+    return t + jnp.mean(T * jax.nn.softplus((b - t) / T)) / (1.0 - alpha)
+
+
+def risk_statistic(
+    b,
+    statistic: str,
+    *,
+    alpha: float = 0.95,
+    threshold: float | None = None,
+    temperature: float = 1e-3,
+):
+    """A smooth risk statistic of per-run values ``b`` (shape (R,); traceable).
+
+    * ``"mean"``: ``(1/R) sum_r b_r``;
+    * ``"cvar"``: smooth CVaR_alpha, ``min_t t + (1/((1 - alpha) R)) sum_r
+      T softplus((b_r - t)/T)`` (the Rockafellar-Uryasev form with the hinge
+      ``max(b - t, 0)`` smoothed); it lies in ``[CVaR, CVaR + T log 2 / (1 - alpha)]`` and
+      with ``temperature = 0`` it is the mean of the worst ``ceil((1 - alpha) R)`` values;
+    * ``"exceedance"``: the smoothed probability of ``b > threshold``,
+      ``(1/R) sum_r sigmoid((b_r - threshold)/T)`` (``temperature = 0``: the fraction).
 
     Args:
-        system: the FormationSystem (the plant's gamma is its model's unless given).
-        design_gamma: the gamma at which (12)-(13) are solved (certifiable).
-        plant_gamma: the simulated gamma (default the model's).
-        runs: number of training runs R.
-        seed: seed of the training runs.
-        initial: the initial-condition distribution (default the paper's).
-        options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt; ``dt=None``
-            lets each design choose within the RK4 stability limit; ``linear="dense"``
-            compiles much faster than the default sparse form and suits tuning, where
-            bitwise batch invariance is not needed). ``soft_temperature`` and
-            ``record_error_norm`` are set by this class.
-        temperature: T of the soft tail maximum (units of ||e||; default 1e-3).
-        statistic: ``"mean"`` or ``"cvar"``; alpha: CVaR level in (0, 1).
-        energy_weight: weight of the mean control energy (>= 0; default 0).
-        q, eps0: as in :class:`CertifiedObjective`.
+        b: per-run values (e.g. the soft tail maxima of ||e||).
+        statistic: one of :data:`RISK_STATISTICS`.
+        alpha: CVaR level in (0, 1). threshold: exceedance threshold (>= 0).
+        temperature: T of the smoothing (units of b; >= 0).
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> float(risk_statistic(jnp.arange(10.0), "cvar", alpha=0.7, temperature=0.0))
+        8.0
+    """
+    b = jnp.asarray(b)
+    T = float(temperature)
+    if statistic == "mean":
+        return jnp.mean(b)
+    if statistic == "cvar":
+        if T == 0.0:
+            k = max(1, math.ceil((1.0 - alpha) * b.shape[0] - 1e-9))
+            return jnp.mean(jnp.sort(b)[-k:])
+        return _smooth_cvar(b, float(alpha), T)
+    if statistic == "exceedance":
+        if T == 0.0:
+            return jnp.mean((b > threshold).astype(b.dtype))
+        return jnp.mean(jax.nn.sigmoid((b - threshold) / T))
+    raise ValueError(f"`statistic` must be one of {RISK_STATISTICS}, got {statistic!r}")
+
+
+def check_risk(statistic, alpha, threshold, effort_weight, effort_budget=None) -> None:
+    """One-line ValueErrors for the risk options (before anything is computed)."""
+    if statistic not in RISK_STATISTICS:
+        raise ValueError(f"`statistic` must be one of {RISK_STATISTICS}, got {statistic!r}")
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float | np.floating):
+        raise ValueError(f"`alpha` must be a number in (0, 1), got {alpha!r}")
+    if not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"`alpha` must lie in (0, 1), got {alpha!r}")
+    if statistic == "exceedance":
+        if threshold is None:
+            raise ValueError("`threshold` is required with statistic='exceedance'")
+    if threshold is not None:
+        positive_scalar("threshold", threshold, allow_zero=True)
+    positive_scalar("energy_weight", effort_weight, allow_zero=True)
+    if effort_budget is not None:
+        positive_scalar("effort_budget", effort_budget)
+
+
+def check_differentiable(uncertainty) -> None:
+    """Refuse an uncertainty model the pathwise gradient cannot go through (one line).
+
+    The uncertain kernel is differentiable in the design along each fixed realisation:
+    link chains, graphs, weights, plant draws and Brownian paths do not depend on the
+    gains. Saturation is the exception where it binds: ``clip(u)`` has derivative 0
+    there, so the gradient ignores how the design moves the time an input spends at the
+    limit, and central differences straddle the kink; the tuner refuses it.
+    """
+    if uncertainty is None:
+        return
+    if not isinstance(uncertainty, Uncertainty):
+        raise ValueError(
+            f"`uncertainty` must be a formjax.Uncertainty or None, got {type(uncertainty).__name__}"
+        )
+    if math.isfinite(uncertainty.u_max):
+        raise ValueError(
+            f"`uncertainty.u_max` = {uncertainty.u_max:g}: gradient tuning cannot differentiate "
+            "through actuator saturation (clip has no derivative where the input saturates); "
+            "tune without u_max and check the saturated loop with `formjax montecarlo`"
+        )
+
+
+class _Study:
+    """The runs a risk objective simulates: the study's distribution, fixed keys (CRN).
+
+    Without an :class:`~formjax.Uncertainty` and per-run graphs the runs go through the
+    static :class:`~formjax.engine.BatchEngine` on initial states drawn once; otherwise
+    through the uncertain kernel (:mod:`formjax.uncertainty`), whose every random
+    quantity of run i comes from ``fold_in``-derived keys of ``seed`` and i, so the same
+    realisations are simulated at every design (the gradient is pathwise).
     """
 
-    mode = "empirical"
-
-    def __init__(
+    def _init_study(
         self,
         system,
         *,
-        design_gamma: float = 0.005,
-        plant_gamma: float | None = None,
-        runs: int = 32,
-        seed: int = 0,
-        initial: InitialConditions | None = None,
-        options: EngineOptions | None = None,
-        temperature: float = 1e-3,
-        statistic: str = "mean",
-        alpha: float = 0.9,
-        energy_weight: float = 0.0,
-        q="paper",
-        eps0=None,
+        runs,
+        seed,
+        initial,
+        uncertainty,
+        options,
+        temperature,
+        statistic,
+        alpha,
+        threshold,
+        risk_temperature,
+        energy_weight,
+        effort_budget,
     ):
-        super().__init__(system, design_gamma=design_gamma, q=q, eps0=eps0)
         if not (isinstance(runs, int | np.integer) and runs >= 1):
             raise ValueError(f"`runs` must be an integer >= 1, got {runs!r}")
-        if statistic not in ("mean", "cvar"):
-            raise ValueError(f"`statistic` must be 'mean' or 'cvar', got {statistic!r}")
-        if not 0.0 < float(alpha) < 1.0:
-            raise ValueError(f"`alpha` must lie in (0, 1), got {alpha!r}")
+        check_risk(statistic, alpha, threshold, energy_weight, effort_budget)
+        check_differentiable(uncertainty)
         self.energy_weight = positive_scalar("energy_weight", energy_weight, allow_zero=True)
+        self.effort_budget = None if effort_budget is None else float(effort_budget)
         self.temperature = positive_scalar("temperature", temperature)
-        self.plant_gamma = (
-            float(system.model.gamma)
-            if plant_gamma is None
-            else positive_scalar("plant_gamma", plant_gamma, allow_zero=True)
+        self.risk_temperature = (
+            self.temperature
+            if risk_temperature is None
+            else positive_scalar("risk_temperature", risk_temperature, allow_zero=True)
         )
         self.runs, self.seed = int(runs), int(seed)
         self.statistic, self.alpha = statistic, float(alpha)
+        self.threshold = None if threshold is None else float(threshold)
         self.initial = InitialConditions() if initial is None else initial
+        self.uncertainty = uncertainty
+        self.graphs = getattr(self.initial, "graphs", None)
+        self.uncertain = uncertainty is not None or self.graphs is not None
         base = _stability_rule(EngineOptions() if options is None else options)
+        if self.uncertain:
+            base = dataclasses.replace(base, integrator="rk4", check_dt=False)
         self.base_options = dataclasses.replace(base, soft_temperature=None, record_error_norm=True)
         self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
+        self.valid = self._valid_runs(system)
+        # the uncertainty's numbers (they need only the plant's gamma), concrete
+        stand_in = Params(None, None, None, self.plant_gamma, None, None)
+        self._values = jax.tree_util.tree_map(np.asarray, self._unc.values(stand_in))
         self.dt: float | None = base.dt
-        self._engines: dict[bool, BatchEngine] = {}
+        self._engines: dict = {}
         self._fns: dict[str, Callable] = {}
         self.recompilations = 0
 
-    # -- the engine and its step size ---------------------------------------------------
+    def _valid_runs(self, system) -> np.ndarray:
+        """Indices of the runs whose graph satisfies Assumption 4 (all without graphs)."""
+        if self.graphs is None:
+            return np.arange(self.runs)
+        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), GRAPH_STREAM)
+        from .sampling import _run_ids
+
+        ids = _run_ids(_start(0), self.runs)
+        ok = jax.vmap(lambda r: self.graphs.sample(run_key(key, r))[1])(ids)
+        idx = np.flatnonzero(np.asarray(ok))
+        if idx.size == 0:
+            raise ValueError("no training run has a graph with a spanning tree (Assumption 4)")
+        return idx
+
+    @property
+    def _unc(self) -> Uncertainty:
+        return Uncertainty() if self.uncertainty is None else self.uncertainty
+
+    def stability_limit(self, params: Params) -> float:
+        """RK4 stability limit of the loop (with per-run graphs: also the complete digraph)."""
+        h = rk4_stability_limit(self.system, params)
+        unc = self._unc
+        w_hi = 1.0 if unc.edge_weights is None else unc.edge_weights[1]
+        if self.graphs is not None or w_hi > 1.0:
+            N = self.system.n_followers
+            full = w_hi * (1.0 - np.eye(N + 1))
+            full[0] = 0.0
+            h = min(h, rk4_stability_limit(self.system, params._replace(graph=full)))
+        return h
 
     def ensure_dt(self, params: Params) -> bool:
         """Make the fixed step stable for ``params`` (concrete); True if it had to change.
@@ -327,12 +457,15 @@ class EmpiricalObjective(_Chain):
         design seen and re-chosen (which recompiles) only when a later design's RK4
         stability limit falls below it (a stiffer closed loop, e.g. a larger c or K).
         """
-        h_max = rk4_stability_limit(self.system, params)
+        params = jax.tree_util.tree_map(np.asarray, params)
         o = self.base_options
-        if self.dt is not None and self.dt <= o.safety * h_max:
+        if self.dt is not None and self.dt <= o.safety * self.stability_limit(params):
             return False
-        resolved = dataclasses.replace(o, dt=None).resolve(self.system, params)
-        self.dt = resolved.dt
+        free = dataclasses.replace(o, dt=None)
+        if self.uncertain:
+            self.dt = resolve_options(free, self.system, params, self._unc, initial=self.initial).dt
+        else:
+            self.dt = free.resolve(self.system, params).dt
         self._engines.clear()
         self._fns.clear()
         self.recompilations += 1
@@ -346,17 +479,22 @@ class EmpiricalObjective(_Chain):
             self._engines[checkpoint] = BatchEngine(self.system, opts)
         return self._engines[checkpoint]
 
-    def params(self, x, K, L) -> Params:
-        """Simulation :class:`Params` (c = x[0], the synthesised K, L, the plant's gamma)."""
-        x = jnp.asarray(x)
-        return Params(
-            c=x[0],
-            K=K,
-            observer_gain=L,
-            gamma=jnp.asarray(self.plant_gamma, x.dtype),
-            S_true=jnp.asarray(self.system.S),
-            formation=self.system.formation.params,
-        )
+    def _uncertain_fn(self, params):
+        if "uncertain" not in self._engines:
+            if self.dt is None:
+                raise RuntimeError("call ensure_dt(params) before using the engine")
+            opts = dataclasses.replace(self.base_options, dt=self.dt)
+            fn = _chunk_fn(self.system, opts, self.initial, self._unc, self.runs)
+            self._engines["uncertain"] = (fn, self._values)
+        return self._engines["uncertain"]
+
+    def simulate(self, params: Params, Y0=None, checkpoint: bool = False):
+        """RawMetrics of the training runs (the uncertain kernel ignores ``Y0``)."""
+        if self.uncertain:
+            fn, values = self._uncertain_fn(params)
+            raw, _ = fn(params, values, jax.random.PRNGKey(self.seed), _start(0))
+            return raw
+        return self.engine(checkpoint).run(params, self.Y0 if Y0 is None else Y0)
 
     def _soft_tail_max(self, error_norm):
         """Log-mean-exp of ||e(t_j)|| over the tail window's grid points, per run.
@@ -374,43 +512,268 @@ class EmpiricalObjective(_Chain):
         return T * (jax.nn.logsumexp(tail / T, axis=0) - math.log(n))
 
     def _statistic(self, v):
-        if self.statistic == "mean":
-            return jnp.mean(v)
-        k = max(1, math.ceil((1.0 - self.alpha) * v.shape[0]))
-        return jnp.mean(jnp.sort(v)[-k:])
+        return risk_statistic(
+            v,
+            self.statistic,
+            alpha=self.alpha,
+            threshold=self.threshold,
+            temperature=self.risk_temperature,
+        )
+
+    def per_run(self, params: Params, Y0=None, checkpoint: bool = False):
+        """``(soft bound, control energy, finite, hard bound)`` of each valid training run."""
+        raw = self.simulate(params, Y0, checkpoint)
+        sel = jnp.asarray(self.valid)
+        soft = self._soft_tail_max(raw.error_norm)[sel]
+        return soft, raw.control_energy[sel], raw.finite[sel], raw.ultimate_bound[sel]
+
+    def risk_loss(self, params: Params, Y0=None, checkpoint: bool = False):
+        """``(loss, aux)``: the risk of the soft bounds plus the weighted mean control energy.
+
+        Runs whose graph has no spanning tree are left out (fixed: the same runs at every
+        design); any failed run among the rest makes the loss NaN.
+        """
+        soft_runs, energy_runs, finite, hard = self.per_run(params, Y0, checkpoint)
+        ok = jnp.all(finite)
+        soft = self._statistic(soft_runs)
+        energy = jnp.mean(energy_runs)
+        loss = jnp.where(ok, soft + self.energy_weight * energy, jnp.nan)
+        aux = {
+            "loss": loss,
+            "soft_bound": soft,
+            "hard_bound": risk_statistic(
+                hard, self.statistic, alpha=self.alpha, threshold=self.threshold, temperature=0.0
+            ),
+            "hard_bound_mean": jnp.mean(hard),
+            "hard_bound_max": jnp.max(hard),
+            "control_energy": energy,
+            "failed": jnp.sum(~finite),
+        }
+        return loss, aux
+
+
+class EmpiricalObjective(_Chain, _Study):
+    """A smooth risk statistic of the simulated ultimate bound over fixed runs.
+
+    For R runs drawn once from the study's distribution (common random numbers: the same
+    runs at every design), the loss is
+
+        risk_r soft_T(||e_r||, tail window)  +  energy_weight * mean_r E_r,
+
+    risk one of :data:`RISK_STATISTICS` (:func:`risk_statistic`), ``E_r`` the control
+    energy of run r (metrics of :mod:`formjax.metrics`), with (c, K, L) from Theorem 1 at
+    ``design_gamma`` and the plant simulated at ``plant_gamma``. With ``uncertainty`` or
+    per-run graphs (``initial.graphs``) each run also draws its link failures, weights,
+    noise path, plant error and graph (see :mod:`formjax.uncertainty`).
+
+    Args:
+        system: the FormationSystem (the plant's gamma is its model's unless given).
+        design_gamma: the gamma at which (12)-(13) are solved (certifiable).
+        plant_gamma: the simulated gamma (default the model's).
+        runs: number of training runs R.
+        seed: seed of the training runs.
+        initial: the initial-condition distribution (default the paper's), with its
+            ``graphs`` (a :class:`~formjax.RandomDigraph`) when the topology is random.
+        uncertainty: a :class:`~formjax.Uncertainty` (None: the nominal loop); saturation
+            is refused (:func:`check_differentiable`).
+        options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt; ``dt=None``
+            lets each design choose within the RK4 stability limit; ``linear="dense"``
+            compiles much faster than the default sparse form and suits tuning, where
+            bitwise batch invariance is not needed). ``soft_temperature`` and
+            ``record_error_norm`` are set by this class.
+        temperature: T of the soft tail maximum (units of ||e||; default 1e-3).
+        statistic: one of :data:`RISK_STATISTICS`; alpha: CVaR level in (0, 1);
+            threshold: exceedance threshold (>= 0, required for ``"exceedance"``);
+            risk_temperature: T of the CVaR / exceedance smoothing (default
+            ``temperature``; 0: unsmoothed).
+        energy_weight: weight of the mean control energy (>= 0; default 0).
+        effort_budget: if set, :func:`tune` rejects a step whose mean training control
+            energy exceeds it (a constraint instead of, or besides, the weight).
+        q, eps0: as in :class:`CertifiedObjective`.
+    """
+
+    mode = "empirical"
+
+    def __init__(
+        self,
+        system,
+        *,
+        design_gamma: float = 0.005,
+        plant_gamma: float | None = None,
+        runs: int = 32,
+        seed: int = 0,
+        initial: InitialConditions | None = None,
+        uncertainty: Uncertainty | None = None,
+        options: EngineOptions | None = None,
+        temperature: float = 1e-3,
+        statistic: str = "mean",
+        alpha: float = 0.9,
+        threshold: float | None = None,
+        risk_temperature: float | None = None,
+        energy_weight: float = 0.0,
+        effort_budget: float | None = None,
+        q="paper",
+        eps0=None,
+    ):
+        super().__init__(system, design_gamma=design_gamma, q=q, eps0=eps0)
+        self.plant_gamma = (
+            float(system.model.gamma)
+            if plant_gamma is None
+            else positive_scalar("plant_gamma", plant_gamma, allow_zero=True)
+        )
+        self._init_study(
+            system,
+            runs=runs,
+            seed=seed,
+            initial=initial,
+            uncertainty=uncertainty,
+            options=options,
+            temperature=temperature,
+            statistic=statistic,
+            alpha=alpha,
+            threshold=threshold,
+            risk_temperature=risk_temperature,
+            energy_weight=energy_weight,
+            effort_budget=effort_budget,
+        )
+
+    def params(self, x, K, L) -> Params:
+        """Simulation :class:`Params` (c = x[0], the synthesised K, L, the plant's gamma)."""
+        x = jnp.asarray(x)
+        return Params(
+            c=x[0],
+            K=K,
+            observer_gain=L,
+            gamma=jnp.asarray(self.plant_gamma, x.dtype),
+            S_true=jnp.asarray(self.system.S),
+            formation=self.system.formation.params,
+        )
 
     def loss_and_aux(self, x, Y0=None, checkpoint: bool = False):
         """``(loss, aux)`` at the physical point x on the runs ``Y0`` (default: training runs)."""
         K, L, e_bound = self.gains(x)
-        Y0 = self.Y0 if Y0 is None else Y0
-        raw = self.engine(checkpoint).run(self.params(x, K, L), Y0)
-        ok = jnp.all(raw.finite)
-        soft = self._statistic(self._soft_tail_max(raw.error_norm))
-        loss = soft + self.energy_weight * jnp.mean(raw.control_energy)
-        loss = jnp.where(ok, loss, jnp.nan)
-        aux = {
-            "loss": loss,
-            "soft_bound": soft,
-            "hard_bound": self._statistic(raw.ultimate_bound),
-            "hard_bound_mean": jnp.mean(raw.ultimate_bound),
-            "hard_bound_max": jnp.max(raw.ultimate_bound),
-            "control_energy": jnp.mean(raw.control_energy),
-            "failed": jnp.sum(~raw.finite),
-            "design_bound": e_bound,
-        }
+        loss, aux = self.risk_loss(self.params(x, K, L), Y0, checkpoint)
+        aux["design_bound"] = e_bound
         return loss, aux
 
     def value_and_grad(self, x, mode: str = "forward", Y0=None, indices=None):
         """``(loss, grad, aux)`` at the physical point x (jitted; forward or reverse mode).
 
         ``Y0`` (shape (D, R)) replaces the training runs without recompiling when R is
-        unchanged. ``indices`` (forward mode) restricts the tangents to those entries of
-        x (e.g. the tuned scalars; the cost grows with their number); the other
-        gradient entries are NaN. Forward mode pushes one tangent per design scalar
-        through the simulation (``jax.jacfwd``); reverse mode (``jax.grad``)
-        checkpoints each envelope block of the time loop so its memory stays bounded.
+        unchanged (static engine only). ``indices`` (forward mode) restricts the tangents
+        to those entries of x (e.g. the tuned scalars; the cost grows with their number);
+        the other gradient entries are NaN. Forward mode pushes one tangent per design
+        scalar through the simulation (``jax.jacfwd``); reverse mode (``jax.grad``)
+        checkpoints each envelope block of the static engine's time loop.
         """
         return _value_and_grad(self, x, mode, Y0, indices)
+
+
+class GainScaleObjective(_Study):
+    """The risk loss over (c, observer scale) with fixed gain shapes (K0, L0).
+
+    For designs Theorem 1 cannot certify (e.g. the paper's example at gamma = 0.03) the
+    S-procedure's gains (:func:`formjax.design` with ``"s-procedure"``) are the start; the
+    tuner moves ``x = (c, s)`` with ``u = c K0 z`` and the observer gain ``s L0``. Each
+    iterate's proof is :func:`formjax.gains_certificate` on the nominal graph at the
+    plant's gamma (:meth:`certify`); the simulated study is the same as
+    :class:`EmpiricalObjective`'s (same keyword arguments).
+
+    Args:
+        system: the FormationSystem.
+        K0, L0: the gain shapes (e.g. ``design(system, "s-procedure").K`` and
+            ``.observer_gain``).
+        plant_gamma: the simulated (and certified) gamma (default the model's).
+        study: the keyword arguments of :class:`EmpiricalObjective`'s study (runs, seed,
+            initial, uncertainty, options, temperature, statistic, alpha, threshold,
+            risk_temperature, energy_weight, effort_budget).
+    """
+
+    mode = "gain-scale"
+    names = ("c", "observer_scale")
+
+    def __init__(self, system, K0, L0, *, plant_gamma: float | None = None, **study):
+        if not isinstance(system, FormationSystem):
+            raise TypeError(f"`system` must be a FormationSystem, got {type(system).__name__}")
+        self.system = system
+        ref = system.make_params(1.0, K0, L0)
+        self.K0, self.L0 = np.asarray(ref.K), np.asarray(ref.observer_gain)
+        self.plant_gamma = (
+            float(system.model.gamma)
+            if plant_gamma is None
+            else positive_scalar("plant_gamma", plant_gamma, allow_zero=True)
+        )
+        defaults = dict(
+            runs=32,
+            seed=0,
+            initial=None,
+            uncertainty=None,
+            options=None,
+            temperature=1e-3,
+            statistic="mean",
+            alpha=0.9,
+            threshold=None,
+            risk_temperature=None,
+            energy_weight=0.0,
+            effort_budget=None,
+        )
+        bad = sorted(set(study) - set(defaults))
+        if bad:
+            raise TypeError(f"unexpected keyword arguments {bad}")
+        self._init_study(system, **{**defaults, **study})
+
+    def params(self, x) -> Params:
+        """Simulation Params at ``x = (c, observer_scale)``."""
+        x = jnp.asarray(x)
+        return Params(
+            c=x[0],
+            K=jnp.asarray(self.K0),
+            observer_gain=x[1] * jnp.asarray(self.L0),
+            gamma=jnp.asarray(self.plant_gamma, x.dtype),
+            S_true=jnp.asarray(self.system.S),
+            formation=self.system.formation.params,
+        )
+
+    def loss_and_aux(self, x, Y0=None, checkpoint: bool = False):
+        return self.risk_loss(self.params(x), Y0, checkpoint)
+
+    def value_and_grad(self, x, mode: str = "forward"):
+        """``(loss, grad, aux)`` at ``x = (c, observer_scale)`` (jitted; jacfwd or grad)."""
+        if mode not in _MODES:
+            raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
+        x = jnp.asarray(x, dtype=jnp.float64)
+        if x.shape != (2,):
+            raise ValueError(f"`x` must be [c, observer_scale] of shape (2,), got {x.shape}")
+        self.ensure_dt(self.params(np.asarray(x)))
+        fn = self._fns.get(mode)
+        if fn is None:
+            if mode == "forward":
+
+                def fwd(x):
+                    jac, aux = jax.jacfwd(self.loss_and_aux, has_aux=True)(x)
+                    return aux["loss"], jac, aux
+
+                fn = jax.jit(fwd)
+            else:
+
+                def rev(x):
+                    (loss, aux), g = jax.value_and_grad(
+                        lambda y: self.loss_and_aux(y, checkpoint=True), has_aux=True
+                    )(x)
+                    return loss, g, aux
+
+                fn = jax.jit(rev)
+            self._fns[mode] = fn
+        return fn(x)
+
+    def certify(self, x, **kw):
+        """The S-procedure certificate of the gains at x on the nominal graph (plant gamma)."""
+        from .certificates import gains_certificate
+
+        x = np.asarray(x, dtype=np.float64)
+        return gains_certificate(
+            self.system, float(x[0]), self.K0, x[1] * self.L0, gamma=self.plant_gamma, **kw
+        )
 
 
 def _value_and_grad(obj, x, mode, Y0=None, indices=None):
@@ -628,6 +991,40 @@ class TuningResult:
         return plot_tuning_history(self, **kw)
 
 
+def _study_settings(objective) -> dict:
+    """The study an objective simulates, for the history's settings (JSON-ready)."""
+    names = (
+        "runs",
+        "seed",
+        "temperature",
+        "statistic",
+        "alpha",
+        "threshold",
+        "risk_temperature",
+        "energy_weight",
+        "effort_budget",
+        "dt",
+    )
+    out = {k: getattr(objective, k) for k in names}
+    unc = objective.uncertainty
+    out["uncertainty"] = None if unc is None else unc.to_dict()
+    g = objective.graphs
+    out["random_graphs"] = None if g is None else repr(g)
+    out["valid_runs"] = len(objective.valid)
+    return out
+
+
+def _over_budget(objective, aux) -> str | None:
+    """The rejection reason when a candidate's mean control energy exceeds the budget."""
+    budget = getattr(objective, "effort_budget", None)
+    if budget is None:
+        return None
+    energy = float(np.asarray(aux["control_energy"]))
+    if energy > budget:
+        return f"effort: mean control energy {energy:.6g} above effort_budget = {budget:.6g}"
+    return None
+
+
 def _aux_floats(aux) -> dict:
     return {k: float(np.asarray(v)) for k, v in aux.items()}
 
@@ -788,6 +1185,9 @@ def tune(
             return None, f"non-finite loss or gradient (loss = {loss}, failed runs = " + (
                 f"{int(aux['failed'])})" if "failed" in aux else "n/a)"
             )
+        why = _over_budget(objective, aux)
+        if why:
+            return None, why
         return (des, loss, grad, _aux_floats(aux), recompiled), None
 
     def record(step, point, des, loss, grad, aux, backtracks, recompiled, accepted=True):
@@ -804,6 +1204,9 @@ def tune(
             "plant_gamma": objective.plant_gamma,
             "design_certified_bound": float(des.bound.e_bound),
             "certified_bound": float(des.bound.e_bound) if covers else None,
+            # Theorem 1 on the nominal graph; it covers the plant only at plant <= design gamma
+            "certified": bool(covers and des.certificate.ok),
+            "certified_by": "theorem1" if covers and des.certificate.ok else None,
             "certificate_ok": bool(des.certificate.ok),
             "lmi12_max_eig": float(des.certificate.lmi12_max_eig),
             "lmi13_max_eig": float(des.certificate.lmi13_max_eig),
@@ -915,8 +1318,7 @@ def tune(
         "boundary_events": dict(boundary),
     }
     if isinstance(objective, EmpiricalObjective):
-        names = ("runs", "seed", "temperature", "statistic", "alpha", "energy_weight", "dt")
-        settings.update({k: getattr(objective, k) for k in names})
+        settings.update(_study_settings(objective))
         window = objective.base_options
         settings.update(horizon=window.horizon, tail=window.tail)
         settings["recompilations"] = objective.recompilations
@@ -1013,12 +1415,24 @@ def evaluate_designs(
     initial: InitialConditions | None = None,
     options: EngineOptions | None = None,
     chunk: int = 1024,
+    uncertainty: Uncertainty | None = None,
+    alpha: float = 0.95,
+    threshold: float | None = None,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
 ) -> HeldOutResult:
     """The hard ultimate bound of each design on the same fresh Monte Carlo sample.
 
     All designs share one compiled engine whose step is the smallest that every design
     needs (RK4 stability), and the same runs ``fold_in(PRNGKey(seed), i)``; use a seed
-    the tuning did not see.
+    the tuning did not see. With ``uncertainty`` or per-run graphs (``initial.graphs``)
+    the runs go through the uncertain kernel with the same realisations for every design;
+    runs whose graph has no spanning tree are left out (counted in ``stats[...]
+    ["invalid_graph"]``). Each design's stats also carry the empirical CVaR_alpha with a
+    percentile-bootstrap interval (``cvar``, ``cvar_lo``, ``cvar_hi``), the mean control
+    energy with its bootstrap interval, and with a ``threshold`` the exceedance
+    fraction of the bound with its Clopper-Pearson interval (failed runs count as
+    exceeding).
 
     Args:
         system: the FormationSystem.
@@ -1039,11 +1453,23 @@ def evaluate_designs(
     initial = InitialConditions() if initial is None else initial
     o = _stability_rule(EngineOptions() if options is None else options)
     o = dataclasses.replace(o, soft_temperature=None, checkpoint=False)
+    check_risk("cvar", alpha, threshold, 0.0)
+    uncertain = uncertainty is not None or getattr(initial, "graphs", None) is not None
+    if uncertain:
+        o = dataclasses.replace(o, integrator="rk4")
     if o.dt is None:
-        dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())
+        if uncertain:
+            unc = Uncertainty() if uncertainty is None else uncertainty
+            free = dataclasses.replace(o, check_dt=False)
+            dt = min(
+                resolve_options(free, system, p, unc, initial=initial).dt for p in designs.values()
+            )
+        else:
+            dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())
     else:
         dt = o.dt
-    ub, fails = {}, {}
+    study = {} if uncertainty is None else {"uncertainty": uncertainty}
+    ub, fails, energy, invalid = {}, {}, {}, {}
     for name, p in designs.items():
         cols = study_columns(
             system,
@@ -1053,19 +1479,32 @@ def evaluate_designs(
             initial=initial,
             options=dataclasses.replace(o, dt=dt),
             chunk=int(chunk),
+            **study,
         )
-        fails[name] = cols["failed"]
-        ub[name] = np.where(cols["failed"], np.nan, cols["ultimate_bound"])
+        bad_graph = ~cols["graph_ok"].astype(bool) if "graph_ok" in cols else np.zeros(runs, bool)
+        invalid[name] = bad_graph
+        fails[name] = cols["failed"] & ~bad_graph
+        ub[name] = np.where(cols["failed"] | bad_graph, np.nan, cols["ultimate_bound"])
+        energy[name] = np.where(cols["failed"] | bad_graph, np.nan, cols["control_energy"])
+    from .statistics import bootstrap_cvar, clopper_pearson
+
     out_ub, out_failed, stats = {}, {}, {}
     for name in designs:
         u = ub[name]
         nf = int(np.sum(fails[name]))
         good = u[np.isfinite(u)]
         out_ub[name], out_failed[name] = u, nf
+        n_invalid = int(np.sum(invalid[name]))
         if good.size:
+            e = energy[name][np.isfinite(energy[name])]
+            cv, cv_lo, cv_hi = bootstrap_cvar(
+                good, alpha, n_boot=n_boot, confidence=confidence, seed=seed
+            )
+            _, en_lo, en_hi = _bootstrap_mean(e, n_boot, confidence, seed)
             stats[name] = {
                 "n": int(good.size),
                 "failed": nf,
+                "invalid_graph": n_invalid,
                 "mean": float(good.mean()),
                 "std": float(good.std()),
                 "min": float(good.min()),
@@ -1073,9 +1512,26 @@ def evaluate_designs(
                 "p50": float(np.percentile(good, 50)),
                 "p95": float(np.percentile(good, 95)),
                 "max": float(good.max()),
+                "alpha": float(alpha),
+                "cvar": cv,
+                "cvar_lo": cv_lo,
+                "cvar_hi": cv_hi,
+                "control_energy": float(e.mean()),
+                "control_energy_lo": en_lo,
+                "control_energy_hi": en_hi,
             }
+            if threshold is not None:
+                n_all = good.size + nf
+                k = int(np.sum(good > threshold)) + nf
+                lo, hi = clopper_pearson(k, n_all, confidence)
+                stats[name].update(
+                    threshold=float(threshold),
+                    exceedance=k / n_all,
+                    exceedance_lo=lo,
+                    exceedance_hi=hi,
+                )
         else:
-            stats[name] = {"n": 0, "failed": nf}
+            stats[name] = {"n": 0, "failed": nf, "invalid_graph": n_invalid}
     return HeldOutResult(
         names=list(designs),
         ultimate_bound=out_ub,
@@ -1088,6 +1544,15 @@ def evaluate_designs(
         tail=float(o.tail),
         plant_gamma=gammas.pop(),
     )
+
+
+def _bootstrap_mean(x, n_boot, confidence, seed):
+    """Percentile-bootstrap interval of a mean: ``(estimate, lo, hi)``."""
+    rng = np.random.default_rng(seed)
+    means = np.array([x[rng.integers(0, x.size, x.size)].mean() for _ in range(int(n_boot))])
+    a = (1 - confidence) / 2 * 100
+    lo, hi = np.percentile(means, [a, 100 - a])
+    return float(x.mean()), float(lo), float(hi)
 
 
 def tune_sprocedure(
@@ -1116,3 +1581,132 @@ def tune_sprocedure(
         iterations=iterations,
         **kw,
     )
+
+
+def tune_gains(
+    objective: GainScaleObjective,
+    x0: Sequence[float],
+    *,
+    steps: int = 20,
+    learning_rate: float = 0.05,
+    grad_mode: str = "forward",
+    max_backtracks: int = 6,
+    certify_every: int = 1,
+    callback: Callable[[dict], None] | None = None,
+) -> dict:
+    """Adam on ``log x`` for a :class:`GainScaleObjective` (c and the observer scale).
+
+    A candidate is accepted when its loss and gradient are finite and its mean control
+    energy is within the objective's ``effort_budget`` (else the step is halved, up to
+    ``max_backtracks`` times; if none passes the design stays and the loop stops). Every
+    ``certify_every``-th accepted iterate (and the best) gets the S-procedure certificate
+    on the nominal graph at the plant's gamma; a record says ``certified: True`` only when
+    that certificate was computed and holds (``None``: not checked).
+
+    Returns:
+        ``{"history", "best", "best_certificate", "settings", "stopped", "wall_time_s"}``
+        (``best`` the lowest-loss accepted x).
+    """
+    import optax
+
+    if not isinstance(objective, GainScaleObjective):
+        raise TypeError(f"`objective` must be a GainScaleObjective, got {type(objective).__name__}")
+    if not (isinstance(steps, int | np.integer) and steps >= 0):
+        raise ValueError(f"`steps` must be an integer >= 0, got {steps!r}")
+    if not (isinstance(certify_every, int | np.integer) and certify_every >= 0):
+        raise ValueError(f"`certify_every` must be an integer >= 0, got {certify_every!r}")
+    learning_rate = positive_scalar("learning_rate", learning_rate)
+    x = np.asarray(x0, dtype=np.float64)
+    if x.shape != (2,) or not np.all(x > 0):
+        raise ValueError(f"`x0` must be (c, observer_scale) with both > 0, got {x0!r}")
+    t0 = time.perf_counter()
+    opt = optax.adam(learning_rate)
+
+    def attempt(xc):
+        loss, grad, aux = objective.value_and_grad(xc, grad_mode)
+        loss, grad = float(loss), np.asarray(grad, dtype=np.float64)
+        if not (np.isfinite(loss) and np.all(np.isfinite(grad))):
+            return None, f"non-finite loss or gradient (failed runs {int(aux['failed'])})"
+        why = _over_budget(objective, aux)
+        if why:
+            return None, why
+        return (loss, grad, _aux_floats(aux)), None
+
+    def certificate(xc, i_accepted):
+        if certify_every == 0 or i_accepted % certify_every:
+            return None
+        return objective.certify(xc)
+
+    def record(step, xc, loss, grad, aux, backtracks, cert):
+        rec = {
+            "step": int(step),
+            "loss": loss,
+            "c": float(xc[0]),
+            "observer_scale": float(xc[1]),
+            "grad_c": float(grad[0]),
+            "grad_observer_scale": float(grad[1]),
+            "backtracks": int(backtracks),
+            "accepted": True,
+            "certified": None if cert is None else bool(cert.ok),
+            "certified_by": "s-procedure" if cert is not None and cert.ok else None,
+            "certified_bound": float(cert.e_bound) if cert is not None and cert.ok else None,
+            **{k: v for k, v in aux.items() if k != "loss"},
+        }
+        rec["time_s"] = time.perf_counter() - t0
+        if callback is not None:
+            callback(rec)
+        return rec
+
+    first, why = attempt(x)
+    if first is None:
+        raise ValueError(f"the initial gains x0 = {x.tolist()} cannot be evaluated: {why}")
+    loss, grad, aux = first
+    history = [record(0, x, loss, grad, aux, 0, certificate(x, 0))]
+    z = np.log(x)
+    state = opt.init(jnp.asarray(z))
+    best, best_loss, n_acc, stopped = x.copy(), loss, 1, "steps"
+    for step in range(1, int(steps) + 1):
+        upd, new_state = opt.update(jnp.asarray(grad * x), state, jnp.asarray(z))
+        upd = np.asarray(upd, dtype=np.float64)
+        res, reasons, scale = None, [], 1.0
+        for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
+            cand = np.exp(z + scale * upd)
+            res, why = attempt(cand)
+            if res is not None:
+                break
+            reasons.append(why)
+            scale *= 0.5
+        if res is None:
+            stopped = f"step {step}: no candidate passed {max_backtracks} halvings ({why})"
+            break
+        loss, grad, aux = res
+        z, state, x = z + scale * upd, new_state, cand
+        history.append(record(step, x, loss, grad, aux, n_back, certificate(x, n_acc)))
+        if reasons:
+            history[-1]["rejections"] = reasons
+        n_acc += 1
+        if loss < best_loss:
+            best, best_loss = x.copy(), loss
+    best_cert = objective.certify(best)
+    settings = {
+        "mode": objective.mode,
+        "tuned": list(objective.names),
+        "steps": int(steps),
+        "learning_rate": learning_rate,
+        "grad_mode": grad_mode,
+        "plant_gamma": objective.plant_gamma,
+        "K0": objective.K0.tolist(),
+        "L0": objective.L0.tolist(),
+        "coordinates": "z = (log c, log observer_scale)",
+        **_study_settings(objective),
+    }
+    return {
+        "history": history,
+        "best": {"c": float(best[0]), "observer_scale": float(best[1])},
+        "best_certified": bool(best_cert.ok),
+        "best_certified_bound": float(best_cert.e_bound) if best_cert.ok else None,
+        "best_certificate": best_cert,
+        "settings": settings,
+        "stopped": stopped,
+        "wall_time_s": time.perf_counter() - t0,
+    }

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from . import _args
+from . import _args, _robust
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
 from ._scenario import engine_options, note_ignored_tables, system_from_args, write_tuned_scenario
@@ -38,6 +38,12 @@ def check(args) -> None:
         f"must list distinct names from {', '.join(DESIGN_NAMES)}, got {args.tune!r}",
     )
     _args.check_window(args, grid=True)
+    statistic = args.objective or args.statistic
+    _args.require(
+        statistic != "exceedance" or args.threshold is not None,
+        "--threshold",
+        "is required with --objective exceedance (a bound >= 0 in units of ||e||)",
+    )
 
 
 def _record_line(t0):
@@ -68,7 +74,11 @@ def run(args) -> int:
 
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
     ex = system_from_args(args, gamma=gamma)
-    note_ignored_tables("tune", ex, later="robust tuning will use it in a later release")
+    robust = _robust.applies(ex)
+    if robust:
+        _robust.check(args, ex)  # refusals that need the file, before anything is computed
+    else:
+        note_ignored_tables("tune", ex, later="robust tuning will use it in a later release")
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
@@ -86,6 +96,13 @@ def run(args) -> int:
             f"kappa1 = {args.kappa1:g}: {str(err).splitlines()[0]}",
         ) from None
     t0 = time.perf_counter()
+    if robust:
+        return _robust.run(
+            args,
+            ex,
+            options,
+            lambda: None if args.quiet else StepProgress(args.steps, _record_line(t0)),
+        )
     if args.mode == "empirical":
         obj = EmpiricalObjective(
             system,
@@ -94,8 +111,8 @@ def run(args) -> int:
             initial=ex.initial,
             options=options,
             q=args.q_choice,
-            **_args.pick(args, "runs", "seed", "temperature", "statistic", "alpha"),
-            energy_weight=args.energy_weight,
+            **_args.pick(args, "runs", "seed", "temperature"),
+            **_robust.risk_settings(args),
         )
     else:
         obj = CertifiedObjective(system, gamma=gamma, q=args.q_choice)

@@ -6,7 +6,7 @@ import numpy as np
 
 from .synthesis import figure_and_axes
 
-__all__ = ["plot_bound_comparison", "plot_tuning_history"]
+__all__ = ["plot_bound_comparison", "plot_risk_comparison", "plot_tuning_history"]
 
 
 def _column(history, key):
@@ -102,5 +102,56 @@ def plot_bound_comparison(heldout, *, certified=None, ax=None):
         f"held-out runs: {heldout.runs} (seed {heldout.seed}), gamma = {heldout.plant_gamma:g}"
     )
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_risk_comparison(heldout, *, axes=None):
+    """Held-out risk of several designs: ECDFs of the bound, and CVaR with its interval.
+
+    Left: the empirical CDF of each design's ultimate bound (the CVaR level and, when the
+    evaluation had a threshold, the threshold marked). Right: each design's CVaR_alpha
+    with its bootstrap interval, and its exceedance probability with the Clopper-Pearson
+    interval when present.
+
+    Args:
+        heldout: a :class:`formjax.tuning.HeldOutResult` from ``evaluate_designs``.
+        axes: optional pair of axes.
+
+    Returns:
+        The matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+
+    if axes is None:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    else:
+        fig = axes[0].figure
+    ax, bx = axes
+    names = [n for n in heldout.names if heldout.stats[n].get("n", 0)]
+    plot_bound_comparison(heldout, ax=ax)
+    threshold = next((heldout.stats[n].get("threshold") for n in names), None)
+    if threshold is not None:
+        ax.axvline(threshold, color="k", lw=0.8, ls="--", label=f"threshold {threshold:g}")
+        ax.legend(fontsize=7)
+    y = np.arange(len(names))
+    cv = np.array([heldout.stats[n]["cvar"] for n in names])
+    lo = np.array([heldout.stats[n]["cvar_lo"] for n in names])
+    hi = np.array([heldout.stats[n]["cvar_hi"] for n in names])
+    alpha = heldout.stats[names[0]]["alpha"] if names else float("nan")
+    bx.errorbar(cv, y, xerr=[cv - lo, hi - cv], fmt="o", capsize=4, label=f"CVaR_{alpha:g}")
+    labels = []
+    for n in names:
+        st = heldout.stats[n]
+        lab = n
+        if "exceedance" in st:
+            lab += (
+                f"\nP(b > {st['threshold']:g}) = {st['exceedance']:.3g} "
+                f"[{st['exceedance_lo']:.3g}, {st['exceedance_hi']:.3g}]"
+            )
+        labels.append(lab)
+    bx.set_yticks(y, labels, fontsize=7)
+    bx.set_xlabel(f"CVaR_{alpha:g} of the ultimate bound (95 % bootstrap interval)")
+    bx.invert_yaxis()
     fig.tight_layout()
     return fig

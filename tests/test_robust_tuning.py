@@ -1,0 +1,191 @@
+"""Robust tuning: the risk statistics, pathwise gradients under uncertainty (common random
+numbers) against central differences, the refusals, the held-out statistics and the CLI.
+
+Sizes are tiny (4 runs, a few seconds of horizon): the gradients are checked, not the
+tuned designs' quality (that is benchmarks/robust_tuning.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from formjax import Uncertainty, paper_example
+from formjax.engine import EngineOptions
+from formjax.statistics import bootstrap_cvar, cvar
+from formjax.tuning import (
+    EmpiricalObjective,
+    GainScaleObjective,
+    check_differentiable,
+    check_risk,
+    finite_difference_gradient,
+    risk_statistic,
+)
+
+STATS = ("mean", "cvar", "exceedance")
+X_THEOREM1 = np.array([6.0, 0.03, 400.0, 1e-2])
+
+
+def _rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
+
+
+# -- the statistics ----------------------------------------------------------------------
+
+
+def test_smooth_cvar_lies_between_cvar_and_its_smoothing_bound():
+    b = np.random.default_rng(0).gamma(2.0, 1.0, 200)
+    for alpha in (0.5, 0.9, 0.95):
+        exact = cvar(b, alpha)  # sort-based reference, NumPy
+        assert float(risk_statistic(jnp.asarray(b), "cvar", alpha=alpha, temperature=0.0)) == (
+            pytest.approx(exact, rel=1e-14)
+        )
+        T = 0.01
+        smooth = float(risk_statistic(jnp.asarray(b), "cvar", alpha=alpha, temperature=T))
+        # RU minimum over t is below the exact top-k mean for a non-integer (1-a) R only
+        # through the fractional run; it never exceeds the bound with T log 2 / (1 - a)
+        ru = min(t + np.mean(np.maximum(b - t, 0)) / (1 - alpha) for t in np.sort(b))
+        assert ru - 1e-12 <= smooth <= ru + T * math.log(2) / (1 - alpha) + 1e-12
+
+
+def test_exceedance_statistic_counts_and_smooths():
+    b = jnp.asarray([0.1, 0.2, 0.3, 0.4])
+    assert float(risk_statistic(b, "exceedance", threshold=0.25, temperature=0.0)) == 0.5
+    s = float(risk_statistic(b, "exceedance", threshold=0.25, temperature=0.01))
+    ref = np.mean(1 / (1 + np.exp(-(np.asarray(b) - 0.25) / 0.01)))
+    assert s == pytest.approx(ref, rel=1e-13)
+
+
+def test_smooth_cvar_gradient_matches_central_differences():
+    b0 = np.random.default_rng(1).normal(1.0, 0.3, 64)
+    f = jax.jit(lambda v: risk_statistic(v, "cvar", alpha=0.9, temperature=0.05))
+    g = np.asarray(jax.grad(f)(jnp.asarray(b0)))
+    idx = [0, 7, 33]
+    fd = finite_difference_gradient(f, b0, rel_step=1e-5, indices=idx)
+    assert np.all(_rel(g[idx], fd) < 1e-6), (g[idx], fd)
+    assert g.sum() == pytest.approx(1.0, rel=1e-9)  # CVaR is translation-equivariant
+
+
+def test_bootstrap_cvar_interval_contains_the_estimate():
+    x = np.random.default_rng(2).exponential(1.0, 2000)
+    est, lo, hi = bootstrap_cvar(x, 0.95, n_boot=400, seed=0)
+    assert est == pytest.approx(cvar(x, 0.95)) and lo < est < hi
+    # the exponential's CVaR_0.95 is 1 + log(20)
+    assert lo < 1 + math.log(20) < hi
+
+
+# -- refusals ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(alpha=1.5), r"`alpha` must lie in \(0, 1\)"),
+        (dict(alpha=0.0), r"`alpha` must lie in \(0, 1\)"),
+        (dict(threshold=-0.1), "`threshold` must be"),
+        (dict(effort_weight=-1.0), "`energy_weight` must be"),
+        (dict(statistic="exceedance"), "`threshold` is required"),
+        (dict(statistic="median"), "`statistic` must be one of"),
+    ],
+)
+def test_bad_risk_options_are_refused(kw, match):
+    args = dict(statistic="cvar", alpha=0.9, threshold=None, effort_weight=0.0)
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        check_risk(args["statistic"], args["alpha"], args["threshold"], args["effort_weight"])
+
+
+def test_saturation_is_refused_before_anything_is_compiled():
+    with pytest.raises(ValueError, match="cannot differentiate through actuator saturation"):
+        check_differentiable(Uncertainty(u_max=2.0))
+    with pytest.raises(ValueError, match="cannot differentiate through actuator saturation"):
+        EmpiricalObjective(paper_example().system, uncertainty=Uncertainty(u_max=2.0))
+    check_differentiable(Uncertainty(failure_rate=0.2, process_noise=0.1))  # accepted
+
+
+# -- pathwise gradients vs central differences -----------------------------------------------
+
+
+def _value_and_jacobian(per_run_params, threshold):
+    """Every statistic (and the mean energy) of the per-run soft bounds, and their
+    Jacobian, from one compiled function (forward mode)."""
+
+    def risks(x):
+        soft, energy, finite, _ = per_run_params(x)
+        out = [
+            risk_statistic(soft, s, alpha=0.7, threshold=threshold, temperature=0.05) for s in STATS
+        ]
+        return jnp.stack([*out, jnp.mean(energy)]), jnp.all(finite)
+
+    def with_aux(y):
+        v, ok = risks(y)
+        return v, (v, ok)
+
+    def both(x):
+        jac, (v, ok) = jax.jacfwd(with_aux, has_aux=True)(x)
+        return v, ok, jac
+
+    return jax.jit(both)
+
+
+def _check_against_fd(fn, x, free, rel_step=1e-4):
+    _, ok, jac = fn(jnp.asarray(x))
+    assert bool(ok)
+    jac = np.asarray(jac)
+    for i in free:
+        h = rel_step * abs(x[i])
+        xp, xm = np.array(x, float), np.array(x, float)
+        xp[i] += h
+        xm[i] -= h
+        fd = (np.asarray(fn(jnp.asarray(xp))[0]) - np.asarray(fn(jnp.asarray(xm))[0])) / (2 * h)
+        assert np.all(_rel(jac[:, i], fd) < 1e-4), (i, jac[:, i], fd)
+        assert np.all(np.abs(jac[:, i]) > 0), (i, jac[:, i])  # no statistic is flat here
+
+
+def test_risk_gradients_theorem1_path_uncertain_loop():
+    """c, kappa, p1 through Theorem 1 at the design gamma, the plant under link failures,
+    process and measurement noise; every statistic against central differences."""
+    ex = paper_example()
+    unc = Uncertainty(
+        failure_rate=0.5, recovery_rate=1.0, process_noise=0.02, measurement_noise=0.01
+    )
+    obj = EmpiricalObjective(
+        ex.system, runs=4, seed=5, uncertainty=unc, options=EngineOptions(horizon=2.0, tail=1.0)
+    )
+    K, L, _ = obj.gains(X_THEOREM1)
+    obj.ensure_dt(obj.params(X_THEOREM1, np.asarray(K), np.asarray(L)))
+
+    def per_run(x):
+        K, L, _ = obj.gains(x)
+        return obj.per_run(obj.params(x, K, L))
+
+    thr = float(jnp.median(jax.jit(per_run)(jnp.asarray(X_THEOREM1))[0]))
+    fn = _value_and_jacobian(per_run, thr)
+    _check_against_fd(fn, X_THEOREM1, free=(0, 1, 2))
+
+
+def test_risk_gradients_gain_scale_path_nominal_loop():
+    """c and the observer scale with fixed gain shapes, nominal loop (static engine)."""
+    ex = paper_example()
+    obj = GainScaleObjective(
+        ex.system,
+        ex.params.K,
+        ex.params.observer_gain,
+        runs=4,
+        seed=5,
+        options=EngineOptions(horizon=4.0, tail=2.0, linear="dense"),
+    )
+    x = np.array([6.0, 1.0])
+    obj.ensure_dt(obj.params(x))
+    thr = float(jnp.median(jax.jit(lambda y: obj.per_run(obj.params(y))[0])(jnp.asarray(x))))
+    fn = _value_and_jacobian(lambda y: obj.per_run(obj.params(y)), thr)
+    _check_against_fd(fn, x, free=(0, 1))
+    # the objective's own jitted path gives the same gradient as the composed one
+    obj.statistic, obj.alpha, obj.risk_temperature = "cvar", 0.7, 0.05
+    _, g, _ = obj.value_and_grad(x, "forward")
+    np.testing.assert_allclose(np.asarray(g), np.asarray(fn(jnp.asarray(x))[2])[1], rtol=1e-10)

@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tail", type=float, default=20.0)
     ap.add_argument("--alpha", type=float, default=0.95)
     ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--reverse", action="store_true", help="also time reverse mode")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "local" / "robust_tuning"))
     a = ap.parse_args(argv)
     ex, initial, unc = _problem(a.case)
@@ -111,9 +112,14 @@ def main(argv=None) -> int:
         probe = GainScaleObjective(system, K0, L0, **risk, **study)
         e0 = float(probe.value_and_grad(x0)[2]["control_energy"])  # published gains' energy
         obj = GainScaleObjective(system, K0, L0, effort_budget=e0 * (1 + 1e-12), **risk, **study)
+        obj.ensure_dt(obj.params(x0))
         t0 = time.perf_counter()
-        _, t_loss = _timed(lambda o=obj: jax.jit(lambda x: o.loss_and_aux(x)[0])(x0))
+        loss_fn = jax.jit(lambda x, o=obj: o.loss_and_aux(x)[0])
+        _, t_loss = _timed(lambda f=loss_fn: f(x0))  # best of two: the second is compiled
         _, t_fwd = _timed(lambda o=obj: o.value_and_grad(x0, "forward")[1])
+        t_rev = None
+        if a.reverse:
+            _, t_rev = _timed(lambda o=obj: o.value_and_grad(x0, "reverse")[1])
         step_times = []
 
         def bar(rec, name=name, step_times=step_times):
@@ -131,6 +137,8 @@ def main(argv=None) -> int:
             "loss_s": t_loss,
             "value_and_grad_forward_s": t_fwd,
             "gradient_cost_forward_passes": t_fwd / t_loss,
+            "value_and_grad_reverse_s": t_rev,
+            "gradient_cost_reverse_passes": None if t_rev is None else t_rev / t_loss,
             "tuning_s": time.perf_counter() - t0,
             "seconds_per_step": float(np.mean(per_step)) if per_step else None,
             "energy_budget": e0,

@@ -194,13 +194,12 @@ def test_commands_that_ignore_uncertainty_say_so(command, tmp_path, capsys, monk
         with pytest.raises(_Stop):
             main([command, "--scenario", str(path), "--horizon", "60"])
         err = capsys.readouterr().err.strip().splitlines()
-        if not uncertain:
+        if not uncertain or command == "tune":  # tune samples [uncertainty] (robust tuning)
             assert err == []
             continue
         assert len(err) == 1, err
         assert err[0].startswith(
             f"note: formjax {command} ignores the scenario's [uncertainty] table"
         )
-        assert ("later release" in err[0]) == (command == "tune")
     ex = system_from_args(build_parser().parse_args([command, "--scenario", str(path)]))
     assert note_ignored_tables(command, ex) is None

@@ -189,3 +189,43 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
     obj.statistic, obj.alpha, obj.risk_temperature = "cvar", 0.7, 0.05
     _, g, _ = obj.value_and_grad(x, "forward")
     np.testing.assert_allclose(np.asarray(g), np.asarray(fn(jnp.asarray(x))[2])[1], rtol=1e-10)
+
+
+# -- the CLI: refusals before anything is computed ------------------------------------------
+
+
+def _scenario(tmp_path, uncertainty: str):
+    from formjax.scenario import paper_scenario_path
+
+    text = open(paper_scenario_path(), encoding="utf-8").read()
+    path = tmp_path / "s.toml"
+    path.write_text(text + "\n[uncertainty]\n" + uncertainty + "\n", encoding="utf-8")
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "extra, unc, match",
+    [
+        (
+            ["--alpha", "1.5"],
+            "failure_rate = 0.2",
+            "argument --alpha: must be a number in the open",
+        ),
+        (["--effort-weight", "-1"], "failure_rate = 0.2", "argument --effort-weight: must be"),
+        (["--threshold", "-0.1"], "failure_rate = 0.2", "argument --threshold: must be"),
+        (["--objective", "exceedance"], "failure_rate = 0.2", "argument --threshold: is required"),
+        ([], "u_max = 5.0", "cannot differentiate through actuator saturation"),
+        (["--mode", "certified"], "failure_rate = 0.2", "robust tuning needs --mode empirical"),
+    ],
+)
+def test_cli_refuses_bad_robust_input_with_exit_2(tmp_path, capsys, extra, unc, match):
+    from formjax.cli import main
+
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--scenario", _scenario(tmp_path, unc), "--out", str(out), *extra])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0], err
+    assert "ignores the scenario's [uncertainty]" not in err[0]
+    assert not out.exists()  # nothing written

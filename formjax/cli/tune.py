@@ -10,7 +10,7 @@ import numpy as np
 from . import _args, _robust
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
-from ._scenario import engine_options, note_ignored_tables, system_from_args, write_tuned_scenario
+from ._scenario import engine_options, system_from_args, write_tuned_scenario
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -74,11 +74,9 @@ def run(args) -> int:
 
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
     ex = system_from_args(args, gamma=gamma)
-    robust = _robust.applies(ex)
+    robust = _robust.applies(ex)  # [uncertainty] / random topology: sampled in the loss
     if robust:
         _robust.check(args, ex)  # refusals that need the file, before anything is computed
-    else:
-        note_ignored_tables("tune", ex, later="robust tuning will use it in a later release")
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)

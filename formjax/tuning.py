@@ -1043,6 +1043,7 @@ def tune(
     min_lmi_margin: float = 0.0,
     eval_runs: int = 0,
     eval_seed: int = 12345,
+    certify_every: int = 0,
     callback: Callable[[dict], None] | None = None,
 ) -> TuningResult:
     """Minimise an objective over the design scalars with optax, keeping every iterate valid.
@@ -1080,6 +1081,11 @@ def tune(
             this many runs (seed ``eval_seed``) at the plant's gamma (history
             ``empirical_bound``; the empirical objective reports its training runs' bound
             anyway).
+        certify_every: when the plant's gamma exceeds the design gamma (Theorem 1 does not
+            cover the plant), every ``certify_every``-th record also gets the S-procedure
+            certificate of its gains at the plant's gamma on the nominal graph
+            (:func:`formjax.gains_certificate`, a few SDPs); 0: none. A record says
+            ``certified: True`` only with a certificate that holds for the plant.
         callback: called with each step's history record.
 
     Returns:
@@ -1102,6 +1108,8 @@ def tune(
         raise ValueError(f"`steps` must be an integer >= 0, got {steps!r}")
     if not (isinstance(max_backtracks, int | np.integer) and max_backtracks >= 0):
         raise ValueError(f"`max_backtracks` must be an integer >= 0, got {max_backtracks!r}")
+    if not (isinstance(certify_every, int | np.integer) and certify_every >= 0):
+        raise ValueError(f"`certify_every` must be an integer >= 0, got {certify_every!r}")
     if grad_mode not in _MODES:
         raise ValueError(f"`grad_mode` must be 'forward' or 'reverse', got {grad_mode!r}")
     tuned = _check_tuned(tuned)
@@ -1219,6 +1227,21 @@ def tune(
         for k, v in aux.items():
             if k != "loss":
                 rec[k] = v
+        if not covers and certify_every and step % int(certify_every) == 0:
+            from .certificates import gains_certificate
+
+            gc = gains_certificate(
+                objective.system,
+                point.c,
+                des.K,
+                des.observer_gain,
+                gamma=objective.plant_gamma,
+            )
+            rec["sprocedure_certified"] = bool(gc.ok)
+            rec["sprocedure_bound"] = float(gc.e_bound) if gc.ok else None
+            if gc.ok:
+                rec["certified"], rec["certified_by"] = True, "s-procedure"
+                rec["certified_bound"] = float(gc.e_bound)
         rec["empirical_bound"] = aux.get("hard_bound_mean")
         if evaluator is not None:
             rec["empirical_bound"] = evaluator(point, des)

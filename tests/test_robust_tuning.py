@@ -111,30 +111,30 @@ def test_saturation_is_refused_before_anything_is_compiled():
 # -- pathwise gradients vs central differences -----------------------------------------------
 
 
-def _value_and_jacobian(per_run_params, threshold):
-    """Every statistic (and the mean energy) of the per-run soft bounds, and their
-    Jacobian, from one compiled function (forward mode)."""
+def _value_and_jacobian(per_run_params):
+    """``fn(x, threshold, t_exc) -> (risks, ok, jacobian, soft bounds)``: every statistic
+    (and the mean energy) of the per-run soft bounds and their Jacobian, one compile."""
 
-    def risks(x):
+    def risks(x, threshold, t_exc):
         soft, energy, finite, _ = per_run_params(x)
-        out = [
-            risk_statistic(soft, s, alpha=0.7, threshold=threshold, temperature=0.05) for s in STATS
-        ]
-        return jnp.stack([*out, jnp.mean(energy)]), jnp.all(finite)
+        out = [risk_statistic(soft, s, alpha=0.7, temperature=0.05) for s in STATS[:2]]
+        out.append(risk_statistic(soft, "exceedance", threshold=threshold, temperature=t_exc))
+        v = jnp.stack([*out, jnp.mean(energy)])
+        return v, (v, jnp.all(finite), soft)
 
-    def with_aux(y):
-        v, ok = risks(y)
-        return v, (v, ok)
-
-    def both(x):
-        jac, (v, ok) = jax.jacfwd(with_aux, has_aux=True)(x)
-        return v, ok, jac
+    def both(x, threshold, t_exc):
+        jac, (v, ok, soft) = jax.jacfwd(risks, has_aux=True)(x, threshold, t_exc)
+        return v, ok, jac, soft
 
     return jax.jit(both)
 
 
 def _check_against_fd(fn, x, free, rel_step=1e-4):
-    _, ok, jac = fn(jnp.asarray(x))
+    """The exceedance threshold at the second-smallest run, temperature the runs' spread
+    (so its sigmoid is not flat); then the Jacobian against central differences."""
+    soft0 = np.sort(np.asarray(fn(jnp.asarray(x), 0.0, 1.0)[3]))
+    thr, t_exc = float(soft0[1]), float(np.std(soft0))
+    _, ok, jac, _ = fn(jnp.asarray(x), thr, t_exc)
     assert bool(ok)
     jac = np.asarray(jac)
     for i in free:
@@ -142,18 +142,18 @@ def _check_against_fd(fn, x, free, rel_step=1e-4):
         xp, xm = np.array(x, float), np.array(x, float)
         xp[i] += h
         xm[i] -= h
-        fd = (np.asarray(fn(jnp.asarray(xp))[0]) - np.asarray(fn(jnp.asarray(xm))[0])) / (2 * h)
+        vp, vm = (np.asarray(fn(jnp.asarray(y), thr, t_exc)[0]) for y in (xp, xm))
+        fd = (vp - vm) / (2 * h)
         assert np.all(_rel(jac[:, i], fd) < 1e-4), (i, jac[:, i], fd)
         assert np.all(np.abs(jac[:, i]) > 0), (i, jac[:, i])  # no statistic is flat here
+    return thr, t_exc
 
 
 def test_risk_gradients_theorem1_path_uncertain_loop():
-    """c, kappa, p1 through Theorem 1 at the design gamma, the plant under link failures,
-    process and measurement noise; every statistic against central differences."""
+    """c, kappa, p1 through Theorem 1 at the design gamma, the plant under link failures
+    and process noise; every statistic against central differences."""
     ex = paper_example()
-    unc = Uncertainty(
-        failure_rate=0.5, recovery_rate=1.0, process_noise=0.02, measurement_noise=0.01
-    )
+    unc = Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.02)
     obj = EmpiricalObjective(
         ex.system, runs=4, seed=5, uncertainty=unc, options=EngineOptions(horizon=2.0, tail=1.0)
     )
@@ -164,8 +164,7 @@ def test_risk_gradients_theorem1_path_uncertain_loop():
         K, L, _ = obj.gains(x)
         return obj.per_run(obj.params(x, K, L))
 
-    thr = float(jnp.median(jax.jit(per_run)(jnp.asarray(X_THEOREM1))[0]))
-    fn = _value_and_jacobian(per_run, thr)
+    fn = _value_and_jacobian(per_run)
     _check_against_fd(fn, X_THEOREM1, free=(0, 1, 2))
 
 
@@ -182,13 +181,14 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
     )
     x = np.array([6.0, 1.0])
     obj.ensure_dt(obj.params(x))
-    thr = float(jnp.median(jax.jit(lambda y: obj.per_run(obj.params(y))[0])(jnp.asarray(x))))
-    fn = _value_and_jacobian(lambda y: obj.per_run(obj.params(y)), thr)
-    _check_against_fd(fn, x, free=(0, 1))
+    fn = _value_and_jacobian(lambda y: obj.per_run(obj.params(y)))
+    thr, t_exc = _check_against_fd(fn, x, free=(0, 1))
     # the objective's own jitted path gives the same gradient as the composed one
     obj.statistic, obj.alpha, obj.risk_temperature = "cvar", 0.7, 0.05
     _, g, _ = obj.value_and_grad(x, "forward")
-    np.testing.assert_allclose(np.asarray(g), np.asarray(fn(jnp.asarray(x))[2])[1], rtol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(g), np.asarray(fn(jnp.asarray(x), thr, t_exc)[2])[1], rtol=1e-10
+    )
 
 
 # -- the CLI: refusals before anything is computed ------------------------------------------

@@ -111,7 +111,9 @@ def test_gradient_finite_when_a_run_starts_with_zero_error(emp):
 
 def test_cvar_statistic_is_mean_of_worst_runs():
     ex = paper_example()
-    o = EmpiricalObjective(ex.system, runs=10, statistic="cvar", alpha=0.75, options=SMALL)
+    o = EmpiricalObjective(
+        ex.system, runs=10, statistic="cvar", alpha=0.75, options=SMALL, risk_temperature=0.0
+    )
     v = jnp.arange(10.0)
     assert float(o._statistic(v)) == pytest.approx(np.mean([7.0, 8.0, 9.0]))
 
@@ -211,7 +213,7 @@ def test_bad_arguments_raise_clear_errors(emp, cert):
     ex = paper_example()
     with pytest.raises(ValueError, match="`runs` must be an integer >= 1"):
         EmpiricalObjective(ex.system, runs=0)
-    with pytest.raises(ValueError, match="`statistic` must be 'mean' or 'cvar'"):
+    with pytest.raises(ValueError, match=r"`statistic` must be one of \('mean', 'cvar', 'exc"):
         EmpiricalObjective(ex.system, statistic="median")
     with pytest.raises(ValueError, match=r"`alpha` must lie in \(0, 1\)"):
         EmpiricalObjective(ex.system, statistic="cvar", alpha=1.5)

@@ -96,7 +96,7 @@ def run(args, setup, options, progress_factory) -> int:
     }
     x0 = DesignPoint(args.c, args.kappa, args.p1, args.kappa1)
     settings = {"tuned": args.tune, "learning_rate": args.lr, "grad_mode": args.grad}
-    settings.update(_args.pick(args, "steps", "min_lmi_margin"))
+    settings.update(_args.pick(args, "steps", "min_lmi_margin", "certify_every"))
     print(
         f"formjax tune (robust): {risk['statistic']} over {args.runs} uncertain runs per step "
         f"(common random numbers), plant gamma {gamma:g}, design gamma {args.design_gamma:g}",
@@ -137,9 +137,11 @@ def run(args, setup, options, progress_factory) -> int:
     for name, res in results.items():
         acc = [h for h in res.history if h.get("accepted", True)]
         n_cert = sum(bool(h["certified"]) for h in acc)
+        n_sp = sum("sprocedure_certified" in h for h in acc)
         print(
-            f"{name}: {n_cert} of {len(acc)} accepted iterates certified for the plant "
-            f"(Theorem 1 at gamma {obj.design_gamma:g}, nominal graph; plant gamma {gamma:g})"
+            f"{name}: {n_cert} of {len(acc)} accepted iterates certified for the plant on "
+            f"the nominal graph (Theorem 1 at design gamma {obj.design_gamma:g} covers plant "
+            f"gamma {gamma:g}: {gamma <= obj.design_gamma}; S-procedure checked on {n_sp})"
         )
     files = {
         "history.json": {name: res.to_dict() for name, res in results.items()},

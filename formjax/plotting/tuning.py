@@ -151,7 +151,7 @@ def plot_risk_comparison(heldout, *, axes=None):
             )
         labels.append(lab)
     bx.set_yticks(y, labels, fontsize=7)
-    bx.set_xlabel(f"CVaR_{alpha:g} of the ultimate bound (95 % bootstrap interval)")
+    bx.set_xlabel(f"CVaR_{alpha:g} of the bound (bootstrap interval)")
     bx.invert_yaxis()
     fig.tight_layout()
     return fig

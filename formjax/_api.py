@@ -131,10 +131,13 @@ from .tuning import (
     CertifiedObjective,
     DesignPoint,
     EmpiricalObjective,
+    GainScaleObjective,
     HeldOutResult,
     TuningResult,
     evaluate_designs,
+    risk_statistic,
     tune,
+    tune_gains,
     tune_sprocedure,
 )
 

@@ -35,6 +35,7 @@ def test_the_notebooks_exist():
         "03_gradient_tuning",
         "04_own_system_robustness",
         "05_distributed_protocol",
+        "06_robust_tuning",
     ]
 
 

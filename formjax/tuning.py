@@ -251,7 +251,7 @@ class CertifiedObjective(_Chain):
         return _value_and_grad(self, x, mode, None, indices)
 
 
-def _smooth_cvar(b, alpha: float, T: float):
+def _smooth_cvar(b, alpha: float, T):
     """Rockafellar-Uryasev CVaR with the hinge smoothed by a softplus at temperature T.
 
     ``min_t t + mean_r T softplus((b_r - t) / T) / (1 - alpha)``; the minimiser solves
@@ -304,16 +304,17 @@ def risk_statistic(
         8.0
     """
     b = jnp.asarray(b)
-    T = float(temperature)
+    T = temperature  # a number, or traced (then > 0: the smoothed forms)
+    exact = isinstance(T, int | float | np.floating) and float(T) == 0.0
     if statistic == "mean":
         return jnp.mean(b)
     if statistic == "cvar":
-        if T == 0.0:
+        if exact:
             k = max(1, math.ceil((1.0 - alpha) * b.shape[0] - 1e-9))
             return jnp.mean(jnp.sort(b)[-k:])
         return _smooth_cvar(b, float(alpha), T)
     if statistic == "exceedance":
-        if T == 0.0:
+        if exact:
             return jnp.mean((b > threshold).astype(b.dtype))
         return jnp.mean(jax.nn.sigmoid((b - threshold) / T))
     raise ValueError(f"`statistic` must be one of {RISK_STATISTICS}, got {statistic!r}")
@@ -738,7 +739,12 @@ class GainScaleObjective(_Study):
         return self.risk_loss(self.params(x), Y0, checkpoint)
 
     def value_and_grad(self, x, mode: str = "forward"):
-        """``(loss, grad, aux)`` at ``x = (c, observer_scale)`` (jitted; jacfwd or grad)."""
+        """``(loss, grad, aux)`` at ``x = (c, observer_scale)`` (jitted; jacfwd or grad).
+
+        Forward mode also returns the gradient of the mean control energy
+        (``aux["grad_control_energy"]``, from the same tangents), which :func:`tune_gains`
+        uses to project a step back onto the effort budget.
+        """
         if mode not in _MODES:
             raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
         x = jnp.asarray(x, dtype=jnp.float64)
@@ -750,8 +756,14 @@ class GainScaleObjective(_Study):
             if mode == "forward":
 
                 def fwd(x):
-                    jac, aux = jax.jacfwd(self.loss_and_aux, has_aux=True)(x)
-                    return aux["loss"], jac, aux
+                    # the loss and the mean control energy share the tangents
+                    def both(y):
+                        loss, aux = self.loss_and_aux(y)
+                        return jnp.stack([loss, aux["control_energy"]]), aux
+
+                    jac, aux = jax.jacfwd(both, has_aux=True)(x)
+                    aux["grad_control_energy"] = jac[1]
+                    return aux["loss"], jac[0], aux
 
                 fn = jax.jit(fwd)
             else:
@@ -1620,8 +1632,10 @@ def tune_gains(
     """Adam on ``log x`` for a :class:`GainScaleObjective` (c and the observer scale).
 
     A candidate is accepted when its loss and gradient are finite and its mean control
-    energy is within the objective's ``effort_budget`` (else the step is halved, up to
-    ``max_backtracks`` times; if none passes the design stays and the loop stops). Every
+    energy is within the objective's ``effort_budget``. A candidate over the budget is
+    first projected onto the budget's tangent (the energy's gradient, forward mode),
+    leaning slightly inwards; any other failure halves the step, up to ``max_backtracks``
+    times; if none passes the design stays and the loop stops. Every
     ``certify_every``-th accepted iterate (and the best) gets the S-procedure certificate
     on the nominal graph at the plant's gamma; a record says ``certified: True`` only when
     that certificate was computed and holds (``None``: not checked).
@@ -1648,12 +1662,13 @@ def tune_gains(
     def attempt(xc):
         loss, grad, aux = objective.value_and_grad(xc, grad_mode)
         loss, grad = float(loss), np.asarray(grad, dtype=np.float64)
+        g_energy = np.asarray(aux.pop("grad_control_energy", np.full(2, np.nan)), np.float64)
         if not (np.isfinite(loss) and np.all(np.isfinite(grad))):
             return None, f"non-finite loss or gradient (failed runs {int(aux['failed'])})"
         why = _over_budget(objective, aux)
         if why:
             return None, why
-        return (loss, grad, _aux_floats(aux)), None
+        return (loss, grad, _aux_floats(aux), g_energy), None
 
     def certificate(xc, i_accepted):
         if certify_every == 0 or i_accepted % certify_every:
@@ -1683,7 +1698,7 @@ def tune_gains(
     first, why = attempt(x)
     if first is None:
         raise ValueError(f"the initial gains x0 = {x.tolist()} cannot be evaluated: {why}")
-    loss, grad, aux = first
+    loss, grad, aux, g_energy = first
     history = [record(0, x, loss, grad, aux, 0, certificate(x, 0))]
     z = np.log(x)
     state = opt.init(jnp.asarray(z))
@@ -1691,20 +1706,29 @@ def tune_gains(
     for step in range(1, int(steps) + 1):
         upd, new_state = opt.update(jnp.asarray(grad * x), state, jnp.asarray(z))
         upd = np.asarray(upd, dtype=np.float64)
-        res, reasons, scale = None, [], 1.0
+        res, reasons, scale, projected = None, [], 1.0, False
         for n_back in range(int(max_backtracks) + 1):  # noqa: B007 (used after the loop)
             cand = np.exp(z + scale * upd)
             res, why = attempt(cand)
             if res is not None:
                 break
             reasons.append(why)
+            gz = g_energy * x  # the energy's gradient in z
+            nn = float(gz @ gz)
+            if why.startswith("effort") and not projected and np.isfinite(nn) and nn > 0:
+                # project the step onto the budget's tangent, leaning slightly inwards
+                upd = upd - max(0.0, float(gz @ upd)) / nn * gz
+                upd = upd - 0.05 * np.linalg.norm(upd) * gz / np.sqrt(nn)
+                projected = True
+                continue
             scale *= 0.5
         if res is None:
             stopped = f"step {step}: no candidate passed {max_backtracks} halvings ({why})"
             break
-        loss, grad, aux = res
+        loss, grad, aux, g_energy = res
         z, state, x = z + scale * upd, new_state, cand
         history.append(record(step, x, loss, grad, aux, n_back, certificate(x, n_acc)))
+        history[-1]["projected_step"] = projected
         if reasons:
             history[-1]["rejections"] = reasons
         n_acc += 1

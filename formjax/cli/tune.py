@@ -39,19 +39,17 @@ def check(args) -> None:
         f"must list distinct names from {', '.join(DESIGN_NAMES)}, got {args.tune!r}",
     )
     _args.check_window(args, grid=True)
-<<<<<<< HEAD
-    statistic = args.objective or args.statistic
-    _args.require(
-        statistic != "exceedance" or args.threshold is not None,
-        "--threshold",
-        "is required with --objective exceedance (a bound >= 0 in units of ||e||)",
-=======
     _args.require(
         args.lr <= MAX_LR,
         "--lr",
         f"must be in (0, {MAX_LR:g}], got {args.lr:g} (a step moves the log of each tuned "
         f"scalar by about --lr, a factor up to e^{args.lr:g}; 0.1 is about 10 % per step)",
->>>>>>> main
+    )
+    statistic = args.objective or args.statistic
+    _args.require(
+        statistic != "exceedance" or args.threshold is not None,
+        "--threshold",
+        "is required with --objective exceedance (a bound >= 0 in units of ||e||)",
     )
 
 

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from . import _args
+from . import _args, _robust
 from ._files import save_figure
 from ._progress import StepProgress, announce_compile
-from ._scenario import engine_options, note_ignored_tables, system_from_args, write_tuned_scenario
+from ._scenario import engine_options, system_from_args, write_tuned_scenario
 
 HELP = "tune c, kappa, p1 of Theorem 1 by gradient descent (optax Adam), with held-out check"
 DESCRIPTION = (
@@ -45,6 +45,12 @@ def check(args) -> None:
         f"must be in (0, {MAX_LR:g}], got {args.lr:g} (a step moves the log of each tuned "
         f"scalar by about --lr, a factor up to e^{args.lr:g}; 0.1 is about 10 % per step)",
     )
+    statistic = args.objective or args.statistic
+    _args.require(
+        statistic != "exceedance" or args.threshold is not None,
+        "--threshold",
+        "is required with --objective exceedance (a bound >= 0 in units of ||e||)",
+    )
 
 
 def _record_line(t0):
@@ -73,7 +79,9 @@ def run(args) -> int:
 
     gamma = args.gamma if args.gamma is not None else (0.03 if args.mode == "empirical" else 0.005)
     ex = system_from_args(args, gamma=gamma)
-    note_ignored_tables("tune", ex, later="robust tuning will use it in a later release")
+    robust = _robust.applies(ex)  # [uncertainty] / random topology: sampled in the loss
+    if robust:
+        _robust.check(args, ex)  # refusals that need the file, before anything is computed
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
@@ -83,6 +91,13 @@ def run(args) -> int:
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     start = _start_point(args, system, design_gamma)
     t0 = time.perf_counter()
+    if robust:
+        return _robust.run(
+            args,
+            ex,
+            options,
+            lambda: None if args.quiet else StepProgress(args.steps, _record_line(t0)),
+        )
     if args.mode == "empirical":
         obj = EmpiricalObjective(
             system,
@@ -91,8 +106,8 @@ def run(args) -> int:
             initial=ex.initial,
             options=options,
             q=args.q_choice,
-            **_args.pick(args, "runs", "seed", "temperature", "statistic", "alpha"),
-            energy_weight=args.energy_weight,
+            **_args.pick(args, "runs", "seed", "temperature"),
+            **_robust.risk_settings(args),
         )
     else:
         obj = CertifiedObjective(system, gamma=gamma, q=args.q_choice)

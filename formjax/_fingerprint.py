@@ -153,7 +153,13 @@ def _function(fn: types.FunctionType, seen: frozenset, depth: int) -> dict:
 
 def _fields(obj) -> dict[str, Any] | None:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: getattr(obj, f.name, None) for f in dataclasses.fields(obj)}
+        # a field that records a check rather than defines the problem (e.g. the
+        # sampled Lipschitz constant) says so with metadata fingerprint=False
+        return {
+            f.name: getattr(obj, f.name, None)
+            for f in dataclasses.fields(obj)
+            if f.metadata.get("fingerprint", True)
+        }
     if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
         return dict(obj._asdict())
     return None

@@ -139,7 +139,7 @@ class AgentModel(eqx.Module):
     nonlinearity: Callable = eqx.field(static=True)
     #: sampled Lipschitz constant of ``nonlinearity`` (:func:`estimate_lipschitz`; the
     #: declared one is 1), or None when ``check_lipschitz`` was False
-    lipschitz_estimate: float | None = eqx.field(static=True)
+    lipschitz_estimate: float | None = eqx.field(static=True, metadata={"fingerprint": False})
 
     def __init__(self, A, B, F, S, nonlinearity, gamma, *, check_lipschitz: bool = True):
         A = as_matrix("A", A, (None, None))

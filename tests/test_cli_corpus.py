@@ -168,8 +168,11 @@ FLAG_CASES = [
     ("montecarlo --runs 1e3", r"--runs"),
     (f"montecarlo --seed {HUGE}", r"--seed: must be an integer in 0"),
     ("montecarlo --horizon nan", r"--horizon"),
-    ("montecarlo --horizon 60 --tail 0.07", r"--tail: must be a multiple of the observation step"),
-    ("montecarlo --dt 0.013", r"--dt: must divide the observation step"),
+    (
+        "montecarlo --horizon 60 --tail 0.07",
+        r"--tail: .*must be a positive integer multiple of obs_dt",
+    ),
+    ("montecarlo --dt 0.013", r"--dt: .*must be obs_dt / k or k obs_dt"),
     ("montecarlo --chunk 0", r"--chunk"),
     ("montecarlo --devices 0", r"--devices"),
     ("montecarlo --out {file}", r"--out"),

@@ -113,6 +113,7 @@ def _bases(user_module: str) -> dict[str, dict]:
         "envelope_dt": 0.5,
         "settle_rtol": 0.05,
         "tube": 1.1,
+        "growth_factor": 3.0,
         "divergence_bound": 1e6,
         "soft_temperature": 0.1,
         "fast_sin": False,
@@ -579,7 +580,7 @@ def test_full_disk_at_summary_is_one_line_exit_2(user, user_study, monkeypatch, 
     assert rc == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
     path = re.escape(str(out / "summary.json"))
     assert re.fullmatch(
-        rf"error: cannot write {path}: no space left on the device \([\d,]+ bytes needed, "
+        rf"formjax montecarlo: error: FileWriteError: cannot write {path}: no space left on the device \([\d,]+ bytes needed, "
         r"[\d,]+ bytes free\); free some space and run again",
         err,
     ), err

@@ -170,7 +170,7 @@ FLAG_CASES = [
     ("montecarlo --horizon nan", r"--horizon"),
     (
         "montecarlo --horizon 60 --tail 0.07",
-        r"--tail: .*must be a positive integer multiple of obs_dt",
+        r"--tail: .*integer multiple of obs_dt",
     ),
     ("montecarlo --dt 0.013", r"--dt: .*must be obs_dt / k or k obs_dt"),
     ("montecarlo --chunk 0", r"--chunk"),

@@ -580,7 +580,8 @@ def test_full_disk_at_summary_is_one_line_exit_2(user, user_study, monkeypatch, 
     assert rc == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
     path = re.escape(str(out / "summary.json"))
     assert re.fullmatch(
-        rf"formjax montecarlo: error: FileWriteError: cannot write {path}: no space left on the device \([\d,]+ bytes needed, "
+        rf"formjax montecarlo: error: FileWriteError: cannot write {path}: "
+        r"no space left on the device \([\d,]+ bytes needed, "
         r"[\d,]+ bytes free\); free some space and run again",
         err,
     ), err

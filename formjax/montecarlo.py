@@ -141,7 +141,7 @@ def summarize(
         metric has a distribution). A statistic that does not exist (every run failed) is
         None with a ``note`` saying why.
     """
-    from .statistics import spread_report
+    from .spread import spread_report
 
     failed = np.asarray(metrics["failed"], bool)
     ok = included_runs(metrics)

@@ -50,7 +50,7 @@ def plot_bound_distribution(
             (``summary["spread"]["numerical_error"]``); None: the spread floor only.
         ax: a pair of axes ``(hist, ecdf)``; new ones when None.
     """
-    from ..statistics import spread
+    from ..spread import spread
 
     fig, axes = _axes(ax, ncols=2, figsize=(10, 4))
     h, e = axes

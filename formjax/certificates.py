@@ -305,6 +305,7 @@ def gains_certificate(
     lmi_margin: float = 1e-7,
     solver: str | None = None,
     extra_alphas=(),
+    rate_rtol: float = 1e-3,
 ) -> GainsCertificate:
     """Certified decay rate and ultimate bound for fixed gains (beyond the paper).
 
@@ -338,6 +339,8 @@ def gains_certificate(
             that its NumPy recomputation is strictly negative despite round-off.
         solver: cvxpy solver (default Clarabel, SCS as the fallback).
         extra_alphas: further alphas (below the certified rate) to try for the bound.
+        rate_rtol: relative tolerance of the bisection on the certified decay rate (a
+            coarser one costs fewer LMI solves; the bound is still minimised over alpha).
 
     Returns:
         A :class:`GainsCertificate`; ``ok=False`` (with infinite bound) when none exists.
@@ -381,7 +384,7 @@ def gains_certificate(
     prog = _GainsProgram(Acl, G, E, n, gamma, multiplier, lmi_margin, solver)
     found = _alpha_search(
         prog, lambda a, sol: verify_sprocedure(Acl, G, E, *sol, a, gamma, n, multiplier),
-        -2.0 * abscissa, n_alpha, extra_alphas,
+        -2.0 * abscissa, n_alpha, extra_alphas, rtol=positive_scalar("rate_rtol", rate_rtol),
     )  # fmt: skip
     if found is None:
         return empty

@@ -356,6 +356,8 @@ def sprocedure_design(
     certificate: str = "auto",
     period: float | None = None,
     steady_rounds: int = 2,
+    rate_rtol: float = 1e-3,
+    start_certificate: GainsCertificate | None = None,
 ) -> SProcedureDesign:
     """(c K, L) minimising the certified ultimate bound of (14)/(16), by alternating LMIs.
 
@@ -395,6 +397,11 @@ def sprocedure_design(
         steady_rounds: with the steady-state certificate, rounds of a local search
             (Nelder-Mead within the trust region) that lower ``sup ||e_p||``, each result
             certified from scratch and accepted only when its certified bound falls.
+        rate_rtol: the tolerance of each certificate's decay-rate bisection
+            (:func:`formjax.gains_certificate`).
+        start_certificate: a certificate of the starting gains at this gamma already in
+            hand (e.g. the continuation's, re-checked in NumPy); it replaces the start's
+            own :func:`formjax.gains_certificate` (its ok verdict is re-read, never assumed).
 
     Raises:
         InfeasibleLMIError: if the starting gains have no certificate at this gamma.
@@ -427,10 +434,16 @@ def sprocedure_design(
         n_alpha=n_alpha,
         lmi_margin=lmi_margin,
         solver=solver,
+        rate_rtol=rate_rtol,
     )
     Kc = c * np.atleast_2d(np.asarray(K, dtype=np.float64))
     L = np.asarray(observer_gain, dtype=np.float64)
-    cert = gains_certificate(system, 1.0, Kc, L, **cert_kw)
+    if start_certificate is not None and start_certificate.gamma != gamma:
+        raise ValueError(
+            f"`start_certificate` is for gamma = {start_certificate.gamma:g}, the design "
+            f"for gamma = {gamma:g}"
+        )
+    cert = start_certificate or gains_certificate(system, 1.0, Kc, L, **cert_kw)
     if not cert.ok:
         raise InfeasibleLMIError(
             f"the starting gains have no S-procedure certificate at gamma = {gamma:g} "
@@ -738,14 +751,17 @@ class Continuation:
         stages: one dict per attempted stage: ``gamma``, ``accepted``, ``how`` (``"gains
             redesigned"``, ``"gains kept"`` or ``"failed"``), ``e_bound`` (the certified
             bound of the accepted gains at that gamma, inf when none), ``step`` (the
-            relative step tried).
+            relative step tried), ``from_gamma`` (the last certified gamma when the stage
+            was tried) and ``margin`` (the smallest margin t of the re-design, as ``shortfall``;
+            None when the gains were kept).
         start_gamma: the gamma the start gains certify, where the walk began.
         reason: why the walk stopped ("" when the target was reached).
-        shortfall: for a stop below the target, the smallest largest eigenvalue of the
-            S-procedure matrix (:func:`formjax.certificates.sprocedure_matrix`) over
-            (P, tau, sigma) for the last gains at the first gamma that failed (> 0:
-            infeasible by that much, with ``||e||^2 <= V``); None when reached.
-        gamma_rtol: the relative tolerance of the bisection on the step.
+        shortfall: for a stop below the target, at the failed gamma that ended the walk:
+            the smallest largest eigenvalue of the (z, eps) block of the S-procedure
+            matrix (:func:`formjax.certificates.sprocedure_matrix`; alpha -> 0, sigma ->
+            inf, trace P = dim z) reached over the gains, P and tau tried there (> 0:
+            infeasible by that much); None when reached or when no re-design ran.
+        gamma_rtol: the relative tolerance of the bisection on gamma.
         wall_time: seconds.
     """
 
@@ -886,31 +902,6 @@ def _walk_certificate(system, Kc, L, found, gamma, eps0, multiplier, lmi_margin)
     )  # fmt: skip
 
 
-def _lmi_shortfall(system, Kc, L, gamma, alpha, multiplier, solver):
-    """min t with the S-procedure matrix <= t I, ``||e||^2 <= V``, for fixed gains:
-    how far (> 0) the LMI is from feasible at ``gamma`` (NumPy-recomputed eigenvalue)."""
-    import cvxpy as cp
-
-    Acl, G, E = gain_blocks(system, 1.0, Kc, L)
-    n, nz, ne = system.dims[1], Acl.shape[0], E.shape[0]
-    P = cp.Variable((nz, nz), symmetric=True)
-    tau = cp.Variable(ne // n if multiplier == "per-agent" else 1, nonneg=True)
-    sigma, t = cp.Variable(nonneg=True), cp.Variable()
-    big = sprocedure_matrix(
-        Acl, G, E, P, tau, sigma, alpha, gamma, n, multiplier, xp=t1.cvxpy_backend()
-    )
-    norm = cp.bmat([[P, E.T], [E, np.eye(ne)]])
-    cons = [(big + big.T) / 2 << t * np.eye(big.shape[0]), (norm + norm.T) / 2 >> 0, t >= -1.0]
-    prob = cp.Problem(cp.Minimize(t), cons)
-    if _cvx.solve(prob, solver) not in _cvx.SOLVED or P.value is None:
-        return None
-    mat = sprocedure_matrix(
-        Acl, G, E, (P.value + P.value.T) / 2, np.maximum(tau.value, 0.0), float(sigma.value),
-        alpha, gamma, n, multiplier,
-    )  # fmt: skip
-    return float(np.linalg.eigvalsh((mat + mat.T) / 2)[-1])
-
-
 def continuation_design(
     system,
     gamma: float,
@@ -942,13 +933,15 @@ def continuation_design(
 
     After an accepted stage P is re-centred (the P step at the new gamma).
 
-    An accepted stage doubles the step h (up to 4); a failed one halves it, so the last
-    certified gamma is the largest one this walk reaches to a relative tolerance
-    ``gamma_rtol`` (a bisection on the step). The walk starts at the largest gamma
-    (bisected to 10 %, below ``gamma``) the start gains certify with P free;
-    a stable linear loop always certifies some gamma > 0. The result is re-designed at
-    the last certified gamma by :func:`sprocedure_design` (``design_options``), whose
-    certificate is recomputed from scratch.
+    An accepted stage doubles the step h (up to 4); a failed one halves it, and the walk
+    stops when the step falls below ``gamma_rtol``: the last certified gamma is then the
+    largest this walk reaches, to that tolerance. The walk starts at the largest gamma
+    (bisected to 10 %, below ``gamma``) the start gains certify with P free; a stable
+    linear loop always certifies some gamma > 0.
+    The result is re-designed at the last certified gamma by :func:`sprocedure_design`
+    (``design_options``; by default 3 iterations, from the walk's certificate, with a
+    5 % decay-rate bisection): every certificate on the way, and the final one, is
+    re-checked in NumPy.
 
     Args:
         system: the FormationSystem.
@@ -990,16 +983,20 @@ def continuation_design(
     feas = _Feasibility(system, multiplier, lmi_margin, solver, alpha_frac, gain_radius)
     eps0 = formation_sup_norm(system.formation)
 
-    def path_bound(kc, lo, g, found):
-        """The certified bound at g: the better of the feasibility certificate's and one
-        at alpha = a fifth of the linear decay rate (both re-checked in NumPy)."""
-        P, _, sigma, alpha = found
-        E = gain_blocks(system, 1.0, kc, lo)[2]
-        ef = float(np.linalg.eigvalsh(E @ np.linalg.solve(P, E.T))[-1])
-        b = float(np.sqrt(sigma * ef / alpha) * eps0)
+    def stage_certificate(kc, lo, g, found):
+        """The better of the feasibility certificate ``found`` (alpha small) and one at
+        alpha = a fifth of the linear decay rate, as a GainsCertificate re-checked in
+        NumPy (:func:`_walk_certificate`)."""
+        best = _walk_certificate(system, kc, lo, found, g, eps0, multiplier, lmi_margin)
         hi = -2.0 * float(np.max(np.linalg.eigvals(gain_blocks(system, 1.0, kc, lo)[0]).real))
         got = _best_alpha(system, kc, lo, hi, g, eps0, multiplier, lmi_margin, solver, (0.2,))
-        return b if got is None else min(b, got[0])
+        if got is not None and got[0] < best.e_bound:
+            _, a, P, tau, sigma = got
+            other = _walk_certificate(
+                system, kc, lo, (P, tau, sigma, a), g, eps0, multiplier, lmi_margin
+            )
+            best = other if other.ok and other.e_bound < best.e_bound else best
+        return best
 
     # the start: the largest gamma below the target that the start gains certify
     g_fail, cert, g = gamma, None, gamma
@@ -1020,32 +1017,40 @@ def continuation_design(
         cert = found or cert
     g = start_gamma = float(g)
     margin = _Margin(system, multiplier, solver, gain_radius)
-    centred = margin.p_step(Kc, L, g)
-    Pc = cert[0] / np.trace(cert[0]) * cert[0].shape[0] if centred is None else centred[1]
+    nz = gain_blocks(system, 1.0, Kc, L)[0].shape[0]
+    stage_cert = stage_certificate(Kc, L, g, cert)
     stages = [
         {"gamma": g, "accepted": True, "how": "start", "step": 0.0,
-         "e_bound": path_bound(Kc, L, g, cert)}
+         "e_bound": float(stage_cert.e_bound), "from_gamma": None, "margin": None}
     ]  # fmt: skip
+    centred = margin.p_step(Kc, L, g)
+    Pc = cert[0] / np.trace(cert[0]) * cert[0].shape[0] if centred is None else centred[1]
     h, fail_at = 1.0, None
     while g < gamma and len(stages) < max_stages:
         g1 = float(min(gamma, g * (1.0 + h)))
-        # re-design at g1: alternate the margin's gain step (P fixed) and P step
+        # re-design at g1: alternate the margin's gain step (P fixed, in the trust region;
+        # first the most interior P of the last certified gains) and P step (gains fixed)
         how, Kc1, L1, P1, cert1 = "gains kept", Kc, L, Pc, feas.gains_fixed(Kc, L, g1)
+        best_t = None  # the smallest margin t reached at g1 (> 0: the LMI infeasible)
         for _ in range(int(rounds) if cert1 is None else 0):
             got = margin.gains_step(P1, Kc1, L1, g1)
             if got is None:
                 break
             how, Kc1, L1 = "gains redesigned", got[1], got[2]
+            best_t = got[0] if best_t is None else min(best_t, got[0])
             if got[0] < 0 and (cert1 := feas.gains_fixed(Kc1, L1, g1)) is not None:
                 break
             got = margin.p_step(Kc1, L1, g1)
             if got is None:
                 break
-            P1 = got[1]
+            P1, best_t = got[1], min(best_t, got[0])
         ok = cert1 is not None
+        if ok:
+            stage_cert = stage_certificate(Kc1, L1, g1, cert1)
         stages.append(
             {"gamma": g1, "accepted": ok, "how": how if ok else "failed", "step": g1 / g - 1.0,
-             "e_bound": path_bound(Kc1, L1, g1, cert1) if ok else np.inf}
+             "e_bound": float(stage_cert.e_bound) if ok else np.inf, "from_gamma": g,
+             "margin": best_t}
         )  # fmt: skip
         if ok:
             g, Kc, L, cert, fail_at = g1, Kc1, L1, cert1, None
@@ -1053,49 +1058,62 @@ def continuation_design(
             Pc = Pc if centred is None else centred[1]
             h = min(4.0, 2.0 * h)
         else:
-            fail_at = g1
-            h = (g1 / g - 1.0) / 2.0
+            fail_at, h = g1, (g1 / g - 1.0) / 2.0
             if h < gamma_rtol:
                 break
     reached = g >= gamma
     reason, shortfall = "", None
     if not reached:
-        if fail_at is None or h >= gamma_rtol:  # out of stages before the step was resolved
+        if fail_at is None or h >= gamma_rtol:
             reason = (
                 f"stopped after max_stages = {max_stages} stages, before the step was "
                 f"resolved to {gamma_rtol:.0%}"
             )
         else:
-            a = (
-                alpha_frac
-                * -2.0
-                * float(np.max(np.linalg.eigvals(gain_blocks(system, 1.0, Kc, L)[0]).real))
-            )
-            shortfall = _lmi_shortfall(system, Kc, L, fail_at, a, multiplier, solver)
-            by = (
-                ""
-                if shortfall is None
-                else f" (its largest eigenvalue at best {shortfall:+.3g}, must be < 0)"
-            )
+            last = stages[-1]
+            shortfall = last["margin"]
+            if shortfall is None:
+                by = "no re-design ran there (rounds = 0 or the solver failed)"
+            elif shortfall >= 0:
+                by = (
+                    "the LMI's (z, eps) block (alpha -> 0, sigma -> inf) must be negative "
+                    f"definite, and its largest eigenvalue is at best {shortfall:+.3g} (trace "
+                    f"P = {nz}) over the gains, P and tau tried: infeasible by that much"
+                )
+            else:
+                by = (
+                    f"the LMI's (z, eps) block reached a largest eigenvalue of "
+                    f"{shortfall:+.3g} (< 0, trace P = {nz}), but the full certificate "
+                    f"(alpha > 0, margin {lmi_margin:g}, ||e||^2 <= V) failed its solve or "
+                    "NumPy re-check there: the edge is within solver accuracy"
+                )
             reason = (
-                f"at gamma = {fail_at:.5g} (+{fail_at / g - 1:.2%}, below the tolerance "
-                f"{gamma_rtol:.0%}) the S-procedure LMI (gains_certificate's) is infeasible"
-                f" for the gains reached{by}, and {rounds} rounds of re-designing the gains "
-                f"(trust region of relative radius {gain_radius:g}) and P did not make it "
-                "feasible"
+                f"gamma = {g:.5g} is certified and gamma = {fail_at:.5g} "
+                f"({fail_at / g - 1:+.2%}) is not, and the next step ({h:+.2%}) would be "
+                f"below the tolerance {gamma_rtol:.0%}: at {fail_at:.5g} the S-procedure LMI "
+                "of gains_certificate is infeasible for the gains certified at "
+                f"{g:.5g} and for {rounds} rounds of re-designing the gains (trust region "
+                f"of relative radius {gain_radius:g}) and P; {by}"
             )
     design_options.setdefault("gain_radius", min(gain_radius, 0.5))
+    # the final re-design at the edge: a few alternations, its certificates cheaper than
+    # a stand-alone design's (the walk's certificate as the start, a coarser rate
+    # bisection); every certificate still re-checked in NumPy
+    for key, value in (("iterations", 3), ("n_alpha", 4), ("rate_rtol", 0.05),
+                       ("steady_rounds", 1)):  # fmt: skip
+        design_options.setdefault(key, value)
     final = None
     if polish:
         try:
             final = sprocedure_design(
                 system, c0, Kc / c0, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
-                solver=solver, **design_options,
+                solver=solver, start_certificate=stage_cert if stage_cert.ok else None,
+                **design_options,
             )  # fmt: skip
         except InfeasibleLMIError:
             pass  # at the edge the alpha search can miss the walk's own certificate
     if final is None:  # the walk's last gains with their certificate, checked in NumPy
-        gc = _walk_certificate(system, Kc, L, cert, g, eps0, multiplier, lmi_margin)
+        gc = stage_cert
         if not gc.ok:
             raise InfeasibleLMIError(
                 f"the certificate of the walk's last gains at gamma = {g:.5g} fails its "

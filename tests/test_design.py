@@ -493,6 +493,18 @@ def test_continuation_stops_within_5_percent_of_the_closed_form_limit():
     assert 0.95 * a <= des.gamma < a and des.gamma == cont.gamma
     assert des.certified and np.isfinite(des.e_bound) and des.certificate.lmi_max_eig < 0
     assert "S-procedure LMI" in cont.reason and cont.shortfall > 0
+    # the stop message: the failed gamma and its step above the last certified one, the
+    # next step below the tolerance, and the LMI's shortfall as a positive eigenvalue
+    last = cont.stages[-1]
+    assert not last["accepted"] and last["margin"] == cont.shortfall
+    step, tol = last["gamma"] / cont.gamma - 1.0, cont.gamma_rtol
+    assert step / 2 < tol <= step  # the failed step is above the tolerance, its half below
+    assert f"gamma = {cont.gamma:.5g} is certified and gamma = {last['gamma']:.5g}" in cont.reason
+    assert f"({step:+.2%}) is not, and the next step ({step / 2:+.2%}) would be below" in (
+        cont.reason
+    )
+    assert f"largest eigenvalue is at best {cont.shortfall:+.3g}" in cont.reason
+    assert "must be negative definite" in cont.reason and "below the tolerance 1%" in cont.reason
     g, b = cont.path
     assert np.all(np.diff(g) > 0) and g[0] == cont.start_gamma and np.all(np.isfinite(b))
     # every accepted stage's gains: the certificate recomputed from scratch
@@ -528,15 +540,17 @@ def test_cli_synthesize_and_tune_follow_the_files_c_and_q(tmp_path, capsys):
     from formjax.cli import build_parser, main
     from formjax.cli._args import ArgError
     from formjax.cli._scenario import system_from_args
-    from formjax.cli.tune import _start_point
+    from formjax.cli.tune import _raise_c, _start_point
 
     path = _theorem1_file(tmp_path)
-    argv = ["synthesize", "--scenario", path, "--no-published", "--kappa", "0.01", "--p1", "50"]
+    argv = ["synthesize", "--scenario", path, "--kappa", "0.01", "--p1", "50"]
     main(argv)
     out = capsys.readouterr().out
     head = out.splitlines()[0]
     assert "scenario 'double_integrator'" in head and "paper's example" not in head
     assert "c = 12, Q = lemma" in head
+    # the file's gains are the scenario's, not "published" (only the paper's are)
+    assert "for the scenario's gains c = 12" in out and "published" not in out
     # tune: the file's c and Q, and a start point said in words; the default point
     # (kappa 0.03, p1 400) has no certificate here, so the best design's exact scalars
     args = build_parser().parse_args(["tune", "--scenario", path, "--mode", "certified"])
@@ -554,3 +568,18 @@ def test_cli_synthesize_and_tune_follow_the_files_c_and_q(tmp_path, capsys):
     bad.c, bad.q_choice = args.c, args.q_choice
     with pytest.raises(ArgError, match="Theorem 1 has no certified design at gamma"):
         _start_point(bad, ex.system, float(ex.params.gamma))
+    # a file's c below Lemma 1's c_min is raised (and said); a typed one is refused: the
+    # shipped double integrator has c = 2, below c_min for Q = lemma
+    di = fj.scenario_path("double_integrator")
+    args = build_parser().parse_args(["tune", "--scenario", di, "--q-choice", "lemma"])
+    ex = system_from_args(args)
+    c_min = fj.lemma1(ex.system.L1, "lemma").c_min
+    assert args.c == 2.0 < c_min
+    said = _raise_c(args, ex.system)
+    assert args.c == pytest.approx(1.1 * c_min, rel=1e-12)
+    assert said.startswith(f"c raised from 2 (below Lemma 1's c_min = {c_min:.5g} for Q 'lemma')")
+    assert _raise_c(args, ex.system) == ""  # now above: kept
+    typed = build_parser().parse_args(["tune", "--scenario", di, "--q-choice", "lemma", "--c", "2"])
+    system_from_args(typed)
+    with pytest.raises(ArgError, match=r"argument --c: must exceed Lemma 1's bound c_min"):
+        _start_point(typed, ex.system, float(ex.params.gamma))

@@ -37,7 +37,15 @@ PAGES = sorted(
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", flags=re.M | re.S)
 OWN_SYSTEM = "Your own system"
 # the systems the README's "Your own system" block is run on (its own preset first)
-OWN_SYSTEM_PRESETS = ("double_integrator",)
+OWN_SYSTEM_PRESETS = ("double_integrator", "flexible_joint")
+# The arm has no certified design at its own gamma 3.33: `synthesize --method
+# s-procedure` walks gamma up by continuation to the largest gamma it certifies (about
+# 0.126, minutes: every stage solves LMIs of dimension 70) and exits 1, saying so. Here
+# the walk is cut to one coarse stage without the final re-design (the same code path and
+# report); the full walk is `formjax synthesize --scenario flexible_joint --method
+# s-procedure`.
+SHORT_WALK = {"flexible_joint": {"max_stages": 2, "rounds": 1, "gamma_rtol": 0.5, "polish": False}}
+NOT_REACHED = "NOT certified at the asked gamma"
 
 
 def _blocks(page: Path):
@@ -64,7 +72,9 @@ def _commands(code: str):
     return lines
 
 
-def _run_formjax(words, cwd: Path, capsys):
+def _run_formjax(words, cwd: Path, capsys, *, exit_one_if=None):
+    """Run one command line; it must return 0 (or 1 when ``exit_one_if`` is in its
+    output: a documented refusal, not a failure), with no traceback."""
     assert words[0] == "formjax", f"a bash block may hold formjax commands only: {words}"
     old = os.getcwd()
     os.chdir(cwd)
@@ -76,7 +86,8 @@ def _run_formjax(words, cwd: Path, capsys):
     finally:
         os.chdir(old)
     out, err = capsys.readouterr()
-    assert rc == 0, f"`{shlex.join(words)}` exited {rc}:\n{out[-2000:]}\n{err[-2000:]}"
+    ok = rc == 0 or (rc == 1 and exit_one_if is not None and exit_one_if in out)
+    assert ok, f"`{shlex.join(words)}` exited {rc}:\n{out[-2000:]}\n{err[-2000:]}"
     assert "Traceback" not in out + err
     return out
 
@@ -138,7 +149,14 @@ def _own_system_block() -> str:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", OWN_SYSTEM_PRESETS)
-def test_readme_own_system_block_runs_verbatim(preset, tmp_path, capsys):
+def test_readme_own_system_block_runs_verbatim(preset, tmp_path, capsys, monkeypatch):
+    import functools
+
+    import formjax.design
+
+    if preset in SHORT_WALK:
+        walk = functools.partial(formjax.design.continuation_design, **SHORT_WALK[preset])
+        monkeypatch.setattr(formjax.design, "continuation_design", walk)
     code = _own_system_block()
     own = re.search(r"--preset (\w+)", code)
     assert own and own.group(1) == OWN_SYSTEM_PRESETS[0], "the block starts from a preset"
@@ -152,7 +170,11 @@ def test_readme_own_system_block_runs_verbatim(preset, tmp_path, capsys):
         "montecarlo",
     ]
     for words in lines:
-        _run_formjax(words, tmp_path, capsys)
+        refusal = NOT_REACHED if preset in SHORT_WALK and words[1] == "synthesize" else None
+        out = _run_formjax(words, tmp_path, capsys, exit_one_if=refusal)
+        if refusal:  # the walk's report: its stages and why it stopped
+            assert "S-procedure design by continuation to gamma = 3.33" in out
+            assert "the target 3.33 NOT reached" in out
     for folder in ("study", "tuned", "tuned_study"):
         assert list((tmp_path / folder).glob("*.png")), f"no plot in {folder}/"
     assert (tmp_path / "tuned" / "scenario.toml").is_file()

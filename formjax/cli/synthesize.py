@@ -16,7 +16,8 @@ DESCRIPTION = (
     "gains with an independent certificate and the certified ultimate bound. Without "
     "--kappa/--p1 it reports Lemma 1 for the three Q choices, the largest gamma Theorem 1 "
     "can certify, the best certified design at --gamma when one exists (else why none "
-    "does), and the sharper S-procedure certificate of the published gains. With --scan it "
+    "does), and the sharper S-procedure certificate of the published gains (of the "
+    "scenario's gains with --scenario). With --scan it "
     "maps the LMI margins over a (kappa, p1) grid and draws them. With --method s-procedure "
     "it walks gamma up from the start gains (the scenario's, or the published) by "
     "continuation and reports the certified bound along the way, the design at --gamma or "
@@ -266,8 +267,9 @@ def run(args) -> int:
         p = ex.params
         cert = gains_certificate(system, p.c, p.K, p.observer_gain, gamma=args.gamma)
         out(
-            f"\nSharper certificate (S-procedure, per-agent Lipschitz multipliers) for the "
-            f"published gains c = {float(p.c):g}, K = {_fmt(p.K)}, L = {_fmt(p.observer_gain)}:"
+            f"\nSharper certificate (S-procedure, per-agent Lipschitz multipliers) for "
+            f"{_gains_name(ex)} c = {float(p.c):g}, K = {_fmt(p.K)}, "
+            f"L = {_fmt(p.observer_gain)}:"
         )
         if cert.ok:
             out(
@@ -290,6 +292,11 @@ def run(args) -> int:
         write_json(args.json, result)
         print(f"\nJSON written to {args.json}")
     return status
+
+
+def _gains_name(ex) -> str:
+    """Whose gains ``ex.params`` carries: the paper's (published) or a scenario file's."""
+    return "the published gains" if ex.scenario is None else "the scenario's gains"
 
 
 def _continuation_report(cont, args, out) -> None:
@@ -349,7 +356,7 @@ def _simulate(ex, des, args, out, bound=None, params=None) -> dict:
     if not np.isfinite(bound):  # no certificate: nothing to be inside of
         res["inside_bound_whole_run"] = res["inside_bound_tail"] = None
         res["note"] = "no certified bound (no certificate): no run is claimed inside it"
-    who = "published gains" if des is None else "design"
+    who = _gains_name(ex)[4:] if des is None else "design"
     out(
         f"  simulation of the {who}, {args.simulate} runs x {args.horizon:g} s "
         f"({wall:.1f} s wall): failed runs {res['failed_runs']}, excluded (failed or "

@@ -246,9 +246,12 @@ def _start_point(args, system, design_gamma) -> str:
         )
 
     opt = "--design-gamma" if args.mode == "empirical" else "--gamma"
+    raised = _raise_c(args, system)
     try:  # Theorem 1 in NumPy at x0 (about a second), before anything is compiled or written
         synthesize(system, gamma=design_gamma, q=args.q_choice, **_args.pick(args, *DESIGN_NAMES))
-        return f"the given point {point()} (certified by Theorem 1 at gamma {design_gamma:g})"
+        return (
+            f"{raised}the given point {point()} (certified by Theorem 1 at gamma {design_gamma:g})"
+        )
     except InfeasibleLMIError as err:
         first = str(err).splitlines()[0]
         fixed = [n for n in ("kappa", "p1", "kappa1") if _args.given(args, n)]
@@ -270,8 +273,36 @@ def _start_point(args, system, design_gamma) -> str:
     sc = best.scalars
     args.kappa, args.p1, args.kappa1 = float(sc.kappa), float(sc.p1), float(sc.kappa1)
     return (
-        f"Theorem 1's best certified design at gamma {design_gamma:g} (the default point "
-        f"has none), {point()}, certified bound {best.bound.e_bound:.6g}"
+        f"{raised}Theorem 1's best certified design at gamma {design_gamma:g} (the default "
+        f"point has none), {point()}, certified bound {best.bound.e_bound:.6g}"
+    )
+
+
+# the start's c when the file's (or the default) is below Lemma 1's c_min: this factor
+# above it (Theorem 1 needs c >= c_min, and the tuning coordinate is log(c - c_min))
+C_MIN_FACTOR = 1.1
+
+
+def _raise_c(args, system) -> str:
+    """Lemma 1 for the start's c: a typed --c below c_min is an error; a c from the
+    scenario file (or the default) below it is raised to C_MIN_FACTOR c_min. Returns
+    the words saying so ("" when c is kept)."""
+    from ..graph import lemma1, optimized_q
+
+    q = args.q_choice
+    lem = optimized_q(system.L1) if q == "optimized" else lemma1(system.L1, q)
+    if args.c > lem.c_min:
+        return ""
+    if _args.given(args, "c"):
+        raise _args.ArgError(
+            "--c",
+            f"must exceed Lemma 1's bound c_min = 2 q_max/p0 = {lem.c_min:.5g} (Q {q!r}) for "
+            f"Theorem 1's proof, got {args.c:g}",
+        )
+    old, args.c = args.c, float(C_MIN_FACTOR * lem.c_min)
+    return (
+        f"c raised from {old:g} (below Lemma 1's c_min = {lem.c_min:.5g} for Q {q!r}) to "
+        f"{C_MIN_FACTOR:g} c_min = {args.c:.6g}; from there "
     )
 
 

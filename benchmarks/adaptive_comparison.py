@@ -106,7 +106,7 @@ def paper_part(a, options, devices, ex, K, L, out):
     """1. the paper's example."""
     adaptive = {"adaptive, sigma = 0.05": ad.adaptive_params(ex.system, K, L, sigma=0.05, c0=1.0)}
     t0 = time.perf_counter()
-    paper = ad.compare_protocols(
+    paper = fj.compare_protocols(
         ex.system, ex.params, adaptive, runs_per_graph=a.runs, seed=2017,
         static_gains=(6.0, "c_min"), q_choice="paper", options=options, devices=devices,
     )  # fmt: skip
@@ -124,7 +124,7 @@ def random_part(a, options, devices, ex, K, L, out):
     initial = fj.InitialConditions(graphs=fj.RandomDigraph(6, mean_in_degree=2.0))
     adaptive6 = {"adaptive, sigma = 0.05": ad.adaptive_params(base, K, L, sigma=0.05, c0=1.0)}
     t0 = time.perf_counter()
-    rand = ad.compare_protocols(
+    rand = fj.compare_protocols(
         base, base.make_params(6.0, K, L), adaptive6, runs_per_graph=a.graph_runs, seed=2018,
         static_gains=(6.0,), initial=initial, options=options, devices=devices,
     )  # fmt: skip
@@ -182,7 +182,7 @@ def rho_part(a, options, ex, K, L, out):
     """3. the rho law: refused by the fixed-step kernel, counted through diffrax."""
     rho = ad.adaptive_params(ex.system, K, L, sigma=0.05, c0=1.0, P=P_RHO, rho_weight=1.0)
     try:
-        ad.compare_protocols(
+        fj.compare_protocols(
             ex.system, ex.params, {"rho": rho}, runs_per_graph=a.rho_runs, seed=2017,
             static_gains=(), options=options,
         )  # fmt: skip

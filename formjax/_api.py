@@ -26,12 +26,13 @@ from ._errors import (
     UnstableLoopWarning,
 )
 
-# fully distributed variant: adaptive coupling gains (issue 14, Remark 4); the names are
+# fully distributed variant: adaptive coupling gains (Remark 4); the names are
 # each module's __all__
 from .adaptive import *  # noqa: F403
 from .adaptive_engine import *  # noqa: F403
+from .protocols import *  # noqa: F403
 
-# Theorem 1 synthesis and certificates (issue 3)
+# Theorem 1 synthesis and certificates
 from .certificates import (
     GainsCertificate,
     SteadyStateCertificate,
@@ -59,7 +60,7 @@ from .dynamics import (
     vector_field,
 )
 
-# batched Monte Carlo engine and studies (issue 4)
+# batched Monte Carlo engine and studies
 from .engine import (
     BatchEngine,
     EngineOptions,
@@ -100,7 +101,7 @@ from .sampling import (
     sample_run,
 )
 
-# scenario files, named nonlinearities and formations (issue 11)
+# scenario files, named nonlinearities and formations
 from .scenario import (
     GAIN_METHODS,
     Scenario,
@@ -111,7 +112,7 @@ from .scenario import (
     scenario_template,
 )
 
-# single-run simulation (issue 2)
+# single-run simulation
 from .simulate import *  # noqa: F403
 from .stability import ModeStability, check_error_system, error_system_modes
 from .statistics import Exceedance, bootstrap_quantiles, clopper_pearson, exceedance, sweep_scenario
@@ -133,7 +134,7 @@ from .synthesis import (
 )
 from .synthesis_autodiff import differentiable_synthesis
 
-# gradient-based tuning of (c, kappa, p1) (issue 5)
+# gradient-based tuning of (c, kappa, p1)
 from .tuning import (
     CertifiedObjective,
     DesignPoint,
@@ -148,7 +149,7 @@ from .tuning import (
     tune_sprocedure,
 )
 
-# uncertainty models sampled per run: link failures, noise, plant parameters (issue 11)
+# uncertainty models sampled per run: link failures, noise, plant parameters
 from .uncertainty import AccuracyWarning, Realisation, Uncertainty
 
 # the public names: everything imported above except the submodules themselves

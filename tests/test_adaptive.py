@@ -476,7 +476,7 @@ def test_step_check_refuses_stiff_runs_and_flags_inaccurate_ones(batch, paper):
 def test_compare_protocols_pairs_runs_and_uses_the_kernel(batch, paper):
     systems = batch["systems"][1:]
     static = paper.params
-    res = ad.compare_protocols(
+    res = fj.compare_protocols(
         systems, static, batch["p"], runs_per_graph=4, seed=5, static_gains=(), options=_OPTS,
         dt=batch["res"].step.dt,
     )  # fmt: skip
@@ -525,9 +525,9 @@ def test_errors_name_the_argument(paper):
         ad.simulate_adaptive(sys_, p, y0._replace(c=jnp.ones(3)), 1.0)
     other = ad.random_graph_systems(sys_.model, 3, 1)
     with pytest.raises(fj.ShapeError, match="formation parameters of `params`"):
-        ad.compare_protocols(other, paper.params, p, runs_per_graph=1)
+        fj.compare_protocols(other, paper.params, p, runs_per_graph=1)
     with pytest.raises(ValueError, match="'c_min' needs one graph per study"):
-        ad.compare_protocols(
+        fj.compare_protocols(
             sys_, paper.params, p, runs_per_graph=1,
             initial=fj.InitialConditions(graphs=fj.RandomDigraph(4)),
         )  # fmt: skip

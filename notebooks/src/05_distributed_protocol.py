@@ -131,7 +131,7 @@ print(f"upper bound at T: {np.round(upper[-1], 4)}, gains at T: {np.round(c[-1],
 # %% [markdown]
 # ## 2. Many runs and random graphs: static against adaptive
 #
-# `ad.compare_protocols` integrates the same initial states under each protocol on
+# `fj.compare_protocols` integrates the same initial states under each protocol on
 # batched kernels: the static protocol on the engine (`fj.study_columns`, with its own
 # step choice), the adaptive one on `formjax.adaptive_engine.run_adaptive_batch`, where
 # the gains are part of the batched state and every run may carry its own graph as
@@ -149,7 +149,7 @@ print(f"upper bound at T: {np.round(upper[-1], 4)}, gains at T: {np.round(c[-1],
 # %%
 adaptive = {"sigma = 0.05": variants["sigma = 0.05"]}
 t0 = time.perf_counter()
-paper_cmp = ad.compare_protocols(
+paper_cmp = fj.compare_protocols(
     system,
     params,
     adaptive,
@@ -198,7 +198,7 @@ base = ad.random_graph_systems(system.model, 6, 1)[0]
 initial = fj.InitialConditions(graphs=fj.RandomDigraph(6, mean_in_degree=2.0))
 adaptive6 = {"sigma = 0.05": ad.adaptive_params(base, K, L, sigma=0.05, c0=1.0)}
 t0 = time.perf_counter()
-graph_cmp = ad.compare_protocols(
+graph_cmp = fj.compare_protocols(
     base,
     base.make_params(6.0, K, L),
     adaptive6,

@@ -931,7 +931,8 @@ def continuation_design(
        gains fixed; as soon as t < 0 the gains are certified from scratch (P free,
        re-checked in NumPy).
 
-    After an accepted stage P is re-centred (the P step at the new gamma).
+    After an accepted stage P is re-centred (the P step at the new gamma), when the next
+    stage first needs it.
 
     An accepted stage doubles the step h (up to 4); a failed one halves it, and the walk
     stops when the step falls below ``gamma_rtol``: the last certified gamma is then the
@@ -1023,14 +1024,20 @@ def continuation_design(
         {"gamma": g, "accepted": True, "how": "start", "step": 0.0,
          "e_bound": float(stage_cert.e_bound), "from_gamma": None, "margin": None}
     ]  # fmt: skip
-    centred = margin.p_step(Kc, L, g)
-    Pc = cert[0] / np.trace(cert[0]) * cert[0].shape[0] if centred is None else centred[1]
+    Pc = cert[0] / np.trace(cert[0]) * cert[0].shape[0]  # re-centred when first needed
+    centre = True
     h, fail_at = 1.0, None
     while g < gamma and len(stages) < max_stages:
         g1 = float(min(gamma, g * (1.0 + h)))
         # re-design at g1: alternate the margin's gain step (P fixed, in the trust region;
         # first the most interior P of the last certified gains) and P step (gains fixed)
-        how, Kc1, L1, P1, cert1 = "gains kept", Kc, L, Pc, feas.gains_fixed(Kc, L, g1)
+        how, Kc1, L1, cert1 = "gains kept", Kc, L, feas.gains_fixed(Kc, L, g1)
+        if cert1 is None and rounds > 0 and centre:
+            # the most interior P of the last certified gains at their gamma (solved
+            # only when a stage needs it, not after every accepted one)
+            centred, centre = margin.p_step(Kc, L, g), False
+            Pc = Pc if centred is None else centred[1]
+        P1 = Pc
         best_t = None  # the smallest margin t reached at g1 (> 0: the LMI infeasible)
         for _ in range(int(rounds) if cert1 is None else 0):
             got = margin.gains_step(P1, Kc1, L1, g1)
@@ -1053,9 +1060,7 @@ def continuation_design(
              "margin": best_t}
         )  # fmt: skip
         if ok:
-            g, Kc, L, cert, fail_at = g1, Kc1, L1, cert1, None
-            centred = margin.p_step(Kc, L, g)  # the most interior P, for the next stage
-            Pc = Pc if centred is None else centred[1]
+            g, Kc, L, cert, fail_at, centre = g1, Kc1, L1, cert1, None, True
             h = min(4.0, 2.0 * h)
         else:
             fail_at, h = g1, (g1 / g - 1.0) / 2.0

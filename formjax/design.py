@@ -940,9 +940,9 @@ def continuation_design(
     (bisected to 10 %, below ``gamma``) the start gains certify with P free; a stable
     linear loop always certifies some gamma > 0.
     The result is re-designed at the last certified gamma by :func:`sprocedure_design`
-    (``design_options``; by default 3 iterations, from the walk's certificate, with a
-    5 % decay-rate bisection): every certificate on the way, and the final one, is
-    re-checked in NumPy.
+    (``design_options``; after a walk by default 3 iterations, from the walk's
+    certificate, with a 5 % decay-rate bisection): every certificate on the way, and the
+    final one, is re-checked in NumPy.
 
     Args:
         system: the FormationSystem.
@@ -1101,19 +1101,23 @@ def continuation_design(
                 f"of relative radius {gain_radius:g}) and P; {by}"
             )
     design_options.setdefault("gain_radius", min(gain_radius, 0.5))
-    # the final re-design at the edge: a few alternations, its certificates cheaper than
-    # a stand-alone design's (the walk's certificate as the start, a coarser rate
-    # bisection); every certificate still re-checked in NumPy
-    for key, value in (("iterations", 3), ("n_alpha", 4), ("rate_rtol", 0.05),
-                       ("steady_rounds", 1)):  # fmt: skip
-        design_options.setdefault(key, value)
+    walked = len(stages) > 1
+    if walked:
+        # the final re-design after a walk: a few alternations, its certificates cheaper
+        # than a stand-alone design's (the walk's certificate as the start, a coarser
+        # rate bisection); every certificate still re-checked in NumPy. Where the start
+        # certifies the target itself, the stand-alone design as it is.
+        for key, value in (("iterations", 3), ("n_alpha", 4), ("rate_rtol", 0.05),
+                           ("steady_rounds", 1)):  # fmt: skip
+            design_options.setdefault(key, value)
+        if stage_cert.ok:
+            design_options.setdefault("start_certificate", stage_cert)
     final = None
     if polish:
         try:
             final = sprocedure_design(
                 system, c0, Kc / c0, L, gamma=g, multiplier=multiplier, lmi_margin=lmi_margin,
-                solver=solver, start_certificate=stage_cert if stage_cert.ok else None,
-                **design_options,
+                solver=solver, **design_options,
             )  # fmt: skip
         except InfeasibleLMIError:
             pass  # at the edge the alpha search can miss the walk's own certificate

@@ -73,6 +73,7 @@ __all__ = [
     "exp_table_bytes",
     "fast_sin",
     "flatten_state",
+    "formation_solution",
     "linear_form",
     "rk4_stability_limit",
     "state_size",
@@ -87,6 +88,11 @@ SIMD_PAD = 8
 #: it ran 15x (random digraph, N = 64) to 127x (complete digraph) as many runs/s as RK4;
 #: 16 s at D = 1,538 (N = 256), for 5x, and the step choice prepares three step sizes)
 EXP_MAX_STATE = 512
+
+#: the "auto" integrator uses the exponential kernel for studies whose runs have their own
+#: graphs up to this D: each run then computes its own matrix functions, O(D^3) per run
+#: (:meth:`BatchEngine.prepare` with ``graphs``), which outgrows RK4's O(D^2) per step
+EXP_PER_RUN_MAX_STATE = 64
 
 #: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
 #: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)
@@ -242,6 +248,28 @@ def _offsets(system: FormationSystem, params: Params, t):
     D = state_size(system)
     z = jnp.zeros(D, dtype=jnp.result_type(float))
     return tuple(f(t, z) for f in _affine_maps(system, params))
+
+
+def formation_solution(system: FormationSystem, params: Params, t):
+    """``y*(t)``: the leader at rest at 0, every follower on its formation point
+    ``x_i = d_i(t)``, ``w = 0`` and ``eta = 0`` (stacked, shape (D,)).
+
+    It solves the closed loop's affine part ``y' = M y + g(t)`` for every graph and every
+    gain: with ``x - d = 0`` and ``x0 = 0`` the relative state z of (5) vanishes, so does
+    ``w_hat``, ``u`` is the command input v and ``x' = A d + B v = d'`` by condition (26) of
+    Remark 3 (which the system checks at construction). The exponential kernel uses it as
+    the particular solution of studies whose runs have their own graphs; what a formation
+    leaves of (26) in round-off is kept as a forcing (:meth:`BatchEngine.prepare`).
+    """
+    N, n, _, s = system.dims
+    d = jnp.asarray(system.formation(t, params.formation))
+    y = State(
+        leader=jnp.zeros(n, d.dtype),
+        x=d,
+        w=jnp.zeros((N, s), d.dtype),
+        eta=jnp.zeros((N, s), d.dtype),
+    )
+    return flatten_state(system, y)
 
 
 def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
@@ -543,15 +571,13 @@ class EngineOptions:
     # --- resolution ----------------------------------------------------------------------
 
     def integrator_for(self, system: FormationSystem, per_run_graph: bool = False) -> str:
-        """The integrator ``"auto"`` resolves to for this system."""
+        """The integrator ``"auto"`` resolves to for this system (``per_run_graph``: every
+        run has its own graph, so the exponential kernel's matrix functions are per run and
+        ``"auto"`` takes it only up to :data:`EXP_PER_RUN_MAX_STATE` states)."""
         if self.integrator != "auto":
-            if self.integrator == "exp" and per_run_graph:
-                raise ValueError(
-                    "integrator='exp' needs one graph for all runs (its matrix functions are "
-                    "per study); per-run graphs use integrator='rk4' or 'auto'"
-                )
             return self.integrator
-        if self.step == "stability" or per_run_graph or state_size(system) > EXP_MAX_STATE:
+        limit = EXP_PER_RUN_MAX_STATE if per_run_graph else EXP_MAX_STATE
+        if self.step == "stability" or state_size(system) > limit:
             return "rk4"
         return "exp"
 
@@ -1056,6 +1082,14 @@ def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+def _dot(S, W):
+    """``S (B, i) @ W``: one GEMM for a shared ``W (i, j)``, a product per run for per-run
+    matrices ``W (B, i, j)``."""
+    if W.ndim == 2:
+        return _mm(S, W)
+    return jnp.einsum("bi,bij->bj", S, W, precision=jax.lax.Precision.HIGHEST)
+
+
 #: row sums over at most this many columns are element-wise adds (see _row_sum)
 _ROW_SUM_ADDS = 8
 
@@ -1125,7 +1159,7 @@ def expm(A):
     return jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, P)
 
 
-def _phi_functions(Mh, k=3):
+def _phi_functions(Mh, k=3, per_run=False):
     """``[exp(Mh), phi_1(Mh), .., phi_k(Mh)]`` by scaling and squaring of the phi functions
     themselves, on D x D matrices (traceable, differentiable like :func:`expm`).
 
@@ -1136,7 +1170,13 @@ def _phi_functions(Mh, k=3):
     products of D x D matrices, where the exponential of the ((k + 1) D)-square block matrix
     that holds the same functions costs (k + 1)^3 = 125 times more per product (k = 4):
     this is what makes the exponential kernel's per-study setup affordable at D in the
-    hundreds."""
+    hundreds.
+
+    ``per_run``: the doublings as a while loop of ``s`` iterations instead of a masked loop
+    of :data:`_EXPM_MAX_SQUARINGS`: the same products, but vmapped over runs (per-run
+    graphs) a masked loop computes every doubling for every run, a while loop only up to
+    the batch's largest ``s`` (each run keeps its own ``s``, so its result does not depend
+    on the other runs)."""
     D = Mh.shape[-1]
     dt = Mh.dtype
     norm = jnp.max(jnp.sum(jnp.abs(Mh), axis=-2))
@@ -1171,6 +1211,12 @@ def _phi_functions(Mh, k=3):
                 acc = acc + inv_fact[j - l] * ps[l]
             out.append(acc * (0.5**j))
         return jnp.stack(out)
+
+    if per_run:
+        _, phis = jax.lax.while_loop(
+            lambda c: c[0] < s, lambda c: (c[0] + 1, double(c[1])), (jnp.zeros((), dt), phis)
+        )
+        return [phis[j] for j in range(k + 1)]
 
     def square(i, ps):
         return jax.lax.cond(i < s, double, lambda ps: ps, ps)
@@ -1252,13 +1298,20 @@ class ExpStep(NamedTuple):
 
 
 class ExpTables(NamedTuple):
-    """What the exponential kernel needs, computed once per study from the params."""
+    """What the exponential kernel needs, computed once per study from the params.
+
+    With per-run graphs (:meth:`BatchEngine.prepare` with ``graphs``) the matrices of
+    ``steps`` and ``C_T`` carry a leading run axis ``(B, ., .)``, the particular solution is
+    the formation trajectory (the same for every graph, see :func:`formation_solution`),
+    ``y_shift`` its value at t = 0 and ``defect_rows`` what it leaves of the forcing."""
 
     steps: tuple  # one ExpStep per phase (warm-up, main)
     C_T: Any  # the outputs' linear map, transposed, as a pair: (D, ne) for e, (D, q - ne)
     yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
+    y_shift: Any = None  # (D,): y_p(0), subtracted from the initial states; None: y_p(0) = 0
+    defect_rows: Any = None  # (n_fine + 1, r): y_p' - M y_p - g on the nonlinear rows, or None
 
 
 class _Phase(NamedTuple):
@@ -1390,32 +1443,60 @@ class BatchEngine:
 
     # --- exponential kernel ----------------------------------------------------------------
 
-    def prepare(self, params: Params, dtype=None) -> ExpTables | None:
-        """The per-study tables of the exponential kernel (None for RK4): matrix functions
-        of M h and the particular solution. Traceable and differentiable in ``params``."""
-        if self.integrator != "exp":
-            return None
-        o, sysm = self.options, self.system
-        dtype = jnp.result_type(float) if dtype is None else dtype
-        D, r = self.D, self.r
-        lf = linear_form(sysm, params)
-        M = jnp.asarray(lf.M, dtype)
+    def _linear_maps(self, params, dtype):
+        """``(M, C)``: the linear part and the outputs' map ``[Me; Mw; Mu]``."""
+        lf = linear_form(self.system, params)
         C = jnp.concatenate([lf.Me, lf.Mw, lf.Mu], axis=0).astype(dtype)
-        # every matrix function in one vmapped exponential: phi_0..4 at each tau
-        delta = self.fine_dt
-        taus = [delta]
+        return jnp.asarray(lf.M, dtype), C
+
+    def _step_taus(self):
+        """The times tau of the phases' matrix functions: h / 2 and the exact dense output's
+        ``theta h`` of each phase, in the order of :meth:`_steps_from`."""
+        taus = []
         for ph in self.phases:
             taus.append(ph.dt / 2)
             if ph.k_obs > 1 and not ph.hermite:
                 taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)]
-        phis = jax.lax.map(
-            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
-        )
-        steps, i = [], 1
+        return taus
+
+    def _steps_from(self, M, C, phis):
+        """One :class:`ExpStep` per phase from the matrix functions at :meth:`_step_taus`."""
+        steps, i = [], 0
         for ph in self.phases:
             n_dense = ph.k_obs if ph.k_obs > 1 and not ph.hermite else 0
             steps.append(self._exp_matrices(M, C, ph, phis[i], phis[i + 1 : i + 1 + n_dense]))
             i += 1 + n_dense
+        return steps
+
+    def _output_split(self, C):
+        ne = self.dims[0] * self.dims[1]
+        return (C[:ne].T, C[ne:].T)
+
+    def prepare(self, params: Params, dtype=None, graphs=None) -> ExpTables | None:
+        """The per-study tables of the exponential kernel (None for RK4): matrix functions
+        of M h and the particular solution. Traceable and differentiable in ``params``.
+
+        With per-run ``graphs (B, N + 1, N + 1)`` every run gets its own matrix functions
+        (vmapped over the graphs, inside the program), and the particular solution is
+        :func:`formation_solution`, the same for every graph: ETDRK4 integrates the linear
+        part exactly, so it gives the same steps from any particular solution (they differ
+        by a homogeneous solution, which it carries exactly) and this one costs nothing per
+        run."""
+        if self.integrator != "exp":
+            return None
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        if graphs is not None:
+            return self._prepare_per_run(params, dtype, graphs)
+        o, sysm = self.options, self.system
+        D, r = self.D, self.r
+        M, C = self._linear_maps(params, dtype)
+        # every matrix function in one vmapped exponential: phi_0..4 at each tau
+        delta = self.fine_dt
+        taus = [delta, *self._step_taus()]
+        phis = jax.lax.map(
+            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
+        )
+        steps = self._steps_from(M, C, phis[1:])
         # the particular solution y_p(0) = 0 on a fine grid dividing every h/2 and obs_dt:
         # exact propagator, the forcing integrated against it with its cubic interpolant
         n_fine = round(o.horizon / delta)
@@ -1442,10 +1523,44 @@ class BatchEngine:
         sl = slice(4 * n_fine, None)
         off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
         out_offset = _mm(yp[::m_obs], C.T) + off
-        ne = self.dims[0] * self.dims[1]
-        C_T = (C[:ne].T, C[ne:].T)
         gam = jnp.asarray(params.gamma, dtype)
-        return ExpTables(steps, C_T, yp[:, :r], out_offset, gam)
+        return ExpTables(steps, self._output_split(C), yp[:, :r], out_offset, gam)
+
+    def _prepare_per_run(self, params, dtype, graphs):
+        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
+        trajectory as the particular solution (shared)."""
+        o, sysm, r = self.options, self.system, self.r
+        taus = jnp.asarray(self._step_taus(), dtype)
+
+        def tables_of(adjacency):
+            M, C = self._linear_maps(params._replace(graph=adjacency), dtype)
+            phis = jax.lax.map(
+                lambda tau: jnp.stack(_phi_functions(M * tau, k=3, per_run=True)), taus
+            )
+            return self._steps_from(M, C, phis), self._output_split(C)
+
+        steps, C_T = jax.vmap(tables_of)(jnp.asarray(graphs, dtype))
+        # y*, its rate and the outputs on it, with the system's own graph: z = 0 on y*, so
+        # none of them depends on the graph
+        vf, err, obs, ctl = _affine_maps(sysm, params)
+
+        def ystar(t):
+            return formation_solution(sysm, params, t).astype(dtype)
+
+        def defect(t):
+            y, rate = jax.jvp(ystar, (t,), (jnp.ones_like(t),))
+            return (vf(t, y) - rate)[:r]
+
+        t_fine = jnp.arange(round(o.horizon / self.fine_dt) + 1, dtype=dtype) * self.fine_dt
+        t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
+        yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
+        defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
+        out_offset = jax.vmap(
+            lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)])
+        )(t_obs).astype(dtype)
+        gam = jnp.asarray(params.gamma, dtype)
+        y0 = ystar(jnp.zeros((), dtype))
+        return ExpTables(steps, C_T, yp_rows, out_offset, gam, y0, defect_rows)
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1497,7 +1612,7 @@ class BatchEngine:
     def _hermite_ends(self, st, U, Nu):
         """``[z, h z']`` ``(B, 2 p)`` of both output groups at a step end."""
         S = jnp.concatenate([U, Nu], axis=1)
-        return tuple(_mm(S, W) for W in st.W_dense)
+        return tuple(_dot(S, W) for W in st.W_dense)
 
     def _hermite(self, Vs, V1, ph, first):
         """Deviation outputs ``(B, k, p)`` at the k grid points of a step (exact at its end)
@@ -1523,17 +1638,23 @@ class BatchEngine:
         ym, ye = tb.yp_rows[i_mid], tb.yp_rows[i_end]
         gam = tb.gamma
 
-        def N_(Z, yp):
-            return self._phi_rows(Z + yp[None, :], gam)
+        if tb.defect_rows is None:
 
-        P = _mm(U, st.W_lin)
+            def N_(Z, yp, _i):
+                return self._phi_rows(Z + yp[None, :], gam)
+        else:
+
+            def N_(Z, yp, i):
+                return self._phi_rows(Z + yp[None, :], gam) + tb.defect_rows[i][None, :]
+
+        P = _dot(U, st.W_lin)
         EU, E2U = P[:, :D], P[:, D:]
-        Na = N_(E2U + _mm(Nu, st.Q_T), ym)
-        Nb = N_(E2U + _mm(Na, st.Q_T), ym)
-        Nc = N_(EU[:, : self.r] + _mm(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye)
+        Na = N_(E2U + _dot(Nu, st.Q_T), ym, i_mid)
+        Nb = N_(E2U + _dot(Na, st.Q_T), ym, i_mid)
+        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, i_end)
         Ns = jnp.concatenate([Nu, Na + Nb, Nc], axis=1)
-        U1 = EU + _mm(Ns, st.W_new)
-        return U1, N_(U1[:, : self.r], ye), (U, Ns)
+        U1 = EU + _dot(Ns, st.W_new)
+        return U1, N_(U1[:, : self.r], ye, i_end), (U, Ns)
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
@@ -1636,9 +1757,10 @@ class BatchEngine:
         Args:
             params: the scenario (traced).
             Y0: initial states, one column per run.
-            graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)`` (RK4 kernel).
+            graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)``; the
+                exponential kernel then computes each run's matrix functions here.
             tables: the exponential kernel's :meth:`prepare` output, to reuse across calls
-                (computed here when omitted).
+                (computed here when omitted; not with per-run ``graphs``).
 
         The block is padded with zero states to a multiple of :data:`SIMD_PAD` runs: a run
         in XLA:CPU's scalar remainder loop may be rounded differently (a multiply-add
@@ -1650,8 +1772,11 @@ class BatchEngine:
             raise ValueError(f"`Y0` must have shape (D, B) = ({self.D}, B), got {Y0.shape}")
         B = Y0.shape[1]
         if graphs is not None:
-            if self.integrator != "rk4":
-                raise ValueError("per-run `graphs` need the RK4 kernel (integrator='rk4')")
+            if tables is not None and self.integrator == "exp":
+                raise ValueError(
+                    "`tables` are one study's matrix functions; with per-run `graphs` the "
+                    "exponential kernel computes each run's own: pass tables=None"
+                )
             N = self.dims[0]
             graphs = jnp.asarray(graphs)
             if graphs.shape != (B, N + 1, N + 1):
@@ -1676,7 +1801,7 @@ class BatchEngine:
         params = params._replace(gamma=jnp.asarray(params.gamma, dtype))
 
         if self.integrator == "exp":
-            tb = self.prepare(params, dtype) if tables is None else tables
+            tb = self.prepare(params, dtype, graphs) if tables is None else tables
             N, n, _m, s = self.dims
             ne = N * n
 
@@ -1690,10 +1815,12 @@ class BatchEngine:
 
             def outputs(S, Ws, k=1):
                 # the two output groups of S (B, .) through the pair of maps Ws, (B, k, .)
-                return tuple(_mm(S, W).reshape(S.shape[0], k, -1) for W in Ws)
+                return tuple(_dot(S, W).reshape(S.shape[0], k, -1) for W in Ws)
 
-            U0 = X0
+            U0 = X0 if tb.y_shift is None else X0 - tb.y_shift[None, :]
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
+            if tb.defect_rows is not None:
+                Nu0 = Nu0 + tb.defect_rows[0][None, :]
             first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 

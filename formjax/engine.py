@@ -1159,7 +1159,7 @@ def expm(A):
     return jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, P)
 
 
-def _phi_functions(Mh, k=3, per_run=False):
+def _phi_functions(Mh, k=3):
     """``[exp(Mh), phi_1(Mh), .., phi_k(Mh)]`` by scaling and squaring of the phi functions
     themselves, on D x D matrices (traceable, differentiable like :func:`expm`).
 
@@ -1170,13 +1170,7 @@ def _phi_functions(Mh, k=3, per_run=False):
     products of D x D matrices, where the exponential of the ((k + 1) D)-square block matrix
     that holds the same functions costs (k + 1)^3 = 125 times more per product (k = 4):
     this is what makes the exponential kernel's per-study setup affordable at D in the
-    hundreds.
-
-    ``per_run``: the doublings as a while loop of ``s`` iterations instead of a masked loop
-    of :data:`_EXPM_MAX_SQUARINGS`: the same products, but vmapped over runs (per-run
-    graphs) a masked loop computes every doubling for every run, a while loop only up to
-    the batch's largest ``s`` (each run keeps its own ``s``, so its result does not depend
-    on the other runs)."""
+    hundreds."""
     D = Mh.shape[-1]
     dt = Mh.dtype
     norm = jnp.max(jnp.sum(jnp.abs(Mh), axis=-2))
@@ -1212,17 +1206,58 @@ def _phi_functions(Mh, k=3, per_run=False):
             out.append(acc * (0.5**j))
         return jnp.stack(out)
 
-    if per_run:
-        _, phis = jax.lax.while_loop(
-            lambda c: c[0] < s, lambda c: (c[0] + 1, double(c[1])), (jnp.zeros((), dt), phis)
-        )
-        return [phis[j] for j in range(k + 1)]
-
     def square(i, ps):
         return jax.lax.cond(i < s, double, lambda ps: ps, ps)
 
     phis = jax.lax.fori_loop(0, _EXPM_MAX_SQUARINGS, square, phis)
     return [phis[j] for j in range(k + 1)]
+
+
+def _phi_functions_at(M, taus, cols=None):
+    """``phi_0..3(tau M)`` for each tau, a list of lists ``[tau][k]`` of ``(D, D)``: the functions
+    of :func:`_phi_functions` for a matrix that differs per run (vmapped over runs).
+
+    One set of powers ``M^i`` serves every tau (``(tau M)^i = tau^i M^i``), and the scaling
+    ``s`` is chosen from ``alpha = max(||(tau M)^4||^(1/4), ||(tau M)^5||^(1/5))`` instead of
+    ``||tau M||_1``: the Taylor remainder beyond degree 14 is bounded by the same series in
+    alpha (Al-Mohy and Higham 2009, Theorem 4.2, degree 14 >= 4 * 3 - 1), and alpha is
+    often far smaller (strong coupling gains make M far from normal), so the doublings,
+    which dominate the cost, are fewer. The doublings run in a while loop of ``s``
+    iterations: vmapped, only up to the batch's largest ``s``, each run keeping its own
+    (its result does not depend on the other runs). ``cols``: phi_1..3 only on their first
+    ``cols`` columns (the doubling formula is column by column given the whole phi_0),
+    all that ETDRK4 needs of them (the nonlinear rows, :class:`ExpStep`)."""
+    dt = M.dtype
+    # lists of matrices, not stacked arrays: vmapped over runs, stacking and slicing the
+    # small matrices cost more than the products (measured)
+    Ps = [jnp.eye(M.shape[-1], dtype=dt)]
+    for _ in range(_EXPM_DEGREE):
+        Ps.append(_mm(M, Ps[-1]))  # M^0 .. M^14
+    n4, n5 = (jnp.max(jnp.sum(jnp.abs(Ps[i]), axis=-2)) for i in (4, 5))
+    coef = [[1.0 / math.factorial(i + j) for i in range(_EXPM_DEGREE + 1)] for j in range(4)]
+    out = []
+    for tau in taus:
+        alpha = tau * jnp.maximum(n4 ** (1 / 4), n5 ** (1 / 5))
+        s = jnp.clip(
+            jnp.ceil(jnp.log2(jnp.maximum(alpha, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS
+        )
+        x = tau / jnp.exp2(s)
+        # X^i = x^i M^i; highest powers first: the small terms summed before the large ones
+        scaled = [Ps[i] * (x**i) for i in range(_EXPM_DEGREE + 1)]
+        phis = []
+        for j in range(4):
+            part = scaled if j == 0 or cols is None else [P[:, :cols] for P in scaled]
+            acc = coef[j][_EXPM_DEGREE] * part[_EXPM_DEGREE]
+            for i in range(_EXPM_DEGREE - 1, -1, -1):
+                acc = acc + coef[j][i] * part[i]
+            phis.append(acc)
+        _, phis = jax.lax.while_loop(
+            lambda c, s=s: c[0] < s,
+            lambda c: (c[0] + 1, tuple(_double_phis(list(c[1])))),
+            (jnp.zeros((), dt), tuple(phis)),
+        )
+        out.append(list(phis))
+    return out
 
 
 def _double_phis(p):
@@ -1530,13 +1565,11 @@ class BatchEngine:
         """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
         trajectory as the particular solution (shared)."""
         o, sysm, r = self.options, self.system, self.r
-        taus = jnp.asarray(self._step_taus(), dtype)
+        taus = self._step_taus()
 
         def tables_of(adjacency):
             M, C = self._linear_maps(params._replace(graph=adjacency), dtype)
-            phis = jax.lax.map(
-                lambda tau: jnp.stack(_phi_functions(M * tau, k=3, per_run=True)), taus
-            )
+            phis = _phi_functions_at(M, taus, cols=r)
             return self._steps_from(M, C, phis), self._output_split(C)
 
         steps, C_T = jax.vmap(tables_of)(jnp.asarray(graphs, dtype))
@@ -1560,6 +1593,9 @@ class BatchEngine:
         )(t_obs).astype(dtype)
         gam = jnp.asarray(params.gamma, dtype)
         y0 = ystar(jnp.zeros((), dtype))
+        # materialised before the integration: without the barrier XLA moves parts of the
+        # per-run matrix functions into the time loop's body (measured 1.7x slower)
+        steps, C_T = jax.lax.optimization_barrier((steps, C_T))
         return ExpTables(steps, C_T, yp_rows, out_offset, gam, y0, defect_rows)
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
@@ -1596,7 +1632,7 @@ class BatchEngine:
             Ws = []
             for i in range(k_obs):
                 theta = (i + 1) / k_obs
-                f0, f1, f2, f3 = (p_dense[i, k] for k in range(4))
+                f0, f1, f2, f3 = (p_dense[i][k] for k in range(4))
                 th = theta * h
                 b1 = th * (f1 - 3 * theta * f2 + 4 * theta**2 * f3)
                 b2 = th * (2 * theta * f2 - 4 * theta**2 * f3)

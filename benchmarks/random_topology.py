@@ -67,7 +67,9 @@ def measure(system, params, options, initial, chunk, reps, seed=0):
 
 def _describe(o) -> str:
     a = o.accuracy
-    err = "not estimated" if a is None or np.isnan(a.estimated_error) else f"{a.estimated_error:.2g}"
+    err = (
+        "not estimated" if a is None or np.isnan(a.estimated_error) else f"{a.estimated_error:.2g}"
+    )
     return f"{o.integrator}, dt = {o.dt:g} s ({a.rule if a else '?'}, estimated error {err})"
 
 

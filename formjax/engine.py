@@ -1238,9 +1238,7 @@ def _phi_functions_at(M, taus, cols=None):
     out = []
     for tau in taus:
         alpha = tau * jnp.maximum(n4 ** (1 / 4), n5 ** (1 / 5))
-        s = jnp.clip(
-            jnp.ceil(jnp.log2(jnp.maximum(alpha, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS
-        )
+        s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(alpha, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS)
         x = tau / jnp.exp2(s)
         # X^i = x^i M^i; highest powers first: the small terms summed before the large ones
         scaled = [Ps[i] * (x**i) for i in range(_EXPM_DEGREE + 1)]
@@ -1588,9 +1586,9 @@ class BatchEngine:
         t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
         yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
         defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
-        out_offset = jax.vmap(
-            lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)])
-        )(t_obs).astype(dtype)
+        out_offset = jax.vmap(lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)]))(
+            t_obs
+        ).astype(dtype)
         gam = jnp.asarray(params.gamma, dtype)
         y0 = ystar(jnp.zeros((), dtype))
         # materialised before the integration: without the barrier XLA moves parts of the

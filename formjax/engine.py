@@ -1565,8 +1565,15 @@ class BatchEngine:
         o, sysm, r = self.options, self.system, self.r
         taus = self._step_taus()
 
+        D = self.D
+        z = jnp.zeros(D, dtype)
+
         def tables_of(adjacency):
-            M, C = self._linear_maps(params._replace(graph=adjacency), dtype)
+            # one Jacobian of the four affine maps together: the terms they share (z, the
+            # Laplacian's products) are formed once per run
+            maps = _affine_maps(sysm, params._replace(graph=adjacency))
+            J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
+            M, C = J[:D].astype(dtype), J[D:].astype(dtype)
             phis = _phi_functions_at(M, taus, cols=r)
             return self._steps_from(M, C, phis), self._output_split(C)
 

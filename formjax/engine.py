@@ -30,6 +30,16 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     grid between step ends: the scheme's exact dense output in a phase starting at t = 0,
     Hermite interpolation from the last three step ends after the start-up phase
     (``EngineOptions.dense_output``).
+
+    Per-run graphs (``graphs`` of :meth:`BatchEngine.run`: random topologies, random edge
+    weights): each run's matrix functions are computed inside the batched program (vmapped
+    over the graphs, :meth:`BatchEngine.prepare`) and the step's products are per run. The
+    particular solution is then the formation trajectory ``y* = (0, d(t), 0, 0)``
+    (:func:`formation_solution`), which solves the affine part for every graph (the
+    relative state z vanishes on it), so it is shared and costs nothing per run; ETDRK4
+    carries the homogeneous difference between two particular solutions exactly, so the
+    steps equal those of the shared path to round-off (with Hermite output inside the
+    steps, to the interpolation's error of that difference).
 ``"rk4"`` (explicit)
     Classical RK4. Up to ``RK4_DENSE_MAX_STATE`` states and one graph for all runs: on the
     dense linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the
@@ -364,7 +374,8 @@ class EngineOptions:
         dt: integrator step: ``obs_dt / k``, or (exponential integrator only) ``k obs_dt``
             dividing ``envelope_dt``. ``None`` chooses it by accuracy (:func:`choose_step`).
         integrator: ``"auto"`` (``"exp"`` when the stacked state has at most
-            :data:`EXP_MAX_STATE` entries and all runs share the graph, else ``"rk4"``),
+            :data:`EXP_MAX_STATE` entries, or :data:`EXP_PER_RUN_MAX_STATE` when every run
+            has its own graph, else ``"rk4"``),
             ``"exp"`` (ETDRK4 on the semilinear loop) or ``"rk4"`` (explicit, structured).
         rtol: target relative error of the ultimate bound for the step choice (1e-5).
         step: ``"accuracy"`` (default) or ``"stability"`` (RK4 only: the largest

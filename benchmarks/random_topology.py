@@ -10,11 +10,12 @@ initial states:
    inside the batched program).
 
 For each, the options are resolved first (the step choice's pilot, compiled and run, not
-timed), then the compiled chunk program (:func:`formjax.montecarlo.chunk_runner`) is run
-once to compile it and timed on ``--reps`` further chunks with other run ids (warm, compile
-excluded). Prints the integrator and step chosen for each (with the step choice's estimated
-error), runs/s and the ratio random / nominal, with the load average (the machine may be
-shared: compare the ratio, not the absolute numbers).
+timed) and the compiled chunk program (:func:`formjax.montecarlo.chunk_runner`) is run
+once to compile it; then ``--reps`` further chunks of each study, with other run ids, are
+timed interleaved (warm, compile excluded). Prints the integrator and step chosen for each
+(with the step choice's estimated error), runs/s (median over the reps) and the ratio
+random / nominal, with the load average (the machine may be shared: compare the ratio, not
+the absolute numbers).
 
 Run from a source checkout (float64; the script sets jax_enable_x64)::
 
@@ -49,20 +50,22 @@ def _load() -> str:
         return "n/a"
 
 
-def measure(system, params, options, initial, chunk, reps, seed=0):
-    """``(resolved options, runs/s, finite fraction)`` of warm chunks of ``chunk`` runs."""
+def prepare(system, params, options, initial, chunk, seed=0):
+    """Resolved options and the compiled chunk program (one chunk run, not timed)."""
     o = options.resolve(system, params, initial=initial, seed=seed)
     run = chunk_runner(system, o, initial, chunk)
     key = jax.random.PRNGKey(seed)
     jax.block_until_ready(run(params, key, _start(0)))  # compile
+    return o, run
+
+
+def time_chunk(run, params, chunk, index, seed=0):
+    """``(seconds, finite flags)`` of chunk ``index`` (warm)."""
+    key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
-    ok = []
-    for i in range(reps):
-        raw, _ = run(params, key, _start((i + 1) * chunk))
-        ok.append(np.asarray(raw.finite))
+    raw, _ = run(params, key, _start(index * chunk))
     jax.block_until_ready(raw)
-    wall = time.perf_counter() - t0
-    return o, reps * chunk / wall, float(np.mean(np.concatenate(ok)))
+    return time.perf_counter() - t0, np.asarray(raw.finite)
 
 
 def _describe(o) -> str:
@@ -99,15 +102,29 @@ def main(argv=None) -> None:
         f"paper example, {args.horizon:g} s horizon, chunks of {args.chunk} runs x {args.reps}, "
         f"{jax.default_backend()} ({len(jax.devices())} device), load {_load()}"
     )
+    # every study compiled first, then the timed chunks interleaved (study after study,
+    # rep after rep), so that a change of the machine's load falls on all of them alike
+    built = [(name, *prepare(system, params, o, init, args.chunk)) for name, init, o in studies]
+    secs = {name: [] for name, *_ in built}
+    fin = {name: [] for name, *_ in built}
+    for rep in range(args.reps):
+        for name, _o, run in built:
+            dt, ok = time_chunk(run, params, args.chunk, rep + 1)
+            secs[name].append(dt)
+            fin[name].append(ok)
     rates = {}
-    for name, initial, opts in studies:
-        o, rate, fin = measure(system, params, opts, initial, args.chunk, args.reps)
-        rates[name] = rate
-        print(f"  {name:22s} {rate:9.1f} runs/s  {_describe(o)}; finite {fin:.3f}")
-    base = rates["nominal"]
-    for name, rate in rates.items():
+    for name, o, _run in built:
+        rates[name] = args.chunk / float(np.median(secs[name]))
+        f = float(np.mean(np.concatenate(fin[name])))
+        print(f"  {name:22s} {rates[name]:9.1f} runs/s  {_describe(o)}; finite {f:.3f}")
+    base = np.asarray(secs["nominal"])
+    for name in rates:
         if name != "nominal":
-            print(f"  ratio {name} / nominal: {rate / base:.3f}")
+            per_rep = base / np.asarray(secs[name])
+            print(
+                f"  ratio {name} / nominal: {rates[name] / rates['nominal']:.3f} (median; "
+                f"per rep {', '.join(f'{r:.2f}' for r in per_rep)})"
+            )
     print(f"load after: {_load()}")
 
 

@@ -104,6 +104,11 @@ EXP_MAX_STATE = 512
 #: (:meth:`BatchEngine.prepare` with ``graphs``), which outgrows RK4's O(D^2) per step
 EXP_PER_RUN_MAX_STATE = 64
 
+#: the exponential kernel with per-run graphs integrates a block this many runs at a time
+#: (:meth:`BatchEngine.run`): each step reads every run's own matrices, which for larger
+#: blocks fall out of the cache
+PER_RUN_BLOCK = 256
+
 #: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
 #: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)
 RK4_DENSE_MAX_STATE = 400
@@ -1843,8 +1848,37 @@ class BatchEngine:
             if graphs is not None:
                 pad = jnp.broadcast_to(graphs[:1], (Bp - B, *graphs.shape[1:]))
                 graphs = jnp.concatenate([graphs, pad], axis=0)
-        out = self._run_padded(params, X0, graphs, tables)
+        blk = PER_RUN_BLOCK
+        if self.integrator == "exp" and graphs is not None and Bp > blk:
+            out = self._run_blocks(params, X0, graphs, blk)
+        else:
+            out = self._run_padded(params, X0, graphs, tables)
         return jax.tree_util.tree_map(lambda a: a[..., :B], out)
+
+    def _run_blocks(self, params, X0, graphs, blk):
+        """Per-run tables: the block integrated in balanced sub-blocks of at most about
+        ``blk`` runs (a multiple of 8), one after the other in the program, so that the
+        memory of the runs' matrix functions is bounded and the matrices read at every step
+        stay closer to the cache (a run's result does not depend on the runs beside it, so
+        neither on the sub-blocks)."""
+        Bp = X0.shape[0]
+        nb = -(-Bp // blk)
+        per = -(-Bp // nb)
+        blk = -(-per // SIMD_PAD) * SIMD_PAD  # balanced, a multiple of 8
+        extra = nb * blk - Bp
+        if extra:
+            X0 = jnp.concatenate([X0, jnp.zeros((extra, self.D), X0.dtype)], axis=0)
+            pad = jnp.broadcast_to(graphs[:1], (extra, *graphs.shape[1:]))
+            graphs = jnp.concatenate([graphs, pad], axis=0)
+        X0 = X0.reshape(nb, blk, self.D)
+        graphs = graphs.reshape(nb, blk, *graphs.shape[1:])
+        out = jax.lax.map(lambda xg: self._run_padded(params, xg[0], xg[1], None), (X0, graphs))
+
+        def join(a):  # (nb, ..., blk) -> (..., nb blk)
+            a = jnp.moveaxis(a, 0, -2)
+            return a.reshape(*a.shape[:-2], nb * blk)
+
+        return jax.tree_util.tree_map(join, out)
 
     def _run_padded(self, params, X0, graphs, tables):
         o = self.options

@@ -178,3 +178,19 @@ def test_integrator_choice_and_table_errors(paper):
     Y0, adj = _states(paper.system, 8), _graphs(8)
     with pytest.raises(ValueError, match="`tables` are one study's matrix functions"):
         eng.run(paper.params, Y0, adj, tables=tb)
+
+
+def test_per_run_blocks_do_not_change_a_run(paper, monkeypatch):
+    """A block of per-run graphs integrated in sub-blocks (three of 8, the last padded)
+    gives every run bitwise as in one block."""
+    import formjax.engine as engine
+
+    opts = EngineOptions(horizon=1.0, tail=0.5, warmup=0.5, dt=0.25, integrator="exp")
+    eng = BatchEngine(paper.system, opts)
+    Y0, adj = _states(paper.system, 20, seed=4), _graphs(20, seed=4)
+    whole = jax.jit(eng.run)(paper.params, Y0, adj)
+    monkeypatch.setattr(engine, "PER_RUN_BLOCK", 8)
+    split = jax.jit(eng.run)(paper.params, Y0, adj)
+    for name, a in whole._asdict().items():
+        if a is not None:
+            np.testing.assert_array_equal(getattr(split, name), a, err_msg=name)

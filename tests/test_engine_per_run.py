@@ -21,6 +21,7 @@ from formjax.engine import (
     _pilot_bounds,
     flatten_state,
     formation_solution,
+    linear_form,
     state_size,
     unflatten_state,
 )
@@ -194,3 +195,25 @@ def test_per_run_blocks_do_not_change_a_run(paper, monkeypatch):
     for name, a in whole._asdict().items():
         if a is not None:
             np.testing.assert_array_equal(getattr(split, name), a, err_msg=name)
+
+
+def test_per_run_phi_functions_match_scipy(paper):
+    """phi_0..3(tau M) of a random graph's M (the per-run scaling and column restriction)
+    against scipy's expm of the block matrix that holds them."""
+    import scipy.linalg
+
+    from formjax.engine import _phi_functions_at
+
+    adj = _graphs(1, seed=2)[0]
+    M = np.asarray(linear_form(paper.system, paper.params._replace(graph=adj)).M)
+    D, r = M.shape[0], 10
+    got = jax.jit(lambda M: _phi_functions_at(M, [0.025, 0.125], cols=r))(jnp.asarray(M))
+    for tau, phis in zip((0.025, 0.125), got, strict=True):
+        big = np.zeros((4 * D, 4 * D))
+        big[:D, :D] = tau * M
+        for k in range(3):
+            big[k * D : (k + 1) * D, (k + 1) * D : (k + 2) * D] = np.eye(D)
+        ex = scipy.linalg.expm(big)
+        refs = [ex[:D, :D]] + [ex[:D, k * D : (k + 1) * D][:, :r] for k in (1, 2, 3)]
+        for k, (a, b) in enumerate(zip(phis, refs, strict=True)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=k)

@@ -107,7 +107,7 @@ EXP_PER_RUN_MAX_STATE = 64
 #: the exponential kernel with per-run graphs integrates a block this many runs at a time
 #: (:meth:`BatchEngine.run`): each step reads every run's own matrices, which for larger
 #: blocks fall out of the cache
-PER_RUN_BLOCK = 256
+PER_RUN_BLOCK = 128
 
 #: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
 #: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_tuning.py [--runs 1000] [--linear dense|sparse]
+    python benchmarks/bench_tuning.py [--runs 1000]
 
 Prints the time of the loss alone, of value + gradient in each mode (after compilation,
 best of two), of one full `tune` step (optax update, NumPy re-synthesis and certificate,
@@ -43,18 +43,17 @@ def _timed(fn):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1000)
-    ap.add_argument("--linear", choices=("dense", "sparse"), default="dense")
     args = ap.parse_args()
     print(f"jax {jax.__version__}, load average {os.getloadavg()}")
     ex = paper_example()
-    obj = EmpiricalObjective(ex.system, runs=args.runs, options=EngineOptions(linear=args.linear))
+    obj = EmpiricalObjective(ex.system, runs=args.runs, options=EngineOptions())
     x = np.array([6.0, 0.03, 400.0, 1e-2])
     idx = (0, 1, 2)
     loss = jax.jit(lambda y: obj.loss_and_aux(y)[0])
     obj.value_and_grad(x, "forward", indices=idx)  # resolves dt and warms the synthesis
     _, t_first = _timed(lambda: loss(x))
     _, t_loss = _timed(lambda: loss(x))
-    print(f"{args.runs} runs, linear={args.linear}, dt={obj.dt}")
+    print(f"{args.runs} runs, dt={obj.dt}")
     print(f"loss only: first call {t_first:.1f} s, then {t_loss:.2f} s")
     for mode in ("forward", "reverse"):
         (val, grad, _), t_c = _timed(lambda m=mode: obj.value_and_grad(x, m, indices=idx))

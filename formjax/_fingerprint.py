@@ -37,7 +37,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["LIST_MAX", "describe", "formation_probe", "nonlinearity_probe"]
+__all__ = [
+    "LIST_MAX",
+    "describe",
+    "fingerprint",
+    "formation_probe",
+    "nonlinearity_probe",
+    "system_key",
+]
 
 #: arrays with more entries than this are described by their hash, not listed
 LIST_MAX = 4096
@@ -176,6 +183,27 @@ def describe(obj: Any) -> Any:
         {'function': 'jax.numpy:sin'}
     """
     return _describe(obj, frozenset(), 0)
+
+
+def fingerprint(obj: Any) -> str:
+    """SHA-256 of :func:`describe` ``(obj)``: equal for objects that compute alike, in any
+    process (a cache key that holds no identity).
+
+    Example:
+        >>> fingerprint((1, 2.5, "a")) == fingerprint([1, 2.5, "a"])
+        True
+    """
+    text = json.dumps(describe(obj), sort_keys=True, default=str, allow_nan=True)
+    return _sha256(text.encode())
+
+
+def system_key(system) -> str:
+    """What a compiled program of ``system`` (a :class:`~formjax.FormationSystem`) depends
+    on: :func:`fingerprint` of every field, and the nonlinearity's values on the probe
+    states (:func:`nonlinearity_probe`) as a guard. Two systems with one key share
+    compiled programs and step choices."""
+    probe = nonlinearity_probe(system.model.nonlinearity, system.model.n)
+    return _sha256(f"{fingerprint(system)}:{json.dumps(probe, sort_keys=True)}".encode())
 
 
 def _describe(obj: Any, seen: frozenset, depth: int) -> Any:

@@ -38,8 +38,9 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     derived from the vector field, agents' arrays with the runs last, the Laplacian an
     edge list with ``segment_sum``; its cost per run is linear in the number of edges.
 
-The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch of the
-study's own first runs, the largest step whose estimated relative error of the ultimate
+The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch (the
+first runs of seed 0, whatever the study's seed, so that the step, like the compiled
+program, is one per scenario), the largest step whose estimated relative error of the ultimate
 bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`) are kept as
 running values on the observation grid; trajectories are never stored except ``||e||``
 when requested.
@@ -57,6 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
 from .sampling import InitialConditions, graph_key
@@ -292,7 +294,7 @@ class StepChoice(NamedTuple):
         estimated_error: ``max_r |ub_r(dt) - ub_r(dt / 2)| / ub_r(dt / 2)`` over the pilot
             runs (an estimate of the error at dt, pessimistic by the order's factor: the
             error at dt / 2 is about 16 times smaller), NaN if not estimated.
-        pilot_runs: runs of the pilot batch (the study's first runs).
+        pilot_runs: runs of the pilot batch (the first runs of the pilot seed).
         tried: ``((dt, estimated_error), ...)`` in the order tried.
         note: why a candidate was rejected or why no estimate exists.
     """
@@ -390,7 +392,6 @@ class EngineOptions:
         laplacian: ``"auto"``, ``"dense"`` (contraction with the adjacency rows) or
             ``"sparse"`` (edge list + ``segment_sum``) for the RK4 network kernel's
             Laplacian; auto is sparse above :data:`SPARSE_MIN_FOLLOWERS` followers.
-        linear: kept for compatibility (``"sparse"`` or ``"dense"``); no effect.
         checkpoint: wrap each envelope block in ``jax.checkpoint`` (reverse mode memory).
         record_error_norm: also return ||e(t_j)|| on the whole observation grid (keep the
             batch small).
@@ -421,7 +422,6 @@ class EngineOptions:
     soft_temperature: float | None = None
     fast_sin: bool | None = None
     laplacian: str = "auto"
-    linear: str = "sparse"
     checkpoint: bool = False
     record_error_norm: bool = False
     accuracy: StepChoice | None = dataclasses.field(default=None, compare=False, repr=False)
@@ -448,7 +448,6 @@ class EngineOptions:
             ("integrator", ("auto", "exp", "rk4")),
             ("step", ("accuracy", "stability")),
             ("laplacian", ("auto", "dense", "sparse")),
-            ("linear", ("sparse", "dense")),
             ("dense_output", ("auto", "exact", "hermite")),
         ):
             if getattr(self, name) not in allowed:
@@ -570,9 +569,11 @@ class EngineOptions:
             system, params: the scenario (concrete params).
             check: check an explicit dt on the pilot batch (warns when its estimated error
                 exceeds ``rtol``); RK4 above ``safety`` times its stability limit raises.
-            initial: the study's :class:`~formjax.InitialConditions` (pilot runs are its
-                first runs); default the paper's distribution.
-            seed: the study's seed.
+            initial: the study's :class:`~formjax.InitialConditions` (the pilot runs are
+                drawn from it); default the paper's distribution.
+            seed: the pilot's seed: its runs are ``0 .. pilot_runs - 1`` of this seed
+                (:func:`formjax.run_study` uses 0 for every study, so the step does not
+                depend on the study's seed).
 
         Raises:
             StepSizeError: when no step meets ``rtol`` within ``max_steps`` steps per run.
@@ -823,7 +824,7 @@ def _pilot_program(system, o: EngineOptions):
         eng = BatchEngine(system, o)
         return jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
 
-    return _memo(_PILOT_FNS, system, (id(system), o), build)
+    return _memo(_PILOT_FNS, (system_key(system), o), build)
 
 
 def _pilot_bounds(system, params, o, dt, Y0, graphs):
@@ -874,31 +875,32 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
-def _memo(store: dict, system, key, build, limit: int = 64):
-    """``store[key]``, built by ``build()`` on a miss. Keys start with ``id(system)``; the
-    system itself is kept beside the value, so an id reused by a new object is a miss. The
-    store is emptied past ``limit`` entries."""
-    hit = store.get(key)
-    if hit is not None and hit[0] is system:
-        return hit[1]
+def _memo(store: dict, key, build, limit: int = 64):
+    """``store[key]``, built by ``build()`` on a miss; the store is emptied past ``limit``
+    entries. Keys hold what the value depends on (the system by :func:`system_key`), never
+    an object's identity, so an equal system built again is a hit."""
+    if key in store:
+        return store[key]
     out = build()
     if len(store) > limit:
         store.clear()
-    store[key] = (system, out)
+    store[key] = out
     return out
 
 
 def _cached(fn):
-    """Memoise a step choice per (system, options, params, initial, seed) in the process:
-    sweeps, resumed studies and repeated studies of one scenario pay for one pilot."""
+    """Memoise a step choice per (system, options, params, initial, pilot seed) in the
+    process, the system and the initial conditions by their fingerprints: sweeps, resumed
+    studies and repeated studies of one scenario pay for one pilot."""
 
     def wrapper(system, params, options, *, initial=None, seed=0):
-        key = (id(system), options, _digest(params), repr(initial), int(seed))
+        init = InitialConditions() if initial is None else initial
+        key = (system_key(system), options, _digest(params), fingerprint(init), int(seed))
 
         def build():
             return fn(system, params, options, initial=initial, seed=seed)
 
-        return _memo(_STEP_CACHE, system, key, build)
+        return _memo(_STEP_CACHE, key, build)
 
     wrapper.__doc__, wrapper.__name__ = fn.__doc__, fn.__name__
     return wrapper
@@ -908,8 +910,8 @@ def _cached(fn):
 def choose_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """The largest step whose estimated error of the ultimate bound is at most ``rtol``.
 
-    Step doubling on a pilot batch (the study's first ``pilot_runs`` runs, their own graphs
-    included): for each candidate h (largest first; for RK4 from its stability limit
+    Step doubling on a pilot batch (the first ``pilot_runs`` runs of ``seed``, their own
+    graphs included): for each candidate h (largest first; for RK4 from its stability limit
     down), the ultimate bounds at h and h / 2 give the estimate
     ``max_r |ub_r(h) - ub_r(h/2)| / ub_r(h/2)``, which accounts for everything that limits
     accuracy (the stiff linear modes, gamma's Lipschitz term, the forcing, the initial
@@ -1277,7 +1279,6 @@ class BatchEngine:
     Args:
         system: the static problem data (closed over: a constant of the compiled program).
         options: :class:`EngineOptions` with ``dt`` resolved (see ``EngineOptions.resolve``).
-        params: unused; kept for compatibility.
         on_block: progress hook, ``on_block(blocks_done, blocks_total)`` on the host.
         max_reports: call ``on_block`` at most this often per :meth:`run` (evenly spaced,
             always after the last block); None: after every envelope block.
@@ -1291,7 +1292,6 @@ class BatchEngine:
         self,
         system: FormationSystem,
         options: EngineOptions,
-        params=None,
         *,
         on_block: Callable[[int, int], None] | None = None,
         max_reports: int | None = None,

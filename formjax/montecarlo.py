@@ -4,8 +4,17 @@ A study integrates ``runs`` closed loops of one scenario (system + params) with 
 engine (:mod:`formjax.engine`). Run i starts from ``InitialConditions.sample(run_key(key,
 i))``, which is ``fold_in(key, i)`` for every id below 2^32 (:func:`run_key`), so a run's
 result depends only on (seed, i), never on the chunk size, the number of devices, the
-cluster or the order in which chunks finish. Run ids are 64-bit: the compiled chunk takes
+cluster or the order in which chunks finish. Run ids are 64-bit: the compiled program takes
 its first id as a ``(hi, lo)`` pair of uint32.
+
+A chunk (the unit of storage and of a cluster task) is integrated as a sequence of *blocks*
+of one compiled size, the last padded with the runs that follow it (computed, then
+dropped). The block size is a power of two times 8 x devices chosen from what determines
+the program (:func:`_block_size`: the state size, the memory, the devices), never from the
+run count, and the compiled program is cached by the study's fingerprint
+(:func:`formjax._fingerprint.system_key`, the options, the initial conditions, the
+dtypes, the devices): a second study of the scenario with another run count or seed
+compiles nothing.
 
 Every consumer goes through one loop over chunks (:func:`_execute`): :func:`run_study`,
 :func:`sweep`, :func:`study_columns` (held-out evaluation in :mod:`formjax.tuning`, the
@@ -45,7 +54,7 @@ import numpy as np
 
 from . import _io
 from ._checks import check_seed, warn_if_no_x64
-from ._fingerprint import describe, formation_probe, nonlinearity_probe
+from ._fingerprint import describe, fingerprint, formation_probe, nonlinearity_probe, system_key
 from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
 from ._version import __version__
 from .cluster import check_cluster, connect, map_chunks
@@ -58,6 +67,7 @@ from .engine import (
     _row_sum,
     exp_table_bytes,
     flatten_state,
+    state_size,
 )
 from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
@@ -94,7 +104,12 @@ __all__ = [
 ]
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+#: the most runs of one stored chunk (the default) and of one compiled block
 DEFAULT_CHUNK = 2048
+#: on the CPU, the state entries (runs x D) per device of one compiled block: XLA:CPU's
+#: throughput no longer grows past a few hundred runs of a small system, and a smaller
+#: block keeps the padding of a study's last block cheap
+CPU_BLOCK_ENTRIES = 8192
 # progress reports per chunk and device inside a chunk program (each is a host callback:
 # one per envelope block cost 40-60 % of a 10,000-run study's time on two devices)
 REPORTS_PER_CHUNK = 16
@@ -205,11 +220,42 @@ def summarize(
 
 
 def _chunk_size(runs: int, unit: int, largest: int = DEFAULT_CHUNK) -> int:
-    """Runs per chunk: as few chunks of at most ``largest`` runs as cover ``runs``, balanced,
-    rounded up to ``unit`` (8 runs x devices): 500 runs on one device give one chunk of 504."""
-    n_chunks = -(-runs // largest)
+    """Runs per chunk: as few chunks of at most ``max(largest, unit)`` runs as cover
+    ``runs``, balanced, rounded up to ``unit`` (the block): 500 runs in blocks of 256 give
+    one chunk of 512."""
+    n_chunks = -(-runs // max(largest, unit))
     per = -(-runs // n_chunks)
     return -(-per // unit) * unit
+
+
+_BLOCKS: dict = {}
+
+
+def _block_size(system, options, devices, key) -> int:
+    """Runs of the compiled block of a study: ``8 x devices x 2^k``, the largest that
+    stays within :data:`DEFAULT_CHUNK` runs, within :data:`CPU_BLOCK_ENTRIES` state entries
+    per device on the CPU, and within the memory (:func:`estimate_resources`). Chosen once
+    per program ``key`` in the process (a later change of the free memory does not
+    recompile), and independent of the run count."""
+    if key in _BLOCKS:
+        return _BLOCKS[key]
+    nd = len(devices)
+    per_device = DEFAULT_CHUNK
+    if devices[0].platform == "cpu":
+        per_device = max(SIMD_PAD, CPU_BLOCK_ENTRIES // state_size(system))
+    block = SIMD_PAD * nd
+    while (
+        2 * block <= max(DEFAULT_CHUNK, SIMD_PAD * nd)
+        and 2 * block <= per_device * nd
+        and not estimate_resources(
+            system, options, runs=2 * block, chunk=2 * block, devices=nd
+        ).problems()
+    ):
+        block *= 2
+    if len(_BLOCKS) > 64:
+        _BLOCKS.clear()
+    _BLOCKS[key] = block
+    return block
 
 
 _WARNED_DEVICES = False
@@ -348,33 +394,40 @@ class _BlockRelay:
 _RELAY = _BlockRelay()
 
 
-def _compiled_runner(system, options, initial, chunk, devices, params, relay=False):
-    """The chunk program compiled once per (system, options, initial, chunk, devices, relay).
+def _program_key(system, options, initial, params, devices) -> tuple:
+    """What a compiled chunk program depends on, by value: the system's fingerprint
+    (:func:`~formjax._fingerprint.system_key`), the options, the initial conditions'
+    fingerprint, the shapes and dtypes of the params, the devices. Never an object's
+    identity, the run count or the seed."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    signature = (str(tree), tuple((np.shape(v), str(jnp.asarray(v).dtype)) for v in leaves))
+    devs = tuple((d.platform, d.id) for d in devices)
+    return (system_key(system), options, fingerprint(initial), signature, devs)
+
+
+def _compiled_runner(system, options, initial, block, devices, params, relay=False, key=None):
+    """The program of one ``block`` of runs, compiled once per (:func:`_program_key`,
+    block, relay) in the process.
 
     ``relay``: the program reports each envelope block to :data:`_RELAY` (a host callback;
     only studies with a progress callback ask for it, because JAX's persistent compilation
     cache does not serve programs with host callbacks). Returns ``(compiled,
     compile_seconds)``; the seconds are 0 on a cache hit.
     """
-    key = (
-        id(system),
-        options,
-        tuple(dataclasses.astuple(initial)),
-        chunk,
-        tuple(d.id for d in devices),
-        bool(relay),
-    )
-    hit = _RUNNER_CACHE.get(key)
-    if hit is not None and hit[0] is system:
-        return hit[1], 0.0
+    if key is None:
+        key = _program_key(system, options, initial, params, devices)
+    full = (key, int(block), bool(relay))
+    hit = _RUNNER_CACHE.get(full)
+    if hit is not None:
+        return hit, 0.0
     t0 = time.perf_counter()
     hook = dict(on_block=_RELAY, max_reports=REPORTS_PER_CHUNK) if relay else {}
-    fn = chunk_runner(system, options, initial, chunk, devices, **hook)
+    fn = chunk_runner(system, options, initial, block, devices, **hook)
     compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
     dt = time.perf_counter() - t0
-    if len(_RUNNER_CACHE) > 8:
+    if len(_RUNNER_CACHE) > 16:
         _RUNNER_CACHE.clear()
-    _RUNNER_CACHE[key] = (system, compiled)
+    _RUNNER_CACHE[full] = compiled
     return compiled, dt
 
 
@@ -531,7 +584,8 @@ def _guard(est: ResourceEstimate, allow_large: bool) -> None:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Spec:
-    """Everything one chunk needs: shipped as is to a cluster worker."""
+    """Everything one chunk needs: shipped as is to a cluster worker. ``block``: runs of
+    the compiled program (a chunk is integrated as blocks, the last one padded)."""
 
     system: FormationSystem
     params: Params
@@ -540,6 +594,7 @@ class _Spec:
     chunk: int
     seed: int
     uncertainty: Any = None
+    block: int | None = None
 
     def compute(
         self, first: int, n: int, devices: Sequence[Any], relay: bool = False
@@ -550,12 +605,28 @@ class _Spec:
             spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
             return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
-        run_chunk, compile_s = _compiled_runner(
-            self.system, self.options, self.initial, self.chunk, devices, params, relay
+        pkey = _program_key(self.system, self.options, self.initial, params, devices)
+        block = self.block or _block_size(self.system, self.options, devices, pkey)
+        run_block, compile_s = _compiled_runner(
+            self.system, self.options, self.initial, block, devices, params, relay, pkey
         )
         key = jax.random.PRNGKey(self.seed)
-        raw, extra = run_chunk(params, key, _start(first))
-        return chunk_columns(raw, extra, self.options, first, n), compile_s
+        starts = range(first, first + n, block)
+        outer = _RELAY.target
+        outs = []
+        for j, b0 in enumerate(starts):
+            if relay and outer is not None:  # the block's share of the chunk's progress
+                _RELAY.target = lambda f, j=j: outer((j + f) / len(starts))
+            outs.append(run_block(params, key, _start(b0)))
+            if relay and outer is not None:
+                jax.block_until_ready(outs[-1])  # its reports have fired
+                _RELAY.target = outer
+        parts = [
+            chunk_columns(raw, extra, self.options, b0, min(block, first + n - b0))
+            for (raw, extra), b0 in zip(outs, starts, strict=True)
+        ]
+        cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return cols, compile_s
 
 
 def _execute(
@@ -638,13 +709,27 @@ def _round_chunk(chunk: int | None, n_devices: int, runs: int) -> int:
     return -(-min(int(chunk), int(runs)) // unit) * unit
 
 
+def _chunk_and_block(system, options, initial, params, devices, chunk, runs) -> tuple:
+    """``(chunk, block)`` of a study: the block from :func:`_block_size` (an explicit
+    ``chunk``, rounded up to 8 x devices, caps it); the default chunk is a multiple of the
+    block sized from the runs (:func:`_chunk_size`)."""
+    unit = SIMD_PAD * len(devices)
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    block = _block_size(
+        system, options, devices, _program_key(system, options, initial, params, devices)
+    )
+    if chunk is None:
+        return _chunk_size(runs, block), block
+    chunk = -(-int(chunk) // unit) * unit
+    return chunk, min(block, chunk)
+
+
 def study_columns(system: FormationSystem, params: Params, *, runs: int, **study) -> dict:
     """Per-run columns of ``runs`` runs, in memory: :func:`run_study`'s ``metrics``.
 
     Takes run_study's keywords (``seed``, ``initial``, ``options``, ``chunk``, ``devices``,
     ``allow_large``, ...) except ``out``; the same loop, keys and columns. An explicit dt
-    in ``options`` is used as given, without the accuracy check; a ``chunk`` above
-    ``runs`` is lowered to ``runs``.
+    in ``options`` is used as given, without the accuracy check.
     """
     if study.get("out") is not None:
         raise ValueError("`out`: study_columns keeps the columns in memory; use run_study(out=)")
@@ -652,9 +737,6 @@ def study_columns(system: FormationSystem, params: Params, *, runs: int, **study
     options = EngineOptions() if options is None else options
     if options.dt is not None:
         options = dataclasses.replace(options, check_dt=False)
-    chunk = study.get("chunk")
-    if isinstance(chunk, int | np.integer) and not isinstance(chunk, bool) and chunk > runs > 0:
-        study["chunk"] = int(runs)
     return run_study(system, params, runs=runs, options=options, **study).metrics
 
 
@@ -812,9 +894,14 @@ def run_study(
         seed: PRNG seed (-2^63 .. 2^63 - 1); run i uses ``run_key(PRNGKey(seed), i)``.
         initial: the initial-condition distribution (default: the paper's setting).
         options: engine options (default: 60 s horizon, 20 s tail, automatic dt).
-        chunk: runs per compiled chunk; default: sized from the runs and devices (at most
-            2048 runs, chunks balanced so none is mostly padding). Rounded up to a multiple
-            of 8 x devices.
+        chunk: runs per chunk (the unit of storage, of a cluster task and of a progress
+            report), rounded up to a multiple of 8 x devices; it also caps the compiled
+            block. Default: sized from the runs (at most 2048, balanced, a multiple of the
+            block). A chunk is integrated as blocks of one compiled size chosen per
+            scenario and devices, never from the run count (a power of two times 8 x
+            devices, at most 2048 runs, on the CPU about 8192 state entries per device,
+            within the memory), the last block padded: a study with another run count or
+            seed compiles nothing; the results do not depend on either size.
         devices: number of local devices to shard each chunk over, or a list of devices
             (default: all local devices; on a multi-core CPU with one XLA device a warning,
             once, gives the line that enables the others).
@@ -864,7 +951,7 @@ def run_study(
         initial.graphs.check_feasible()
     options = EngineOptions() if options is None else options
     dev_list = _device_list(devices)
-    chunk = _round_chunk(chunk, len(dev_list), runs)
+    chunk_arg, chunk = chunk, _round_chunk(chunk, len(dev_list), runs)
     if out is not None:
         out = os.fspath(out)
         if not out or (os.path.exists(out) and not os.path.isdir(out)):
@@ -880,11 +967,14 @@ def run_study(
     _guard(est, allow_large)
     check_horizon(system, params, options.horizon)
     check_true_exosystem(params.S_true, "params.S_true")
+    block = None
     if uncertainty is None:
-        options = options.resolve(system, params, initial=initial, seed=seed)
-        # the step is known now: the exponential kernel's tables, before compiling the chunk
+        # the pilot is seed 0's for every seed: one step choice per scenario
+        options = options.resolve(system, params, initial=initial)
+        chunk, block = _chunk_and_block(system, options, initial, params, dev_list, chunk_arg, runs)
+        # the step is known now: the exponential kernel's tables, before compiling a block
         est = estimate_resources(
-            system, options, runs=runs, chunk=chunk, devices=len(dev_list), out=out
+            system, options, runs=runs, chunk=block, devices=len(dev_list), out=out
         )
         _guard(est, allow_large)
     else:
@@ -894,9 +984,14 @@ def run_study(
     settings = None if settings is None else _io.to_jsonable(dict(settings))
     if settings is not None:
         manifest["settings"] = settings
-    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty)
+    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty, block)
     client, close_cluster = _open_cluster(cluster)
-    where = {"devices": len(dev_list), "chunk": chunk, "cluster": _cluster_name(client)}
+    where = {
+        "devices": len(dev_list),
+        "chunk": chunk,
+        "block": block,
+        "cluster": _cluster_name(client),
+    }
     try:
         if out is None:
             parts: list[dict] = []
@@ -1067,10 +1162,12 @@ def _traces(system, params, options, initial, seed, n):
     """||e(t_j)|| on the observation grid for runs 0..n-1, shape (n_obs + 1, n).
 
     The chunk program of the study itself (same keys, same per-run graphs), with the
-    error norm recorded."""
+    error norm recorded (compiled once per power of two of n)."""
     opts = dataclasses.replace(options, record_error_norm=True)
-    run = chunk_runner(system, opts, initial, _round_chunk(n, 1, n))
     params = jax.tree_util.tree_map(jnp.asarray, params)
+    size = SIMD_PAD * 2 ** math.ceil(math.log2(-(-n // SIMD_PAD)))
+    devices = [jax.local_devices()[0]]
+    run, _ = _compiled_runner(system, opts, initial, size, devices, params)
     raw, _ = run(params, jax.random.PRNGKey(seed), _start(0))
     en = np.asarray(raw.error_norm)[:, :n]
     return np.arange(en.shape[0]) * options.obs_dt, en

@@ -414,7 +414,9 @@ class _Study:
         base = _stability_rule(EngineOptions() if options is None else options)
         if self.uncertain:
             base = dataclasses.replace(base, integrator="rk4", check_dt=False)
-        self.base_options = dataclasses.replace(base, soft_temperature=None, record_error_norm=True)
+        self.base_options = dataclasses.replace(
+            base, soft_temperature=self.temperature, record_error_norm=False
+        )
         self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
         self.valid = self._valid_runs(system)
         # the uncertainty's numbers (they need only the plant's gamma), concrete
@@ -501,21 +503,6 @@ class _Study:
             return raw
         return self.engine(checkpoint).run(params, self.Y0 if Y0 is None else Y0)
 
-    def _soft_tail_max(self, error_norm):
-        """Log-mean-exp of ||e(t_j)|| over the tail window's grid points, per run.
-
-        Computed here from the recorded ``||e(t_j)||`` with ``logsumexp`` (whose
-        gradient is a softmax, finite everywhere) rather than from the engine's running
-        ``soft_bound``, whose reverse-mode gradient is NaN: before the tail it evaluates
-        ``exp(||e|| / T)`` = inf inside a ``where`` whose other branch is taken, and the
-        zero cotangent times inf gives NaN.
-        """
-        o = self.base_options
-        tail = error_norm[o.tail_start :]
-        T = self.temperature
-        n = tail.shape[0]
-        return T * (jax.nn.logsumexp(tail / T, axis=0) - math.log(n))
-
     def _statistic(self, v):
         return risk_statistic(
             v,
@@ -529,7 +516,7 @@ class _Study:
         """``(soft bound, control energy, finite, hard bound)`` of each valid training run."""
         raw = self.simulate(params, Y0, checkpoint)
         sel = jnp.asarray(self.valid)
-        soft = self._soft_tail_max(raw.error_norm)[sel]
+        soft = raw.soft_bound[sel]
         return soft, raw.control_energy[sel], raw.finite[sel], raw.ultimate_bound[sel]
 
     def risk_loss(self, params: Params, Y0=None, checkpoint: bool = False):
@@ -582,9 +569,7 @@ class EmpiricalObjective(_Chain, _Study):
         uncertainty: a :class:`~formjax.Uncertainty` (None: the nominal loop); saturation
             is refused (:func:`check_differentiable`).
         options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt; ``dt=None``
-            lets each design choose within the RK4 stability limit; ``linear="dense"``
-            compiles much faster than the default sparse form and suits tuning, where
-            bitwise batch invariance is not needed). ``soft_temperature`` and
+            lets each design choose within the RK4 stability limit). ``soft_temperature`` and
             ``record_error_norm`` are set by this class.
         temperature: T of the soft tail maximum (units of ||e||; default 1e-3).
         statistic: one of :data:`RISK_STATISTICS`; alpha: CVaR level in (0, 1);

@@ -471,6 +471,10 @@ def _raw(series, yT, options: EngineOptions) -> RawMetrics:
     env = jnp.max(ne[1:].reshape(-1, K), axis=1)
     env = env.at[0].max(ne[0])
     peak, peak_w = jnp.max(ne), jnp.max(nw)
+    soft = None
+    if options.soft_temperature is not None:  # the engine's log-mean-exp over the tail
+        T = options.soft_temperature
+        soft = T * (jax.nn.logsumexp(ne[j0:] / T) - math.log(ne.shape[0] - j0))
     finite = (
         jnp.all(jnp.isfinite(ne))
         & jnp.all(jnp.isfinite(nw))
@@ -489,7 +493,7 @@ def _raw(series, yT, options: EngineOptions) -> RawMetrics:
         control_energy=jnp.sum(0.5 * options.obs_dt * (uu[1:] + uu[:-1])),
         finite=finite,
         envelope=env,
-        soft_bound=None,
+        soft_bound=soft,
         error_norm=ne if options.record_error_norm else None,
     )
 

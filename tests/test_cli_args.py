@@ -6,6 +6,7 @@ happens before any JAX work, so a case takes milliseconds (the infeasible design
 """
 
 import argparse
+import dataclasses
 import os
 import re
 import subprocess
@@ -13,6 +14,7 @@ import subprocess
 import pytest
 
 from formjax.cli import COMMANDS, _args, build_parser, main
+from formjax.engine import EngineOptions
 
 BAD = {
     "paper": [
@@ -191,6 +193,15 @@ def test_bad_value_exits_2_with_one_line(cmd, argv, option, places, tmp_path, ca
 def test_every_command_is_covered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == set(BAD)
+
+
+def test_removed_linear_option_is_unknown(places, capsys):
+    """``--linear`` had no effect and is gone: argparse's own error, no engine option."""
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--linear", "dense"])
+    assert exc.value.code == 2
+    assert "unrecognized arguments: --linear dense" in capsys.readouterr().err
+    assert "linear" not in {f.name for f in dataclasses.fields(EngineOptions)}
 
 
 def _subparsers(parser=None, prefix=""):

@@ -54,9 +54,7 @@ def _resolve(command, args):
         return mc_cmd.resolve(args)
     if command == "tune":  # as formjax.cli.tune.run does
         ex = system_from_args(args, gamma=0.03)
-        opts = engine_options(
-            args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
-        )
+        opts = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail)
         return ex, opts
     return system_from_args(args), None
 

@@ -479,7 +479,7 @@ def test_stability_guard_and_automatic_dt(paper):
         (dict(integrator="exp", step="stability"), "`step` = 'stability' is RK4's rule"),
         (dict(rtol=0.0), "`rtol` must be a finite number > 0"),
         (dict(horizon=60.01), "`horizon` = 60.01 must be a positive integer multiple"),
-        (dict(linear="lu"), "`linear` must be one of 'sparse', 'dense'"),
+        (dict(laplacian="lu"), "`laplacian` must be one of 'auto', 'dense', 'sparse'"),
         (dict(horizon=-1.0), "`horizon` must be a finite number > 0"),
     ],
 )

@@ -118,7 +118,6 @@ def _bases(user_module: str) -> dict[str, dict]:
         "soft_temperature": 0.1,
         "fast_sin": False,
         "laplacian": "auto",
-        "linear": "sparse",
         "checkpoint": False,
         "record_error_norm": False,
     }

@@ -177,7 +177,7 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
         ex.params.observer_gain,
         runs=4,
         seed=5,
-        options=EngineOptions(horizon=4.0, tail=2.0, linear="dense"),
+        options=EngineOptions(horizon=4.0, tail=2.0),
     )
     x = np.array([6.0, 1.0])
     obj.ensure_dt(obj.params(x))

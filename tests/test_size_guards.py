@@ -5,6 +5,7 @@ from eig(L1) and small blocks; a large graph is an edge list in the manifest."""
 import copy
 import tomllib
 
+import jax
 import numpy as np
 import pytest
 
@@ -130,16 +131,30 @@ def test_step_choice_refuses_a_candidate_whose_tables_do_not_fit(paper, monkeypa
         eng.choose_step(paper.system, paper.params, opts)
 
 
-# --- the chunk never exceeds the runs -------------------------------------------------------
+# --- the compiled block: bounded, never sized from the runs ---------------------------------
 
 
-def test_chunk_is_lowered_to_the_runs(paper, monkeypatch):
-    """`--runs 16` used to integrate a 2,048-run chunk (the CLI's default --chunk)."""
+def test_compiled_block_is_bounded_and_independent_of_the_runs(paper, monkeypatch):
+    """`--runs 16` with the CLI's default --chunk 2048 compiles one block of the scenario's
+    size (a few hundred runs of the paper's 26 states on the CPU), not 2,048 runs."""
     import formjax.montecarlo as mc
-    from formjax.engine import EngineOptions
+    from formjax.engine import EngineOptions, state_size
 
-    assert mc._round_chunk(2048, 1, 16) == 16 and mc._round_chunk(2048, 2, 20) == 32
-    assert mc._round_chunk(24, 1, 40) == 24 and mc._round_chunk(None, 1, 500) == 504
+    assert mc._chunk_size(500, 256) == 512 and mc._chunk_size(10_000, 256) == 2048
+    assert mc._chunk_size(20, 8) == 24 and mc._chunk_size(5000, 8) == 1672
+    opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
+    dev = jax.local_devices()[:1]
+    blocks = {
+        mc._chunk_and_block(paper.system, opts, fj.InitialConditions(), paper.params, dev, c, r)
+        for c, r in [(None, 16), (None, 1000), (None, 10_000), (2048, 16), (2048, 5000)]
+    }
+    (block,) = {b for _, b in blocks}  # one compiled size whatever the runs and chunk
+    per_device = mc.CPU_BLOCK_ENTRIES // state_size(paper.system)
+    assert block % 8 == 0 and per_device / 2 < block <= per_device
+    # an explicit chunk below the block caps it (rounded up to 8 x devices)
+    assert mc._chunk_and_block(
+        paper.system, opts, fj.InitialConditions(), paper.params, dev, 20, 100
+    ) == (24, 24)
     built = []
 
     class Stop(Exception):
@@ -153,7 +168,7 @@ def test_chunk_is_lowered_to_the_runs(paper, monkeypatch):
     opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
     with pytest.raises(Stop):
         fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts, devices=1)
-    assert built == [16]
+    assert built == [block]
 
 
 def test_oversized_scenario_file_is_refused_before_parsing(monkeypatch):

@@ -32,7 +32,7 @@ POINTS = [
     np.array([6.5, 0.028, 450.0, 1e-2]),
     np.array([5.8, 0.032, 420.0, 1e-2]),
 ]
-SMALL = EngineOptions(horizon=4.0, tail=2.0, linear="dense")
+SMALL = EngineOptions(horizon=4.0, tail=2.0)
 
 
 @pytest.fixture(scope="module")

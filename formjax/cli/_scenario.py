@@ -92,12 +92,12 @@ def system_from_args(args, **paper_kw) -> ScenarioSetup:
     return ScenarioSetup(sc.system, sc.params, sc.initial, sc.options, sc)
 
 
-def engine_options(args, base, *, always: dict | None = None, **cli):
+def engine_options(args, base, **cli):
     """EngineOptions: ``base`` (the scenario's ``[engine]``, or the defaults) with the
-    command's flags ``cli`` (e.g. ``horizon=args.horizon``) applied where given, and
-    ``always`` applied in any case. Without a scenario every flag applies, which keeps the
-    paper path exactly as it was. With one, an option that was not typed takes the file's
-    (or the engine's default) value, and ``args`` is updated to it."""
+    command's flags ``cli`` (e.g. ``horizon=args.horizon``) applied where given. Without a
+    scenario every flag applies, which keeps the paper path exactly as it was. With one, an
+    option that was not typed takes the file's (or the engine's default) value, and
+    ``args`` is updated to it."""
     from ..engine import EngineOptions
 
     if getattr(args, "scenario", None) is None:
@@ -111,7 +111,6 @@ def engine_options(args, base, *, always: dict | None = None, **cli):
                     _from_file(args, k, getattr(resolved, k))
                 else:  # the engine's default, which may differ from the command's
                     setattr(args, k, getattr(resolved, k))
-    chosen.update(always or {})
     return EngineOptions(**chosen) if base is None else dataclasses.replace(base, **chosen)
 
 

@@ -85,9 +85,7 @@ def run(args) -> int:
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
-    options = engine_options(
-        args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
-    )
+    options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail)
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     start = _start_point(args, system, design_gamma)
     t0 = time.perf_counter()
@@ -312,7 +310,7 @@ def _run_sprocedure(args, ex, gamma) -> int:
         runs=args.heldout,
         seed=args.heldout_seed,
         initial=ex.initial,
-        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
+        options=EngineOptions(horizon=args.horizon, tail=args.tail),
     )
     for name in held.names:
         st = held.stats[name]

@@ -15,10 +15,11 @@
 #   (we simulate disturbances at other frequencies, S_true != S);
 # * the graph: a random digraph with three times as many followers.
 #
-# The runs go through formjax's batched fixed-step engine (RK4, many runs side by side
-# in one compiled program); run i always starts from `fold_in(PRNGKey(seed), i)`, so
-# any run can be reproduced alone and the results do not depend on how the runs are
-# chunked. Default sizes take about a minute on a two-core CPU;
+# The runs go through formjax's batched fixed-step engine (many runs side by side in one
+# compiled program; for networks of this size its exponential integrator, which treats the
+# stiff linear part exactly, and RK4 for large ones); run i always starts from
+# `fold_in(PRNGKey(seed), i)`, so any run can be reproduced alone and the results do not
+# depend on how the runs are chunked. Default sizes take about a minute on a two-core CPU;
 # `FORMJAX_NOTEBOOK_SMALL=1` shrinks every size.
 
 # %% [markdown]
@@ -98,7 +99,8 @@ s = study.summary
 ub = s["metrics"]["ultimate_bound"]
 print(
     f"{RUNS} runs in {time.perf_counter() - t0:.1f} s (compile {s['timing']['compile_s']:.1f} s, "
-    f"{s['timing']['runs_per_s']:.0f} runs/s, RK4 dt = {s['dt']:g} s)"
+    f"{s['timing']['runs_per_s']:.0f} runs/s, {study.options.integrator} integrator, "
+    f"dt = {s['dt']:g} s)"
 )
 print(f"failed: {s['failures']}, unsettled: {s['unsettled']}")
 print(
@@ -291,11 +293,12 @@ study_big = fj.run_study(
     runs=GRAPH_RUNS,
     seed=0,
     chunk=CHUNK,
-    options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense", **STEP),
+    options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, **STEP),
 )
 sb = study_big.summary
 print(
-    f"{GRAPH_RUNS} runs in {time.perf_counter() - t0:.1f} s (RK4 dt = {sb['dt']:g} s), "
+    f"{GRAPH_RUNS} runs in {time.perf_counter() - t0:.1f} s "
+    f"({study_big.options.integrator} integrator, dt = {sb['dt']:g} s), "
     f"failed: {sb['failures']}, unsettled: {sb['unsettled']}"
 )
 ubb = sb["metrics"]["ultimate_bound"]
@@ -309,7 +312,7 @@ print(
 # The larger network also converges in every run. Its stacked bound is larger, mainly
 # because there are more followers: divided by sqrt(N) it is comparable to the paper's
 # graph. The error system's fastest mode is faster here (larger Laplacian eigenvalues
-# times a larger c), which forces a smaller RK4 step.
+# times a larger c), which forces a smaller step.
 #
 # The figure below collects the study: the distribution of the ultimate bound against
 # its certificate, and the two sensitivities.

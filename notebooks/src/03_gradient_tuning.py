@@ -80,7 +80,7 @@ print(
 # %%
 ex = fj.paper_example()  # the plant: gamma = 0.03, the paper's Q
 system = ex.system
-options = fj.EngineOptions(horizon=HORIZON, tail=TAIL, linear="dense")
+options = fj.EngineOptions(horizon=HORIZON, tail=TAIL)
 objective = fj.EmpiricalObjective(
     system, design_gamma=0.005, runs=RUNS, seed=0, options=options, energy_weight=1e-8
 )

@@ -394,15 +394,17 @@ class _BlockRelay:
 _RELAY = _BlockRelay()
 
 
-def _program_key(system, options, initial, params, devices) -> tuple:
+def _program_key(system, options, initial, params, devices, scenario=None) -> tuple:
     """What a compiled chunk program depends on, by value: the system's fingerprint
-    (:func:`~formjax._fingerprint.system_key`), the options, the initial conditions'
-    fingerprint, the shapes and dtypes of the params, the devices. Never an object's
-    identity, the run count or the seed."""
+    (:func:`~formjax._fingerprint.system_key`) and the initial conditions' (``scenario``:
+    the pair, computed once per study), the options, the shapes and dtypes of the params,
+    the devices. Never an object's identity, the run count or the seed."""
+    if scenario is None:
+        scenario = (system_key(system), fingerprint(initial))
     leaves, tree = jax.tree_util.tree_flatten(params)
     signature = (str(tree), tuple((np.shape(v), str(jnp.asarray(v).dtype)) for v in leaves))
     devs = tuple((d.platform, d.id) for d in devices)
-    return (system_key(system), options, fingerprint(initial), signature, devs)
+    return (*scenario, options, signature, devs)
 
 
 def _compiled_runner(system, options, initial, block, devices, params, relay=False, key=None):
@@ -595,6 +597,7 @@ class _Spec:
     seed: int
     uncertainty: Any = None
     block: int | None = None
+    scenario: tuple[str, str] | None = None  # (system_key, initial's fingerprint)
 
     def compute(
         self, first: int, n: int, devices: Sequence[Any], relay: bool = False
@@ -605,7 +608,7 @@ class _Spec:
             spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
             return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
-        pkey = _program_key(self.system, self.options, self.initial, params, devices)
+        pkey = _program_key(self.system, self.options, self.initial, params, devices, self.scenario)
         block = self.block or _block_size(self.system, self.options, devices, pkey)
         run_block, compile_s = _compiled_runner(
             self.system, self.options, self.initial, block, devices, params, relay, pkey
@@ -709,15 +712,16 @@ def _round_chunk(chunk: int | None, n_devices: int, runs: int) -> int:
     return -(-min(int(chunk), int(runs)) // unit) * unit
 
 
-def _chunk_and_block(system, options, initial, params, devices, chunk, runs) -> tuple:
+def _chunk_and_block(
+    system, options, initial, params, devices, chunk, runs, scenario=None
+) -> tuple:
     """``(chunk, block)`` of a study: the block from :func:`_block_size` (an explicit
     ``chunk``, rounded up to 8 x devices, caps it); the default chunk is a multiple of the
     block sized from the runs (:func:`_chunk_size`)."""
     unit = SIMD_PAD * len(devices)
     params = jax.tree_util.tree_map(jnp.asarray, params)
-    block = _block_size(
-        system, options, devices, _program_key(system, options, initial, params, devices)
-    )
+    key = _program_key(system, options, initial, params, devices, scenario)
+    block = _block_size(system, options, devices, key)
     if chunk is None:
         return _chunk_size(runs, block), block
     chunk = -(-int(chunk) // unit) * unit
@@ -967,11 +971,14 @@ def run_study(
     _guard(est, allow_large)
     check_horizon(system, params, options.horizon)
     check_true_exosystem(params.S_true, "params.S_true")
-    block = None
+    block = scenario = None
     if uncertainty is None:
         # the pilot is seed 0's for every seed: one step choice per scenario
         options = options.resolve(system, params, initial=initial)
-        chunk, block = _chunk_and_block(system, options, initial, params, dev_list, chunk_arg, runs)
+        scenario = (system_key(system), fingerprint(initial))
+        chunk, block = _chunk_and_block(
+            system, options, initial, params, dev_list, chunk_arg, runs, scenario
+        )
         # the step is known now: the exponential kernel's tables, before compiling a block
         est = estimate_resources(
             system, options, runs=runs, chunk=block, devices=len(dev_list), out=out
@@ -984,7 +991,7 @@ def run_study(
     settings = None if settings is None else _io.to_jsonable(dict(settings))
     if settings is not None:
         manifest["settings"] = settings
-    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty, block)
+    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty, block, scenario)
     client, close_cluster = _open_cluster(cluster)
     where = {
         "devices": len(dev_list),

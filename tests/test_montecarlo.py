@@ -72,6 +72,26 @@ def test_chunked_equals_unchunked_and_direct_engine(paper, reference):
     assert reference.metrics["run"].tolist() == list(range(RUNS))
 
 
+def test_odd_run_counts_in_padded_blocks_reuse_one_program(paper, reference, monkeypatch):
+    """A chunk is integrated as blocks of one compiled size, the last one padded: 37 and
+    21 runs (other seeds, an equal system built again) reuse the reference's program of
+    16-run blocks, compile nothing and give the reference's runs bit for bit."""
+    import formjax.engine as fe
+    import formjax.montecarlo as mc
+
+    monkeypatch.setattr(mc, "_BLOCKS", {})  # the block size is chosen again ...
+    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))  # ... as 16
+    odd = run_study(paper.system, paper.params, runs=37, seed=3, options=SHORT)
+    t = odd.summary["timing"]
+    assert (t["chunk"], t["block"], t["compile_s"]) == (48, 16, 0.0)  # 3 blocks, 11 padded
+    _same_runs({k: v[:37] for k, v in reference.metrics.items()}, odd.metrics)
+    again = formjax.paper_example()  # a new object with the same fingerprint
+    assert again.system is not paper.system
+    other = run_study(again.system, again.params, runs=21, seed=11, options=SHORT)
+    assert other.summary["timing"]["compile_s"] == 0.0
+    assert other.metrics["run"].tolist() == list(range(21))
+
+
 def test_two_devices_equal_one_device(reference, tmp_path):
     code = (
         "import jax\njax.config.update('jax_num_cpu_devices', 2)\n"
@@ -89,9 +109,15 @@ np.savez(sys.argv[1], **r.metrics)
     _same_runs(reference.metrics, two)
 
 
-def test_progress_moves_within_a_chunk(paper, reference):
-    """The bar moves while a chunk computes (the engine reports each envelope block), and
-    the runs are those of the study without a progress callback."""
+def test_progress_moves_within_a_chunk(paper, reference, monkeypatch):
+    """The bar moves while a chunk computes (the engine reports each envelope block of
+    each compiled block: here one chunk of three 16-run blocks), and the runs are those
+    of the study without a progress callback."""
+    import formjax.engine as fe
+    import formjax.montecarlo as mc
+
+    monkeypatch.setattr(mc, "_BLOCKS", {})
+    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))
     calls = []
     res = run_study(
         paper.system,
@@ -99,13 +125,15 @@ def test_progress_moves_within_a_chunk(paper, reference):
         runs=RUNS,
         seed=3,
         options=SHORT,
-        chunk=16,
+        chunk=48,
         progress=lambda done, total, s: calls.append((done, total)),
     )
+    assert (res.summary["timing"]["chunk"], res.summary["timing"]["block"]) == (48, 16)
     done = [d for d, _ in calls]
     assert all(t == RUNS for _, t in calls)
     assert done == sorted(done) and done[-1] == RUNS
-    assert any(d % 16 and d < RUNS for d in done), f"no report inside a chunk: {done}"
+    inside = {d for d in done if 0 < d < RUNS}
+    assert any(d < 14 for d in inside) and any(d > 27 for d in inside), done  # every block
     _same_runs(res.metrics, reference.metrics)
 
 

@@ -4,12 +4,14 @@
                                     [--horizon 60] [--rate-runs 2048]
 
 In one process, on the paper's example: a first (cold) 64-run call compiles and pilots;
-then one call per run count, each with a new seed, is timed. Each call's time outside the
-runs themselves is its wall time minus ``runs / rate``, where ``rate`` is the steady-state
-runs/s of the engine measured last, on a repeat of ``--rate-runs`` runs whose program is
-already compiled: the loop over its chunks alone, as ``run_study`` times it. The padding of
-a chunk therefore counts as time outside the runs. The table also shows the compile seconds
-that ``run_study`` reports and its chunk size.
+then one call per run count, each with a new seed, is timed. For each call the table gives
+its wall time, the time of its loop over chunks as ``run_study`` times it (integration,
+padding included, compilation excluded), the time outside that loop (``wall - loop``: step
+choice, compilation, fingerprints, summary), the runs computed as padding and their time at
+the steady-state rate, and "outside the runs": ``wall - runs / rate``, everything but the
+runs asked for. The steady-state rate is measured last, the best of two repeats of
+``--rate-runs`` runs whose program is compiled (their loop only); on a loaded machine the
+rate moves between calls, so "outside the runs" can come out negative.
 
 Prints a table with the load average; on a shared machine the figures are noisy.
 """
@@ -65,13 +67,21 @@ def main(argv=None) -> int:
         "their integration loop only)"
     )
     print()
-    print("| runs | seed | wall (s) | runs/rate (s) | outside runs (s) | compile_s | chunk |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print(
+        "| runs | seed | wall (s) | loop (s) | outside loop (s) | compile_s | padded runs "
+        "(s at rate) | outside the runs (s) | chunk | block |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for runs, seed, wall, t in rows:
-        inside = runs / rate
+        block = t.get("block") or t["chunk"]  # main's studies: the chunk is the program
+        n_chunks = -(-runs // t["chunk"])
+        last = runs - (n_chunks - 1) * t["chunk"]
+        padded = (n_chunks - 1) * (-(-t["chunk"] // block) * block - t["chunk"])
+        padded += -(-last // block) * block - last
         print(
-            f"| {runs:,} | {seed} | {wall:.2f} | {inside:.2f} | {wall - inside:.2f} | "
-            f"{t['compile_s']:.2f} | {t.get('chunk', '?')} |"
+            f"| {runs:,} | {seed} | {wall:.2f} | {t['wall_s']:.2f} | {wall - t['wall_s']:.2f} | "
+            f"{t['compile_s']:.2f} | {padded} ({padded / rate:.2f}) | {wall - runs / rate:.2f} | "
+            f"{t['chunk']} | {t.get('block', '-')} |"
         )
     load = os.getloadavg()
     print(f"\nload average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")

@@ -40,10 +40,10 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
 
 The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch (the
 first runs of seed 0, whatever the study's seed, so that the step, like the compiled
-program, is one per scenario), the largest step whose estimated relative error of the ultimate
-bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`) are kept as
-running values on the observation grid; trajectories are never stored except ``||e||``
-when requested.
+program, is one per scenario), the largest step whose estimated relative error of the
+ultimate bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`)
+are kept as running values on the observation grid; trajectories are never stored except
+``||e||`` when requested.
 """
 
 from __future__ import annotations

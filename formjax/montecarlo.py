@@ -896,6 +896,8 @@ def run_study(
         system, params: the scenario (params are traced: no recompilation between studies).
         runs: number of runs (1 .. 2^63 - 1).
         seed: PRNG seed (-2^63 .. 2^63 - 1); run i uses ``run_key(PRNGKey(seed), i)``.
+            The step choice's pilot runs are seed 0's whatever the seed (one step per
+            scenario, chosen once per process).
         initial: the initial-condition distribution (default: the paper's setting).
         options: engine options (default: 60 s horizon, 20 s tail, automatic dt).
         chunk: runs per chunk (the unit of storage, of a cluster task and of a progress

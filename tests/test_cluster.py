@@ -63,9 +63,9 @@ def test_worker_refuses_other_software():
 
 # one separate process with two CPU devices, started when the first test needs it and run
 # while the cluster works: the study stored by one process (chunks of 264 runs, one
-# device, M = 264 rows in every product), and the same runs in one chunk on two devices, 1032
-# rows per device (from 512 rows on, XLA:CPU's reduce rounded rows differently); a chunk
-# asked above the runs is lowered to them (rounded up to 8 x devices)
+# device, in compiled blocks of 256 runs), and the same runs in one chunk on two devices, in
+# compiled blocks of 2048 runs (the CPU's block size raised to the most), 1024 rows per
+# device (from 512 rows on, XLA:CPU's reduce rounded rows differently)
 ONE_PROCESS = """
 import sys
 import jax
@@ -73,6 +73,7 @@ jax.config.update("jax_num_cpu_devices", 2)
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 import formjax
+import formjax.montecarlo as mc
 from formjax.engine import EngineOptions
 from formjax.montecarlo import run_study
 ex = formjax.paper_example()
@@ -80,8 +81,9 @@ SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 assert len(jax.local_devices()) == 2
 kw = dict(runs=int(sys.argv[2]), seed=5, options=SHORT)
 run_study(ex.system, ex.params, out=sys.argv[1] + "/one", chunk=264, devices=1, **kw)
+mc.CPU_BLOCK_ENTRIES = 1 << 20
 r = run_study(ex.system, ex.params, chunk=2 * kw["runs"], devices=2, **kw)
-assert r.summary["timing"]["chunk"] == -(-kw["runs"] // 16) * 16
+assert (r.summary["timing"]["chunk"], r.summary["timing"]["block"]) == (2 * kw["runs"], 2048)
 np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)
 """
 RUNS, CHUNK = 2056, 264
@@ -160,8 +162,9 @@ def test_killed_worker_study_completes_and_equals_one_process(paper, tmp_path, o
 
 
 def test_bitwise_across_chunk_sizes_and_devices_at_study_sizes(one_process):
-    """2056 runs in one chunk of 1032 runs per device on two devices equal the chunks of
-    264 runs on one device (the last one partly padding), bit for bit in every column."""
+    """2056 runs in one chunk of two 2048-run blocks (1024 runs per device) on two devices
+    equal the chunks of 264 runs in 256-run blocks on one device (the last ones partly
+    padding), bit for bit in every column."""
     ref = one_process()
     _, one = load_study(ref / "one")
     two = dict(np.load(ref / "two_devices.npz"))

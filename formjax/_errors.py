@@ -94,3 +94,13 @@ class UnstableLoopWarning(UserWarning):
 
 class PrecisionWarning(UserWarning):
     """formjax computes in float32 because JAX's x64 mode is off."""
+
+
+def saturation_refusal(u_max: float) -> str:
+    """Why gradient tuning refuses actuator saturation (one line; pure Python, so the CLI
+    can refuse a scenario with ``u_max`` before importing JAX)."""
+    return (
+        f"`uncertainty.u_max` = {u_max:g}: gradient tuning cannot differentiate through "
+        "actuator saturation (clip has no derivative where the input saturates); tune "
+        "without u_max and check the saturated loop with `formjax montecarlo`"
+    )

@@ -80,7 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import positive_scalar
-from ._errors import InfeasibleLMIError, OutOfRangeError
+from ._errors import InfeasibleLMIError, OutOfRangeError, saturation_refusal
 from .design import SProcedureDesign, sprocedure_design
 from .dynamics import FormationSystem, Params
 from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
@@ -358,11 +358,7 @@ def check_differentiable(uncertainty) -> None:
             f"`uncertainty` must be a formjax.Uncertainty or None, got {type(uncertainty).__name__}"
         )
     if math.isfinite(uncertainty.u_max):
-        raise ValueError(
-            f"`uncertainty.u_max` = {uncertainty.u_max:g}: gradient tuning cannot differentiate "
-            "through actuator saturation (clip has no derivative where the input saturates); "
-            "tune without u_max and check the saturated loop with `formjax montecarlo`"
-        )
+        raise ValueError(saturation_refusal(uncertainty.u_max))
 
 
 class _Study:
@@ -484,19 +480,25 @@ class _Study:
             self._engines[checkpoint] = BatchEngine(self.system, opts)
         return self._engines[checkpoint]
 
-    def _uncertain_fn(self, params):
-        if "uncertain" not in self._engines:
+    def _uncertain_fn(self, checkpoint: bool = False):
+        key = ("uncertain", bool(checkpoint))
+        if key not in self._engines:
             if self.dt is None:
                 raise RuntimeError("call ensure_dt(params) before using the engine")
-            opts = dataclasses.replace(self.base_options, dt=self.dt)
+            opts = dataclasses.replace(self.base_options, dt=self.dt, checkpoint=bool(checkpoint))
             fn = _chunk_fn(self.system, opts, self.initial, self._unc, self.runs)
-            self._engines["uncertain"] = (fn, self._values)
-        return self._engines["uncertain"]
+            self._engines[key] = (fn, self._values)
+        return self._engines[key]
 
     def simulate(self, params: Params, Y0=None, checkpoint: bool = False):
-        """RawMetrics of the training runs (the uncertain kernel ignores ``Y0``)."""
+        """RawMetrics of the training runs (the uncertain kernel ignores ``Y0``).
+
+        ``checkpoint``: rematerialise the time loop's blocks (static engine: envelope
+        blocks; uncertain kernel: observation intervals) so reverse mode stores one carry
+        per block.
+        """
         if self.uncertain:
-            fn, values = self._uncertain_fn(params)
+            fn, values = self._uncertain_fn(checkpoint)
             raw, _ = fn(params, values, jax.random.PRNGKey(self.seed), _start(0))
             return raw
         return self.engine(checkpoint).run(params, self.Y0 if Y0 is None else Y0)

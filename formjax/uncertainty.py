@@ -404,11 +404,12 @@ class _Static(NamedTuple):
     r: int  # Brownian sub-increments per step
     h: float
     noisy: bool
+    checkpoint: bool = False  # rematerialise each observation interval (reverse mode)
 
 
 def _static(options: EngineOptions, unc: Uncertainty, r: int = 1) -> _Static:
     k = options.steps_per_obs()
-    return _Static(options.n_obs, k, r, options.obs_dt / k, unc.noisy)
+    return _Static(options.n_obs, k, r, options.obs_dt / k, unc.noisy, bool(options.checkpoint))
 
 
 def _increments(real: Realisation, st: _Static, j, shape):
@@ -456,7 +457,10 @@ def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
     loop0 = _Loop(system, params, real, real.adjacency)
     first = norms(0.0, y0, loop0)
     up0 = jnp.ones(real.adjacency.shape, bool)
-    (yT, _), (rest, down, heard) = jax.lax.scan(interval, (y0, up0), jnp.arange(st.n_obs))
+    # with checkpoint, reverse mode keeps only each interval's carry and recomputes the
+    # interval's steps on the way back (memory O(n_obs), not O(n_obs * k * stages))
+    body = jax.checkpoint(interval) if st.checkpoint else interval
+    (yT, _), (rest, down, heard) = jax.lax.scan(body, (y0, up0), jnp.arange(st.n_obs))
     series = tuple(jnp.concatenate([a[None], b]) for a, b in zip(first, rest, strict=True))
     return series, yT, jnp.mean(down), heard
 

@@ -229,3 +229,21 @@ def test_cli_refuses_bad_robust_input_with_exit_2(tmp_path, capsys, extra, unc, 
     assert len(err) == 1 and match in err[0], err
     assert "ignores the scenario's [uncertainty]" not in err[0]
     assert not out.exists()  # nothing written
+
+
+def test_cli_refuses_saturation_before_the_scenario_is_built(tmp_path, capsys, monkeypatch):
+    from formjax.cli import main
+    from formjax.cli import tune as tune_cmd
+
+    def built(*a, **k):
+        raise AssertionError("the scenario was built before the saturation refusal")
+
+    monkeypatch.setattr(tune_cmd, "system_from_args", built)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--scenario", _scenario(tmp_path, "u_max = 5.0"), "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "argument --scenario: [uncertainty]: `uncertainty.u_max` = 5" in err[0]
+    assert "cannot differentiate through actuator saturation" in err[0]
+    assert not out.exists()

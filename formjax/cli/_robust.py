@@ -23,6 +23,35 @@ def applies(setup) -> bool:
     return sc is not None and (getattr(sc, "uncertainty", None) is not None or graphs is not None)
 
 
+def precheck(args) -> None:
+    """Refuse a saturated ``[uncertainty]`` from the file's text alone (pure Python).
+
+    Runs before the scenario is built and before JAX is imported, so this refusal costs
+    no computation. Anything the text does not settle (a packaged scenario name, a file
+    that does not parse, a ``u_max`` that is not a number) is left to the full load and
+    :func:`check`.
+    """
+    import math
+    import os
+    import tomllib
+
+    from .._errors import saturation_refusal
+
+    path = getattr(args, "scenario", None)
+    if path is None or not os.path.isfile(path):
+        return
+    try:
+        with open(path, "rb") as f:
+            source = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return
+    table = source.get("uncertainty")
+    u_max = table.get("u_max") if isinstance(table, dict) else None
+    if isinstance(u_max, int | float) and not isinstance(u_max, bool) and math.isfinite(u_max):
+        if u_max > 0 and getattr(args, "mode", "empirical") == "empirical":
+            raise _args.ArgError("--scenario", f"[uncertainty]: {saturation_refusal(u_max)}")
+
+
 def check(args, setup) -> None:
     """Refusals that need the scenario (before anything is computed)."""
     from ..tuning import check_differentiable

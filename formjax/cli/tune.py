@@ -67,6 +67,7 @@ def _record_line(t0):
 
 def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
+    _robust.precheck(args)  # a saturated [uncertainty]: refused before JAX is imported
     from .._io import write_json, write_parquet
     from ..tuning import (
         CertifiedObjective,

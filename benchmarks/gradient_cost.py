@@ -9,10 +9,14 @@ smooth CVaR_0.95 of the soft tail maximum) on the paper's example, in one proces
 loops: ``nominal`` (fixed graph, exact plant: the static engine) and ``links+noise`` (link
 failures 0.2/s, recovery 1.0/s, process and measurement noise: the uncertain kernel).
 Each entry is the best of ``--repeat`` timed calls after a compiling one, divided by the
-best time of the jitted loss alone:
+best time of the jitted loss alone, both by wall time and by the process's CPU time (all
+threads; the steadier of the two on a shared machine, and the one the cheapest mode is
+chosen by):
 
 * ``forward``: ``jax.jacfwd`` of (loss, mean energy), 2 tangents (what
-  :func:`formjax.tuning.tune_gains` uses by default: the energy's gradient comes with it);
+  :func:`formjax.tuning.tune_gains` uses by default: the energy's gradient comes with it;
+  the jitted program, without the per-call step-stability check, timed apart as
+  ``step_check_s``);
 * ``forward-loss``: the gradient of the loss alone by forward mode (jvp, 2 tangents);
 * ``linearize``: ``jax.linearize`` once, then the linear map on both tangents;
 * ``reverse``: ``jax.value_and_grad`` with the time loop checkpointed per block
@@ -50,13 +54,16 @@ from formjax.tuning import GainScaleObjective  # noqa: E402
 
 
 def _best(fn, repeat):
+    """Best wall and best process CPU time (all threads) of ``repeat`` calls after a
+    compiling one. On a shared machine the CPU time is the steadier measure of the work."""
     jax.block_until_ready(fn())  # compile
-    best = np.inf
+    wall = cpu = np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return best
+        wall = min(wall, time.perf_counter() - t)
+        cpu = min(cpu, time.process_time() - c)
+    return wall, cpu
 
 
 def measure(obj, x0, repeat: int, modes) -> dict:
@@ -81,20 +88,29 @@ def measure(obj, x0, repeat: int, modes) -> dict:
 
     fns = {
         "loss": jax.jit(loss),
-        "forward": lambda x: obj.value_and_grad(x, "forward")[1],
+        # the jitted program of value_and_grad (its per-call step check is timed apart)
+        "forward": lambda x: obj._fns["forward"](x)[1],
         "forward-loss": jax.jit(fwd_loss),
         "linearize": jax.jit(lin),
         "reverse": jax.jit(jax.value_and_grad(lambda x: loss(x, True))),
         "reverse+energy": jax.jit(jax.jacrev(lambda x: both(x, True))),
     }
-    out = {"dt": obj.dt, "runs": obj.runs}
-    t_loss = _best(lambda: fns["loss"](x0), repeat)
-    out["loss_s"] = t_loss
+    obj.value_and_grad(x0, "forward")  # builds obj._fns["forward"]
+    t = time.perf_counter()
+    obj.ensure_dt(obj.params(np.asarray(x0)))
+    out = {"dt": obj.dt, "runs": obj.runs, "step_check_s": time.perf_counter() - t}
+    t_loss, c_loss = _best(lambda: fns["loss"](x0), repeat)
+    out["loss_s"], out["loss_cpu_s"] = t_loss, c_loss
     for name in modes:
-        t = _best(lambda f=fns[name]: f(x0), repeat)
-        out[f"{name}_s"] = t
+        t, c = _best(lambda f=fns[name]: f(x0), repeat)
+        out[f"{name}_s"], out[f"{name}_cpu_s"] = t, c
         out[f"{name}_passes"] = t / t_loss
-        print(f"  {name:15s} {t:8.3f} s  = {t / t_loss:5.2f} forward passes", flush=True)
+        out[f"{name}_passes_cpu"] = c / c_loss
+        print(
+            f"  {name:15s} wall {t:8.3f} s = {t / t_loss:5.2f} passes;  "
+            f"CPU {c:8.3f} s = {c / c_loss:5.2f} passes",
+            flush=True,
+        )
     return out
 
 
@@ -130,12 +146,17 @@ def main(argv=None) -> int:
         print(f"{name} ({a.runs} runs, horizon {a.horizon:g} s):", flush=True)
         obj = GainScaleObjective(ex.system, K0, L0, **risk, **loops[name])
         res = measure(obj, x0, a.repeat, modes)
-        with_energy = {m: res[f"{m}_passes"] for m in ("forward", "reverse+energy") if m in modes}
+        with_energy = {
+            m: res[f"{m}_passes_cpu"] for m in ("forward", "reverse+energy") if m in modes
+        }
         if with_energy:
             cheapest = min(with_energy, key=with_energy.get)
             res["cheapest_with_energy"] = cheapest
-            print(f"  cheapest with the energy's gradient: {cheapest} "
-                  f"({with_energy[cheapest]:.2f} forward passes)", flush=True)
+            print(
+                f"  cheapest with the energy's gradient: {cheapest} "
+                f"({with_energy[cheapest]:.2f} forward passes, CPU time)",
+                flush=True,
+            )
         doc["loops"][name] = res
     doc["load_average_end"] = os.getloadavg()
     print(f"load average {doc['load_average_start']} -> {doc['load_average_end']}")

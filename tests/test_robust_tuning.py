@@ -191,6 +191,31 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
     )
 
 
+def test_reverse_mode_with_checkpointed_intervals_matches_forward_on_uncertain_loop():
+    """The uncertain kernel rematerialises each observation interval in reverse mode; the
+    gradient is the forward-mode one (same realisations: link failures and noise)."""
+    ex = paper_example()
+    unc = Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.02)
+    obj = GainScaleObjective(
+        ex.system,
+        ex.params.K,
+        ex.params.observer_gain,
+        runs=3,
+        seed=5,
+        uncertainty=unc,
+        statistic="cvar",
+        alpha=0.7,
+        risk_temperature=0.05,
+        options=EngineOptions(horizon=2.0, tail=1.0),
+    )
+    x = np.array([6.0, 1.0])
+    lf, gf, _ = obj.value_and_grad(x, "forward")
+    lr, gr, _ = obj.value_and_grad(x, "reverse")
+    assert np.all(np.abs(np.asarray(gf)) > 0)
+    np.testing.assert_allclose(float(lr), float(lf), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-9)
+
+
 # -- the CLI: refusals before anything is computed ------------------------------------------
 
 

@@ -120,9 +120,7 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--tail", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument(
-        "--modes", default="forward,forward-loss,linearize,reverse,reverse+energy"
-    )
+    ap.add_argument("--modes", default="forward,forward-loss,linearize,reverse,reverse+energy")
     ap.add_argument("--loops", default="nominal,links+noise")
     ap.add_argument("--out", default=None, help="JSON file for the results")
     a = ap.parse_args(argv)

@@ -301,7 +301,9 @@ def main(argv=None) -> int:
     }
     wanted = a.designs.split(",")
     if not wanted or any(w not in studies for w in wanted):
-        raise SystemExit(f"--designs must name robust-tuned and/or nominal-tuned, got {a.designs!r}")
+        raise SystemExit(
+            f"--designs must name robust-tuned and/or nominal-tuned, got {a.designs!r}"
+        )
     studies = {k: v for k, v in studies.items() if k in wanted}
     os.makedirs(a.out, exist_ok=True)
     stem = os.path.join(a.out, f"robust_tuning_{a.case}{a.suffix}")
@@ -348,7 +350,7 @@ def main(argv=None) -> int:
             k = rec["step"]
             done = k / a.steps if a.steps else 1.0
             width = 30
-            fill = "#" * int(round(width * done))
+            fill = "#" * round(width * done)
             per = rec["time_s"] / k if k else float("nan")
             eta = per * (a.steps - k) if k else float("nan")
             print(

@@ -191,6 +191,31 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
     )
 
 
+def test_reverse_mode_with_checkpointed_intervals_matches_forward_on_uncertain_loop():
+    """The uncertain kernel rematerialises each observation interval in reverse mode; the
+    gradient is the forward-mode one (same realisations: link failures and noise)."""
+    ex = paper_example()
+    unc = Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.02)
+    obj = GainScaleObjective(
+        ex.system,
+        ex.params.K,
+        ex.params.observer_gain,
+        runs=3,
+        seed=5,
+        uncertainty=unc,
+        statistic="cvar",
+        alpha=0.7,
+        risk_temperature=0.05,
+        options=EngineOptions(horizon=2.0, tail=1.0),
+    )
+    x = np.array([6.0, 1.0])
+    lf, gf, _ = obj.value_and_grad(x, "forward")
+    lr, gr, _ = obj.value_and_grad(x, "reverse")
+    assert np.all(np.abs(np.asarray(gf)) > 0)
+    np.testing.assert_allclose(float(lr), float(lf), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-9)
+
+
 # -- the CLI: refusals before anything is computed ------------------------------------------
 
 
@@ -229,3 +254,21 @@ def test_cli_refuses_bad_robust_input_with_exit_2(tmp_path, capsys, extra, unc, 
     assert len(err) == 1 and match in err[0], err
     assert "ignores the scenario's [uncertainty]" not in err[0]
     assert not out.exists()  # nothing written
+
+
+def test_cli_refuses_saturation_before_the_scenario_is_built(tmp_path, capsys, monkeypatch):
+    from formjax.cli import main
+    from formjax.cli import tune as tune_cmd
+
+    def built(*a, **k):
+        raise AssertionError("the scenario was built before the saturation refusal")
+
+    monkeypatch.setattr(tune_cmd, "system_from_args", built)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--scenario", _scenario(tmp_path, "u_max = 5.0"), "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "argument --scenario: [uncertainty]: `uncertainty.u_max` = 5" in err[0]
+    assert "cannot differentiate through actuator saturation" in err[0]
+    assert not out.exists()

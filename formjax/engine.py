@@ -30,6 +30,16 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     grid between step ends: the scheme's exact dense output in a phase starting at t = 0,
     Hermite interpolation from the last three step ends after the start-up phase
     (``EngineOptions.dense_output``).
+
+    Per-run graphs (``graphs`` of :meth:`BatchEngine.run`: random topologies, random edge
+    weights): each run's matrix functions are computed inside the batched program (vmapped
+    over the graphs, :meth:`BatchEngine.prepare`) and the step's products are per run. The
+    particular solution is then the formation trajectory ``y* = (0, d(t), 0, 0)``
+    (:func:`formation_solution`), which solves the affine part for every graph (the
+    relative state z vanishes on it), so it is shared and costs nothing per run; ETDRK4
+    carries the homogeneous difference between two particular solutions exactly, so the
+    steps equal those of the shared path to round-off (with Hermite output inside the
+    steps, to the interpolation's error of that difference).
 ``"rk4"`` (explicit)
     Classical RK4. Up to ``RK4_DENSE_MAX_STATE`` states and one graph for all runs: on the
     dense linear form, one batch-first GEMM ``Y @ M^T`` per stage (bitwise like the
@@ -38,11 +48,12 @@ in array shapes and contractions, never in Python loops over agents or non-zeros
     derived from the vector field, agents' arrays with the runs last, the Laplacian an
     edge list with ``segment_sum``; its cost per run is linear in the number of edges.
 
-The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch of the
-study's own first runs, the largest step whose estimated relative error of the ultimate
-bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`) are kept as
-running values on the observation grid; trajectories are never stored except ``||e||``
-when requested.
+The step is chosen by accuracy (:func:`choose_step`): step doubling on a pilot batch (the
+first runs of seed 0, whatever the study's seed, so that the step, like the compiled
+program, is one per scenario), the largest step whose estimated relative error of the
+ultimate bound is at most ``rtol`` (default 1e-5). Metrics (see :mod:`formjax.metrics`)
+are kept as running values on the observation grid; trajectories are never stored except
+``||e||`` when requested.
 """
 
 from __future__ import annotations
@@ -57,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
 from .sampling import InitialConditions, graph_key
@@ -73,6 +85,7 @@ __all__ = [
     "exp_table_bytes",
     "fast_sin",
     "flatten_state",
+    "formation_solution",
     "linear_form",
     "rk4_stability_limit",
     "state_size",
@@ -87,6 +100,16 @@ SIMD_PAD = 8
 #: it ran 15x (random digraph, N = 64) to 127x (complete digraph) as many runs/s as RK4;
 #: 16 s at D = 1,538 (N = 256), for 5x, and the step choice prepares three step sizes)
 EXP_MAX_STATE = 512
+
+#: the "auto" integrator uses the exponential kernel for studies whose runs have their own
+#: graphs up to this D: each run then computes its own matrix functions, O(D^3) per run
+#: (:meth:`BatchEngine.prepare` with ``graphs``), which outgrows RK4's O(D^2) per step
+EXP_PER_RUN_MAX_STATE = 64
+
+#: the exponential kernel with per-run graphs integrates a block this many runs at a time
+#: (:meth:`BatchEngine.run`): each step reads every run's own matrices, which for larger
+#: blocks fall out of the cache
+PER_RUN_BLOCK = 128
 
 #: RK4 with one graph for all runs: the dense linear form (one D x D GEMM per stage) up to
 #: this D, the network kernel (linear in N) above; measured equal at N = 64 (D = 386)
@@ -244,6 +267,28 @@ def _offsets(system: FormationSystem, params: Params, t):
     return tuple(f(t, z) for f in _affine_maps(system, params))
 
 
+def formation_solution(system: FormationSystem, params: Params, t):
+    """``y*(t)``: the leader at rest at 0, every follower on its formation point
+    ``x_i = d_i(t)``, ``w = 0`` and ``eta = 0`` (stacked, shape (D,)).
+
+    It solves the closed loop's affine part ``y' = M y + g(t)`` for every graph and every
+    gain: with ``x - d = 0`` and ``x0 = 0`` the relative state z of (5) vanishes, so does
+    ``w_hat``, ``u`` is the command input v and ``x' = A d + B v = d'`` by condition (26) of
+    Remark 3 (which the system checks at construction). The exponential kernel uses it as
+    the particular solution of studies whose runs have their own graphs; what a formation
+    leaves of (26) in round-off is kept as a forcing (:meth:`BatchEngine.prepare`).
+    """
+    N, n, _, s = system.dims
+    d = jnp.asarray(system.formation(t, params.formation))
+    y = State(
+        leader=jnp.zeros(n, d.dtype),
+        x=d,
+        w=jnp.zeros((N, s), d.dtype),
+        eta=jnp.zeros((N, s), d.dtype),
+    )
+    return flatten_state(system, y)
+
+
 def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
     """Largest dt for which RK4 is stable on every decaying mode of M (NumPy, concrete params).
 
@@ -292,7 +337,7 @@ class StepChoice(NamedTuple):
         estimated_error: ``max_r |ub_r(dt) - ub_r(dt / 2)| / ub_r(dt / 2)`` over the pilot
             runs (an estimate of the error at dt, pessimistic by the order's factor: the
             error at dt / 2 is about 16 times smaller), NaN if not estimated.
-        pilot_runs: runs of the pilot batch (the study's first runs).
+        pilot_runs: runs of the pilot batch (the first runs of the pilot seed).
         tried: ``((dt, estimated_error), ...)`` in the order tried.
         note: why a candidate was rejected or why no estimate exists.
     """
@@ -336,7 +381,8 @@ class EngineOptions:
         dt: integrator step: ``obs_dt / k``, or (exponential integrator only) ``k obs_dt``
             dividing ``envelope_dt``. ``None`` chooses it by accuracy (:func:`choose_step`).
         integrator: ``"auto"`` (``"exp"`` when the stacked state has at most
-            :data:`EXP_MAX_STATE` entries and all runs share the graph, else ``"rk4"``),
+            :data:`EXP_MAX_STATE` entries, or :data:`EXP_PER_RUN_MAX_STATE` when every run
+            has its own graph, else ``"rk4"``),
             ``"exp"`` (ETDRK4 on the semilinear loop) or ``"rk4"`` (explicit, structured).
         rtol: target relative error of the ultimate bound for the step choice (1e-5).
         step: ``"accuracy"`` (default) or ``"stability"`` (RK4 only: the largest
@@ -390,7 +436,6 @@ class EngineOptions:
         laplacian: ``"auto"``, ``"dense"`` (contraction with the adjacency rows) or
             ``"sparse"`` (edge list + ``segment_sum``) for the RK4 network kernel's
             Laplacian; auto is sparse above :data:`SPARSE_MIN_FOLLOWERS` followers.
-        linear: kept for compatibility (``"sparse"`` or ``"dense"``); no effect.
         checkpoint: wrap each envelope block in ``jax.checkpoint`` (reverse mode memory).
         record_error_norm: also return ||e(t_j)|| on the whole observation grid (keep the
             batch small).
@@ -421,7 +466,6 @@ class EngineOptions:
     soft_temperature: float | None = None
     fast_sin: bool | None = None
     laplacian: str = "auto"
-    linear: str = "sparse"
     checkpoint: bool = False
     record_error_norm: bool = False
     accuracy: StepChoice | None = dataclasses.field(default=None, compare=False, repr=False)
@@ -448,7 +492,6 @@ class EngineOptions:
             ("integrator", ("auto", "exp", "rk4")),
             ("step", ("accuracy", "stability")),
             ("laplacian", ("auto", "dense", "sparse")),
-            ("linear", ("sparse", "dense")),
             ("dense_output", ("auto", "exact", "hermite")),
         ):
             if getattr(self, name) not in allowed:
@@ -543,15 +586,13 @@ class EngineOptions:
     # --- resolution ----------------------------------------------------------------------
 
     def integrator_for(self, system: FormationSystem, per_run_graph: bool = False) -> str:
-        """The integrator ``"auto"`` resolves to for this system."""
+        """The integrator ``"auto"`` resolves to for this system (``per_run_graph``: every
+        run has its own graph, so the exponential kernel's matrix functions are per run and
+        ``"auto"`` takes it only up to :data:`EXP_PER_RUN_MAX_STATE` states)."""
         if self.integrator != "auto":
-            if self.integrator == "exp" and per_run_graph:
-                raise ValueError(
-                    "integrator='exp' needs one graph for all runs (its matrix functions are "
-                    "per study); per-run graphs use integrator='rk4' or 'auto'"
-                )
             return self.integrator
-        if self.step == "stability" or per_run_graph or state_size(system) > EXP_MAX_STATE:
+        limit = EXP_PER_RUN_MAX_STATE if per_run_graph else EXP_MAX_STATE
+        if self.step == "stability" or state_size(system) > limit:
             return "rk4"
         return "exp"
 
@@ -570,9 +611,11 @@ class EngineOptions:
             system, params: the scenario (concrete params).
             check: check an explicit dt on the pilot batch (warns when its estimated error
                 exceeds ``rtol``); RK4 above ``safety`` times its stability limit raises.
-            initial: the study's :class:`~formjax.InitialConditions` (pilot runs are its
-                first runs); default the paper's distribution.
-            seed: the study's seed.
+            initial: the study's :class:`~formjax.InitialConditions` (the pilot runs are
+                drawn from it); default the paper's distribution.
+            seed: the pilot's seed: its runs are ``0 .. pilot_runs - 1`` of this seed
+                (:func:`formjax.run_study` uses 0 for every study, so the step does not
+                depend on the study's seed).
 
         Raises:
             StepSizeError: when no step meets ``rtol`` within ``max_steps`` steps per run.
@@ -823,7 +866,7 @@ def _pilot_program(system, o: EngineOptions):
         eng = BatchEngine(system, o)
         return jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
 
-    return _memo(_PILOT_FNS, system, (id(system), o), build)
+    return _memo(_PILOT_FNS, (system_key(system), o), build)
 
 
 def _pilot_bounds(system, params, o, dt, Y0, graphs):
@@ -874,31 +917,32 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
-def _memo(store: dict, system, key, build, limit: int = 64):
-    """``store[key]``, built by ``build()`` on a miss. Keys start with ``id(system)``; the
-    system itself is kept beside the value, so an id reused by a new object is a miss. The
-    store is emptied past ``limit`` entries."""
-    hit = store.get(key)
-    if hit is not None and hit[0] is system:
-        return hit[1]
+def _memo(store: dict, key, build, limit: int = 64):
+    """``store[key]``, built by ``build()`` on a miss; the store is emptied past ``limit``
+    entries. Keys hold what the value depends on (the system by :func:`system_key`), never
+    an object's identity, so an equal system built again is a hit."""
+    if key in store:
+        return store[key]
     out = build()
     if len(store) > limit:
         store.clear()
-    store[key] = (system, out)
+    store[key] = out
     return out
 
 
 def _cached(fn):
-    """Memoise a step choice per (system, options, params, initial, seed) in the process:
-    sweeps, resumed studies and repeated studies of one scenario pay for one pilot."""
+    """Memoise a step choice per (system, options, params, initial, pilot seed) in the
+    process, the system and the initial conditions by their fingerprints: sweeps, resumed
+    studies and repeated studies of one scenario pay for one pilot."""
 
     def wrapper(system, params, options, *, initial=None, seed=0):
-        key = (id(system), options, _digest(params), repr(initial), int(seed))
+        init = InitialConditions() if initial is None else initial
+        key = (system_key(system), options, _digest(params), fingerprint(init), int(seed))
 
         def build():
             return fn(system, params, options, initial=initial, seed=seed)
 
-        return _memo(_STEP_CACHE, system, key, build)
+        return _memo(_STEP_CACHE, key, build)
 
     wrapper.__doc__, wrapper.__name__ = fn.__doc__, fn.__name__
     return wrapper
@@ -908,8 +952,8 @@ def _cached(fn):
 def choose_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
     """The largest step whose estimated error of the ultimate bound is at most ``rtol``.
 
-    Step doubling on a pilot batch (the study's first ``pilot_runs`` runs, their own graphs
-    included): for each candidate h (largest first; for RK4 from its stability limit
+    Step doubling on a pilot batch (the first ``pilot_runs`` runs of ``seed``, their own
+    graphs included): for each candidate h (largest first; for RK4 from its stability limit
     down), the ultimate bounds at h and h / 2 give the estimate
     ``max_r |ub_r(h) - ub_r(h/2)| / ub_r(h/2)``, which accounts for everything that limits
     accuracy (the stiff linear modes, gamma's Lipschitz term, the forcing, the initial
@@ -1056,6 +1100,14 @@ def _mm(a, b):
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+def _dot(S, W):
+    """``S (B, i) @ W``: one GEMM for a shared ``W (i, j)``, a product per run for per-run
+    matrices ``W (B, i, j)``."""
+    if W.ndim == 2:
+        return _mm(S, W)
+    return jnp.einsum("bi,bij->bj", S, W, precision=jax.lax.Precision.HIGHEST)
+
+
 #: row sums over at most this many columns are element-wise adds (see _row_sum)
 _ROW_SUM_ADDS = 8
 
@@ -1179,6 +1231,51 @@ def _phi_functions(Mh, k=3):
     return [phis[j] for j in range(k + 1)]
 
 
+def _phi_functions_at(M, taus, cols=None):
+    """``phi_0..3(tau M)`` for each tau, a list of lists ``[tau][k]`` of ``(D, D)``: the functions
+    of :func:`_phi_functions` for a matrix that differs per run (vmapped over runs).
+
+    One set of powers ``M^i`` serves every tau (``(tau M)^i = tau^i M^i``), and the scaling
+    ``s`` is chosen from ``alpha = max(||(tau M)^4||^(1/4), ||(tau M)^5||^(1/5))`` instead of
+    ``||tau M||_1``: the Taylor remainder beyond degree 14 is bounded by the same series in
+    alpha (Al-Mohy and Higham 2009, Theorem 4.2, degree 14 >= 4 * 3 - 1), and alpha is
+    often far smaller (strong coupling gains make M far from normal), so the doublings,
+    which dominate the cost, are fewer. The doublings run in a while loop of ``s``
+    iterations: vmapped, only up to the batch's largest ``s``, each run keeping its own
+    (its result does not depend on the other runs). ``cols``: phi_1..3 only on their first
+    ``cols`` columns (the doubling formula is column by column given the whole phi_0),
+    all that ETDRK4 needs of them (the nonlinear rows, :class:`ExpStep`)."""
+    dt = M.dtype
+    # lists of matrices, not stacked arrays: vmapped over runs, stacking and slicing the
+    # small matrices cost more than the products (measured)
+    Ps = [jnp.eye(M.shape[-1], dtype=dt)]
+    for _ in range(_EXPM_DEGREE):
+        Ps.append(_mm(M, Ps[-1]))  # M^0 .. M^14
+    n4, n5 = (jnp.max(jnp.sum(jnp.abs(Ps[i]), axis=-2)) for i in (4, 5))
+    coef = [[1.0 / math.factorial(i + j) for i in range(_EXPM_DEGREE + 1)] for j in range(4)]
+    out = []
+    for tau in taus:
+        alpha = tau * jnp.maximum(n4 ** (1 / 4), n5 ** (1 / 5))
+        s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(alpha, 1e-300) / 0.5)), 0, _EXPM_MAX_SQUARINGS)
+        x = tau / jnp.exp2(s)
+        # X^i = x^i M^i; highest powers first: the small terms summed before the large ones
+        scaled = [Ps[i] * (x**i) for i in range(_EXPM_DEGREE + 1)]
+        phis = []
+        for j in range(4):
+            part = scaled if j == 0 or cols is None else [P[:, :cols] for P in scaled]
+            acc = coef[j][_EXPM_DEGREE] * part[_EXPM_DEGREE]
+            for i in range(_EXPM_DEGREE - 1, -1, -1):
+                acc = acc + coef[j][i] * part[i]
+            phis.append(acc)
+        _, phis = jax.lax.while_loop(
+            lambda c, s=s: c[0] < s,
+            lambda c: (c[0] + 1, tuple(_double_phis(list(c[1])))),
+            (jnp.zeros((), dt), tuple(phis)),
+        )
+        out.append(list(phis))
+    return out
+
+
 def _double_phis(p):
     """``phi_k(2z)`` from ``phi_0..3(z)``: ``2^-k [phi_0 phi_k + sum_j phi_j / (k - j)!]``."""
     p0, p1, p2, p3 = p
@@ -1252,13 +1349,20 @@ class ExpStep(NamedTuple):
 
 
 class ExpTables(NamedTuple):
-    """What the exponential kernel needs, computed once per study from the params."""
+    """What the exponential kernel needs, computed once per study from the params.
+
+    With per-run graphs (:meth:`BatchEngine.prepare` with ``graphs``) the matrices of
+    ``steps`` and ``C_T`` carry a leading run axis ``(B, ., .)``, the particular solution is
+    the formation trajectory (the same for every graph, see :func:`formation_solution`),
+    ``y_shift`` its value at t = 0 and ``defect_rows`` what it leaves of the forcing."""
 
     steps: tuple  # one ExpStep per phase (warm-up, main)
     C_T: Any  # the outputs' linear map, transposed, as a pair: (D, ne) for e, (D, q - ne)
     yp_rows: Any  # (n_fine + 1, r): y_p on the fine grid, nonlinear rows
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
+    y_shift: Any = None  # (D,): y_p(0), subtracted from the initial states; None: y_p(0) = 0
+    defect_rows: Any = None  # (n_fine + 1, r): y_p' - M y_p - g on the nonlinear rows, or None
 
 
 class _Phase(NamedTuple):
@@ -1277,7 +1381,6 @@ class BatchEngine:
     Args:
         system: the static problem data (closed over: a constant of the compiled program).
         options: :class:`EngineOptions` with ``dt`` resolved (see ``EngineOptions.resolve``).
-        params: unused; kept for compatibility.
         on_block: progress hook, ``on_block(blocks_done, blocks_total)`` on the host.
         max_reports: call ``on_block`` at most this often per :meth:`run` (evenly spaced,
             always after the last block); None: after every envelope block.
@@ -1291,7 +1394,6 @@ class BatchEngine:
         self,
         system: FormationSystem,
         options: EngineOptions,
-        params=None,
         *,
         on_block: Callable[[int, int], None] | None = None,
         max_reports: int | None = None,
@@ -1390,32 +1492,60 @@ class BatchEngine:
 
     # --- exponential kernel ----------------------------------------------------------------
 
-    def prepare(self, params: Params, dtype=None) -> ExpTables | None:
-        """The per-study tables of the exponential kernel (None for RK4): matrix functions
-        of M h and the particular solution. Traceable and differentiable in ``params``."""
-        if self.integrator != "exp":
-            return None
-        o, sysm = self.options, self.system
-        dtype = jnp.result_type(float) if dtype is None else dtype
-        D, r = self.D, self.r
-        lf = linear_form(sysm, params)
-        M = jnp.asarray(lf.M, dtype)
+    def _linear_maps(self, params, dtype):
+        """``(M, C)``: the linear part and the outputs' map ``[Me; Mw; Mu]``."""
+        lf = linear_form(self.system, params)
         C = jnp.concatenate([lf.Me, lf.Mw, lf.Mu], axis=0).astype(dtype)
-        # every matrix function in one vmapped exponential: phi_0..4 at each tau
-        delta = self.fine_dt
-        taus = [delta]
+        return jnp.asarray(lf.M, dtype), C
+
+    def _step_taus(self):
+        """The times tau of the phases' matrix functions: h / 2 and the exact dense output's
+        ``theta h`` of each phase, in the order of :meth:`_steps_from`."""
+        taus = []
         for ph in self.phases:
             taus.append(ph.dt / 2)
             if ph.k_obs > 1 and not ph.hermite:
                 taus += [ph.dt * i / ph.k_obs for i in range(1, ph.k_obs + 1)]
-        phis = jax.lax.map(
-            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
-        )
-        steps, i = [], 1
+        return taus
+
+    def _steps_from(self, M, C, phis):
+        """One :class:`ExpStep` per phase from the matrix functions at :meth:`_step_taus`."""
+        steps, i = [], 0
         for ph in self.phases:
             n_dense = ph.k_obs if ph.k_obs > 1 and not ph.hermite else 0
             steps.append(self._exp_matrices(M, C, ph, phis[i], phis[i + 1 : i + 1 + n_dense]))
             i += 1 + n_dense
+        return steps
+
+    def _output_split(self, C):
+        ne = self.dims[0] * self.dims[1]
+        return (C[:ne].T, C[ne:].T)
+
+    def prepare(self, params: Params, dtype=None, graphs=None) -> ExpTables | None:
+        """The per-study tables of the exponential kernel (None for RK4): matrix functions
+        of M h and the particular solution. Traceable and differentiable in ``params``.
+
+        With per-run ``graphs (B, N + 1, N + 1)`` every run gets its own matrix functions
+        (vmapped over the graphs, inside the program), and the particular solution is
+        :func:`formation_solution`, the same for every graph: ETDRK4 integrates the linear
+        part exactly, so it gives the same steps from any particular solution (they differ
+        by a homogeneous solution, which it carries exactly) and this one costs nothing per
+        run."""
+        if self.integrator != "exp":
+            return None
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        if graphs is not None:
+            return self._prepare_per_run(params, dtype, graphs)
+        o, sysm = self.options, self.system
+        D, r = self.D, self.r
+        M, C = self._linear_maps(params, dtype)
+        # every matrix function in one vmapped exponential: phi_0..4 at each tau
+        delta = self.fine_dt
+        taus = [delta, *self._step_taus()]
+        phis = jax.lax.map(
+            lambda tau: jnp.stack(_phi_functions(M * tau, k=4)), jnp.asarray(taus, dtype)
+        )
+        steps = self._steps_from(M, C, phis[1:])
         # the particular solution y_p(0) = 0 on a fine grid dividing every h/2 and obs_dt:
         # exact propagator, the forcing integrated against it with its cubic interpolant
         n_fine = round(o.horizon / delta)
@@ -1442,10 +1572,52 @@ class BatchEngine:
         sl = slice(4 * n_fine, None)
         off = jnp.concatenate([ge[sl], gw[sl], gu[sl]], axis=1).astype(dtype)
         out_offset = _mm(yp[::m_obs], C.T) + off
-        ne = self.dims[0] * self.dims[1]
-        C_T = (C[:ne].T, C[ne:].T)
         gam = jnp.asarray(params.gamma, dtype)
-        return ExpTables(steps, C_T, yp[:, :r], out_offset, gam)
+        return ExpTables(steps, self._output_split(C), yp[:, :r], out_offset, gam)
+
+    def _prepare_per_run(self, params, dtype, graphs):
+        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
+        trajectory as the particular solution (shared)."""
+        o, sysm, r = self.options, self.system, self.r
+        taus = self._step_taus()
+
+        D = self.D
+        z = jnp.zeros(D, dtype)
+
+        def tables_of(adjacency):
+            # one Jacobian of the four affine maps together: the terms they share (z, the
+            # Laplacian's products) are formed once per run
+            maps = _affine_maps(sysm, params._replace(graph=adjacency))
+            J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
+            M, C = J[:D].astype(dtype), J[D:].astype(dtype)
+            phis = _phi_functions_at(M, taus, cols=r)
+            return self._steps_from(M, C, phis), self._output_split(C)
+
+        steps, C_T = jax.vmap(tables_of)(jnp.asarray(graphs, dtype))
+        # y*, its rate and the outputs on it, with the system's own graph: z = 0 on y*, so
+        # none of them depends on the graph
+        vf, err, obs, ctl = _affine_maps(sysm, params)
+
+        def ystar(t):
+            return formation_solution(sysm, params, t).astype(dtype)
+
+        def defect(t):
+            y, rate = jax.jvp(ystar, (t,), (jnp.ones_like(t),))
+            return (vf(t, y) - rate)[:r]
+
+        t_fine = jnp.arange(round(o.horizon / self.fine_dt) + 1, dtype=dtype) * self.fine_dt
+        t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
+        yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
+        defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
+        out_offset = jax.vmap(lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)]))(
+            t_obs
+        ).astype(dtype)
+        gam = jnp.asarray(params.gamma, dtype)
+        y0 = ystar(jnp.zeros((), dtype))
+        # materialised before the integration: without the barrier XLA moves parts of the
+        # per-run matrix functions into the time loop's body (measured 1.7x slower)
+        steps, C_T = jax.lax.optimization_barrier((steps, C_T))
+        return ExpTables(steps, C_T, yp_rows, out_offset, gam, y0, defect_rows)
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1481,7 +1653,7 @@ class BatchEngine:
             Ws = []
             for i in range(k_obs):
                 theta = (i + 1) / k_obs
-                f0, f1, f2, f3 = (p_dense[i, k] for k in range(4))
+                f0, f1, f2, f3 = (p_dense[i][k] for k in range(4))
                 th = theta * h
                 b1 = th * (f1 - 3 * theta * f2 + 4 * theta**2 * f3)
                 b2 = th * (2 * theta * f2 - 4 * theta**2 * f3)
@@ -1497,7 +1669,7 @@ class BatchEngine:
     def _hermite_ends(self, st, U, Nu):
         """``[z, h z']`` ``(B, 2 p)`` of both output groups at a step end."""
         S = jnp.concatenate([U, Nu], axis=1)
-        return tuple(_mm(S, W) for W in st.W_dense)
+        return tuple(_dot(S, W) for W in st.W_dense)
 
     def _hermite(self, Vs, V1, ph, first):
         """Deviation outputs ``(B, k, p)`` at the k grid points of a step (exact at its end)
@@ -1523,17 +1695,23 @@ class BatchEngine:
         ym, ye = tb.yp_rows[i_mid], tb.yp_rows[i_end]
         gam = tb.gamma
 
-        def N_(Z, yp):
-            return self._phi_rows(Z + yp[None, :], gam)
+        if tb.defect_rows is None:
 
-        P = _mm(U, st.W_lin)
+            def N_(Z, yp, _i):
+                return self._phi_rows(Z + yp[None, :], gam)
+        else:
+
+            def N_(Z, yp, i):
+                return self._phi_rows(Z + yp[None, :], gam) + tb.defect_rows[i][None, :]
+
+        P = _dot(U, st.W_lin)
         EU, E2U = P[:, :D], P[:, D:]
-        Na = N_(E2U + _mm(Nu, st.Q_T), ym)
-        Nb = N_(E2U + _mm(Na, st.Q_T), ym)
-        Nc = N_(EU[:, : self.r] + _mm(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye)
+        Na = N_(E2U + _dot(Nu, st.Q_T), ym, i_mid)
+        Nb = N_(E2U + _dot(Na, st.Q_T), ym, i_mid)
+        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, i_end)
         Ns = jnp.concatenate([Nu, Na + Nb, Nc], axis=1)
-        U1 = EU + _mm(Ns, st.W_new)
-        return U1, N_(U1[:, : self.r], ye), (U, Ns)
+        U1 = EU + _dot(Ns, st.W_new)
+        return U1, N_(U1[:, : self.r], ye, i_end), (U, Ns)
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
@@ -1636,9 +1814,10 @@ class BatchEngine:
         Args:
             params: the scenario (traced).
             Y0: initial states, one column per run.
-            graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)`` (RK4 kernel).
+            graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)``; the
+                exponential kernel then computes each run's matrix functions here.
             tables: the exponential kernel's :meth:`prepare` output, to reuse across calls
-                (computed here when omitted).
+                (computed here when omitted; not with per-run ``graphs``).
 
         The block is padded with zero states to a multiple of :data:`SIMD_PAD` runs: a run
         in XLA:CPU's scalar remainder loop may be rounded differently (a multiply-add
@@ -1650,8 +1829,11 @@ class BatchEngine:
             raise ValueError(f"`Y0` must have shape (D, B) = ({self.D}, B), got {Y0.shape}")
         B = Y0.shape[1]
         if graphs is not None:
-            if self.integrator != "rk4":
-                raise ValueError("per-run `graphs` need the RK4 kernel (integrator='rk4')")
+            if tables is not None and self.integrator == "exp":
+                raise ValueError(
+                    "`tables` are one study's matrix functions; with per-run `graphs` the "
+                    "exponential kernel computes each run's own: pass tables=None"
+                )
             N = self.dims[0]
             graphs = jnp.asarray(graphs)
             if graphs.shape != (B, N + 1, N + 1):
@@ -1666,8 +1848,37 @@ class BatchEngine:
             if graphs is not None:
                 pad = jnp.broadcast_to(graphs[:1], (Bp - B, *graphs.shape[1:]))
                 graphs = jnp.concatenate([graphs, pad], axis=0)
-        out = self._run_padded(params, X0, graphs, tables)
+        blk = PER_RUN_BLOCK
+        if self.integrator == "exp" and graphs is not None and Bp > blk:
+            out = self._run_blocks(params, X0, graphs, blk)
+        else:
+            out = self._run_padded(params, X0, graphs, tables)
         return jax.tree_util.tree_map(lambda a: a[..., :B], out)
+
+    def _run_blocks(self, params, X0, graphs, blk):
+        """Per-run tables: the block integrated in balanced sub-blocks of at most about
+        ``blk`` runs (a multiple of 8), one after the other in the program, so that the
+        memory of the runs' matrix functions is bounded and the matrices read at every step
+        stay closer to the cache (a run's result does not depend on the runs beside it, so
+        neither on the sub-blocks)."""
+        Bp = X0.shape[0]
+        nb = -(-Bp // blk)
+        per = -(-Bp // nb)
+        blk = -(-per // SIMD_PAD) * SIMD_PAD  # balanced, a multiple of 8
+        extra = nb * blk - Bp
+        if extra:
+            X0 = jnp.concatenate([X0, jnp.zeros((extra, self.D), X0.dtype)], axis=0)
+            pad = jnp.broadcast_to(graphs[:1], (extra, *graphs.shape[1:]))
+            graphs = jnp.concatenate([graphs, pad], axis=0)
+        X0 = X0.reshape(nb, blk, self.D)
+        graphs = graphs.reshape(nb, blk, *graphs.shape[1:])
+        out = jax.lax.map(lambda xg: self._run_padded(params, xg[0], xg[1], None), (X0, graphs))
+
+        def join(a):  # (nb, ..., blk) -> (..., nb blk)
+            a = jnp.moveaxis(a, 0, -2)
+            return a.reshape(*a.shape[:-2], nb * blk)
+
+        return jax.tree_util.tree_map(join, out)
 
     def _run_padded(self, params, X0, graphs, tables):
         o = self.options
@@ -1676,7 +1887,7 @@ class BatchEngine:
         params = params._replace(gamma=jnp.asarray(params.gamma, dtype))
 
         if self.integrator == "exp":
-            tb = self.prepare(params, dtype) if tables is None else tables
+            tb = self.prepare(params, dtype, graphs) if tables is None else tables
             N, n, _m, s = self.dims
             ne = N * n
 
@@ -1690,10 +1901,12 @@ class BatchEngine:
 
             def outputs(S, Ws, k=1):
                 # the two output groups of S (B, .) through the pair of maps Ws, (B, k, .)
-                return tuple(_mm(S, W).reshape(S.shape[0], k, -1) for W in Ws)
+                return tuple(_dot(S, W).reshape(S.shape[0], k, -1) for W in Ws)
 
-            U0 = X0
+            U0 = X0 if tb.y_shift is None else X0 - tb.y_shift[None, :]
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
+            if tb.defect_rows is not None:
+                Nu0 = Nu0 + tb.defect_rows[0][None, :]
             first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 

@@ -67,6 +67,7 @@ def _record_line(t0):
 
 def run(args) -> int:
     """Tune, check on held-out runs, then write every output file (nothing on failure)."""
+    _robust.precheck(args)  # a saturated [uncertainty]: refused before JAX is imported
     from .._io import write_json, write_parquet
     from ..tuning import (
         CertifiedObjective,
@@ -85,9 +86,7 @@ def run(args) -> int:
     gamma, system = float(ex.params.gamma), ex.system
     if args.mode == "certified" and args.certificate == "s-procedure":
         return _run_sprocedure(args, ex, gamma)
-    options = engine_options(
-        args, ex.options, horizon=args.horizon, tail=args.tail, always={"linear": args.linear}
-    )
+    options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail)
     design_gamma = args.design_gamma if args.mode == "empirical" else gamma
     start = _start_point(args, system, design_gamma)
     t0 = time.perf_counter()
@@ -343,7 +342,7 @@ def _run_sprocedure(args, ex, gamma) -> int:
         runs=args.heldout,
         seed=args.heldout_seed,
         initial=ex.initial,
-        options=EngineOptions(horizon=args.horizon, tail=args.tail, linear=args.linear),
+        options=EngineOptions(horizon=args.horizon, tail=args.tail),
     )
     for name in held.names:
         st = held.stats[name]

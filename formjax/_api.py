@@ -30,7 +30,6 @@ from ._errors import (
 # each module's __all__
 from .adaptive import *  # noqa: F403
 from .adaptive_engine import *  # noqa: F403
-from .protocols import *  # noqa: F403
 
 # Theorem 1 synthesis and certificates
 from .certificates import (
@@ -93,6 +92,7 @@ from .montecarlo import (
     summarize,
     sweep,
 )
+from .protocols import *  # noqa: F403
 from .sampling import (
     InitialConditions,
     RandomDigraph,

@@ -61,8 +61,9 @@ one pure vector field ``f(t, y, (system, params))``; it evaluates the static vec
 field of :mod:`formjax.dynamics` at the per-follower gains and adds only what differs.
 :func:`simulate_adaptive` integrates one run with diffrax. :mod:`formjax.adaptive_engine`
 carries the gains in a batched state ``(B, D + N)`` (checked fixed-step RK4, the graph of
-each run as traced data), and :func:`formjax.protocols.compare_protocols` runs Monte Carlo comparisons on it
-against the static protocol on the batched engine (:func:`formjax.study_columns`).
+each run as traced data); :func:`formjax.protocols.compare_protocols` runs Monte Carlo
+comparisons on it against the static protocol on the batched engine
+(:func:`formjax.study_columns`).
 """
 
 from __future__ import annotations

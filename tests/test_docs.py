@@ -37,7 +37,11 @@ PAGES = sorted(
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", flags=re.M | re.S)
 OWN_SYSTEM = "Your own system"
 # the systems the README's "Your own system" block is run on (its own preset first)
-OWN_SYSTEM_PRESETS = ("double_integrator", "flexible_joint")
+# in the suite: the double integrator. The arm's run costs about 390 s of CPU (its
+# `tune` alone 160 s), over the suite's budget; FORMJAX_DOCS_ARM=1 adds it.
+OWN_SYSTEM_PRESETS = ("double_integrator",) + (
+    ("flexible_joint",) if os.environ.get("FORMJAX_DOCS_ARM") == "1" else ()
+)
 # The arm has no certified design at its own gamma 3.33: `synthesize --method
 # s-procedure` walks gamma up by continuation to the largest gamma it certifies (about
 # 0.126, minutes: every stage solves LMIs of dimension 70) and exits 1, saying so. Here

@@ -216,6 +216,7 @@ def test_no_global_graph_quantity_on_the_adaptive_path(paper, key, monkeypatch):
         raise AssertionError("the adaptive path used a global graph quantity")
 
     import formjax.graph
+    import formjax.protocols
 
     for mod, name in [
         (np.linalg, "eig"),
@@ -227,7 +228,7 @@ def test_no_global_graph_quantity_on_the_adaptive_path(paper, key, monkeypatch):
         (jnp.linalg, "eigvalsh"),
         (formjax.graph, "lemma1"),
         (fj, "lemma1"),
-        (ad, "lemma1"),
+        (formjax.protocols, "lemma1"),
     ]:
         monkeypatch.setattr(mod, name, forbidden)
     traj = ad.simulate_adaptive(system, p, y0, 2.0, n_save=3, rtol=1e-6, atol=1e-6)

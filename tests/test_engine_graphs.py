@@ -122,7 +122,8 @@ def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
     monkeypatch.setattr(montecarlo, "chunk_runner", counted)
     res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
-    assert built == [512]  # four chunks, one program built and compiled
+    # four chunks in blocks of one size: one program built and compiled
+    assert built == [res.summary["timing"]["block"]]
     m = res.metrics
     assert len(np.unique(m["graph_edges"])) > 10  # the runs really have different graphs
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())

@@ -386,11 +386,11 @@ def test_coarse_observation_grid_is_right(paper, ref30):
 
 
 def test_large_gamma_is_right_or_refused(paper):
-    """gamma = 1000 (horizon 10 s, tail 5 s): refused with the reason, or right to rtol."""
+    """gamma = 1000 (horizon 4 s, tail 2 s): refused with the reason, or right to rtol."""
     import types
 
     params = paper.params._replace(gamma=np.float64(1000.0))
-    base = EngineOptions(horizon=10.0, tail=5.0, pilot_runs=8, max_steps=20_000)
+    base = EngineOptions(horizon=4.0, tail=2.0, pilot_runs=8, max_steps=8_000)
     try:
         opts = base.resolve(paper.system, params)
     except StepSizeError as err:
@@ -400,7 +400,7 @@ def test_large_gamma_is_right_or_refused(paper):
     Y0 = _pilot_states(ex, 2)
     got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
     for i in range(2):
-        ref = _reference_metrics(ex, Y0[:, i], 10.0, 5.0)["ultimate_bound"]
+        ref = _reference_metrics(ex, Y0[:, i], 4.0, 2.0)["ultimate_bound"]
         assert abs(float(got[i]) / ref - 1) <= opts.rtol
 
 

@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 import tracemalloc
 
 import jax
@@ -202,21 +201,28 @@ def reference_initial():
         ["--runs", "100000000", "--chunk", "100000000"],
     ],
 )
-def test_guards_refuse_oversize_quickly(tmp_path, capsys, argv):
+def test_guards_refuse_oversize_quickly(tmp_path, capsys, monkeypatch, argv):
+    """Refused before any program is built or run (no compiled chunk, no step pilot), and
+    without allocating the study's arrays."""
+    from formjax import engine, montecarlo
     from formjax.cli import main
 
+    def forbidden(*a, **k):
+        raise AssertionError("a refused study built or ran a program")
+
+    for mod, name in [(montecarlo, "chunk_runner"), (montecarlo, "_compiled_runner")]:
+        monkeypatch.setattr(mod, name, forbidden)
+    monkeypatch.setattr(engine, "_pilot", forbidden)
     out = tmp_path / "big"
     tracemalloc.start()
-    t0 = time.perf_counter()
     rc = main(["montecarlo", *argv, "--out", str(out), "--no-plots", "--quiet"])
-    seconds = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     err = capsys.readouterr().err
     assert rc == 2, err
     assert "does not fit this machine" in err and "GiB are available" in err, err
     assert "--allow-large" in err
-    assert seconds < 10 and peak < 50 * 2**20, (seconds, peak)
+    assert peak < 50 * 2**20, peak
     assert not out.exists()
 
 

@@ -413,33 +413,7 @@ def main(argv=None) -> int:
         threshold=threshold,
     )
     timing["heldout_s"] = time.perf_counter() - t_held
-    st = held.stats
-    rob = st["robust-tuned"]
-    verdict = {
-        "robust_interval_below_published": rob["cvar_hi"] < st["published"]["cvar_lo"],
-        "robust_interval_below_nominal_tuned": rob["cvar_hi"] < st["nominal-tuned"]["cvar_lo"],
-        "robust_energy_at_most_published": rob["control_energy"]
-        <= st["published"]["control_energy"],
-    }
-    for other in ("published", "nominal-tuned"):
-        o = st[other]
-        verdict[f"cvar_intervals_overlap_robust_{other}"] = not (
-            rob["cvar_hi"] < o["cvar_lo"] or o["cvar_hi"] < rob["cvar_lo"]
-        )
-    lines = [
-        f"| design | CVaR_{a.alpha:g} [95 % CI] | mean | energy [95 % CI] | "
-        f"P(b > {threshold:.4g}) [CP 95 %] | failed |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name in held.names:
-        s = st[name]
-        lines.append(
-            f"| {name} | {s['cvar']:.5g} [{s['cvar_lo']:.5g}, {s['cvar_hi']:.5g}] | "
-            f"{s['mean']:.5g} | {s['control_energy']:.5g} [{s['control_energy_lo']:.5g}, "
-            f"{s['control_energy_hi']:.5g}] | {s['exceedance']:.4g} [{s['exceedance_lo']:.4g}, "
-            f"{s['exceedance_hi']:.4g}] | {s['failed']} |"
-        )
-    table = "\n".join(lines)
+    verdict, table = _verdict_and_table(held.stats, held.names, a.alpha, threshold)
     print(table)
     print(json.dumps(verdict))
     doc.update(heldout=held.to_dict(), verdict=verdict, table=table, status="done")

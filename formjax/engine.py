@@ -815,25 +815,29 @@ def _spectral_step_bound(system, params) -> float:
     return RK4_REAL_LIMIT / (1.25 * rho) if rho > 0 else math.inf
 
 
-def _pilot(system, params, o: EngineOptions, initial, seed):
-    """The pilot batch: initial states (D, P) and per-run graphs (P, N+1, N+1) or None."""
+def _pilot(system, params, o: EngineOptions, initial, seed, first=0, exclude=True):
+    """The pilot batch: initial states (D, P) and per-run graphs (P, N+1, N+1) or None.
+
+    Runs ``first .. first + o.pilot_runs - 1`` of ``seed``, with the keys of a study's
+    runs; ``exclude``: drop the runs whose graph fails Assumption 4."""
 
     initial = InitialConditions() if initial is None else initial
     key = jax.random.PRNGKey(int(seed))
-    idx = jnp.arange(o.pilot_runs)
+    idx = int(first) + jnp.arange(o.pilot_runs)
     Y0 = jax.vmap(
         lambda i: flatten_state(system, initial.sample(jax.random.fold_in(key, i), system))
     )(idx).T
     graphs = None
     if getattr(initial, "graphs", None) is not None:
         graphs, ok = jax.vmap(lambda i: initial.graphs.sample(graph_key(key, i)))(idx)
-        Y0 = Y0[:, np.asarray(ok)]
-        graphs = graphs[np.asarray(ok)]
+        if exclude:
+            Y0 = Y0[:, np.asarray(ok)]
+            graphs = graphs[np.asarray(ok)]
     return Y0, graphs
 
 
-def _bound_and_flag(raw):
-    return raw.ultimate_bound, raw.finite
+def _pilot_outputs(raw):
+    return raw.ultimate_bound, raw.finite, raw.error_norm
 
 
 _PILOT_FNS: dict = {}
@@ -859,34 +863,56 @@ def _pilot_program(system, o: EngineOptions):
 
     The gains, gamma and the graphs are arguments of the program, so a sweep, a tuner or a
     notebook that tries many gains on one system compiles each pilot step once, not once
-    per gain. Only the bound and the flag leave the program: XLA drops the other metrics.
+    per gain. The bound, the flag and ||e(t_j)|| leave the program (XLA drops the other
+    metrics); the error norm serves a study's trace plot (:func:`error_traces`), so that
+    plot costs no program of its own.
     """
 
     def build():
         eng = BatchEngine(system, o)
-        return jax.jit(lambda p, y, g: _bound_and_flag(eng.run(p, y, g)))
+        return jax.jit(lambda p, y, g: _pilot_outputs(eng.run(p, y, g)))
 
     return _memo(_PILOT_FNS, (system_key(system), o), build)
 
 
-def _pilot_bounds(system, params, o, dt, Y0, graphs):
+def _pilot_run(system, params, o, dt, Y0, graphs):
     # the fields that do not change the pilot's kernel are set to their defaults, so that
-    # the step choice and the check of an explicit dt share compiled programs
+    # the step choice, the check of an explicit dt and the traces share compiled programs
     po = dataclasses.replace(
         o,
         dt=dt,
         accuracy=None,
         soft_temperature=None,
-        record_error_norm=False,
+        record_error_norm=True,
         checkpoint=False,
         **_PILOT_NEUTRAL,
     )
     # concrete, strongly typed leaves: a gain given as a Python float must not retrace
     params = jax.tree_util.tree_map(np.asarray, params)
-    ub, ok = _pilot_program(system, po)(params, Y0, graphs)
+    return _pilot_program(system, po)(params, Y0, graphs)
+
+
+def _pilot_bounds(system, params, o, dt, Y0, graphs):
+    ub, ok, _ = _pilot_run(system, params, o, dt, Y0, graphs)
     ub = np.asarray(ub, np.float64)
     ok = np.asarray(ok) & np.isfinite(ub)
     return ub, ok
+
+
+def error_traces(system, params, options: EngineOptions, *, initial=None, seed: int = 0, n=8):
+    """``||e(t_j)||`` on the observation grid for runs ``0 .. n-1`` of ``seed`` (the keys
+    and per-run graphs of a study's runs), shape ``(n_obs + 1, n)``, at ``options.dt``.
+
+    Runs on the step choice's pilot program, ``pilot_runs`` runs at a time, so a study
+    whose step was chosen or checked compiles nothing for its trace plot."""
+    o = options
+    if o.dt is None:
+        raise ValueError("`options.dt` must be set (choose the step first)")
+    parts = []
+    for first in range(0, int(n), o.pilot_runs):
+        Y0, graphs = _pilot(system, params, o, initial, seed, first=first, exclude=False)
+        parts.append(np.asarray(_pilot_run(system, params, o, o.dt, Y0, graphs)[2]))
+    return np.concatenate(parts, axis=1)[:, : int(n)]
 
 
 def _rel_error(ub, ok, ub2, ok2, ratio):

@@ -65,6 +65,7 @@ from .engine import (
     EngineOptions,
     RawMetrics,
     _row_sum,
+    error_traces,
     exp_table_bytes,
     flatten_state,
     state_size,
@@ -1168,17 +1169,10 @@ def load_study(out: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 def _traces(system, params, options, initial, seed, n):
-    """||e(t_j)|| on the observation grid for runs 0..n-1, shape (n_obs + 1, n).
-
-    The chunk program of the study itself (same keys, same per-run graphs), with the
-    error norm recorded (compiled once per power of two of n)."""
-    opts = dataclasses.replace(options, record_error_norm=True)
-    params = jax.tree_util.tree_map(jnp.asarray, params)
-    size = SIMD_PAD * 2 ** math.ceil(math.log2(-(-n // SIMD_PAD)))
-    devices = [jax.local_devices()[0]]
-    run, _ = _compiled_runner(system, opts, initial, size, devices, params)
-    raw, _ = run(params, jax.random.PRNGKey(seed), _start(0))
-    en = np.asarray(raw.error_norm)[:, :n]
+    """||e(t_j)|| on the observation grid for runs 0..n-1, shape (n_obs + 1, n): the
+    study's own runs (same keys, same per-run graphs), on the step choice's pilot program
+    (:func:`formjax.engine.error_traces`), already compiled when the step was checked."""
+    en = error_traces(system, params, options, initial=initial, seed=seed, n=n)
     return np.arange(en.shape[0]) * options.obs_dt, en
 
 

@@ -71,7 +71,7 @@ import numpy as np
 from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
-from .sampling import InitialConditions, graph_key
+from .sampling import InitialConditions, sample_graph
 
 __all__ = [
     "SIMD_PAD",
@@ -260,6 +260,21 @@ def linear_form(system: FormationSystem, params: Params) -> LinearForm:
     return LinearForm(*(jax.jacfwd(f, argnums=1)(t0, z) for f in _affine_maps(system, params)))
 
 
+_LINEAR_FNS: dict = {}
+
+
+def concrete_linear_form(system: FormationSystem, params: Params) -> LinearForm:
+    """:func:`linear_form` at concrete ``params``, by one jitted program per system (kept
+    per process by :func:`~formjax._fingerprint.system_key`) instead of op by op: the
+    step rules, the step checks and the tuners call it for every gain they try."""
+
+    def build():
+        return jax.jit(lambda p: linear_form(system, p))
+
+    fn = _memo(_LINEAR_FNS, system_key(system), build)
+    return fn(jax.tree_util.tree_map(np.asarray, params))
+
+
 def _offsets(system: FormationSystem, params: Params, t):
     """``(g(t), -d(t), w_til offset, u offset)``: the affine maps at y = 0."""
     D = state_size(system)
@@ -297,7 +312,7 @@ def rk4_stability_limit(system: FormationSystem, params: Params) -> float:
     imaginary axis (the exosystem, an unstable A) do not limit it. The Lipschitz term
     (at most gamma) is ignored, hence the safety factor used by :class:`EngineOptions`.
     """
-    M = np.asarray(jax.device_get(linear_form(system, params).M), dtype=np.float64)
+    M = np.asarray(jax.device_get(concrete_linear_form(system, params).M), dtype=np.float64)
     lam = np.linalg.eigvals(M)
     lam = lam[lam.real < -1e-12]
     if lam.size == 0:
@@ -829,7 +844,8 @@ def _pilot(system, params, o: EngineOptions, initial, seed, first=0, exclude=Tru
     )(idx).T
     graphs = None
     if getattr(initial, "graphs", None) is not None:
-        graphs, ok = jax.vmap(lambda i: initial.graphs.sample(graph_key(key, i)))(idx)
+        ids = jnp.stack([jnp.zeros_like(idx), idx], axis=1).astype(jnp.uint32)
+        graphs, ok = jax.vmap(lambda i: sample_graph(initial.graphs, key, i))(ids)
         if exclude:
             Y0 = Y0[:, np.asarray(ok)]
             graphs = graphs[np.asarray(ok)]

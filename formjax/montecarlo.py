@@ -72,7 +72,7 @@ from .engine import (
 )
 from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
-from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
+from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
 from .simulate import check_horizon, check_params
 from .store import (
     MAX_RUN_ID,
@@ -83,7 +83,13 @@ from .store import (
     missing_ranges,
     read_manifest,
 )
-from .uncertainty import check_uncertainty, resolve_options, uncertain_columns
+from .uncertainty import (
+    check_uncertainty,
+    resolve_options,
+    time_invariant_columns,
+    time_invariant_initial,
+    uncertain_columns,
+)
 from .validity import study_validity
 
 __all__ = [
@@ -332,8 +338,7 @@ def chunk_runner(
         extra = {"disturbance_amplitude": amp}
         adj = None
         if graphs is not None:
-            gkey = jax.random.fold_in(key, GRAPH_STREAM)
-            adj, ok = jax.vmap(lambda i: graphs.sample(run_key(gkey, i)))(idx)
+            adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(idx)
             extra["graph_ok"] = ok
             extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
         raw = engine.run(params, Y0, adj)
@@ -599,6 +604,9 @@ class _Spec:
     uncertainty: Any = None
     block: int | None = None
     scenario: tuple[str, str] | None = None  # (system_key, initial's fingerprint)
+    # a time-invariant uncertain study run by the batched engine: it reports the columns
+    # of the fixed-step kernel; whether the user's initial conditions drew graphs
+    uncertain_columns_of: tuple[bool] | None = None
 
     def compute(
         self, first: int, n: int, devices: Sequence[Any], relay: bool = False
@@ -630,6 +638,8 @@ class _Spec:
             for (raw, extra), b0 in zip(outs, starts, strict=True)
         ]
         cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        if self.uncertain_columns_of is not None:
+            cols = time_invariant_columns(cols, self.params, *self.uncertain_columns_of)
         return cols, compile_s
 
 
@@ -974,7 +984,14 @@ def run_study(
     _guard(est, allow_large)
     check_horizon(system, params, options.horizon)
     check_true_exosystem(params.S_true, "params.S_true")
-    block = scenario = None
+    block = scenario = columns_of = None
+    manifest_initial, manifest_uncertainty = initial, uncertainty
+    if uncertainty is not None and uncertainty.time_invariant:
+        # the nominal loop on a graph of its own per run: the batched engine's per-run
+        # graphs, at the exponential kernel's step, with the fixed-step kernel's columns
+        columns_of = (getattr(initial, "graphs", None) is not None,)
+        initial = time_invariant_initial(system, initial, uncertainty)
+        uncertainty = None
     if uncertainty is None:
         # the pilot is seed 0's for every seed: one step choice per scenario
         options = options.resolve(system, params, initial=initial)
@@ -990,11 +1007,15 @@ def run_study(
     else:
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
 
-    manifest = _manifest(system, params, options, initial, seed, runs, uncertainty)
+    manifest = _manifest(
+        system, params, options, manifest_initial, seed, runs, manifest_uncertainty
+    )
     settings = None if settings is None else _io.to_jsonable(dict(settings))
     if settings is not None:
         manifest["settings"] = settings
-    spec = _Spec(system, params, options, initial, chunk, seed, uncertainty, block, scenario)
+    spec = _Spec(
+        system, params, options, initial, chunk, seed, uncertainty, block, scenario, columns_of
+    )
     client, close_cluster = _open_cluster(cluster)
     where = {
         "devices": len(dev_list),

@@ -136,6 +136,16 @@ def graph_key(key, run_index):
     return jax.random.fold_in(jax.random.fold_in(key, GRAPH_STREAM), run_index)
 
 
+def sample_graph(graphs, key, run_id):
+    """Run ``run_id``'s ``(adjacency, ok)`` from the study ``key`` (``run_id`` a ``(hi, lo)``
+    pair, :func:`run_key`): ``graphs.sample_run(key, run_id)`` when the family defines it
+    (a family that draws from other streams of the study key too), otherwise
+    ``graphs.sample`` with the graph stream's key of the run."""
+    if hasattr(graphs, "sample_run"):
+        return graphs.sample_run(key, run_id)
+    return graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), run_id))
+
+
 def has_spanning_tree(adjacency):
     """Assumption 4 as a traced check: every follower is reachable from the leader (node 0).
 

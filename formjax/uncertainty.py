@@ -55,6 +55,7 @@ import math
 import warnings
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,7 +63,7 @@ import numpy as np
 from .dynamics import FormationSystem, Params, State
 from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
 from .metrics import chunk_columns, finalize
-from .sampling import GRAPH_STREAM, InitialConditions, _run_ids, _start, run_key
+from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
 
 __all__ = [
     "UNCERTAINTY_STREAM",
@@ -191,6 +192,22 @@ class Uncertainty:
         """Whether a Wiener term is integrated."""
         return self.process_noise > 0 or self.measurement_noise > 0
 
+    @property
+    def time_invariant(self) -> bool:
+        """Whether each run's closed loop is the nominal one on its own fixed graph: nothing
+        is sampled but the edge weights (and the graph, by ``InitialConditions.graphs``).
+        Such a study is a per-run-graph study of the batched engine (:class:`WeightedGraphs`),
+        integrated by the exponential kernel at its large step."""
+        return (
+            self.failure_rate == 0
+            and not self.noisy
+            and self.A_scale == 0
+            and self.B_scale == 0
+            and self.frequency == 0
+            and self.gamma is None
+            and math.isinf(self.u_max)
+        )
+
     def to_dict(self) -> dict:
         """Plain values (for manifests); inf is written as None."""
         d = dataclasses.asdict(self)
@@ -220,6 +237,76 @@ class Uncertainty:
                 interval=float(self.perturbation == "interval"),
             ).items()
         }
+
+
+class WeightedGraphs(eqx.Module):
+    """Per-run graphs with the edge weights of :attr:`Uncertainty.edge_weights`.
+
+    Run i's graph is ``base``'s draw for run i (or the fixed ``adjacency`` when ``base`` is
+    None), each edge weighted by the uniform draw that :func:`sample_realisation` makes
+    from run i's uncertainty key: the same weights, bit for bit, as the fixed-step kernel
+    of this module gives that run. Used as ``InitialConditions.graphs``, it hands a
+    time-invariant uncertain study (:attr:`Uncertainty.time_invariant`) to the batched
+    engine's per-run graphs.
+    """
+
+    base: Any
+    adjacency: Any
+    weight_lo: float = eqx.field(static=True)
+    weight_hi: float = eqx.field(static=True)
+
+    def check_feasible(self) -> None:
+        """The base family's check (Assumption 4 possible at all)."""
+        if self.base is not None:
+            self.base.check_feasible()
+
+    def sample_run(self, key, run_id):
+        """``(weighted adjacency (N + 1, N + 1), ok)`` of run ``run_id`` of the study key."""
+        if self.base is None:
+            a = jnp.asarray(self.adjacency, jnp.result_type(float))
+            ok = jnp.bool_(True)
+        else:
+            a, ok = sample_graph(self.base, key, run_id)
+        ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), run_id)
+        kw = jax.random.split(ukey, 7)[0]  # the weights' key of sample_realisation
+        f64 = jnp.result_type(float)
+        lo, hi = jnp.asarray(self.weight_lo, f64), jnp.asarray(self.weight_hi, f64)
+        wts = jax.random.uniform(kw, a.shape, minval=lo, maxval=hi, dtype=a.dtype)
+        return jnp.where(a > 0, a * wts, 0.0), ok
+
+
+def time_invariant_initial(system, initial: InitialConditions, unc: Uncertainty):
+    """``initial`` whose graphs carry ``unc``'s edge weights (:class:`WeightedGraphs`), for
+    a time-invariant ``unc``; ``initial`` itself when there are no weights."""
+    if not unc.time_invariant:
+        raise ValueError("the uncertainty varies more than the edge weights")
+    if unc.edge_weights is None:
+        return initial
+    graphs = WeightedGraphs(
+        getattr(initial, "graphs", None),
+        np.asarray(system.adjacency, np.float64),
+        float(unc.edge_weights[0]),
+        float(unc.edge_weights[1]),
+    )
+    return dataclasses.replace(initial, graphs=graphs)
+
+
+def time_invariant_columns(cols: dict, params, had_graphs: bool) -> dict:
+    """The columns the fixed-step kernel adds, for a time-invariant study run by the
+    batched engine: no link is ever down, the leader is unheard in every interval exactly
+    when the run's graph fails Assumption 4, gamma and the exosystem are nominal."""
+    out = dict(cols)
+    n = out["run"].size
+    ok = np.asarray(out.get("graph_ok", np.ones(n, bool)), bool)
+    out["link_down_fraction"] = np.zeros(n)
+    out["leader_unheard_tail"] = np.where(ok, 0.0, 1.0).astype(np.float32)  # as the kernel's
+    out["leader_lost"] = ~ok
+    out["gamma"] = np.full(n, float(params.gamma))
+    out["frequency_scale"] = np.ones(n)
+    if not had_graphs:  # the fixed-step kernel reports graph columns for drawn graphs only
+        out.pop("graph_ok", None)
+        out.pop("graph_edges", None)
+    return out
 
 
 class Realisation(NamedTuple):
@@ -537,7 +624,7 @@ def run_inputs(system, initial, values, key, run_id, obs_dt):
     graphs = getattr(initial, "graphs", None)
     y0 = initial.sample(run_key(key, run_id), system)
     if graphs is not None:
-        adj, ok = graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), run_id))
+        adj, ok = sample_graph(graphs, key, run_id)
     else:
         adj, ok = jnp.asarray(system.adjacency, jnp.result_type(float)), jnp.bool_(True)
     ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), run_id)

@@ -308,7 +308,10 @@ def test_growing_runs_of_the_uncertain_kernel_are_flagged():
     loop unstable is the usual case; here the unstable loop itself, so every run grows)."""
     ex, params = _unstable_loop()
     opts = fj.EngineOptions(horizon=10.0, tail=2.0, check_dt=False)
-    res = fj.run_study(ex.system, params, runs=8, options=opts, uncertainty=fj.Uncertainty())
+    # a saturation that never acts keeps the loop nominal but needs the fixed-step kernel
+    # (Uncertainty() alone is time-invariant: the batched engine's path)
+    unc = fj.Uncertainty(u_max=1e12)
+    res = fj.run_study(ex.system, params, runs=8, options=opts, uncertainty=unc)
     m, s = res.metrics, res.summary
     assert not m["failed"].any() and m["growing"].all() and not m["settled"].any()
     lam = (1 + math.sqrt(5)) / 2 - 1

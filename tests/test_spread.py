@@ -127,6 +127,12 @@ PAPER_TOML = (
 # its error settles within seconds, so the tail forgets the initial states
 FAST_GAINS = "c = 1.0\nK = [[-8.496, -14.26]]\nobserver_gain = [[0.0005, 16.60], [0.0285, -11.76]]"
 LINK_FAILURES = "\n[uncertainty]\nfailure_rate = 0.2\nrecovery_rate = 1.0\n"
+# the steps the automatic choice takes for these two studies (its pilot tries 0.5 s and
+# 0.1 s, resp. 0.025 s and 0.0125 s): given explicitly, the pilot checks the step (and
+# estimates the same numerical error the one-value verdict uses) without compiling the
+# rejected candidates
+DT_NOMINAL = "\n[engine]\ndt = 0.1\n"
+DT_LINK_FAILURES = "\n[engine]\ndt = 0.0125\n"
 
 
 def _paper_fast(tmp_path, extra=""):
@@ -155,7 +161,7 @@ def _montecarlo(scenario, out, capsys, horizon="40", tail="10"):
 
 @pytest.mark.slow
 def test_cli_paper_example_notes_the_one_value_tail(tmp_path, capsys):
-    printed, s, rows = _montecarlo(_paper_fast(tmp_path), tmp_path / "mc", capsys)
+    printed, s, rows = _montecarlo(_paper_fast(tmp_path, DT_NOMINAL), tmp_path / "mc", capsys)
     assert "note: every run ends on the same periodic orbit" in printed
     assert "one value in all 8 runs" in rows["ultimate_bound"]
     for name in ("peak_error", "settling_time", "control_energy"):
@@ -164,12 +170,13 @@ def test_cli_paper_example_notes_the_one_value_tail(tmp_path, capsys):
     assert s["metrics"]["ultimate_bound"]["one_value"]
     assert "ultimate_bound" in s["spread"]["one_value"]
     assert s["spread"]["note"].startswith("every run ends on the same periodic orbit")
+    assert s["accuracy"]["rule"] == "explicit" and s["accuracy"]["estimated_error"] < 1e-5
     assert (tmp_path / "mc" / "bound_distribution.png").stat().st_size > 0
 
 
 @pytest.mark.slow
 def test_cli_link_failures_keep_their_distribution(tmp_path, capsys):
-    scenario = _paper_fast(tmp_path, LINK_FAILURES)
+    scenario = _paper_fast(tmp_path, LINK_FAILURES + DT_LINK_FAILURES)
     printed, s, _ = _montecarlo(scenario, tmp_path / "mc", capsys, horizon="20", tail="5")
     assert "note:" not in printed and "one value" not in printed
     assert s["spread"]["note"] is None and s["spread"]["one_value"] == []

@@ -16,7 +16,8 @@
 # graph can be requested (`certify_every`); here only the final design is checked,
 # since every certificate is a sequence of SDPs.
 #
-# `FORMJAX_NOTEBOOK_SMALL=1` shrinks every size (the test suite runs it that way).
+# `FORMJAX_NOTEBOOK_SMALL=1` shrinks every size (the test suite runs it that way): the
+# ring then has three followers, whose certificate is a far smaller SDP.
 
 # %%
 import jax
@@ -38,6 +39,7 @@ from formjax.scenario import load_scenario
 from formjax.tuning import GainScaleObjective, evaluate_designs, tune_gains
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL") == "1"
+N = 3 if SMALL else 6  # followers
 RUNS, STEPS, HELDOUT = (4, 1, 16) if SMALL else (64, 15, 1000)
 OPTIONS = EngineOptions(horizon=4.0, tail=2.0) if SMALL else EngineOptions(horizon=40.0, tail=10.0)
 
@@ -51,13 +53,13 @@ OPTIONS = EngineOptions(horizon=4.0, tail=2.0) if SMALL else EngineOptions(horiz
 
 # %%
 base = paper_example()
-adj = np.zeros((7, 7))
-for i in range(1, 7):
-    adj[i, 6 if i == 1 else i - 1] = 1.0
-adj[1, 0] = adj[4, 0] = 1.0
-system = FormationSystem(base.system.model, Graph(adj), paper_formation(6))
+adj = np.zeros((N + 1, N + 1))
+for i in range(1, N + 1):
+    adj[i, N if i == 1 else i - 1] = 1.0
+adj[1, 0] = adj[1 + N // 2, 0] = 1.0
+system = FormationSystem(base.system.model, Graph(adj), paper_formation(N))
 start = system.make_params(float(base.params.c), base.params.K, base.params.observer_gain)
-initial = InitialConditions(graphs=RandomDigraph(6, mean_in_degree=2.0))
+initial = InitialConditions(graphs=RandomDigraph(N, mean_in_degree=2.0))
 links = Uncertainty(failure_rate=0.2, recovery_rate=1.0)
 
 

@@ -209,13 +209,16 @@ designs = {
     "tuned (Theorem 1)": result.best_design.params(system, gamma=0.03),
     "published (paper)": ex.params,
 }
-base = fj.EngineOptions(horizon=HORIZON, tail=TAIL)
+# at small sizes (a smoke run) RK4's stability rule sets the step, without the accuracy
+# pilot; at default sizes the engine picks the step that meets its accuracy target
+STEP = {"integrator": "rk4", "step": "stability"} if SMALL else {}
+base = fj.EngineOptions(horizon=HORIZON, tail=TAIL, **STEP)
 dt = min(base.resolve(system, p).dt for p in designs.values())
 held = {}
 t0 = time.perf_counter()
 for name, p in designs.items():
     held[name] = fj.run_study(
-        system, p, runs=HELDOUT, seed=1, options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=dt)
+        system, p, runs=HELDOUT, seed=1, options=fj.EngineOptions(horizon=HORIZON, tail=TAIL, dt=dt, **STEP)
     )
 print(f"{HELDOUT} held-out runs per design in {time.perf_counter() - t0:.1f} s (dt = {dt:g} s)")
 print(

@@ -46,7 +46,7 @@ from formjax import adaptive_engine as ae
 from formjax.plotting import adaptive as adplot
 
 SMALL = os.environ.get("FORMJAX_NOTEBOOK_SMALL", "") not in ("", "0")
-HORIZON, TAIL = (10.0, 5.0) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
+HORIZON, TAIL = (5.0, 2.5) if SMALL else (60.0, 20.0)  # simulated time, tail window (s)
 RUNS = 8 if SMALL else 1024  # runs on the paper's graph
 GRAPH_RUNS = 8 if SMALL else 1024  # runs on random digraphs, a graph per run
 # shared by both batched engines; small sizes use fixed, unchecked steps (a smoke test: the

@@ -347,6 +347,20 @@ def ref30(paper):
     return Y0, [_reference_metrics(paper, Y0[:, i], 30.0, 10.0, (0.05, 0.5)) for i in range(2)]
 
 
+_RUNNERS: dict = {}
+
+
+def _runner(system, opts):
+    """The jitted engine of ``opts`` (how its step was chosen aside), one per module: the
+    gains and gamma are arguments, so the cases that choose the same step share it."""
+    import dataclasses
+
+    key = dataclasses.replace(opts, accuracy=None)
+    if key not in _RUNNERS:
+        _RUNNERS[key] = jax.jit(BatchEngine(system, key).run)
+    return _RUNNERS[key]
+
+
 @pytest.mark.parametrize("stiffer", [False, True])
 def test_automatic_step_meets_its_tolerance(paper, stiffer, ref30):
     """The step chosen by accuracy gives the ultimate bound to rtol against DOP853, on the
@@ -364,7 +378,7 @@ def test_automatic_step_meets_its_tolerance(paper, stiffer, ref30):
     acc = opts.accuracy
     assert acc.rule == "accuracy" and acc.dt == opts.dt and acc.estimated_error <= rtol
     Y0, refs = ref30
-    got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
+    got = _runner(paper.system, opts)(params, Y0).ultimate_bound
     for i in range(2):
         if stiffer:
             ref = _reference_metrics(ex, Y0[:, i], 30.0, 10.0)["ultimate_bound"]
@@ -374,23 +388,35 @@ def test_automatic_step_meets_its_tolerance(paper, stiffer, ref30):
 
 
 def test_coarse_observation_grid_is_right(paper, ref30):
-    """obs_dt = 0.5 s: the bound on that grid (a max over fewer points) to rtol."""
+    """obs_dt = 0.5 s: the bound on that grid (a max over fewer points) to rtol. The
+    bounds are the pilot's own compiled engine at the chosen step (the same kernel and
+    metric, no other program compiled), on its 8 runs, the first two against DOP853."""
+    from formjax.engine import _pilot_bounds
+
     opts = EngineOptions(horizon=30.0, tail=10.0, obs_dt=0.5, pilot_runs=8).resolve(
         paper.system, paper.params
     )
     Y0, refs = ref30
-    got = jax.jit(BatchEngine(paper.system, opts).run)(paper.params, Y0).ultimate_bound
+    Y8 = _pilot_states(paper, 8)
+    np.testing.assert_array_equal(Y8[:, :2], Y0)
+    got, ok = _pilot_bounds(paper.system, paper.params, opts, opts.dt, Y8, None)
+    assert ok.all()
     for i in range(2):
         ref = refs[i][0.5]["ultimate_bound"]
         assert abs(float(got[i]) / ref - 1) <= opts.rtol
 
 
 def test_large_gamma_is_right_or_refused(paper):
-    """gamma = 1000 (horizon 4 s, tail 2 s): refused with the reason, or right to rtol."""
+    """gamma = 1000: refused with the reason, or right to rtol. The budget (1,000 steps on
+    the 30 s horizon of the tests above, whose pilot programs it reuses: gamma is an
+    argument of the program) is one the example's own gamma meets, so a refusal is
+    gamma's doing."""
     import types
 
     params = paper.params._replace(gamma=np.float64(1000.0))
-    base = EngineOptions(horizon=4.0, tail=2.0, pilot_runs=8, max_steps=8_000)
+    base = EngineOptions(horizon=30.0, tail=10.0, pilot_runs=8, max_steps=1_000)
+    nominal = base.resolve(paper.system, paper.params)
+    assert nominal.accuracy.estimated_error <= base.rtol
     try:
         opts = base.resolve(paper.system, params)
     except StepSizeError as err:
@@ -400,7 +426,7 @@ def test_large_gamma_is_right_or_refused(paper):
     Y0 = _pilot_states(ex, 2)
     got = jax.jit(BatchEngine(paper.system, opts).run)(params, Y0).ultimate_bound
     for i in range(2):
-        ref = _reference_metrics(ex, Y0[:, i], 4.0, 2.0)["ultimate_bound"]
+        ref = _reference_metrics(ex, Y0[:, i], 30.0, 10.0)["ultimate_bound"]
         assert abs(float(got[i]) / ref - 1) <= opts.rtol
 
 
@@ -420,10 +446,17 @@ def test_gradients_forward_reverse_and_finite_differences(paper, key):
 
     c0, g0 = jnp.asarray(6.0), jnp.asarray(0.03)
     rev = jax.jit(jax.grad(loss, argnums=(0, 1)))(c0, g0)
-    fwd = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(c0, g0)
+    # forward mode along each axis; its primal output is the loss at the shifted points of
+    # the central differences (one program for both)
+    jvp = jax.jit(lambda c, g, dc, dg: jax.jvp(loss, (c, g), (dc, dg)))
+    one, zero = jnp.asarray(1.0), jnp.asarray(0.0)
+    fwd = (jvp(c0, g0, one, zero)[1], jvp(c0, g0, zero, one)[1])
     np.testing.assert_allclose(rev, fwd, rtol=1e-9)
     hc, hg = 1e-5, 1e-6
-    lj = jax.jit(loss)
+
+    def lj(c, g):
+        return jvp(c, g, zero, zero)[0]
+
     fd_c = (lj(c0 + hc, g0) - lj(c0 - hc, g0)) / (2 * hc)
     fd_g = (lj(c0, g0 + hg) - lj(c0, g0 - hg)) / (2 * hg)
     np.testing.assert_allclose(rev, (fd_c, fd_g), rtol=1e-5)

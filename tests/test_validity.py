@@ -183,7 +183,9 @@ def test_synthesize_json_carries_the_lipschitz_verdict(tmp_path, capsys):
 
 def test_synthesize_simulate_claims_nothing_inside_an_infinite_bound(tmp_path, capsys):
     out = tmp_path / "d.json"
-    argv = ["synthesize", "--gamma", "5", "--kappa", "1", "--p1", "10", "--simulate", "8"]
+    # gamma = 1: no certificate for the published gains (nor a design at this point), and a
+    # step choice of four candidates (gamma = 5 needs six compiled pilot programs)
+    argv = ["synthesize", "--gamma", "1", "--kappa", "1", "--p1", "10", "--simulate", "8"]
     argv += ["--horizon", "2", "--window", "1", "--json", str(out)]
     _cli(argv)
     rep = json.loads(out.read_text())

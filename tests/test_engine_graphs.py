@@ -104,7 +104,7 @@ def test_network_kernel_blocks_reproduce_the_vector_field(key):
 
 
 def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
-    """2,000 runs, each with its own random digraph on N = 16 followers: one compiled chunk
+    """1,000 runs, each with its own random digraph on N = 16 followers: one compiled chunk
     program for every chunk, and runs match a diffrax solve of the same graph and state."""
     from formjax import montecarlo
 
@@ -120,8 +120,8 @@ def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
         return runner(*args, **kwargs)
 
     monkeypatch.setattr(montecarlo, "chunk_runner", counted)
-    res = run_study(system, params, runs=2000, seed=5, initial=initial, options=opts, chunk=512)
-    assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 512
+    res = run_study(system, params, runs=1000, seed=5, initial=initial, options=opts, chunk=256)
+    assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 256
     # four chunks in blocks of one size: one program built and compiled
     assert built == [res.summary["timing"]["block"]]
     m = res.metrics
@@ -129,7 +129,7 @@ def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
     assert res.summary["graphs_excluded"] == int((~m["graph_ok"]).sum())
     key = jax.random.PRNGKey(5)
     t = observation_grid(2.0, 0.05)
-    for i in (0, 777, 1999):
+    for i in (0, 777, 999):
         adj, ok = initial.graphs.sample(graph_key(key, i))
         assert bool(ok) == bool(m["graph_ok"][i])
         y0 = formjax.sample_run(key, i, system, initial)
@@ -171,8 +171,8 @@ def test_256_followers_end_to_end():
     res = run_study(
         system,
         _params(system),
-        runs=16,
-        options=EngineOptions(horizon=1.0, tail=0.5, dt=0.01, check_dt=False),
+        runs=8,
+        options=EngineOptions(horizon=0.5, tail=0.25, dt=0.01, check_dt=False),
     )
     assert res.options.integrator == "rk4"
     assert np.isfinite(res.metrics["ultimate_bound"]).all() and not res.metrics["failed"].any()

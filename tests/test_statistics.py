@@ -122,7 +122,10 @@ def test_sweep_rows_equal_direct_studies():
     from formjax.plotting.sweep import plot_scenario_sweep, plot_scenario_sweeps
 
     sc = fj.load_scenario(fj.paper_scenario_path())
-    sc = dataclasses.replace(sc, options=fj.EngineOptions(horizon=4.0, tail=2.0))
+    # an explicit, unchecked step: both values and the direct study run one chunk program
+    # (the sweep's subject is its table, not the step choice)
+    opts = fj.EngineOptions(horizon=4.0, tail=2.0, dt=0.25, check_dt=False)
+    sc = dataclasses.replace(sc, options=opts)
 
     def gamma(s, v):  # a callable field: same system object, new params
         return dataclasses.replace(s, params=s.params._replace(gamma=np.float64(v)))

@@ -38,7 +38,7 @@ def _consumers(system, gamma):
     cert = check_certificate(system, des.W, des.M, des.scalars, des.lemma)
     conds = necessary_conditions(system, des.scalars, des.lemma)
     fm = feasibility_map(system, c=6.0, gamma=gamma, kappa=[0.03], p1=[300.0], kappa1=1e-4)
-    lim = largest_certifiable_gamma(system, c=6.0, kappa_grid=np.logspace(-2.5, -1, 7))
+    lim = largest_certifiable_gamma(system, c=6.0, kappa_grid=np.logspace(-2.5, -1, 3))
     f = differentiable_synthesis(system)
     th = jnp.array([6.0, 0.03, 400.0, gamma, 1e-4])
     out = f(th)

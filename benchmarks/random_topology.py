@@ -7,7 +7,14 @@ initial states:
    computed once per study);
 2. random topology: ``InitialConditions(graphs=RandomDigraph(4, mean_in_degree=2))``, every
    run on its own digraph (the exponential kernel computes each run's matrix functions
-   inside the batched program).
+   inside the batched program);
+3. edge weights: ``Uncertainty(edge_weights=(0.5, 1.5))`` on the paper's graph, which
+   ``run_study`` hands to the same per-run path (:class:`formjax.uncertainty.WeightedGraphs`);
+4. random topology with those weights.
+
+``--fixed-step`` also times the edge-weight study on the fixed-step kernel of
+:mod:`formjax.uncertainty` (RK4 at the step its check picks: the path such studies took
+before they moved to the batched engine).
 
 For each, the options are resolved first (the step choice's pilot, compiled and run, not
 timed) and the compiled chunk program (:func:`formjax.montecarlo.chunk_runner`) is run
@@ -22,6 +29,7 @@ Run from a source checkout (float64; the script sets jax_enable_x64)::
     PYTHONPATH=$PWD python benchmarks/random_topology.py               # chunk 512, 3 reps
     PYTHONPATH=$PWD python benchmarks/random_topology.py --chunk 256 --reps 2
     PYTHONPATH=$PWD python benchmarks/random_topology.py --rk4         # also per-run RK4
+    PYTHONPATH=$PWD python benchmarks/random_topology.py --fixed-step  # also the old kernel
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ import formjax as fj  # noqa: E402
 from formjax.engine import EngineOptions  # noqa: E402
 from formjax.montecarlo import _start, chunk_runner  # noqa: E402
 from formjax.sampling import InitialConditions, RandomDigraph  # noqa: E402
+from formjax.uncertainty import resolve_options, run_chunk, time_invariant_initial  # noqa: E402
 
 
 def _load() -> str:
@@ -56,6 +65,20 @@ def prepare(system, params, options, initial, chunk, seed=0):
     run = chunk_runner(system, o, initial, chunk)
     key = jax.random.PRNGKey(seed)
     jax.block_until_ready(run(params, key, _start(0)))  # compile
+    return o, run
+
+
+def prepare_fixed(system, params, options, unc, chunk, seed=0):
+    """The fixed-step kernel's resolved options and a chunk function (compiled by one run)."""
+    initial = InitialConditions()
+    o = resolve_options(options, system, params, unc, initial=initial, seed=seed)
+
+    def run(p, key, start):
+        first = int(start[0]) << 32 | int(start[1])
+        raw, extra, _ = run_chunk(system, p, o, initial, unc, chunk, seed, first)
+        return raw, extra
+
+    jax.block_until_ready(run(params, None, _start(0)))
     return o, run
 
 
@@ -82,6 +105,9 @@ def main(argv=None) -> None:
     ap.add_argument("--reps", type=int, default=3, help="timed chunks per study")
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--rk4", action="store_true", help="also time per-run graphs on RK4")
+    ap.add_argument(
+        "--fixed-step", action="store_true", help="also the edge weights on the fixed-step kernel"
+    )
     args = ap.parse_args(argv)
     ex = fj.paper_example()
     system, params = ex.system, ex.params
@@ -89,6 +115,12 @@ def main(argv=None) -> None:
     studies = [
         ("nominal", InitialConditions(), options),
         ("random topology", InitialConditions(graphs=RandomDigraph(4, mean_in_degree=2)), options),
+    ]
+    weights = fj.Uncertainty(edge_weights=(0.5, 1.5))
+    random = studies[1][1]
+    studies += [
+        ("edge weights", time_invariant_initial(system, InitialConditions(), weights), options),
+        ("topology + weights", time_invariant_initial(system, random, weights), options),
     ]
     if args.rk4:
         studies.append(
@@ -105,6 +137,13 @@ def main(argv=None) -> None:
     # every study compiled first, then the timed chunks interleaved (study after study,
     # rep after rep), so that a change of the machine's load falls on all of them alike
     built = [(name, *prepare(system, params, o, init, args.chunk)) for name, init, o in studies]
+    if args.fixed_step:
+        built.append(
+            (
+                "edge weights, fixed-step",
+                *prepare_fixed(system, params, options, weights, args.chunk),
+            )
+        )
     secs = {name: [] for name, *_ in built}
     fin = {name: [] for name, *_ in built}
     for rep in range(args.reps):

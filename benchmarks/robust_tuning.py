@@ -47,6 +47,7 @@ from formjax.dynamics import FormationSystem  # noqa: E402
 from formjax.engine import EngineOptions  # noqa: E402
 from formjax.examples import paper_formation  # noqa: E402
 from formjax.graph import Graph  # noqa: E402
+from formjax.statistics import paired_bootstrap_cvar_difference  # noqa: E402
 from formjax.tuning import GainScaleObjective, evaluate_designs, tune_gains  # noqa: E402
 
 
@@ -173,7 +174,9 @@ def _evaluate(a, system, pub, initial, unc, options, K0, L0) -> int:
     return 0
 
 
-def _verdict_and_table(st, names, alpha, threshold):
+def _verdict_and_table(st, names, alpha, threshold, bounds=None):
+    """The verdict and the table; with ``bounds`` (design -> per-run bounds on the same
+    runs) also the paired-bootstrap interval of each CVaR difference to the robust design."""
     rob = st["robust-tuned"]
     verdict = {
         "robust_interval_below_published": rob["cvar_hi"] < st["published"]["cvar_lo"],
@@ -199,6 +202,17 @@ def _verdict_and_table(st, names, alpha, threshold):
             f"{s['control_energy_hi']:.5g}] | {s['exceedance']:.4g} [{s['exceedance_lo']:.4g}, "
             f"{s['exceedance_hi']:.4g}] | {s['failed']} |"
         )
+    if bounds is not None:
+        lines.append("")
+        lines.append(f"| paired difference (same runs) | CVaR_{alpha:g} [95 % CI] |")
+        lines.append("|---|---|")
+        for other in ("published", "nominal-tuned"):
+            r, o = np.asarray(bounds["robust-tuned"]), np.asarray(bounds[other])
+            both = np.isfinite(r) & np.isfinite(o)
+            d = paired_bootstrap_cvar_difference(o[both], r[both], alpha, seed=0)
+            verdict[f"paired_cvar_difference_robust_minus_{other}"] = list(d)
+            verdict[f"robust_below_{other}_paired"] = d[2] < 0
+            lines.append(f"| robust-tuned - {other} | {d[0]:.5g} [{d[1]:.5g}, {d[2]:.5g}] |")
     return verdict, "\n".join(lines)
 
 
@@ -228,7 +242,7 @@ def _merge(a, system) -> int:
         plant_gamma=h0["plant_gamma"],
     )
     threshold = st[names[0]]["threshold"]
-    verdict, table = _verdict_and_table(st, names, a.alpha, threshold)
+    verdict, table = _verdict_and_table(st, names, a.alpha, threshold, held.ultimate_bound)
     print(table)
     print(json.dumps(verdict))
     stem = os.path.join(a.out, f"robust_tuning_{a.case}{a.suffix}_comparison")
@@ -413,7 +427,9 @@ def main(argv=None) -> int:
         threshold=threshold,
     )
     timing["heldout_s"] = time.perf_counter() - t_held
-    verdict, table = _verdict_and_table(held.stats, held.names, a.alpha, threshold)
+    verdict, table = _verdict_and_table(
+        held.stats, held.names, a.alpha, threshold, held.ultimate_bound
+    )
     print(table)
     print(json.dumps(verdict))
     doc.update(heldout=held.to_dict(), verdict=verdict, table=table, status="done")

@@ -35,6 +35,7 @@ __all__ = [
     "cvar",
     "exceedance",
     "metric_kind",
+    "paired_bootstrap_cvar_difference",
     "spread",
     "spread_report",
     "sweep_scenario",
@@ -224,6 +225,47 @@ def bootstrap_cvar(
         stats[start : start + b] = np.mean(np.partition(sample, x.size - k, axis=1)[:, -k:], axis=1)
     a = (1 - confidence) / 2 * 100
     lo, hi = np.percentile(stats, [a, 100 - a])
+    return est, float(lo), float(hi)
+
+
+def paired_bootstrap_cvar_difference(
+    a,
+    b,
+    alpha: float,
+    *,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    block: int = 256,
+) -> tuple[float, float, float]:
+    """``CVaR_alpha(b) - CVaR_alpha(a)`` with a paired percentile-bootstrap interval:
+    ``(estimate, lo, hi)``.
+
+    ``a[i]`` and ``b[i]`` are two designs' values on the same run i (common random
+    numbers), so each resample draws run indices and takes both designs' values of those
+    runs: the interval reflects the difference's own spread, which is narrower than two
+    separate intervals when the designs' values are correlated across runs. Runs where
+    either value is not finite are refused (drop them from both first).
+    """
+    x, y = _finite_sample(a), _finite_sample(b)
+    if x.size != y.size:
+        raise ValueError(f"`a` and `b` must be paired (same size), got {x.size} and {y.size}")
+    est = cvar(y, alpha) - cvar(x, alpha)
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
+    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
+    n = x.size
+    k = max(1, int(np.ceil((1.0 - float(alpha)) * n - 1e-9)))
+    rng = np.random.default_rng(seed)
+    stats = np.empty(n_boot)
+    for start in range(0, n_boot, block):
+        m = min(block, n_boot - start)
+        idx = rng.integers(0, n, size=(m, n))
+        top_x = np.partition(x[idx], n - k, axis=1)[:, -k:]
+        top_y = np.partition(y[idx], n - k, axis=1)[:, -k:]
+        stats[start : start + m] = np.mean(top_y, axis=1) - np.mean(top_x, axis=1)
+    q = (1 - confidence) / 2 * 100
+    lo, hi = np.percentile(stats, [q, 100 - q])
     return est, float(lo), float(hi)
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from formjax import Uncertainty, paper_example
 from formjax.engine import EngineOptions
-from formjax.statistics import bootstrap_cvar, cvar
+from formjax.statistics import bootstrap_cvar, cvar, paired_bootstrap_cvar_difference
 from formjax.tuning import (
     EmpiricalObjective,
     GainScaleObjective,
@@ -77,6 +77,26 @@ def test_bootstrap_cvar_interval_contains_the_estimate():
     assert est == pytest.approx(cvar(x, 0.95)) and lo < est < hi
     # the exponential's CVaR_0.95 is 1 + log(20)
     assert lo < 1 + math.log(20) < hi
+
+
+def test_paired_cvar_difference_sees_a_shift_the_separate_intervals_miss():
+    rng = np.random.default_rng(3)
+    x = rng.exponential(1.0, 2000)
+    y = 0.9 * x + 0.01 * rng.standard_normal(x.size)  # the same runs, 10 % lower, correlated
+    est, lo, hi = paired_bootstrap_cvar_difference(x, y, 0.95, n_boot=400, seed=0)
+    assert est == pytest.approx(cvar(y, 0.95) - cvar(x, 0.95)) and lo < est < hi < 0
+    # the separate intervals overlap: only the pairing resolves the difference
+    _, xlo, _ = bootstrap_cvar(x, 0.95, n_boot=400, seed=0)
+    _, _, yhi = bootstrap_cvar(y, 0.95, n_boot=400, seed=0)
+    assert yhi > xlo
+    # the same sample against itself: exactly zero; independent samples: the interval
+    # straddles zero
+    assert paired_bootstrap_cvar_difference(x, x, 0.95, n_boot=50) == (0.0, 0.0, 0.0)
+    z = rng.exponential(1.0, 2000)
+    _, lo, hi = paired_bootstrap_cvar_difference(x, z, 0.95, n_boot=400, seed=0)
+    assert lo < 0 < hi
+    with pytest.raises(ValueError, match="paired"):
+        paired_bootstrap_cvar_difference(x, x[:10], 0.95)
 
 
 # -- refusals ------------------------------------------------------------------------------

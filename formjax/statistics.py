@@ -197,6 +197,31 @@ def _finite_sample(values) -> np.ndarray:
     return x
 
 
+def _cvar_resamples(samples, alpha, confidence, n_boot, seed, block) -> np.ndarray:
+    """``(n_boot, len(samples))`` CVaR_alpha of each sample on the same resampled run
+    indices (``default_rng(seed)``, ``block`` resamples at a time)."""
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
+    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
+    n = samples[0].size
+    k = max(1, int(np.ceil((1.0 - float(alpha)) * n - 1e-9)))
+    rng = np.random.default_rng(seed)
+    stats = np.empty((n_boot, len(samples)))
+    for start in range(0, n_boot, block):
+        m = min(block, n_boot - start)
+        idx = rng.integers(0, n, size=(m, n))
+        for j, x in enumerate(samples):
+            top = np.partition(x[idx], n - k, axis=1)[:, -k:]
+            stats[start : start + m, j] = np.mean(top, axis=1)
+    return stats
+
+
+def _percentiles(stats, confidence) -> tuple[float, float]:
+    q = (1 - confidence) / 2 * 100
+    lo, hi = np.percentile(stats, [q, 100 - q])
+    return float(lo), float(hi)
+
+
 def bootstrap_cvar(
     values,
     alpha: float,
@@ -213,19 +238,8 @@ def bootstrap_cvar(
     """
     x = _finite_sample(values)
     est = cvar(x, alpha)
-    if not 0 < confidence < 1:
-        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
-    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
-    k = max(1, int(np.ceil((1.0 - float(alpha)) * x.size - 1e-9)))
-    rng = np.random.default_rng(seed)
-    stats = np.empty(n_boot)
-    for start in range(0, n_boot, block):
-        b = min(block, n_boot - start)
-        sample = x[rng.integers(0, x.size, size=(b, x.size))]
-        stats[start : start + b] = np.mean(np.partition(sample, x.size - k, axis=1)[:, -k:], axis=1)
-    a = (1 - confidence) / 2 * 100
-    lo, hi = np.percentile(stats, [a, 100 - a])
-    return est, float(lo), float(hi)
+    stats = _cvar_resamples([x], alpha, confidence, n_boot, seed, block)[:, 0]
+    return (est, *_percentiles(stats, confidence))
 
 
 def paired_bootstrap_cvar_difference(
@@ -251,22 +265,8 @@ def paired_bootstrap_cvar_difference(
     if x.size != y.size:
         raise ValueError(f"`a` and `b` must be paired (same size), got {x.size} and {y.size}")
     est = cvar(y, alpha) - cvar(x, alpha)
-    if not 0 < confidence < 1:
-        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}")
-    n_boot, block = _count("n_boot", n_boot), max(1, _count("block", block))
-    n = x.size
-    k = max(1, int(np.ceil((1.0 - float(alpha)) * n - 1e-9)))
-    rng = np.random.default_rng(seed)
-    stats = np.empty(n_boot)
-    for start in range(0, n_boot, block):
-        m = min(block, n_boot - start)
-        idx = rng.integers(0, n, size=(m, n))
-        top_x = np.partition(x[idx], n - k, axis=1)[:, -k:]
-        top_y = np.partition(y[idx], n - k, axis=1)[:, -k:]
-        stats[start : start + m] = np.mean(top_y, axis=1) - np.mean(top_x, axis=1)
-    q = (1 - confidence) / 2 * 100
-    lo, hi = np.percentile(stats, [q, 100 - q])
-    return est, float(lo), float(hi)
+    stats = _cvar_resamples([x, y], alpha, confidence, n_boot, seed, block)
+    return (est, *_percentiles(stats[:, 1] - stats[:, 0], confidence))
 
 
 def bootstrap_quantiles(

@@ -55,6 +55,7 @@ import numpy as np
 from . import _io
 from ._checks import check_seed, warn_if_no_x64
 from ._fingerprint import describe, fingerprint, formation_probe, nonlinearity_probe, system_key
+from ._sharding import over_runs, program_key
 from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
 from ._version import __version__
 from .cluster import check_cluster, connect, map_chunks
@@ -63,7 +64,6 @@ from .engine import (
     SIMD_PAD,
     BatchEngine,
     EngineOptions,
-    RawMetrics,
     _row_sum,
     error_traces,
     exp_table_bytes,
@@ -72,7 +72,7 @@ from .engine import (
 )
 from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
-from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
+from .sampling import InitialConditions, _start, run_key, sample_graph
 from .simulate import check_horizon, check_params
 from .store import (
     MAX_RUN_ID,
@@ -84,11 +84,11 @@ from .store import (
     read_manifest,
 )
 from .uncertainty import (
+    block_program,
     check_uncertainty,
     resolve_options,
     time_invariant_columns,
     time_invariant_initial,
-    uncertain_columns,
 )
 from .validity import study_validity
 
@@ -265,6 +265,19 @@ def _block_size(system, options, devices, key) -> int:
     return block
 
 
+def _uncertain_block(system, options, devices, key, chunk: int) -> int:
+    """Runs of the fixed-step kernel's compiled block (:mod:`formjax.uncertainty`): the
+    smallest ``8 x devices x 2^k`` that holds ``chunk``, at most the batched engine's block
+    for these sizes and devices (:func:`_block_size`). The sizes form a fixed set, so
+    studies of other run counts and seeds reuse a handful of programs, and a small study
+    pads at most to twice its runs (each padded run costs a whole fixed-step run)."""
+    largest = _block_size(system, options, devices, (*key, "fixed-step"))
+    block = SIMD_PAD * len(devices)
+    while block < min(int(chunk), largest):
+        block *= 2
+    return min(block, largest)
+
+
 _WARNED_DEVICES = False
 
 
@@ -346,38 +359,7 @@ def chunk_runner(
             raw = raw._replace(finite=raw.finite & extra["graph_ok"])
         return raw, extra
 
-    def f_local(params, key, start):
-        idx = _run_ids(start, chunk)
-        return local(params, key, idx)
-
-    if nd == 1:
-        return jax.jit(f_local)
-
-    from jax.sharding import Mesh
-    from jax.sharding import PartitionSpec as P
-
-    mesh = Mesh(np.array(devices), ("runs",))
-
-    def batch_last(ndim):
-        return P(*([None] * (ndim - 1) + ["runs"]))
-
-    ndims = _raw_ndims(options)
-    extra_spec = {"disturbance_amplitude": P("runs")}
-    if graphs is not None:
-        extra_spec.update(graph_ok=P("runs"), graph_edges=P("runs"))
-    out_specs = (
-        type(ndims)(*(None if d is None else batch_last(d) for d in ndims)),
-        extra_spec,
-    )
-    smap = jax.shard_map(
-        local, mesh=mesh, in_specs=(P(), P(), P("runs")), out_specs=out_specs, check_vma=False
-    )
-
-    def f(params, key, start):
-        idx = _run_ids(start, chunk)
-        return smap(params, key, idx)
-
-    return jax.jit(f)
+    return over_runs(local, chunk, devices)
 
 
 _RUNNER_CACHE: dict = {}
@@ -400,21 +382,8 @@ class _BlockRelay:
 _RELAY = _BlockRelay()
 
 
-def _program_key(system, options, initial, params, devices, scenario=None) -> tuple:
-    """What a compiled chunk program depends on, by value: the system's fingerprint
-    (:func:`~formjax._fingerprint.system_key`) and the initial conditions' (``scenario``:
-    the pair, computed once per study), the options, the shapes and dtypes of the params,
-    the devices. Never an object's identity, the run count or the seed."""
-    if scenario is None:
-        scenario = (system_key(system), fingerprint(initial))
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    signature = (str(tree), tuple((np.shape(v), str(jnp.asarray(v).dtype)) for v in leaves))
-    devs = tuple((d.platform, d.id) for d in devices)
-    return (*scenario, options, signature, devs)
-
-
 def _compiled_runner(system, options, initial, block, devices, params, relay=False, key=None):
-    """The program of one ``block`` of runs, compiled once per (:func:`_program_key`,
+    """The program of one ``block`` of runs, compiled once per (:func:`program_key`,
     block, relay) in the process.
 
     ``relay``: the program reports each envelope block to :data:`_RELAY` (a host callback;
@@ -423,7 +392,7 @@ def _compiled_runner(system, options, initial, block, devices, params, relay=Fal
     compile_seconds)``; the seconds are 0 on a cache hit.
     """
     if key is None:
-        key = _program_key(system, options, initial, params, devices)
+        key = program_key(system, options, initial, params, devices)
     full = (key, int(block), bool(relay))
     hit = _RUNNER_CACHE.get(full)
     if hit is not None:
@@ -437,23 +406,6 @@ def _compiled_runner(system, options, initial, block, devices, params, relay=Fal
         _RUNNER_CACHE.clear()
     _RUNNER_CACHE[full] = compiled
     return compiled, dt
-
-
-def _raw_ndims(options: EngineOptions):
-    return RawMetrics(
-        ultimate_bound=1,
-        ultimate_bound_follower=2,
-        previous_window_max=1,
-        peak_error=1,
-        peak_observer_error=1,
-        final_observer_error=1,
-        final_error=1,
-        control_energy=1,
-        finite=1,
-        envelope=2,
-        soft_bound=1 if options.soft_temperature is not None else None,
-        error_norm=2 if options.record_error_norm else None,
-    )
 
 
 # --------------------------------------------------------------------------------------
@@ -613,23 +565,44 @@ class _Spec:
     ) -> tuple[dict, float]:
         """Columns of runs ``first .. first + n - 1`` and the compile seconds it took;
         ``relay``: the program reports its blocks to the progress relay."""
-        if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
-            spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
-            return uncertain_columns(*spec, self.chunk, self.seed, first, n)
         params = jax.tree_util.tree_map(jnp.asarray, self.params)
-        pkey = _program_key(self.system, self.options, self.initial, params, devices, self.scenario)
-        block = self.block or _block_size(self.system, self.options, devices, pkey)
-        run_block, compile_s = _compiled_runner(
-            self.system, self.options, self.initial, block, devices, params, relay, pkey
-        )
+        pkey = program_key(self.system, self.options, self.initial, params, devices, self.scenario)
         key = jax.random.PRNGKey(self.seed)
+        if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
+            block = self.block or _uncertain_block(
+                self.system, self.options, devices, pkey, self.chunk
+            )
+            program, values, compile_s = block_program(
+                self.system,
+                self.options,
+                self.initial,
+                self.uncertainty,
+                block,
+                params,
+                devices=devices,
+                scenario=self.scenario,
+            )
+
+            def run_block(b0):
+                return program(params, values, key, _start(b0))
+
+            relay = False  # the fixed-step kernel reports nothing within a block
+        else:
+            block = self.block or _block_size(self.system, self.options, devices, pkey)
+            program, compile_s = _compiled_runner(
+                self.system, self.options, self.initial, block, devices, params, relay, pkey
+            )
+
+            def run_block(b0):
+                return program(params, key, _start(b0))
+
         starts = range(first, first + n, block)
         outer = _RELAY.target
         outs = []
         for j, b0 in enumerate(starts):
             if relay and outer is not None:  # the block's share of the chunk's progress
                 _RELAY.target = lambda f, j=j: outer((j + f) / len(starts))
-            outs.append(run_block(params, key, _start(b0)))
+            outs.append(run_block(b0))
             if relay and outer is not None:
                 jax.block_until_ready(outs[-1])  # its reports have fired
                 _RELAY.target = outer
@@ -731,7 +704,7 @@ def _chunk_and_block(
     block sized from the runs (:func:`_chunk_size`)."""
     unit = SIMD_PAD * len(devices)
     params = jax.tree_util.tree_map(jnp.asarray, params)
-    key = _program_key(system, options, initial, params, devices, scenario)
+    key = program_key(system, options, initial, params, devices, scenario)
     block = _block_size(system, options, devices, key)
     if chunk is None:
         return _chunk_size(runs, block), block
@@ -936,8 +909,10 @@ def run_study(
         allow_large: run even when :func:`estimate_resources` says it does not fit.
         uncertainty: a :class:`~formjax.Uncertainty`: link failures, noise, plant
             parameters, edge weights and saturation sampled per run; the runs use the
-            fixed-step kernel of :mod:`formjax.uncertainty` (one device) and its step
-            check. Part of the manifest fingerprint.
+            fixed-step kernel of :mod:`formjax.uncertainty` and its step check, on the
+            same devices and in blocks of ``8 x devices x 2^k`` runs, the smallest that
+            holds the chunk up to the engine's block (the last one padded). Part of the
+            manifest fingerprint.
         settings: JSON-ready facts about how the study was set up, recorded as
             ``"settings"`` in the manifest and the summary and not part of the fingerprint
             (the CLI records each option's value and origin: flag, scenario file or default).
@@ -1006,6 +981,9 @@ def run_study(
         _guard(est, allow_large)
     else:
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
+        scenario = (system_key(system), fingerprint(initial))
+        pkey = program_key(system, options, initial, params, dev_list, scenario)
+        block = _uncertain_block(system, options, dev_list, pkey, chunk)
 
     manifest = _manifest(
         system, params, options, manifest_initial, seed, runs, manifest_uncertainty

@@ -60,10 +60,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._sharding import over_runs, program_key
 from .dynamics import FormationSystem, Params, State
 from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
 from .metrics import chunk_columns, finalize
-from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
+from .sampling import InitialConditions, _start, run_key, sample_graph
 
 __all__ = [
     "UNCERTAINTY_STREAM",
@@ -631,8 +632,13 @@ def run_inputs(system, initial, values, key, run_id, obs_dt):
     return y0, sample_realisation(system, values, ukey, adj, obs_dt), ok, adj
 
 
-def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: int = 1):
-    """``f(params, values, key, start) -> (RawMetrics batch-last, extra)`` for one chunk."""
+def _chunk_fn(
+    system, options, initial, unc: Uncertainty, chunk: int, substeps: int = 1, devices=None
+):
+    """``f(params, values, key, start) -> (RawMetrics batch-last, extra)`` for one block of
+    ``chunk`` runs, split over ``devices`` (:func:`formjax._sharding.over_runs`; default
+    one device). Each run is a function of (key, run id) alone, so its results do not
+    depend on the block size or the devices."""
     st = _static(options, unc, substeps)
     graphs = getattr(initial, "graphs", None)
     s_norm2 = float(np.sum(np.asarray(system.S) ** 2))  # S_true = (1 + delta) S
@@ -657,8 +663,7 @@ def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: 
             extra["graph_edges"] = jnp.sum(adj > 0).astype(jnp.int32)
         return raw, extra
 
-    def f(params, values, key, start):
-        ids = _run_ids(start, chunk)
+    def local(params, values, key, ids):
         raw, extra = jax.vmap(one, in_axes=(None, None, None, 0))(params, values, key, ids)
         raw = raw._replace(
             ultimate_bound_follower=raw.ultimate_bound_follower.T,
@@ -667,48 +672,59 @@ def _chunk_fn(system, options, initial, unc: Uncertainty, chunk: int, substeps: 
         )
         return raw, extra
 
-    return jax.jit(f)
+    return over_runs(local, chunk, devices)
 
 
 _CACHE: dict = {}
 
 
-def _compiled(system, options, initial, unc, chunk, params, substeps=1):
-    """The chunk program, compiled once per structure; ``(fn, values, compile seconds)``."""
+def block_program(
+    system, options, initial, unc, block, params, substeps=1, devices=None, scenario=None
+):
+    """The program of one ``block`` of runs over ``devices``, compiled once per process for
+    what determines it (:func:`formjax._sharding.program_key` of the options without their
+    step report, whether the loop is noisy, the block, the sub-steps): another seed, run
+    count or uncertainty level compiles nothing. ``scenario``: the system's and the initial
+    conditions' fingerprints, when the caller has them. Returns ``(compiled, values,
+    compile seconds)`` (0 on a cache hit)."""
     import time
 
     values = unc.values(params)
+    devices = list(devices) if devices is not None else [jax.local_devices()[0]]
+    # the step report (its pilot error depends on the seed) does not enter the program
+    bare = dataclasses.replace(options, accuracy=None)
     key = (
-        id(system),
-        options,
-        tuple(dataclasses.astuple(initial)),
+        program_key(system, bare, initial, params, devices, scenario),
         unc.noisy,
-        chunk,
-        substeps,
+        int(block),
+        int(substeps),
     )
     hit = _CACHE.get(key)
-    if hit is not None and hit[0] is system:
-        return hit[1], values, 0.0
+    if hit is not None:
+        return hit, values, 0.0
     t0 = time.perf_counter()
-    fn = _chunk_fn(system, options, initial, unc, chunk, substeps)
+    fn = _chunk_fn(system, bare, initial, unc, block, substeps, devices)
     compiled = fn.lower(params, values, jax.random.PRNGKey(0), _start(0)).compile()
-    if len(_CACHE) > 8:
+    if len(_CACHE) > 16:
         _CACHE.clear()
-    _CACHE[key] = (system, compiled)
+    _CACHE[key] = compiled
     return compiled, values, time.perf_counter() - t0
 
 
-def run_chunk(system, params, options, initial, unc, chunk, seed, first, substeps=1):
+def run_chunk(system, params, options, initial, unc, chunk, seed, first, substeps=1, devices=None):
     """``(RawMetrics, extra, compile seconds)`` of runs ``first .. first + chunk - 1``."""
     params = jax.tree_util.tree_map(jnp.asarray, params)
-    fn, values, c_s = _compiled(system, options, initial, unc, chunk, params, substeps)
+    fn, values, c_s = block_program(system, options, initial, unc, chunk, params, substeps, devices)
     raw, extra = fn(params, values, jax.random.PRNGKey(seed), _start(first))
     return raw, extra, c_s
 
 
-def uncertain_columns(system, params, options, initial, unc, chunk, seed, first, n):
-    """Columns of runs ``first .. first + n - 1`` (as montecarlo's) and compile seconds."""
-    raw, extra, c_s = run_chunk(system, params, options, initial, unc, chunk, seed, first)
+def uncertain_columns(system, params, options, initial, unc, chunk, seed, first, n, devices=None):
+    """Columns of runs ``first .. first + n - 1`` (one block of ``chunk`` runs, as
+    montecarlo's) and compile seconds."""
+    raw, extra, c_s = run_chunk(
+        system, params, options, initial, unc, chunk, seed, first, devices=devices
+    )
     return chunk_columns(raw, extra, options, first, n), c_s
 
 

@@ -20,13 +20,13 @@ from formjax.metrics import finalize
 from formjax.montecarlo import (
     IntegrityWarning,
     ResourceError,
-    _run_ids,
     _Spec,
     _start,
     load_study,
     run_key,
     run_study,
 )
+from formjax.sampling import _run_ids
 from formjax.store import INDEX, StudyDirectoryError, StudyLock, StudyLockedError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

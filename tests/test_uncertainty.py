@@ -326,6 +326,64 @@ def test_batched_kernel_converges_to_diffrax_sde_on_the_same_brownian_path(paper
     assert errs[1] < 1e-2 * np.max(e_ref), errs
 
 
+# --- devices and blocks ---------------------------------------------------------------------
+
+DEV_UNC = fj.Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.05)
+DEV_OPT = fj.EngineOptions(horizon=2.0, tail=1.0, dt=OBS / 4, check_dt=False)
+TWO_DEVICES = """
+import sys
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import formjax as fj
+ex = fj.paper_example()
+unc = fj.Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.05)
+opt = fj.EngineOptions(horizon=2.0, tail=1.0, dt=0.05 / 4, check_dt=False)
+r = fj.run_study(ex.system, ex.params, runs=16, seed=7, options=opt, uncertainty=unc,
+                 chunk=16, devices=2)
+t = r.summary["timing"]
+assert (t["devices"], t["block"]) == (2, 16), t
+np.savez(sys.argv[1], **r.metrics)
+"""
+
+
+def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path):
+    """Link failures and process noise: 16 runs on two devices (8 each), on one device in
+    one block of 16 and in two chunks of 8 give every column bit for bit; another seed
+    and run count reuse the compiled block."""
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "two.npz"
+    env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
+    two = subprocess.Popen([sys.executable, "-c", TWO_DEVICES, str(out)], env=env)
+
+    def run(**kw):
+        kw = dict(dict(runs=16, seed=7, chunk=16), **kw)
+        res = fj.run_study(
+            paper.system, paper.params, options=DEV_OPT, uncertainty=DEV_UNC, devices=1, **kw
+        )
+        return res.metrics, res.summary["timing"]
+
+    one, t_one = run()
+    assert (t_one["chunk"], t_one["block"]) == (16, 16)
+    eights, t_eights = run(chunk=8)
+    assert (t_eights["chunk"], t_eights["block"]) == (8, 8)
+    _, t_other = run(runs=11, seed=12)  # another study: the 16-run block again
+    assert t_other["block"] == 16 and t_other["compile_s"] == 0.0
+    assert two.wait(timeout=300) == 0
+    for other in (eights, dict(np.load(out))):
+        assert set(other) == set(one)
+        for k in one:
+            np.testing.assert_array_equal(np.asarray(other[k]), np.asarray(one[k]), err_msg=k)
+    # the models did act: links failed and the noise moved the runs apart
+    assert one["link_down_fraction"].max() > 0.05 and not one["failed"].any()
+    assert np.unique(one["ultimate_bound"]).size == 16
+
+
 # --- validation and the study hooks -------------------------------------------------------
 
 

@@ -340,45 +340,53 @@ import formjax as fj
 ex = fj.paper_example()
 unc = fj.Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.05)
 opt = fj.EngineOptions(horizon=2.0, tail=1.0, dt=0.05 / 4, check_dt=False)
-r = fj.run_study(ex.system, ex.params, runs=16, seed=7, options=opt, uncertainty=unc,
-                 chunk=16, devices=2)
+r = fj.run_study(ex.system, ex.params, runs=24, seed=7, options=opt, uncertainty=unc,
+                 devices=2)
 t = r.summary["timing"]
-assert (t["devices"], t["block"]) == (2, 16), t
+assert (t["devices"], t["chunk"], t["block"]) == (2, 32, 32), t  # 16 runs per device
 np.savez(sys.argv[1], **r.metrics)
 """
 
 
-def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path):
-    """Link failures and process noise: 16 runs on two devices (8 each), on one device in
-    one block of 16 and in two chunks of 8 give every column bit for bit; another seed
-    and run count reuse the compiled block."""
+def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path, monkeypatch):
+    """Link failures and process noise: the runs of one device in blocks of 8 (one chunk
+    of 16, or two chunks of 8) and of two devices in a block of 32 (16 runs each, 8 of
+    them padding) are the same bit for bit, every column; another seed and run count
+    reuse the compiled block."""
     import os
     import subprocess
     import sys
+
+    import formjax.engine as fe
+    import formjax.montecarlo as mc
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = tmp_path / "two.npz"
     env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
     two = subprocess.Popen([sys.executable, "-c", TWO_DEVICES, str(out)], env=env)
 
+    monkeypatch.setattr(mc, "_BLOCKS", {})  # the largest block is chosen again ...
+    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 8 * fe.state_size(paper.system))  # ... as 8
+
     def run(**kw):
-        kw = dict(dict(runs=16, seed=7, chunk=16), **kw)
+        kw = dict(dict(runs=16, seed=7), **kw)
         res = fj.run_study(
             paper.system, paper.params, options=DEV_OPT, uncertainty=DEV_UNC, devices=1, **kw
         )
         return res.metrics, res.summary["timing"]
 
-    one, t_one = run()
-    assert (t_one["chunk"], t_one["block"]) == (16, 16)
+    one, t_one = run(chunk=16)
+    assert (t_one["chunk"], t_one["block"]) == (16, 8)
     eights, t_eights = run(chunk=8)
-    assert (t_eights["chunk"], t_eights["block"]) == (8, 8)
-    _, t_other = run(runs=11, seed=12)  # another study: the 16-run block again
-    assert t_other["block"] == 16 and t_other["compile_s"] == 0.0
+    assert (t_eights["chunk"], t_eights["block"], t_eights["compile_s"]) == (8, 8, 0.0)
+    _, t_other = run(runs=11, seed=12)  # another study: the same block again
+    assert t_other["block"] == 8 and t_other["compile_s"] == 0.0
     assert two.wait(timeout=300) == 0
     for other in (eights, dict(np.load(out))):
         assert set(other) == set(one)
         for k in one:
-            np.testing.assert_array_equal(np.asarray(other[k]), np.asarray(one[k]), err_msg=k)
+            got = np.asarray(other[k])[:16]
+            np.testing.assert_array_equal(got, np.asarray(one[k]), err_msg=k)
     # the models did act: links failed and the noise moved the runs apart
     assert one["link_down_fraction"].max() > 0.05 and not one["failed"].any()
     assert np.unique(one["ultimate_bound"]).size == 16

@@ -3,19 +3,21 @@
     PYTHONPATH=$PWD python benchmarks/uncertain_devices.py [--runs 1024] [--reps 2]
 
 The paper's example (``formjax.paper_example()``), 60 s horizon, 20 s tail, with
-``Uncertainty(failure_rate=0.2, recovery_rate=1.0, process_noise=0.02)`` (the loop of
-``gradient_cost.py``: each link down a sixth of the time, noise of 0.02 units of x per
-sqrt(s) on every follower state), integrated by the fixed-step kernel of
-:mod:`formjax.uncertainty`. The step is chosen once, as ``run_study`` chooses it (RK4
+``Uncertainty(failure_rate=0.2, recovery_rate=1.0, process_noise=0.02, rtol=0.05)``: each
+link down a sixth of the time, noise of 0.02 units of x per sqrt(s) on every follower
+state (the loop of ``gradient_cost.py``), integrated by the fixed-step kernel of
+:mod:`formjax.uncertainty`. The tolerance is that of ``robustness_figures.py``'s noise
+model: with noise the step check compares pathwise ultimate bounds (strong order 1), and
+the default ``rtol`` of 1e-3 is out of reach of the chooser's three halvings at this noise
+level (``--rtol`` sets it). The step is chosen once, as ``run_study`` chooses it (RK4
 stability rule, then step doubling on the pilot runs), and printed; every timed study then
 uses that step without the pilot, so the times are those of the runs. Each case (1 device,
 2 devices) is called once first (compilation) and then timed ``--reps`` times, the cases
 interleaved.
 
 Prints, per case: runs/s by wall time, the cores kept busy (process CPU time / wall time)
-and runs per CPU-second; the median 2-device / 1-device speed-up by wall time; and the
-speed-up the CPU time allows, ``2 x`` (runs per CPU-second on 2 devices / on 1): what two
-free cores give, a figure that a loaded machine does not bend as much as the wall time.
+and runs per CPU-second (the work per run, which the load bends less than the wall time);
+the median 2-device / 1-device speed-up by wall time and the ratio of runs per CPU-second.
 Checks that both cases give bitwise the same per-run columns. Nothing is written.
 """
 
@@ -46,7 +48,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1024, help="runs per timed study")
     ap.add_argument("--reps", type=int, default=2, help="timed studies per case")
-    ap.add_argument("--horizon", type=float, default=60.0, help="seconds (tail: a third)")
+    ap.add_argument("--horizon", type=float, default=60.0, help="seconds")
+    ap.add_argument("--rtol", type=float, default=0.05, help="the step check's tolerance")
+    ap.add_argument("--tail", type=float, default=20.0, help="seconds (a multiple of 0.05)")
     a = ap.parse_args(argv)
 
     import jax
@@ -59,11 +63,11 @@ def main(argv=None) -> int:
     from formjax.uncertainty import resolve_options
 
     ex = fj.paper_example()
-    unc = fj.Uncertainty(**UNCERTAINTY)
-    base = fj.EngineOptions(horizon=a.horizon, tail=a.horizon / 3)
+    unc = fj.Uncertainty(**UNCERTAINTY, rtol=a.rtol)
+    base = fj.EngineOptions(horizon=a.horizon, tail=a.tail)
     print(
         f"paper example, {a.horizon:g} s horizon, {a.runs} runs x {a.reps} reps, "
-        f"Uncertainty({', '.join(f'{k}={v}' for k, v in UNCERTAINTY.items())}), "
+        f"Uncertainty({', '.join(f'{k}={v}' for k, v in UNCERTAINTY.items())}, rtol={a.rtol:g}), "
         f"{jax.default_backend()} ({len(jax.local_devices())} devices), load {_load()}",
         flush=True,
     )
@@ -120,10 +124,7 @@ def main(argv=None) -> int:
             f"{a.runs / cpu[name]:8.1f} runs per CPU-second"
         )
     print(f"2-device / 1-device speed-up by wall time: {wall['1 device'] / wall['2 devices']:.2f}x")
-    print(
-        "speed-up two free cores allow (2 x runs per CPU-second, 2 devices / 1): "
-        f"{2 * cpu['1 device'] / cpu['2 devices']:.2f}x"
-    )
+    print(f"runs per CPU-second, 2 devices / 1 device: {cpu['1 device'] / cpu['2 devices']:.2f}")
     print(f"load {_load()}; every per-run column bitwise equal on 1 and 2 devices")
     return 0
 

@@ -62,7 +62,14 @@ import numpy as np
 
 from ._sharding import over_runs, program_key
 from .dynamics import FormationSystem, Params, State
-from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
+from .engine import (
+    EngineOptions,
+    RawMetrics,
+    StepChoice,
+    StepSizeError,
+    _row_sum,
+    rk4_stability_limit,
+)
 from .metrics import chunk_columns, finalize
 from .sampling import InitialConditions, _start, run_key, sample_graph
 
@@ -518,11 +525,12 @@ def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
 
     def norms(t, y, loop):
         e, wt, u = loop.outputs(t, y)
+        ef2 = _row_sum(e * e)  # per follower
         return (
-            jnp.sqrt(jnp.sum(e * e)),
-            jnp.sqrt(jnp.sum(wt * wt)),
-            jnp.sum(u * u),
-            jnp.sqrt(jnp.sum(e * e, axis=1)),
+            jnp.sqrt(_row_sum(ef2)),
+            jnp.sqrt(_row_sum(_row_sum(wt * wt))),
+            _row_sum(_row_sum(u * u)),
+            jnp.sqrt(ef2),
         )
 
     def interval(carry, j):
@@ -550,7 +558,14 @@ def _trajectory(system, params, real, y0, values, st: _Static, increments=None):
     body = jax.checkpoint(interval) if st.checkpoint else interval
     (yT, _), (rest, down, heard) = jax.lax.scan(body, (y0, up0), jnp.arange(st.n_obs))
     series = tuple(jnp.concatenate([a[None], b]) for a, b in zip(first, rest, strict=True))
-    return series, yT, jnp.mean(down), heard
+    return series, yT, _ordered_sum(down) / st.n_obs, heard
+
+
+def _ordered_sum(v):
+    """Sum of a run's series, added in time order: the same operations whatever the
+    number of runs beside it (XLA:CPU rounds a reduction over many rows differently from
+    one over few)."""
+    return jax.lax.scan(lambda acc, x: (acc + x, None), jnp.zeros((), v.dtype), v)[0]
 
 
 def _raw(series, yT, options: EngineOptions) -> RawMetrics:
@@ -566,7 +581,10 @@ def _raw(series, yT, options: EngineOptions) -> RawMetrics:
     soft = None
     if options.soft_temperature is not None:  # the engine's log-mean-exp over the tail
         T = options.soft_temperature
-        soft = T * (jax.nn.logsumexp(ne[j0:] / T) - math.log(ne.shape[0] - j0))
+        x = ne[j0:] / T
+        top = jax.lax.stop_gradient(jnp.max(x))
+        top = jnp.where(jnp.isfinite(top), top, 0.0)
+        soft = T * (top + jnp.log(_ordered_sum(jnp.exp(x - top))) - math.log(x.shape[0]))
     finite = (
         jnp.all(jnp.isfinite(ne))
         & jnp.all(jnp.isfinite(nw))
@@ -582,7 +600,7 @@ def _raw(series, yT, options: EngineOptions) -> RawMetrics:
         peak_observer_error=peak_w,
         final_observer_error=nw[-1],
         final_error=ne[-1],
-        control_energy=jnp.sum(0.5 * options.obs_dt * (uu[1:] + uu[:-1])),
+        control_energy=_ordered_sum(0.5 * options.obs_dt * (uu[1:] + uu[:-1])),
         finite=finite,
         envelope=env,
         soft_bound=soft,
@@ -651,12 +669,13 @@ def _chunk_fn(
         w = y0.w
         unheard = jnp.mean(~heard[options.tail_start :])  # intervals j >= j0: the tail
         extra = {
-            "disturbance_amplitude": jnp.sqrt(jnp.max(jnp.sum(w * w, axis=-1))),
+            "disturbance_amplitude": jnp.sqrt(jnp.max(_row_sum(w * w))),
             "link_down_fraction": down,
             "leader_unheard_tail": unheard,
             "leader_lost": unheard >= 1.0,
             "gamma": real.gamma,
-            "frequency_scale": jnp.sum(real.S_true * system.S) / max(s_norm2, 1e-300),
+            # S_true * S = (1 + delta) S^2 >= 0 (delta >= -0.9): terms for _row_sum
+            "frequency_scale": _row_sum(_row_sum(real.S_true * system.S)) / max(s_norm2, 1e-300),
         }
         if graphs is not None:
             extra["graph_ok"] = ok

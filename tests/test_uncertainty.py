@@ -340,19 +340,20 @@ import formjax as fj
 ex = fj.paper_example()
 unc = fj.Uncertainty(failure_rate=0.5, recovery_rate=1.0, process_noise=0.05)
 opt = fj.EngineOptions(horizon=2.0, tail=1.0, dt=0.05 / 4, check_dt=False)
-r = fj.run_study(ex.system, ex.params, runs=24, seed=7, options=opt, uncertainty=unc,
+r = fj.run_study(ex.system, ex.params, runs=256, seed=7, options=opt, uncertainty=unc,
                  devices=2)
 t = r.summary["timing"]
-assert (t["devices"], t["chunk"], t["block"]) == (2, 32, 32), t  # 16 runs per device
+assert (t["devices"], t["chunk"], t["block"]) == (2, 256, 256), t  # 128 runs per device
 np.savez(sys.argv[1], **r.metrics)
 """
 
 
 def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path, monkeypatch):
-    """Link failures and process noise: the runs of one device in blocks of 8 (one chunk
-    of 16, or two chunks of 8) and of two devices in a block of 32 (16 runs each, 8 of
-    them padding) are the same bit for bit, every column; another seed and run count
-    reuse the compiled block."""
+    """Link failures and process noise: the runs of one device in blocks of 8 (chunks of
+    256 or of 8) and of two devices in one block of 256 (128 runs each) are the same bit
+    for bit, every column; another seed and run count reuse the compiled block. (XLA:CPU
+    rounds a reduction over many rows differently from one over few: 128 rows of 41
+    observations are past that size, 8 are not.)"""
     import os
     import subprocess
     import sys
@@ -369,27 +370,27 @@ def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path, monk
     monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 8 * fe.state_size(paper.system))  # ... as 8
 
     def run(**kw):
-        kw = dict(dict(runs=16, seed=7), **kw)
+        kw = dict(dict(runs=256, seed=7), **kw)
         res = fj.run_study(
             paper.system, paper.params, options=DEV_OPT, uncertainty=DEV_UNC, devices=1, **kw
         )
         return res.metrics, res.summary["timing"]
 
-    one, t_one = run(chunk=16)
-    assert (t_one["chunk"], t_one["block"]) == (16, 8)
-    eights, t_eights = run(chunk=8)
+    one, t_one = run()
+    assert (t_one["chunk"], t_one["block"]) == (256, 8)
+    eights, t_eights = run(runs=24, chunk=8)
     assert (t_eights["chunk"], t_eights["block"], t_eights["compile_s"]) == (8, 8, 0.0)
     _, t_other = run(runs=11, seed=12)  # another study: the same block again
     assert t_other["block"] == 8 and t_other["compile_s"] == 0.0
     assert two.wait(timeout=300) == 0
     for other in (eights, dict(np.load(out))):
         assert set(other) == set(one)
+        n = other["run"].size
         for k in one:
-            got = np.asarray(other[k])[:16]
-            np.testing.assert_array_equal(got, np.asarray(one[k]), err_msg=k)
+            np.testing.assert_array_equal(other[k], one[k][:n], err_msg=k)
     # the models did act: links failed and the noise moved the runs apart
     assert one["link_down_fraction"].max() > 0.05 and not one["failed"].any()
-    assert np.unique(one["ultimate_bound"]).size == 16
+    assert np.unique(one["ultimate_bound"]).size == 256
 
 
 # --- validation and the study hooks -------------------------------------------------------

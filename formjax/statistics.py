@@ -216,6 +216,10 @@ def _cvar_resamples(samples, alpha, confidence, n_boot, seed, block) -> np.ndarr
     return stats
 
 
+# bootstrap_cvar's keyword options and defaults, shared by the paired difference
+_BOOTSTRAP = {"n_boot": 2000, "confidence": 0.95, "seed": 0, "block": 256}
+
+
 def _percentiles(stats, confidence) -> tuple[float, float]:
     q = (1 - confidence) / 2 * 100
     lo, hi = np.percentile(stats, [q, 100 - q])
@@ -242,18 +246,10 @@ def bootstrap_cvar(
     return (est, *_percentiles(stats, confidence))
 
 
-def paired_bootstrap_cvar_difference(
-    a,
-    b,
-    alpha: float,
-    *,
-    n_boot: int = 2000,
-    confidence: float = 0.95,
-    seed: int = 0,
-    block: int = 256,
-) -> tuple[float, float, float]:
+def paired_bootstrap_cvar_difference(a, b, alpha: float, **bootstrap) -> tuple[float, float, float]:
     """``CVaR_alpha(b) - CVaR_alpha(a)`` with a paired percentile-bootstrap interval:
-    ``(estimate, lo, hi)``.
+    ``(estimate, lo, hi)``; ``bootstrap``: the keyword options of :func:`bootstrap_cvar`
+    (``n_boot``, ``confidence``, ``seed``, ``block``), with its defaults.
 
     ``a[i]`` and ``b[i]`` are two designs' values on the same run i (common random
     numbers), so each resample draws run indices and takes both designs' values of those
@@ -264,9 +260,14 @@ def paired_bootstrap_cvar_difference(
     x, y = _finite_sample(a), _finite_sample(b)
     if x.size != y.size:
         raise ValueError(f"`a` and `b` must be paired (same size), got {x.size} and {y.size}")
+    opts = {**_BOOTSTRAP, **bootstrap}
+    if set(opts) != set(_BOOTSTRAP):
+        raise TypeError(f"unknown bootstrap options {sorted(set(opts) - set(_BOOTSTRAP))}")
     est = cvar(y, alpha) - cvar(x, alpha)
-    stats = _cvar_resamples([x, y], alpha, confidence, n_boot, seed, block)
-    return (est, *_percentiles(stats[:, 1] - stats[:, 0], confidence))
+    stats = _cvar_resamples(
+        [x, y], alpha, opts["confidence"], opts["n_boot"], opts["seed"], opts["block"]
+    )
+    return (est, *_percentiles(stats[:, 1] - stats[:, 0], opts["confidence"]))
 
 
 def bootstrap_quantiles(

@@ -7,6 +7,7 @@ tuned designs' quality (that is benchmarks/robust_tuning.py).
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import jax
@@ -16,7 +17,12 @@ import pytest
 
 from formjax import Uncertainty, paper_example
 from formjax.engine import EngineOptions
-from formjax.statistics import bootstrap_cvar, cvar, paired_bootstrap_cvar_difference
+from formjax.statistics import (
+    _BOOTSTRAP,
+    bootstrap_cvar,
+    cvar,
+    paired_bootstrap_cvar_difference,
+)
 from formjax.tuning import (
     EmpiricalObjective,
     GainScaleObjective,
@@ -97,6 +103,11 @@ def test_paired_cvar_difference_sees_a_shift_the_separate_intervals_miss():
     assert lo < 0 < hi
     with pytest.raises(ValueError, match="paired"):
         paired_bootstrap_cvar_difference(x, x[:10], 0.95)
+    with pytest.raises(TypeError, match="n_bot"):
+        paired_bootstrap_cvar_difference(x, x, 0.95, n_bot=10)
+    # its defaults are bootstrap_cvar's
+    sig = inspect.signature(bootstrap_cvar).parameters
+    assert {k: sig[k].default for k in _BOOTSTRAP} == _BOOTSTRAP
 
 
 # -- refusals ------------------------------------------------------------------------------

@@ -29,6 +29,18 @@ def _share_compiled_programs() -> None:
 
 _share_compiled_programs()
 
+# XLA:CPU compiles the suite's programs without LLVM's backend optimisations: the suite's
+# time is mostly compilation (each test compiles programs that then run for well under a
+# second), and this level compiles them about 40 % faster. It changes the numbers only at
+# round-off (1e-14 relative on the paper example's columns), identically in every process
+# of the session (xdist workers, subprocesses, Dask workers and notebook kernels inherit
+# the environment), so the suite's bitwise comparisons compare programs of one level.
+# tests/test_default_compiler.py checks the bitwise properties at XLA's default level, the
+# one users run, in a subprocess without this flag; the benchmarks and the CLI never set it.
+NO_BACKEND_OPT = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), NO_BACKEND_OPT]))
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -53,6 +65,7 @@ _SLOW_FIRST = (
     "tests/test_docs.py",
     "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",
     "tests/test_cluster.py",
+    "tests/test_default_compiler.py",
     "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
     "tests/test_montecarlo.py",
     "tests/test_statistics.py",

@@ -85,12 +85,7 @@ def test_notebook_runs_at_small_sizes(name):
     env.pop("MPLBACKEND", None)  # the kernel's own inline backend, as for a reader
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     env["PYDEVD_DISABLE_FILE_VALIDATION"] = "1"
-    # at small sizes compiling is most of a notebook's time: its kernel compiles without
-    # XLA's backend optimisations (about half the compile time; the numbers a notebook prints
-    # agree). The library's bitwise tests run in the suite's own processes, at XLA's default.
-    env["XLA_FLAGS"] = " ".join(
-        filter(None, [env.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"])
-    )
+    # the kernel inherits the suite's XLA_FLAGS (tests/conftest.py: no backend optimisation)
     try:
         done = build.execute(nb, timeout=300, env=env)
     except CellExecutionError as exc:  # the message holds the failing cell and traceback

@@ -45,10 +45,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import runge_kutta
 from .adaptive import AdaptiveParams, AdaptiveState, adaptive_outputs, adaptive_vector_field
 from .dynamics import FormationSystem
 from .engine import EngineOptions, StepSizeError, fast_sin
 from .metrics import metrics_from_samples, observation_grid
+from .runge_kutta import Tableau, tableau
 
 __all__ = [
     "AdaptiveBatchResult",
@@ -128,37 +130,6 @@ class _Raw(NamedTuple):
     step_error: Any  # (B,) max over the intervals of the Richardson estimate
 
 
-class _Tableau(NamedTuple):
-    """Explicit Runge-Kutta method: nodes ``c``, matrix ``A`` (strictly lower), weights ``b``."""
-
-    name: str
-    order: int
-    A: np.ndarray
-    b: np.ndarray
-    c: np.ndarray
-
-    def stability_coefficients(self) -> np.ndarray:
-        """``R(z) = sum_k r_k z^k`` with ``r_0 = 1``, ``r_k = b^T A^(k-1) 1`` (A is nilpotent)."""
-        r, v = [1.0], np.ones(self.b.size)
-        for _ in range(self.b.size):
-            r.append(float(self.b @ v))
-            v = self.A @ v
-        return np.asarray(r)
-
-
-def _tableau(method: str) -> _Tableau:
-    if method == "rk4":
-        b = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
-        return _Tableau("RK4", 4, np.diag([0.5, 0.5, 1.0], -1), b, np.array([0, 0.5, 0.5, 1]))
-    # the eighth-order solution of Dormand and Prince's DOP853 (Hairer, Norsett and Wanner,
-    # Solving ODEs I, Sec. II.10), its 12 stages without the embedded error estimators;
-    # the coefficients are scipy's, read at run time
-    from scipy.integrate._ivp import dop853_coefficients as co
-
-    s = co.N_STAGES
-    return _Tableau("DOP853", 8, co.A[:s, :s], co.B[:s], co.C[:s])
-
-
 #: the integrators of :func:`run_adaptive_batch`
 METHODS = ("dop853", "rk4")
 
@@ -182,28 +153,12 @@ def _in_loop_system(system: FormationSystem) -> FormationSystem:
 def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol, method):
     F = _batched_field(_in_loop_system(system), params, graphs)
     norms = _batched_norms(system, params, graphs)
-    tab = _tableau(method)
+    tab = tableau(method)
+    c_ = jnp.asarray(tab.c, Y0.dtype)
 
-    def rk4(t, Y, h):
-        k1 = F(t, Y)
-        k2 = F(t + 0.5 * h, Y + (0.5 * h) * k1)
-        k3 = F(t + 0.5 * h, Y + (0.5 * h) * k2)
-        k4 = F(t + h, Y + h * k3)
-        return Y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    def step(t, Y, h):
+        return runge_kutta.step(lambda i, Yi: F(t + c_[i] * h, Yi), Y, h, tab)
 
-    A_, b_, c_ = (jnp.asarray(a, Y0.dtype) for a in (tab.A, tab.b, tab.c))
-
-    def explicit_rk(t, Y, h):
-        # the stages in a loop over a (s, B, D) buffer: one copy of the vector field in the
-        # program instead of s (the unrolled 12 stages took most of the compile time)
-        def stage(i, Ks):
-            Yi = Y + h * jnp.tensordot(A_[i], Ks, axes=1)
-            return Ks.at[i].set(F(t + c_[i] * h, Yi))
-
-        Ks = jax.lax.fori_loop(0, b_.size, stage, jnp.zeros((b_.size, *Y.shape), Y.dtype))
-        return Y + h * jnp.tensordot(b_, Ks, axes=1)
-
-    step = rk4 if method == "rk4" else explicit_rk
     richardson = 2.0**tab.order - 1.0  # err(dt) ~ (y_dt - y_2dt) / (2^p - 1)
 
     def both(t0, Y, dt, k):
@@ -269,7 +224,7 @@ def _jacobians(system, params, Y0, graphs):
     return jax.vmap(one)(Y0, graphs)
 
 
-def _stability_limits(lam, tab: _Tableau):
+def _stability_limits(lam, tab: Tableau):
     """Per row of eigenvalues ``lam (B, M)``: the largest h with ``|R(h lam)| <= 1`` on [0, h].
 
     Only eigenvalues with Re < 0 count. Along the ray h lam the first exit from the
@@ -319,7 +274,7 @@ def initial_stability_limit(
     Returns:
         ``(B,)`` step limits (inf where no mode decays, 0 where the Jacobian is not finite).
     """
-    tab = _tableau(_check_method(method))
+    tab = tableau(_check_method(method))
     B = np.shape(Y0)[0]
     size = _padded_size(B, B)  # padded like the kernel's blocks: few compilations
     G = None if graphs is None else jnp.asarray(_pad(graphs, size))
@@ -558,7 +513,7 @@ def choose_adaptive_step(
             )
         k *= 2
     raise StepSizeError(
-        f"no {_tableau(method).name} step obs_dt / k within `options.max_steps` = "
+        f"no {tableau(method).name} step obs_dt / k within `options.max_steps` = "
         f"{options.max_steps} steps meets rtol = {options.rtol} on the pilot runs "
         f"{idx.tolist()} (initial stability limit {limit:.3g} s, steps tried "
         f"{[f'{t:.3g}' for t in tried]}); the loop is too stiff for a fixed step: integrate "
@@ -693,7 +648,7 @@ def run_adaptive_batch(
     if stiff_runs == "raise" and np.any(limits < step.dt / 2**refine):
         bad = limits < step.dt / 2**refine
         raise StepSizeError(
-            f"{int(bad.sum())} of {bad.size} runs need a {_tableau(method).name} step below "
+            f"{int(bad.sum())} of {bad.size} runs need a {tableau(method).name} step below "
             f"{limits.min():.3g} s at t = 0 (dt = {step.dt:.3g}, refined at most to "
             f"{step.dt / 2**refine:.3g}); integrate them with formjax.simulate_adaptive, or "
             "use stiff_runs='flag'"

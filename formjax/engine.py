@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import runge_kutta
 from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
@@ -1776,24 +1777,10 @@ class BatchEngine:
         return net, net.outputs, net.pack, net.unpack
 
     def _rk4_step(self, field, h, Y):
-        """One classical RK4 step; ``field(j, Y)`` at the step's start (j = 0), middle (1)
-        and end (2). The four stages are one loop over a single traced copy of the field
-        (the program does not repeat the field four times); the sum is formed in the
-        order ``((k1 + 2 k2) + 2 k3) + k4``."""
-        tm = jax.tree_util.tree_map
-        dt = jax.tree_util.tree_leaves(Y)[0].dtype
-        shift = jnp.asarray([0.0, 0.5, 0.5, 1.0], dt) * h
-        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0], dt)
+        """One classical RK4 step (:func:`formjax.runge_kutta.step`); ``field(j, Y)`` at
+        the step's start (j = 0), middle (1) and end (2)."""
         where = jnp.asarray([0, 1, 1, 2])
-
-        def stage(j, carry):
-            acc, k = carry
-            k = field(where[j], tm(lambda y, z: y + shift[j] * z, Y, k))
-            return tm(lambda a, z: a + weight[j] * z, acc, k), k
-
-        zero = tm(jnp.zeros_like, Y)
-        acc, _ = jax.lax.fori_loop(0, 4, stage, (zero, zero))
-        return tm(lambda y, a: y + (h / 6.0) * a, Y, acc)
+        return runge_kutta.step(lambda i, Yi: field(where[i], Yi), Y, h, runge_kutta.RK4)
 
     # --- metrics -------------------------------------------------------------------------------
 

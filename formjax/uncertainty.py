@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import runge_kutta
 from .dynamics import FormationSystem, Params, State
 from .engine import EngineOptions, RawMetrics, StepChoice, StepSizeError, rk4_stability_limit
 from .metrics import chunk_columns, finalize
@@ -410,10 +411,6 @@ class _MeasuredSystem(FormationSystem):
         return super().relative_state(t, y, params) + self.z_noise
 
 
-def _tree_axpy(a, x, y):
-    return jax.tree_util.tree_map(lambda xi, yi: a * xi + yi, x, y)
-
-
 class _Loop:
     """The uncertain closed loop of one run on one switching interval."""
 
@@ -444,30 +441,18 @@ class _Loop:
         return f._replace(x=f.x + extra)
 
     def step(self, t, y: State, h, dw=None, values=None) -> State:
-        """One step; ``dw`` = (process, measurement) Brownian increments, or None.
+        """One RK4 step; ``dw`` = (process, measurement) Brownian increments, or None.
 
-        Without noise, classical RK4. With noise, the increment ``g = G dW`` (state
-        independent: the noise is additive) is split around the RK4 drift step,
-        ``y+ = RK4_h(y + g / 2) + g / 2`` (Strang splitting of the drift and the noise
-        flows). The four stages run as a scan over one copy of the field, which keeps
-        the compiled program small.
-        """
-        coef = jnp.asarray([[0, 0, 1 / 6], [0.5, 0.5, 1 / 3], [0.5, 0.5, 1 / 3], [1, 1, 1 / 6]])
-        if dw is not None:
-            half = jax.tree_util.tree_map(lambda v: 0.5 * v, self.noise(t, y, dw[0], dw[1], values))
-            y = jax.tree_util.tree_map(jnp.add, y, half)
-        zero = jax.tree_util.tree_map(jnp.zeros_like, y)
+        With noise, the increment ``g = G dW`` (state independent: the noise is additive)
+        is split around the drift step, ``y+ = RK4_h(y + g / 2) + g / 2``
+        (:func:`formjax.runge_kutta.step`)."""
+        g = None if dw is None else self.noise(t, y, dw[0], dw[1], values)
+        c = jnp.asarray(runge_kutta.RK4.c)
 
-        def stage(carry, cf):
-            k_prev, acc = carry
-            k = self.drift(t + cf[0] * h, _tree_axpy(cf[1] * h, k_prev, y))
-            return (k, _tree_axpy(cf[2] * h, k, acc)), None
+        def field(i, yi):
+            return self.drift(t + c[i] * h, yi)
 
-        (_, acc), _ = jax.lax.scan(stage, (zero, zero), coef)
-        out = jax.tree_util.tree_map(jnp.add, y, acc)
-        if dw is not None:
-            out = jax.tree_util.tree_map(jnp.add, out, half)
-        return out
+        return runge_kutta.step(field, y, h, runge_kutta.RK4, increment=g)
 
     def noise(self, t, y, dw_process, dw_meas, values):
         """G dW: process noise on x plus the measurement noise through the loop (exact)."""

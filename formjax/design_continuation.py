@@ -32,11 +32,6 @@ from .design_sprocedure import (
 )
 from .model import formation_sup_norm
 
-__all__ = [
-    "Continuation",
-    "continuation_design",
-]
-
 
 @dataclasses.dataclass(frozen=True)
 class Continuation:

@@ -37,13 +37,6 @@ from .certificates import (
 )
 from .model import formation_sup_norm
 
-__all__ = [
-    "SProcedureDesign",
-    "SProcedureLimit",
-    "largest_sprocedure_gamma",
-    "sprocedure_design",
-]
-
 
 def _affine_basis(fun, shape):
     """``fun(X) = F0 + sum_k X_k (F_k - F0)`` for an affine ``fun`` of a ``shape`` matrix."""

@@ -16,16 +16,6 @@ from .graph import Lemma1
 from .synthesis_lmis import _sym, lmi12_matrix, lmi13_matrix
 from .theorem1 import Plant, Theorem1Scalars
 
-__all__ = [
-    "Certificate",
-    "NecessaryCondition",
-    "UltimateBound",
-    "check_certificate",
-    "necessary_conditions",
-    "ultimate_bound",
-]
-
-
 _plant = t1.plant
 
 

@@ -18,12 +18,6 @@ from . import _cvx
 from . import theorem1 as t1
 from .theorem1 import Plant, Theorem1Scalars
 
-__all__ = [
-    "lmi12_matrix",
-    "lmi13_matrix",
-]
-
-
 _SOLVED = _cvx.SOLVED
 
 

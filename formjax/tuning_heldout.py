@@ -16,11 +16,6 @@ from .simulate import check_params
 from .tuning_objectives import _stability_rule, check_risk
 from .uncertainty import Uncertainty, resolve_options
 
-__all__ = [
-    "HeldOutResult",
-    "evaluate_designs",
-]
-
 
 @dataclasses.dataclass
 class HeldOutResult:

@@ -30,18 +30,6 @@ from .synthesis_autodiff import differentiable_synthesis
 from .theorem1 import theorem1_scalars
 from .uncertainty import Uncertainty, _chunk_fn, resolve_options
 
-__all__ = [
-    "DESIGN_NAMES",
-    "RISK_STATISTICS",
-    "CertifiedObjective",
-    "DesignPoint",
-    "EmpiricalObjective",
-    "GainScaleObjective",
-    "finite_difference_gradient",
-    "risk_statistic",
-    "surrogate_check",
-]
-
 #: the design scalars, in the order of the physical vector ``x``
 DESIGN_NAMES = ("c", "kappa", "p1", "kappa1")
 _MODES = ("forward", "reverse")

@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 import formjax as fj  # noqa: E402
 from formjax import adaptive as ad  # noqa: E402
 from formjax._io import write_json  # noqa: E402
+from formjax.metrics import metrics_from_samples, observation_grid  # noqa: E402
 
 # B^T P = -K for the published K, and A^T P + P A - 2 P B B^T P < 0 (adaptive_params checks)
 P_RHO = np.array([[0.5, -0.0333], [-0.0333, 0.6113]])
@@ -190,13 +191,13 @@ def rho_part(a, options, ex, K, L, out):
     except fj.StepSizeError as err:
         refusal = str(err)
     print(f"\nrho law (Li et al. 2015) on the batched kernel: {refusal or 'accepted'}")
-    grid = fj.observation_grid(options.horizon, options.obs_dt)
+    grid = observation_grid(options.horizon, options.obs_dt)
     t0, failed, bounds = time.perf_counter(), 0, []
     for r in range(a.rho_runs):
         y0 = fj.sample_run(jax.random.PRNGKey(2017), r, ex.system)
         tr = ad.simulate_adaptive(ex.system, rho, y0, options.horizon, saveat=grid, rtol=1e-6,
                                   atol=1e-6, max_steps=20000)  # fmt: skip
-        mm = fj.metrics_from_samples(
+        mm = metrics_from_samples(
             grid, tr.formation_error, tr.observer_error, tr.control_input,
             horizon=options.horizon, tail=options.tail,
         )  # fmt: skip

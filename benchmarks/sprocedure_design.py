@@ -21,6 +21,7 @@ import formjax as fj  # noqa: E402
 from formjax._io import write_json  # noqa: E402
 from formjax.certificates import steady_state_certificate  # noqa: E402
 from formjax.design import largest_sprocedure_gamma, place_gains, sprocedure_design  # noqa: E402
+from formjax.model import formation_sup_norm  # noqa: E402
 
 warnings.simplefilter("ignore", fj.UnstableLoopWarning)
 RUNS = int(sys.argv[1]) if len(sys.argv) > 1 else 10_000
@@ -49,7 +50,7 @@ def main():
         pub_gains = (float(p.c), np.asarray(p.K), np.asarray(p.observer_gain))
         t0 = time.perf_counter()
         pub = steady_state_certificate(ex.system, *pub_gains, gamma=gamma)
-        eps0 = fj.formation_sup_norm(ex.system.formation)
+        eps0 = formation_sup_norm(ex.system.formation)
         d = sprocedure_design(
             ex.system, *start_gains(ex), gamma=gamma, iterations=ITER, steady_rounds=4
         )

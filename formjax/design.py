@@ -147,7 +147,7 @@ class Design:
         gamma: the Lipschitz constant the proof is for.
         certified: whether a certificate holds (Theorem 1's or the S-procedure's).
         e_bound: the certified ``limsup ||e||`` (inf without a certificate).
-        certificate: the proof object (:class:`~formjax.Certificate` with
+        certificate: the proof object (:class:`~formjax.synthesis.Certificate` with
             ``details.bound`` for Theorem 1, a :class:`~formjax.GainsCertificate`
             otherwise, or None).
         stability: the worst mode of the linear error system (14)/(16).

@@ -38,7 +38,7 @@ class ProtocolComparison:
         protocols: the protocol names, in order (static ones first, then the adaptive
             variants).
         metrics: ``{protocol: {column: (R,) array}}``, R = graphs x runs per graph; the
-            columns of :func:`formjax.metrics_from_samples` (``ultimate_bound``,
+            columns of :func:`formjax.metrics.metrics_from_samples` (``ultimate_bound``,
             ``settling_time``, ``failed``, ...) plus ``gain_final`` and ``gain_max``
             (max over followers of c_i(T) and of max_t c_i(t); the constant c for a
             static protocol) and ``graph``, the graph index of each run.

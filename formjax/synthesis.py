@@ -189,7 +189,7 @@ def synthesize(
         p1: observer scale of (11), > 0.
         gamma: Lipschitz constant; default the model's.
         kappa1: margin of V' (> 0).
-        q: ``"paper"``, ``"lemma"``, ``"optimized"`` or a :class:`~formjax.Lemma1`.
+        q: ``"paper"``, ``"lemma"``, ``"optimized"`` or a :class:`~formjax.graph.Lemma1`.
         eps0: ``sup ||d(t)||`` for the bound; default from the system's formation.
         margin: numerical strictness of the LMIs.
         solver: cvxpy solver (default Clarabel; SCS is tried when it fails).

@@ -5,7 +5,7 @@ numbers rest on, each as a small dict with a boolean verdict (None: not checked)
 assumption it tests:
 
 - ``error_system``: the linear part of the error system (14)/(16) is Hurwitz
-  (:func:`formjax.error_system_modes`); an unstable loop has no ultimate bound.
+  (:func:`formjax.stability.error_system_modes`); an unstable loop has no ultimate bound.
 - ``lipschitz``: the sampled Lipschitz constant of the model's nonlinearity is at most
   the declared 1 (the Lipschitz condition on phi after (1): ``phi = gamma *
   nonlinearity`` with constant gamma); every certificate of Theorem 1 and of the

@@ -12,6 +12,8 @@ from scipy.integrate import solve_ivp
 import formjax as fj
 from formjax import adaptive as ad
 from formjax import adaptive_engine as ae
+from formjax.dynamics import vector_field
+from formjax.metrics import metrics_from_samples, observation_grid
 
 # B^T P = -K for the published K, and A^T P + P A - 2 P B B^T P < 0 (checked by adaptive_params)
 P_PAPER = np.array([[0.5, -0.0333], [-0.0333, 0.6113]])
@@ -107,7 +109,7 @@ def test_frozen_gains_reduce_to_the_static_protocol(paper, key):
     p = _params(sys_, paper, Gamma=np.zeros((2, 2)), sigma=0.0, c0=6.0)
     y = _random_state(sys_, key)._replace(c=jnp.full((4,), 6.0))
     got = ad.adaptive_vector_field(1.1, y, (sys_, p))
-    want = fj.vector_field(1.1, y.base, (sys_, paper.params))
+    want = vector_field(1.1, y.base, (sys_, paper.params))
     for a, b in zip(got.base, want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-12)
     np.testing.assert_array_equal(got.c, 0.0)
@@ -305,7 +307,7 @@ def batch(paper):
 
 def test_batched_kernel_matches_diffrax_single_runs(batch):
     """Metrics of the checked RK4 batch against simulate_adaptive (rtol = atol = 1e-10)."""
-    res, grid = batch["res"], fj.observation_grid(_OPTS.horizon)
+    res, grid = batch["res"], observation_grid(_OPTS.horizon)
     assert not res.metrics["failed"].any() and res.step.pilot_error <= _OPTS.rtol
     for b in (1, 6):  # the paper's graph and a random one
         g, _ = batch["runs"][b]
@@ -313,7 +315,7 @@ def test_batched_kernel_matches_diffrax_single_runs(batch):
             batch["systems"][g], batch["p"], batch["y0"][b], _OPTS.horizon, saveat=grid,
             rtol=1e-10, atol=1e-10,
         )  # fmt: skip
-        want = fj.metrics_from_samples(
+        want = metrics_from_samples(
             grid, tr.formation_error, tr.observer_error, tr.control_input,
             horizon=_OPTS.horizon, tail=_OPTS.tail,
         )  # fmt: skip

@@ -60,7 +60,7 @@ def _check_rhs_forms(p, y0, times):
         t = float(t)
         st = formjax.State(*(np.asarray(a) for a in p.split(y)))
         want = np.concatenate(
-            [np.ravel(a) for a in formjax.vector_field(t, st, (p.system, p.params))]
+            [np.ravel(a) for a in formjax.dynamics.vector_field(t, st, (p.system, p.params))]
         )
         np.testing.assert_allclose(p.rhs(t, y), want, rtol=1e-12, atol=1e-11)
         d, dd = p.formation(t)

@@ -15,7 +15,13 @@ import pytest
 import formjax as fj
 from formjax import InfeasibleLMIError, UnstableLoopWarning
 from formjax._errors import LipschitzWarning, SolverFailedError
-from formjax.design import design, from_standard_gain, lqr_gains, sprocedure_design
+from formjax.design import (
+    Continuation,
+    design,
+    from_standard_gain,
+    lqr_gains,
+    sprocedure_design,
+)
 from formjax.synthesis import best_design, largest_certifiable_gamma, synthesize
 
 L1_PAPER = np.array([[2, 0, -1, 0], [-1, 1, 0, 0], [0, -1, 2, -1], [-1, 0, 0, 2]], float)
@@ -489,7 +495,7 @@ def test_continuation_stops_within_5_percent_of_the_closed_form_limit():
     assert np.linalg.norm(T0, 2) >= 1 / a - 1e-12
     des = design(system, "s-procedure", gamma=10.0, gamma_rtol=0.01, iterations=0)
     cont = des.details
-    assert isinstance(cont, fj.Continuation) and not cont.reached
+    assert isinstance(cont, Continuation) and not cont.reached
     assert 0.95 * a <= des.gamma < a and des.gamma == cont.gamma
     assert des.certified and np.isfinite(des.e_bound) and des.certificate.lmi_max_eig < 0
     assert "S-procedure LMI" in cont.reason and cont.shortfall > 0

@@ -12,6 +12,7 @@ import formjax as fj
 from formjax import NonFiniteError, OutOfRangeError, PrecisionError, ShapeError
 from formjax.engine import EngineOptions, _candidates, _ratio
 from formjax.examples import reproduce_section5
+from formjax.scenario import paper_scenario_path
 from formjax.simulate import default_tolerances, simulate
 
 
@@ -111,7 +112,7 @@ def test_every_candidate_step_and_its_warmup_step_are_valid():
 
 
 def test_scenario_refuses_an_object_field_given_a_number():
-    src = fj.load_scenario(fj.paper_scenario_path()).source
+    src = fj.load_scenario(paper_scenario_path()).source
     src = {**src, "initial": {**src.get("initial", {}), "graphs": 2.0}}
     with pytest.raises(
         fj.ScenarioError,

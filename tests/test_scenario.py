@@ -15,6 +15,7 @@ import formjax as fj
 from formjax import scenario as fsc
 from formjax.formations import polygon
 from formjax.nonlinearities import NONLINEARITIES
+from formjax.scenario import paper_scenario_path, scenario_template
 
 
 def _source(name):
@@ -31,7 +32,7 @@ def di_source():
 
 
 def test_paper_scenario_equals_paper_example():
-    sc = fj.load_scenario(fj.paper_scenario_path())
+    sc = fj.load_scenario(paper_scenario_path())
     ex = fj.paper_example()
     assert bool(eqx.tree_equal(sc.system, ex.system))
     assert bool(eqx.tree_equal(sc.params, ex.params))
@@ -45,16 +46,16 @@ def test_paper_scenario_equals_paper_example():
 
 
 def test_template_paper_is_the_packaged_file_and_blank_loads():
-    assert fj.scenario_template("paper") == open(fj.paper_scenario_path()).read()
+    assert scenario_template("paper") == open(paper_scenario_path()).read()
     di = fj.scenario_path("double_integrator")
-    assert fj.scenario_template("double_integrator") == open(di).read()
-    blank = fj.load_scenario(tomllib.loads(fj.scenario_template("blank")))
+    assert scenario_template("double_integrator") == open(di).read()
+    blank = fj.load_scenario(tomllib.loads(scenario_template("blank")))
     assert blank.system.dims == (2, 4, 2, 2)
     # its polygon keeps the followers at the radius, rotating
     d = np.asarray(blank.system.formation(jnp.asarray(1.0)))
     np.testing.assert_allclose(np.hypot(d[:, 0], d[:, 1]), 2.0, rtol=1e-14)
     with pytest.raises(ValueError, match="no packaged scenario 'mine'; shipped: \\["):
-        fj.scenario_template("mine")
+        scenario_template("mine")
 
 
 def test_toml_writer_round_trips_every_packaged_scenario():
@@ -400,7 +401,7 @@ def test_cli_montecarlo_paper_scenario_equals_default_study(tmp_path, capsys):
     out = tmp_path / "mc"
     argv = ["montecarlo", "--runs", "64", "--horizon", "10", "--tail", "5", "--seed", "3"]
     argv += ["--chunk", "64", "--no-plots", "--quiet", "--out", str(out)]
-    assert _cli([*argv, "--scenario", fj.paper_scenario_path()]) == 0
+    assert _cli([*argv, "--scenario", paper_scenario_path()]) == 0
     got = load_study(out)[1]
     ex = fj.paper_example()
     ref = fj.run_study(
@@ -585,7 +586,7 @@ def test_error_system_modes_and_check_flags_an_unstable_loop(di_source, tmp_path
 
 
 def test_scenario_files_are_utf8_with_or_without_bom(tmp_path):
-    text = open(fj.paper_scenario_path(), encoding="utf-8").read()
+    text = open(paper_scenario_path(), encoding="utf-8").read()
     text = text.replace('name = "paper"', 'name = "Wäng"')  # one non-ASCII character
     plain = tmp_path / "plain.toml"
     plain.write_bytes(text.encode("utf-8"))
@@ -605,7 +606,7 @@ def test_scenario_files_are_utf8_with_or_without_bom(tmp_path):
     ],
 )
 def test_other_encodings_are_named_in_one_line(tmp_path, capsys, encoding, match):
-    text = "# Wäng et al.\n" + open(fj.paper_scenario_path(), encoding="utf-8").read()
+    text = "# Wäng et al.\n" + open(paper_scenario_path(), encoding="utf-8").read()
     path = tmp_path / f"s-{encoding}.toml"
     path.write_bytes(text.encode(encoding))
     with pytest.raises(fsc.ScenarioError, match=re.escape(str(path)) + " " + match):

@@ -8,6 +8,7 @@ import pytest
 import scipy.stats
 
 import formjax as fj
+from formjax.scenario import paper_scenario_path
 from formjax.statistics import (
     _same_structure,
     bootstrap_quantiles,
@@ -98,7 +99,7 @@ def test_bootstrap_is_seeded_blocked_and_calibrated():
 
 
 def test_sweep_structure_reuse_and_validation_before_running():
-    sc = fj.load_scenario(fj.paper_scenario_path())
+    sc = fj.load_scenario(paper_scenario_path())
     g = sc.with_values({"model.gamma": 0.05})
     a = sc.with_values({"model.A": [[-1.0, 1.0], [1.0, 0.0]]})
     assert _same_structure(sc.system, g.system)
@@ -121,7 +122,7 @@ def test_sweep_rows_equal_direct_studies():
 
     from formjax.plotting.sweep import plot_scenario_sweep, plot_scenario_sweeps
 
-    sc = fj.load_scenario(fj.paper_scenario_path())
+    sc = fj.load_scenario(paper_scenario_path())
     # an explicit, unchecked step: both values and the direct study run one chunk program
     # (the sweep's subject is its table, not the step choice)
     opts = fj.EngineOptions(horizon=4.0, tail=2.0, dt=0.25, check_dt=False)

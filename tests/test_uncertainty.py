@@ -22,6 +22,7 @@ import formjax as fj
 from formjax import uncertainty as U
 from formjax.metrics import metrics_from_samples
 from formjax.montecarlo import _manifest, _start
+from formjax.scenario import paper_scenario_path
 
 H, TAIL, DT, OBS = 4.0, 2.0, 0.00625, 0.05
 OPT = fj.EngineOptions(horizon=H, tail=TAIL, dt=DT, check_dt=False)
@@ -389,7 +390,7 @@ def test_scenario_uncertainty_table_reaches_the_montecarlo_command(tmp_path, mon
     import formjax.montecarlo
     from formjax.cli import main
 
-    text = open(fj.paper_scenario_path()).read()
+    text = open(paper_scenario_path()).read()
     text += (
         "\n[uncertainty]\nfailure_rate = 0.5\nrecovery_rate = 2.0\nedge_weights = [0.5, 1.5]\n"
         'random_topology = 2.0\nprocess_noise = 0.01\nperturbation = "interval"\n'

@@ -16,6 +16,7 @@ import formjax as fj
 from formjax import scenario as fsc
 from formjax.engine import StepSizeError
 from formjax.metrics import metrics_from_samples, observation_grid
+from formjax.scenario import paper_scenario_path
 from formjax.simulate import simulate
 from formjax.uncertainty import resolve_options
 
@@ -157,7 +158,7 @@ def test_lipschitz_violation_is_in_the_summary_and_uncertifies(paper):
 
 
 def _scenario_file(tmp_path, **model):
-    src = fsc.load_scenario(fj.paper_scenario_path()).source
+    src = fsc.load_scenario(paper_scenario_path()).source
     src = json.loads(json.dumps(src))
     src["model"].update(model)
     path = tmp_path / "s.toml"
@@ -202,7 +203,7 @@ def test_synthesize_simulate_claims_nothing_inside_an_infinite_bound(tmp_path, c
 
 
 def _engine_file(tmp_path, engine):
-    src = fsc.load_scenario(fj.paper_scenario_path()).source
+    src = fsc.load_scenario(paper_scenario_path()).source
     src = json.loads(json.dumps(src))
     src["engine"] = engine
     path = tmp_path / "e.toml"

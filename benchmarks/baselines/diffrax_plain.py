@@ -1,6 +1,6 @@
 """Plain diffrax, as a user would write it: ``jax.vmap`` of ``diffeqsolve`` over runs.
 
-The vector field is formjax's own :func:`formjax.vector_field` (what a formjax user
+The vector field is formjax's own :func:`formjax.dynamics.vector_field` (what a formjax user
 holding diffrax would reach for), Tsit5 with either a constant step or a PID controller,
 ``SaveAt(ts=grid, fn=...)`` so only ||e|| on the observation grid is kept, jitted once
 and applied chunk by chunk.
@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import formjax
+from formjax.dynamics import vector_field
 
 __all__ = ["DiffraxPlain"]
 
@@ -31,7 +32,7 @@ class DiffraxPlain:
             ctrl, dt0, max_steps = diffrax.PIDController(rtol=rtol, atol=atol), 1e-3, 100_000
         else:
             raise ValueError(f"`controller` must be 'constant' or 'pid', got {controller!r}")
-        term = diffrax.ODETerm(formjax.vector_field)
+        term = diffrax.ODETerm(vector_field)
 
         def err_norm(t, y, args):
             return jnp.linalg.norm(system.formation_error(t, y, args[1]))

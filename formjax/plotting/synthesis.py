@@ -29,7 +29,7 @@ def plot_feasibility_map(fmap, *, fig=None, axes=None):
     shows the joint verdict.
 
     Args:
-        fmap: a :class:`formjax.FeasibilityMap`.
+        fmap: a :class:`formjax.synthesis.FeasibilityMap`.
         fig: optional figure to draw into; axes: optional sequence of three axes.
 
     Returns:

@@ -4,7 +4,7 @@ One run's state is :class:`~formjax.adaptive.AdaptiveState` stacked as a vector 
 ``D + N`` (leader, followers, disturbances, observer states, then the gains c_i); a batch
 is ``(B, D + N)``. Each run may carry its own graph as traced data (a dense adjacency, as
 :attr:`formjax.Params.graph`), so one compiled program serves every graph of one size.
-The right-hand side is :func:`formjax.adaptive_vector_field` itself, vmapped over the runs
+The right-hand side is :func:`formjax.adaptive.adaptive_vector_field` itself, vmapped over the runs
 (no second copy of the loop).
 
 Integrator: a fixed step ``dt = obs_dt / k`` (k even) of an explicit Runge-Kutta method,
@@ -27,7 +27,7 @@ With several devices (``devices=``) the blocks of runs are dealt out to them and
 concurrently.
 
 Metrics are those of :mod:`formjax.metrics`, computed by
-:func:`formjax.metrics_from_samples` on the observation grid: every metric depends on the
+:func:`formjax.metrics.metrics_from_samples` on the observation grid: every metric depends on the
 formation error only through ``||e_i(t_j)||``, on the observer error through
 ``||w_til(t_j)||`` and on the input through ``||u(t_j)||``, so the kernel returns these
 norms and nothing larger.
@@ -259,7 +259,7 @@ def initial_stability_limit(
 ) -> np.ndarray:
     """Per run, the largest step of ``method`` stable for the loop's Jacobian at its initial state.
 
-    The Jacobian of :func:`formjax.adaptive_vector_field` (state and gains) at ``t = 0``;
+    The Jacobian of :func:`formjax.adaptive.adaptive_vector_field` (state and gains) at ``t = 0``;
     its eigenvalues with negative real part bound the step, those on or right of the
     imaginary axis (the exosystem, the gains' own slow modes) do not. This is a property of
     the integration, not of the protocol: no follower computes it.
@@ -458,7 +458,7 @@ def choose_adaptive_step(
 
     ``system, params, Y0, graphs, options, step_rtol, step_atol, method`` are those of
     :func:`run_adaptive_batch` (a :class:`~formjax.FormationSystem`, the
-    :class:`~formjax.AdaptiveParams`, ``(B, D + N)`` states, optional per-run graphs, the
+    :class:`~formjax.adaptive.AdaptiveParams`, ``(B, D + N)`` states, optional per-run graphs, the
     :class:`~formjax.EngineOptions`, the integrator).
 
     The pilot is ``pilot_runs`` runs spread evenly over the batch (default
@@ -525,7 +525,7 @@ class AdaptiveBatchResult(NamedTuple):
     """Per-run results of :func:`run_adaptive_batch`.
 
     Attributes:
-        metrics: the columns of :func:`formjax.metrics_from_samples` per run, plus
+        metrics: the columns of :func:`formjax.metrics.metrics_from_samples` per run, plus
             ``gain_final`` (max_i c_i(T)), ``gain_max`` (max over the grid and i of c_i),
             ``feedback_max`` (the same for g_i = c_i + rho_i), ``gain_tail_change``
             (max_i |c_i(T) - c_i(T - tail)|), ``step_error`` (the

@@ -37,7 +37,9 @@ from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -45,10 +47,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .adaptive import AdaptiveParams, AdaptiveState, adaptive_outputs, adaptive_vector_field
+from ._fingerprint import fingerprint, system_key
+from .adaptive import (
+    AdaptiveParams,
+    AdaptiveState,
+    adaptive_outputs,
+    adaptive_state,
+    adaptive_vector_field,
+)
 from .dynamics import FormationSystem
-from .engine import EngineOptions, StepSizeError, fast_sin
+from .engine import EngineOptions, StepChoice, StepSizeError, fast_sin
 from .metrics import metrics_from_samples, observation_grid
+from .sampling import _run_ids, _start, sample_runs
 
 __all__ = [
     "AdaptiveBatchResult",
@@ -264,9 +274,11 @@ def _jacobians(system, params, Y0, graphs):
 
         return jax.jacfwd(f)(v)
 
+    # one run at a time: each run's Jacobian is the same program's whatever the batch (a
+    # vmapped Jacobian differed in the last bits between batch sizes)
     if graphs is None:
-        return jax.vmap(lambda v: one(v, None))(Y0)
-    return jax.vmap(one)(Y0, graphs)
+        return jax.lax.map(lambda v: one(v, None), Y0)
+    return jax.lax.map(lambda vg: one(*vg), (Y0, graphs))
 
 
 def _stability_limits(lam, tab: _Tableau):
@@ -589,6 +601,8 @@ class AdaptiveBatchResult(NamedTuple):
 def _devices(devices):
     if devices is None:
         return [None]
+    if isinstance(devices, list | tuple):  # the devices themselves (formjax.run_study's)
+        return list(devices)
     if isinstance(devices, str) and devices == "all":
         return list(jax.local_devices())
     if isinstance(devices, bool) or int(devices) < 1 or int(devices) > jax.local_device_count():
@@ -598,6 +612,14 @@ def _devices(devices):
             f"'jax_num_cpu_devices', n) before JAX starts), got {devices!r}"
         )
     return list(jax.local_devices())[: int(devices)]
+
+
+def _check_dt(options, dt) -> None:
+    k = options.obs_dt / float(dt)
+    if not (float(dt) > 0 and abs(k - round(k)) < 1e-9 * k and round(k) % 2 == 0):
+        raise ValueError(
+            f"`dt` must be obs_dt / k with k even (obs_dt = {options.obs_dt}), got {dt}"
+        )
 
 
 def run_adaptive_batch(
@@ -616,6 +638,7 @@ def run_adaptive_batch(
     method: str = "dop853",
     devices=None,
     progress: bool = False,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> AdaptiveBatchResult:
     """Integrate a batch of adaptive runs at one checked fixed step and compute their metrics.
 
@@ -644,10 +667,12 @@ def run_adaptive_batch(
             these loops) or ``"rk4"`` (classical, 4 stages). The Richardson estimate uses
             the method's order p: ``(y_dt - y_2dt) / (2^p - 1)``.
         devices: None (the default device), ``"all"`` (every local device, e.g. the CPU
-            devices of ``jax_num_cpu_devices``), or a count: the blocks are dealt out to
-            the devices round-robin and run concurrently. Each run's numbers do not depend
-            on the device or the block it lands in.
+            devices of ``jax_num_cpu_devices``), a count, or a list of devices: the blocks
+            are dealt out to the devices round-robin and run concurrently. Each run's
+            numbers do not depend on the device or the block it lands in.
         progress: a tqdm bar over blocks.
+        on_block: called as ``on_block(blocks_done, blocks_total)`` after each block of the
+            first pass (the refinements are not counted).
 
     Raises:
         ValueError: on a bad dt, chunk, stiff_runs, method, devices or shapes.
@@ -674,11 +699,7 @@ def run_adaptive_batch(
     _check_method(method)
     devs = _devices(devices)
     if dt is not None:
-        k = options.obs_dt / float(dt)
-        if not (float(dt) > 0 and abs(k - round(k)) < 1e-9 * k and round(k) % 2 == 0):
-            raise ValueError(
-                f"`dt` must be obs_dt / k with k even (obs_dt = {options.obs_dt}), got {dt}"
-            )
+        _check_dt(options, dt)
     limits = initial_stability_limit(system, params, Y0, graphs, method=method)
     if dt is None:
         step = choose_adaptive_step(
@@ -699,7 +720,7 @@ def run_adaptive_batch(
             "use stiff_runs='flag'"
         )
 
-    def integrate(idx, h, bar):
+    def integrate(idx, h, bar, report=None):
         n_blocks = -(-idx.size // int(chunk))
         per = -(-idx.size // n_blocks)  # equal blocks: one padded shape for all of them
         size = _padded_size(per, int(chunk))
@@ -719,7 +740,12 @@ def run_adaptive_batch(
             pending.append((sel, raw))
             if len(pending) >= 2 * len(devs):
                 parts.append(finish(*pending.popleft()))
-        parts.extend(finish(*p) for p in pending)
+                if report is not None:
+                    report(len(parts), n_blocks)
+        for p in pending:
+            parts.append(finish(*p))
+            if report is not None:
+                report(len(parts), n_blocks)
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
     def finish(sel, raw):
@@ -735,7 +761,7 @@ def run_adaptive_batch(
         )
         return cols
 
-    metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress)
+    metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress, on_block)
     metrics["dt"] = np.full(Y0.shape[0], step.dt)
 
     def unfit():  # fails its own Richardson check, or its step is beyond its stability limit
@@ -768,3 +794,157 @@ def run_adaptive_batch(
 def _shapes(system):
     N, n, _, s = system.dims
     return [(n,), (N, n), (N, s), (N, s), (N,)]
+
+
+# --------------------------------------------------------------------------------------
+# studies: the chunks of formjax.run_study for adaptive params
+# --------------------------------------------------------------------------------------
+
+#: the most runs of one compiled call of an adaptive study (``run_adaptive_batch``'s chunk)
+STUDY_BLOCK = 256
+
+
+class AdaptiveIntegration(NamedTuple):
+    """How :func:`formjax.run_study` integrates the runs of an adaptive study: the
+    settings of :func:`run_adaptive_batch` (recorded in the study's manifest)."""
+
+    method: str = "dop853"
+    refine: int = 2
+    step_rtol: float = 1e-5
+    step_atol: float = 1e-5
+
+
+_SAMPLERS: dict = {}
+
+
+def _study_states(system, initial, size: int):
+    """The jitted ``f(c0, key, start)`` that draws ``size`` runs from run id ``start`` on
+    (the system and the distribution are constants of the program, as in the static
+    chunk program), cached by their fingerprints."""
+    cache_key = (system_key(system), fingerprint(initial), int(size))
+    f = _SAMPLERS.get(cache_key)
+    if f is None:
+
+        def draw(c0, key, start):
+            states, adj, extra = sample_runs(system, initial, key, _run_ids(start, size))
+            Y0 = jax.vmap(lambda y: flatten_adaptive(adaptive_state(y, c0)))(states)
+            return Y0, adj, extra
+
+        if len(_SAMPLERS) > 16:
+            _SAMPLERS.clear()
+        f = _SAMPLERS[cache_key] = jax.jit(draw)
+    return f
+
+
+def study_initial_states(system, params: AdaptiveParams, initial, seed: int, first: int, n: int):
+    """Runs ``first .. first + n - 1`` of the study ``seed``, drawn as every study draws
+    them (:func:`formjax.sampling.sample_runs`), with ``c_i(0) = c0``: ``(Y0 (n, D + N),
+    graphs (n, N + 1, N + 1) or None, sampled columns)`` as NumPy arrays."""
+    size = -(-int(n) // PAD) * PAD
+    c0 = jnp.asarray(params.c0)
+    out = _study_states(system, initial, size)(c0, jax.random.PRNGKey(seed), _start(first))
+    Y0, adj, extra = jax.device_get(out)
+    return (
+        np.asarray(Y0)[:n],
+        None if adj is None else np.asarray(adj)[:n],
+        {k: np.asarray(v)[:n] for k, v in extra.items()},
+    )
+
+
+def resolve_adaptive_options(
+    options: EngineOptions,
+    system: FormationSystem,
+    params: AdaptiveParams,
+    initial,
+    seed: int,
+    integration: AdaptiveIntegration,
+) -> EngineOptions:
+    """The step of an adaptive study, chosen once before its chunks.
+
+    :func:`choose_adaptive_step` on the study's first ``options.pilot_runs`` runs (the
+    same runs whatever the run count, so a grown or resumed study keeps its step), or an
+    explicit ``options.dt`` (``obs_dt / k``, k even), which only the runs' own checks test.
+    Returns ``options`` with that ``dt`` and its :class:`formjax.engine.StepChoice` as
+    ``accuracy`` (``estimated_error``: the pilot's relative difference of the metrics at
+    dt and dt / 2).
+    """
+    method = _check_method(integration.method)
+    if options.dt is not None:
+        _check_dt(options, options.dt)
+        note = "explicit dt: each run checks its own step (Richardson), refined or flagged"
+        dt = float(options.dt)
+        choice = StepChoice(method, dt, "explicit", options.rtol, math.nan, 0, (), note)
+        return dataclasses.replace(options, accuracy=choice)
+    Y0, graphs, _ = study_initial_states(system, params, initial, seed, 0, options.pilot_runs)
+    step = choose_adaptive_step(
+        system, params, Y0, graphs, options=options, step_rtol=integration.step_rtol,
+        step_atol=integration.step_atol, method=method,
+    )  # fmt: skip
+    # the rejected steps' errors are not kept by the choice, only the accepted one's
+    tried = (*((t, math.nan) for t in step.tried[:-1]), (step.dt, step.pilot_error))
+    note = (
+        f"{_tableau(method).name} step obs_dt / {round(options.obs_dt / step.dt)}; smallest "
+        f"initial stability limit of the pilot {step.stability_limit:.4g} s; the pilot's "
+        f"Richardson estimate {step.pilot_step_error:.3g} (each run passes at <= 1)"
+    )
+    choice = StepChoice(
+        method, step.dt, "accuracy", options.rtol, step.pilot_error, len(step.pilot_runs), tried,
+        note,
+    )  # fmt: skip
+    return dataclasses.replace(options, dt=step.dt, accuracy=choice)
+
+
+def adaptive_columns(
+    system, params, options, initial, integration, seed, first, n, devices, block, on_block=None
+) -> tuple[dict, float]:
+    """Columns of runs ``first .. first + n - 1`` of an adaptive study (one chunk of
+    :func:`formjax.run_study`) at the study's step ``options.dt``, and the seconds spent
+    compiling: the static study's columns and sampled columns (a run whose graph fails
+    Assumption 4 is failed) plus those of :func:`run_adaptive_batch`."""
+    before = _compile_seconds()
+    Y0, graphs, extra = study_initial_states(system, params, initial, seed, first, n)
+    res = run_adaptive_batch(
+        system, params, Y0, graphs, options=options, dt=options.dt, chunk=block,
+        step_rtol=integration.step_rtol, step_atol=integration.step_atol,
+        refine=integration.refine, method=integration.method, devices=devices,
+        on_block=on_block,
+    )  # fmt: skip
+    cols = {"run": np.arange(first, first + n, dtype=np.int64), **res.metrics, **extra}
+    if "graph_ok" in extra:
+        cols["failed"] = cols["failed"] | ~extra["graph_ok"]
+        cols["settled"] = cols["settled"] & extra["graph_ok"]
+    return cols, _compile_seconds() - before
+
+
+def adaptive_accuracy(metrics: dict, dt: float) -> dict:
+    """The runs an adaptive study's step did not suit: ``refined`` (ended at a smaller
+    step than ``dt``), ``refused`` (step beyond the run's stability limit) and
+    ``inaccurate`` (own check failed after refinement); the last two are failed runs."""
+    return {
+        "refined": int(np.sum(np.asarray(metrics["dt"]) < dt)),
+        "refused": int(np.sum(metrics["refused"])),
+        "inaccurate": int(np.sum(metrics["inaccurate"])),
+    }
+
+
+_COMPILE_EVENTS = frozenset(
+    {
+        "/jax/core/compile/jaxpr_trace_duration",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration",
+        "/jax/core/compile/backend_compile_duration",
+    }
+)
+_COMPILED = [0.0, False]  # seconds so far, listener registered
+
+
+def _compile_seconds() -> float:
+    """Seconds this process has spent tracing and compiling since the first call."""
+    if not _COMPILED[1]:
+
+        def listen(event, seconds, **_):
+            if event in _COMPILE_EVENTS:
+                _COMPILED[0] += seconds
+
+        jax.monitoring.register_event_duration_secs_listener(listen)
+        _COMPILED[1] = True
+    return _COMPILED[0]

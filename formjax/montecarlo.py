@@ -57,6 +57,14 @@ from ._checks import check_seed, warn_if_no_x64
 from ._fingerprint import describe, fingerprint, formation_probe, nonlinearity_probe, system_key
 from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
 from ._version import __version__
+from .adaptive import AdaptiveParams
+from .adaptive_engine import (
+    STUDY_BLOCK,
+    AdaptiveIntegration,
+    adaptive_accuracy,
+    adaptive_columns,
+    resolve_adaptive_options,
+)
 from .cluster import check_cluster, connect, map_chunks
 from .dynamics import FormationSystem, Params
 from .engine import (
@@ -64,7 +72,6 @@ from .engine import (
     BatchEngine,
     EngineOptions,
     RawMetrics,
-    _row_sum,
     error_traces,
     exp_table_bytes,
     flatten_state,
@@ -72,7 +79,7 @@ from .engine import (
 )
 from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
-from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
+from .sampling import InitialConditions, _run_ids, _start, run_key, sample_runs
 from .simulate import check_horizon, check_params
 from .store import (
     MAX_RUN_ID,
@@ -329,18 +336,8 @@ def chunk_runner(
     graphs = getattr(initial, "graphs", None)
 
     def local(params, key, idx):
-        states = jax.vmap(lambda i: initial.sample(run_key(key, i), system))(idx)
+        states, adj, extra = sample_runs(system, initial, key, idx)
         Y0 = jax.vmap(lambda y: flatten_state(system, y))(states).T
-        # per run, element-wise over its own (N, s) block: the same operations whatever
-        # the chunk (a reduction over a batch-minor layout was not)
-        w = states.w
-        amp = jnp.sqrt(jnp.max(_row_sum(w * w), axis=-1))  # a row sum independent of B
-        extra = {"disturbance_amplitude": amp}
-        adj = None
-        if graphs is not None:
-            adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(idx)
-            extra["graph_ok"] = ok
-            extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
         raw = engine.run(params, Y0, adj)
         if graphs is not None:
             raw = raw._replace(finite=raw.finite & extra["graph_ok"])
@@ -607,12 +604,18 @@ class _Spec:
     # a time-invariant uncertain study run by the batched engine: it reports the columns
     # of the fixed-step kernel; whether the user's initial conditions drew graphs
     uncertain_columns_of: tuple[bool] | None = None
+    # adaptive gains (params an AdaptiveParams): how formjax.adaptive_engine integrates
+    adaptive: AdaptiveIntegration | None = None
 
     def compute(
         self, first: int, n: int, devices: Sequence[Any], relay: bool = False
     ) -> tuple[dict, float]:
         """Columns of runs ``first .. first + n - 1`` and the compile seconds it took;
         ``relay``: the program reports its blocks to the progress relay."""
+        if self.adaptive is not None:  # the adaptive kernel of formjax.adaptive_engine
+            spec = (self.system, self.params, self.options, self.initial, self.adaptive)
+            hook = _RELAY if relay else None
+            return adaptive_columns(*spec, self.seed, first, n, devices, self.block, hook)
         if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
             spec = (self.system, self.params, self.options, self.initial, self.uncertainty)
             return uncertain_columns(*spec, self.chunk, self.seed, first, n)
@@ -806,19 +809,23 @@ def _versions() -> dict:
     }
 
 
-def _manifest(system, params, options, initial, seed, runs, uncertainty=None) -> dict:
+def _manifest(system, params, options, initial, seed, runs, uncertainty=None, adaptive=None):
     """The manifest; its fingerprint covers everything that determines a run but `runs`
     (computed from the arguments alone: nothing is simulated)."""
+    c = params.c if adaptive is None else params.c0
     body = {
         "format": FORMAT,
         "seed": int(seed),
         "options": describe(dataclasses.asdict(options)),
         "initial": describe(dataclasses.asdict(initial)),
         "scenario": _scenario(system, params),
-        "dtype": str(jnp.asarray(params.c).dtype),
+        "dtype": str(jnp.asarray(c).dtype),
     }
     if uncertainty is not None:  # absent for nominal studies
         body["uncertainty"] = describe(uncertainty.to_dict())
+    if adaptive is not None:  # absent for the static protocol
+        body["protocol"] = "adaptive"
+        body["adaptive"] = adaptive._asdict()
     body = _io.to_jsonable(body)
     fingerprint = hashlib.sha256(_io.dumps_json(body, sort_keys=True).encode()).hexdigest()
     return {**body, "fingerprint": fingerprint, "runs": int(runs), "versions": _versions()}
@@ -905,6 +912,14 @@ def run_study(
 
     Args:
         system, params: the scenario (params are traced: no recompilation between studies).
+            :class:`~formjax.AdaptiveParams` give a study of the adaptive protocol
+            (Remark 4, :mod:`formjax.adaptive`): the same runs (initial states and per-run
+            graphs) integrated by :func:`formjax.adaptive_engine.run_adaptive_batch` at one
+            step chosen before the chunks on the study's first ``options.pilot_runs``
+            runs (each run checks its own step and is refined or flagged), with its
+            columns (``gain_final``, ``gain_max``, ``dt``, ``refused``, ``inaccurate``, ...)
+            besides the static ones; the summary's ``accuracy`` counts the refined,
+            refused and inaccurate runs.
         runs: number of runs (1 .. 2^63 - 1).
         seed: PRNG seed (-2^63 .. 2^63 - 1); run i uses ``run_key(PRNGKey(seed), i)``.
             The step choice's pilot runs are seed 0's whatever the seed (one step per
@@ -955,11 +970,14 @@ def run_study(
     if chunk is not None:
         chunk = _check_positive_int("chunk", chunk)
     seed = check_seed(seed)
-    check_params(system, params)
+    adaptive = AdaptiveIntegration() if isinstance(params, AdaptiveParams) else None
+    check_params(system, params if adaptive is None else params.static(params.c0))
     n_traces = int(n_traces)
     if n_traces < 0:
         raise ValueError(f"`n_traces` must be >= 0, got {n_traces}")
     warn_if_no_x64("formjax.run_study")
+    if adaptive is not None:
+        _check_adaptive_study(uncertainty, n_traces)
     if uncertainty is not None:
         check_uncertainty(uncertainty, n_traces)
     check_cluster(cluster)  # syntax and reachability, before any computation
@@ -992,7 +1010,10 @@ def run_study(
         columns_of = (getattr(initial, "graphs", None) is not None,)
         initial = time_invariant_initial(system, initial, uncertainty)
         uncertainty = None
-    if uncertainty is None:
+    if adaptive is not None:  # one step for the study, from its own first runs
+        options = resolve_adaptive_options(options, system, params, initial, seed, adaptive)
+        block = STUDY_BLOCK  # the most runs of a compiled call (powers of two below it)
+    elif uncertainty is None:
         # the pilot is seed 0's for every seed: one step choice per scenario
         options = options.resolve(system, params, initial=initial)
         scenario = (system_key(system), fingerprint(initial))
@@ -1008,14 +1029,15 @@ def run_study(
         options = resolve_options(options, system, params, uncertainty, initial=initial, seed=seed)
 
     manifest = _manifest(
-        system, params, options, manifest_initial, seed, runs, manifest_uncertainty
+        system, params, options, manifest_initial, seed, runs, manifest_uncertainty, adaptive
     )
     settings = None if settings is None else _io.to_jsonable(dict(settings))
     if settings is not None:
         manifest["settings"] = settings
     spec = _Spec(
-        system, params, options, initial, chunk, seed, uncertainty, block, scenario, columns_of
-    )
+        system, params, options, initial, chunk, seed, uncertainty, block, scenario, columns_of,
+        adaptive,
+    )  # fmt: skip
     client, close_cluster = _open_cluster(cluster)
     where = {
         "devices": len(dev_list),
@@ -1066,6 +1088,16 @@ def run_study(
         if close_cluster is not None:
             close_cluster()
     return StudyResult(metrics=metrics, summary=summary, options=options, traces=traces, out=out)
+
+
+def _check_adaptive_study(uncertainty, n_traces) -> None:
+    if uncertainty is not None:
+        raise ValueError(
+            "`uncertainty` is not available with adaptive params (an AdaptiveParams): pass "
+            "uncertainty=None, or static Params for an uncertain study"
+        )
+    if n_traces:
+        raise ValueError("`n_traces` must be 0 with adaptive params (traces are static runs)")
 
 
 _HOLDS_STUDY = (
@@ -1155,6 +1187,8 @@ def _finish(spec, metrics, certified_bound, n_traces, timing, est):
     summary["dt"] = spec.options.dt
     if spec.options.accuracy is not None:
         summary["accuracy"] = spec.options.accuracy.to_dict()
+    if spec.adaptive is not None:  # the runs the one step did not suit
+        summary["accuracy"].update(adaptive_accuracy(metrics, spec.options.dt))
     summary["validity"] = study_validity(
         spec.system, spec.params, spec.options, summary.get("certified_bound")
     )

@@ -44,7 +44,17 @@ MAX_MODES_FOLLOWERS = 2000
 
 
 def error_system_verdict(system, params) -> dict:
-    """The stability verdict of the linear error system (14)/(16) for these gains."""
+    """The stability verdict of the linear error system (14)/(16) for these gains (none
+    for adaptive gains, :class:`formjax.AdaptiveParams`: no static c to check it at)."""
+    from .adaptive import AdaptiveParams
+
+    if isinstance(params, AdaptiveParams):
+        return {
+            "stable": None,
+            "note": "not applicable: adaptive gains c_i(t) (Remark 4); the runs observe "
+            "boundedness, nothing certifies it",
+            "assumption": "(14)/(16) hold for a static coupling gain c only",
+        }
     if system.n_followers > MAX_MODES_FOLLOWERS:
         return {
             "stable": None,

@@ -804,6 +804,17 @@ def _shapes(system):
 STUDY_BLOCK = 256
 
 
+def study_block(chunk: int, n_devices: int) -> int:
+    """Runs of one compiled call in an adaptive study: ``SMALL_BLOCK x 2^j``, the smallest
+    that holds a chunk's share of one device, at most :data:`STUDY_BLOCK` (so every
+    device gets a block, and the shapes are those of the pilot and the refinements)."""
+    share = -(-int(chunk) // max(1, int(n_devices)))
+    block = SMALL_BLOCK
+    while block < min(share, STUDY_BLOCK):
+        block *= 2
+    return block
+
+
 class AdaptiveIntegration(NamedTuple):
     """How :func:`formjax.run_study` integrates the runs of an adaptive study: the
     settings of :func:`run_adaptive_batch` (recorded in the study's manifest)."""

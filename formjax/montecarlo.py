@@ -59,11 +59,11 @@ from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
 from ._version import __version__
 from .adaptive import AdaptiveParams
 from .adaptive_engine import (
-    STUDY_BLOCK,
     AdaptiveIntegration,
     adaptive_accuracy,
     adaptive_columns,
     resolve_adaptive_options,
+    study_block,
 )
 from .cluster import check_cluster, connect, map_chunks
 from .dynamics import FormationSystem, Params
@@ -1012,7 +1012,7 @@ def run_study(
         uncertainty = None
     if adaptive is not None:  # one step for the study, from its own first runs
         options = resolve_adaptive_options(options, system, params, initial, seed, adaptive)
-        block = STUDY_BLOCK  # the most runs of a compiled call (powers of two below it)
+        block = study_block(chunk, len(dev_list))
     elif uncertainty is None:
         # the pilot is seed 0's for every seed: one step choice per scenario
         options = options.resolve(system, params, initial=initial)

@@ -31,6 +31,11 @@ def check(args: argparse.Namespace) -> None:
         "--certify",
         "give --certify or --certified-bound, not both",
     )
+    _args.require(
+        not (args.certify and args.protocol == "adaptive"),
+        "--certify",
+        "certifies the static gain c; with --protocol adaptive give --certified-bound to compare",
+    )
     if args.cluster is not None:  # syntax and reachability (2 s), before the step pilot
         from ..cluster import check_cluster
 
@@ -48,7 +53,7 @@ def check(args: argparse.Namespace) -> None:
 
 
 # the options named, with their origin, in the header line
-HEADER = ("runs", "seed", "gamma", "horizon", "tail", "dt")
+HEADER = ("runs", "seed", "gamma", "horizon", "tail", "dt", "protocol")
 
 
 def resolve(args: argparse.Namespace):
@@ -57,6 +62,14 @@ def resolve(args: argparse.Namespace):
     :func:`formjax.cli._scenario.settings` for their origin)."""
     ex = system_from_args(args)
     options = engine_options(args, ex.options, horizon=args.horizon, tail=args.tail, dt=args.dt)
+    if args.protocol == "adaptive":  # the same K, L, plant and formation, gains c_i(t)
+        from ..adaptive import adaptive_params
+
+        p = ex.params
+        ap = adaptive_params(
+            ex.system, p.K, p.observer_gain, gamma=p.gamma, S_true=p.S_true, formation=p.formation
+        )
+        ex = ex._replace(params=ap)
     return ex, options
 
 
@@ -103,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         ex, options = resolve(args)
         unc = getattr(ex.scenario, "uncertainty", None)  # [uncertainty] of a scenario file
+        if unc is not None and args.protocol == "adaptive":
+            raise _args.ArgError(
+                "--protocol", "'adaptive' does not take a scenario's [uncertainty] table"
+            )
         print(header("montecarlo", args, ex, HEADER), flush=True)
         if args.certify and args.certified_bound is None:
             from ..certificates import gains_certificate
@@ -121,14 +138,16 @@ def run(args: argparse.Namespace) -> int:
                     f"certified (S-procedure, published gains, gamma = {args.gamma}): "
                     f"limsup ||e|| <= {cert.e_bound:.4g}, decay rate {cert.decay_rate:.4g} 1/s"
                 )
-        announce_compile(f"the batched engine for {args.devices} device(s)", enabled=not args.quiet)
+        adaptive = args.protocol == "adaptive"
+        engine = "the adaptive kernel" if adaptive else "the batched engine"
+        announce_compile(f"{engine} for {args.devices} device(s)", enabled=not args.quiet)
         progress = None if args.quiet else StudyProgress()
         res = run_study(
             ex.system,
             ex.params,
             initial=ex.initial,
             options=options,
-            n_traces=0 if args.no_plots or unc is not None else args.traces,
+            n_traces=0 if args.no_plots or unc is not None or adaptive else args.traces,
             progress=progress,
             uncertainty=unc,
             settings=settings(args),
@@ -149,6 +168,13 @@ def run(args: argparse.Namespace) -> int:
         f"compile {tm['compile_s']:.2f} s, wall {tm['wall_s']:.2f} s, "
         f"{tm['runs_per_s']:,.0f} runs/s"
     )
+    acc = s.get("accuracy") or {}
+    if "refused" in acc:  # the adaptive kernel's per-run step checks
+        print(
+            f"adaptive gains: {acc['refined']} runs refined to a smaller step, "
+            f"{acc['refused']} refused (stiffer than the step), {acc['inaccurate']} inaccurate "
+            "(both failed)"
+        )
     if s["excluded"] > s["failures"]:
         print(
             f"{s['excluded'] - s['failures']} more runs excluded: {s.get('growing', 0)} growing "

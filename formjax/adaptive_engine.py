@@ -56,9 +56,9 @@ from .adaptive import (
     adaptive_vector_field,
 )
 from .dynamics import FormationSystem
-from .engine import EngineOptions, StepChoice, StepSizeError, fast_sin
+from .engine import EngineOptions, StepChoice, StepSizeError, fast_sin, sample_runs
 from .metrics import metrics_from_samples, observation_grid
-from .sampling import _run_ids, _start, sample_runs
+from .sampling import _run_ids, _start
 
 __all__ = [
     "AdaptiveBatchResult",
@@ -849,7 +849,7 @@ def _study_states(system, initial, size: int):
 
 def study_initial_states(system, params: AdaptiveParams, initial, seed: int, first: int, n: int):
     """Runs ``first .. first + n - 1`` of the study ``seed``, drawn as every study draws
-    them (:func:`formjax.sampling.sample_runs`), with ``c_i(0) = c0``: ``(Y0 (n, D + N),
+    them (:func:`formjax.engine.sample_runs`), with ``c_i(0) = c0``: ``(Y0 (n, D + N),
     graphs (n, N + 1, N + 1) or None, sampled columns)`` as NumPy arrays."""
     size = -(-int(n) // PAD) * PAD
     c0 = jnp.asarray(params.c0)

@@ -71,7 +71,7 @@ import numpy as np
 from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
-from .sampling import InitialConditions, sample_graph
+from .sampling import InitialConditions, run_key, sample_graph
 
 __all__ = [
     "SIMD_PAD",
@@ -2169,3 +2169,25 @@ class BatchEngine:
         g = None if graph is None else jnp.asarray(graph)[None]
         out = self.run(params, y0[:, None], g, tables=tables)
         return jax.tree_util.tree_map(lambda a: a[..., 0], out)
+
+
+def sample_runs(system: FormationSystem, initial: InitialConditions, key, ids):
+    """What a study samples for runs ``ids`` (``(B, 2)`` ``(hi, lo)`` pairs, :func:`run_key`)
+    of the study ``key``: ``(states, adjacency, extra)``, the stacked initial
+    :class:`formjax.State` of the runs, their ``(B, N + 1, N + 1)`` graphs (None without
+    ``initial.graphs``) and the sampled columns ``disturbance_amplitude`` (max_i ||w_i(0)||)
+    and, with per-run graphs, ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
+
+    Every protocol's study draws its runs here, so run i is the same run in each.
+    """
+    states = jax.vmap(lambda i: initial.sample(run_key(key, i), system))(ids)
+    # per run, element-wise over its own (N, s) block: the same operations whatever the
+    # batch (a reduction over a batch-minor layout was not)
+    w = states.w
+    extra = {"disturbance_amplitude": jnp.sqrt(jnp.max(_row_sum(w * w), axis=-1))}
+    adj, graphs = None, getattr(initial, "graphs", None)
+    if graphs is not None:
+        adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(ids)
+        extra["graph_ok"] = ok
+        extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
+    return states, adj, extra

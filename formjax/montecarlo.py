@@ -75,11 +75,12 @@ from .engine import (
     error_traces,
     exp_table_bytes,
     flatten_state,
+    sample_runs,
     state_size,
 )
 from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
 from .model import check_true_exosystem
-from .sampling import InitialConditions, _run_ids, _start, run_key, sample_runs
+from .sampling import InitialConditions, _run_ids, _start, run_key
 from .simulate import check_horizon, check_params
 from .store import (
     MAX_RUN_ID,

@@ -26,7 +26,6 @@ __all__ = [
     "graph_key",
     "has_spanning_tree",
     "sample_run",
-    "sample_runs",
 ]
 
 
@@ -145,30 +144,6 @@ def sample_graph(graphs, key, run_id):
     if hasattr(graphs, "sample_run"):
         return graphs.sample_run(key, run_id)
     return graphs.sample(run_key(jax.random.fold_in(key, GRAPH_STREAM), run_id))
-
-
-def sample_runs(system: FormationSystem, initial: InitialConditions, key, ids):
-    """What a study samples for runs ``ids`` (``(B, 2)`` ``(hi, lo)`` pairs, :func:`run_key`)
-    of the study ``key``: ``(states, adjacency, extra)``, the stacked initial
-    :class:`formjax.State` of the runs, their ``(B, N + 1, N + 1)`` graphs (None without
-    ``initial.graphs``) and the sampled columns ``disturbance_amplitude`` (max_i ||w_i(0)||)
-    and, with per-run graphs, ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
-
-    Every protocol's study draws its runs here, so run i is the same run in each.
-    """
-    from .engine import _row_sum  # the engine imports this module
-
-    states = jax.vmap(lambda i: initial.sample(run_key(key, i), system))(ids)
-    # per run, element-wise over its own (N, s) block: the same operations whatever the
-    # batch (a reduction over a batch-minor layout was not)
-    w = states.w
-    extra = {"disturbance_amplitude": jnp.sqrt(jnp.max(_row_sum(w * w), axis=-1))}
-    adj, graphs = None, getattr(initial, "graphs", None)
-    if graphs is not None:
-        adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(ids)
-        extra["graph_ok"] = ok
-        extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
-    return states, adj, extra
 
 
 def has_spanning_tree(adjacency):

@@ -213,40 +213,39 @@ import sys
 import jax
 jax.config.update("jax_num_cpu_devices", 2)
 jax.config.update("jax_enable_x64", True)
+import distributed
 import numpy as np
 import formjax
 from formjax.engine import EngineOptions
 ex = formjax.paper_example()
 p = formjax.adaptive_params(ex.system, ex.params.K, ex.params.observer_gain)
 graphs = formjax.RandomDigraph(4, mean_in_degree=2.0, on_failure="exclude")
-r = formjax.run_study(ex.system, p, runs=32, seed=3, chunk=32, devices=2,
-                      options=EngineOptions(horizon=5.0, tail=2.0),
-                      initial=formjax.InitialConditions(graphs=graphs))
+kw = dict(seed=3, options=EngineOptions(horizon=5.0, tail=2.0),
+          initial=formjax.InitialConditions(graphs=graphs))
+r = formjax.run_study(ex.system, p, runs=32, chunk=32, devices=2, **kw)
 assert r.summary["timing"]["block"] == 16, r.summary["timing"]  # a block per device
-np.savez(sys.argv[1], **r.metrics)
+np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)
+# the chunks as tasks of a Dask cluster: pickled, shipped, computed by its worker
+with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                              dashboard_address=None) as cluster, distributed.Client(cluster) as c:
+    r = formjax.run_study(ex.system, p, runs=24, chunk=8, cluster=c, devices=1, **kw)
+assert r.summary["timing"]["cluster"] is not None
+np.savez(sys.argv[1] + "/cluster.npz", **r.metrics)
 """
 
 
-def test_two_devices_and_a_cluster_give_the_runs_of_one_process(paper, params, straight, tmp_path):
-    """Two CPU devices (a process of its own, started first) and a one-worker Dask cluster
-    (the chunks shipped to another process) give the straight study's runs, bit for bit."""
-    distributed = pytest.importorskip("distributed")
+def test_two_devices_and_a_cluster_give_the_runs_of_one_process(straight, tmp_path):
+    """In a process of its own with two CPU devices: the study on both devices, and on a
+    Dask cluster (each chunk a task, the study shipped pickled), gives the straight
+    study's runs, bit for bit."""
+    pytest.importorskip("distributed")
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    target = tmp_path / "two.npz"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(TWO_DEVICES), str(target)],
-        env=env, stderr=subprocess.PIPE, text=True,
+    code = textwrap.dedent(TWO_DEVICES)
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True,
+        timeout=600,
     )  # fmt: skip
-    cluster = distributed.LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
-    )
-    try:
-        with distributed.Client(cluster) as client:
-            res = run_study(paper.system, params, runs=24, chunk=8, cluster=client, **STUDY)
-    finally:
-        cluster.close()
-    _same_columns(straight.metrics, res.metrics, rows=slice(0, 24))
-    _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err[-3000:]
-    two = dict(np.load(target))
-    _same_columns({k: v[:32] for k, v in straight.metrics.items()}, two)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for name, n in (("two_devices", 32), ("cluster", 24)):
+        got = dict(np.load(tmp_path / f"{name}.npz"))
+        _same_columns({k: v[:n] for k, v in straight.metrics.items()}, got)

@@ -19,7 +19,8 @@ DESCRIPTION = (
     "exponential integrator for small networks such as this one, RK4 for large ones; the "
     "step chosen by accuracy unless --dt), writes per-run metrics as Parquet chunks "
     "(atomically, resumable) with a JSON manifest, summary.json and plots, and prints a "
-    "summary table. Runs are independent of --chunk and --devices."
+    "summary table. Runs are independent of --chunk and --devices. --protocol adaptive "
+    "integrates the same runs with the adaptive gains of Remark 4 (formjax.adaptive) instead."
 )
 
 

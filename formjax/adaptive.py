@@ -63,7 +63,8 @@ field of :mod:`formjax.dynamics` at the per-follower gains and adds only what di
 carries the gains in a batched state ``(B, D + N)`` (checked fixed-step RK4, the graph of
 each run as traced data); :func:`formjax.protocols.compare_protocols` runs Monte Carlo
 comparisons on it against the static protocol on the batched engine
-(:func:`formjax.study_columns`).
+(:func:`formjax.study_columns`), and :func:`formjax.run_study` takes AdaptiveParams for a
+stored, resumable study of the adaptive protocol alone.
 """
 
 from __future__ import annotations

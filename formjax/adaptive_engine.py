@@ -24,7 +24,9 @@ large initial errors has eigenvalues near -2e4). The step itself is chosen by
 (dt against dt / 2 over the whole horizon) until the metrics agree to ``rtol`` and the
 pilot runs pass their own check (all but a quarter, which refinement takes care of).
 With several devices (``devices=``) the blocks of runs are dealt out to them and run
-concurrently.
+concurrently. :func:`formjax.run_study` with adaptive params runs its chunks here
+(:func:`resolve_adaptive_options` once per study, then :func:`adaptive_columns` per chunk),
+with the store, devices, clusters and progress of every study.
 
 Metrics are those of :mod:`formjax.metrics`, computed by
 :func:`formjax.metrics_from_samples` on the observation grid: every metric depends on the

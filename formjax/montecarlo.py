@@ -20,6 +20,9 @@ Every consumer goes through one loop over chunks (:func:`_execute`): :func:`run_
 :func:`sweep`, :func:`study_columns` (held-out evaluation in :mod:`formjax.tuning`, the
 synthesize command's simulation check) and the cluster path (:mod:`formjax.cluster`,
 each chunk a Dask task). A chunk is split over local XLA devices with ``jax.shard_map``.
+Studies of the adaptive protocol (params an :class:`~formjax.AdaptiveParams`) take the same
+loop: their chunks draw the same runs and integrate them with
+:func:`formjax.adaptive_engine.adaptive_columns` (its blocks dealt out to the devices).
 
 Storage (``out=``) is :mod:`formjax.store`: a locked directory with ``manifest.json``
 (fingerprint over everything but the run count), Parquet chunks with content hashes in an

@@ -20,8 +20,8 @@ Every consumer goes through one loop over chunks (:func:`_execute`): :func:`run_
 :func:`sweep`, :func:`study_columns` (held-out evaluation in :mod:`formjax.tuning`, the
 synthesize command's simulation check) and the cluster path (:mod:`formjax.cluster`,
 each chunk a Dask task). A chunk is split over local XLA devices with ``jax.shard_map``.
-Studies of the adaptive protocol (params an :class:`~formjax.AdaptiveParams`) take the same
-loop: their chunks draw the same runs and integrate them with
+Studies of the adaptive protocol (params an :class:`~formjax.adaptive.AdaptiveParams`) take
+the same loop: their chunks draw the same runs and integrate them with
 :func:`formjax.adaptive_engine.adaptive_columns` (its blocks dealt out to the devices).
 
 Storage (``out=``) is :mod:`formjax.store`: a locked directory with ``manifest.json``
@@ -916,7 +916,7 @@ def run_study(
 
     Args:
         system, params: the scenario (params are traced: no recompilation between studies).
-            :class:`~formjax.AdaptiveParams` give a study of the adaptive protocol
+            :class:`~formjax.adaptive.AdaptiveParams` give a study of the adaptive protocol
             (Remark 4, :mod:`formjax.adaptive`): the same runs (initial states and per-run
             graphs) integrated by :func:`formjax.adaptive_engine.run_adaptive_batch` at one
             step chosen before the chunks on the study's first ``options.pilot_runs``

@@ -45,7 +45,7 @@ MAX_MODES_FOLLOWERS = 2000
 
 def error_system_verdict(system, params) -> dict:
     """The stability verdict of the linear error system (14)/(16) for these gains (none
-    for adaptive gains, :class:`formjax.AdaptiveParams`: no static c to check it at)."""
+    for adaptive gains, :class:`formjax.adaptive.AdaptiveParams`: no static c to check)."""
     from .adaptive import AdaptiveParams
 
     if isinstance(params, AdaptiveParams):

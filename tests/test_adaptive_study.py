@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import formjax
-from formjax.adaptive import adaptive_state
+from formjax.adaptive import AdaptiveParams, adaptive_state
 from formjax.adaptive_engine import flatten_adaptive, run_adaptive_batch
 from formjax.engine import EngineOptions
 from formjax.metrics import METRIC_COLUMNS
@@ -174,16 +174,11 @@ def test_progress_reaches_the_end_in_order(paper, params, straight):
     _same_columns(straight.metrics, res.metrics, rows=slice(0, 24))
 
 
-def test_cli_protocol_adaptive_and_a_bad_protocol(tmp_path, capsys, monkeypatch):
+def test_cli_protocol_adaptive_studies_the_adaptive_gains(tmp_path, monkeypatch):
+    """``--protocol adaptive`` hands run_study adaptive params with the example's K and L
+    and no traces (bad values of the flag: tests/test_cli_corpus.py)."""
     import formjax.montecarlo as mc
     from formjax.cli import main
-
-    with pytest.raises(SystemExit) as exc:
-        main(["montecarlo", "--protocol", "foo", "--out", str(tmp_path / "x")])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "argument --protocol: invalid choice: 'foo'" in err[0], err
-    assert not (tmp_path / "x").exists()
 
     class Stop(Exception):
         pass
@@ -197,15 +192,12 @@ def test_cli_protocol_adaptive_and_a_bad_protocol(tmp_path, capsys, monkeypatch)
     monkeypatch.setattr(mc, "run_study", stop)
     with pytest.raises(Stop):
         main(["montecarlo", "--protocol", "adaptive", "--out", str(tmp_path / "y"), "--quiet"])
-    p = seen["params"]
-    assert isinstance(p, formjax.AdaptiveParams) and float(p.sigma) == 0.05
-    np.testing.assert_array_equal(p.K, formjax.paper_example().params.K)
+    p, published = seen["params"], formjax.paper_example().params
+    assert isinstance(p, AdaptiveParams) and float(p.sigma) == 0.05 and float(p.c0) == 1.0
+    np.testing.assert_array_equal(p.K, published.K)
+    np.testing.assert_array_equal(p.observer_gain, published.observer_gain)
     assert seen["n_traces"] == 0
     assert seen["settings"]["protocol"] == {"value": "adaptive", "source": "flag"}
-    with pytest.raises(SystemExit) as exc:
-        main(["montecarlo", "--protocol", "adaptive", "--certify", "--out", str(tmp_path / "z")])
-    assert exc.value.code == 2
-    assert "argument --certify: certifies the static gain c" in capsys.readouterr().err
 
 
 TWO_DEVICES = """

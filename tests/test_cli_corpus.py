@@ -178,6 +178,8 @@ FLAG_CASES = [
     ("montecarlo --out {file}", r"--out"),
     ("montecarlo --scenario {missing}", r"--scenario"),
     ("montecarlo --scenario {ok} --a-row2 one", r"--a-row2: is for the paper's example"),
+    ("montecarlo --protocol foo", r"--protocol: invalid choice: 'foo'"),
+    ("montecarlo --protocol adaptive --certify", r"--certify: certifies the static gain c"),
     # tune
     ("tune --lr 1e6", r"--lr: must be in \(0, 10\]"),
     ("tune --lr 0", r"--lr"),

@@ -58,9 +58,14 @@ def straight(paper, params):
 
 @pytest.fixture(scope="module")
 def stored(paper, params, tmp_path_factory):
-    """The first 24 runs of the same study, stored in chunks of 8."""
+    """The first 24 runs of the same study, stored in chunks of 8, and its progress calls."""
     out = tmp_path_factory.mktemp("adaptive") / "study"
-    return run_study(paper.system, params, runs=24, chunk=8, out=out, **STUDY), out
+    calls = []
+    res = run_study(
+        paper.system, params, runs=24, chunk=8, out=out, **STUDY,
+        progress=lambda done, total, s: calls.append((done, total)),
+    )  # fmt: skip
+    return res, out, calls
 
 
 def test_columns_are_the_static_ones_plus_the_adaptive_ones(straight):
@@ -132,7 +137,7 @@ def test_summary_counts_the_runs_the_step_did_not_suit(paper):
 def test_manifest_records_the_protocol_and_resume_grows_to_the_straight_study(
     paper, params, straight, stored
 ):
-    _, out = stored
+    out = stored[1]
     manifest, _ = load_study(out)
     assert manifest["protocol"] == "adaptive"
     assert manifest["adaptive"]["method"] == "dop853"
@@ -143,7 +148,7 @@ def test_manifest_records_the_protocol_and_resume_grows_to_the_straight_study(
 
 
 def test_resume_with_other_params_or_protocol_is_refused(paper, stored):
-    _, out = stored
+    out = stored[1]
     other = _adaptive(paper, sigma=0.1)
     with pytest.raises(ValueError, match=r"cannot resume.*fingerprint differs"):
         run_study(paper.system, other, runs=24, out=out, resume=True, **STUDY)
@@ -163,15 +168,10 @@ def test_bad_combinations_are_refused_before_computing(paper, params):
         run_study(paper.system, params, runs=8, options=odd)
 
 
-def test_progress_reaches_the_end_in_order(paper, params, straight):
-    calls = []
-    res = run_study(
-        paper.system, params, runs=24, chunk=8, **STUDY,
-        progress=lambda done, total, s: calls.append((done, total)),
-    )  # fmt: skip
+def test_progress_reaches_the_end_in_order(stored):
+    calls = stored[2]
     assert calls[-1] == (24, 24) and [d for d, _ in calls] == sorted(d for d, _ in calls)
     assert {d for d, _ in calls} >= {8, 16, 24}
-    _same_columns(straight.metrics, res.metrics, rows=slice(0, 24))
 
 
 def test_cli_protocol_adaptive_studies_the_adaptive_gains(tmp_path, monkeypatch):

@@ -848,7 +848,7 @@ def _pilot(system, params, o: EngineOptions, initial, seed, first=0, exclude=Tru
         graphs, ok = jax.vmap(lambda i: sample_graph(initial.graphs, key, i))(ids)
         if exclude:
             Y0 = Y0[:, np.asarray(ok)]
-            graphs = graphs[np.asarray(ok)]
+            graphs = jax.tree_util.tree_map(lambda a: a[np.asarray(ok)], graphs)
     return Y0, graphs
 
 
@@ -1369,6 +1369,35 @@ _HERMITE_QUINTIC = _HermiteTable((-1.0, 0.0, 1.0))
 _HERMITE_CUBIC = _HermiteTable((0.0, 1.0))
 
 
+def _is_loop_draw(graphs) -> bool:
+    """Whether per-run ``graphs`` are loop objects (``affine_maps``), not adjacencies."""
+    return hasattr(graphs, "affine_maps")
+
+
+def _per_run_maps(system, params, draw):
+    """The four affine maps of :func:`_affine_maps` for one run: on its own graph (an
+    adjacency), or its own loop's (an object with ``affine_maps(system, params)``)."""
+    if _is_loop_draw(draw):
+        return draw.affine_maps(system, params)
+    return _affine_maps(system, params._replace(graph=draw))
+
+
+def _pad_runs(graphs, extra: int):
+    """Per-run ``graphs`` (an array or a pytree, runs first) with ``extra`` more runs,
+    copies of the first."""
+
+    def pad(a):
+        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (extra, *a.shape[1:]))], axis=0)
+
+    return jax.tree_util.tree_map(pad, graphs)
+
+
+def _defect_at(tb, i):
+    """The defect rows at fine-grid index i, ``(1, r)`` shared or ``(B, r)`` per run."""
+    d = tb.defect_rows[i]
+    return d[None, :] if d.ndim == 1 else d
+
+
 class ExpStep(NamedTuple):
     """ETDRK4 matrices of one step size (batch-first products ``Y @ W``; r nonlinear rows).
 
@@ -1617,44 +1646,65 @@ class BatchEngine:
         gam = jnp.asarray(params.gamma, dtype)
         return ExpTables(steps, self._output_split(C), yp[:, :r], out_offset, gam)
 
-    def _prepare_per_run(self, params, dtype, graphs):
-        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
-        trajectory as the particular solution (shared)."""
-        o, sysm, r = self.options, self.system, self.r
-        taus = self._step_taus()
-
+    def per_run_linear_form(self, params, draw, dtype=None):
+        """``(M, C)`` of one run's loop (``draw``: its adjacency, or a per-run loop object,
+        see :meth:`run`): the Jacobian of its four affine maps at y = 0, gamma = 0."""
+        dtype = jnp.result_type(float) if dtype is None else dtype
         D = self.D
         z = jnp.zeros(D, dtype)
+        # one Jacobian of the four affine maps together: the terms they share (z, the
+        # Laplacian's products) are formed once per run
+        maps = _per_run_maps(self.system, params, draw)
+        J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
+        return J[:D].astype(dtype), J[D:].astype(dtype)
 
-        def tables_of(adjacency):
-            # one Jacobian of the four affine maps together: the terms they share (z, the
-            # Laplacian's products) are formed once per run
-            maps = _affine_maps(sysm, params._replace(graph=adjacency))
-            J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
-            M, C = J[:D].astype(dtype), J[D:].astype(dtype)
+    def _prepare_per_run(self, params, dtype, graphs):
+        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
+        trajectory as the particular solution (shared).
+
+        With per-run loops (``graphs`` an object with ``affine_maps``, see :meth:`run`)
+        the formation trajectory leaves each run a defect of its own (a perturbed plant
+        does not keep the formation by condition (26)), tabulated per run as
+        ``(n_fine + 1, B, r)``, and gamma may be per run."""
+        o, sysm, r = self.options, self.system, self.r
+        taus = self._step_taus()
+        loops = _is_loop_draw(graphs)
+
+        def tables_of(draw):
+            M, C = self.per_run_linear_form(params, draw, dtype)
             phis = _phi_functions_at(M, taus, cols=r)
             return self._steps_from(M, C, phis), self._output_split(C)
 
-        steps, C_T = jax.vmap(tables_of)(jnp.asarray(graphs, dtype))
+        steps, C_T = jax.vmap(tables_of)(graphs if loops else jnp.asarray(graphs, dtype))
         # y*, its rate and the outputs on it, with the system's own graph: z = 0 on y*, so
-        # none of them depends on the graph
+        # none of them depends on the graph (nor on the plant: the outputs read x, w, eta)
         vf, err, obs, ctl = _affine_maps(sysm, params)
 
         def ystar(t):
             return formation_solution(sysm, params, t).astype(dtype)
 
-        def defect(t):
+        def defect(t, vf=vf):
             y, rate = jax.jvp(ystar, (t,), (jnp.ones_like(t),))
             return (vf(t, y) - rate)[:r]
 
         t_fine = jnp.arange(round(o.horizon / self.fine_dt) + 1, dtype=dtype) * self.fine_dt
         t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
         yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
-        defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
+        if loops:
+
+            def run_defect(draw):
+                vf_run = _per_run_maps(sysm, params, draw)[0]
+                return jax.vmap(lambda t: defect(t, vf_run))(t_fine)
+
+            defect_rows = jnp.moveaxis(jax.vmap(run_defect)(graphs), 0, 1).astype(dtype)
+        else:
+            defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
         out_offset = jax.vmap(lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)]))(
             t_obs
         ).astype(dtype)
         gam = jnp.asarray(params.gamma, dtype)
+        if loops and getattr(graphs, "gamma", None) is not None:
+            gam = jnp.asarray(graphs.gamma, dtype)[:, None]  # (B, 1): each run's own
         y0 = ystar(jnp.zeros((), dtype))
         # materialised before the integration: without the barrier XLA moves parts of the
         # per-run matrix functions into the time loop's body (measured 1.7x slower)
@@ -1744,7 +1794,7 @@ class BatchEngine:
         else:
 
             def N_(Z, yp, i):
-                return self._phi_rows(Z + yp[None, :], gam) + tb.defect_rows[i][None, :]
+                return self._phi_rows(Z + yp[None, :], gam) + _defect_at(tb, i)
 
         P = _dot(U, st.W_lin)
         EU, E2U = P[:, :D], P[:, D:]
@@ -1857,7 +1907,13 @@ class BatchEngine:
             params: the scenario (traced).
             Y0: initial states, one column per run.
             graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)``; the
-                exponential kernel then computes each run's matrix functions here.
+                exponential kernel then computes each run's matrix functions here. Or
+                per-run loops (exponential kernel only): a pytree, runs first, with an
+                ``adjacency`` ``(B, N + 1, N + 1)``, a ``gamma`` (``(B,)``, or None for
+                ``params.gamma``) and a method ``affine_maps(system, params)`` giving one
+                run's ``t, y -> (y', e, w_til, u)`` at gamma = 0 on stacked states, the
+                field being that affine part plus gamma times the nonlinearity
+                (:class:`formjax.uncertainty.PerturbedLoop`: a perturbed plant).
             tables: the exponential kernel's :meth:`prepare` output, to reuse across calls
                 (computed here when omitted; not with per-run ``graphs``).
 
@@ -1877,19 +1933,27 @@ class BatchEngine:
                     "exponential kernel computes each run's own: pass tables=None"
                 )
             N = self.dims[0]
-            graphs = jnp.asarray(graphs)
-            if graphs.shape != (B, N + 1, N + 1):
+            if _is_loop_draw(graphs):
+                if self.integrator != "exp":
+                    raise ValueError(
+                        "per-run loops in `graphs` (a perturbed plant per run) need the "
+                        f"exponential kernel, got integrator {self.integrator!r}; use "
+                        "integrator='exp' or the fixed-step kernel of formjax.uncertainty"
+                    )
+                adjacency = graphs.adjacency
+            else:
+                graphs = adjacency = jnp.asarray(graphs)
+            if adjacency.shape != (B, N + 1, N + 1):
                 raise ValueError(
                     f"`graphs` must have shape (B, N + 1, N + 1) = ({B}, {N + 1}, {N + 1}), "
-                    f"got {graphs.shape}"
+                    f"got {adjacency.shape}"
                 )
         Bp = -(-B // SIMD_PAD) * SIMD_PAD
         X0 = Y0.T
         if Bp != B:
             X0 = jnp.concatenate([X0, jnp.zeros((Bp - B, self.D), X0.dtype)], axis=0)
             if graphs is not None:
-                pad = jnp.broadcast_to(graphs[:1], (Bp - B, *graphs.shape[1:]))
-                graphs = jnp.concatenate([graphs, pad], axis=0)
+                graphs = _pad_runs(graphs, Bp - B)
         blk = PER_RUN_BLOCK
         if self.integrator == "exp" and graphs is not None and Bp > blk:
             out = self._run_blocks(params, X0, graphs, blk)
@@ -1910,10 +1974,9 @@ class BatchEngine:
         extra = nb * blk - Bp
         if extra:
             X0 = jnp.concatenate([X0, jnp.zeros((extra, self.D), X0.dtype)], axis=0)
-            pad = jnp.broadcast_to(graphs[:1], (extra, *graphs.shape[1:]))
-            graphs = jnp.concatenate([graphs, pad], axis=0)
+            graphs = _pad_runs(graphs, extra)
         X0 = X0.reshape(nb, blk, self.D)
-        graphs = graphs.reshape(nb, blk, *graphs.shape[1:])
+        graphs = jax.tree_util.tree_map(lambda a: a.reshape(nb, blk, *a.shape[1:]), graphs)
         out = jax.lax.map(lambda xg: self._run_padded(params, xg[0], xg[1], None), (X0, graphs))
 
         def join(a):  # (nb, ..., blk) -> (..., nb blk)
@@ -1948,7 +2011,7 @@ class BatchEngine:
             U0 = X0 if tb.y_shift is None else X0 - tb.y_shift[None, :]
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
             if tb.defect_rows is not None:
-                Nu0 = Nu0 + tb.defect_rows[0][None, :]
+                Nu0 = Nu0 + _defect_at(tb, 0)
             first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 

@@ -86,6 +86,7 @@ from .store import (
 from .uncertainty import (
     check_uncertainty,
     resolve_options,
+    runs_batched,
     time_invariant_columns,
     time_invariant_initial,
     uncertain_columns,
@@ -340,7 +341,8 @@ def chunk_runner(
         if graphs is not None:
             adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(idx)
             extra["graph_ok"] = ok
-            extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
+            a = getattr(adj, "adjacency", adj)  # per-run loops carry their graph
+            extra["graph_edges"] = jnp.sum(a > 0, axis=(1, 2)).astype(jnp.int32)
         raw = engine.run(params, Y0, adj)
         if graphs is not None:
             raw = raw._replace(finite=raw.finite & extra["graph_ok"])
@@ -605,8 +607,9 @@ class _Spec:
     block: int | None = None
     scenario: tuple[str, str] | None = None  # (system_key, initial's fingerprint)
     # a time-invariant uncertain study run by the batched engine: it reports the columns
-    # of the fixed-step kernel; whether the user's initial conditions drew graphs
-    uncertain_columns_of: tuple[bool] | None = None
+    # of the fixed-step kernel: whether the user's initial conditions drew graphs, the
+    # per-run draws and the seed (time_invariant_columns)
+    uncertain_columns_of: tuple | None = None
 
     def compute(
         self, first: int, n: int, devices: Sequence[Any], relay: bool = False
@@ -986,11 +989,13 @@ def run_study(
     check_true_exosystem(params.S_true, "params.S_true")
     block = scenario = columns_of = None
     manifest_initial, manifest_uncertainty = initial, uncertainty
-    if uncertainty is not None and uncertainty.time_invariant:
-        # the nominal loop on a graph of its own per run: the batched engine's per-run
-        # graphs, at the exponential kernel's step, with the fixed-step kernel's columns
-        columns_of = (getattr(initial, "graphs", None) is not None,)
+    if uncertainty is not None and runs_batched(uncertainty, system, options):
+        # a fixed loop of its own per run (graph, weights, plant, exosystem, gamma): the
+        # batched engine's per-run graphs or loops, at the exponential kernel's step, with
+        # the fixed-step kernel's columns
+        had_graphs = getattr(initial, "graphs", None) is not None
         initial = time_invariant_initial(system, initial, uncertainty)
+        columns_of = (had_graphs, initial.graphs, seed)
         uncertainty = None
     if uncertainty is None:
         # the pilot is seed 0's for every seed: one step choice per scenario

@@ -69,11 +69,14 @@ __all__ = [
     "UNCERTAINTY_STREAM",
     "AccuracyWarning",
     "Realisation",
+    "PerturbedLoop",
+    "PerturbedLoops",
     "Uncertainty",
     "check_uncertainty",
     "link_sequence",
     "resolve_options",
     "run_inputs",
+    "runs_batched",
     "sample_realisation",
     "simulate_run",
     "simulate_sde",
@@ -193,20 +196,21 @@ class Uncertainty:
         return self.process_noise > 0 or self.measurement_noise > 0
 
     @property
-    def time_invariant(self) -> bool:
-        """Whether each run's closed loop is the nominal one on its own fixed graph: nothing
-        is sampled but the edge weights (and the graph, by ``InitialConditions.graphs``).
-        Such a study is a per-run-graph study of the batched engine (:class:`WeightedGraphs`),
-        integrated by the exponential kernel at its large step."""
+    def parametric(self) -> bool:
+        """Whether the plant, the true exosystem or gamma is drawn per run."""
         return (
-            self.failure_rate == 0
-            and not self.noisy
-            and self.A_scale == 0
-            and self.B_scale == 0
-            and self.frequency == 0
-            and self.gamma is None
-            and math.isinf(self.u_max)
+            self.A_scale > 0 or self.B_scale > 0 or self.frequency > 0 or self.gamma is not None
         )
+
+    @property
+    def time_invariant(self) -> bool:
+        """Whether each run's closed loop is a fixed semilinear loop of its own: no link
+        fails, no noise, no saturation; edge weights, plant parameters, the true exosystem
+        and gamma may be drawn per run (and the graph, by ``InitialConditions.graphs``).
+        Such a study is a per-run study of the batched engine (:class:`WeightedGraphs`,
+        :class:`PerturbedLoops`), integrated by the exponential kernel at its large step
+        (:func:`runs_batched`)."""
+        return self.failure_rate == 0 and not self.noisy and math.isinf(self.u_max)
 
     def to_dict(self) -> dict:
         """Plain values (for manifests); inf is written as None."""
@@ -216,7 +220,10 @@ class Uncertainty:
 
     def values(self, params: Params) -> dict:
         """The numbers as arrays, traced by the kernel (changing them does not recompile)."""
-        g = (float(params.gamma),) * 2 if self.gamma is None else self.gamma
+        return self._values(float(params.gamma))
+
+    def _values(self, gamma: float) -> dict:
+        g = (gamma,) * 2 if self.gamma is None else self.gamma
         w = (1.0, 1.0) if self.edge_weights is None else self.edge_weights
         f64 = jnp.result_type(float)
         return {
@@ -275,11 +282,112 @@ class WeightedGraphs(eqx.Module):
         return jnp.where(a > 0, a * wts, 0.0), ok
 
 
-def time_invariant_initial(system, initial: InitialConditions, unc: Uncertainty):
-    """``initial`` whose graphs carry ``unc``'s edge weights (:class:`WeightedGraphs`), for
-    a time-invariant ``unc``; ``initial`` itself when there are no weights."""
+class PerturbedLoop(NamedTuple):
+    """One run's time-invariant uncertain loop, as the batched engine's per-run loop
+    (:meth:`formjax.BatchEngine.run`): the fields of its :class:`Realisation` that a loop
+    without failures, noise and saturation reads.
+
+    Attributes:
+        adjacency: ``(N + 1, N + 1)`` weighted adjacency.
+        dA, dB: ``(N, n, n)``, ``(N, n, m)`` the followers' plant perturbations.
+        S_true: ``(s, s)`` the true exosystem.
+        gamma: the run's gamma, or None: the params' gamma.
+    """
+
+    adjacency: Any
+    dA: Any
+    dB: Any
+    S_true: Any
+    gamma: Any = None
+
+    def loop(self, system: FormationSystem, params: Params, gamma=None) -> _Loop:
+        """The run's :class:`_Loop` (the fixed-step kernel's field) at ``gamma`` (default:
+        the run's, else the params')."""
+        if gamma is None:
+            gamma = params.gamma if self.gamma is None else self.gamma
+        real = Realisation(
+            self.adjacency, self.dA, self.dB, self.S_true, gamma, jnp.inf, 0.0, 0.0, None, None
+        )
+        return _Loop(system, params, real, self.adjacency)
+
+    def affine_maps(self, system: FormationSystem, params: Params):
+        """``t, v -> (y', e, w_til, u)`` on stacked states at gamma = 0: the fixed-step
+        kernel's drift (:meth:`_Loop.drift`) and the outputs it reports."""
+        from .engine import flatten_state, unflatten_state
+
+        loop = self.loop(system, params, jnp.zeros_like(jnp.asarray(params.gamma)))
+
+        def vf(t, v):
+            return flatten_state(system, loop.drift(t, unflatten_state(system, v)))
+
+        def err(t, v):
+            return jnp.ravel(system.formation_error(t, unflatten_state(system, v), loop.p))
+
+        def obs(t, v):
+            return jnp.ravel(system.observer_error(t, unflatten_state(system, v), loop.p))
+
+        def ctl(t, v):
+            return jnp.ravel(loop.applied_input(t, unflatten_state(system, v))[1])
+
+        return vf, err, obs, ctl
+
+
+class PerturbedLoops(eqx.Module):
+    """Per-run loops with the plant, exosystem, gamma and edge-weight draws of a
+    time-invariant :class:`Uncertainty`.
+
+    Run i's :class:`PerturbedLoop` comes from :func:`sample_realisation` on run i's
+    uncertainty key and graph (``base``'s draw, or the system's), so its draws are those
+    the fixed-step kernel gives that run, bit for bit. Used as ``InitialConditions.graphs``,
+    it hands a parametric time-invariant study to the batched engine's exponential kernel
+    with per-run matrix functions.
+    """
+
+    system: Any
+    base: Any
+    uncertainty: Uncertainty = eqx.field(static=True)
+
+    def check_feasible(self) -> None:
+        """The base family's check (Assumption 4 possible at all)."""
+        if self.base is not None:
+            self.base.check_feasible()
+
+    def sample_run(self, key, run_id):
+        """``(PerturbedLoop, ok)`` of run ``run_id`` of the study key."""
+        if self.base is None:
+            a = jnp.asarray(self.system.adjacency, jnp.result_type(float))
+            ok = jnp.bool_(True)
+        else:
+            a, ok = sample_graph(self.base, key, run_id)
+        ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), run_id)
+        # gamma's own value does not matter here: without a gamma range the engine uses
+        # the params' (the draw would be that value, lo = hi)
+        real = sample_realisation(self.system, self.uncertainty._values(0.0), ukey, a, 1.0)
+        gamma = None if self.uncertainty.gamma is None else real.gamma
+        return PerturbedLoop(real.adjacency, real.dA, real.dB, real.S_true, gamma), ok
+
+
+def runs_batched(unc: Uncertainty, system, options: EngineOptions) -> bool:
+    """Whether ``run_study`` hands a study with ``unc`` to the batched engine: a
+    time-invariant ``unc`` whose per-run loops the engine can integrate (edge weights on
+    any kernel; plant, exosystem or gamma draws on the exponential kernel only, which
+    ``options`` must resolve to with per-run graphs)."""
     if not unc.time_invariant:
-        raise ValueError("the uncertainty varies more than the edge weights")
+        return False
+    return not unc.parametric or options.integrator_for(system, per_run_graph=True) == "exp"
+
+
+def time_invariant_initial(system, initial: InitialConditions, unc: Uncertainty):
+    """``initial`` whose graphs carry ``unc``'s per-run draws, for a time-invariant
+    ``unc``: :class:`PerturbedLoops` when the plant, exosystem or gamma is drawn,
+    :class:`WeightedGraphs` for edge weights alone, ``initial`` itself for neither."""
+    if not unc.time_invariant:
+        raise ValueError(
+            "the uncertainty is not time-invariant (link failures, noise or saturation)"
+        )
+    if unc.parametric:
+        graphs = PerturbedLoops(system, getattr(initial, "graphs", None), unc)
+        return dataclasses.replace(initial, graphs=graphs)
     if unc.edge_weights is None:
         return initial
     graphs = WeightedGraphs(
@@ -291,18 +399,47 @@ def time_invariant_initial(system, initial: InitialConditions, unc: Uncertainty)
     return dataclasses.replace(initial, graphs=graphs)
 
 
-def time_invariant_columns(cols: dict, params, had_graphs: bool) -> dict:
+def _drawn_columns(loops: PerturbedLoops, params, seed: int, runs) -> tuple:
+    """``(gamma, frequency_scale)`` of the given run ids, as the fixed-step kernel
+    computes them (:func:`sample_realisation` on the traced values, the same expressions)."""
+    system, unc = loops.system, loops.uncertainty
+    s_norm2 = float(np.sum(np.asarray(system.S) ** 2))
+    runs = np.asarray(runs, np.uint64)
+    ids = np.stack([runs >> np.uint64(32), runs & np.uint64(0xFFFFFFFF)], 1).astype(np.uint32)
+    adj = jnp.asarray(system.adjacency, jnp.result_type(float))
+
+    @jax.jit
+    def draws(values, key, ids):
+        def one(rid):
+            ukey = run_key(jax.random.fold_in(key, UNCERTAINTY_STREAM), rid)
+            real = sample_realisation(system, values, ukey, adj, 1.0)
+            return real.gamma, jnp.sum(real.S_true * system.S) / max(s_norm2, 1e-300)
+
+        return jax.vmap(one)(ids)
+
+    g, f = draws(unc.values(params), jax.random.PRNGKey(seed), jnp.asarray(ids))
+    return np.asarray(g, np.float64), np.asarray(f, np.float64)
+
+
+def time_invariant_columns(
+    cols: dict, params, had_graphs: bool, graphs=None, seed: int = 0
+) -> dict:
     """The columns the fixed-step kernel adds, for a time-invariant study run by the
     batched engine: no link is ever down, the leader is unheard in every interval exactly
-    when the run's graph fails Assumption 4, gamma and the exosystem are nominal."""
+    when the run's graph fails Assumption 4; gamma and the exosystem's scale are the
+    runs' draws (``graphs`` a :class:`PerturbedLoops`, the study's ``seed``), else
+    nominal."""
     out = dict(cols)
     n = out["run"].size
     ok = np.asarray(out.get("graph_ok", np.ones(n, bool)), bool)
     out["link_down_fraction"] = np.zeros(n)
     out["leader_unheard_tail"] = np.where(ok, 0.0, 1.0).astype(np.float32)  # as the kernel's
     out["leader_lost"] = ~ok
-    out["gamma"] = np.full(n, float(params.gamma))
-    out["frequency_scale"] = np.ones(n)
+    if isinstance(graphs, PerturbedLoops):
+        out["gamma"], out["frequency_scale"] = _drawn_columns(graphs, params, seed, out["run"])
+    else:
+        out["gamma"] = np.full(n, float(params.gamma))
+        out["frequency_scale"] = np.ones(n)
     if not had_graphs:  # the fixed-step kernel reports graph columns for drawn graphs only
         out.pop("graph_ok", None)
         out.pop("graph_edges", None)

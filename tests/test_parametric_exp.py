@@ -54,30 +54,20 @@ def test_routing_to_the_batched_engine(paper):
         time_invariant_initial(paper.system, fj.InitialConditions(), fj.Uncertainty(u_max=1.0))
 
 
-@pytest.mark.parametrize("perturbation", ["gaussian", "interval"])
-def test_draws_are_those_of_the_fixed_step_kernel_bit_for_bit(paper, perturbation):
-    unc = fj.Uncertainty(perturbation=perturbation, edge_weights=(0.5, 1.5), **PLANT)
-    initial = fj.InitialConditions(graphs=fj.RandomDigraph(4, mean_in_degree=2))
-    mine, theirs = _draws(paper.system, initial, unc, jax.random.PRNGKey(5), 8)
-    for name in ("adjacency", "dA", "dB", "S_true", "gamma"):
-        np.testing.assert_array_equal(
-            np.asarray(getattr(mine, name)), np.asarray(getattr(theirs, name)), err_msg=name
-        )
-    dA = np.asarray(mine.dA)
-    assert np.unique(dA).size == dA.size  # drawn per run and per follower
-    if perturbation == "interval":
-        assert np.abs(dA).max() <= 0.1
-    else:
-        assert np.abs(dA).max() > 0.1  # Gaussian tails
-
-
-def test_per_run_linear_form_is_the_uncertain_loops_field(paper):
-    """drift(y) - (M y + g(t) + Phi(y)) at random states: the per-run M (the Jacobian the
+def test_per_run_loops_are_the_uncertain_loops_draws_and_field(paper):
+    """The draws bit for bit (Gaussian plant error, random topology, edge weights), then
+    drift(y) - (M y + g(t) + Phi(y)) at random states: the per-run M (the Jacobian the
     kernel's matrix functions come from), the forcing g = y*' + defect - M y* from the
     kernel's own per-run defect table, Phi = the run's gamma times the nonlinearity."""
     system, params = paper.system, paper.params
     unc = fj.Uncertainty(edge_weights=(0.5, 1.5), **PLANT)
-    mine, theirs = _draws(system, fj.InitialConditions(), unc, jax.random.PRNGKey(11), 8)
+    initial = fj.InitialConditions(graphs=fj.RandomDigraph(4, mean_in_degree=2))
+    mine, theirs = _draws(system, initial, unc, jax.random.PRNGKey(11), 8)
+    for name in ("adjacency", "dA", "dB", "S_true", "gamma"):
+        a, b = np.asarray(getattr(mine, name)), np.asarray(getattr(theirs, name))
+        np.testing.assert_array_equal(a, b, err_msg=name)
+        assert np.unique(a).size >= 8, name  # drawn per run
+    assert np.abs(np.asarray(mine.dA)).max() > 0.1  # Gaussian tails
     eng = BatchEngine(system, dataclasses.replace(OPTS, dt=0.25, integrator="exp"))
     tb = jax.jit(lambda p, d: eng.prepare(p, graphs=d))(params, mine)
     M = jax.jit(jax.vmap(lambda d: eng.per_run_linear_form(params, d)[0]))(mine)
@@ -111,17 +101,21 @@ def test_per_run_linear_form_is_the_uncertain_loops_field(paper):
 
 def test_study_equals_the_fixed_step_kernel_on_the_same_runs(paper):
     """The per-run columns of the exponential kernel at its large step (0.25 s) against the
-    fixed-step kernel (RK4, 1/160 s) on the same runs and draws. Tolerance 2e-4 relative:
-    on this loop the exponential kernel's step choice estimates the ultimate bound's error
-    at 0.25 s below 1e-5, and RK4's error at 1/160 s is smaller still (measured 1e-6 by
-    halving it), so the columns agree to about 1e-5 (control energy and the observer's
-    columns integrate the fast observer transient, the loosest); 2e-4 leaves a margin of
-    ten while a missing plant term (0.1 of A, B) moves the bound by percents."""
+    fixed-step kernel (RK4, 1/160 s) on the same runs and draws (interval plant error).
+
+    Tolerances, relative: 1e-4 on the tail's error metrics (ultimate bounds, per follower
+    too, final error, tail growth): the exponential kernel's step choice on this loop
+    estimates the ultimate bound's error at 0.25 s below its rtol 1e-5, a follower's
+    smaller bound is off by a few times that, and RK4 at 1/160 s is closer to the
+    limit (1e-7, by halving its step). 5e-4 on the rest: the control energy and the final
+    observer error follow the observer's fast transient and its small decayed value, which
+    the tail's rtol does not control (RK4 itself moves them by 1e-5 when halved). The
+    draws' columns (gamma, the exosystem's scale) are equal bit for bit."""
     system, params = paper.system, paper.params
     unc = fj.Uncertainty(perturbation="interval", edge_weights=(0.5, 1.5), **PLANT)
     # an explicit step, not checked here (the step choice is the engine's, tested there)
     opts = dataclasses.replace(OPTS, dt=0.25, check_dt=False)
-    res = fj.run_study(system, params, runs=RUNS, options=opts, uncertainty=unc)
+    res = fj.run_study(system, params, runs=RUNS, chunk=RUNS, options=opts, uncertainty=unc)
     assert res.summary["accuracy"]["integrator"] == "exp"
     assert res.options.dt == 0.25
     o_old = dataclasses.replace(OPTS, dt=1 / 160)
@@ -135,7 +129,8 @@ def test_study_equals_the_fixed_step_kernel_on_the_same_runs(paper):
         if k in ("gamma", "frequency_scale", "link_down_fraction", "leader_lost", "run"):
             np.testing.assert_array_equal(b, a, err_msg=k)  # the draws themselves
         elif a.dtype.kind == "f" and k != "settling_time":
-            np.testing.assert_allclose(b, a, rtol=2e-4, atol=1e-12, err_msg=k)
+            tail = k.startswith(("ultimate_bound", "final_error", "tail_growth", "previous"))
+            np.testing.assert_allclose(b, a, rtol=1e-4 if tail else 5e-4, atol=1e-12, err_msg=k)
         else:
             np.testing.assert_array_equal(b, a, err_msg=k)
     assert np.unique(new["gamma"]).size == RUNS and np.unique(new["frequency_scale"]).size > 1

@@ -20,21 +20,26 @@ OPTS = fj.EngineOptions(horizon=6.0, tail=2.0)
 RUNS = 16
 
 
-def test_only_edge_weights_are_time_invariant():
-    assert fj.Uncertainty().time_invariant
-    assert fj.Uncertainty(edge_weights=(0.5, 2.0)).time_invariant
+def test_what_is_time_invariant():
+    # a fixed loop per run: weights, plant, exosystem and gamma draws (the parametric ones
+    # are tests/test_parametric_exp.py's); switching, noise and saturation are not
     for kw in (
-        dict(failure_rate=0.1),
-        dict(process_noise=0.01),
-        dict(measurement_noise=0.01),
+        {},
+        dict(edge_weights=(0.5, 2.0)),
         dict(A_scale=0.1),
         dict(B_scale=0.1),
         dict(frequency=0.1),
         dict(gamma=(0.01, 0.02)),
+    ):
+        assert fj.Uncertainty(**kw).time_invariant, kw
+    for kw in (
+        dict(failure_rate=0.1),
+        dict(process_noise=0.01),
+        dict(measurement_noise=0.01),
         dict(u_max=5.0),
     ):
         assert not fj.Uncertainty(**kw).time_invariant, kw
-    with pytest.raises(ValueError, match="more than the edge weights"):
+    with pytest.raises(ValueError, match="not time-invariant"):
         time_invariant_initial(None, fj.InitialConditions(), fj.Uncertainty(failure_rate=0.1))
 
 

@@ -24,7 +24,9 @@ from formjax.metrics import metrics_from_samples
 from formjax.montecarlo import _manifest, _start
 
 H, TAIL, DT, OBS = 4.0, 2.0, 0.00625, 0.05
-OPT = fj.EngineOptions(horizon=H, tail=TAIL, dt=DT, check_dt=False)
+# integrator "rk4": run_study keeps parametric studies on the fixed-step kernel under test
+# here (with "auto" they run on the batched engine, tests/test_parametric_exp.py)
+OPT = fj.EngineOptions(horizon=H, tail=TAIL, dt=DT, check_dt=False, integrator="rk4")
 INITIAL = fj.InitialConditions(graphs=fj.RandomDigraph(n_followers=4, mean_in_degree=2.0))
 N_OBS = round(H / OBS)
 GRID = np.arange(N_OBS + 1) * OBS

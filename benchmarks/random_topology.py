@@ -10,11 +10,15 @@ initial states:
    inside the batched program);
 3. edge weights: ``Uncertainty(edge_weights=(0.5, 1.5))`` on the paper's graph, which
    ``run_study`` hands to the same per-run path (:class:`formjax.uncertainty.WeightedGraphs`);
-4. random topology with those weights.
+4. random topology with those weights;
+5. plant error: ``Uncertainty(A_scale=0.05, B_scale=0.05)`` (every follower's A and B
+   perturbed per run), which ``run_study`` hands to the exponential kernel with per-run
+   loops (:class:`formjax.uncertainty.PerturbedLoops`: per-run matrix functions and a
+   per-run forcing).
 
-``--fixed-step`` also times the edge-weight study on the fixed-step kernel of
-:mod:`formjax.uncertainty` (RK4 at the step its check picks: the path such studies took
-before they moved to the batched engine).
+``--fixed-step`` also times the edge-weight and the plant-error studies on the fixed-step
+kernel of :mod:`formjax.uncertainty` (RK4 at the step its check picks: the path such
+studies took before they moved to the batched engine).
 
 For each, the options are resolved first (the step choice's pilot, compiled and run, not
 timed) and the compiled chunk program (:func:`formjax.montecarlo.chunk_runner`) is run
@@ -106,7 +110,9 @@ def main(argv=None) -> None:
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--rk4", action="store_true", help="also time per-run graphs on RK4")
     ap.add_argument(
-        "--fixed-step", action="store_true", help="also the edge weights on the fixed-step kernel"
+        "--fixed-step",
+        action="store_true",
+        help="also the edge weights and the plant error on the fixed-step kernel",
     )
     args = ap.parse_args(argv)
     ex = fj.paper_example()
@@ -117,10 +123,12 @@ def main(argv=None) -> None:
         ("random topology", InitialConditions(graphs=RandomDigraph(4, mean_in_degree=2)), options),
     ]
     weights = fj.Uncertainty(edge_weights=(0.5, 1.5))
+    plant = fj.Uncertainty(A_scale=0.05, B_scale=0.05)
     random = studies[1][1]
     studies += [
         ("edge weights", time_invariant_initial(system, InitialConditions(), weights), options),
         ("topology + weights", time_invariant_initial(system, random, weights), options),
+        ("plant error", time_invariant_initial(system, InitialConditions(), plant), options),
     ]
     if args.rk4:
         studies.append(
@@ -138,12 +146,10 @@ def main(argv=None) -> None:
     # rep after rep), so that a change of the machine's load falls on all of them alike
     built = [(name, *prepare(system, params, o, init, args.chunk)) for name, init, o in studies]
     if args.fixed_step:
-        built.append(
-            (
-                "edge weights, fixed-step",
-                *prepare_fixed(system, params, options, weights, args.chunk),
+        for name, unc in (("edge weights", weights), ("plant error", plant)):
+            built.append(
+                (f"{name}, fixed-step", *prepare_fixed(system, params, options, unc, args.chunk))
             )
-        )
     secs = {name: [] for name, *_ in built}
     fin = {name: [] for name, *_ in built}
     for rep in range(args.reps):

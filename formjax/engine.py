@@ -1392,10 +1392,12 @@ def _pad_runs(graphs, extra: int):
     return jax.tree_util.tree_map(pad, graphs)
 
 
-def _defect_at(tb, i):
-    """The defect rows at fine-grid index i, ``(1, r)`` shared or ``(B, r)`` per run."""
-    d = tb.defect_rows[i]
-    return d[None, :] if d.ndim == 1 else d
+def _defect_at(tb, i_fine, i_step):
+    """The defect rows: shared ``(1, r)`` at fine-grid index ``i_fine``, or per run
+    ``(B, r)`` at step-grid index ``i_step`` (:meth:`BatchEngine._step_grid`)."""
+    if tb.defect_rows.ndim == 2:
+        return tb.defect_rows[i_fine][None, :]
+    return tb.defect_rows[i_step]
 
 
 class ExpStep(NamedTuple):
@@ -1433,7 +1435,9 @@ class ExpTables(NamedTuple):
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
     y_shift: Any = None  # (D,): y_p(0), subtracted from the initial states; None: y_p(0) = 0
-    defect_rows: Any = None  # (n_fine + 1, r): y_p' - M y_p - g on the nonlinear rows, or None
+    # y_p' - M y_p - g on the nonlinear rows, or None: (n_fine + 1, r) shared, or per run
+    # (n_step_grid, B, r) on BatchEngine._step_grid
+    defect_rows: Any = None
 
 
 class _Phase(NamedTuple):
@@ -1665,7 +1669,8 @@ class BatchEngine:
         With per-run loops (``graphs`` an object with ``affine_maps``, see :meth:`run`)
         the formation trajectory leaves each run a defect of its own (a perturbed plant
         does not keep the formation by condition (26)), tabulated per run as
-        ``(n_fine + 1, B, r)``, and gamma may be per run."""
+        ``(n_step_grid, B, r)`` at the times the steps read (:meth:`_step_grid`), and gamma
+        may be per run."""
         o, sysm, r = self.options, self.system, self.r
         taus = self._step_taus()
         loops = _is_loop_draw(graphs)
@@ -1691,10 +1696,14 @@ class BatchEngine:
         t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
         yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
         if loops:
+            # only at the times the steps read (each phase's half steps, _step_grid): a
+            # field per run and time, the bulk of these tables
+            t_half = jnp.asarray(self._step_grid(), dtype)
+            ys, rates = jax.vmap(lambda t: jax.jvp(ystar, (t,), (jnp.ones_like(t),)))(t_half)
 
             def run_defect(draw):
                 vf_run = _per_run_maps(sysm, params, draw)[0]
-                return jax.vmap(lambda t: defect(t, vf_run))(t_fine)
+                return jax.vmap(lambda t, y, rate: (vf_run(t, y) - rate)[:r])(t_half, ys, rates)
 
             defect_rows = jnp.moveaxis(jax.vmap(run_defect)(graphs), 0, 1).astype(dtype)
         else:
@@ -1710,6 +1719,22 @@ class BatchEngine:
         # per-run matrix functions into the time loop's body (measured 1.7x slower)
         steps, C_T = jax.lax.optimization_barrier((steps, C_T))
         return ExpTables(steps, C_T, yp_rows, out_offset, gam, y0, defect_rows)
+
+    def _step_grid(self) -> list[float]:
+        """The times the steps read the forcing at: each phase's start and half steps,
+        ``t0 + j h / 2`` for ``j = 0 .. 2 n_steps``, phase after phase (a phase's first
+        time repeats the previous phase's last); :meth:`_step_index` indexes it."""
+        K = self.options.obs_per_block
+        out = []
+        for ph in self.phases:
+            n = ph.n_blocks * (K // ph.k_obs) * ph.k_in
+            out += [ph.t0 + j * (ph.dt / 2) for j in range(2 * n + 1)]
+        return out
+
+    def _step_index(self, pi: int) -> int:
+        """Index in :meth:`_step_grid` of phase ``pi``'s start."""
+        K = self.options.obs_per_block
+        return sum(2 * ph.n_blocks * (K // ph.k_obs) * ph.k_in + 1 for ph in self.phases[:pi])
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1778,8 +1803,9 @@ class BatchEngine:
             inner = inner + c * v
         return jnp.concatenate([inner, parts[4]], axis=1)
 
-    def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
-        """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
+    def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end, c_ends=(None, None)):
+        """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h,
+        ``c_ends`` the step grid (:meth:`_step_grid`) there (per-run defect tables).
 
         Returns ``(U1, N(U1), S)`` with S the stage matrix of the exact dense output.
         """
@@ -1794,16 +1820,17 @@ class BatchEngine:
         else:
 
             def N_(Z, yp, i):
-                return self._phi_rows(Z + yp[None, :], gam) + _defect_at(tb, i)
+                return self._phi_rows(Z + yp[None, :], gam) + _defect_at(tb, *i)
 
         P = _dot(U, st.W_lin)
         EU, E2U = P[:, :D], P[:, D:]
-        Na = N_(E2U + _dot(Nu, st.Q_T), ym, i_mid)
-        Nb = N_(E2U + _dot(Na, st.Q_T), ym, i_mid)
-        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, i_end)
+        at_mid, at_end = (i_mid, c_ends[0]), (i_end, c_ends[1])
+        Na = N_(E2U + _dot(Nu, st.Q_T), ym, at_mid)
+        Nb = N_(E2U + _dot(Na, st.Q_T), ym, at_mid)
+        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, at_end)
         Ns = jnp.concatenate([Nu, Na + Nb, Nc], axis=1)
         U1 = EU + _dot(Ns, st.W_new)
-        return U1, N_(U1[:, : self.r], ye, i_end), (U, Ns)
+        return U1, N_(U1[:, : self.r], ye, at_end), (U, Ns)
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
@@ -2011,7 +2038,7 @@ class BatchEngine:
             U0 = X0 if tb.y_shift is None else X0 - tb.y_shift[None, :]
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
             if tb.defect_rows is not None:
-                Nu0 = Nu0 + _defect_at(tb, 0)
+                Nu0 = Nu0 + _defect_at(tb, 0, 0)
             first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 
@@ -2020,9 +2047,14 @@ class BatchEngine:
                 m_half = round(ph.dt / 2 / self.fine_dt)
                 f_start = round(ph.t0 / self.fine_dt)
 
+                c_start = self._step_index(pi)
+
                 def step(k, U, Nu):
                     f0 = f_start + 2 * m_half * k
-                    return self._exp_step(tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half)
+                    c0 = c_start + 2 * k  # per-run defect tables: the step grid's index
+                    return self._exp_step(
+                        tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half, (c0 + 1, c0 + 2)
+                    )
 
                 U, Nu = state[:2]
                 if ph.k_in == 1:

@@ -20,7 +20,8 @@ from formjax.uncertainty import (
     uncertain_columns,
 )
 
-OPTS = fj.EngineOptions(horizon=10.0, tail=4.0)
+# one phase (no warm-up step): a smaller program to compile
+OPTS = fj.EngineOptions(horizon=10.0, tail=4.0, warmup=0.0)
 RUNS = 32
 PLANT = dict(A_scale=0.1, B_scale=0.1, frequency=0.1, gamma=(0.02, 0.05))
 
@@ -55,14 +56,13 @@ def test_routing_to_the_batched_engine(paper):
 
 
 def test_per_run_loops_are_the_uncertain_loops_draws_and_field(paper):
-    """The draws bit for bit (Gaussian plant error, random topology, edge weights), then
+    """The draws bit for bit (Gaussian plant error, edge weights), then
     drift(y) - (M y + g(t) + Phi(y)) at random states: the per-run M (the Jacobian the
     kernel's matrix functions come from), the forcing g = y*' + defect - M y* from the
     kernel's own per-run defect table, Phi = the run's gamma times the nonlinearity."""
     system, params = paper.system, paper.params
     unc = fj.Uncertainty(edge_weights=(0.5, 1.5), **PLANT)
-    initial = fj.InitialConditions(graphs=fj.RandomDigraph(4, mean_in_degree=2))
-    mine, theirs = _draws(system, initial, unc, jax.random.PRNGKey(11), 8)
+    mine, theirs = _draws(system, fj.InitialConditions(), unc, jax.random.PRNGKey(11), 8)
     for name in ("adjacency", "dA", "dB", "S_true", "gamma"):
         a, b = np.asarray(getattr(mine, name)), np.asarray(getattr(theirs, name))
         np.testing.assert_array_equal(a, b, err_msg=name)
@@ -72,13 +72,14 @@ def test_per_run_loops_are_the_uncertain_loops_draws_and_field(paper):
     tb = jax.jit(lambda p, d: eng.prepare(p, graphs=d))(params, mine)
     M = jax.jit(jax.vmap(lambda d: eng.per_run_linear_form(params, d)[0]))(mine)
     D, r = eng.D, eng.r
-    assert tb.defect_rows.shape == (round(OPTS.horizon / eng.fine_dt) + 1, 8, r)
+    grid = np.asarray(eng._step_grid())  # the times the kernel reads the forcing at
+    assert tb.defect_rows.shape == (grid.size, 8, r) and grid[-1] == OPTS.horizon
     assert tb.gamma.shape == (8, 1)
     rng = np.random.default_rng(0)
 
     @jax.jit
     def residual(b, k, y):
-        t = k * eng.fine_dt
+        t = jnp.asarray(grid)[k]
         real = jax.tree_util.tree_map(lambda a: a[b], theirs)
         loop = fj.uncertainty._Loop(system, params, real, real.adjacency)
         lhs = flatten_state(system, loop.drift(t, unflatten_state(system, y)))

@@ -4,7 +4,7 @@ One run's state is :class:`~formjax.adaptive.AdaptiveState` stacked as a vector 
 ``D + N`` (leader, followers, disturbances, observer states, then the gains c_i); a batch
 is ``(B, D + N)``. Each run may carry its own graph as traced data (a dense adjacency, as
 :attr:`formjax.Params.graph`), so one compiled program serves every graph of one size.
-The right-hand side is :func:`formjax.adaptive_vector_field` itself, vmapped over the runs
+The right-hand side is :func:`formjax.adaptive.adaptive_vector_field` itself, vmapped over the runs
 (no second copy of the loop).
 
 Integrator: a fixed step ``dt = obs_dt / k`` (k even) of an explicit Runge-Kutta method,
@@ -24,10 +24,12 @@ large initial errors has eigenvalues near -2e4). The step itself is chosen by
 (dt against dt / 2 over the whole horizon) until the metrics agree to ``rtol`` and the
 pilot runs pass their own check (all but a quarter, which refinement takes care of).
 With several devices (``devices=``) the blocks of runs are dealt out to them and run
-concurrently.
+concurrently. :func:`formjax.run_study` with adaptive params runs its chunks here
+(:func:`resolve_adaptive_options` once per study, then :func:`adaptive_columns` per chunk),
+with the store, devices, clusters and progress of every study.
 
 Metrics are those of :mod:`formjax.metrics`, computed by
-:func:`formjax.metrics_from_samples` on the observation grid: every metric depends on the
+:func:`formjax.metrics.metrics_from_samples` on the observation grid: every metric depends on the
 formation error only through ``||e_i(t_j)||``, on the observer error through
 ``||w_til(t_j)||`` and on the input through ``||u(t_j)||``, so the kernel returns these
 norms and nothing larger.
@@ -37,7 +39,9 @@ from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -45,10 +49,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .adaptive import AdaptiveParams, AdaptiveState, adaptive_outputs, adaptive_vector_field
+from . import runge_kutta
+from ._fingerprint import fingerprint, system_key
+from .adaptive import (
+    AdaptiveParams,
+    AdaptiveState,
+    adaptive_outputs,
+    adaptive_state,
+    adaptive_vector_field,
+)
 from .dynamics import FormationSystem
-from .engine import EngineOptions, StepSizeError, fast_sin
+from .engine import EngineOptions, StepChoice, StepSizeError, fast_sin, sample_runs
 from .metrics import metrics_from_samples, observation_grid
+from .runge_kutta import Tableau, tableau
+from .sampling import _run_ids, _start
 
 __all__ = [
     "AdaptiveBatchResult",
@@ -128,37 +142,6 @@ class _Raw(NamedTuple):
     step_error: Any  # (B,) max over the intervals of the Richardson estimate
 
 
-class _Tableau(NamedTuple):
-    """Explicit Runge-Kutta method: nodes ``c``, matrix ``A`` (strictly lower), weights ``b``."""
-
-    name: str
-    order: int
-    A: np.ndarray
-    b: np.ndarray
-    c: np.ndarray
-
-    def stability_coefficients(self) -> np.ndarray:
-        """``R(z) = sum_k r_k z^k`` with ``r_0 = 1``, ``r_k = b^T A^(k-1) 1`` (A is nilpotent)."""
-        r, v = [1.0], np.ones(self.b.size)
-        for _ in range(self.b.size):
-            r.append(float(self.b @ v))
-            v = self.A @ v
-        return np.asarray(r)
-
-
-def _tableau(method: str) -> _Tableau:
-    if method == "rk4":
-        b = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
-        return _Tableau("RK4", 4, np.diag([0.5, 0.5, 1.0], -1), b, np.array([0, 0.5, 0.5, 1]))
-    # the eighth-order solution of Dormand and Prince's DOP853 (Hairer, Norsett and Wanner,
-    # Solving ODEs I, Sec. II.10), its 12 stages without the embedded error estimators;
-    # the coefficients are scipy's, read at run time
-    from scipy.integrate._ivp import dop853_coefficients as co
-
-    s = co.N_STAGES
-    return _Tableau("DOP853", 8, co.A[:s, :s], co.B[:s], co.C[:s])
-
-
 #: the integrators of :func:`run_adaptive_batch`
 METHODS = ("dop853", "rk4")
 
@@ -182,28 +165,12 @@ def _in_loop_system(system: FormationSystem) -> FormationSystem:
 def _kernel(system, params, Y0, graphs, ks, j0, obs_dt, rtol, atol, method):
     F = _batched_field(_in_loop_system(system), params, graphs)
     norms = _batched_norms(system, params, graphs)
-    tab = _tableau(method)
+    tab = tableau(method)
+    c_ = jnp.asarray(tab.c, Y0.dtype)
 
-    def rk4(t, Y, h):
-        k1 = F(t, Y)
-        k2 = F(t + 0.5 * h, Y + (0.5 * h) * k1)
-        k3 = F(t + 0.5 * h, Y + (0.5 * h) * k2)
-        k4 = F(t + h, Y + h * k3)
-        return Y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    def step(t, Y, h):
+        return runge_kutta.step(lambda i, Yi: F(t + c_[i] * h, Yi), Y, h, tab)
 
-    A_, b_, c_ = (jnp.asarray(a, Y0.dtype) for a in (tab.A, tab.b, tab.c))
-
-    def explicit_rk(t, Y, h):
-        # the stages in a loop over a (s, B, D) buffer: one copy of the vector field in the
-        # program instead of s (the unrolled 12 stages took most of the compile time)
-        def stage(i, Ks):
-            Yi = Y + h * jnp.tensordot(A_[i], Ks, axes=1)
-            return Ks.at[i].set(F(t + c_[i] * h, Yi))
-
-        Ks = jax.lax.fori_loop(0, b_.size, stage, jnp.zeros((b_.size, *Y.shape), Y.dtype))
-        return Y + h * jnp.tensordot(b_, Ks, axes=1)
-
-    step = rk4 if method == "rk4" else explicit_rk
     richardson = 2.0**tab.order - 1.0  # err(dt) ~ (y_dt - y_2dt) / (2^p - 1)
 
     def both(t0, Y, dt, k):
@@ -264,12 +231,14 @@ def _jacobians(system, params, Y0, graphs):
 
         return jax.jacfwd(f)(v)
 
+    # one run at a time: each run's Jacobian is the same program's whatever the batch (a
+    # vmapped Jacobian differed in the last bits between batch sizes)
     if graphs is None:
-        return jax.vmap(lambda v: one(v, None))(Y0)
-    return jax.vmap(one)(Y0, graphs)
+        return jax.lax.map(lambda v: one(v, None), Y0)
+    return jax.lax.map(lambda vg: one(*vg), (Y0, graphs))
 
 
-def _stability_limits(lam, tab: _Tableau):
+def _stability_limits(lam, tab: Tableau):
     """Per row of eigenvalues ``lam (B, M)``: the largest h with ``|R(h lam)| <= 1`` on [0, h].
 
     Only eigenvalues with Re < 0 count. Along the ray h lam the first exit from the
@@ -304,7 +273,7 @@ def initial_stability_limit(
 ) -> np.ndarray:
     """Per run, the largest step of ``method`` stable for the loop's Jacobian at its initial state.
 
-    The Jacobian of :func:`formjax.adaptive_vector_field` (state and gains) at ``t = 0``;
+    The Jacobian of :func:`formjax.adaptive.adaptive_vector_field` (state and gains) at ``t = 0``;
     its eigenvalues with negative real part bound the step, those on or right of the
     imaginary axis (the exosystem, the gains' own slow modes) do not. This is a property of
     the integration, not of the protocol: no follower computes it.
@@ -319,7 +288,7 @@ def initial_stability_limit(
     Returns:
         ``(B,)`` step limits (inf where no mode decays, 0 where the Jacobian is not finite).
     """
-    tab = _tableau(_check_method(method))
+    tab = tableau(_check_method(method))
     B = np.shape(Y0)[0]
     size = _padded_size(B, B)  # padded like the kernel's blocks: few compilations
     G = None if graphs is None else jnp.asarray(_pad(graphs, size))
@@ -503,7 +472,7 @@ def choose_adaptive_step(
 
     ``system, params, Y0, graphs, options, step_rtol, step_atol, method`` are those of
     :func:`run_adaptive_batch` (a :class:`~formjax.FormationSystem`, the
-    :class:`~formjax.AdaptiveParams`, ``(B, D + N)`` states, optional per-run graphs, the
+    :class:`~formjax.adaptive.AdaptiveParams`, ``(B, D + N)`` states, optional per-run graphs, the
     :class:`~formjax.EngineOptions`, the integrator).
 
     The pilot is ``pilot_runs`` runs spread evenly over the batch (default
@@ -558,7 +527,7 @@ def choose_adaptive_step(
             )
         k *= 2
     raise StepSizeError(
-        f"no {_tableau(method).name} step obs_dt / k within `options.max_steps` = "
+        f"no {tableau(method).name} step obs_dt / k within `options.max_steps` = "
         f"{options.max_steps} steps meets rtol = {options.rtol} on the pilot runs "
         f"{idx.tolist()} (initial stability limit {limit:.3g} s, steps tried "
         f"{[f'{t:.3g}' for t in tried]}); the loop is too stiff for a fixed step: integrate "
@@ -570,7 +539,7 @@ class AdaptiveBatchResult(NamedTuple):
     """Per-run results of :func:`run_adaptive_batch`.
 
     Attributes:
-        metrics: the columns of :func:`formjax.metrics_from_samples` per run, plus
+        metrics: the columns of :func:`formjax.metrics.metrics_from_samples` per run, plus
             ``gain_final`` (max_i c_i(T)), ``gain_max`` (max over the grid and i of c_i),
             ``feedback_max`` (the same for g_i = c_i + rho_i), ``gain_tail_change``
             (max_i |c_i(T) - c_i(T - tail)|), ``step_error`` (the
@@ -589,6 +558,8 @@ class AdaptiveBatchResult(NamedTuple):
 def _devices(devices):
     if devices is None:
         return [None]
+    if isinstance(devices, list | tuple):  # the devices themselves (formjax.run_study's)
+        return list(devices)
     if isinstance(devices, str) and devices == "all":
         return list(jax.local_devices())
     if isinstance(devices, bool) or int(devices) < 1 or int(devices) > jax.local_device_count():
@@ -598,6 +569,14 @@ def _devices(devices):
             f"'jax_num_cpu_devices', n) before JAX starts), got {devices!r}"
         )
     return list(jax.local_devices())[: int(devices)]
+
+
+def _check_dt(options, dt) -> None:
+    k = options.obs_dt / float(dt)
+    if not (float(dt) > 0 and abs(k - round(k)) < 1e-9 * k and round(k) % 2 == 0):
+        raise ValueError(
+            f"`dt` must be obs_dt / k with k even (obs_dt = {options.obs_dt}), got {dt}"
+        )
 
 
 def run_adaptive_batch(
@@ -616,6 +595,7 @@ def run_adaptive_batch(
     method: str = "dop853",
     devices=None,
     progress: bool = False,
+    on_block: Callable[[int, int], None] | None = None,
 ) -> AdaptiveBatchResult:
     """Integrate a batch of adaptive runs at one checked fixed step and compute their metrics.
 
@@ -644,10 +624,12 @@ def run_adaptive_batch(
             these loops) or ``"rk4"`` (classical, 4 stages). The Richardson estimate uses
             the method's order p: ``(y_dt - y_2dt) / (2^p - 1)``.
         devices: None (the default device), ``"all"`` (every local device, e.g. the CPU
-            devices of ``jax_num_cpu_devices``), or a count: the blocks are dealt out to
-            the devices round-robin and run concurrently. Each run's numbers do not depend
-            on the device or the block it lands in.
+            devices of ``jax_num_cpu_devices``), a count, or a list of devices: the blocks
+            are dealt out to the devices round-robin and run concurrently. Each run's
+            numbers do not depend on the device or the block it lands in.
         progress: a tqdm bar over blocks.
+        on_block: called as ``on_block(blocks_done, blocks_total)`` after each block of the
+            first pass (the refinements are not counted).
 
     Raises:
         ValueError: on a bad dt, chunk, stiff_runs, method, devices or shapes.
@@ -674,11 +656,7 @@ def run_adaptive_batch(
     _check_method(method)
     devs = _devices(devices)
     if dt is not None:
-        k = options.obs_dt / float(dt)
-        if not (float(dt) > 0 and abs(k - round(k)) < 1e-9 * k and round(k) % 2 == 0):
-            raise ValueError(
-                f"`dt` must be obs_dt / k with k even (obs_dt = {options.obs_dt}), got {dt}"
-            )
+        _check_dt(options, dt)
     limits = initial_stability_limit(system, params, Y0, graphs, method=method)
     if dt is None:
         step = choose_adaptive_step(
@@ -693,13 +671,13 @@ def run_adaptive_batch(
     if stiff_runs == "raise" and np.any(limits < step.dt / 2**refine):
         bad = limits < step.dt / 2**refine
         raise StepSizeError(
-            f"{int(bad.sum())} of {bad.size} runs need a {_tableau(method).name} step below "
+            f"{int(bad.sum())} of {bad.size} runs need a {tableau(method).name} step below "
             f"{limits.min():.3g} s at t = 0 (dt = {step.dt:.3g}, refined at most to "
             f"{step.dt / 2**refine:.3g}); integrate them with formjax.simulate_adaptive, or "
             "use stiff_runs='flag'"
         )
 
-    def integrate(idx, h, bar):
+    def integrate(idx, h, bar, report=None):
         n_blocks = -(-idx.size // int(chunk))
         per = -(-idx.size // n_blocks)  # equal blocks: one padded shape for all of them
         size = _padded_size(per, int(chunk))
@@ -719,7 +697,12 @@ def run_adaptive_batch(
             pending.append((sel, raw))
             if len(pending) >= 2 * len(devs):
                 parts.append(finish(*pending.popleft()))
-        parts.extend(finish(*p) for p in pending)
+                if report is not None:
+                    report(len(parts), n_blocks)
+        for p in pending:
+            parts.append(finish(*p))
+            if report is not None:
+                report(len(parts), n_blocks)
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
     def finish(sel, raw):
@@ -735,7 +718,7 @@ def run_adaptive_batch(
         )
         return cols
 
-    metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress)
+    metrics = integrate(np.arange(Y0.shape[0]), step.dt, progress, on_block)
     metrics["dt"] = np.full(Y0.shape[0], step.dt)
 
     def unfit():  # fails its own Richardson check, or its step is beyond its stability limit
@@ -768,3 +751,168 @@ def run_adaptive_batch(
 def _shapes(system):
     N, n, _, s = system.dims
     return [(n,), (N, n), (N, s), (N, s), (N,)]
+
+
+# --------------------------------------------------------------------------------------
+# studies: the chunks of formjax.run_study for adaptive params
+# --------------------------------------------------------------------------------------
+
+#: the most runs of one compiled call of an adaptive study (``run_adaptive_batch``'s chunk)
+STUDY_BLOCK = 256
+
+
+def study_block(chunk: int, n_devices: int) -> int:
+    """Runs of one compiled call in an adaptive study: ``SMALL_BLOCK x 2^j``, the smallest
+    that holds a chunk's share of one device, at most :data:`STUDY_BLOCK` (so every
+    device gets a block, and the shapes are those of the pilot and the refinements)."""
+    share = -(-int(chunk) // max(1, int(n_devices)))
+    block = SMALL_BLOCK
+    while block < min(share, STUDY_BLOCK):
+        block *= 2
+    return block
+
+
+class AdaptiveIntegration(NamedTuple):
+    """How :func:`formjax.run_study` integrates the runs of an adaptive study: the
+    settings of :func:`run_adaptive_batch` (recorded in the study's manifest)."""
+
+    method: str = "dop853"
+    refine: int = 2
+    step_rtol: float = 1e-5
+    step_atol: float = 1e-5
+
+
+_SAMPLERS: dict = {}
+
+
+def _study_states(system, initial, size: int):
+    """The jitted ``f(c0, key, start)`` that draws ``size`` runs from run id ``start`` on
+    (the system and the distribution are constants of the program, as in the static
+    chunk program), cached by their fingerprints."""
+    cache_key = (system_key(system), fingerprint(initial), int(size))
+    f = _SAMPLERS.get(cache_key)
+    if f is None:
+
+        def draw(c0, key, start):
+            states, adj, extra = sample_runs(system, initial, key, _run_ids(start, size))
+            Y0 = jax.vmap(lambda y: flatten_adaptive(adaptive_state(y, c0)))(states)
+            return Y0, adj, extra
+
+        if len(_SAMPLERS) > 16:
+            _SAMPLERS.clear()
+        f = _SAMPLERS[cache_key] = jax.jit(draw)
+    return f
+
+
+def study_initial_states(system, params: AdaptiveParams, initial, seed: int, first: int, n: int):
+    """Runs ``first .. first + n - 1`` of the study ``seed``, drawn as every study draws
+    them (:func:`formjax.engine.sample_runs`), with ``c_i(0) = c0``: ``(Y0 (n, D + N),
+    graphs (n, N + 1, N + 1) or None, sampled columns)`` as NumPy arrays."""
+    size = -(-int(n) // PAD) * PAD
+    c0 = jnp.asarray(params.c0)
+    out = _study_states(system, initial, size)(c0, jax.random.PRNGKey(seed), _start(first))
+    Y0, adj, extra = jax.device_get(out)
+    return (
+        np.asarray(Y0)[:n],
+        None if adj is None else np.asarray(adj)[:n],
+        {k: np.asarray(v)[:n] for k, v in extra.items()},
+    )
+
+
+def resolve_adaptive_options(
+    options: EngineOptions,
+    system: FormationSystem,
+    params: AdaptiveParams,
+    initial,
+    seed: int,
+    integration: AdaptiveIntegration,
+) -> EngineOptions:
+    """The step of an adaptive study, chosen once before its chunks.
+
+    :func:`choose_adaptive_step` on the study's first ``options.pilot_runs`` runs (the
+    same runs whatever the run count, so a grown or resumed study keeps its step), or an
+    explicit ``options.dt`` (``obs_dt / k``, k even), which only the runs' own checks test.
+    Returns ``options`` with that ``dt`` and its :class:`formjax.engine.StepChoice` as
+    ``accuracy`` (``estimated_error``: the pilot's relative difference of the metrics at
+    dt and dt / 2).
+    """
+    method = _check_method(integration.method)
+    if options.dt is not None:
+        _check_dt(options, options.dt)
+        note = "explicit dt: each run checks its own step (Richardson), refined or flagged"
+        dt = float(options.dt)
+        choice = StepChoice(method, dt, "explicit", options.rtol, math.nan, 0, (), note)
+        return dataclasses.replace(options, accuracy=choice)
+    Y0, graphs, _ = study_initial_states(system, params, initial, seed, 0, options.pilot_runs)
+    step = choose_adaptive_step(
+        system, params, Y0, graphs, options=options, step_rtol=integration.step_rtol,
+        step_atol=integration.step_atol, method=method,
+    )  # fmt: skip
+    # the rejected steps' errors are not kept by the choice, only the accepted one's
+    tried = (*((t, math.nan) for t in step.tried[:-1]), (step.dt, step.pilot_error))
+    note = (
+        f"{tableau(method).name} step obs_dt / {round(options.obs_dt / step.dt)}; smallest "
+        f"initial stability limit of the pilot {step.stability_limit:.4g} s; the pilot's "
+        f"Richardson estimate {step.pilot_step_error:.3g} (each run passes at <= 1)"
+    )
+    choice = StepChoice(
+        method, step.dt, "accuracy", options.rtol, step.pilot_error, len(step.pilot_runs), tried,
+        note,
+    )  # fmt: skip
+    return dataclasses.replace(options, dt=step.dt, accuracy=choice)
+
+
+def adaptive_columns(
+    system, params, options, initial, integration, seed, first, n, devices, block, on_block=None
+) -> tuple[dict, float]:
+    """Columns of runs ``first .. first + n - 1`` of an adaptive study (one chunk of
+    :func:`formjax.run_study`) at the study's step ``options.dt``, and the seconds spent
+    compiling: the static study's columns and sampled columns (a run whose graph fails
+    Assumption 4 is failed) plus those of :func:`run_adaptive_batch`."""
+    before = _compile_seconds()
+    Y0, graphs, extra = study_initial_states(system, params, initial, seed, first, n)
+    res = run_adaptive_batch(
+        system, params, Y0, graphs, options=options, dt=options.dt, chunk=block,
+        step_rtol=integration.step_rtol, step_atol=integration.step_atol,
+        refine=integration.refine, method=integration.method, devices=devices,
+        on_block=on_block,
+    )  # fmt: skip
+    cols = {"run": np.arange(first, first + n, dtype=np.int64), **res.metrics, **extra}
+    if "graph_ok" in extra:
+        cols["failed"] = cols["failed"] | ~extra["graph_ok"]
+        cols["settled"] = cols["settled"] & extra["graph_ok"]
+    return cols, _compile_seconds() - before
+
+
+def adaptive_accuracy(metrics: dict, dt: float) -> dict:
+    """The runs an adaptive study's step did not suit: ``refined`` (ended at a smaller
+    step than ``dt``), ``refused`` (step beyond the run's stability limit) and
+    ``inaccurate`` (own check failed after refinement); the last two are failed runs."""
+    return {
+        "refined": int(np.sum(np.asarray(metrics["dt"]) < dt)),
+        "refused": int(np.sum(metrics["refused"])),
+        "inaccurate": int(np.sum(metrics["inaccurate"])),
+    }
+
+
+_COMPILE_EVENTS = frozenset(
+    {
+        "/jax/core/compile/jaxpr_trace_duration",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration",
+        "/jax/core/compile/backend_compile_duration",
+    }
+)
+_COMPILED = [0.0, False]  # seconds so far, listener registered
+
+
+def _compile_seconds() -> float:
+    """Seconds this process has spent tracing and compiling since the first call."""
+    if not _COMPILED[1]:
+
+        def listen(event, seconds, **_):
+            if event in _COMPILE_EVENTS:
+                _COMPILED[0] += seconds
+
+        jax.monitoring.register_event_duration_secs_listener(listen)
+        _COMPILED[1] = True
+    return _COMPILED[0]

@@ -68,10 +68,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import runge_kutta
 from ._fingerprint import fingerprint, system_key
 from ._grid import ENVELOPE_DT, OBS_DT, check_grid, ratio, step_layout
 from .dynamics import FormationSystem, Params, State
-from .sampling import InitialConditions, sample_graph
+from .sampling import InitialConditions, run_key, sample_graph
 
 __all__ = [
     "SIMD_PAD",
@@ -1853,24 +1854,10 @@ class BatchEngine:
         return net, net.outputs, net.pack, net.unpack
 
     def _rk4_step(self, field, h, Y):
-        """One classical RK4 step; ``field(j, Y)`` at the step's start (j = 0), middle (1)
-        and end (2). The four stages are one loop over a single traced copy of the field
-        (the program does not repeat the field four times); the sum is formed in the
-        order ``((k1 + 2 k2) + 2 k3) + k4``."""
-        tm = jax.tree_util.tree_map
-        dt = jax.tree_util.tree_leaves(Y)[0].dtype
-        shift = jnp.asarray([0.0, 0.5, 0.5, 1.0], dt) * h
-        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0], dt)
+        """One classical RK4 step (:func:`formjax.runge_kutta.step`); ``field(j, Y)`` at
+        the step's start (j = 0), middle (1) and end (2)."""
         where = jnp.asarray([0, 1, 1, 2])
-
-        def stage(j, carry):
-            acc, k = carry
-            k = field(where[j], tm(lambda y, z: y + shift[j] * z, Y, k))
-            return tm(lambda a, z: a + weight[j] * z, acc, k), k
-
-        zero = tm(jnp.zeros_like, Y)
-        acc, _ = jax.lax.fori_loop(0, 4, stage, (zero, zero))
-        return tm(lambda y, a: y + (h / 6.0) * a, Y, acc)
+        return runge_kutta.step(lambda i, Yi: field(where[i], Yi), Y, h, runge_kutta.RK4)
 
     # --- metrics -------------------------------------------------------------------------------
 
@@ -2264,3 +2251,26 @@ class BatchEngine:
         g = None if graph is None else jnp.asarray(graph)[None]
         out = self.run(params, y0[:, None], g, tables=tables)
         return jax.tree_util.tree_map(lambda a: a[..., 0], out)
+
+
+def sample_runs(system: FormationSystem, initial: InitialConditions, key, ids):
+    """What a study samples for runs ``ids`` (``(B, 2)`` ``(hi, lo)`` pairs, :func:`run_key`)
+    of the study ``key``: ``(states, adjacency, extra)``, the stacked initial
+    :class:`formjax.State` of the runs, their ``(B, N + 1, N + 1)`` graphs (None without
+    ``initial.graphs``) and the sampled columns ``disturbance_amplitude`` (max_i ||w_i(0)||)
+    and, with per-run graphs, ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
+
+    Every protocol's study draws its runs here, so run i is the same run in each.
+    """
+    states = jax.vmap(lambda i: initial.sample(run_key(key, i), system))(ids)
+    # per run, element-wise over its own (N, s) block: the same operations whatever the
+    # batch (a reduction over a batch-minor layout was not)
+    w = states.w
+    extra = {"disturbance_amplitude": jnp.sqrt(jnp.max(_row_sum(w * w), axis=-1))}
+    adj, graphs = None, getattr(initial, "graphs", None)
+    if graphs is not None:
+        adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(ids)
+        extra["graph_ok"] = ok
+        a = getattr(adj, "adjacency", adj)  # per-run loops carry their graph
+        extra["graph_edges"] = jnp.sum(a > 0, axis=(1, 2)).astype(jnp.int32)
+    return states, adj, extra

@@ -5,7 +5,7 @@ numbers rest on, each as a small dict with a boolean verdict (None: not checked)
 assumption it tests:
 
 - ``error_system``: the linear part of the error system (14)/(16) is Hurwitz
-  (:func:`formjax.error_system_modes`); an unstable loop has no ultimate bound.
+  (:func:`formjax.stability.error_system_modes`); an unstable loop has no ultimate bound.
 - ``lipschitz``: the sampled Lipschitz constant of the model's nonlinearity is at most
   the declared 1 (the Lipschitz condition on phi after (1): ``phi = gamma *
   nonlinearity`` with constant gamma); every certificate of Theorem 1 and of the
@@ -44,7 +44,17 @@ MAX_MODES_FOLLOWERS = 2000
 
 
 def error_system_verdict(system, params) -> dict:
-    """The stability verdict of the linear error system (14)/(16) for these gains."""
+    """The stability verdict of the linear error system (14)/(16) for these gains (none
+    for adaptive gains, :class:`formjax.adaptive.AdaptiveParams`: no static c to check)."""
+    from .adaptive import AdaptiveParams
+
+    if isinstance(params, AdaptiveParams):
+        return {
+            "stable": None,
+            "note": "not applicable: adaptive gains c_i(t) (Remark 4); the runs observe "
+            "boundedness, nothing certifies it",
+            "assumption": "(14)/(16) hold for a static coupling gain c only",
+        }
     if system.n_followers > MAX_MODES_FOLLOWERS:
         return {
             "stable": None,

@@ -69,9 +69,9 @@ from .sampling import InitialConditions, _run_ids, _start, run_key, sample_graph
 __all__ = [
     "UNCERTAINTY_STREAM",
     "AccuracyWarning",
-    "Realisation",
     "PerturbedLoop",
     "PerturbedLoops",
+    "Realisation",
     "Uncertainty",
     "check_uncertainty",
     "link_sequence",
@@ -285,8 +285,8 @@ class WeightedGraphs(eqx.Module):
 
 class PerturbedLoop(NamedTuple):
     """One run's time-invariant uncertain loop, as the batched engine's per-run loop
-    (:meth:`formjax.engine.BatchEngine.run`): the fields of its :class:`Realisation` that a loop
-    without failures, noise and saturation reads.
+    (:meth:`formjax.engine.BatchEngine.run`): the fields of its :class:`Realisation` that
+    a loop without failures, noise and saturation reads.
 
     Attributes:
         adjacency: ``(N + 1, N + 1)`` weighted adjacency.

@@ -849,7 +849,7 @@ def _pilot(system, params, o: EngineOptions, initial, seed, first=0, exclude=Tru
         graphs, ok = jax.vmap(lambda i: sample_graph(initial.graphs, key, i))(ids)
         if exclude:
             Y0 = Y0[:, np.asarray(ok)]
-            graphs = graphs[np.asarray(ok)]
+            graphs = jax.tree_util.tree_map(lambda a: a[np.asarray(ok)], graphs)
     return Y0, graphs
 
 
@@ -1370,6 +1370,37 @@ _HERMITE_QUINTIC = _HermiteTable((-1.0, 0.0, 1.0))
 _HERMITE_CUBIC = _HermiteTable((0.0, 1.0))
 
 
+def _is_loop_draw(graphs) -> bool:
+    """Whether per-run ``graphs`` are loop objects (``affine_maps``), not adjacencies."""
+    return hasattr(graphs, "affine_maps")
+
+
+def _per_run_maps(system, params, draw):
+    """The four affine maps of :func:`_affine_maps` for one run: on its own graph (an
+    adjacency), or its own loop's (an object with ``affine_maps(system, params)``)."""
+    if _is_loop_draw(draw):
+        return draw.affine_maps(system, params)
+    return _affine_maps(system, params._replace(graph=draw))
+
+
+def _pad_runs(graphs, extra: int):
+    """Per-run ``graphs`` (an array or a pytree, runs first) with ``extra`` more runs,
+    copies of the first."""
+
+    def pad(a):
+        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (extra, *a.shape[1:]))], axis=0)
+
+    return jax.tree_util.tree_map(pad, graphs)
+
+
+def _defect_at(tb, i_fine, i_step):
+    """The defect rows: shared ``(1, r)`` at fine-grid index ``i_fine``, or per run
+    ``(B, r)`` at step-grid index ``i_step`` (:meth:`BatchEngine._step_grid`)."""
+    if tb.defect_rows.ndim == 2:
+        return tb.defect_rows[i_fine][None, :]
+    return tb.defect_rows[i_step]
+
+
 class ExpStep(NamedTuple):
     """ETDRK4 matrices of one step size (batch-first products ``Y @ W``; r nonlinear rows).
 
@@ -1405,7 +1436,9 @@ class ExpTables(NamedTuple):
     out_offset: Any  # (n_obs + 1, q): outputs of y_p plus the affine offsets
     gamma: Any
     y_shift: Any = None  # (D,): y_p(0), subtracted from the initial states; None: y_p(0) = 0
-    defect_rows: Any = None  # (n_fine + 1, r): y_p' - M y_p - g on the nonlinear rows, or None
+    # y_p' - M y_p - g on the nonlinear rows, or None: (n_fine + 1, r) shared, or per run
+    # (n_step_grid, B, r) on BatchEngine._step_grid
+    defect_rows: Any = None
 
 
 class _Phase(NamedTuple):
@@ -1618,49 +1651,91 @@ class BatchEngine:
         gam = jnp.asarray(params.gamma, dtype)
         return ExpTables(steps, self._output_split(C), yp[:, :r], out_offset, gam)
 
-    def _prepare_per_run(self, params, dtype, graphs):
-        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
-        trajectory as the particular solution (shared)."""
-        o, sysm, r = self.options, self.system, self.r
-        taus = self._step_taus()
-
+    def per_run_linear_form(self, params, draw, dtype=None):
+        """``(M, C)`` of one run's loop (``draw``: its adjacency, or a per-run loop object,
+        see :meth:`run`): the Jacobian of its four affine maps at y = 0, gamma = 0."""
+        dtype = jnp.result_type(float) if dtype is None else dtype
         D = self.D
         z = jnp.zeros(D, dtype)
+        # one Jacobian of the four affine maps together: the terms they share (z, the
+        # Laplacian's products) are formed once per run
+        maps = _per_run_maps(self.system, params, draw)
+        J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
+        return J[:D].astype(dtype), J[D:].astype(dtype)
 
-        def tables_of(adjacency):
-            # one Jacobian of the four affine maps together: the terms they share (z, the
-            # Laplacian's products) are formed once per run
-            maps = _affine_maps(sysm, params._replace(graph=adjacency))
-            J = jax.jacfwd(lambda v: jnp.concatenate([f(z[0], v) for f in maps]))(z)
-            M, C = J[:D].astype(dtype), J[D:].astype(dtype)
+    def _prepare_per_run(self, params, dtype, graphs):
+        """:meth:`prepare` for per-run graphs: matrix functions per run, the formation
+        trajectory as the particular solution (shared).
+
+        With per-run loops (``graphs`` an object with ``affine_maps``, see :meth:`run`)
+        the formation trajectory leaves each run a defect of its own (a perturbed plant
+        does not keep the formation by condition (26)), tabulated per run as
+        ``(n_step_grid, B, r)`` at the times the steps read (:meth:`_step_grid`), and gamma
+        may be per run."""
+        o, sysm, r = self.options, self.system, self.r
+        taus = self._step_taus()
+        loops = _is_loop_draw(graphs)
+
+        def tables_of(draw):
+            M, C = self.per_run_linear_form(params, draw, dtype)
             phis = _phi_functions_at(M, taus, cols=r)
             return self._steps_from(M, C, phis), self._output_split(C)
 
-        steps, C_T = jax.vmap(tables_of)(jnp.asarray(graphs, dtype))
+        steps, C_T = jax.vmap(tables_of)(graphs if loops else jnp.asarray(graphs, dtype))
         # y*, its rate and the outputs on it, with the system's own graph: z = 0 on y*, so
-        # none of them depends on the graph
+        # none of them depends on the graph (nor on the plant: the outputs read x, w, eta)
         vf, err, obs, ctl = _affine_maps(sysm, params)
 
         def ystar(t):
             return formation_solution(sysm, params, t).astype(dtype)
 
-        def defect(t):
+        def defect(t, vf=vf):
             y, rate = jax.jvp(ystar, (t,), (jnp.ones_like(t),))
             return (vf(t, y) - rate)[:r]
 
         t_fine = jnp.arange(round(o.horizon / self.fine_dt) + 1, dtype=dtype) * self.fine_dt
         t_obs = jnp.arange(o.n_obs + 1, dtype=dtype) * o.obs_dt
         yp_rows = jax.vmap(ystar)(t_fine)[:, :r]
-        defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
+        if loops:
+            # only at the times the steps read (each phase's half steps, _step_grid): a
+            # field per run and time, the bulk of these tables
+            t_half = jnp.asarray(self._step_grid(), dtype)
+            ys, rates = jax.vmap(lambda t: jax.jvp(ystar, (t,), (jnp.ones_like(t),)))(t_half)
+
+            def run_defect(draw):
+                vf_run = _per_run_maps(sysm, params, draw)[0]
+                return jax.vmap(lambda t, y, rate: (vf_run(t, y) - rate)[:r])(t_half, ys, rates)
+
+            defect_rows = jnp.moveaxis(jax.vmap(run_defect)(graphs), 0, 1).astype(dtype)
+        else:
+            defect_rows = jax.vmap(defect)(t_fine).astype(dtype)
         out_offset = jax.vmap(lambda t: jnp.concatenate([f(t, ystar(t)) for f in (err, obs, ctl)]))(
             t_obs
         ).astype(dtype)
         gam = jnp.asarray(params.gamma, dtype)
+        if loops and getattr(graphs, "gamma", None) is not None:
+            gam = jnp.asarray(graphs.gamma, dtype)[:, None]  # (B, 1): each run's own
         y0 = ystar(jnp.zeros((), dtype))
         # materialised before the integration: without the barrier XLA moves parts of the
         # per-run matrix functions into the time loop's body (measured 1.7x slower)
         steps, C_T = jax.lax.optimization_barrier((steps, C_T))
         return ExpTables(steps, C_T, yp_rows, out_offset, gam, y0, defect_rows)
+
+    def _step_grid(self) -> list[float]:
+        """The times the steps read the forcing at: each phase's start and half steps,
+        ``t0 + j h / 2`` for ``j = 0 .. 2 n_steps``, phase after phase (a phase's first
+        time repeats the previous phase's last); :meth:`_step_index` indexes it."""
+        K = self.options.obs_per_block
+        out = []
+        for ph in self.phases:
+            n = ph.n_blocks * (K // ph.k_obs) * ph.k_in
+            out += [ph.t0 + j * (ph.dt / 2) for j in range(2 * n + 1)]
+        return out
+
+    def _step_index(self, pi: int) -> int:
+        """Index in :meth:`_step_grid` of phase ``pi``'s start."""
+        K = self.options.obs_per_block
+        return sum(2 * ph.n_blocks * (K // ph.k_obs) * ph.k_in + 1 for ph in self.phases[:pi])
 
     def _exp_matrices(self, M, C, phase, p_half, p_dense) -> ExpStep:
         """ETDRK4's maps for one phase from phi_k(M h/2) and phi_k(M theta_i h)."""
@@ -1729,8 +1804,9 @@ class BatchEngine:
             inner = inner + c * v
         return jnp.concatenate([inner, parts[4]], axis=1)
 
-    def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end):
-        """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h.
+    def _exp_step(self, tb: ExpTables, st: ExpStep, U, Nu, i_mid, i_end, c_ends=(None, None)):
+        """One ETDRK4 step; ``i_mid``, ``i_end`` index y_p's fine grid at t + h/2, t + h,
+        ``c_ends`` the step grid (:meth:`_step_grid`) there (per-run defect tables).
 
         Returns ``(U1, N(U1), S)`` with S the stage matrix of the exact dense output.
         """
@@ -1745,16 +1821,17 @@ class BatchEngine:
         else:
 
             def N_(Z, yp, i):
-                return self._phi_rows(Z + yp[None, :], gam) + tb.defect_rows[i][None, :]
+                return self._phi_rows(Z + yp[None, :], gam) + _defect_at(tb, *i)
 
         P = _dot(U, st.W_lin)
         EU, E2U = P[:, :D], P[:, D:]
-        Na = N_(E2U + _dot(Nu, st.Q_T), ym, i_mid)
-        Nb = N_(E2U + _dot(Na, st.Q_T), ym, i_mid)
-        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, i_end)
+        at_mid, at_end = (i_mid, c_ends[0]), (i_end, c_ends[1])
+        Na = N_(E2U + _dot(Nu, st.Q_T), ym, at_mid)
+        Nb = N_(E2U + _dot(Na, st.Q_T), ym, at_mid)
+        Nc = N_(EU[:, : self.r] + _dot(jnp.concatenate([Nu, Nb], axis=1), st.W_c), ye, at_end)
         Ns = jnp.concatenate([Nu, Na + Nb, Nc], axis=1)
         U1 = EU + _dot(Ns, st.W_new)
-        return U1, N_(U1[:, : self.r], ye, i_end), (U, Ns)
+        return U1, N_(U1[:, : self.r], ye, at_end), (U, Ns)
 
     # --- RK4 kernel ---------------------------------------------------------------------------
 
@@ -1844,7 +1921,13 @@ class BatchEngine:
             params: the scenario (traced).
             Y0: initial states, one column per run.
             graphs: optional per-run adjacency matrices ``(B, N + 1, N + 1)``; the
-                exponential kernel then computes each run's matrix functions here.
+                exponential kernel then computes each run's matrix functions here. Or
+                per-run loops (exponential kernel only): a pytree, runs first, with an
+                ``adjacency`` ``(B, N + 1, N + 1)``, a ``gamma`` (``(B,)``, or None for
+                ``params.gamma``) and a method ``affine_maps(system, params)`` giving one
+                run's ``t, y -> (y', e, w_til, u)`` at gamma = 0 on stacked states, the
+                field being that affine part plus gamma times the nonlinearity
+                (:class:`formjax.uncertainty.PerturbedLoop`: a perturbed plant).
             tables: the exponential kernel's :meth:`prepare` output, to reuse across calls
                 (computed here when omitted; not with per-run ``graphs``).
 
@@ -1864,19 +1947,27 @@ class BatchEngine:
                     "exponential kernel computes each run's own: pass tables=None"
                 )
             N = self.dims[0]
-            graphs = jnp.asarray(graphs)
-            if graphs.shape != (B, N + 1, N + 1):
+            if _is_loop_draw(graphs):
+                if self.integrator != "exp":
+                    raise ValueError(
+                        "per-run loops in `graphs` (a perturbed plant per run) need the "
+                        f"exponential kernel, got integrator {self.integrator!r}; use "
+                        "integrator='exp' or the fixed-step kernel of formjax.uncertainty"
+                    )
+                adjacency = graphs.adjacency
+            else:
+                graphs = adjacency = jnp.asarray(graphs)
+            if adjacency.shape != (B, N + 1, N + 1):
                 raise ValueError(
                     f"`graphs` must have shape (B, N + 1, N + 1) = ({B}, {N + 1}, {N + 1}), "
-                    f"got {graphs.shape}"
+                    f"got {adjacency.shape}"
                 )
         Bp = -(-B // SIMD_PAD) * SIMD_PAD
         X0 = Y0.T
         if Bp != B:
             X0 = jnp.concatenate([X0, jnp.zeros((Bp - B, self.D), X0.dtype)], axis=0)
             if graphs is not None:
-                pad = jnp.broadcast_to(graphs[:1], (Bp - B, *graphs.shape[1:]))
-                graphs = jnp.concatenate([graphs, pad], axis=0)
+                graphs = _pad_runs(graphs, Bp - B)
         blk = PER_RUN_BLOCK
         if self.integrator == "exp" and graphs is not None and Bp > blk:
             out = self._run_blocks(params, X0, graphs, blk)
@@ -1897,10 +1988,9 @@ class BatchEngine:
         extra = nb * blk - Bp
         if extra:
             X0 = jnp.concatenate([X0, jnp.zeros((extra, self.D), X0.dtype)], axis=0)
-            pad = jnp.broadcast_to(graphs[:1], (extra, *graphs.shape[1:]))
-            graphs = jnp.concatenate([graphs, pad], axis=0)
+            graphs = _pad_runs(graphs, extra)
         X0 = X0.reshape(nb, blk, self.D)
-        graphs = graphs.reshape(nb, blk, *graphs.shape[1:])
+        graphs = jax.tree_util.tree_map(lambda a: a.reshape(nb, blk, *a.shape[1:]), graphs)
         out = jax.lax.map(lambda xg: self._run_padded(params, xg[0], xg[1], None), (X0, graphs))
 
         def join(a):  # (nb, ..., blk) -> (..., nb blk)
@@ -1935,7 +2025,7 @@ class BatchEngine:
             U0 = X0 if tb.y_shift is None else X0 - tb.y_shift[None, :]
             Nu0 = self._phi_rows(U0[:, : self.r] + tb.yp_rows[0][None, :], tb.gamma)
             if tb.defect_rows is not None:
-                Nu0 = Nu0 + tb.defect_rows[0][None, :]
+                Nu0 = Nu0 + _defect_at(tb, 0, 0)
             first = norms_at(outputs(U0, tb.C_T), 0)
             state0 = (U0, Nu0)
 
@@ -1944,9 +2034,14 @@ class BatchEngine:
                 m_half = round(ph.dt / 2 / self.fine_dt)
                 f_start = round(ph.t0 / self.fine_dt)
 
+                c_start = self._step_index(pi)
+
                 def step(k, U, Nu):
                     f0 = f_start + 2 * m_half * k
-                    return self._exp_step(tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half)
+                    c0 = c_start + 2 * k  # per-run defect tables: the step grid's index
+                    return self._exp_step(
+                        tb, st, U, Nu, f0 + m_half, f0 + 2 * m_half, (c0 + 1, c0 + 2)
+                    )
 
                 U, Nu = state[:2]
                 if ph.k_in == 1:
@@ -2176,5 +2271,6 @@ def sample_runs(system: FormationSystem, initial: InitialConditions, key, ids):
     if graphs is not None:
         adj, ok = jax.vmap(lambda i: sample_graph(graphs, key, i))(ids)
         extra["graph_ok"] = ok
-        extra["graph_edges"] = jnp.sum(adj > 0, axis=(1, 2)).astype(jnp.int32)
+        a = getattr(adj, "adjacency", adj)  # per-run loops carry their graph
+        extra["graph_edges"] = jnp.sum(a > 0, axis=(1, 2)).astype(jnp.int32)
     return states, adj, extra

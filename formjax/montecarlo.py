@@ -98,6 +98,7 @@ from .uncertainty import (
     block_program,
     check_uncertainty,
     resolve_options,
+    runs_batched,
     time_invariant_columns,
     time_invariant_initial,
 )
@@ -558,8 +559,9 @@ class _Spec:
     block: int | None = None
     scenario: tuple[str, str] | None = None  # (system_key, initial's fingerprint)
     # a time-invariant uncertain study run by the batched engine: it reports the columns
-    # of the fixed-step kernel; whether the user's initial conditions drew graphs
-    uncertain_columns_of: tuple[bool] | None = None
+    # of the fixed-step kernel: whether the user's initial conditions drew graphs, the
+    # per-run draws and the seed (time_invariant_columns)
+    uncertain_columns_of: tuple | None = None
     # adaptive gains (params an AdaptiveParams): how formjax.adaptive_engine integrates
     adaptive: AdaptiveIntegration | None = None
 
@@ -983,11 +985,13 @@ def run_study(
     check_true_exosystem(params.S_true, "params.S_true")
     block = scenario = columns_of = None
     manifest_initial, manifest_uncertainty = initial, uncertainty
-    if uncertainty is not None and uncertainty.time_invariant:
-        # the nominal loop on a graph of its own per run: the batched engine's per-run
-        # graphs, at the exponential kernel's step, with the fixed-step kernel's columns
-        columns_of = (getattr(initial, "graphs", None) is not None,)
+    if uncertainty is not None and runs_batched(uncertainty, system, options):
+        # a fixed loop of its own per run (graph, weights, plant, exosystem, gamma): the
+        # batched engine's per-run graphs or loops, at the exponential kernel's step, with
+        # the fixed-step kernel's columns
+        had_graphs = getattr(initial, "graphs", None) is not None
         initial = time_invariant_initial(system, initial, uncertainty)
+        columns_of = (had_graphs, initial.graphs, seed)
         uncertainty = None
     if adaptive is not None:  # one step for the study, from its own first runs
         options = resolve_adaptive_options(options, system, params, initial, seed, adaptive)

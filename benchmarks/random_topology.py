@@ -21,7 +21,7 @@ kernel of :mod:`formjax.uncertainty` (RK4 at the step its check picks: the path 
 studies took before they moved to the batched engine).
 
 For each, the options are resolved first (the step choice's pilot, compiled and run, not
-timed) and the compiled chunk program (:func:`formjax.montecarlo.chunk_runner`) is run
+timed) and the compiled chunk program (:func:`formjax.chunks.chunk_runner`) is run
 once to compile it; then ``--reps`` further chunks of each study, with other run ids, are
 timed interleaved (warm, compile excluded). Prints the integrator and step chosen for each
 (with the step choice's estimated error), runs/s (median over the reps) and the ratio

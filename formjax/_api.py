@@ -62,11 +62,9 @@ from .model import Formation as Formation
 # Monte Carlo studies and their runs
 from .montecarlo import ResourceError as ResourceError
 from .montecarlo import StudyResult as StudyResult
-from .montecarlo import SweepResult as SweepResult
 from .montecarlo import load_study as load_study
 from .montecarlo import run_study as run_study
 from .montecarlo import study_columns as study_columns
-from .montecarlo import sweep as sweep
 from .protocols import compare_protocols as compare_protocols
 from .sampling import InitialConditions as InitialConditions
 from .sampling import RandomDigraph as RandomDigraph
@@ -78,11 +76,13 @@ from .scenario import ScenarioError as ScenarioError
 from .scenario import load_scenario as load_scenario
 from .scenario import scenario_path as scenario_path
 
-# single-run simulation; statistics of studies
+# single-run simulation; statistics of studies; grid sweeps
 from .simulate import Trajectory as Trajectory
 from .simulate import simulate as simulate
 from .statistics import exceedance as exceedance
 from .statistics import sweep_scenario as sweep_scenario
+from .sweeps import SweepResult as SweepResult
+from .sweeps import sweep as sweep
 
 # Theorem 1 synthesis
 from .synthesis import Theorem1Design as Theorem1Design

@@ -1,6 +1,6 @@
 """Programs over a block of runs, split over local devices, and what keys them.
 
-Both Monte Carlo kernels (the batched engine of :func:`formjax.montecarlo.chunk_runner`
+Both Monte Carlo kernels (the batched engine of :func:`formjax.chunks.chunk_runner`
 and the fixed-step kernel of :mod:`formjax.uncertainty`) integrate a block of runs whose
 ids follow a first id. :func:`over_runs` turns a function of the block's run ids into the
 block's program, dealing the runs over several devices with ``jax.shard_map`` (each

@@ -50,7 +50,7 @@ def check_size(what: str, name: str, size: int, limit: int) -> None:
 
 class ResourceError(ValueError):
     """A study that cannot fit the machine's memory or disk (see
-    :func:`formjax.montecarlo.estimate_resources`)."""
+    :func:`formjax.resources.estimate_resources`)."""
 
 
 #: working memory of compiling one chunk or pilot program (XLA's own), beyond the arrays

@@ -10,26 +10,27 @@ its first id as a ``(hi, lo)`` pair of uint32.
 A chunk (the unit of storage and of a cluster task) is integrated as a sequence of *blocks*
 of one compiled size, the last padded with the runs that follow it (computed, then
 dropped). The block size is a power of two times 8 x devices chosen from what determines
-the program (:func:`_block_size`: the state size, the memory, the devices), never from the
-run count, and the compiled program is cached by the study's fingerprint
+the program (the state size, the memory, the devices), never from the run count, and the
+compiled program is cached by the study's fingerprint
 (:func:`formjax._fingerprint.system_key`, the options, the initial conditions, the
 dtypes, the devices): a second study of the scenario with another run count or seed
-compiles nothing.
+compiles nothing. Blocks, compiled programs and the loop are :mod:`formjax.chunks`.
 
-Every consumer goes through one loop over chunks (:func:`_execute`): :func:`run_study`,
-:func:`sweep`, :func:`study_columns` (held-out evaluation in :mod:`formjax.tuning`, the
-synthesize command's simulation check) and the cluster path (:mod:`formjax.cluster`,
-each chunk a Dask task). A chunk is split over local XLA devices with ``jax.shard_map``.
-Studies of the adaptive protocol (params an :class:`~formjax.adaptive.AdaptiveParams`) take
-the same loop: their chunks draw the same runs and integrate them with
-:func:`formjax.adaptive_engine.adaptive_columns` (its blocks dealt out to the devices).
+Every consumer goes through one loop over chunks (:func:`formjax.chunks._execute`):
+:func:`run_study`, :func:`formjax.sweeps.sweep`, :func:`study_columns` (held-out
+evaluation in :mod:`formjax.tuning`, the synthesize command's simulation check) and the
+cluster path (:mod:`formjax.cluster`, each chunk a Dask task). A chunk is split over local
+XLA devices with ``jax.shard_map``. Studies of the adaptive protocol (params an
+:class:`~formjax.adaptive.AdaptiveParams`) take the same loop: their chunks draw the same
+runs and integrate them with :func:`formjax.adaptive_engine.adaptive_columns` (its blocks
+dealt out to the devices).
 
 Storage (``out=``) is :mod:`formjax.store`: a locked directory with ``manifest.json``
 (fingerprint over everything but the run count), Parquet chunks with content hashes in an
 index, verification on resume (bad chunks are recomputed and reported), run ids checked
 unique and complete before ``summary.json`` is written. Before anything is allocated the
-study estimates its memory, disk and time (:func:`estimate_resources`) and refuses what
-cannot fit unless ``allow_large=True``.
+study estimates its memory, disk and time (:func:`formjax.resources.estimate_resources`)
+and refuses what cannot fit unless ``allow_large=True``.
 
 Statistics (:func:`summarize`) exclude failed runs, growing runs and runs that lost the
 leader for the whole tail (each counted separately) and report unsettled runs (included,
@@ -45,10 +46,8 @@ import io
 import math
 import os
 import platform
-import shutil
-import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -58,32 +57,33 @@ import numpy as np
 from . import _io
 from ._checks import check_seed, warn_if_no_x64
 from ._fingerprint import describe, fingerprint, formation_probe, nonlinearity_probe, system_key
-from ._sharding import over_runs, program_key
-from ._size import COMPILE_BYTES, ResourceError, memory_budget, process_rss
+from ._sharding import program_key
+from ._size import ResourceError
 from ._version import __version__
 from .adaptive import AdaptiveParams
 from .adaptive_engine import (
     AdaptiveIntegration,
     adaptive_accuracy,
-    adaptive_columns,
     resolve_adaptive_options,
     study_block,
 )
-from .cluster import check_cluster, connect, map_chunks
-from .dynamics import FormationSystem, Params
-from .engine import (
-    SIMD_PAD,
-    BatchEngine,
-    EngineOptions,
-    error_traces,
-    exp_table_bytes,
-    flatten_state,
-    sample_runs,
-    state_size,
+from .chunks import (
+    _chunk_and_block,
+    _device_list,
+    _execute,
+    _round_chunk,
+    _Spec,
+    _uncertain_block,
+    chunk_runner,
 )
-from .metrics import EXCLUDING_FLAGS, chunk_columns, included_runs
+from .cluster import check_cluster, connect
+from .dynamics import FormationSystem, Params
+from .engine import EngineOptions, error_traces
+from .metrics import EXCLUDING_FLAGS, included_runs
 from .model import check_true_exosystem
-from .sampling import InitialConditions, _start, run_key
+from .resources import ResourceEstimate, _guard, estimate_resources
+from .sampling import InitialConditions, run_key
+from .sampling import _start as _start
 from .simulate import check_horizon, check_params
 from .store import (
     MAX_RUN_ID,
@@ -95,11 +95,9 @@ from .store import (
     read_manifest,
 )
 from .uncertainty import (
-    block_program,
     check_uncertainty,
     resolve_options,
     runs_batched,
-    time_invariant_columns,
     time_invariant_initial,
 )
 from .validity import study_validity
@@ -110,7 +108,6 @@ __all__ = [
     "ResourceError",
     "ResourceEstimate",
     "StudyResult",
-    "SweepResult",
     "chunk_runner",
     "estimate_resources",
     "included_runs",
@@ -119,19 +116,9 @@ __all__ = [
     "run_study",
     "study_columns",
     "summarize",
-    "sweep",
 ]
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
-#: the most runs of one stored chunk (the default) and of one compiled block
-DEFAULT_CHUNK = 2048
-#: on the CPU, the state entries (runs x D) per device of one compiled block: XLA:CPU's
-#: throughput no longer grows past a few hundred runs of a small system, and a smaller
-#: block keeps the padding of a study's last block cheap
-CPU_BLOCK_ENTRIES = 8192
-# progress reports per chunk and device inside a chunk program (each is a host callback:
-# one per envelope block cost 40-60 % of a 10,000-run study's time on two devices)
-REPORTS_PER_CHUNK = 16
 FORMAT = "formjax-montecarlo-3"
 
 
@@ -234,491 +221,8 @@ def summarize(
 
 
 # --------------------------------------------------------------------------------------
-# the compiled chunk
+# per-run columns in memory
 # --------------------------------------------------------------------------------------
-
-
-def _chunk_size(runs: int, unit: int, largest: int = DEFAULT_CHUNK) -> int:
-    """Runs per chunk: as few chunks of at most ``max(largest, unit)`` runs as cover
-    ``runs``, balanced, rounded up to ``unit`` (the block): 500 runs in blocks of 256 give
-    one chunk of 512."""
-    n_chunks = -(-runs // max(largest, unit))
-    per = -(-runs // n_chunks)
-    return -(-per // unit) * unit
-
-
-_BLOCKS: dict = {}
-
-
-def _block_size(system, options, devices, key) -> int:
-    """Runs of the compiled block of a study: ``8 x devices x 2^k``, the largest that
-    stays within :data:`DEFAULT_CHUNK` runs, within :data:`CPU_BLOCK_ENTRIES` state entries
-    per device on the CPU, and within the memory (:func:`estimate_resources`). Chosen once
-    per program ``key`` in the process (a later change of the free memory does not
-    recompile), and independent of the run count."""
-    if key in _BLOCKS:
-        return _BLOCKS[key]
-    nd = len(devices)
-    per_device = DEFAULT_CHUNK
-    if devices[0].platform == "cpu":
-        per_device = max(SIMD_PAD, CPU_BLOCK_ENTRIES // state_size(system))
-    block = SIMD_PAD * nd
-    while (
-        2 * block <= max(DEFAULT_CHUNK, SIMD_PAD * nd)
-        and 2 * block <= per_device * nd
-        and not estimate_resources(
-            system, options, runs=2 * block, chunk=2 * block, devices=nd
-        ).problems()
-    ):
-        block *= 2
-    if len(_BLOCKS) > 64:
-        _BLOCKS.clear()
-    _BLOCKS[key] = block
-    return block
-
-
-def _uncertain_block(system, options, devices, key, chunk: int) -> int:
-    """Runs of the fixed-step kernel's compiled block (:mod:`formjax.uncertainty`): the
-    smallest ``8 x devices x 2^k`` that holds ``chunk``, at most the batched engine's block
-    for these sizes and devices (:func:`_block_size`). The sizes form a fixed set, so
-    studies of other run counts and seeds reuse a handful of programs, and a small study
-    pads at most to twice its runs (each padded run costs a whole fixed-step run)."""
-    largest = _block_size(system, options, devices, (*key, "fixed-step"))
-    block = SIMD_PAD * len(devices)
-    while block < min(int(chunk), largest):
-        block *= 2
-    return min(block, largest)
-
-
-_WARNED_DEVICES = False
-
-
-def _warn_single_cpu_device(devices) -> None:
-    """Warn once when a multi-core CPU runs on one XLA device (JAX's default).
-
-    JAX fixes the number of CPU devices when it initialises its backend, which has
-    happened by the time a study runs (the params are arrays), so the library cannot
-    change it; the user's script can, first thing.
-    """
-    global _WARNED_DEVICES
-    cores = os.cpu_count() or 1
-    if _WARNED_DEVICES or len(devices) > 1 or devices[0].platform != "cpu" or cores < 2:
-        return
-    _WARNED_DEVICES = True
-    warnings.warn(
-        f"run_study uses 1 XLA CPU device but this machine has {cores} cores; to use them "
-        f"all, put `jax.config.update('jax_num_cpu_devices', {cores})` at the top of the "
-        "script, before any JAX computation (the CLI's --devices does this)",
-        stacklevel=4,
-    )
-
-
-def _check_positive_int(name, v, maximum: int | None = None):
-    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
-        raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
-    if maximum is not None and v > maximum:
-        raise ValueError(f"`{name}` = {v} is out of range: it must be in 1 .. {maximum}")
-    return int(v)
-
-
-def chunk_runner(
-    system: FormationSystem,
-    options: EngineOptions,
-    initial: InitialConditions,
-    chunk: int,
-    devices: Sequence[Any] | None = None,
-    *,
-    on_block: Callable[[int, int], None] | None = None,
-    max_reports: int | None = None,
-) -> Callable:
-    """A jitted ``f(params, key, start) -> (RawMetrics, extra)`` for runs ``start ..
-    start + chunk - 1``; ``start`` is the first run id as a ``(hi, lo)`` uint32 pair
-    (:func:`_start`). ``on_block`` and ``max_reports`` are the engine's progress hook
-    (:class:`BatchEngine`).
-
-    Sampling happens inside the program (:func:`run_key` per run; with ``initial.graphs``
-    every run also draws its own digraph from the key stream ``GRAPH_STREAM`` and
-    Assumption 4 is checked for it). With several devices the chunk is split evenly over
-    them with ``jax.shard_map``; every device runs the same kernel, whose per-run results do
-    not depend on the block size, so they are those of one device. ``extra`` holds the
-    sampled columns: ``disturbance_amplitude`` (max_i ||w_i(0)||) and, with per-run graphs,
-    ``graph_ok`` (Assumption 4 holds) and ``graph_edges``.
-    """
-    engine = BatchEngine(system, options, on_block=on_block, max_reports=max_reports)
-    devices = list(devices) if devices is not None else [jax.local_devices()[0]]
-    nd = len(devices)
-    if chunk % (nd * SIMD_PAD):
-        raise ValueError(
-            f"`chunk` = {chunk} must be a multiple of {nd * SIMD_PAD} (8 runs x {nd} devices)"
-        )
-    graphs = getattr(initial, "graphs", None)
-
-    def local(params, key, idx):
-        states, adj, extra = sample_runs(system, initial, key, idx)
-        Y0 = jax.vmap(lambda y: flatten_state(system, y))(states).T
-        raw = engine.run(params, Y0, adj)
-        if graphs is not None:
-            raw = raw._replace(finite=raw.finite & extra["graph_ok"])
-        return raw, extra
-
-    return over_runs(local, chunk, devices)
-
-
-_RUNNER_CACHE: dict = {}
-
-
-class _BlockRelay:
-    """The progress hook compiled into in-process chunk programs: forwards the engine's
-    ``(blocks_done, blocks_total)`` to whatever ``target`` the running study set (none: the
-    call does nothing), so one compiled program serves every study that shows progress."""
-
-    def __init__(self):
-        self.target: Callable[[float], None] | None = None
-
-    def __call__(self, done: int, total: int) -> None:
-        target = self.target
-        if target is not None:
-            target(done / total)
-
-
-_RELAY = _BlockRelay()
-
-
-def _compiled_runner(system, options, initial, block, devices, params, relay=False, key=None):
-    """The program of one ``block`` of runs, compiled once per (:func:`program_key`,
-    block, relay) in the process.
-
-    ``relay``: the program reports each envelope block to :data:`_RELAY` (a host callback;
-    only studies with a progress callback ask for it, because JAX's persistent compilation
-    cache does not serve programs with host callbacks). Returns ``(compiled,
-    compile_seconds)``; the seconds are 0 on a cache hit.
-    """
-    if key is None:
-        key = program_key(system, options, initial, params, devices)
-    full = (key, int(block), bool(relay))
-    hit = _RUNNER_CACHE.get(full)
-    if hit is not None:
-        return hit, 0.0
-    t0 = time.perf_counter()
-    hook = dict(on_block=_RELAY, max_reports=REPORTS_PER_CHUNK) if relay else {}
-    fn = chunk_runner(system, options, initial, block, devices, **hook)
-    compiled = fn.lower(params, jax.random.PRNGKey(0), _start(0)).compile()
-    dt = time.perf_counter() - t0
-    if len(_RUNNER_CACHE) > 16:
-        _RUNNER_CACHE.clear()
-    _RUNNER_CACHE[full] = compiled
-    return compiled, dt
-
-
-# --------------------------------------------------------------------------------------
-# resource guards
-# --------------------------------------------------------------------------------------
-
-# A rough cost model for the time estimate only (never for a refusal): seconds per state
-# element and RK4 step on one device, a conservative figure for a current CPU core.
-_SECONDS_PER_ELEMENT_STEP = 1.5e-8
-
-
-@dataclasses.dataclass(frozen=True)
-class ResourceEstimate:
-    """What a study will need, estimated before anything is allocated.
-
-    Attributes:
-        chunk_bytes: working memory of one compiled chunk (states, RK4 stages, outputs).
-        table_bytes: memory to hold, concatenate and summarise the per-run table.
-        disk_bytes: size of the Parquet chunks (``out`` only; 0 otherwise).
-        memory_limit: memory a study may use (:func:`formjax._size.memory_budget`, half
-            the memory available now); disk_limit: free space under ``out`` or None.
-        seconds_per_chunk, seconds_total: rough times from a cost model (not refused on).
-        integrator_bytes: the exponential kernel's per-study tables and their temporaries
-            (:func:`formjax.engine.exp_table_bytes`; 0 for RK4 or while dt is automatic)
-            plus the compiler's working memory.
-        process_bytes: what this process holds already (resident now).
-    """
-
-    chunk_bytes: int
-    table_bytes: int
-    disk_bytes: int
-    memory_limit: int
-    disk_limit: int | None
-    seconds_per_chunk: float
-    seconds_total: float
-    integrator_bytes: int = 0
-    process_bytes: int = 0
-
-    @property
-    def peak_bytes(self) -> int:
-        """The estimated peak resident memory of the process running the study."""
-        return self.process_bytes + self.chunk_bytes + self.table_bytes + self.integrator_bytes
-
-    def problems(self) -> list[str]:
-        """One line per estimate that exceeds its limit."""
-        out = []
-        gib = 2.0**30
-        need = self.chunk_bytes + self.table_bytes + self.integrator_bytes
-        if need > self.memory_limit:
-            out.append(
-                f"needs about {need / gib:,.2f} GiB of memory (chunk working set "
-                f"{self.chunk_bytes / gib:,.2f} GiB + per-run table {self.table_bytes / gib:,.2f}"
-                f" GiB + integrator tables and compiler {self.integrator_bytes / gib:,.2f} GiB)"
-                f" but {self.memory_limit / gib:,.1f} GiB are available (half the memory free "
-                "now)"
-            )
-        if self.disk_limit is not None and self.disk_bytes > self.disk_limit:
-            out.append(
-                f"needs about {self.disk_bytes / gib:,.1f} GiB of disk under `out` but "
-                f"{self.disk_limit / gib:,.1f} GiB are free"
-            )
-        return out
-
-
-_memory_available = memory_budget
-
-
-def estimate_resources(
-    system: FormationSystem,
-    options: EngineOptions,
-    *,
-    runs: int,
-    chunk: int,
-    devices: int = 1,
-    out: str | os.PathLike | None = None,
-) -> ResourceEstimate:
-    """Memory, disk and time a study needs, from sizes only (nothing compiled or allocated).
-
-    The chunk's working set counts the stacked state ``D = n + N n + 2 N s`` per run about
-    24 times (RK4 stages, the linear form's temporaries, the running metrics) plus the
-    envelope blocks and the optional ``||e||`` record; the table counts one 8-byte value
-    per column and run, three times (read, concatenated, sorted for the percentiles). With
-    a resolved dt and the exponential integrator, its per-study tables, which grow with
-    ``horizon / dt`` (:func:`formjax.engine.exp_table_bytes`), and the compiler's working
-    memory are counted too; with dt automatic the step choice checks them per candidate.
-    """
-    N, n, _, s = system.dims
-    D = n + N * n + 2 * N * s
-    n_blocks = max(1, round(options.horizon / options.envelope_dt))
-    per_run = 24 * D + n_blocks + 2 * N + 32
-    if options.record_error_norm:
-        per_run += options.n_obs + 1
-    chunk_bytes = 8 * per_run * int(chunk)
-    n_cols = 14 + N + (options.soft_temperature is not None)
-    table_bytes = 3 * 8 * n_cols * int(runs)
-    disk_bytes, disk_limit = 0, None
-    if out is not None:
-        disk_bytes = 8 * n_cols * int(runs)
-        probe = os.path.abspath(os.fspath(out))
-        while not os.path.exists(probe):
-            probe = os.path.dirname(probe)
-        disk_limit = shutil.disk_usage(probe).free
-    # with dt still automatic the step is at most obs_dt: the time is then a lower bound
-    steps = options.horizon / (options.obs_dt if options.dt is None else options.dt)
-    per_chunk = steps * D * int(chunk) * _SECONDS_PER_ELEMENT_STEP / max(1, int(devices))
-    n_chunks = -(-int(runs) // int(chunk))
-    integ = exp_table_bytes(system, options) if options.dt is not None else 0
-    return ResourceEstimate(
-        chunk_bytes=chunk_bytes,
-        table_bytes=table_bytes,
-        disk_bytes=disk_bytes,
-        memory_limit=_memory_available(),
-        disk_limit=disk_limit,
-        seconds_per_chunk=per_chunk,
-        seconds_total=per_chunk * n_chunks,
-        integrator_bytes=integ + COMPILE_BYTES,
-        process_bytes=process_rss(),
-    )
-
-
-def _guard(est: ResourceEstimate, allow_large: bool) -> None:
-    problems = est.problems()
-    if problems and not allow_large:
-        raise ResourceError(
-            "the study does not fit this machine: "
-            + "; ".join(problems)
-            + f" (estimated {est.seconds_total / 3600:,.3g} h of compute); lower `runs` or "
-            "`chunk`, or pass allow_large=True (--allow-large) to try anyway"
-        )
-
-
-# --------------------------------------------------------------------------------------
-# the one chunked loop
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Spec:
-    """Everything one chunk needs: shipped as is to a cluster worker. ``block``: runs of
-    the compiled program (a chunk is integrated as blocks, the last one padded)."""
-
-    system: FormationSystem
-    params: Params
-    options: EngineOptions
-    initial: InitialConditions
-    chunk: int
-    seed: int
-    uncertainty: Any = None
-    block: int | None = None
-    scenario: tuple[str, str] | None = None  # (system_key, initial's fingerprint)
-    # a time-invariant uncertain study run by the batched engine: it reports the columns
-    # of the fixed-step kernel: whether the user's initial conditions drew graphs, the
-    # per-run draws and the seed (time_invariant_columns)
-    uncertain_columns_of: tuple | None = None
-    # adaptive gains (params an AdaptiveParams): how formjax.adaptive_engine integrates
-    adaptive: AdaptiveIntegration | None = None
-
-    def compute(
-        self, first: int, n: int, devices: Sequence[Any], relay: bool = False
-    ) -> tuple[dict, float]:
-        """Columns of runs ``first .. first + n - 1`` and the compile seconds it took;
-        ``relay``: the program reports its blocks to the progress relay."""
-        if self.adaptive is not None:  # the adaptive kernel of formjax.adaptive_engine
-            spec = (self.system, self.params, self.options, self.initial, self.adaptive)
-            hook = _RELAY if relay else None
-            return adaptive_columns(*spec, self.seed, first, n, devices, self.block, hook)
-        params = jax.tree_util.tree_map(jnp.asarray, self.params)
-        pkey = program_key(self.system, self.options, self.initial, params, devices, self.scenario)
-        key = jax.random.PRNGKey(self.seed)
-        if self.uncertainty is not None:  # the fixed-step kernel of formjax.uncertainty
-            block = self.block or _uncertain_block(
-                self.system, self.options, devices, pkey, self.chunk
-            )
-            program, values, compile_s = block_program(
-                self.system,
-                self.options,
-                self.initial,
-                self.uncertainty,
-                block,
-                params,
-                devices=devices,
-                scenario=self.scenario,
-            )
-
-            def run_block(b0):
-                return program(params, values, key, _start(b0))
-
-            relay = False  # the fixed-step kernel reports nothing within a block
-        else:
-            block = self.block or _block_size(self.system, self.options, devices, pkey)
-            program, compile_s = _compiled_runner(
-                self.system, self.options, self.initial, block, devices, params, relay, pkey
-            )
-
-            def run_block(b0):
-                return program(params, key, _start(b0))
-
-        starts = range(first, first + n, block)
-        outer = _RELAY.target
-        outs = []
-        for j, b0 in enumerate(starts):
-            if relay and outer is not None:  # the block's share of the chunk's progress
-                _RELAY.target = lambda f, j=j: outer((j + f) / len(starts))
-            outs.append(run_block(b0))
-            if relay and outer is not None:
-                jax.block_until_ready(outs[-1])  # its reports have fired
-                _RELAY.target = outer
-        parts = [
-            chunk_columns(raw, extra, self.options, b0, min(block, first + n - b0))
-            for (raw, extra), b0 in zip(outs, starts, strict=True)
-        ]
-        cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        if self.uncertain_columns_of is not None:
-            cols = time_invariant_columns(cols, self.params, *self.uncertain_columns_of)
-        return cols, compile_s
-
-
-def _execute(
-    spec: _Spec,
-    tasks: Sequence[tuple[int, int]],
-    sink: Callable[[dict], None],
-    *,
-    devices: Sequence[Any],
-    cluster=None,
-    progress: Callable[[int, int, float], None] | None = None,
-    done: int = 0,
-    total: int | None = None,
-) -> dict:
-    """Compute ``tasks`` (``(first, n)`` pieces) and hand each chunk's columns to ``sink``.
-
-    In this process (``cluster=None``) the chunks run in order on ``devices``; on a Dask
-    cluster each chunk is a task (:func:`formjax.cluster.map_chunks`), and the columns come
-    back here in completion order. Returns timing: wall and compile seconds, runs computed.
-    """
-    total = sum(n for _, n in tasks) + done if total is None else total
-    t0 = time.perf_counter()
-    compile_s = 0.0
-    computed = 0
-    if cluster is None:
-        relay = progress is not None
-        results: Iterable = (spec.compute(first, n, devices, relay) for first, n in tasks)
-        if progress is not None:  # within a chunk: the engine reports each envelope block
-            sizes = iter([n for _, n in tasks])
-            results = _within_chunks(results, sizes, progress, lambda: done + computed, total, t0)
-    else:
-        results = map_chunks(cluster, spec, tasks)
-    for cols, c_s in results:
-        compile_s = max(compile_s, c_s) if cluster is not None else compile_s + c_s
-        sink(cols)
-        computed += cols["run"].size
-        if progress is not None:
-            progress(done + computed, total, time.perf_counter() - t0)
-    return {"wall_s": time.perf_counter() - t0, "compile_s": compile_s, "computed": computed}
-
-
-def _within_chunks(results, sizes, progress, done_before, total, t0):
-    """``results`` with the engine's block reports turned into ``progress`` calls."""
-    for n in sizes:
-
-        def partial(fraction, n=n):
-            progress(done_before() + int(fraction * n), total, time.perf_counter() - t0)
-
-        _RELAY.target = partial
-        try:
-            item = next(results)
-        finally:
-            _RELAY.target = None
-        yield item
-
-
-def _device_list(devices) -> list:
-    if devices is None:
-        dev_list = list(jax.local_devices())
-        _warn_single_cpu_device(dev_list)
-        return dev_list
-    if isinstance(devices, int | np.integer) and not isinstance(devices, bool):
-        local = jax.local_devices()
-        if not 1 <= devices <= len(local):
-            raise ValueError(
-                f"`devices` = {devices} but {len(local)} local device(s) exist; on the CPU set "
-                "jax.config.update('jax_num_cpu_devices', N) before JAX starts "
-                "(the CLI's --devices does)"
-            )
-        return local[: int(devices)]
-    return list(devices)
-
-
-def _round_chunk(chunk: int | None, n_devices: int, runs: int) -> int:
-    """``chunk`` rounded up to 8 x devices and never above the runs so rounded (a 16-run
-    study does not integrate a 2,048-run chunk); None: sized from the runs
-    (:func:`_chunk_size`)."""
-    unit = SIMD_PAD * n_devices
-    if chunk is None:
-        return _chunk_size(runs, unit)
-    return -(-min(int(chunk), int(runs)) // unit) * unit
-
-
-def _chunk_and_block(
-    system, options, initial, params, devices, chunk, runs, scenario=None
-) -> tuple:
-    """``(chunk, block)`` of a study: the block from :func:`_block_size` (an explicit
-    ``chunk``, rounded up to 8 x devices, caps it); the default chunk is a multiple of the
-    block sized from the runs (:func:`_chunk_size`)."""
-    unit = SIMD_PAD * len(devices)
-    params = jax.tree_util.tree_map(jnp.asarray, params)
-    key = program_key(system, options, initial, params, devices, scenario)
-    block = _block_size(system, options, devices, key)
-    if chunk is None:
-        return _chunk_size(runs, block), block
-    chunk = -(-int(chunk) // unit) * unit
-    return chunk, min(block, chunk)
 
 
 def study_columns(system: FormationSystem, params: Params, *, runs: int, **study) -> dict:
@@ -865,6 +369,14 @@ class StudyResult:
 
         cb = self.summary.get("certified_bound") if certified_bound is None else certified_bound
         return plot_bound_distribution(self.metrics, certified_bound=cb, ax=ax)
+
+
+def _check_positive_int(name, v, maximum: int | None = None):
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
+        raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
+    if maximum is not None and v > maximum:
+        raise ValueError(f"`{name}` = {v} is out of range: it must be in 1 .. {maximum}")
+    return int(v)
 
 
 def run_study(
@@ -1215,166 +727,3 @@ def _traces(system, params, options, initial, seed, n):
     (:func:`formjax.engine.error_traces`), already compiled when the step was checked."""
     en = error_traces(system, params, options, initial=initial, seed=seed, n=n)
     return np.arange(en.shape[0]) * options.obs_dt, en
-
-
-# --------------------------------------------------------------------------------------
-# sweeps
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class SweepResult:
-    """A grid study: ``stats[name]`` has the grid's shape.
-
-    Attributes:
-        names: the grid's axis names.
-        values: their value arrays (one per axis).
-        stats: ``p5, p50, p95, max, mean`` of the ultimate bound (NaN where every run
-            failed) and ``failures`` on the grid; ``excluded`` counts every run left out
-            of the statistics (failed, growing, leader lost).
-        runs: runs per grid point (the same runs at every point).
-    """
-
-    names: tuple[str, ...]
-    values: tuple[np.ndarray, ...]
-    stats: dict[str, np.ndarray]
-    runs: int = 0
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        """Shape of the grid."""
-        return tuple(len(v) for v in self.values)
-
-    @property
-    def median(self) -> np.ndarray:
-        """Median ultimate bound at each grid point."""
-        return self.stats["p50"]
-
-    @property
-    def failures(self) -> np.ndarray:
-        """Failed runs at each grid point."""
-        return self.stats["failures"]
-
-    def argmin(self, stat: str = "p50") -> dict[str, Any]:
-        """The grid point with the smallest statistic, as ``{name: value}``."""
-        ix = np.unravel_index(np.nanargmin(self.stats[stat]), self.shape)
-        return {k: v[i] for k, v, i in zip(self.names, self.values, ix, strict=True)}
-
-    def plot(self, **kw):
-        """The bound against the grid (:func:`formjax.plotting.plot_sweep`)."""
-        from .plotting.montecarlo import plot_sweep
-
-        return plot_sweep(self, **kw)
-
-
-def _grid_points(params, grid):
-    """``(names, values, points)``: ``points`` maps a grid index to its Params."""
-    if callable(params) and not hasattr(params, "_fields"):
-        if not isinstance(grid, dict) or not grid:
-            raise ValueError("with a callable, `grid` must be {name: values} (one or more)")
-        names = tuple(grid)
-        values = tuple(np.asarray(grid[k]) for k in names)
-
-        def point(ix):
-            return params(**{k: v[i] for k, v, i in zip(names, values, ix, strict=True)})
-
-        return names, values, point
-    if not hasattr(params, "_fields"):
-        raise TypeError(
-            f"`params` must be Params or a callable returning Params, got {type(params).__name__}"
-        )
-    if grid is None:
-        leaves = jax.tree_util.tree_leaves(params)
-        sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
-        if len(sizes) != 1 or None in sizes:
-            raise ValueError(
-                "a Params grid needs every leaf with the same leading grid axis, got leading "
-                f"sizes {sorted(map(str, sizes))}; or pass grid={{field: values}} or a callable"
-            )
-        size = sizes.pop()
-        return (
-            ("point",),
-            (np.arange(size),),
-            lambda ix: jax.tree_util.tree_map(lambda x: x[ix[0]], params),
-        )
-    if not isinstance(grid, dict) or not grid:
-        raise ValueError(f"`grid` must be {{name: values}} with one or more names, got {grid!r}")
-    for k in grid:
-        if k not in params._fields:
-            raise ValueError(
-                f"`grid` names {k!r}, which is not a field of Params {params._fields}; for "
-                "anything else pass a callable, e.g. sweep(system, lambda s: "
-                "params._replace(S_true=s * S), {'s': values}, ...)"
-            )
-    names = tuple(grid)
-    values = tuple(np.asarray(grid[k], float) for k in names)
-
-    def point(ix):
-        return params._replace(
-            **{k: np.float64(v[i]) for k, v, i in zip(names, values, ix, strict=True)}
-        )
-
-    return names, values, point
-
-
-def sweep(
-    system: FormationSystem,
-    params: Params | Callable[..., Params],
-    grid: dict[str, Sequence[Any]] | None = None,
-    *,
-    runs: int,
-    seed: int = 0,
-    initial: InitialConditions | None = None,
-    options: EngineOptions | None = None,
-    chunk: int | None = None,
-) -> SweepResult:
-    """The same study over a grid of scenarios.
-
-    Every grid point reuses one compiled chunk program (the parameters are traced) and
-    the same runs (same seed), so differences between points are the parameter's effect.
-    dt is resolved once for the stiffest grid point.
-
-    Args:
-        params: one of
-            - a callable returning Params, with ``grid = {name: values}`` (the product of the
-              axes is swept; the callable gets the names as keywords);
-            - Params with ``grid = {field: values}`` for scalar fields of Params
-              (e.g. ``{"gamma": [...], "c": [...]}``);
-            - Params whose every leaf has a leading grid axis, with ``grid=None``.
-        runs, seed, initial, options, chunk: as in :func:`run_study`.
-
-    Example:
-        >>> S = ex.system.S  # doctest: +SKIP
-        >>> sweep(ex.system, lambda k: ex.params._replace(S_true=k * S),
-        ...       {"k": [0.5, 1, 2]}, runs=64)  # doctest: +SKIP
-    """
-    runs = _check_positive_int("runs", runs, MAX_RUN_ID)
-    names, values, point = _grid_points(params, grid)
-    shape = tuple(len(v) for v in values)
-    indices = list(np.ndindex(*shape))
-    pts = {ix: jax.tree_util.tree_map(jnp.asarray, point(ix)) for ix in indices}
-    base = EngineOptions() if options is None else options
-    if base.dt is None:
-        base = dataclasses.replace(base, dt=min(base.resolve(system, p).dt for p in pts.values()))
-    stats = {k: np.full(shape, np.nan) for k in ("p5", "p50", "p95", "max", "mean")}
-    stats["failures"] = np.zeros(shape, int)
-    stats["excluded"] = np.zeros(shape, int)
-    for ix, p in pts.items():
-        cols = study_columns(
-            system,
-            p,
-            runs=runs,
-            seed=seed,
-            initial=initial,
-            options=base,
-            chunk=chunk,
-        )
-        ub, fail = cols["ultimate_bound"], cols["failed"]
-        stats["failures"][ix] = int(fail.sum())
-        keep = included_runs(cols)
-        stats["excluded"][ix] = int((~keep).sum())
-        good = ub[keep]
-        if good.size:
-            stats["p5"][ix], stats["p50"][ix], stats["p95"][ix] = np.percentile(good, [5, 50, 95])
-            stats["max"][ix], stats["mean"][ix] = good.max(), good.mean()
-    return SweepResult(names=names, values=values, stats=stats, runs=runs)

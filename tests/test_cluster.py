@@ -73,7 +73,7 @@ jax.config.update("jax_num_cpu_devices", 2)
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 import formjax
-import formjax.montecarlo as mc
+import formjax.chunks as chunks
 from formjax.engine import EngineOptions
 from formjax.montecarlo import run_study
 ex = formjax.paper_example()
@@ -81,7 +81,7 @@ SHORT = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 assert len(jax.local_devices()) == 2
 kw = dict(runs=int(sys.argv[2]), seed=5, options=SHORT)
 run_study(ex.system, ex.params, out=sys.argv[1] + "/one", chunk=264, devices=1, **kw)
-mc.CPU_BLOCK_ENTRIES = 1 << 20
+chunks.CPU_BLOCK_ENTRIES = 1 << 20
 r = run_study(ex.system, ex.params, chunk=2 * kw["runs"], devices=2, **kw)
 assert (r.summary["timing"]["chunk"], r.summary["timing"]["block"]) == (2 * kw["runs"], 2048)
 np.savez(sys.argv[1] + "/two_devices.npz", **r.metrics)

@@ -106,20 +106,20 @@ def test_network_kernel_blocks_reproduce_the_vector_field(key):
 def test_every_run_its_own_digraph_matches_diffrax(monkeypatch):
     """1,000 runs, each with its own random digraph on N = 16 followers: one compiled chunk
     program for every chunk, and runs match a diffrax solve of the same graph and state."""
-    from formjax import montecarlo
+    from formjax import chunks
 
     system = _system(16)
     params = _params(system)
     initial = InitialConditions(graphs=RandomDigraph(16, mean_in_degree=3.0))
     opts = EngineOptions(horizon=2.0, tail=1.0, dt=0.01, check_dt=False)
     built = []
-    runner = montecarlo.chunk_runner
+    runner = chunks.chunk_runner
 
     def counted(*args, **kwargs):
         built.append(args[3])  # the chunk size of each program built
         return runner(*args, **kwargs)
 
-    monkeypatch.setattr(montecarlo, "chunk_runner", counted)
+    monkeypatch.setattr(chunks, "chunk_runner", counted)
     res = run_study(system, params, runs=1000, seed=5, initial=initial, options=opts, chunk=256)
     assert res.options.integrator == "rk4" and res.summary["timing"]["chunk"] == 256
     # four chunks in blocks of one size: one program built and compiled

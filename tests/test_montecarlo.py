@@ -16,7 +16,8 @@ import pytest
 import formjax
 from formjax.engine import BatchEngine, EngineOptions, flatten_state
 from formjax.metrics import finalize
-from formjax.montecarlo import load_study, run_study, summarize, sweep
+from formjax.montecarlo import load_study, run_study, summarize
+from formjax.sweeps import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # an explicit, unchecked step: these tests are about the loop and the store, not accuracy
@@ -76,11 +77,11 @@ def test_odd_run_counts_in_padded_blocks_reuse_one_program(paper, reference, mon
     """A chunk is integrated as blocks of one compiled size, the last one padded: 37 and
     21 runs (other seeds, an equal system built again) reuse the reference's program of
     16-run blocks, compile nothing and give the reference's runs bit for bit."""
+    import formjax.chunks as chunks
     import formjax.engine as fe
-    import formjax.montecarlo as mc
 
-    monkeypatch.setattr(mc, "_BLOCKS", {})  # the block size is chosen again ...
-    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))  # ... as 16
+    monkeypatch.setattr(chunks, "_BLOCKS", {})  # the block size is chosen again ...
+    monkeypatch.setattr(chunks, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))  # ... as 16
     odd = run_study(paper.system, paper.params, runs=37, seed=3, options=SHORT)
     t = odd.summary["timing"]
     assert (t["chunk"], t["block"], t["compile_s"]) == (48, 16, 0.0)  # 3 blocks, 11 padded
@@ -113,11 +114,11 @@ def test_progress_moves_within_a_chunk(paper, reference, monkeypatch):
     """The bar moves while a chunk computes (the engine reports each envelope block of
     each compiled block: here one chunk of three 16-run blocks), and the runs are those
     of the study without a progress callback."""
+    import formjax.chunks as chunks
     import formjax.engine as fe
-    import formjax.montecarlo as mc
 
-    monkeypatch.setattr(mc, "_BLOCKS", {})
-    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))
+    monkeypatch.setattr(chunks, "_BLOCKS", {})
+    monkeypatch.setattr(chunks, "CPU_BLOCK_ENTRIES", 16 * fe.state_size(paper.system))
     calls = []
     res = run_study(
         paper.system,

@@ -109,11 +109,12 @@ def test_exp_tables_grow_with_horizon_over_step(paper):
 
 
 def test_study_whose_tables_do_not_fit_is_refused_before_compiling(paper, monkeypatch):
-    import formjax.montecarlo as mc
+    import formjax.chunks as chunks
+    import formjax.resources as resources
     from formjax.engine import EngineOptions
 
-    monkeypatch.setattr(mc, "_memory_available", lambda: 300 * 2**20)
-    monkeypatch.setattr(mc, "chunk_runner", lambda *a, **k: pytest.fail("compiled"))
+    monkeypatch.setattr(resources, "_memory_available", lambda: 300 * 2**20)
+    monkeypatch.setattr(chunks, "chunk_runner", lambda *a, **k: pytest.fail("compiled"))
     opts = EngineOptions(horizon=60.0, tail=20.0, dt=0.05 / 64, check_dt=False)
     with pytest.raises(fj.ResourceError, match=r"integrator tables and compiler \d+\.\d\d GiB"):
         fj.run_study(paper.system, paper.params, runs=16, options=opts)
@@ -137,22 +138,22 @@ def test_step_choice_refuses_a_candidate_whose_tables_do_not_fit(paper, monkeypa
 def test_compiled_block_is_bounded_and_independent_of_the_runs(paper, monkeypatch):
     """`--runs 16` with the CLI's default --chunk 2048 compiles one block of the scenario's
     size (a few hundred runs of the paper's 26 states on the CPU), not 2,048 runs."""
-    import formjax.montecarlo as mc
+    import formjax.chunks as chunks
     from formjax.engine import EngineOptions, state_size
 
-    assert mc._chunk_size(500, 256) == 512 and mc._chunk_size(10_000, 256) == 2048
-    assert mc._chunk_size(20, 8) == 24 and mc._chunk_size(5000, 8) == 1672
+    assert chunks._chunk_size(500, 256) == 512 and chunks._chunk_size(10_000, 256) == 2048
+    assert chunks._chunk_size(20, 8) == 24 and chunks._chunk_size(5000, 8) == 1672
     opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
     dev = jax.local_devices()[:1]
     blocks = {
-        mc._chunk_and_block(paper.system, opts, fj.InitialConditions(), paper.params, dev, c, r)
+        chunks._chunk_and_block(paper.system, opts, fj.InitialConditions(), paper.params, dev, c, r)
         for c, r in [(None, 16), (None, 1000), (None, 10_000), (2048, 16), (2048, 5000)]
     }
     (block,) = {b for _, b in blocks}  # one compiled size whatever the runs and chunk
-    per_device = mc.CPU_BLOCK_ENTRIES // state_size(paper.system)
+    per_device = chunks.CPU_BLOCK_ENTRIES // state_size(paper.system)
     assert block % 8 == 0 and per_device / 2 < block <= per_device
     # an explicit chunk below the block caps it (rounded up to 8 x devices)
-    assert mc._chunk_and_block(
+    assert chunks._chunk_and_block(
         paper.system, opts, fj.InitialConditions(), paper.params, dev, 20, 100
     ) == (24, 24)
     built = []
@@ -164,7 +165,7 @@ def test_compiled_block_is_bounded_and_independent_of_the_runs(paper, monkeypatc
         built.append(chunk)
         raise Stop
 
-    monkeypatch.setattr(mc, "_compiled_runner", record)
+    monkeypatch.setattr(chunks, "_compiled_runner", record)
     opts = EngineOptions(horizon=1.0, tail=0.5, dt=0.25, check_dt=False)
     with pytest.raises(Stop):
         fj.run_study(paper.system, paper.params, runs=16, chunk=2048, options=opts, devices=1)

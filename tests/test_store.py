@@ -204,13 +204,13 @@ def reference_initial():
 def test_guards_refuse_oversize_quickly(tmp_path, capsys, monkeypatch, argv):
     """Refused before any program is built or run (no compiled chunk, no step pilot), and
     without allocating the study's arrays."""
-    from formjax import engine, montecarlo
+    from formjax import chunks, engine
     from formjax.cli import main
 
     def forbidden(*a, **k):
         raise AssertionError("a refused study built or ran a program")
 
-    for mod, name in [(montecarlo, "chunk_runner"), (montecarlo, "_compiled_runner")]:
+    for mod, name in [(chunks, "chunk_runner"), (chunks, "_compiled_runner")]:
         monkeypatch.setattr(mod, name, forbidden)
     monkeypatch.setattr(engine, "_pilot", forbidden)
     out = tmp_path / "big"

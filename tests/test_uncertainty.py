@@ -361,16 +361,16 @@ def test_uncertain_runs_do_not_depend_on_devices_or_blocks(paper, tmp_path, monk
     import subprocess
     import sys
 
+    import formjax.chunks as chunks
     import formjax.engine as fe
-    import formjax.montecarlo as mc
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = tmp_path / "two.npz"
     env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
     two = subprocess.Popen([sys.executable, "-c", TWO_DEVICES, str(out)], env=env)
 
-    monkeypatch.setattr(mc, "_BLOCKS", {})  # the largest block is chosen again ...
-    monkeypatch.setattr(mc, "CPU_BLOCK_ENTRIES", 8 * fe.state_size(paper.system))  # ... as 8
+    monkeypatch.setattr(chunks, "_BLOCKS", {})  # the largest block is chosen again ...
+    monkeypatch.setattr(chunks, "CPU_BLOCK_ENTRIES", 8 * fe.state_size(paper.system))  # ... as 8
 
     def run(**kw):
         kw = dict(dict(runs=256, seed=7), **kw)

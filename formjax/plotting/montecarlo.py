@@ -164,7 +164,7 @@ def plot_bound_vs_amplitude(metrics, *, ax=None):
 
 
 def plot_sweep(result, *, ax=None, certified=None):
-    """Ultimate bound against the swept parameter(s) of a :class:`~formjax.montecarlo.SweepResult`.
+    """Ultimate bound against the swept parameter(s) of a :class:`~formjax.sweeps.SweepResult`.
 
     One parameter: median with the 5-95 % band and the maximum. Two parameters: a
     heat map of the median (log colour scale).

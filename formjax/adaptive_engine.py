@@ -413,14 +413,7 @@ def _metrics(raw: _Raw, options) -> dict[str, np.ndarray]:
                 raw.e_follower[:, b, :, None],
                 raw.observer[:, b, None, None],
                 raw.input_norm[:, b, None, None],
-                horizon=options.horizon,
-                tail=options.tail,
-                obs_dt=options.obs_dt,
-                envelope_dt=options.envelope_dt,
-                settle_rtol=options.settle_rtol,
-                growth_factor=options.growth_factor,
-                tube=options.tube,
-                divergence_bound=options.divergence_bound,
+                **options.metric_keywords(),
             )
         )
     return {key: np.asarray([r[key] for r in rows]) for key in rows[0]}

@@ -538,10 +538,7 @@ class EngineOptions:
         # when the options are resolved (check_max_steps), so that internal copies at
         # other steps (the pilots) are not refused here
         check_grid(
-            horizon=self.horizon,
-            tail=self.tail,
-            obs_dt=self.obs_dt,
-            envelope_dt=self.envelope_dt,
+            **self.grid_keywords(),
             dt=self.dt,
             integrator=self.integrator,
             step=self.step,
@@ -549,6 +546,24 @@ class EngineOptions:
         )
 
     # --- grid ---------------------------------------------------------------------------
+
+    def grid_keywords(self) -> dict:
+        """The observation grid by keyword: ``horizon, tail, obs_dt, envelope_dt``."""
+        return dict(
+            horizon=self.horizon, tail=self.tail, obs_dt=self.obs_dt, envelope_dt=self.envelope_dt
+        )
+
+    def metric_keywords(self) -> dict:
+        """The grid and the metric settings by the keywords of
+        :func:`formjax.metrics.metrics_from_samples` (the NumPy reference of
+        :func:`formjax.metrics.finalize`)."""
+        return dict(
+            self.grid_keywords(),
+            settle_rtol=self.settle_rtol,
+            growth_factor=self.growth_factor,
+            tube=self.tube,
+            divergence_bound=self.divergence_bound,
+        )
 
     @property
     def n_obs(self) -> int:

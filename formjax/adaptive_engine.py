@@ -61,7 +61,7 @@ from .adaptive import (
 from .dynamics import FormationSystem
 from .engine import EngineOptions, StepChoice, StepSizeError, fast_sin, sample_runs
 from .metrics import metrics_from_samples, observation_grid
-from .runge_kutta import Tableau, tableau
+from .runge_kutta import stability_limits, tableau
 from .sampling import _run_ids, _start
 
 __all__ = [
@@ -238,36 +238,6 @@ def _jacobians(system, params, Y0, graphs):
     return jax.lax.map(lambda vg: one(*vg), (Y0, graphs))
 
 
-def _stability_limits(lam, tab: Tableau):
-    """Per row of eigenvalues ``lam (B, M)``: the largest h with ``|R(h lam)| <= 1`` on [0, h].
-
-    Only eigenvalues with Re < 0 count. Along the ray h lam the first exit from the
-    stability region is found on a grid over [0, 2 s / |lambda|_max] (an explicit s-stage
-    method is unstable beyond |z| = 2 s), then refined by bisection inside that cell.
-    """
-    r = tab.stability_coefficients()[::-1]
-    decaying = lam.real < -1e-12
-    radius = np.where(decaying, np.abs(lam), 0.0).max(axis=1)
-    finite = radius > 0
-    top = np.where(finite, 2.0 * tab.b.size / np.where(finite, radius, 1.0), 0.0)
-
-    def stable(h):
-        z = h[:, None] * lam
-        return np.all(~decaying | (np.abs(np.polyval(r, z)) <= 1 + 1e-12), axis=1)
-
-    lo, hi, out = np.zeros_like(top), top.copy(), np.zeros(top.shape, bool)
-    for f in np.linspace(0.0, 1.0, 129)[1:]:
-        bad = ~out & ~stable(f * top)
-        hi = np.where(bad, f * top, hi)
-        out |= bad
-        lo = np.where(out, lo, f * top)
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        ok = stable(mid)
-        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    return np.where(finite, lo, np.inf)
-
-
 def initial_stability_limit(
     system, params: AdaptiveParams, Y0, graphs=None, *, method: str = "dop853"
 ) -> np.ndarray:
@@ -296,7 +266,7 @@ def initial_stability_limit(
     J = J[:B]
     finite = np.all(np.isfinite(J), axis=(1, 2))
     lam = np.linalg.eigvals(np.where(finite[:, None, None], J, 0.0))
-    return np.where(finite, _stability_limits(lam, tab), 0.0)
+    return np.where(finite, stability_limits(lam, tab), 0.0)
 
 
 def _check_method(method):

@@ -12,6 +12,9 @@ program holds the field once, not once per stage, which keeps compile times shor
 
 With an additive noise increment ``g`` (the Wiener term of an SDE), the drift step is split
 around it, ``y+ = step(y + g / 2) + g / 2`` (Strang splitting of the two flows).
+
+:func:`stability_limits` is the largest stable step of a tableau along rays of eigenvalues
+(its stability polynomial, :meth:`Tableau.stability_coefficients`).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RK4", "Tableau", "dop853", "step", "tableau"]
+__all__ = ["RK4", "Tableau", "dop853", "stability_limits", "step", "tableau"]
 
 
 class Tableau(NamedTuple):
@@ -86,6 +89,36 @@ def tableau(method: str) -> Tableau:
     if method == "dop853":
         return dop853()
     raise ValueError(f"`method` must be 'rk4' or 'dop853', got {method!r}")
+
+
+def stability_limits(lam, tab: Tableau):
+    """Per row of eigenvalues ``lam (B, M)``: the largest h with ``|R(h lam)| <= 1`` on [0, h].
+
+    Only eigenvalues with Re < 0 count. Along the ray h lam the first exit from the
+    stability region is found on a grid over [0, 2 s / |lambda|_max] (an explicit s-stage
+    method is unstable beyond |z| = 2 s), then refined by bisection inside that cell.
+    """
+    r = tab.stability_coefficients()[::-1]
+    decaying = lam.real < -1e-12
+    radius = np.where(decaying, np.abs(lam), 0.0).max(axis=1)
+    finite = radius > 0
+    top = np.where(finite, 2.0 * tab.b.size / np.where(finite, radius, 1.0), 0.0)
+
+    def stable(h):
+        z = h[:, None] * lam
+        return np.all(~decaying | (np.abs(np.polyval(r, z)) <= 1 + 1e-12), axis=1)
+
+    lo, hi, out = np.zeros_like(top), top.copy(), np.zeros(top.shape, bool)
+    for f in np.linspace(0.0, 1.0, 129)[1:]:
+        bad = ~out & ~stable(f * top)
+        hi = np.where(bad, f * top, hi)
+        out |= bad
+        lo = np.where(out, lo, f * top)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        ok = stable(mid)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return np.where(finite, lo, np.inf)
 
 
 def _axpy(a, x, y):

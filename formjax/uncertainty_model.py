@@ -165,9 +165,7 @@ class Uncertainty:
     @property
     def parametric(self) -> bool:
         """Whether the plant, the true exosystem or gamma is drawn per run."""
-        return (
-            self.A_scale > 0 or self.B_scale > 0 or self.frequency > 0 or self.gamma is not None
-        )
+        return self.A_scale > 0 or self.B_scale > 0 or self.frequency > 0 or self.gamma is not None
 
     @property
     def time_invariant(self) -> bool:

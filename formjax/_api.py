@@ -75,12 +75,12 @@ from .scenario import Scenario as Scenario
 from .scenario import ScenarioError as ScenarioError
 from .scenario import load_scenario as load_scenario
 from .scenario import scenario_path as scenario_path
+from .scenario_sweeps import sweep_scenario as sweep_scenario
 
 # single-run simulation; statistics of studies; grid sweeps
 from .simulate import Trajectory as Trajectory
 from .simulate import simulate as simulate
 from .statistics import exceedance as exceedance
-from .statistics import sweep_scenario as sweep_scenario
 from .sweeps import SweepResult as SweepResult
 from .sweeps import sweep as sweep
 

@@ -9,13 +9,8 @@ import scipy.stats
 
 import formjax as fj
 from formjax.scenario import paper_scenario_path
-from formjax.statistics import (
-    _same_structure,
-    bootstrap_quantiles,
-    clopper_pearson,
-    exceedance,
-    sweep_scenario,
-)
+from formjax.scenario_sweeps import _same_structure, sweep_scenario
+from formjax.statistics import bootstrap_quantiles, clopper_pearson, exceedance
 
 
 @pytest.mark.parametrize(

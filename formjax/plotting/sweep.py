@@ -1,4 +1,4 @@
-"""Plots of scenario sweeps (:func:`formjax.statistics.sweep_scenario`), one figure per field."""
+"""Plots of scenario sweeps (:func:`formjax.scenario_sweeps.sweep_scenario`): a figure per field."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ def plot_scenario_sweep(table, field: str | None = None, *, ax=None, log_y: bool
     """Quantiles of the ultimate bound against one swept field, with bootstrap intervals.
 
     Args:
-        table: the DataFrame of :func:`~formjax.statistics.sweep_scenario`.
+        table: the DataFrame of :func:`~formjax.scenario_sweeps.sweep_scenario`.
         field: which swept field (default: the only one in ``table``).
         ax: an axis to draw on (a new figure when None); a second y axis shows
             P(bound > threshold) with its Clopper-Pearson interval when the table has it.

@@ -6,12 +6,17 @@ study's columns computed before per-run tables existed (the shared path is uncha
 """
 
 import hashlib
+import json
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
+from test_default_compiler import _default_level_env
 
 import formjax
 from formjax.engine import (
@@ -29,7 +34,8 @@ from formjax.metrics import metrics_from_samples, observation_grid
 from formjax.sampling import InitialConditions, RandomDigraph, graph_key
 
 #: sha256 of the RawMetrics of :func:`_nominal_block` computed by the shared-table kernel
-#: before the per-run path was added (same machine type: XLA:CPU, float64)
+#: before the per-run path was added (XLA:CPU at its default optimisation level, float64;
+#: the suite's own level, tests/conftest.py, moves these bits at round-off)
 NOMINAL_DIGEST = "42887abc75a72f564225d01ebe7ba41fbc2bb32b64c29ad67d57e3a6f8148db9"
 
 
@@ -65,8 +71,30 @@ def _nominal_block(paper):
     return h.hexdigest()
 
 
-def test_nominal_path_is_bitwise_unchanged(paper):
-    assert _nominal_block(paper) == NOMINAL_DIGEST
+def _at_default_level(expression: str):
+    """``expression`` (of this module's names) evaluated in a subprocess compiling at XLA's
+    default optimisation level, returned through JSON."""
+    tests = pathlib.Path(__file__).resolve().parent
+    script = (
+        "import json, sys, jax; jax.config.update('jax_enable_x64', True); "
+        f"sys.path.insert(0, {str(tests)!r}); "
+        "import test_engine_per_run as m; "
+        f"print(json.dumps(eval({expression!r}, vars(m))))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        env=_default_level_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.splitlines()[-1])
+
+
+def test_nominal_path_is_bitwise_unchanged():
+    """At the default compiler level, the one the digest was taken at."""
+    assert _at_default_level("_nominal_block(formjax.paper_example())") == NOMINAL_DIGEST
 
 
 def test_formation_trajectory_solves_the_affine_loop_for_any_graph(paper):
@@ -181,20 +209,32 @@ def test_integrator_choice_and_table_errors(paper):
         eng.run(paper.params, Y0, adj, tables=tb)
 
 
-def test_per_run_blocks_do_not_change_a_run(paper, monkeypatch):
-    """A block of per-run graphs integrated in sub-blocks (three of 8, the last padded)
-    gives every run bitwise as in one block."""
+def _sub_block_mismatches() -> list[str]:
+    """The RawMetrics fields in which a block of 20 per-run graphs integrated in sub-blocks
+    (three of 8, the last padded) differs from one block, bit for bit."""
     import formjax.engine as engine
 
+    paper = formjax.paper_example()
     opts = EngineOptions(horizon=1.0, tail=0.5, warmup=0.5, dt=0.25, integrator="exp")
     eng = BatchEngine(paper.system, opts)
     Y0, adj = _states(paper.system, 20, seed=4), _graphs(20, seed=4)
     whole = jax.jit(eng.run)(paper.params, Y0, adj)
-    monkeypatch.setattr(engine, "PER_RUN_BLOCK", 8)
-    split = jax.jit(eng.run)(paper.params, Y0, adj)
-    for name, a in whole._asdict().items():
-        if a is not None:
-            np.testing.assert_array_equal(getattr(split, name), a, err_msg=name)
+    saved, engine.PER_RUN_BLOCK = engine.PER_RUN_BLOCK, 8
+    try:
+        split = jax.jit(eng.run)(paper.params, Y0, adj)
+    finally:
+        engine.PER_RUN_BLOCK = saved
+    return [
+        name
+        for name, a in whole._asdict().items()
+        if a is not None and not np.array_equal(getattr(split, name), a)
+    ]
+
+
+def test_per_run_blocks_do_not_change_a_run():
+    """Every run bitwise as in one block, at XLA's default level (the one users run; without
+    backend optimisation, the suite's level, a few runs move by one ulp on some CPUs)."""
+    assert _at_default_level("_sub_block_mismatches()") == []
 
 
 def test_per_run_phi_functions_match_scipy(paper):

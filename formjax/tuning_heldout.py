@@ -73,10 +73,13 @@ def evaluate_designs(
 ) -> HeldOutResult:
     """The hard ultimate bound of each design on the same fresh Monte Carlo sample.
 
-    All designs share one compiled engine whose step is the smallest that every design
-    needs (RK4 stability), and the same runs ``fold_in(PRNGKey(seed), i)``; use a seed
-    the tuning did not see. With ``uncertainty`` or per-run graphs (``initial.graphs``)
-    the runs go through the uncertain kernel with the same realisations for every design;
+    All designs share one compiled engine and the same runs ``fold_in(PRNGKey(seed), i)``;
+    use a seed the tuning did not see. The step is the smallest that the study's step choice
+    (:meth:`EngineOptions.resolve`: kernel and step checked on its pilot runs) picks for any
+    design, on one kernel (RK4 when the designs' choices differ). With ``uncertainty`` or
+    per-run graphs (``initial.graphs``) the runs go through the uncertain kernel at the
+    smallest step RK4's stability rule gives any design, with the same realisations for
+    every design;
     runs whose graph has no spanning tree are left out (counted in ``stats[...]
     ["invalid_graph"]``). Each design's stats also carry the empirical CVaR_alpha with a
     percentile-bootstrap interval (``cvar``, ``cvar_lo``, ``cvar_hi``), the mean control
@@ -103,23 +106,33 @@ def evaluate_designs(
     if len(gammas) != 1:
         raise ValueError(f"all designs must be simulated at the same gamma, got {sorted(gammas)}")
     initial = InitialConditions() if initial is None else initial
-    o = _stability_rule(EngineOptions() if options is None else options)
+    o = EngineOptions() if options is None else options
     o = dataclasses.replace(o, soft_temperature=None, checkpoint=False)
     check_risk("cvar", alpha, threshold, 0.0)
     uncertain = uncertainty is not None or getattr(initial, "graphs", None) is not None
     if uncertain:
-        o = dataclasses.replace(o, integrator="rk4")
-    if o.dt is None:
-        if uncertain:
+        o = dataclasses.replace(_stability_rule(o), integrator="rk4")
+        if o.dt is None:
             unc = Uncertainty() if uncertainty is None else uncertainty
             free = dataclasses.replace(o, check_dt=False)
-            dt = min(
-                resolve_options(free, system, p, unc, initial=initial).dt for p in designs.values()
+            o = dataclasses.replace(
+                o,
+                dt=min(
+                    resolve_options(free, system, p, unc, initial=initial).dt
+                    for p in designs.values()
+                ),
             )
-        else:
-            dt = min(dataclasses.replace(o).resolve(system, p).dt for p in designs.values())
     else:
-        dt = o.dt
+        # the study's own step choice (kernel and step checked against rtol on its pilot
+        # runs) for each design; all designs then share the smallest step of one kernel
+        chosen = [o.resolve(system, p, initial=initial) for p in designs.values()]
+        kernels = {c.integrator for c in chosen}
+        if len(kernels) > 1:
+            rk4 = dataclasses.replace(o, integrator="rk4")
+            chosen = [rk4.resolve(system, p, initial=initial) for p in designs.values()]
+        o = dataclasses.replace(o, integrator=chosen[0].integrator)
+        o = dataclasses.replace(o, dt=min(c.dt for c in chosen))
+    dt = o.dt
     study = {} if uncertainty is None else {"uncertainty": uncertainty}
     ub, fails, energy, invalid = {}, {}, {}, {}
     for name, p in designs.items():
@@ -129,7 +142,7 @@ def evaluate_designs(
             runs=int(runs),
             seed=int(seed),
             initial=initial,
-            options=dataclasses.replace(o, dt=dt),
+            options=o,
             chunk=int(chunk),
             **study,
         )

@@ -186,6 +186,20 @@ def test_heldout_evaluation_and_plots(emp, tmp_path):
     plt.close(fig)
 
 
+def test_heldout_runs_the_study_at_its_chosen_step():
+    """Without uncertainty a held-out evaluation is the study of each design at the step
+    the study's step choice picks (checked on its pilot runs): the same bounds bit for bit
+    as run_study given those options."""
+    from formjax.montecarlo import run_study
+
+    ex = paper_example()
+    held = evaluate_designs(ex.system, {"published": ex.params}, runs=6, seed=11, options=SMALL)
+    chosen = SMALL.resolve(ex.system, ex.params)
+    assert chosen.integrator == "exp" and held.dt == chosen.dt
+    ref = run_study(ex.system, ex.params, runs=6, seed=11, options=chosen)
+    np.testing.assert_array_equal(held.ultimate_bound["published"], ref.metrics["ultimate_bound"])
+
+
 def test_bad_arguments_raise_clear_errors(emp, cert):
     x0 = DesignPoint(6.0, 0.03, 400.0, 1e-2)
     with pytest.raises(ValueError, match="`steps` must be an integer >= 0"):

@@ -115,23 +115,18 @@ def evaluate_designs(
         if o.dt is None:
             unc = Uncertainty() if uncertainty is None else uncertainty
             free = dataclasses.replace(o, check_dt=False)
-            o = dataclasses.replace(
-                o,
-                dt=min(
-                    resolve_options(free, system, p, unc, initial=initial).dt
-                    for p in designs.values()
-                ),
-            )
+            steps = [
+                resolve_options(free, system, p, unc, initial=initial) for p in designs.values()
+            ]
+            o = dataclasses.replace(o, dt=min(c.dt for c in steps))
     else:
         # the study's own step choice (kernel and step checked against rtol on its pilot
         # runs) for each design; all designs then share the smallest step of one kernel
-        chosen = [o.resolve(system, p, initial=initial) for p in designs.values()]
-        kernels = {c.integrator for c in chosen}
-        if len(kernels) > 1:
+        steps = [o.resolve(system, p, initial=initial) for p in designs.values()]
+        if len({c.integrator for c in steps}) > 1:
             rk4 = dataclasses.replace(o, integrator="rk4")
-            chosen = [rk4.resolve(system, p, initial=initial) for p in designs.values()]
-        o = dataclasses.replace(o, integrator=chosen[0].integrator)
-        o = dataclasses.replace(o, dt=min(c.dt for c in chosen))
+            steps = [rk4.resolve(system, p, initial=initial) for p in designs.values()]
+        o = dataclasses.replace(o, integrator=steps[0].integrator, dt=min(c.dt for c in steps))
     dt = o.dt
     study = {} if uncertainty is None else {"uncertainty": uncertainty}
     ub, fails, energy, invalid = {}, {}, {}, {}

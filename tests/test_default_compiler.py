@@ -63,16 +63,22 @@ def _default_level_env() -> dict:
     return env
 
 
-def test_device_and_block_independence_at_the_default_level(paper, tmp_path):
-    out = tmp_path / "default.npz"
+def run_at_default_level(script: str, *args: str) -> str:
+    """Run the Python ``script`` in a subprocess compiling at XLA's default level; its stdout."""
     proc = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(SCRIPT), str(out)],
+        [sys.executable, "-c", script, *args],
         env=_default_level_env(),
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_device_and_block_independence_at_the_default_level(paper, tmp_path):
+    out = tmp_path / "default.npz"
+    run_at_default_level(textwrap.dedent(SCRIPT), str(out))
     got = dict(np.load(out))
     for name in ("fixed", "random"):
         one = {k.split("/", 2)[2]: v for k, v in got.items() if k.startswith(f"{name}/1/")}

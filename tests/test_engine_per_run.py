@@ -8,15 +8,13 @@ study's columns computed before per-run tables existed (the shared path is uncha
 import hashlib
 import json
 import pathlib
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-from test_default_compiler import _default_level_env
+from test_default_compiler import run_at_default_level
 
 import formjax
 from formjax.engine import (
@@ -81,15 +79,7 @@ def _at_default_level(expression: str):
         "import test_engine_per_run as m; "
         f"print(json.dumps(eval({expression!r}, vars(m))))"
     )
-    proc = subprocess.run(
-        [sys.executable, "-c", script],
-        env=_default_level_env(),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.splitlines()[-1])
+    return json.loads(run_at_default_level(script).splitlines()[-1])
 
 
 def test_nominal_path_is_bitwise_unchanged():

@@ -1093,10 +1093,11 @@ def choose_step(system, params, options: EngineOptions, *, initial=None, seed: i
 
 
 @_cached
-def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
-    """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
+def step_error(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
+    """``(estimated relative error, pilot runs)`` of the ultimate bound at ``options.dt`` on
+    ``options.integrator``: step doubling on the pilot batch (runs ``0 .. pilot_runs - 1``
+    of ``seed``), as the step choice estimates it."""
     o = options
-    rtol, floor_note = step_rtol(o.rtol)
     Y0, graphs = _pilot(system, params, o, initial, seed)
     h = float(o.dt)
     # the comparison step is the one the step choice would compare h with, so that both
@@ -1109,15 +1110,24 @@ def check_step(system, params, options: EngineOptions, *, initial=None, seed: in
         *_pilot_bounds(system, params, o, h2, Y0, graphs),
         h2 / h,
     )
+    return err, Y0.shape[1]
+
+
+def check_step(system, params, options: EngineOptions, *, initial=None, seed: int = 0):
+    """An explicit dt checked on the pilot batch (step doubling); warns if it misses rtol."""
+    o = options
+    rtol, floor_note = step_rtol(o.rtol)
+    h = float(o.dt)
+    err, n_pilot = step_error(system, params, o, initial=initial, seed=seed)
     note = floor_note
     if not err <= rtol:
         note = (
             f"explicit dt = {h} misses rtol = {rtol:g}: estimated relative error of the "
-            f"ultimate bound {err:.2g} (pilot of {Y0.shape[1]} runs); use dt=None to choose "
+            f"ultimate bound {err:.2g} (pilot of {n_pilot} runs); use dt=None to choose "
             "the step by accuracy"
         )
         warnings.warn(note, stacklevel=3)
-    choice = StepChoice(o.integrator, h, "explicit", rtol, err, Y0.shape[1], ((h, err),), note)
+    choice = StepChoice(o.integrator, h, "explicit", rtol, err, n_pilot, ((h, err),), note)
     return dataclasses.replace(o, accuracy=choice)
 
 

@@ -135,6 +135,8 @@ def summarize(
     metrics: dict[str, np.ndarray],
     certified_bound: float | None = None,
     numerical_error: float | None = None,
+    window: tuple[float, float] | None = None,
+    one_loop: bool = False,
 ) -> dict:
     """Statistics of a study: failed runs are counted and excluded, never averaged in.
 
@@ -150,6 +152,9 @@ def summarize(
         numerical_error: the engine's estimated relative error of the metrics (the step
             choice's ``estimated_error``); a result metric whose spread over the runs is
             within it is reported as one value (:func:`formjax.statistics.spread_report`).
+        window, one_loop: the study's ``(tail, horizon)`` in seconds and whether its runs
+            share one loop (no uncertainty model, no per-run graph), for the spread note
+            on runs still converging to one orbit (:func:`formjax.spread.convergence`).
 
     Returns:
         ``{"count", "failures", "unsettled", "metrics": {name: {mean, std, min, p1, ...,
@@ -196,7 +201,7 @@ def summarize(
         stats["max"] = float(v.max())
         stats["n"] = int(v.size)
         out["metrics"][name] = stats
-    report = spread_report(metrics, numerical_error)
+    report = spread_report(metrics, numerical_error, window, one_loop)
     for name, sp in report.pop("metrics").items():
         if out["metrics"].get(name) is not None:
             out["metrics"][name].update(
@@ -671,7 +676,15 @@ def _stored_study(spec, out, manifest, resume, dev_list, client, progress):
 
 def _finish(spec, metrics, certified_bound, n_traces, timing, est):
     acc = spec.options.accuracy
-    summary = summarize(metrics, certified_bound, None if acc is None else acc.estimated_error)
+    summary = summarize(
+        metrics,
+        certified_bound,
+        None if acc is None else acc.estimated_error,
+        (spec.options.tail, spec.options.horizon),
+        one_loop=spec.uncertainty is None
+        and spec.uncertain_columns_of is None
+        and getattr(spec.initial, "graphs", None) is None,
+    )
     wall = timing["wall_s"]
     compute = wall - timing["compile_s"]
     summary["timing"] = {

@@ -82,14 +82,14 @@ from ._checks import positive_scalar
 from ._errors import InfeasibleLMIError, OutOfRangeError
 from .design import SProcedureDesign, sprocedure_design
 from .dynamics import FormationSystem, Params
-from .engine import EngineOptions, rk4_stability_limit
+from .engine import EngineOptions
 from .metrics import included_runs
 from .montecarlo import study_columns
 from .sampling import InitialConditions
 from .synthesis import Theorem1Design, necessary_conditions
 from .tuning_heldout import HeldOutResult as HeldOutResult
 from .tuning_heldout import evaluate_designs as evaluate_designs
-from .tuning_objectives import _MODES, _check_tuned
+from .tuning_objectives import _MODES, _check_tuned, serving_step
 from .tuning_objectives import DESIGN_NAMES as DESIGN_NAMES
 from .tuning_objectives import RISK_STATISTICS as RISK_STATISTICS
 from .tuning_objectives import CertifiedObjective as CertifiedObjective
@@ -290,7 +290,8 @@ def tune(
     Each step: gradient at the current design (forward or reverse mode), mapped to the
     unconstrained coordinates ``z`` (module docstring), one optax update, then the
     candidate is checked: Theorem 1 re-solved in NumPy with its independent certificate,
-    the RK4 step still stable (else the engine is recompiled with a smaller step), and a
+    the step still serving it (:func:`formjax.tuning_objectives.serving_step`: else the step
+    is chosen again for the candidate and the engine recompiled), and a
     finite loss and gradient. A failing candidate is pulled back halfway towards the
     current design, up to ``max_backtracks`` times; if all fail the loop stops (it never
     accepts an unchecked design). The optimizer state advances only on acceptance; a
@@ -611,7 +612,7 @@ class _Evaluator:
     """Hard ultimate bound (mean over runs) of a design at the plant's gamma.
 
     The runs go through the one Monte Carlo loop (:func:`formjax.montecarlo.study_columns`);
-    the step is re-resolved only when a design needs a smaller one (one recompilation).
+    the step is chosen again only when a design makes it fail its rule (:func:`serving_step`).
     """
 
     def __init__(self, objective, runs, seed):
@@ -620,23 +621,21 @@ class _Evaluator:
         self.initial = getattr(objective, "initial", InitialConditions())
         self.options = getattr(objective, "base_options", EngineOptions())
         self.runs, self.seed = runs, seed
-        self.dt = None
+        self.step = None
 
     def __call__(self, point, des) -> float:
         p = self.system.make_params(
             point.c, des.K, des.observer_gain, gamma=self.objective.plant_gamma
         )
-        h = rk4_stability_limit(self.system, p)
         o = dataclasses.replace(self.options, soft_temperature=None, checkpoint=False)
-        if self.dt is None or self.dt > o.safety * h:
-            self.dt = dataclasses.replace(o, dt=None).resolve(self.system, p).dt
+        self.step = serving_step(self.system, p, o, self.step, initial=self.initial)
         cols = study_columns(
             self.system,
             p,
             runs=self.runs,
             seed=self.seed,
             initial=self.initial,
-            options=dataclasses.replace(o, dt=self.dt),
+            options=self.step,
         )
         ub, failed = cols["ultimate_bound"], ~included_runs(cols)  # failed or growing
         return float(np.mean(ub)) if not failed.any() else float("nan")

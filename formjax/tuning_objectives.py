@@ -21,7 +21,14 @@ import numpy as np
 from ._checks import positive_scalar
 from ._errors import InfeasibleLMIError, saturation_refusal
 from .dynamics import FormationSystem, Params
-from .engine import BatchEngine, EngineOptions, flatten_state, rk4_stability_limit
+from .engine import (
+    BatchEngine,
+    EngineOptions,
+    flatten_state,
+    rk4_stability_limit,
+    step_error,
+    step_rtol,
+)
 from .graph import Lemma1
 from .model import formation_sup_norm
 from .sampling import GRAPH_STREAM, InitialConditions, _start, run_key, sample_run
@@ -322,12 +329,14 @@ class _Study:
         self.uncertainty = uncertainty
         self.graphs = getattr(self.initial, "graphs", None)
         self.uncertain = uncertainty is not None or self.graphs is not None
-        base = _stability_rule(EngineOptions() if options is None else options)
+        base = EngineOptions() if options is None else options
         if self.uncertain:
-            base = dataclasses.replace(base, integrator="rk4", check_dt=False)
+            base = dataclasses.replace(_stability_rule(base), integrator="rk4", check_dt=False)
         self.base_options = dataclasses.replace(
             base, soft_temperature=self.temperature, record_error_norm=False
         )
+        # the step the runs are integrated with (options resolved at an earlier design)
+        self.step: EngineOptions | None = None
         self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
         self.valid = self._valid_runs(system)
         # the uncertainty's numbers (they need only the plant's gamma), concrete
@@ -369,31 +378,37 @@ class _Study:
         return h
 
     def ensure_dt(self, params: Params) -> bool:
-        """Make the fixed step stable for ``params`` (concrete); True if it had to change.
+        """Make the step serve ``params`` (concrete); True if it had to change.
 
-        The step is static (part of the compiled program). It is chosen for the first
-        design seen and re-chosen (which recompiles) only when a later design's RK4
-        stability limit falls below it (a stiffer closed loop, e.g. a larger c or K).
+        The step (and, without uncertainty, the kernel) is static, part of the compiled
+        program. It is chosen for the first design seen, as a study chooses it, and
+        re-chosen (which recompiles) only when a later design makes it fail its rule: the
+        uncertain kernel's RK4 step when the design's stability limit falls below it (a
+        stiffer loop, e.g. a larger c or K); the static engine's step choice when the
+        step's estimated error at the design exceeds ``rtol`` (:func:`serving_step`).
         """
         params = jax.tree_util.tree_map(np.asarray, params)
         o = self.base_options
-        if self.dt is not None and self.dt <= o.safety * self.stability_limit(params):
-            return False
-        free = dataclasses.replace(o, dt=None)
         if self.uncertain:
+            if self.dt is not None and self.dt <= o.safety * self.stability_limit(params):
+                return False
+            free = dataclasses.replace(o, dt=None)
             self.dt = resolve_options(free, self.system, params, self._unc, initial=self.initial).dt
         else:
-            self.dt = free.resolve(self.system, params).dt
+            step = serving_step(self.system, params, o, self.step, initial=self.initial)
+            if step is self.step:
+                return False
+            self.step, self.dt = step, step.dt
         self._engines.clear()
         self._fns.clear()
         self.recompilations += 1
         return True
 
     def engine(self, checkpoint: bool = False) -> BatchEngine:
-        if self.dt is None:
+        if self.step is None:
             raise RuntimeError("call ensure_dt(params) before using the engine")
         if checkpoint not in self._engines:
-            opts = dataclasses.replace(self.base_options, dt=self.dt, checkpoint=checkpoint)
+            opts = dataclasses.replace(self.step, checkpoint=checkpoint)
             self._engines[checkpoint] = BatchEngine(self.system, opts)
         return self._engines[checkpoint]
 
@@ -705,7 +720,7 @@ def _value_and_grad(obj, x, mode, Y0=None, indices=None):
         Y0 = obj.Y0 if Y0 is None else jnp.asarray(Y0)
         if Y0.shape[0] != obj.Y0.shape[0] or Y0.ndim != 2:
             raise ValueError(f"`Y0` must have shape ({obj.Y0.shape[0]}, R), got {Y0.shape}")
-        if obj.dt is None:
+        if obj.dt is None or (not obj.uncertain and obj.step is None):
             K, L, _ = obj.gains(x)
             obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
     else:
@@ -741,9 +756,39 @@ def _value_and_grad(obj, x, mode, Y0=None, indices=None):
     return fn(x, Y0)
 
 
+def serving_step(
+    system, params: Params, options: EngineOptions, current: EngineOptions | None, *, initial=None
+) -> EngineOptions:
+    """The resolved options to integrate ``params`` (concrete) with: ``current`` itself
+    (options resolved for an earlier design, so nothing recompiles) while its step still
+    serves, else ``options`` resolved afresh for ``params`` (:meth:`EngineOptions.resolve`).
+
+    A step serves while it keeps the rule it was chosen by: RK4's stability rule while it
+    is at most ``safety`` times the design's stability limit; a step chosen by accuracy
+    (or an explicit one) while its estimated error at ``params`` (step doubling on the
+    pilot, :func:`formjax.engine.step_error`) is at most ``rtol``, and RK4 stays within its
+    stability limit. An explicit ``options.dt`` is never replaced.
+    """
+    if current is None or options.dt is not None:
+        # the user's explicit step is kept (checked, with a warning on a miss, at the
+        # first design; a later design it cannot integrate fails its runs and is refused)
+        return current or options.resolve(system, params, initial=initial)
+    stable = current.integrator != "rk4" or (
+        current.dt <= current.safety * rk4_stability_limit(system, params)
+    )
+    if stable and current.accuracy.rule == "stability":
+        return current
+    if (
+        stable
+        and step_error(system, params, current, initial=initial)[0] <= step_rtol(current.rtol)[0]
+    ):
+        return current
+    return options.resolve(system, params, initial=initial)
+
+
 def _stability_rule(o: EngineOptions) -> EngineOptions:
-    """Tuning re-chooses the step at every design, so it keeps RK4's stability rule (no
-    pilot) unless the options name another integrator."""
+    """The uncertain kernel re-chooses its step at every design, so it keeps RK4's
+    stability rule (no pilot) unless the options name another integrator."""
     if o.integrator == "auto":
         return dataclasses.replace(o, integrator="rk4", step="stability")
     return o

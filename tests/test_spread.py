@@ -118,6 +118,84 @@ def test_one_value_plot_has_no_histogram_and_says_why():
         plt.close(fig)
 
 
+def _converging(n=64, seed=1, floor=0.0, tau=11.5):
+    """A study whose runs decay onto one orbit at time constant ``tau`` (windows [20, 40]
+    and [40, 60] s): run i's tail maximum is ``B (1 + floor z_i + a_i exp(-t / tau))`` at the
+    window's start t, so the spread over the runs shrinks by exp(-20 / tau) per window when
+    ``floor`` is 0 and keeps ``floor`` (a steady-state difference) otherwise."""
+    cols = _study(n, seed, tail_same=False)
+    rng = np.random.default_rng(seed)
+    a, z = rng.uniform(0.2, 1.0, n), rng.standard_normal(n)
+
+    def tail_max(b, t):
+        return b * (1 + floor * z + a * np.exp(-t / tau))
+
+    cols["failed"][3] = False
+    cols["ultimate_bound"] = tail_max(0.0305, 40.0)
+    cols["previous_window_max"] = tail_max(0.0305, 20.0)
+    cols["final_error"] = tail_max(0.02, 60.0)
+    cols["ultimate_bound_1"] = tail_max(0.024, 40.0)
+    cols["ultimate_bound_2"] = tail_max(0.021, 40.0)
+    return cols
+
+
+def test_a_spread_that_shrinks_window_by_window_is_a_converging_transient():
+    cols = _converging()
+    rep = spread_report(cols, numerical_error=5e-6, window=(20.0, 60.0), one_loop=True)
+    conv = rep["convergence"]
+    assert conv["ratio"] == pytest.approx(np.exp(-20 / 11.5), rel=1e-9)
+    assert conv["unexplained"] < 1e-6  # the tail maxima lie on a line in the previous ones
+    ub = cols["ultimate_bound"]
+    rel = np.ptp(ub) / np.median(ub)
+    assert conv["tail_spread"] == pytest.approx(rel, rel=1e-12)
+    # the number of windows is the first at which the model's spread is within 5e-6
+    k = conv["windows"]
+    assert rel * conv["ratio"] ** k <= 5e-6 < rel * conv["ratio"] ** (k - 1)
+    assert conv["horizon"] == 60.0 + 20.0 * k
+    assert set(rep["converging"]) == {
+        "ultimate_bound",
+        "final_error",
+        "ultimate_bound_1",
+        "ultimate_bound_2",
+    }
+    assert rep["one_value"] == []  # nothing is one value yet
+    note = rep["note"]
+    assert note.startswith("every run approaches the same periodic orbit")
+    assert f"--horizon {60 + 20 * k:g} or longer" in note and "[uncertainty]" in note
+    for name in ("peak_error", "settling_time", "control_energy", "previous_window_max"):
+        assert name not in note
+    # the summary carries it; the plot's title says it under the histogram it keeps
+    s = summarize(cols, numerical_error=5e-6, window=(20.0, 60.0), one_loop=True)
+    assert s["spread"]["converging"] == rep["converging"]
+    assert any(ln.startswith("note: every run approaches") for ln in _table(s).splitlines())
+    # runs of an uncertain loop need not share an orbit: no verdict on them
+    assert spread_report(cols, numerical_error=5e-6)["convergence"] is None
+    fig = plot_bound_distribution(cols, numerical_error=5e-6, convergence=conv)
+    try:
+        assert fig.axes[0].patches and "converging to one orbit" in fig.axes[0].get_title()
+    finally:
+        plt.close(fig)
+
+
+def test_a_steady_spread_or_a_growing_one_is_no_convergence():
+    # runs that differ in their steady state by 1 %, under a transient that is 5 times
+    # larger in the previous window: the spread still shrinks (ratio about 0.4), but the
+    # previous window's maxima do not explain the tail's
+    cols = _converging(floor=0.01)
+    ub, prev = cols["ultimate_bound"], cols["previous_window_max"]
+    assert np.ptp(ub) / np.ptp(prev) < 0.5
+    rep = spread_report(cols, numerical_error=5e-6, one_loop=True)
+    assert rep["convergence"] is None and rep["converging"] == [] and rep["note"] is None
+    # a spread that grows (the tail's runs drift apart) is no transient dying out
+    cols = _converging(tau=-40.0)
+    assert spread_report(cols, numerical_error=5e-6, one_loop=True)["convergence"] is None
+    fig = plot_bound_distribution(cols)
+    try:
+        assert "converging" not in fig.axes[0].get_title()
+    finally:
+        plt.close(fig)
+
+
 # --- the command line, end to end ---------------------------------------------------------
 
 PAPER_TOML = (
@@ -172,6 +250,27 @@ def test_cli_paper_example_notes_the_one_value_tail(tmp_path, capsys):
     assert s["spread"]["note"].startswith("every run ends on the same periodic orbit")
     assert s["accuracy"]["rule"] == "explicit" and s["accuracy"]["estimated_error"] < 1e-5
     assert (tmp_path / "mc" / "bound_distribution.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_cli_paper_example_at_its_defaults_notes_the_converging_tail(tmp_path, capsys):
+    """The paper's example as shipped (published gains, 60 s horizon, 20 s tail): the slow
+    observer mode (time constant about 11.5 s) leaves a few percent of transient in the
+    tail, so its bounds still differ, by a spread that shrinks about 7-fold per window."""
+    from formjax._io import loads_json_strict
+    from formjax.cli import main
+
+    out = tmp_path / "mc"
+    argv = ["montecarlo", "--runs", "8", "--dt", "0.25", "--quiet", "--traces", "0"]
+    assert main([*argv, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    s = loads_json_strict((out / "summary.json").read_text(encoding="utf-8"))["spread"]
+    assert "note: every run approaches the same periodic orbit" in printed
+    assert {"ultimate_bound", "final_error"} <= set(s["converging"])
+    assert s["convergence"]["ratio"] < 0.25 and s["convergence"]["horizon"] > 60
+    note = s["note"]
+    for name in ("peak_error", "settling_time", "control_energy"):
+        assert name not in note
 
 
 @pytest.mark.slow

@@ -212,6 +212,7 @@ def _plots(res, args) -> None:
             res.metrics,
             certified_bound=args.certified_bound,
             numerical_error=res.summary["spread"]["numerical_error"],
+            convergence=res.summary["spread"].get("convergence"),
         ),
         "bound_vs_amplitude.png": plot_bound_vs_amplitude(res.metrics),
     }

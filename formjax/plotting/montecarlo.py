@@ -31,14 +31,16 @@ def _good(metrics, name):
 
 
 def plot_bound_distribution(
-    metrics, *, certified_bound=None, numerical_error=None, ax=None, bins=60
+    metrics, *, certified_bound=None, numerical_error=None, convergence=None, ax=None, bins=60
 ):
     """Histogram and ECDF of the ultimate bound over the successful runs.
 
     When every run's bound is the same to within the numerical error
     (:func:`formjax.statistics.spread`), there is no distribution to draw: the histogram is
     replaced by the single value with its error bar, and the second panel says in words
-    what that means (the runs have forgotten their initial states within the tail).
+    what that means (the runs have forgotten their initial states within the tail). When
+    the bounds still differ but their spread shrinks window by window
+    (:func:`formjax.spread.convergence`), the title says the runs are converging to one orbit.
 
     Args:
         metrics: per-run columns (``failed`` and ``ultimate_bound`` at least).
@@ -48,6 +50,8 @@ def plot_bound_distribution(
             range and an arrow at the right edge gives the bound's value.
         numerical_error: the study's estimated relative error
             (``summary["spread"]["numerical_error"]``); None: the spread floor only.
+        convergence: the study's ``summary["spread"]["convergence"]``: when given (runs
+            still converging to one orbit), the histogram's title says so.
         ax: a pair of axes ``(hist, ecdf)``; new ones when None.
     """
     from ..spread import spread
@@ -95,7 +99,12 @@ def plot_bound_distribution(
         e.step(xs, np.arange(1, xs.size + 1) / max(xs.size, 1), where="post")
         e.set_xlabel("ultimate bound")
         e.set_ylabel("ECDF")
-        h.set_title(f"{ub.size} runs ({n_fail} failed, excluded)")
+        title = f"{ub.size} runs ({n_fail} failed, excluded)"
+        conv = convergence
+        if conv is not None:  # the spread is the transient's remainder (spread_report)
+            shrink = 1 / conv["ratio"]
+            title += f"\nconverging to one orbit: spread shrinks {shrink:.3g}x per window"
+        h.set_title(title, fontsize=10 if conv is not None else None)
         panels = (h, e)
     if certified_bound is not None and np.isfinite(certified_bound):
         top = float(xs[-1]) if xs.size else 0.0

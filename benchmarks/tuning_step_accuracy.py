@@ -6,9 +6,11 @@ The empirical objective of :mod:`formjax.tuning` (soft ultimate bound of ``--run
 runs of the paper's example, design gamma 0.005, at the paper's point c = 6, kappa = 0.03,
 p1 = 400) is evaluated with forward-mode gradients on:
 
-- RK4 at the step the tuner uses by default for nominal loops (RK4's stability rule,
-  ``step="stability"``: no accuracy estimate), then at that step halved three times;
-- the exponential kernel at the step the study's step choice picks, and at half of it.
+- RK4 at its stability rule (``step="stability"``: no accuracy estimate; the tuner's
+  default for nominal loops before it took the study's step choice), then at that step
+  halved three times;
+- the tuner's default: the study's step choice (the exponential kernel at the step it
+  picks), and the exponential kernel at half of that step.
 
 Each line gives the loss, d loss / d c and d loss / d kappa, their relative differences
 from the reference (the finest RK4 step), and the seconds of the first (compiling) and of a
@@ -56,9 +58,9 @@ def main(argv=None) -> int:
         return obj.dt, float(v), np.asarray(g)[:2], first, warm
 
     rows = []
-    default = evaluate(base)  # the tuner's default: RK4 at its stability rule
-    rows.append(("rk4, stability rule (default)", *default))
-    h = default[0]
+    stability = evaluate(dataclasses.replace(base, integrator="rk4", step="stability"))
+    rows.append(("rk4, stability rule", *stability))
+    h = stability[0]
     for k in (1, 2, 3):
         rows.append(
             (
@@ -66,8 +68,8 @@ def main(argv=None) -> int:
                 *evaluate(dataclasses.replace(base, integrator="rk4", dt=h / 2**k)),
             )
         )
-    exp_auto = evaluate(dataclasses.replace(base, integrator="exp"))
-    rows.append(("exp, step choice", *exp_auto))
+    exp_auto = evaluate(base)  # the tuner's default: the study's step choice
+    rows.append(("step choice (default)", *exp_auto))
     rows.append(
         (
             "exp, chosen step / 2",

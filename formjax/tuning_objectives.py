@@ -500,8 +500,10 @@ class EmpiricalObjective(_Chain, _Study):
             ``graphs`` (a :class:`~formjax.RandomDigraph`) when the topology is random.
         uncertainty: a :class:`~formjax.Uncertainty` (None: the nominal loop); saturation
             is refused (:func:`check_differentiable`).
-        options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt; ``dt=None``
-            lets each design choose within the RK4 stability limit). ``soft_temperature`` and
+        options: :class:`formjax.engine.EngineOptions` (horizon, tail, obs_dt). ``dt=None``:
+            the nominal loop takes the study's step choice (kernel and step by accuracy,
+            re-checked at every design, :func:`serving_step`); the uncertain kernel RK4
+            within each design's stability limit. ``soft_temperature`` and
             ``record_error_norm`` are set by this class.
         temperature: T of the soft tail maximum (units of ||e||; default 1e-3).
         statistic: one of :data:`RISK_STATISTICS`; alpha: CVaR level in (0, 1);

@@ -37,11 +37,7 @@ PAGES = sorted(
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", flags=re.M | re.S)
 OWN_SYSTEM = "Your own system"
 # the systems the README's "Your own system" block is run on (its own preset first)
-# in the suite: the double integrator. The arm's run costs about 390 s of CPU (its
-# `tune` alone 160 s), over the suite's budget; FORMJAX_DOCS_ARM=1 adds it.
-OWN_SYSTEM_PRESETS = ("double_integrator",) + (
-    ("flexible_joint",) if os.environ.get("FORMJAX_DOCS_ARM") == "1" else ()
-)
+OWN_SYSTEM_PRESETS = ("double_integrator", "flexible_joint")
 # The arm has no certified design at its own gamma 3.33: `synthesize --method
 # s-procedure` walks gamma up by continuation to the largest gamma it certifies (about
 # 0.126, minutes: every stage solves LMIs of dimension 70) and exits 1, saying so. Here
@@ -155,12 +151,13 @@ def _own_system_block() -> str:
 @pytest.mark.parametrize("preset", OWN_SYSTEM_PRESETS)
 def test_readme_own_system_block_runs_verbatim(preset, tmp_path, capsys, monkeypatch):
     import functools
+    import importlib
 
-    import formjax.design
-
+    # the module (the package's `formjax.design` attribute is the function of that name)
+    design_module = importlib.import_module("formjax.design")
     if preset in SHORT_WALK:
-        walk = functools.partial(formjax.design.continuation_design, **SHORT_WALK[preset])
-        monkeypatch.setattr(formjax.design, "continuation_design", walk)
+        walk = functools.partial(design_module.continuation_design, **SHORT_WALK[preset])
+        monkeypatch.setattr(design_module, "continuation_design", walk)
     code = _own_system_block()
     own = re.search(r"--preset (\w+)", code)
     assert own and own.group(1) == OWN_SYSTEM_PRESETS[0], "the block starts from a preset"

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/robust_tuning.py [--case links|random-topology] [--runs 512]
+    python benchmarks/robust_tuning.py [--case links|random-topology|topology] [--runs 512]
         [--steps 30] [--heldout 4000] [--horizon 60] [--tail 20] [--out DIR]
 
 The gain-scale path (:class:`formjax.tuning.GainScaleObjective`): ``u = c K0 z`` and the
@@ -17,7 +17,10 @@ with Clopper-Pearson intervals, and whether the robust interval lies below both 
 
 Cases: ``links``: link failures at 0.2/s, recovery 1.0/s, on the paper's graph;
 ``random-topology``: the same link model on a random Erdos-Renyi digraph per run
-(N = 6 followers, mean in-degree 2; the example's ring formation with 6 followers).
+(N = 6 followers, mean in-degree 2; the example's ring formation with 6 followers);
+``topology``: that random digraph per run without link failures (each run a fixed loop of
+its own: the static engine's per-run graphs on the exponential kernel, in training and
+held out).
 Also measured: seconds per tuning step, and the cost of one gradient in forward passes
 (forward mode, 2 tangents, and reverse mode, against the loss alone).
 """
@@ -55,7 +58,7 @@ def _problem(case: str):
     if case == "links":
         ex = paper_example()
         initial = ex.initial
-    elif case == "random-topology":
+    elif case in ("random-topology", "topology"):
         # the example's agents and gains on 6 followers; nominal graph: a ring fed by the
         # leader at followers 1 and 4 (in-degree 2 at those, 1 elsewhere)
         base = paper_example()
@@ -69,8 +72,9 @@ def _problem(case: str):
         ex = dataclasses.replace(base, system=system, params=params) if ex is None else ex
         initial = InitialConditions(graphs=RandomDigraph(6, mean_in_degree=2.0))
     else:
-        raise SystemExit(f"--case must be 'links' or 'random-topology', got {case!r}")
-    return ex, initial, Uncertainty(failure_rate=0.2, recovery_rate=1.0)
+        raise SystemExit(f"--case must be 'links', 'random-topology' or 'topology', got {case!r}")
+    unc = None if case == "topology" else Uncertainty(failure_rate=0.2, recovery_rate=1.0)
+    return ex, initial, unc
 
 
 def _timed(fn, repeat=2):
@@ -126,6 +130,8 @@ def _evaluate(a, system, pub, initial, unc, options, K0, L0) -> int:
     free = dataclasses.replace(options, integrator="rk4", step="stability", check_dt=False)
 
     def dt_of(p):
+        if unc is None:  # the study's step choice (the exponential kernel's step)
+            return options.resolve(system, p, initial=initial).dt
         return resolve_options(free, system, p, unc, initial=initial).dt
 
     threshold = _threshold(system, pub, initial, unc, options, a.alpha)
@@ -324,7 +330,7 @@ def main(argv=None) -> int:
     doc = {
         "case": a.case,
         "args": vars(a),
-        "uncertainty": unc.to_dict(),
+        "uncertainty": None if unc is None else unc.to_dict(),
         "random_graphs": repr(getattr(initial, "graphs", None)),
         "status": "started",
         "load_average_start": os.getloadavg(),

@@ -77,10 +77,10 @@ def evaluate_designs(
     use a seed the tuning did not see. The step is the smallest that the study's step choice
     (:meth:`EngineOptions.resolve`: kernel and step checked on its pilot runs) picks for any
     design, on one kernel (RK4 when the designs' choices differ). With ``uncertainty`` or
-    per-run graphs (``initial.graphs``) the runs go through the uncertain kernel at the
-    smallest step RK4's stability rule gives any design, with the same realisations for
-    every design;
-    runs whose graph has no spanning tree are left out (counted in ``stats[...]
+    per-run graphs (``initial.graphs``) each run has its own graph; with ``uncertainty`` the
+    runs go through the uncertain kernel at the smallest step RK4's stability rule gives
+    any design, with the same realisations for every design. Runs whose graph has no
+    spanning tree are left out (counted in ``stats[...]
     ["invalid_graph"]``). Each design's stats also carry the empirical CVaR_alpha with a
     percentile-bootstrap interval (``cvar``, ``cvar_lo``, ``cvar_hi``), the mean control
     energy with its bootstrap interval, and with a ``threshold`` the exceedance
@@ -109,8 +109,7 @@ def evaluate_designs(
     o = EngineOptions() if options is None else options
     o = dataclasses.replace(o, soft_temperature=None, checkpoint=False)
     check_risk("cvar", alpha, threshold, 0.0)
-    uncertain = uncertainty is not None or getattr(initial, "graphs", None) is not None
-    if uncertain:
+    if uncertainty is not None:
         o = dataclasses.replace(_stability_rule(o), integrator="rk4")
         if o.dt is None:
             unc = Uncertainty() if uncertainty is None else uncertainty

@@ -31,7 +31,7 @@ from .engine import (
 )
 from .graph import Lemma1
 from .model import formation_sup_norm
-from .sampling import GRAPH_STREAM, InitialConditions, _start, run_key, sample_run
+from .sampling import InitialConditions, _start, sample_run
 from .synthesis import Theorem1Design, _lemma, synthesize
 from .synthesis_autodiff import differentiable_synthesis
 from .theorem1 import theorem1_scalars
@@ -328,7 +328,9 @@ class _Study:
         self.initial = InitialConditions() if initial is None else initial
         self.uncertainty = uncertainty
         self.graphs = getattr(self.initial, "graphs", None)
-        self.uncertain = uncertainty is not None or self.graphs is not None
+        # an uncertainty goes through the uncertain kernel (its runs' graphs too); per-run
+        # graphs alone through the static engine, each run on its own fixed graph
+        self.uncertain = uncertainty is not None
         base = EngineOptions() if options is None else options
         if self.uncertain:
             base = dataclasses.replace(_stability_rule(base), integrator="rk4", check_dt=False)
@@ -338,7 +340,7 @@ class _Study:
         # the step the runs are integrated with (options resolved at an earlier design)
         self.step: EngineOptions | None = None
         self.Y0 = initial_block(system, self.initial, self.seed, self.runs)
-        self.valid = self._valid_runs(system)
+        self.graph_draws, self.valid = self._training_graphs()
         # the uncertainty's numbers (they need only the plant's gamma), concrete
         stand_in = Params(None, None, None, self.plant_gamma, None, None)
         self._values = jax.tree_util.tree_map(np.asarray, self._unc.values(stand_in))
@@ -347,19 +349,22 @@ class _Study:
         self._fns: dict[str, Callable] = {}
         self.recompilations = 0
 
-    def _valid_runs(self, system) -> np.ndarray:
-        """Indices of the runs whose graph satisfies Assumption 4 (all without graphs)."""
+    def _training_graphs(self):
+        """``(graphs, valid)``: the training runs' adjacencies ``(R, N + 1, N + 1)`` as a
+        study draws them (:func:`formjax.sampling.sample_graph`; None without per-run
+        graphs) and the indices of the runs whose graph satisfies Assumption 4 (all
+        without graphs)."""
         if self.graphs is None:
-            return np.arange(self.runs)
-        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), GRAPH_STREAM)
-        from .sampling import _run_ids
+            return None, np.arange(self.runs)
+        from .sampling import _run_ids, sample_graph
 
+        key = jax.random.PRNGKey(self.seed)
         ids = _run_ids(_start(0), self.runs)
-        ok = jax.vmap(lambda r: self.graphs.sample(run_key(key, r))[1])(ids)
+        adj, ok = jax.vmap(lambda r: sample_graph(self.graphs, key, r))(ids)
         idx = np.flatnonzero(np.asarray(ok))
         if idx.size == 0:
             raise ValueError("no training run has a graph with a spanning tree (Assumption 4)")
-        return idx
+        return jnp.asarray(adj), idx
 
     @property
     def _unc(self) -> Uncertainty:
@@ -433,7 +438,7 @@ class _Study:
             fn, values = self._uncertain_fn(checkpoint)
             raw, _ = fn(params, values, jax.random.PRNGKey(self.seed), _start(0))
             return raw
-        return self.engine(checkpoint).run(params, self.Y0 if Y0 is None else Y0)
+        return self.engine(checkpoint).run(params, self.Y0 if Y0 is None else Y0, self.graph_draws)
 
     def _statistic(self, v):
         return risk_statistic(
@@ -673,6 +678,7 @@ class GainScaleObjective(_Study):
         x = jnp.asarray(x, dtype=jnp.float64)
         if x.shape != (2,):
             raise ValueError(f"`x` must be [c, observer_scale] of shape (2,), got {x.shape}")
+        _check_reverse(self, mode)
         self.ensure_dt(self.params(np.asarray(x)))
         fn = self._fns.get(mode)
         if fn is None:
@@ -711,6 +717,20 @@ class GainScaleObjective(_Study):
         )
 
 
+def _check_reverse(obj, mode: str) -> None:
+    """Reverse mode is refused, before any computation, where it cannot go: runs with their
+    own graphs on the exponential kernel."""
+    if mode != "reverse" or obj.graph_draws is None:
+        return
+    if (obj.step or obj.base_options).integrator_for(obj.system, True) == "exp":
+        raise ValueError(
+            "`mode` = 'reverse' cannot differentiate the per-run matrix functions of runs "
+            "with their own graphs on the exponential kernel (their scaling-and-squaring "
+            "count is a run's own); use mode='forward' (the default, cheaper for a few "
+            "parameters) or options with integrator='rk4'"
+        )
+
+
 def _value_and_grad(obj, x, mode, Y0=None, indices=None):
     if mode not in _MODES:
         raise ValueError(f"`mode` must be 'forward' or 'reverse', got {mode!r}")
@@ -719,9 +739,15 @@ def _value_and_grad(obj, x, mode, Y0=None, indices=None):
         raise ValueError(f"`x` must be [c, kappa, p1, kappa1] of shape (4,), got {x.shape}")
     empirical = isinstance(obj, EmpiricalObjective)
     if empirical:
+        _check_reverse(obj, mode)
         Y0 = obj.Y0 if Y0 is None else jnp.asarray(Y0)
         if Y0.shape[0] != obj.Y0.shape[0] or Y0.ndim != 2:
             raise ValueError(f"`Y0` must have shape ({obj.Y0.shape[0]}, R), got {Y0.shape}")
+        if obj.graph_draws is not None and Y0.shape[1] != obj.runs:
+            raise ValueError(
+                f"`Y0` must have the {obj.runs} training runs' columns (each run has its own "
+                f"graph), got {Y0.shape[1]}"
+            )
         if obj.dt is None or (not obj.uncertain and obj.step is None):
             K, L, _ = obj.gains(x)
             obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))

@@ -222,6 +222,40 @@ def test_risk_gradients_gain_scale_path_nominal_loop():
     )
 
 
+def test_random_topology_runs_on_the_static_engine_with_a_study_s_graphs():
+    """A graph per run and no other uncertainty: the training runs are the static engine's
+    per-run graphs on the exponential kernel (the step a study chooses), each run a study's
+    run (same graph, same bound), and every statistic's gradient in (c, s) matches central
+    differences; reverse mode, which cannot differentiate the per-run matrix functions, is
+    refused before anything runs."""
+    from formjax import InitialConditions, RandomDigraph
+    from formjax.montecarlo import run_study
+
+    ex = paper_example()
+    initial = InitialConditions(graphs=RandomDigraph(4, mean_in_degree=2.0))
+    options = EngineOptions(horizon=4.0, tail=2.0)
+    obj = GainScaleObjective(
+        ex.system, ex.params.K, ex.params.observer_gain, runs=6, seed=5, initial=initial,
+        options=options,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"reverse.*per-run matrix functions"):
+        obj.value_and_grad(np.array([6.0, 1.0]), "reverse")
+    assert obj.step is None  # refused before the step was chosen
+    x = np.array([6.0, 1.0])
+    obj.ensure_dt(obj.params(x))
+    assert obj.step.integrator == "exp" and obj.step.accuracy.met
+    fn = _value_and_jacobian(lambda y: obj.per_run(obj.params(y)))
+    _check_against_fd(fn, x, free=(0, 1))
+    # the runs are the study's runs 0..5 of seed 5: its graphs and, at its step, its bounds
+    study = run_study(
+        ex.system, ex.params, runs=6, seed=5, initial=initial, options=obj.step
+    ).metrics
+    hard = np.asarray(obj.per_run(obj.params(x))[3])
+    ok = np.asarray(study["graph_ok"], bool)
+    np.testing.assert_array_equal(np.sort(obj.valid), np.flatnonzero(ok))
+    np.testing.assert_allclose(hard, np.asarray(study["ultimate_bound"])[ok], rtol=1e-12)
+
+
 def test_reverse_mode_with_checkpointed_intervals_matches_forward_on_uncertain_loop():
     """The uncertain kernel rematerialises each observation interval in reverse mode; the
     gradient is the forward-mode one (same realisations: link failures and noise)."""

@@ -248,7 +248,7 @@ def test_random_topology_runs_on_the_static_engine_with_a_study_s_graphs():
     _check_against_fd(fn, x, free=(0, 1))
     # the runs are the study's runs 0..5 of seed 5: its graphs and, at its step, its bounds
     study = run_study(
-        ex.system, ex.params, runs=6, seed=5, initial=initial, options=obj.step
+        ex.system, ex.params, runs=6, seed=5, initial=initial, options=obj.step, chunk=8
     ).metrics
     hard = np.asarray(obj.per_run(obj.params(x))[3])
     ok = np.asarray(study["graph_ok"], bool)

@@ -8,6 +8,7 @@ loss at perturbed points, which re-solves the LMIs (12)-(13) there.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -277,3 +278,37 @@ def test_cli_certified_mode(tmp_path):
     import pyarrow.parquet as pq
 
     assert pq.read_table(out / "history.parquet").num_rows == 3
+
+
+def test_serving_step_keeps_a_step_while_its_rule_holds_and_chooses_again_otherwise():
+    """The tuner's step at a new design (tuning_objectives.serving_step): the same options
+    object (nothing recompiles) while the step keeps the rule it was chosen by, a fresh
+    choice for that design when it does not; an explicit dt is never replaced."""
+    from formjax.engine import rk4_stability_limit
+    from formjax.tuning_objectives import serving_step
+
+    ex = paper_example()
+    system, p = ex.system, ex.params
+    stiff = system.make_params(20.0 * float(p.c), p.K, p.observer_gain)  # a faster loop
+    # the accuracy choice: its step is kept at the design it was chosen for; a step that
+    # the choice itself rejected there (too coarse) is replaced by the choice
+    opts = EngineOptions(horizon=20.0, tail=10.0)
+    chosen = serving_step(system, p, opts, None)
+    assert chosen.accuracy.rule == "accuracy" and chosen.accuracy.met
+    assert serving_step(system, p, opts, chosen) is chosen
+    rejected = [h for h, err in chosen.accuracy.tried if not err <= chosen.accuracy.rtol]
+    assert rejected, chosen.accuracy.tried
+    coarse = dataclasses.replace(chosen, dt=max(rejected))
+    again = serving_step(system, p, opts, coarse)
+    assert again is not coarse and again.dt == chosen.dt
+    # RK4's stability rule: kept while stable, chosen again (smaller) for a stiffer loop
+    rule = EngineOptions(horizon=20.0, tail=10.0, integrator="rk4", step="stability")
+    st = serving_step(system, p, rule, None)
+    assert serving_step(system, p, rule, st) is st
+    assert st.dt > st.safety * rk4_stability_limit(system, stiff)
+    st2 = serving_step(system, stiff, rule, st)
+    assert st2.dt < st.dt and st2.dt <= st2.safety * rk4_stability_limit(system, stiff)
+    # the user's explicit step stays, whatever the design
+    fixed = dataclasses.replace(rule, dt=st.dt)
+    kept = serving_step(system, p, fixed, None)
+    assert serving_step(system, stiff, fixed, kept) is kept

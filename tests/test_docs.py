@@ -41,10 +41,11 @@ OWN_SYSTEM_PRESETS = ("double_integrator", "flexible_joint")
 # The arm has no certified design at its own gamma 3.33: `synthesize --method
 # s-procedure` walks gamma up by continuation to the largest gamma it certifies (about
 # 0.126, minutes: every stage solves LMIs of dimension 70) and exits 1, saying so. Here
-# the walk is cut to one coarse stage without the final re-design (the same code path and
-# report); the full walk is `formjax synthesize --scenario flexible_joint --method
-# s-procedure`.
-SHORT_WALK = {"flexible_joint": {"max_stages": 2, "rounds": 1, "gamma_rtol": 0.5, "polish": False}}
+# the walk is cut to its coarse start (the largest gamma the file's gains certify, to 50 %)
+# without a re-design stage or the final polish: the same report and exit; the stages
+# are exercised by tests/test_design.py and notebook 07, the full walk is `formjax
+# synthesize --scenario flexible_joint --method s-procedure`.
+SHORT_WALK = {"flexible_joint": {"max_stages": 1, "rounds": 1, "gamma_rtol": 0.5, "polish": False}}
 NOT_REACHED = "NOT certified at the asked gamma"
 
 

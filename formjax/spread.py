@@ -234,7 +234,10 @@ def spread_report(
     other = [n for n in one if metric_kind(n) != "tail"]
     tol = _tolerance(numerical_error)
     moving = [n for n, sp in per.items() if _orbit(n) and not sp.one_value]
-    conv = convergence(metrics, ok, tol, window) if moving and one_loop else None
+    # measured on the ultimate bound: only while it still differs over the runs
+    conv = (
+        convergence(metrics, ok, tol, window) if "ultimate_bound" in moving and one_loop else None
+    )
     converging = moving if conv is not None else []
     sentences = []
     if converging:

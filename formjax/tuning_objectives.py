@@ -286,11 +286,13 @@ def check_differentiable(uncertainty) -> None:
 class _Study:
     """The runs a risk objective simulates: the study's distribution, fixed keys (CRN).
 
-    Without an :class:`~formjax.Uncertainty` and per-run graphs the runs go through the
-    static :class:`~formjax.engine.BatchEngine` on initial states drawn once; otherwise
-    through the uncertain kernel (:mod:`formjax.uncertainty`), whose every random
-    quantity of run i comes from ``fold_in``-derived keys of ``seed`` and i, so the same
-    realisations are simulated at every design (the gradient is pathwise).
+    Without an :class:`~formjax.Uncertainty` the runs go through the static
+    :class:`~formjax.engine.BatchEngine` on initial states (and, with ``initial.graphs``,
+    per-run graphs) drawn once, as a study draws its runs, at the step a study would
+    choose; with one, through the uncertain kernel (:mod:`formjax.uncertainty`), whose
+    every random quantity of run i comes from ``fold_in``-derived keys of ``seed`` and i.
+    Either way the same realisations are simulated at every design (the gradient is
+    pathwise).
     """
 
     def _init_study(

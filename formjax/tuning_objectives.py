@@ -369,6 +369,12 @@ class _Study:
         return jnp.asarray(adj), idx
 
     @property
+    def has_step(self) -> bool:
+        """Whether the runs' step is set: chosen by :meth:`ensure_dt` (the uncertain kernel:
+        or given in the options)."""
+        return self.dt is not None if self.uncertain else self.step is not None
+
+    @property
     def _unc(self) -> Uncertainty:
         return Uncertainty() if self.uncertainty is None else self.uncertainty
 
@@ -724,7 +730,8 @@ def _check_reverse(obj, mode: str) -> None:
     own graphs on the exponential kernel."""
     if mode != "reverse" or obj.graph_draws is None:
         return
-    if (obj.step or obj.base_options).integrator_for(obj.system, True) == "exp":
+    opts = obj.base_options if obj.step is None else obj.step
+    if opts.integrator_for(obj.system, True) == "exp":
         raise ValueError(
             "`mode` = 'reverse' cannot differentiate the per-run matrix functions of runs "
             "with their own graphs on the exponential kernel (their scaling-and-squaring "
@@ -750,7 +757,7 @@ def _value_and_grad(obj, x, mode, Y0=None, indices=None):
                 f"`Y0` must have the {obj.runs} training runs' columns (each run has its own "
                 f"graph), got {Y0.shape[1]}"
             )
-        if obj.dt is None or (not obj.uncertain and obj.step is None):
+        if not obj.has_step:
             K, L, _ = obj.gains(x)
             obj.ensure_dt(obj.params(x, np.asarray(K), np.asarray(L)))
     else:
@@ -802,7 +809,7 @@ def serving_step(
     if current is None or options.dt is not None:
         # the user's explicit step is kept (checked, with a warning on a miss, at the
         # first design; a later design it cannot integrate fails its runs and is refused)
-        return current or options.resolve(system, params, initial=initial)
+        return options.resolve(system, params, initial=initial) if current is None else current
     stable = current.integrator != "rk4" or (
         current.dt <= current.safety * rk4_stability_limit(system, params)
     )

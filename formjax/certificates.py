@@ -193,10 +193,16 @@ def _alpha_search(prog, verify, hi, n_alpha, extra_alphas=(), rtol=1e-3):
             cache[a] = None if chk is None or not chk[0] else (sol[2] * chk[2] / a, a, sol, chk)
         return cache[a]
 
+    # feasibility is monotone in alpha (a certified alpha certifies every smaller one), so
+    # the smallest probe decides first whether any alpha can be certified: an infeasible
+    # LMI costs one solve, not one per probe (each a numerical failure and a fallback there)
+    fracs = (1 - rtol, 0.99, 0.9, 0.5, 0.1, 1e-2, 1e-3, 1e-4, 1e-6)
+    if certified(hi * fracs[-1]) is None:
+        return None
     # the rate usually sits close to its bound hi (= -2 x the linear abscissa): probe
     # downwards first, then bisect between the last failure and the first success
     lo = None
-    for frac in (1 - rtol, 0.99, 0.9, 0.5, 0.1, 1e-2, 1e-3, 1e-4, 1e-6):
+    for frac in fracs:
         if certified(hi * frac) is not None:
             lo = hi * frac
             break

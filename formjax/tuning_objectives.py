@@ -873,7 +873,8 @@ def surrogate_check(objective: EmpiricalObjective, x) -> dict:
         ``{"temperature", "soft", "hard", "relative_gap", "grad_soft_c_kappa_p1",
         "grad_hard_fd_c_kappa_p1"}`` (plain floats and lists, ready for JSON).
     """
-    _, grad, aux = objective.value_and_grad(x, "forward")
+    # the entries it reports: the program a tuning of (c, kappa, p1) compiled serves it
+    _, grad, aux = objective.value_and_grad(x, "forward", indices=(0, 1, 2))
     hard = jax.jit(lambda y: objective.loss_and_aux(y)[1]["hard_bound"])
     soft_value, hard_value = float(aux["soft_bound"]), float(aux["hard_bound"])
     return {

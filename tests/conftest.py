@@ -29,6 +29,23 @@ def _share_compiled_programs() -> None:
 
 _share_compiled_programs()
 
+
+def _one_thread_per_worker() -> None:
+    """One BLAS / OpenMP / Rayon thread per test process (tests only).
+
+    The suite runs two xdist workers on two cores; a multi-threaded BLAS or convex solver
+    in each then spins on the core the other worker computes on. Measured: the README's
+    arm ``synthesize`` alone takes 44.6 s wall for 72.3 s of CPU with the libraries'
+    default threads, and 41.7 s wall for 41.8 s of CPU with one thread. Inherited by the
+    workers, subprocesses and notebook kernels through the environment; XLA's own threads
+    are left as they are (the default-level subprocess runs what users run).
+    """
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+_one_thread_per_worker()
+
 # XLA:CPU compiles the suite's programs without LLVM's backend optimisations: the suite's
 # time is mostly compilation (each test compiles programs that then run for well under a
 # second), and this level compiles them about 40 % faster. It changes the numbers only at
@@ -57,29 +74,43 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # collection puts the longest groups first, so the two workers end together. The order is
 # from measured durations (slowest first); a file not listed runs after these.
 _SLOW_FIRST = (
-    "test_notebook_runs_at_small_sizes[05_distributed_protocol]",
     "tests/test_engine.py",
-    "test_notebook_runs_at_small_sizes[04_own_system_robustness]",
-    "tests/test_engine_graphs.py",
-    "test_readme_own_system_block_runs_verbatim[double_integrator]",
-    "tests/test_docs.py",
-    "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",
-    "tests/test_cluster.py",
-    "tests/test_default_compiler.py",
-    "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
-    "tests/test_montecarlo.py",
-    "tests/test_statistics.py",
-    "test_notebook_runs_at_small_sizes[01_paper_example]",
-    "tests/test_theorem1.py",
-    "tests/test_scenario.py",
-    "tests/test_adaptive.py",
     "tests/test_tuning.py",
-    "tests/test_uncertainty.py",
+    "tests/test_adaptive.py",
+    "tests/test_robust_tuning.py",
+    "tests/test_engine_per_run.py",
     "tests/test_design.py",
-    "tests/test_store.py",
+    "tests/test_validity.py",
+    "tests/test_montecarlo.py",
+    "test_notebook_runs_at_small_sizes[07_flexible_joint]",
+    "test_readme_own_system_block_runs_verbatim[flexible_joint]",
+    "tests/test_engine_graphs.py",
+    "tests/test_docs.py",
+    "tests/test_default_compiler.py",
+    "tests/test_uncertainty.py",
+    "test_notebook_runs_at_small_sizes[05_distributed_protocol]",
     "tests/test_synthesis.py",
+    "tests/test_adaptive_study.py",
+    "test_readme_own_system_block_runs_verbatim[double_integrator]",
+    "tests/test_scenario.py",
+    "tests/test_spread.py",
+    "test_notebook_runs_at_small_sizes[03_gradient_tuning]",
     "tests/test_simulate.py",
+    "test_notebook_runs_at_small_sizes[06_robust_tuning]",
+    "test_notebook_runs_at_small_sizes[04_own_system_robustness]",
+    "tests/test_time_invariant.py",
+    "tests/test_parametric_exp.py",
     "tests/test_x64.py",
+    "tests/test_benchmarks_smoke.py",
+    "test_notebook_runs_at_small_sizes[02_monte_carlo_robustness]",
+    "test_notebook_runs_at_small_sizes[01_paper_example]",
+    "tests/test_random_graphs.py",
+    "tests/test_cluster.py",
+    "tests/test_fingerprint.py",
+    "tests/test_theorem1.py",
+    "tests/test_cli_startup.py",
+    "tests/test_doctests.py",
+    "tests/test_store.py",
 )
 
 

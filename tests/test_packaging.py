@@ -52,3 +52,17 @@ def test_console_script_exists_and_resolves():
     ):
         assert pkg in deps
     assert "test" in meta["project"]["optional-dependencies"]
+
+
+def test_every_scheduled_group_is_a_test_group():
+    """The workers' schedule (tests/conftest.py, slowest first) names only groups that exist:
+    test files, notebooks and the presets the README's own-system block runs on."""
+    import conftest
+    from test_docs import OWN_SYSTEM_PRESETS
+
+    notebooks = (p.stem for p in (ROOT / "notebooks" / "src").glob("[0-9][0-9]_*.py"))
+    items = {f"test_notebook_runs_at_small_sizes[{n}]" for n in notebooks}
+    items |= {f"test_readme_own_system_block_runs_verbatim[{p}]" for p in OWN_SYSTEM_PRESETS}
+    for group in conftest._SLOW_FIRST:
+        assert group in items or (ROOT / group).is_file(), group
+    assert len(set(conftest._SLOW_FIRST)) == len(conftest._SLOW_FIRST)

@@ -250,7 +250,7 @@ def test_random_topology_runs_on_the_static_engine_with_a_study_s_graphs():
     study = run_study(
         ex.system, ex.params, runs=6, seed=5, initial=initial, options=obj.step, chunk=8
     ).metrics
-    hard = np.asarray(obj.per_run(obj.params(x))[3])
+    hard = np.asarray(jax.jit(lambda y: obj.per_run(obj.params(y))[3])(x))  # one program
     ok = np.asarray(study["graph_ok"], bool)
     np.testing.assert_array_equal(np.sort(obj.valid), np.flatnonzero(ok))
     np.testing.assert_allclose(hard, np.asarray(study["ultimate_bound"])[ok], rtol=1e-12)

@@ -332,3 +332,27 @@ def test_differentiable_synthesis_matches_finite_differences(ex005, design):
         np.testing.assert_allclose(J[:, k], fd, rtol=1e-4, atol=1e-4 * np.abs(fd).max())
     g = jax.jit(jax.grad(lambda t: f(t)["e_bound"]))(th)  # reverse mode through the custom_jvp
     np.testing.assert_allclose(np.asarray(g), J[-1], rtol=1e-10)
+
+
+def test_gains_certificate_infeasible_lmi_costs_one_solve(paper, monkeypatch):
+    """Certified decay rates are closed downwards (a certified alpha certifies every smaller
+    one), so when the smallest probe fails no alpha can pass: one solve, then no
+    certificate. A certifiable gamma still gets its rate and bound from the full search."""
+    import formjax.certificates as certs
+
+    calls = []
+    solve = certs._GainsProgram.solve
+
+    def counted(self, alpha):
+        calls.append(alpha)
+        return solve(self, alpha)
+
+    monkeypatch.setattr(certs._GainsProgram, "solve", counted)
+    p = paper.params
+    cert = gains_certificate(paper.system, p.c, p.K, p.observer_gain, gamma=3.0)
+    assert not cert.ok and not np.isfinite(cert.e_bound)
+    assert len(calls) == 1
+    calls.clear()
+    ok = gains_certificate(paper.system, p.c, p.K, p.observer_gain, gamma=0.03)
+    assert ok.ok and 0 < ok.decay_rate and np.isfinite(ok.e_bound)
+    assert len(calls) > 10 and min(calls) < 1e-5 * max(calls)  # the probe, then the search

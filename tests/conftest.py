@@ -46,17 +46,35 @@ def _one_thread_per_worker() -> None:
 
 _one_thread_per_worker()
 
-# XLA:CPU compiles the suite's programs without LLVM's backend optimisations: the suite's
-# time is mostly compilation (each test compiles programs that then run for well under a
-# second), and this level compiles them about 40 % faster. It changes the numbers only at
-# round-off (1e-14 relative on the paper example's columns), identically in every process
-# of the session (xdist workers, subprocesses, Dask workers and notebook kernels inherit
-# the environment), so the suite's bitwise comparisons compare programs of one level.
-# tests/test_default_compiler.py checks the bitwise properties at XLA's default level, the
-# one users run, in a subprocess without this flag; the benchmarks and the CLI never set it.
-NO_BACKEND_OPT = "--xla_backend_optimization_level=0"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), NO_BACKEND_OPT]))
+# XLA:CPU compiles the suite's programs faster than users' (the suite's time is mostly
+# compilation: each test compiles programs that then run for well under a second):
+# - without LLVM's backend optimisations: about 40 % less compile time;
+# - with XLA:CPU's classic elemental fusion emitters instead of its MLIR fusion emitters:
+#   about half the remaining compile time (the paper example's three pilot programs: 5.2 s
+#   -> 2.2-2.7 s at this level; the whole suite 1,020 s -> about 660 s), for a run time
+#   within noise;
+# - without FMA instructions (x86: the AVX instruction set at most): the classic emitters
+#   contract a multiply-add into one FMA or not depending on how the surrounding program
+#   is fused, so the same run computed by two programs (its initial state sampled inside
+#   a study's program, or eagerly) could differ in its last bit. With nothing to contract,
+#   the suite's bitwise comparisons of one run across programs, chunks and devices hold
+#   again.
+# These change the numbers only at round-off (1e-12 relative on the paper example's
+# columns), identically in every process of the session (xdist workers, subprocesses, Dask
+# workers and notebook kernels inherit the environment), so the suite's bitwise comparisons
+# compare programs of one compiler setting. tests/test_default_compiler.py checks the
+# bitwise properties with XLA's defaults, the compiler users run, in a subprocess without
+# these flags; the benchmarks and the CLI never set them.
+from _suite_flags import SUITE_XLA_FLAGS  # noqa: E402
+
+
+def _suite_compiler() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = [f for f in SUITE_XLA_FLAGS if f.split("=")[0] not in flags]
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [flags, *extra]))
+
+
+_suite_compiler()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -1,12 +1,13 @@
-"""The bitwise properties at XLA's default optimisation level, the one users run.
+"""The bitwise properties with XLA's default compiler settings, the ones users run.
 
-The rest of the suite compiles without LLVM's backend optimisations (tests/conftest.py),
-which changes the numbers at round-off only. Vectorisation is the optimisation most likely
-to make a run's numbers depend on where it sits in a block, so the independence of the
-device count and of the block a run lands in is checked here in a subprocess at the default
-level: the paper example on the exponential kernel and with a random digraph per run
-(per-run matrix functions), on one device and on two. Its numbers also agree with this
-process's (no backend optimisation) to round-off.
+The rest of the suite compiles with faster-compiling XLA:CPU settings (tests/conftest.py:
+no LLVM backend optimisations, the classic fusion emitters, no FMA), which change the
+numbers at round-off only. Vectorisation is the optimisation most likely to make a run's
+numbers depend on where it sits in a block, so the independence of the device count and of
+the block a run lands in is checked here in a subprocess with XLA's defaults: the paper
+example on the exponential kernel and with a random digraph per run (per-run matrix
+functions), on one device and on two. Its numbers also agree with this process's (the
+suite's settings) to round-off.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import sys
 import textwrap
 
 import numpy as np
+from _suite_flags import SUITE_XLA_FLAGS
 
 from formjax.engine import EngineOptions
 from formjax.montecarlo import run_study
@@ -37,7 +39,8 @@ from formjax import InitialConditions, RandomDigraph
 from formjax.engine import EngineOptions
 from formjax.montecarlo import run_study
 
-assert "xla_backend_optimization_level" not in __import__("os").environ.get("XLA_FLAGS", "")
+flags = __import__("os").environ.get("XLA_FLAGS", "")
+assert not any(f in flags for f in ("optimization_level", "fusion_emitters", "max_isa"))
 ex = formjax.paper_example()
 short = EngineOptions(horizon=2.0, tail=1.0, dt=0.25, check_dt=False)
 graphs = InitialConditions(graphs=RandomDigraph(4, mean_in_degree=2.0))
@@ -56,9 +59,9 @@ np.savez(sys.argv[1], **out)
 
 def _default_level_env() -> dict:
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    flags = [
-        f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f
-    ]
+    # drop the suite's compiler flags (tests/conftest.py), keep any other
+    suite = {f.split("=")[0] for f in SUITE_XLA_FLAGS}
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if f.split("=")[0] not in suite]
     env["XLA_FLAGS"] = " ".join(flags)
     return env
 
@@ -87,7 +90,7 @@ def test_device_and_block_independence_at_the_default_level(paper, tmp_path):
         for k in one:
             assert np.array_equal(one[k], two[k], equal_nan=True), (name, k)
         assert np.all(np.isfinite(one["ultimate_bound"])) and one["ultimate_bound"].min() > 0
-    # this process (no backend optimisation) computes the same numbers to round-off
+    # this process (the suite's compiler settings) computes the same numbers to round-off
     mine = run_study(paper.system, paper.params, runs=40, seed=3, options=SHORT, chunk=16)
     for k in ("ultimate_bound", "peak_error", "final_error", "control_energy"):
         np.testing.assert_allclose(mine.metrics[k], got[f"fixed/1/{k}"], rtol=1e-11, atol=0)

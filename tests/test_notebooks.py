@@ -85,7 +85,7 @@ def test_notebook_runs_at_small_sizes(name):
     env.pop("MPLBACKEND", None)  # the kernel's own inline backend, as for a reader
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     env["PYDEVD_DISABLE_FILE_VALIDATION"] = "1"
-    # the kernel inherits the suite's XLA_FLAGS (tests/conftest.py: no backend optimisation)
+    # the kernel inherits the suite's XLA_FLAGS (tests/conftest.py: its compiler settings)
     try:
         done = build.execute(nb, timeout=300, env=env)
     except CellExecutionError as exc:  # the message holds the failing cell and traceback

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from .dynamics import FormationSystem, Params
@@ -65,6 +66,7 @@ def evaluate_designs(
     initial: InitialConditions | None = None,
     options: EngineOptions | None = None,
     chunk: int = 1024,
+    devices: int | None = None,
     uncertainty: Uncertainty | None = None,
     alpha: float = 0.95,
     threshold: float | None = None,
@@ -95,11 +97,23 @@ def evaluate_designs(
         runs: number of runs (>= 1); seed: their seed.
         initial: the initial-condition distribution; options: engine options.
         chunk: runs per engine call.
+        devices: XLA devices each chunk is sharded over (:func:`formjax.run_study`'s
+            ``devices``; None: every local device, with run_study's note when a multi-core
+            CPU runs on one).
     """
     if not designs:
         raise ValueError("`designs` must name at least one design")
     if not (isinstance(runs, int | np.integer) and runs >= 1):
         raise ValueError(f"`runs` must be an integer >= 1, got {runs!r}")
+    if devices is not None and not (
+        isinstance(devices, int | np.integer)
+        and not isinstance(devices, bool)
+        and 1 <= devices <= len(jax.local_devices())
+    ):
+        raise ValueError(
+            f"`devices` must be an integer from 1 to the {len(jax.local_devices())} local "
+            f"device(s), got {devices!r}"
+        )
     for p in designs.values():
         check_params(system, p)
     gammas = {float(np.asarray(p.gamma)) for p in designs.values()}
@@ -128,6 +142,8 @@ def evaluate_designs(
         o = dataclasses.replace(o, integrator=steps[0].integrator, dt=min(c.dt for c in steps))
     dt = o.dt
     study = {} if uncertainty is None else {"uncertainty": uncertainty}
+    if devices is not None:
+        study["devices"] = devices
     ub, fails, energy, invalid = {}, {}, {}, {}
     for name, p in designs.items():
         cols = study_columns(

@@ -242,31 +242,43 @@ def test_bad_arguments_raise_clear_errors(emp, cert):
         evaluate_designs(
             ex.system, {"a": ex.params, "b": ex.params._replace(gamma=np.float64(0.01))}
         )
+    for bad in (0, 99, 1.5, True):
+        with pytest.raises(ValueError, match="`devices` must be an integer from 1"):
+            evaluate_designs(ex.system, {"a": ex.params}, devices=bad)
 
 
-def test_cli_certified_mode(tmp_path):
+def test_cli_certified_mode(tmp_path, monkeypatch):
+    import warnings
+
+    from formjax import chunks
     from formjax.cli import main
 
+    # the held-out runs are on the CLI's one device, as montecarlo's default: no note
+    # that a script should split the CPU (the once-per-process note re-armed here)
+    monkeypatch.setattr(chunks, "_WARNED_DEVICES", False)
     out = tmp_path / "tune"
-    rc = main(
-        [
-            "tune",
-            "--steps",
-            "2",
-            "--mode",
-            "certified",
-            "--heldout",
-            "4",
-            "--eval-runs",
-            "0",
-            "--horizon",
-            "4",
-            "--tail",
-            "2",
-            "--out",
-            str(out),
-        ]
-    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = main(
+            [
+                "tune",
+                "--steps",
+                "2",
+                "--mode",
+                "certified",
+                "--heldout",
+                "4",
+                "--eval-runs",
+                "0",
+                "--horizon",
+                "4",
+                "--tail",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+    assert not [w for w in caught if "XLA CPU device" in str(w.message)]
     assert rc == 0
     names = {p.name for p in out.iterdir()}
     assert {"history.json", "history.parquet", "design.json", "heldout.json"} <= names

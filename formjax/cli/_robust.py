@@ -158,6 +158,7 @@ def run(args, setup, options, progress_factory) -> int:
         options=options,
         alpha=args.alpha,
         threshold=args.threshold,
+        devices=1,  # the CLI's one device, as montecarlo's default --devices
     )
     print(f"held-out uncertain runs: {held.runs} (seed {held.seed}), ultimate bound:")
     for name in held.names:

@@ -154,6 +154,7 @@ def run(args) -> int:
         seed=args.heldout_seed,
         initial=ex.initial,
         options=options,
+        devices=1,  # the CLI's one device, as montecarlo's default --devices
     )
     covers = gamma <= obj.design_gamma * (1 + 1e-12)
     certified = {
@@ -343,6 +344,7 @@ def _run_sprocedure(args, ex, gamma) -> int:
         seed=args.heldout_seed,
         initial=ex.initial,
         options=EngineOptions(horizon=args.horizon, tail=args.tail),
+        devices=1,  # the CLI's one device, as montecarlo's default --devices
     )
     for name in held.names:
         st = held.stats[name]

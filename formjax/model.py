@@ -9,6 +9,7 @@ be swept or differentiated without rebuilding the model.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -60,12 +61,24 @@ def estimate_lipschitz(fn: Callable, n: int, *, samples: int = 512, scale: float
     """
     rng = np.random.default_rng(seed)
     pts = jnp.asarray(rng.uniform(-scale, scale, size=(samples, n)))
-    jac = jax.vmap(jax.jacfwd(fn))(pts)
-    jac_norm = float(jnp.max(jnp.linalg.norm(jac, ord=2, axis=(1, 2))))
     step = jnp.asarray(rng.normal(size=(samples, n)) * 1e-3)
+    try:
+        hash(fn)
+    except TypeError:  # an unhashable callable: the same computation, op by op
+        return max(float(v) for v in _sampled_lipschitz.__wrapped__(fn, pts, step))
+    return max(float(v) for v in _sampled_lipschitz(fn, pts, step))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _sampled_lipschitz(fn, pts, step):
+    """The largest Jacobian spectral norm at ``pts`` and difference quotient over ``step``:
+    one compiled program per nonlinearity (op by op, a fresh process paid about 0.6 s of
+    small compilations for it)."""
+    jac = jax.vmap(jax.jacfwd(fn))(pts)
+    jac_norm = jnp.max(jnp.linalg.norm(jac, ord=2, axis=(1, 2)))
     diff = jax.vmap(fn)(pts + step) - jax.vmap(fn)(pts)
-    quot = float(jnp.max(jnp.linalg.norm(diff, axis=1) / jnp.linalg.norm(step, axis=1)))
-    return max(jac_norm, quot)
+    quot = jnp.max(jnp.linalg.norm(diff, axis=1) / jnp.linalg.norm(step, axis=1))
+    return jac_norm, quot
 
 
 def check_true_exosystem(S_true, name: str = "S_true") -> None:
@@ -302,13 +315,18 @@ class Formation(eqx.Module):
 
     def __init__(self, fn, params, n_followers: int, n: int):
         self.fn, self.params, self.n_followers, self.n = fn, params, int(n_followers), int(n)
-        out = jnp.asarray(fn(jnp.asarray(0.0), params))
-        if out.shape != (self.n_followers, self.n):
+        t0 = jnp.zeros((), jnp.result_type(float))
+        try:
+            hash(fn)
+            at_zero = _value_and_rate_at
+        except TypeError:  # an unhashable callable: the same computation, op by op
+            at_zero = _value_and_rate_at.__wrapped__
+        d0, rate0 = at_zero(fn, params, t0)
+        if jnp.shape(d0) != (self.n_followers, self.n):
             raise ShapeError(
                 f"`formation` must return shape (n_followers, n) = ({self.n_followers}, "
-                f"{self.n}) at t = 0.0, got {out.shape}"
+                f"{self.n}) at t = 0.0, got {jnp.shape(d0)}"
             )
-        d0, rate0 = self.value_and_rate(0.0)
         if not (bool(jnp.all(jnp.isfinite(d0))) and bool(jnp.all(jnp.isfinite(rate0)))):
             raise NonFiniteError(
                 f"`formation` must be finite: d(0) = {np.asarray(d0).tolist()}, d'(0) = "
@@ -326,6 +344,14 @@ class Formation(eqx.Module):
         return jax.jvp(lambda tt: self.fn(tt, p), (t,), (jnp.ones_like(t),))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _value_and_rate_at(fn, params, t):
+    """``(d(t), d'(t))`` of the formation function ``fn``: one compiled program per function
+    (op by op, a fresh process paid about 0.45 s of small compilations for the check at
+    t = 0)."""
+    return jax.jvp(lambda tt: fn(tt, params), (t,), (jnp.ones_like(t),))
+
+
 class FeasibilityReport(eqx.Module):
     """Result of the Remark 3 check: worst residual of ``Btil (A d_i - d_i')`` on a grid."""
 
@@ -337,9 +363,16 @@ class FeasibilityReport(eqx.Module):
 
 
 @eqx.filter_jit
-def _values_and_rates(formation: Formation, ts):
-    """(d(t), d'(t)) on a grid: one compiled program instead of many eager small ops."""
-    return jax.vmap(formation.value_and_rate)(ts)
+def _feasibility_residuals(formation, A, btil, ts):
+    """``||Btil (A d_i(t) - d_i'(t))||`` (T, N), whether d and d' are finite at each time,
+    ``max |A d|`` and ``max |d'|``: one compiled program (op by op, a fresh process paid
+    about 0.5 s of small compilations for this check)."""
+    d, dd = jax.vmap(formation.value_and_rate)(ts)  # (T, N, n)
+    Ad = jnp.einsum("ij,tkj->tki", A, d)
+    res = jnp.einsum("ij,tkj->tki", btil, Ad - dd)
+    res_norm = jnp.linalg.norm(res, axis=-1)
+    finite = jnp.all(jnp.isfinite(d), axis=(1, 2)) & jnp.all(jnp.isfinite(dd), axis=(1, 2))
+    return res_norm, finite, jnp.max(jnp.abs(Ad)), jnp.max(jnp.abs(dd))
 
 
 def check_formation_feasibility(
@@ -369,18 +402,15 @@ def check_formation_feasibility(
     """
     ts = jnp.linspace(0.0, 60.0, 6001) if t_grid is None else jnp.asarray(t_grid, float)
     _, btil = input_decomposition(model.B)
-    d, dd = _values_and_rates(formation, ts)  # (T, N, n)
-    Ad = jnp.einsum("ij,tkj->tki", jnp.asarray(model.A), d)
-    res = jnp.einsum("ij,tkj->tki", jnp.asarray(btil), Ad - dd)
-    res_norm = np.asarray(jnp.linalg.norm(res, axis=-1)) if btil.size else np.zeros(d.shape[:2])
-    finite = np.asarray(
-        jnp.all(jnp.isfinite(d), axis=(1, 2)) & jnp.all(jnp.isfinite(dd), axis=(1, 2))
+    res_norm, finite, ad_max, dd_max = _feasibility_residuals(
+        formation, jnp.asarray(model.A), jnp.asarray(btil), ts
     )
+    res_norm, finite = np.asarray(res_norm), np.asarray(finite)
     if not finite.all():
         bad = float(ts[int(np.argmin(finite))])
         raise NonFiniteError(f"`formation` d(t) or d'(t) is not finite at t = {bad:.6g} s")
-    scale = max(1.0, float(jnp.max(jnp.abs(Ad))), float(jnp.max(jnp.abs(dd))))
-    tol = dtype_rtol(rtol, d.dtype) * scale
+    scale = max(1.0, float(ad_max), float(dd_max))
+    tol = dtype_rtol(rtol, ad_max.dtype) * scale
     t_idx, i_idx = np.unravel_index(int(np.argmax(res_norm)), res_norm.shape)
     report = FeasibilityReport(
         max_residual=float(res_norm.max()),

@@ -62,11 +62,17 @@ def estimate_lipschitz(fn: Callable, n: int, *, samples: int = 512, scale: float
     rng = np.random.default_rng(seed)
     pts = jnp.asarray(rng.uniform(-scale, scale, size=(samples, n)))
     step = jnp.asarray(rng.normal(size=(samples, n)) * 1e-3)
+    return max(float(v) for v in _per_function(_sampled_lipschitz, fn)(fn, pts, step))
+
+
+def _per_function(program, fn):
+    """``program`` (jitted, ``fn`` its static first argument; compiled once per function),
+    or the same computation op by op when ``fn`` is not hashable."""
     try:
         hash(fn)
-    except TypeError:  # an unhashable callable: the same computation, op by op
-        return max(float(v) for v in _sampled_lipschitz.__wrapped__(fn, pts, step))
-    return max(float(v) for v in _sampled_lipschitz(fn, pts, step))
+    except TypeError:
+        return program.__wrapped__
+    return program
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -317,11 +323,14 @@ class Formation(eqx.Module):
         self.fn, self.params, self.n_followers, self.n = fn, params, int(n_followers), int(n)
         t0 = jnp.zeros((), jnp.result_type(float))
         try:
-            hash(fn)
-            at_zero = _value_and_rate_at
-        except TypeError:  # an unhashable callable: the same computation, op by op
-            at_zero = _value_and_rate_at.__wrapped__
-        d0, rate0 = at_zero(fn, params, t0)
+            d0, rate0 = _per_function(_value_and_rate_at, fn)(fn, params, t0)
+        except (TypeError, ValueError) as err:
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise ValueError(
+                "`formation` must be JAX-traceable in t (written with jax.numpy, no NumPy or "
+                "Python control flow on values); computing d(0) and d'(0) failed: "
+                f"{type(err).__name__}: {first}"
+            ) from err
         if jnp.shape(d0) != (self.n_followers, self.n):
             raise ShapeError(
                 f"`formation` must return shape (n_followers, n) = ({self.n_followers}, "

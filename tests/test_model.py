@@ -138,6 +138,35 @@ def test_formation_value_and_rate():
         Formation(lambda t, p: jnp.zeros((2, 4)), None, n_followers=4, n=2)
 
 
+def test_formation_must_be_traceable_and_may_be_unhashable():
+    def branches(t, p):  # Python control flow on t
+        return jnp.zeros((4, 2)) + (1.0 if t > 1.0 else 0.0)
+
+    with pytest.raises(ValueError, match="`formation` must be JAX-traceable in t"):
+        Formation(branches, None, n_followers=4, n=2)
+
+    class Ring:  # an unhashable callable runs the same checks op by op
+        __hash__ = None
+
+        def __call__(self, t, p):
+            return formjax.examples.ring_formation(t, p)
+
+    params = formjax.paper_formation().params
+    built = Formation(Ring(), params, n_followers=4, n=2)
+    ref = Formation(formjax.examples.ring_formation, params, n_followers=4, n=2)
+    for a, b in zip(built.value_and_rate(0.7), ref.value_and_rate(0.7), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    class Sin:
+        __hash__ = None
+
+        def __call__(self, x):
+            return jnp.sin(x)
+
+    est = formjax.model.estimate_lipschitz
+    assert est(Sin(), 2) == est(jnp.sin, 2) and 0.999 < est(jnp.sin, 2) <= 1.0
+
+
 def test_non_finite_formation_is_rejected():
     from formjax._errors import NonFiniteError
 

@@ -69,9 +69,8 @@ stored, resumable study of the adaptive protocol alone.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,6 +93,9 @@ from .simulate import (
     Trajectory,
     default_solver,
 )
+
+if TYPE_CHECKING:  # annotations only; diffrax is imported where a run is solved
+    import diffrax
 
 __all__ = [
     "AdaptiveParams",
@@ -409,6 +411,8 @@ def _first_step(system, params, y0, t0, t1, controller):
 
 @eqx.filter_jit
 def _solve_adaptive(system, params, y0, t0, t1, ts, solver, controller, max_steps, bound):
+    import diffrax  # imported on first use: a study needs none of it
+
     def diverged(t, y, args, **kwargs):
         big = jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(y)]))
         return ~(_finite(y) & (big < bound))
@@ -485,6 +489,8 @@ def simulate_adaptive(
         >>> bool(traj.ok), traj.ys.c.shape
         (True, (11, 4))
     """
+    import diffrax  # imported on first use: a study needs none of it
+
     N = system.n_followers
     if not isinstance(y0, AdaptiveState):
         y0 = adaptive_state(y0, params.c0)

@@ -16,7 +16,6 @@ import dataclasses
 import time
 from typing import Any, Literal
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -311,6 +310,8 @@ def reproduce_section5(
     Raises:
         OutOfRangeError: if ``seed`` is not an integer in ``-2^63 .. 2^63 - 1``.
     """
+    import diffrax  # imported on first use: a study needs none of it
+
     seed = check_seed(seed)
     default_rtol, default_atol = default_tolerances()
     rtol = default_rtol if rtol is None else rtol

@@ -23,9 +23,8 @@ condition (26) over any part of ``[t0, t1]`` beyond the grid checked when the
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -35,6 +34,9 @@ from ._checks import check_tolerance, dtype_rtol, finite_scalar, warn_if_no_x64
 from ._errors import FormationFeasibilityError, ShapeError
 from .dynamics import FormationSystem, Params, State, vector_field
 from .model import check_formation_feasibility, check_true_exosystem
+
+if TYPE_CHECKING:  # annotations only; diffrax is imported where a run is solved
+    import diffrax
 
 __all__ = [
     "DEFAULT_ATOL",
@@ -82,6 +84,8 @@ def default_tolerances(dtype=None) -> tuple[float, float]:
 
 def default_solver() -> diffrax.AbstractSolver:
     """The default solver, ``diffrax.Tsit5()`` (see the module docstring for why)."""
+    import diffrax  # imported on first use: a study needs none of it
+
     return diffrax.Tsit5()
 
 
@@ -232,6 +236,8 @@ def _max_abs(tree):
 
 
 def _status_code(result, y0: State, ys: State):
+    import diffrax  # imported on first use: a study needs none of it
+
     R = diffrax.RESULTS
     code = jnp.where(
         result == R.successful,
@@ -261,6 +267,8 @@ def _outputs(system: FormationSystem, params: Params, ts, ys: State):
 
 @eqx.filter_jit
 def _solve(system, params, y0, t0, t1, ts, solver, controller, dt0, adjoint, max_steps, bound):
+    import diffrax  # imported on first use: a study needs none of it
+
     def diverged(t, y, args, **kwargs):
         return jnp.logical_not(_all_finite(y) & (_max_abs(y) < bound))
 
@@ -362,6 +370,8 @@ def simulate(
         >>> bool(traj.ok), traj.formation_error.shape
         (True, (201, 4, 2))
     """
+    import diffrax  # imported on first use: a study needs none of it
+
     system.check_state(y0)
     check_params(system, params)
     if int(max_steps) < 1:

@@ -50,9 +50,8 @@ _one_thread_per_worker()
 # compilation: each test compiles programs that then run for well under a second):
 # - without LLVM's backend optimisations: about 40 % less compile time;
 # - with XLA:CPU's classic elemental fusion emitters instead of its MLIR fusion emitters:
-#   about half the remaining compile time (the paper example's three pilot programs: 5.2 s
-#   -> 2.2-2.7 s at this level; the whole suite 1,020 s -> 639 s in one session), for a run time
-#   within noise;
+#   about half the remaining compile time or less, for a run time within noise
+#   (benchmarks/compile_flags.py measures the pilot programs under each flag set);
 # - without FMA instructions (x86: the AVX instruction set at most): the classic emitters
 #   contract a multiply-add into one FMA or not depending on how the surrounding program
 #   is fused, so the same run computed by two programs (its initial state sampled inside
